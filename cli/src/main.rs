@@ -1,0 +1,38 @@
+//! `fairgne`: the user's entry point.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+mod env_cmd;
+mod train;
+
+#[derive(Debug, Parser)]
+#[command(name = "fairgne", version, about = "Fair-GNE: fairness-constrained multi-agent RL on MARLHospital")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Inspect the hospital simulator: replay, random policy, show.
+    Env(env_cmd::EnvArgs),
+    /// Train a team (Fair-GNE by default).
+    Train(train::TrainArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Env(args) => env_cmd::run(args),
+        Command::Train(args) => train::run(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("fairgne: error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,9 @@
+//! What several fairgne roles share.
+//!
+//! Each module has one owner concern; nothing here performs I/O except the
+//! iceoryx2 wire helpers.
+
+pub mod dual;
+pub mod qnet;
+pub mod rng;
+pub mod wire;

@@ -1,0 +1,1 @@
+//! MARLHospital simulator (`shared/design/hospital.md`, specification v1).

@@ -1,0 +1,1 @@
+//! Learner library (to be written).

@@ -1,0 +1,1 @@
+//! Generated fairgne.v1 protocol (to be written).

@@ -1,0 +1,1 @@
+//! Helpers for integration tests that spawn the real binaries (to be written).
