@@ -1,1 +1,1026 @@
-//! (to be written)
+//! The dual-ascent controller for the shared multiplier λ.
+//!
+//! The paper's Algorithm 1, line 6: after every `M` accepted episodes,
+//!
+//! ```text
+//! g_bar  = mean over the M episodes of  Σ_t γ^t (τ − F(w_t))·active_t
+//! lambda = clip(lambda + eta · g_bar, 0, lambda_max)
+//! ```
+//!
+//! where `active_t = (Σ w_t > 0)`. The coordinator and the learner's in-process mode both
+//! run this exact code, so a run with or without the gRPC service moves λ identically.
+//!
+//! # Versioning
+//!
+//! The *published value* is the pair (λ, τ): it is what the learner needs to shape
+//! `r̃_t = r_t − λ·(τ − F(w_t))`. The version starts at 0 for a fresh controller and
+//! increments by exactly one at an update that changes the published value — λ differs
+//! bitwise from before, or a τ requested through [`DualController::set_tau`] becomes
+//! effective with a different value. An update that leaves both unchanged (λ pinned at 0
+//! or at `lambda_max`, or `eta = 0`) keeps the version, so subscribers are not woken for
+//! nothing. `observe` still reports such an update (with `changed = false`), and
+//! [`DualState::updates`] counts every update.
+//!
+//! # Changing τ at run time
+//!
+//! `set_tau` only records the request. At the next update the new τ becomes the effective
+//! one *before* ḡ is computed: the whole batch of the next update is judged against the new
+//! τ, and the τ streamed with a λ is always the τ that produced it. For that reason the
+//! pending episodes are kept as their two discounted sums, not as ḡ values.
+
+use serde::{Deserialize, Serialize};
+
+/// Why a config, an episode summary or a saved state was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DualError {
+    /// A configuration value is out of range.
+    #[error("{key} must be in {range}, got {value}")]
+    Config {
+        key: &'static str,
+        range: &'static str,
+        value: String,
+    },
+    /// An episode summary field is invalid.
+    #[error("{field}: {reason}")]
+    Episode { field: &'static str, reason: String },
+    /// A saved controller state does not fit the config (or is itself inconsistent).
+    #[error("state.{field}: {reason}")]
+    State { field: &'static str, reason: String },
+}
+
+fn config_err(key: &'static str, range: &'static str, value: impl ToString) -> DualError {
+    DualError::Config {
+        key,
+        range,
+        value: value.to_string(),
+    }
+}
+
+/// The update rule for λ.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum DualRule {
+    /// `λ ← clip(λ + η·ḡ, 0, λ_max)` (the paper's rule).
+    #[default]
+    Projected,
+    /// PID Lagrangian (Stooke, Achiam & Abbeel 2020) on the error ḡ:
+    ///
+    /// ```text
+    /// e_s   = ema·e_s' + (1 − ema)·ḡ          (e_s = ḡ at the first update)
+    /// I     = clip(I + ki·ḡ, 0, λ_max)        (I_0 = λ_0)
+    /// D     = max(0, e_s − e_s')              (0 at the first update)
+    /// λ     = clip(kp·e_s + I + kd·D, 0, λ_max)
+    /// ```
+    ///
+    /// The integrator is kept in units of λ and projected onto [0, λ_max] itself (not
+    /// only the output): that is the anti-windup of Stooke et al., and it is what makes
+    /// `kp = kd = 0, ki = η` the projected rule *exactly* — `I` then follows the same
+    /// floating-point operations as λ does under [`DualRule::Projected`]. The EMA
+    /// smooths only the P and D terms (as in Stooke et al.); the integral uses raw ḡ.
+    Pid {
+        kp: f64,
+        ki: f64,
+        kd: f64,
+        /// EMA coefficient in [0, 1); 0 disables smoothing.
+        #[serde(default)]
+        ema: f64,
+    },
+}
+
+/// Everything that defines the constraint and how λ moves. Defaults are the paper's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DualConfig {
+    /// Fairness threshold τ on F(w_t), in (0, 1].
+    pub tau: f64,
+    /// Discount γ of the constraint cost, in (0, 1].
+    pub gamma: f64,
+    /// Dual step size η, ≥ 0 (0 keeps λ fixed at λ_0).
+    pub eta: f64,
+    /// Upper bound of λ, > 0.
+    pub lambda_max: f64,
+    /// Initial λ, in [0, λ_max].
+    pub lambda_0: f64,
+    /// M: accepted episodes per update, ≥ 1.
+    pub update_every: u32,
+    /// Divide each episode's ḡ by its Σγ^t·active_t so η does not depend on episode length.
+    pub normalize: bool,
+    /// The update rule.
+    pub rule: DualRule,
+}
+
+impl Default for DualConfig {
+    fn default() -> Self {
+        Self {
+            tau: 0.85,
+            gamma: 0.99,
+            eta: 0.01,
+            lambda_max: 20.0,
+            lambda_0: 0.0,
+            update_every: 8,
+            normalize: false,
+            rule: DualRule::Projected,
+        }
+    }
+}
+
+fn check_tau(tau: f64) -> Result<(), DualError> {
+    if tau.is_finite() && tau > 0.0 && tau <= 1.0 {
+        Ok(())
+    } else {
+        Err(config_err("tau", "(0, 1]", tau))
+    }
+}
+
+impl DualConfig {
+    /// Checks every key against its allowed range.
+    pub fn validate(&self) -> Result<(), DualError> {
+        check_tau(self.tau)?;
+        if !(self.gamma.is_finite() && self.gamma > 0.0 && self.gamma <= 1.0) {
+            return Err(config_err("gamma", "(0, 1]", self.gamma));
+        }
+        if !(self.eta.is_finite() && self.eta >= 0.0) {
+            return Err(config_err("eta", "[0, inf)", self.eta));
+        }
+        if !(self.lambda_max.is_finite() && self.lambda_max > 0.0) {
+            return Err(config_err("lambda_max", "(0, inf)", self.lambda_max));
+        }
+        if !(self.lambda_0.is_finite() && self.lambda_0 >= 0.0 && self.lambda_0 <= self.lambda_max)
+        {
+            return Err(config_err("lambda_0", "[0, lambda_max]", self.lambda_0));
+        }
+        if self.update_every == 0 {
+            return Err(config_err("update_every", "[1, 2^32)", self.update_every));
+        }
+        if let DualRule::Pid { kp, ki, kd, ema } = self.rule {
+            for (key, v) in [("rule.kp", kp), ("rule.ki", ki), ("rule.kd", kd)] {
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(config_err(key, "[0, inf)", v));
+                }
+            }
+            if !(ema.is_finite() && (0.0..1.0).contains(&ema)) {
+                return Err(config_err("rule.ema", "[0, 1)", ema));
+            }
+        }
+        Ok(())
+    }
+
+    /// The rule's name as the protocol and the metrics spell it.
+    pub fn rule_name(&self) -> &'static str {
+        match self.rule {
+            DualRule::Projected => "projected",
+            DualRule::Pid { .. } => "pid",
+        }
+    }
+}
+
+/// Per-episode summary, built round by round with [`ConstraintAccumulator`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeSummary {
+    pub actor_id: String,
+    pub episode_id: u64,
+    /// Σ_t γ^t F(w_t)·active_t (t = 0-based round index, F after the round).
+    pub disc_f_active: f64,
+    /// Σ_t γ^t active_t.
+    pub disc_active: f64,
+    /// F(w_T) at the end of the episode.
+    pub final_jfi: f64,
+    pub success: bool,
+    /// Undiscounted raw return Σ_t r_t.
+    pub ret: f64,
+    /// Number of rounds, ≥ 1.
+    pub length: u32,
+    /// The λ version the episode was collected under (for staleness metrics).
+    pub lambda_version: u64,
+}
+
+/// Longest actor id accepted, in bytes (ids are kept per actor in the dedup table).
+pub const MAX_ACTOR_ID_LEN: usize = 256;
+
+fn episode_err(field: &'static str, reason: impl Into<String>) -> DualError {
+    DualError::Episode {
+        field,
+        reason: reason.into(),
+    }
+}
+
+/// ḡ of one episode from its two discounted sums.
+fn episode_g(disc_f_active: f64, disc_active: f64, tau: f64, normalize: bool) -> f64 {
+    let g = tau * disc_active - disc_f_active;
+    if normalize && disc_active > 0.0 {
+        g / disc_active
+    } else {
+        g
+    }
+}
+
+impl EpisodeSummary {
+    /// ḡ of this episode: `τ·Σγ^t·active_t − Σγ^t F(w_t)·active_t`, divided by
+    /// `Σγ^t·active_t` when `normalize` and that sum is positive.
+    pub fn g(&self, tau: f64, normalize: bool) -> f64 {
+        episode_g(self.disc_f_active, self.disc_active, tau, normalize)
+    }
+
+    /// Refuses what no real episode can produce. Never panics.
+    pub fn validate(&self) -> Result<(), DualError> {
+        if self.actor_id.is_empty() {
+            return Err(episode_err("actor_id", "must not be empty"));
+        }
+        if self.actor_id.len() > MAX_ACTOR_ID_LEN {
+            return Err(episode_err(
+                "actor_id",
+                format!(
+                    "must be at most {MAX_ACTOR_ID_LEN} bytes, got {}",
+                    self.actor_id.len()
+                ),
+            ));
+        }
+        if self.length == 0 {
+            return Err(episode_err("length", "must be at least 1, got 0"));
+        }
+        for (field, v) in [
+            ("disc_active", self.disc_active),
+            ("disc_f_active", self.disc_f_active),
+        ] {
+            if !v.is_finite() {
+                return Err(episode_err(field, format!("must be finite, got {v}")));
+            }
+            if v < 0.0 {
+                return Err(episode_err(field, format!("must be >= 0, got {v}")));
+            }
+        }
+        // Σγ^t·active_t has at most `length` terms, each at most 1.
+        let max_weight = f64::from(self.length) * (1.0 + 1e-9);
+        if self.disc_active > max_weight {
+            return Err(episode_err(
+                "disc_active",
+                format!(
+                    "must be <= length ({}), got {}",
+                    self.length, self.disc_active
+                ),
+            ));
+        }
+        // F ≤ 1 term by term, so the F-weighted sum cannot exceed the plain one.
+        if self.disc_f_active > self.disc_active * (1.0 + 1e-9) {
+            return Err(episode_err(
+                "disc_f_active",
+                format!(
+                    "must be <= disc_active ({}) since F <= 1, got {}",
+                    self.disc_active, self.disc_f_active
+                ),
+            ));
+        }
+        if !(self.final_jfi.is_finite() && (0.0..=1.0).contains(&self.final_jfi)) {
+            return Err(episode_err(
+                "final_jfi",
+                format!("must be in [0, 1], got {}", self.final_jfi),
+            ));
+        }
+        if !self.ret.is_finite() {
+            return Err(episode_err(
+                "ret",
+                format!("must be finite, got {}", self.ret),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Accumulates an episode's discounted constraint sums, one round at a time.
+#[derive(Debug, Clone)]
+pub struct ConstraintAccumulator {
+    gamma: f64,
+    discount: f64,
+    disc_f_active: f64,
+    disc_active: f64,
+}
+
+impl ConstraintAccumulator {
+    pub fn new(gamma: f64) -> Self {
+        Self {
+            gamma,
+            discount: 1.0,
+            disc_f_active: 0.0,
+            disc_active: 0.0,
+        }
+    }
+
+    /// One round: `jfi` is F(w_t) after the round, `active` is Σw_t > 0.
+    pub fn push(&mut self, jfi: f64, active: bool) {
+        if active {
+            self.disc_f_active += self.discount * jfi;
+            self.disc_active += self.discount;
+        }
+        self.discount *= self.gamma;
+    }
+
+    /// (Σγ^t F·active, Σγ^t active) so far.
+    pub fn sums(&self) -> (f64, f64) {
+        (self.disc_f_active, self.disc_active)
+    }
+
+    pub fn finish(
+        self,
+        actor_id: impl Into<String>,
+        episode_id: u64,
+        final_jfi: f64,
+        success: bool,
+        ret: f64,
+        length: u32,
+        lambda_version: u64,
+    ) -> EpisodeSummary {
+        EpisodeSummary {
+            actor_id: actor_id.into(),
+            episode_id,
+            disc_f_active: self.disc_f_active,
+            disc_active: self.disc_active,
+            final_jfi,
+            success,
+            ret,
+            length,
+            lambda_version,
+        }
+    }
+}
+
+/// An accepted episode waiting for the next update: its two discounted sums.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PendingEpisode {
+    pub disc_f_active: f64,
+    pub disc_active: f64,
+}
+
+/// Everything the controller needs to resume exactly where it was.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DualState {
+    pub lambda: f64,
+    /// See the module docs: counts changes of (λ, τ).
+    pub version: u64,
+    /// The effective τ (the config's τ until an admin change becomes effective).
+    pub tau: f64,
+    /// A τ requested by `set_tau`, effective at the next update.
+    pub pending_tau: Option<f64>,
+    /// Episodes accepted since the last update (always fewer than M).
+    pub pending: Vec<PendingEpisode>,
+    /// PID integrator I, in units of λ (unused by the projected rule).
+    pub integral: f64,
+    /// PID: the EMA-smoothed error of the last update.
+    pub ema_error: Option<f64>,
+    /// Number of updates applied (including those that left λ unchanged).
+    pub updates: u64,
+}
+
+/// What one update did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DualUpdate {
+    pub lambda: f64,
+    pub version: u64,
+    /// The mean ḡ the update used.
+    pub g_bar: f64,
+    /// The τ in effect for this update.
+    pub tau: f64,
+    /// Whether (λ, τ) changed, i.e. whether the version was incremented.
+    pub changed: bool,
+}
+
+/// The dual-ascent controller. Pure and synchronous: callers own locking and persistence.
+#[derive(Debug, Clone)]
+pub struct DualController {
+    cfg: DualConfig,
+    state: DualState,
+}
+
+fn state_err(field: &'static str, reason: impl Into<String>) -> DualError {
+    DualError::State {
+        field,
+        reason: reason.into(),
+    }
+}
+
+impl DualController {
+    pub fn new(cfg: DualConfig) -> Result<Self, DualError> {
+        cfg.validate()?;
+        let state = DualState {
+            lambda: cfg.lambda_0,
+            version: 0,
+            tau: cfg.tau,
+            pending_tau: None,
+            pending: Vec::new(),
+            integral: cfg.lambda_0,
+            ema_error: None,
+            updates: 0,
+        };
+        Ok(Self { cfg, state })
+    }
+
+    /// Resumes from a saved state. The saved τ (possibly changed at run time) wins over
+    /// `cfg.tau`; everything else comes from `cfg`, and the state must fit it.
+    pub fn from_state(mut cfg: DualConfig, state: DualState) -> Result<Self, DualError> {
+        cfg.validate()?;
+        let in_range = |v: f64| v.is_finite() && (0.0..=cfg.lambda_max).contains(&v);
+        if !in_range(state.lambda) {
+            return Err(state_err(
+                "lambda",
+                format!("must be in [0, {}], got {}", cfg.lambda_max, state.lambda),
+            ));
+        }
+        if !in_range(state.integral) {
+            return Err(state_err(
+                "integral",
+                format!("must be in [0, {}], got {}", cfg.lambda_max, state.integral),
+            ));
+        }
+        check_tau(state.tau).map_err(|e| state_err("tau", e.to_string()))?;
+        if let Some(t) = state.pending_tau {
+            check_tau(t).map_err(|e| state_err("pending_tau", e.to_string()))?;
+        }
+        if state.pending.len() >= cfg.update_every as usize {
+            return Err(state_err(
+                "pending",
+                format!(
+                    "holds {} episodes but update_every is {}",
+                    state.pending.len(),
+                    cfg.update_every
+                ),
+            ));
+        }
+        for p in &state.pending {
+            if !(p.disc_active.is_finite()
+                && p.disc_f_active.is_finite()
+                && p.disc_active >= 0.0
+                && p.disc_f_active >= 0.0)
+            {
+                return Err(state_err("pending", "holds a non-finite or negative sum"));
+            }
+        }
+        if let Some(e) = state.ema_error
+            && !e.is_finite()
+        {
+            return Err(state_err("ema_error", format!("must be finite, got {e}")));
+        }
+        cfg.tau = state.tau;
+        Ok(Self { cfg, state })
+    }
+
+    pub fn state(&self) -> &DualState {
+        &self.state
+    }
+
+    /// The config, with `tau` the effective τ.
+    pub fn config(&self) -> &DualConfig {
+        &self.cfg
+    }
+
+    pub fn lambda(&self) -> f64 {
+        self.state.lambda
+    }
+
+    pub fn version(&self) -> u64 {
+        self.state.version
+    }
+
+    /// The effective τ.
+    pub fn tau(&self) -> f64 {
+        self.state.tau
+    }
+
+    /// Adds one accepted episode (validate it first); every `update_every` episodes applies
+    /// the rule and returns what it did.
+    pub fn observe(&mut self, ep: &EpisodeSummary) -> Option<DualUpdate> {
+        self.state.pending.push(PendingEpisode {
+            disc_f_active: ep.disc_f_active,
+            disc_active: ep.disc_active,
+        });
+        if self.state.pending.len() < self.cfg.update_every as usize {
+            return None;
+        }
+        Some(self.update())
+    }
+
+    /// Requests a new τ, effective at the next update (see the module docs).
+    pub fn set_tau(&mut self, tau: f64) -> Result<(), DualError> {
+        check_tau(tau)?;
+        self.state.pending_tau = Some(tau);
+        Ok(())
+    }
+
+    fn update(&mut self) -> DualUpdate {
+        let old_lambda = self.state.lambda;
+        let old_tau = self.state.tau;
+        if let Some(t) = self.state.pending_tau.take() {
+            self.state.tau = t;
+            self.cfg.tau = t;
+        }
+        let tau = self.state.tau;
+        let normalize = self.cfg.normalize;
+        let n = self.state.pending.len() as f64;
+        let g_bar = self
+            .state
+            .pending
+            .iter()
+            .map(|p| episode_g(p.disc_f_active, p.disc_active, tau, normalize))
+            .sum::<f64>()
+            / n;
+        self.state.pending.clear();
+
+        let lambda_max = self.cfg.lambda_max;
+        let lambda = match self.cfg.rule {
+            // Algorithm 1, line 6.
+            DualRule::Projected => (old_lambda + self.cfg.eta * g_bar).clamp(0.0, lambda_max),
+            DualRule::Pid { kp, ki, kd, ema } => {
+                let smoothed = match self.state.ema_error {
+                    Some(prev) => ema * prev + (1.0 - ema) * g_bar,
+                    None => g_bar,
+                };
+                // Stooke et al. damp only a *rising* cost: the positive part.
+                let derivative = match self.state.ema_error {
+                    Some(prev) => (smoothed - prev).max(0.0),
+                    None => 0.0,
+                };
+                self.state.ema_error = Some(smoothed);
+                self.state.integral = (self.state.integral + ki * g_bar).clamp(0.0, lambda_max);
+                (kp * smoothed + self.state.integral + kd * derivative).clamp(0.0, lambda_max)
+            }
+        };
+        self.state.lambda = lambda;
+        self.state.updates += 1;
+        let changed =
+            lambda.to_bits() != old_lambda.to_bits() || tau.to_bits() != old_tau.to_bits();
+        if changed {
+            self.state.version += 1;
+        }
+        DualUpdate {
+            lambda,
+            version: self.state.version,
+            g_bar,
+            tau,
+            changed,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+
+    /// An episode with the given sums; other fields valid.
+    fn ep(actor: &str, id: u64, disc_f_active: f64, disc_active: f64) -> EpisodeSummary {
+        EpisodeSummary {
+            actor_id: actor.to_string(),
+            episode_id: id,
+            disc_f_active,
+            disc_active,
+            final_jfi: 0.5,
+            success: false,
+            ret: -3.0,
+            length: 10,
+            lambda_version: 0,
+        }
+    }
+
+    fn cfg(m: u32) -> DualConfig {
+        DualConfig {
+            update_every: m,
+            ..DualConfig::default()
+        }
+    }
+
+    fn close(a: f64, b: f64) {
+        assert!((a - b).abs() < 1e-12, "{a} != {b}");
+    }
+
+    #[test]
+    fn defaults_are_the_papers() {
+        let c = DualConfig::default();
+        assert_eq!(
+            (
+                c.tau,
+                c.gamma,
+                c.eta,
+                c.lambda_max,
+                c.lambda_0,
+                c.update_every
+            ),
+            (0.85, 0.99, 0.01, 20.0, 0.0, 8)
+        );
+        assert_eq!(c.rule, DualRule::Projected);
+        assert!(!c.normalize);
+        c.validate().unwrap();
+    }
+
+    #[test]
+    fn accumulator_matches_hand_computation() {
+        // γ = 0.5; rounds: (F 0.8, active), (F 0.6, inactive), (F 0.4, active).
+        // Σγ^t F a = 1·0.8 + 0.25·0.4 = 0.9 ; Σγ^t a = 1 + 0.25 = 1.25
+        let mut acc = ConstraintAccumulator::new(0.5);
+        acc.push(0.8, true);
+        acc.push(0.6, false);
+        acc.push(0.4, true);
+        let s = acc.finish("a", 7, 0.4, true, 2.5, 3, 4);
+        close(s.disc_f_active, 0.9);
+        close(s.disc_active, 1.25);
+        assert_eq!(
+            (
+                s.actor_id.as_str(),
+                s.episode_id,
+                s.length,
+                s.lambda_version
+            ),
+            ("a", 7, 3, 4)
+        );
+        // ḡ = 0.85·1.25 − 0.9 = 0.1625 ; normalised: 0.1625 / 1.25 = 0.13
+        close(s.g(0.85, false), 0.1625);
+        close(s.g(0.85, true), 0.13);
+        s.validate().unwrap();
+    }
+
+    #[test]
+    fn normalize_with_no_active_round_is_zero() {
+        let s = ep("a", 1, 0.0, 0.0);
+        assert_eq!(s.g(0.85, true), 0.0);
+        assert_eq!(s.g(0.85, false), 0.0);
+    }
+
+    #[test]
+    fn projected_hand_computed_sequence() {
+        // M = 2, η = 0.01, τ = 0.85.
+        let mut c = DualController::new(cfg(2)).unwrap();
+        // Episode g's: 0.85·10 − 5 = 3.5 and 0.85·10 − 7 = 1.5 → ḡ = 2.5 → λ = 0.025.
+        assert!(c.observe(&ep("a", 1, 5.0, 10.0)).is_none());
+        let u = c.observe(&ep("a", 2, 7.0, 10.0)).unwrap();
+        close(u.g_bar, 2.5);
+        close(u.lambda, 0.025);
+        assert_eq!((u.version, u.changed), (1, true));
+        // g's: 0.85·4 − 4 = −0.6 and 0.85·2 − 2 = −0.3 → ḡ = −0.45 → λ = 0.025 − 0.0045 = 0.0205
+        c.observe(&ep("a", 3, 4.0, 4.0));
+        let u = c.observe(&ep("a", 4, 2.0, 2.0)).unwrap();
+        close(u.g_bar, -0.45);
+        close(u.lambda, 0.0205);
+        assert_eq!(u.version, 2);
+        // ḡ = −0.85·... : two fully fair episodes of weight 10: g = −1.5 each → λ = 0.0205 − 0.015 = 0.0055
+        c.observe(&ep("a", 5, 10.0, 10.0));
+        let u = c.observe(&ep("a", 6, 10.0, 10.0)).unwrap();
+        close(u.lambda, 0.0055);
+        // Again → 0.0055 − 0.015 < 0 → clipped to 0.
+        c.observe(&ep("a", 7, 10.0, 10.0));
+        let u = c.observe(&ep("a", 8, 10.0, 10.0)).unwrap();
+        assert_eq!(u.lambda, 0.0);
+        assert_eq!(u.version, 4);
+        // Pinned at 0: an update that changes nothing keeps the version.
+        c.observe(&ep("a", 9, 10.0, 10.0));
+        let u = c.observe(&ep("a", 10, 10.0, 10.0)).unwrap();
+        assert_eq!((u.lambda, u.version, u.changed), (0.0, 4, false));
+        assert_eq!(c.state().updates, 5);
+    }
+
+    #[test]
+    fn clip_at_lambda_max() {
+        let mut c = DualController::new(DualConfig {
+            eta: 1.0,
+            lambda_max: 2.0,
+            lambda_0: 1.5,
+            update_every: 1,
+            ..DualConfig::default()
+        })
+        .unwrap();
+        // g = 0.85·10 − 0 = 8.5 → 1.5 + 8.5 = 10 → clipped to 2.
+        let u = c.observe(&ep("a", 1, 0.0, 10.0)).unwrap();
+        assert_eq!((u.lambda, u.version), (2.0, 1));
+        let u = c.observe(&ep("a", 2, 0.0, 10.0)).unwrap();
+        assert_eq!((u.lambda, u.version, u.changed), (2.0, 1, false));
+        // g = 8.5 − 10 = −1.5 → 0.5
+        let u = c.observe(&ep("a", 3, 10.0, 10.0)).unwrap();
+        close(u.lambda, 0.5);
+        assert_eq!(u.version, 2);
+    }
+
+    #[test]
+    fn normalised_variant() {
+        let mut c = DualController::new(DualConfig {
+            normalize: true,
+            eta: 0.1,
+            update_every: 2,
+            ..DualConfig::default()
+        })
+        .unwrap();
+        // g/A: (0.85·10 − 5)/10 = 0.35 ; (0.85·2 − 0.2)/2 = 0.75 → ḡ = 0.55 → λ = 0.055
+        c.observe(&ep("a", 1, 5.0, 10.0));
+        let u = c.observe(&ep("a", 2, 0.2, 2.0)).unwrap();
+        close(u.g_bar, 0.55);
+        close(u.lambda, 0.055);
+    }
+
+    #[test]
+    fn pid_with_kp_kd_zero_is_exactly_projected() {
+        let mut rng = Rng::seed_from_u64(42);
+        for ema in [0.0, 0.9] {
+            let base = DualConfig {
+                eta: 0.3,
+                lambda_max: 5.0,
+                lambda_0: 1.0,
+                update_every: 3,
+                ..DualConfig::default()
+            };
+            let pid = DualConfig {
+                rule: DualRule::Pid {
+                    kp: 0.0,
+                    ki: 0.3,
+                    kd: 0.0,
+                    ema,
+                },
+                ..base.clone()
+            };
+            let mut a = DualController::new(base).unwrap();
+            let mut b = DualController::new(pid).unwrap();
+            let mut hit = (false, false);
+            for i in 0..3000 {
+                let w = 20.0 * rng.next_f64();
+                // Alternating unfair and fair phases, so λ hits both bounds.
+                let centre = if (i / 600) % 2 == 0 { 0.7 } else { 0.95 };
+                let f = (centre + 0.2 * (rng.next_f64() - 0.5)).min(1.0);
+                let e = ep("a", i, f * w, w);
+                let (ua, ub) = (a.observe(&e), b.observe(&e));
+                assert_eq!(ua.is_some(), ub.is_some());
+                assert_eq!(a.lambda().to_bits(), b.lambda().to_bits(), "step {i}");
+                assert_eq!(a.version(), b.version());
+                hit.0 |= a.lambda() == 0.0;
+                hit.1 |= a.lambda() == 5.0;
+            }
+            assert!(hit.0 && hit.1, "the sequence should touch both clip bounds");
+        }
+    }
+
+    #[test]
+    fn pid_hand_computed() {
+        // kp 1, ki 0.5, kd 2, ema 0.5, λ_max 20, M 1, τ 0.85.
+        let mut c = DualController::new(DualConfig {
+            rule: DualRule::Pid {
+                kp: 1.0,
+                ki: 0.5,
+                kd: 2.0,
+                ema: 0.5,
+            },
+            update_every: 1,
+            ..DualConfig::default()
+        })
+        .unwrap();
+        // ḡ = 0.85·10 − 6.5 = 2: e = 2, I = 1, D = 0 → λ = 2 + 1 = 3
+        let u = c.observe(&ep("a", 1, 6.5, 10.0)).unwrap();
+        close(u.lambda, 3.0);
+        // ḡ = 8.5 − 4.5 = 4: e = 0.5·2 + 0.5·4 = 3, I = 1 + 2 = 3, D = 3 − 2 = 1 → λ = 3 + 3 + 2 = 8
+        let u = c.observe(&ep("a", 2, 4.5, 10.0)).unwrap();
+        close(u.lambda, 8.0);
+        // ḡ = 8.5 − 10 = −1.5: e = 1.5 − 0.75 = 0.75, I = 3 − 0.75 = 2.25, D = 0 → λ = 3
+        let u = c.observe(&ep("a", 3, 10.0, 10.0)).unwrap();
+        close(u.lambda, 3.0);
+        close(c.state().integral, 2.25);
+        // ḡ = −1.5: e = 0.375 − 0.75 = −0.375, I = 2.25 − 0.75 = 1.5, D = 0 → λ = 1.125
+        let u = c.observe(&ep("a", 4, 10.0, 10.0)).unwrap();
+        close(u.lambda, 1.125);
+        // ḡ = −1.5: e = −0.1875 − 0.75 = −0.9375, I = 0.75 → λ = clip(−0.1875) = 0
+        let u = c.observe(&ep("a", 5, 10.0, 10.0)).unwrap();
+        assert_eq!(u.lambda, 0.0);
+        close(c.state().integral, 0.75);
+        assert_eq!(u.version, 5);
+    }
+
+    #[test]
+    fn set_tau_takes_effect_at_next_update() {
+        let mut c = DualController::new(DualConfig {
+            eta: 1.0,
+            update_every: 2,
+            ..DualConfig::default()
+        })
+        .unwrap();
+        c.observe(&ep("a", 1, 5.0, 10.0));
+        c.set_tau(0.5).unwrap();
+        // Still the old τ until the update.
+        assert_eq!(c.tau(), 0.85);
+        assert_eq!(c.version(), 0);
+        // Both pending episodes are judged against τ = 0.5: (5 − 5, 5 − 4) → ḡ = 0.5.
+        let u = c.observe(&ep("a", 2, 4.0, 10.0)).unwrap();
+        assert_eq!(u.tau, 0.5);
+        close(u.g_bar, 0.5);
+        close(u.lambda, 0.5);
+        assert_eq!(c.config().tau, 0.5);
+        assert_eq!(c.state().pending_tau, None);
+        // A τ change alone (λ unchanged, g = 0) still bumps the version.
+        c.set_tau(0.4).unwrap();
+        c.observe(&ep("a", 3, 4.0, 10.0));
+        let u = c.observe(&ep("a", 4, 4.0, 10.0)).unwrap();
+        assert_eq!((u.lambda, u.tau, u.version, u.changed), (0.5, 0.4, 2, true));
+        assert!(matches!(
+            c.set_tau(1.3),
+            Err(DualError::Config { key: "tau", .. })
+        ));
+        assert!(c.set_tau(f64::NAN).is_err());
+        assert!(c.set_tau(0.0).is_err());
+    }
+
+    #[test]
+    fn state_round_trip_resumes_identically() {
+        let mut a = DualController::new(cfg(3)).unwrap();
+        for i in 0..7 {
+            a.observe(&ep("a", i, 2.0 + i as f64, 10.0));
+        }
+        a.set_tau(0.9).unwrap();
+        let mut b = DualController::from_state(cfg(3), a.state().clone()).unwrap();
+        for i in 7..20 {
+            a.observe(&ep("a", i, 3.0, 10.0));
+            b.observe(&ep("a", i, 3.0, 10.0));
+        }
+        assert_eq!(a.state(), b.state());
+        // A state that does not fit the config is refused, naming the field.
+        let mut s = a.state().clone();
+        s.lambda = 25.0;
+        assert!(matches!(
+            DualController::from_state(cfg(3), s),
+            Err(DualError::State {
+                field: "lambda",
+                ..
+            })
+        ));
+        let mut s = a.state().clone();
+        s.pending = vec![
+            PendingEpisode {
+                disc_f_active: 1.0,
+                disc_active: 1.0
+            };
+            3
+        ];
+        assert!(matches!(
+            DualController::from_state(cfg(3), s),
+            Err(DualError::State {
+                field: "pending",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn config_validation_names_the_key() {
+        let bad = [
+            (
+                DualConfig {
+                    tau: 1.3,
+                    ..DualConfig::default()
+                },
+                "tau must be in (0, 1], got 1.3",
+            ),
+            (
+                DualConfig {
+                    gamma: 0.0,
+                    ..DualConfig::default()
+                },
+                "gamma must be in (0, 1], got 0",
+            ),
+            (
+                DualConfig {
+                    eta: -1.0,
+                    ..DualConfig::default()
+                },
+                "eta must be in [0, inf), got -1",
+            ),
+            (
+                DualConfig {
+                    lambda_max: f64::INFINITY,
+                    ..DualConfig::default()
+                },
+                "lambda_max must be in (0, inf), got inf",
+            ),
+            (
+                DualConfig {
+                    lambda_0: 21.0,
+                    ..DualConfig::default()
+                },
+                "lambda_0 must be in [0, lambda_max], got 21",
+            ),
+            (
+                DualConfig {
+                    update_every: 0,
+                    ..DualConfig::default()
+                },
+                "update_every must be in [1, 2^32), got 0",
+            ),
+            (
+                DualConfig {
+                    rule: DualRule::Pid {
+                        kp: 0.0,
+                        ki: 0.1,
+                        kd: 0.0,
+                        ema: 1.0,
+                    },
+                    ..DualConfig::default()
+                },
+                "rule.ema must be in [0, 1), got 1",
+            ),
+        ];
+        for (c, msg) in bad {
+            assert_eq!(c.validate().unwrap_err().to_string(), msg);
+            assert!(DualController::new(c).is_err());
+        }
+    }
+
+    #[test]
+    fn summary_validation_names_the_field() {
+        let ok = ep("a", 1, 5.0, 10.0);
+        ok.validate().unwrap();
+        let cases: Vec<(EpisodeSummary, &str)> = vec![
+            (
+                EpisodeSummary {
+                    actor_id: String::new(),
+                    ..ok.clone()
+                },
+                "actor_id",
+            ),
+            (
+                EpisodeSummary {
+                    actor_id: "x".repeat(MAX_ACTOR_ID_LEN + 1),
+                    ..ok.clone()
+                },
+                "actor_id",
+            ),
+            (
+                EpisodeSummary {
+                    length: 0,
+                    ..ok.clone()
+                },
+                "length",
+            ),
+            (
+                EpisodeSummary {
+                    disc_active: f64::NAN,
+                    ..ok.clone()
+                },
+                "disc_active",
+            ),
+            (
+                EpisodeSummary {
+                    disc_active: -1.0,
+                    ..ok.clone()
+                },
+                "disc_active",
+            ),
+            (
+                EpisodeSummary {
+                    disc_active: 10.5,
+                    ..ok.clone()
+                },
+                "disc_active",
+            ),
+            (
+                EpisodeSummary {
+                    disc_f_active: f64::INFINITY,
+                    ..ok.clone()
+                },
+                "disc_f_active",
+            ),
+            (
+                EpisodeSummary {
+                    disc_f_active: -0.5,
+                    ..ok.clone()
+                },
+                "disc_f_active",
+            ),
+            (
+                EpisodeSummary {
+                    disc_f_active: 10.5,
+                    disc_active: 10.0,
+                    ..ok.clone()
+                },
+                "disc_f_active",
+            ),
+            (
+                EpisodeSummary {
+                    final_jfi: 1.2,
+                    ..ok.clone()
+                },
+                "final_jfi",
+            ),
+            (
+                EpisodeSummary {
+                    final_jfi: -0.1,
+                    ..ok.clone()
+                },
+                "final_jfi",
+            ),
+            (
+                EpisodeSummary {
+                    ret: f64::NEG_INFINITY,
+                    ..ok.clone()
+                },
+                "ret",
+            ),
+        ];
+        for (e, want) in cases {
+            match e.validate() {
+                Err(DualError::Episode { field, .. }) => assert_eq!(field, want),
+                other => panic!("{want}: expected an episode error, got {other:?}"),
+            }
+        }
+    }
+}
