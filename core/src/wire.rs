@@ -1,1 +1,999 @@
-//! (to be written)
+//! The messages actors and the learner exchange over iceoryx2 shared memory, and their
+//! validation.
+//!
+//! Every type here is `#[repr(C)]` and made of integers, floats and arrays of them only —
+//! no `bool`, no enum, no pointer — so *any* bit pattern a peer (or a buggy or hostile
+//! publisher) leaves in shared memory is a valid Rust value, and reading it is sound. Whether
+//! the value makes sense is then decided by the `validate*` functions, which return a
+//! [`WireError`] so the receiver can drop the message and count it.
+//!
+//! # How an episode is streamed
+//!
+//! An episode of `T` rounds has `T + 1` observations (the one before every round and the one
+//! after the last, needed to bootstrap a truncated episode). It is sent as `T + 1`
+//! [`Transition`]s with the same `(actor_id, episode_id)` and `t = 0, 1, …, T`:
+//!
+//! * **step** messages, `t < T`: `obs`/`state`/`avail` observed *before* round `t`, the
+//!   `actions` chosen from them, and the outcome of round `t` — raw `reward` r_t, `jfi`
+//!   F(w_t), `gini` G(w_t), [`flags::ACTIVE`] (Σw_t > 0) and `workloads` w_t after the round.
+//!   `t = 0` carries [`flags::FIRST`]. The step whose round ended the episode (`t = T − 1`)
+//!   carries [`flags::TERMINATED`] and/or [`flags::TRUNCATED`], and [`flags::SUCCESS`] if
+//!   the patient was saved.
+//! * one **last** message, `t = T`, with [`flags::LAST`]: the `obs`/`state`/`avail` after
+//!   the final round. Its end flags, `jfi`, `gini` and `workloads` repeat the final round's
+//!   (so F(w_T) can be read from it alone); `actions` are 0 and `reward` is 0 — they belong
+//!   to no round and a receiver must not use them.
+//!
+//! One publisher delivers its messages in order and, once the start-up handshake is done
+//! (see `crate::shm`), without loss, so a receiver sees `t = 0, 1, …, T` back to back for
+//! each episode (episodes of several environments of one actor interleave). The receiver's
+//! rules for assembling episodes are in `/work/notes/transport.md`.
+//!
+//! # Policy weights
+//!
+//! The learner publishes the agent network's flat parameter vector as an iceoryx2 slice
+//! `[f32]` with a [`PolicyHeader`] user header (version, t_env, ε schedule, layout hash,
+//! parameter count); see [`validate_policy`].
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Agents per team (the hospital scenario's fixed team size).
+pub const N_AGENTS: usize = 3;
+/// Actions per agent.
+pub const N_ACTIONS: usize = 10;
+/// The longest per-agent observation (58 base features + 15 extras).
+pub const MAX_OBS: usize = 73;
+/// The longest global state (all agents' observations side by side).
+pub const MAX_STATE: usize = N_AGENTS * MAX_OBS;
+
+/// "FGNT" little-endian: a fairgne transition.
+pub const TRANSITION_MAGIC: u32 = u32::from_le_bytes(*b"FGNT");
+/// "FGNP": a fairgne policy header.
+pub const POLICY_MAGIC: u32 = u32::from_le_bytes(*b"FGNP");
+/// "FGNH": a handshake request or reply.
+pub const HELLO_MAGIC: u32 = u32::from_le_bytes(*b"FGNH");
+/// Bumped on every change of a message's meaning or layout. iceoryx2 also refuses to connect
+/// ports whose payload type name, size or alignment differ, so a layout change without a
+/// bump is caught at `open` time; this number catches changes of meaning.
+pub const SCHEMA_VERSION: u32 = 1;
+
+/// Bits of [`Transition::flags`].
+pub mod flags {
+    /// `t == 0`: the first message of an episode.
+    pub const FIRST: u32 = 1 << 0;
+    /// The episode ended in a terminal state (no bootstrap from the next observation).
+    pub const TERMINATED: u32 = 1 << 1;
+    /// The episode hit the round limit (bootstrap from the next observation).
+    pub const TRUNCATED: u32 = 1 << 2;
+    /// The patient was saved (only with an end flag).
+    pub const SUCCESS: u32 = 1 << 3;
+    /// Σw_t > 0 after this round: the fairness constraint counts this round.
+    pub const ACTIVE: u32 = 1 << 4;
+    /// The closing message `t = T`: the observation after the final round.
+    pub const LAST: u32 = 1 << 5;
+    /// Every defined bit.
+    pub const ALL: u32 = FIRST | TERMINATED | TRUNCATED | SUCCESS | ACTIVE | LAST;
+    /// Either end flag.
+    pub const ENDED: u32 = TERMINATED | TRUNCATED;
+}
+
+/// One message of the transition stream (1880 bytes). See the module docs for what a step
+/// and a last message carry. Field order puts 8-byte fields first so there is no implicit
+/// padding; the explicit `_pad*` bytes are written as 0.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("fairgne.wire.Transition.v1")]
+pub struct Transition {
+    /// [`TRANSITION_MAGIC`].
+    pub magic: u32,
+    /// [`SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// Unique per actor process incarnation and actor (see the actor's docs); together with
+    /// `actor_id` it keys an episode.
+    pub episode_id: u64,
+    /// The version of the policy weights the actions were chosen with (0 = none yet).
+    pub policy_version: u64,
+    /// The λ version in force when the round was played (for staleness metrics only: the
+    /// learner shapes with its own newest λ).
+    pub lambda_version: u64,
+    /// Raw (unshaped) reward r_t of round `t`.
+    pub reward: f64,
+    /// F(w_t): Jain's index of the workloads after round `t`, in [0, 1].
+    pub jfi: f64,
+    /// G(w_t): the Gini coefficient of the workloads after round `t`, in [0, 1].
+    pub gini: f64,
+    pub actor_id: u32,
+    /// Round index, 0-based; `T` on the last message.
+    pub t: u32,
+    /// [`flags`] bits.
+    pub flags: u32,
+    /// Valid entries per agent in `obs` (58 or 73).
+    pub obs_dim: u32,
+    /// Valid entries in `state`.
+    pub state_dim: u32,
+    /// Which of the actor's environments played the episode (diagnostics only).
+    pub env_index: u32,
+    /// w_t after round `t`.
+    pub workloads: [u32; N_AGENTS],
+    /// The action of each agent at round `t` (< [`N_ACTIONS`], available); 0 on a last
+    /// message.
+    pub actions: [u8; N_AGENTS],
+    pub _pad0: u8,
+    /// Availability mask before round `t`: 1 = available, 0 = not.
+    pub avail: [[u8; N_ACTIONS]; N_AGENTS],
+    pub _pad1: [u8; 2],
+    /// Per-agent observation before round `t`; entries past `obs_dim` are 0.
+    pub obs: [[f32; MAX_OBS]; N_AGENTS],
+    /// Global state before round `t`; entries past `state_dim` are 0.
+    pub state: [f32; MAX_STATE],
+}
+
+/// The weights' header: the user header of the policy service, whose payload is the flat
+/// `[f32]` parameter vector in `crate::qnet`'s layout.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("fairgne.wire.PolicyHeader.v1")]
+pub struct PolicyHeader {
+    /// [`POLICY_MAGIC`].
+    pub magic: u32,
+    /// [`SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// Increments with every publication; 1 is the first (0 means "no policy" elsewhere).
+    pub policy_version: u64,
+    /// Global env step count when the weights were published; drives ε.
+    pub t_env: u64,
+    /// Identifies the parameter layout (network shape and order); an actor refuses weights
+    /// whose layout differs from the one it computes from its own config.
+    pub layout_hash: u64,
+    /// Number of `f32` parameters in the payload.
+    pub param_count: u64,
+    /// ε schedule, owned by the learner so actors cannot disagree with it:
+    /// ε(t) = max(eps_finish, eps_start − (eps_start − eps_finish)·t / eps_anneal_steps).
+    pub eps_start: f32,
+    pub eps_finish: f32,
+    pub eps_anneal_steps: u64,
+}
+
+/// Start-up handshake, actor → learner (iceoryx2 request–response). Sent after the actor has
+/// created its transition publisher; the learner's reply proves its subscriber is connected
+/// to that publisher, so nothing sent afterwards can be silently lost.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("fairgne.wire.HelloRequest.v1")]
+pub struct HelloRequest {
+    /// [`HELLO_MAGIC`].
+    pub magic: u32,
+    /// [`SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// Echoed in the reply so a late reply to an earlier try is recognised.
+    pub nonce: u64,
+    pub actor_id: u32,
+    /// The dims the actor's scenario produces; the learner refuses a mismatch.
+    pub obs_dim: u32,
+    pub state_dim: u32,
+    pub _pad: u32,
+}
+
+/// [`HelloReply::status`]: the learner accepted the actor.
+pub const HELLO_ACCEPTED: u32 = 0;
+/// [`HelloReply::status`]: the actor's obs/state dims differ from the learner's.
+pub const HELLO_DIMS_MISMATCH: u32 = 1;
+/// [`HelloReply::status`]: the request was malformed (magic or schema version).
+pub const HELLO_BAD_REQUEST: u32 = 2;
+
+/// Start-up handshake, learner → actor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("fairgne.wire.HelloReply.v1")]
+pub struct HelloReply {
+    /// [`HELLO_MAGIC`].
+    pub magic: u32,
+    /// [`SCHEMA_VERSION`].
+    pub schema_version: u32,
+    /// The request's nonce.
+    pub nonce: u64,
+    pub actor_id: u32,
+    /// [`HELLO_ACCEPTED`], [`HELLO_DIMS_MISMATCH`] or [`HELLO_BAD_REQUEST`].
+    pub status: u32,
+    /// The learner's dims (so a refusal can say what was expected).
+    pub obs_dim: u32,
+    pub state_dim: u32,
+}
+
+/// Observation and state sizes a receiver expects.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Dims {
+    pub obs_dim: usize,
+    pub state_dim: usize,
+}
+
+impl Dims {
+    /// Checks the sizes fit the fixed message arrays.
+    pub fn new(obs_dim: usize, state_dim: usize) -> Result<Self, WireError> {
+        if obs_dim == 0 || obs_dim > MAX_OBS || state_dim == 0 || state_dim > MAX_STATE {
+            return Err(WireError::DimsTooLarge {
+                obs_dim: obs_dim as u64,
+                state_dim: state_dim as u64,
+            });
+        }
+        Ok(Self { obs_dim, state_dim })
+    }
+}
+
+/// Why a message was refused. Every variant names the offending value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum WireError {
+    #[error("bad magic {found:#010x}, expected {expected:#010x}")]
+    BadMagic { found: u32, expected: u32 },
+    #[error("schema version {found}, this build speaks {expected}")]
+    SchemaVersion { found: u32, expected: u32 },
+    #[error(
+        "obs_dim {obs_dim} / state_dim {state_dim} out of range (1..={MAX_OBS} / 1..={MAX_STATE})"
+    )]
+    DimsTooLarge { obs_dim: u64, state_dim: u64 },
+    #[error(
+        "obs_dim {obs_dim} / state_dim {state_dim}, the receiver expects {expected_obs} / {expected_state}"
+    )]
+    DimsMismatch {
+        obs_dim: u32,
+        state_dim: u32,
+        expected_obs: usize,
+        expected_state: usize,
+    },
+    #[error("undefined flag bits in {flags:#x}")]
+    UnknownFlags { flags: u32 },
+    #[error("flags {flags:#x} at t = {t}: {reason}")]
+    InconsistentFlags {
+        flags: u32,
+        t: u32,
+        reason: &'static str,
+    },
+    #[error("agent {agent}: action {action} out of range 0..{N_ACTIONS}")]
+    ActionOutOfRange { agent: usize, action: u8 },
+    #[error("agent {agent}: action {action} is not available")]
+    ActionUnavailable { agent: usize, action: u8 },
+    #[error("agent {agent}: avail[{action}] = {value}, must be 0 or 1")]
+    AvailNotBinary {
+        agent: usize,
+        action: usize,
+        value: u8,
+    },
+    #[error("agent {agent}: no action available")]
+    NoActionAvailable { agent: usize },
+    #[error("{field}[{index}] is not finite")]
+    NonFinite { field: &'static str, index: usize },
+    #[error("{field} = {value} outside [{min}, {max}]")]
+    OutOfRange {
+        field: &'static str,
+        value: f64,
+        min: f64,
+        max: f64,
+    },
+    #[error("header says {header} parameters, payload holds {payload}")]
+    ParamCount { header: u64, payload: usize },
+    #[error("{found} parameters, this network has {expected}")]
+    ParamCountMismatch { found: u64, expected: usize },
+    #[error("parameter layout hash {found:#018x}, this network's is {expected:#018x}")]
+    LayoutMismatch { found: u64, expected: u64 },
+    #[error("policy_version 0 is reserved for \"no policy\"")]
+    ZeroPolicyVersion,
+}
+
+/// Field names for [`WireError::NonFinite`] (one per agent; fails to compile if the team
+/// size changes without this list).
+const OBS_FIELDS: [&str; N_AGENTS] = ["obs[0]", "obs[1]", "obs[2]"];
+
+fn check_header(magic: u32, expected: u32, version: u32) -> Result<(), WireError> {
+    if magic != expected {
+        return Err(WireError::BadMagic {
+            found: magic,
+            expected,
+        });
+    }
+    if version != SCHEMA_VERSION {
+        return Err(WireError::SchemaVersion {
+            found: version,
+            expected: SCHEMA_VERSION,
+        });
+    }
+    Ok(())
+}
+
+fn check_finite(field: &'static str, values: &[f32]) -> Result<(), WireError> {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(WireError::NonFinite { field, index }),
+        None => Ok(()),
+    }
+}
+
+fn check_unit(field: &'static str, value: f64) -> Result<(), WireError> {
+    if !value.is_finite() {
+        return Err(WireError::NonFinite { field, index: 0 });
+    }
+    // A rounding error past 1 (Jain's index of equal loads computed in floating point) is
+    // not corruption; anything further out is.
+    const SLACK: f64 = 1e-9;
+    if !(-SLACK..=1.0 + SLACK).contains(&value) {
+        return Err(WireError::OutOfRange {
+            field,
+            value,
+            min: 0.0,
+            max: 1.0,
+        });
+    }
+    Ok(())
+}
+
+impl Transition {
+    /// All zero except magic, schema version and the ids; the caller fills in the rest.
+    pub fn new(actor_id: u32, episode_id: u64, t: u32, dims: Dims) -> Self {
+        Self {
+            magic: TRANSITION_MAGIC,
+            schema_version: SCHEMA_VERSION,
+            episode_id,
+            policy_version: 0,
+            lambda_version: 0,
+            reward: 0.0,
+            jfi: 0.0,
+            gini: 0.0,
+            actor_id,
+            t,
+            flags: if t == 0 { flags::FIRST } else { 0 },
+            obs_dim: dims.obs_dim as u32,
+            state_dim: dims.state_dim as u32,
+            env_index: 0,
+            workloads: [0; N_AGENTS],
+            actions: [0; N_AGENTS],
+            _pad0: 0,
+            avail: [[0; N_ACTIONS]; N_AGENTS],
+            _pad1: [0; 2],
+            obs: [[0.0; MAX_OBS]; N_AGENTS],
+            state: [0.0; MAX_STATE],
+        }
+    }
+
+    fn dims(&self) -> (usize, usize) {
+        (
+            (self.obs_dim as usize).min(MAX_OBS),
+            (self.state_dim as usize).min(MAX_STATE),
+        )
+    }
+
+    /// Agent `agent`'s observation (the first `obs_dim` entries).
+    pub fn obs(&self, agent: usize) -> &[f32] {
+        &self.obs[agent][..self.dims().0]
+    }
+
+    /// Writable observation of `agent`, `obs_dim` long (for `Hospital::write_obs`).
+    pub fn obs_mut(&mut self, agent: usize) -> &mut [f32] {
+        let n = self.dims().0;
+        &mut self.obs[agent][..n]
+    }
+
+    /// The global state (the first `state_dim` entries).
+    pub fn state(&self) -> &[f32] {
+        &self.state[..self.dims().1]
+    }
+
+    /// Writable state, `state_dim` long (for `Hospital::write_state`).
+    pub fn state_mut(&mut self) -> &mut [f32] {
+        let n = self.dims().1;
+        &mut self.state[..n]
+    }
+
+    pub fn set_avail(&mut self, agent: usize, avail: &[bool; N_ACTIONS]) {
+        for (dst, &a) in self.avail[agent].iter_mut().zip(avail) {
+            *dst = u8::from(a);
+        }
+    }
+
+    pub fn is_available(&self, agent: usize, action: usize) -> bool {
+        self.avail[agent][action] == 1
+    }
+
+    pub fn has(&self, flag: u32) -> bool {
+        self.flags & flag != 0
+    }
+
+    pub fn set_flag(&mut self, flag: u32, on: bool) {
+        if on {
+            self.flags |= flag;
+        } else {
+            self.flags &= !flag;
+        }
+    }
+
+    pub fn is_first(&self) -> bool {
+        self.has(flags::FIRST)
+    }
+
+    pub fn is_last(&self) -> bool {
+        self.has(flags::LAST)
+    }
+
+    pub fn terminated(&self) -> bool {
+        self.has(flags::TERMINATED)
+    }
+
+    pub fn truncated(&self) -> bool {
+        self.has(flags::TRUNCATED)
+    }
+
+    pub fn success(&self) -> bool {
+        self.has(flags::SUCCESS)
+    }
+
+    pub fn active(&self) -> bool {
+        self.has(flags::ACTIVE)
+    }
+
+    /// Checks everything a receiver relies on: header, dims (`expect`), flags, action
+    /// indices and masks, finiteness and ranges. Entries past `obs_dim`/`state_dim` are not
+    /// read by receivers and not checked.
+    pub fn validate(&self, expect: Dims) -> Result<(), WireError> {
+        check_header(self.magic, TRANSITION_MAGIC, self.schema_version)?;
+        if self.obs_dim as usize != expect.obs_dim || self.state_dim as usize != expect.state_dim {
+            return Err(WireError::DimsMismatch {
+                obs_dim: self.obs_dim,
+                state_dim: self.state_dim,
+                expected_obs: expect.obs_dim,
+                expected_state: expect.state_dim,
+            });
+        }
+        self.validate_flags()?;
+        for agent in 0..N_AGENTS {
+            let mut any = false;
+            for (action, &value) in self.avail[agent].iter().enumerate() {
+                if value > 1 {
+                    return Err(WireError::AvailNotBinary {
+                        agent,
+                        action,
+                        value,
+                    });
+                }
+                any |= value == 1;
+            }
+            if !any {
+                return Err(WireError::NoActionAvailable { agent });
+            }
+            if !self.is_last() {
+                let action = self.actions[agent];
+                if action as usize >= N_ACTIONS {
+                    return Err(WireError::ActionOutOfRange { agent, action });
+                }
+                // Actors mask their choices, so an unavailable action means the message
+                // is not what an actor wrote.
+                if !self.is_available(agent, action as usize) {
+                    return Err(WireError::ActionUnavailable { agent, action });
+                }
+            }
+        }
+        if !self.reward.is_finite() {
+            return Err(WireError::NonFinite {
+                field: "reward",
+                index: 0,
+            });
+        }
+        check_unit("jfi", self.jfi)?;
+        check_unit("gini", self.gini)?;
+        for agent in 0..N_AGENTS {
+            check_finite(OBS_FIELDS[agent], self.obs(agent))?;
+        }
+        check_finite("state", self.state())
+    }
+
+    fn validate_flags(&self) -> Result<(), WireError> {
+        let f = self.flags;
+        if f & !flags::ALL != 0 {
+            return Err(WireError::UnknownFlags { flags: f });
+        }
+        let bad = |reason| {
+            Err(WireError::InconsistentFlags {
+                flags: f,
+                t: self.t,
+                reason,
+            })
+        };
+        if (f & flags::FIRST != 0) != (self.t == 0) {
+            return bad("FIRST must be set exactly when t = 0");
+        }
+        if f & flags::LAST != 0 && f & flags::FIRST != 0 {
+            return bad("an episode has at least one round, so t = 0 cannot be LAST");
+        }
+        if f & flags::LAST != 0 && f & flags::ENDED == 0 {
+            return bad("LAST needs TERMINATED or TRUNCATED");
+        }
+        if f & flags::SUCCESS != 0 && f & flags::ENDED == 0 {
+            return bad("SUCCESS needs TERMINATED or TRUNCATED");
+        }
+        Ok(())
+    }
+}
+
+impl PolicyHeader {
+    /// A header with EPyMARL's default ε schedule (1.0 → 0.05 over 50k steps).
+    pub fn new(policy_version: u64, t_env: u64, layout_hash: u64, param_count: usize) -> Self {
+        Self {
+            magic: POLICY_MAGIC,
+            schema_version: SCHEMA_VERSION,
+            policy_version,
+            t_env,
+            layout_hash,
+            param_count: param_count as u64,
+            eps_start: 1.0,
+            eps_finish: 0.05,
+            eps_anneal_steps: 50_000,
+        }
+    }
+
+    /// ε(t) = max(eps_finish, eps_start − (eps_start − eps_finish)·t / eps_anneal_steps);
+    /// `eps_anneal_steps = 0` means ε = eps_finish from the start.
+    pub fn epsilon(&self, t_env: u64) -> f32 {
+        if self.eps_anneal_steps == 0 {
+            return self.eps_finish;
+        }
+        let frac = (t_env as f64 / self.eps_anneal_steps as f64).min(1.0);
+        let eps = self.eps_start as f64 - (self.eps_start as f64 - self.eps_finish as f64) * frac;
+        (eps as f32).max(self.eps_finish)
+    }
+}
+
+/// Checks a received policy against the network the receiver runs: header, ε schedule,
+/// parameter count (header, payload and expected agree), layout hash, finite weights.
+pub fn validate_policy(
+    header: &PolicyHeader,
+    params: &[f32],
+    expected_layout_hash: u64,
+    expected_param_count: usize,
+) -> Result<(), WireError> {
+    check_header(header.magic, POLICY_MAGIC, header.schema_version)?;
+    if header.policy_version == 0 {
+        return Err(WireError::ZeroPolicyVersion);
+    }
+    if header.param_count != params.len() as u64 {
+        return Err(WireError::ParamCount {
+            header: header.param_count,
+            payload: params.len(),
+        });
+    }
+    if header.param_count != expected_param_count as u64 {
+        return Err(WireError::ParamCountMismatch {
+            found: header.param_count,
+            expected: expected_param_count,
+        });
+    }
+    if header.layout_hash != expected_layout_hash {
+        return Err(WireError::LayoutMismatch {
+            found: header.layout_hash,
+            expected: expected_layout_hash,
+        });
+    }
+    check_unit("eps_start", header.eps_start as f64)?;
+    check_unit("eps_finish", header.eps_finish as f64)?;
+    check_finite("params", params)
+}
+
+impl HelloRequest {
+    pub fn new(actor_id: u32, nonce: u64, dims: Dims) -> Self {
+        Self {
+            magic: HELLO_MAGIC,
+            schema_version: SCHEMA_VERSION,
+            nonce,
+            actor_id,
+            obs_dim: dims.obs_dim as u32,
+            state_dim: dims.state_dim as u32,
+            _pad: 0,
+        }
+    }
+
+    /// The learner's answer to this request given its own dims.
+    pub fn answer(&self, learner: Dims) -> HelloReply {
+        let status = if check_header(self.magic, HELLO_MAGIC, self.schema_version).is_err() {
+            HELLO_BAD_REQUEST
+        } else if self.obs_dim as usize != learner.obs_dim
+            || self.state_dim as usize != learner.state_dim
+        {
+            HELLO_DIMS_MISMATCH
+        } else {
+            HELLO_ACCEPTED
+        };
+        HelloReply {
+            magic: HELLO_MAGIC,
+            schema_version: SCHEMA_VERSION,
+            nonce: self.nonce,
+            actor_id: self.actor_id,
+            status,
+            obs_dim: learner.obs_dim as u32,
+            state_dim: learner.state_dim as u32,
+        }
+    }
+}
+
+impl HelloReply {
+    /// Header check of a reply (the status is the caller's to interpret).
+    pub fn validate(&self) -> Result<(), WireError> {
+        check_header(self.magic, HELLO_MAGIC, self.schema_version)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DIMS: Dims = Dims {
+        obs_dim: 58,
+        state_dim: 174,
+    };
+
+    /// A well-formed step message: t = 3, agents 0/1/2 chose 4/0/9.
+    fn step() -> Transition {
+        let mut m = Transition::new(7, 42, 3, DIMS);
+        m.reward = -0.25;
+        m.jfi = 0.8;
+        m.gini = 0.1;
+        m.workloads = [3, 1, 2];
+        m.actions = [4, 0, 9];
+        m.set_flag(flags::ACTIVE, true);
+        for agent in 0..N_AGENTS {
+            let mut avail = [false; N_ACTIONS];
+            avail[0] = true;
+            avail[4] = agent == 0;
+            avail[9] = agent == 2;
+            m.set_avail(agent, &avail);
+            for (i, v) in m.obs_mut(agent).iter_mut().enumerate() {
+                *v = (agent * 100 + i) as f32;
+            }
+        }
+        for (i, v) in m.state_mut().iter_mut().enumerate() {
+            *v = i as f32 * 0.5;
+        }
+        m
+    }
+
+    #[test]
+    fn layout_is_fixed() {
+        assert_eq!(std::mem::size_of::<Transition>(), 1880);
+        assert_eq!(std::mem::align_of::<Transition>(), 8);
+        assert_eq!(std::mem::offset_of!(Transition, obs), 128);
+        assert_eq!(std::mem::offset_of!(Transition, state), 128 + 3 * 73 * 4);
+        assert_eq!(std::mem::size_of::<PolicyHeader>(), 56);
+        assert_eq!(std::mem::size_of::<HelloRequest>(), 32);
+        assert_eq!(std::mem::size_of::<HelloReply>(), 32);
+        assert_eq!(TRANSITION_MAGIC.to_le_bytes(), *b"FGNT");
+    }
+
+    #[test]
+    fn step_round_trips_through_bytes() {
+        let m = step();
+        assert_eq!(m.validate(DIMS), Ok(()));
+        // What a subscriber sees is the publisher's bytes at another address.
+        let bytes: [u8; std::mem::size_of::<Transition>()] = unsafe { std::mem::transmute(m) };
+        let back: Transition = unsafe { std::mem::transmute(bytes) };
+        assert_eq!(back, m);
+        assert_eq!(back.validate(DIMS), Ok(()));
+        assert_eq!(back.obs(1).len(), 58);
+        assert_eq!(back.obs(1)[5], 105.0);
+        assert_eq!(back.state().len(), 174);
+        assert_eq!(back.state()[173], 86.5);
+        assert!(back.is_available(2, 9) && !back.is_available(1, 9));
+        assert!(back.active() && !back.is_first() && !back.is_last());
+        assert_eq!((back.actor_id, back.episode_id, back.t), (7, 42, 3));
+        // Padding entries stay zero: only obs_dim are writable through obs_mut.
+        assert_eq!(back.obs[1][58], 0.0);
+    }
+
+    #[test]
+    fn first_and_last_messages_validate() {
+        let mut first = step();
+        first.t = 0;
+        first.set_flag(flags::FIRST, true);
+        assert_eq!(first.validate(DIMS), Ok(()));
+        assert!(Transition::new(1, 1, 0, DIMS).is_first());
+
+        let mut last = step();
+        last.t = 20;
+        last.actions = [0; N_AGENTS];
+        last.reward = 0.0;
+        last.flags = flags::LAST | flags::TERMINATED | flags::SUCCESS;
+        assert_eq!(last.validate(DIMS), Ok(()));
+        // A last message's actions belong to no round and are not checked against masks.
+        last.actions = [200, 200, 200];
+        assert_eq!(last.validate(DIMS), Ok(()));
+    }
+
+    #[test]
+    fn refuses_bad_header_and_dims() {
+        let mut m = step();
+        m.magic = 0xdead_beef;
+        assert_eq!(
+            m.validate(DIMS),
+            Err(WireError::BadMagic {
+                found: 0xdead_beef,
+                expected: TRANSITION_MAGIC
+            })
+        );
+        let mut m = step();
+        m.schema_version = 2;
+        assert_eq!(
+            m.validate(DIMS),
+            Err(WireError::SchemaVersion {
+                found: 2,
+                expected: 1
+            })
+        );
+        let m = step();
+        let wide = Dims::new(73, 219).unwrap();
+        assert_eq!(
+            m.validate(wide),
+            Err(WireError::DimsMismatch {
+                obs_dim: 58,
+                state_dim: 174,
+                expected_obs: 73,
+                expected_state: 219
+            })
+        );
+        // A garbage obs_dim far past the arrays is a mismatch, and the accessors clamp.
+        let mut m = step();
+        m.obs_dim = u32::MAX;
+        assert!(matches!(
+            m.validate(DIMS),
+            Err(WireError::DimsMismatch { .. })
+        ));
+        assert_eq!(m.obs(0).len(), MAX_OBS);
+        assert_eq!(
+            Dims::new(74, 219),
+            Err(WireError::DimsTooLarge {
+                obs_dim: 74,
+                state_dim: 219
+            })
+        );
+        assert!(Dims::new(0, 10).is_err());
+        assert!(Dims::new(73, 220).is_err());
+    }
+
+    #[test]
+    fn refuses_bad_flags() {
+        let mut m = step();
+        m.flags |= 1 << 9;
+        assert_eq!(
+            m.validate(DIMS),
+            Err(WireError::UnknownFlags {
+                flags: (1 << 9) | flags::ACTIVE
+            })
+        );
+        let reason = |m: &Transition| match m.validate(DIMS) {
+            Err(WireError::InconsistentFlags { reason, .. }) => reason,
+            other => panic!("expected InconsistentFlags, got {other:?}"),
+        };
+        let mut m = step();
+        m.set_flag(flags::FIRST, true); // t = 3
+        assert_eq!(reason(&m), "FIRST must be set exactly when t = 0");
+        let mut m = step();
+        m.t = 0; // FIRST missing
+        assert_eq!(reason(&m), "FIRST must be set exactly when t = 0");
+        let mut m = step();
+        m.t = 0;
+        m.flags = flags::FIRST | flags::LAST | flags::TRUNCATED;
+        assert!(reason(&m).contains("cannot be LAST"));
+        let mut m = step();
+        m.flags = flags::LAST;
+        assert_eq!(reason(&m), "LAST needs TERMINATED or TRUNCATED");
+        let mut m = step();
+        m.flags = flags::SUCCESS;
+        assert_eq!(reason(&m), "SUCCESS needs TERMINATED or TRUNCATED");
+    }
+
+    #[test]
+    fn refuses_bad_actions_and_masks() {
+        let mut m = step();
+        m.actions[1] = 10;
+        assert_eq!(
+            m.validate(DIMS),
+            Err(WireError::ActionOutOfRange {
+                agent: 1,
+                action: 10
+            })
+        );
+        let mut m = step();
+        m.actions[1] = 4; // only agent 0 may do 4
+        assert_eq!(
+            m.validate(DIMS),
+            Err(WireError::ActionUnavailable {
+                agent: 1,
+                action: 4
+            })
+        );
+        let mut m = step();
+        m.avail[2][3] = 7;
+        assert_eq!(
+            m.validate(DIMS),
+            Err(WireError::AvailNotBinary {
+                agent: 2,
+                action: 3,
+                value: 7
+            })
+        );
+        let mut m = step();
+        m.avail[1] = [0; N_ACTIONS];
+        assert_eq!(
+            m.validate(DIMS),
+            Err(WireError::NoActionAvailable { agent: 1 })
+        );
+    }
+
+    #[test]
+    fn refuses_non_finite_and_out_of_range_values() {
+        let mut m = step();
+        m.reward = f64::NAN;
+        assert_eq!(
+            m.validate(DIMS),
+            Err(WireError::NonFinite {
+                field: "reward",
+                index: 0
+            })
+        );
+        let mut m = step();
+        m.jfi = 1.5;
+        assert_eq!(
+            m.validate(DIMS),
+            Err(WireError::OutOfRange {
+                field: "jfi",
+                value: 1.5,
+                min: 0.0,
+                max: 1.0
+            })
+        );
+        let mut m = step();
+        m.gini = f64::INFINITY;
+        assert_eq!(
+            m.validate(DIMS),
+            Err(WireError::NonFinite {
+                field: "gini",
+                index: 0
+            })
+        );
+        let mut m = step();
+        m.obs[2][57] = f32::NAN;
+        assert_eq!(
+            m.validate(DIMS),
+            Err(WireError::NonFinite {
+                field: "obs[2]",
+                index: 57
+            })
+        );
+        // Past obs_dim nothing is read, so nothing is checked.
+        let mut m = step();
+        m.obs[2][58] = f32::NAN;
+        assert_eq!(m.validate(DIMS), Ok(()));
+        let mut m = step();
+        m.state[100] = f32::NEG_INFINITY;
+        assert_eq!(
+            m.validate(DIMS),
+            Err(WireError::NonFinite {
+                field: "state",
+                index: 100
+            })
+        );
+        // Floating-point Jain's index of equal loads may land a hair above 1.
+        let mut m = step();
+        m.jfi = 1.0 + 1e-12;
+        assert_eq!(m.validate(DIMS), Ok(()));
+    }
+
+    #[test]
+    fn epsilon_schedule_is_linear_then_flat() {
+        let h = PolicyHeader::new(1, 0, 0, 0);
+        assert_eq!(h.epsilon(0), 1.0);
+        // 1 − 0.95·0.5 = 0.525
+        assert!((h.epsilon(25_000) - 0.525).abs() < 1e-6);
+        assert_eq!(h.epsilon(50_000), 0.05);
+        assert_eq!(h.epsilon(10_000_000), 0.05);
+        let flat = PolicyHeader {
+            eps_anneal_steps: 0,
+            ..h
+        };
+        assert_eq!(flat.epsilon(0), 0.05);
+    }
+
+    #[test]
+    fn policy_validation() {
+        let params = [0.5f32, -1.0, 2.0];
+        let h = PolicyHeader::new(3, 1000, 0xabc, 3);
+        assert_eq!(validate_policy(&h, &params, 0xabc, 3), Ok(()));
+        let bytes: [u8; std::mem::size_of::<PolicyHeader>()] = unsafe { std::mem::transmute(h) };
+        let back: PolicyHeader = unsafe { std::mem::transmute(bytes) };
+        assert_eq!(back, h);
+
+        let bad_magic = PolicyHeader {
+            magic: TRANSITION_MAGIC,
+            ..h
+        };
+        assert!(matches!(
+            validate_policy(&bad_magic, &params, 0xabc, 3),
+            Err(WireError::BadMagic { .. })
+        ));
+        let bad_version = PolicyHeader {
+            schema_version: 0,
+            ..h
+        };
+        assert!(matches!(
+            validate_policy(&bad_version, &params, 0xabc, 3),
+            Err(WireError::SchemaVersion { found: 0, .. })
+        ));
+        assert_eq!(
+            validate_policy(
+                &PolicyHeader {
+                    policy_version: 0,
+                    ..h
+                },
+                &params,
+                0xabc,
+                3
+            ),
+            Err(WireError::ZeroPolicyVersion)
+        );
+        assert_eq!(
+            validate_policy(&h, &params[..2], 0xabc, 3),
+            Err(WireError::ParamCount {
+                header: 3,
+                payload: 2
+            })
+        );
+        assert_eq!(
+            validate_policy(&h, &params, 0xabc, 4),
+            Err(WireError::ParamCountMismatch {
+                found: 3,
+                expected: 4
+            })
+        );
+        assert_eq!(
+            validate_policy(&h, &params, 0xabd, 3),
+            Err(WireError::LayoutMismatch {
+                found: 0xabc,
+                expected: 0xabd
+            })
+        );
+        assert_eq!(
+            validate_policy(&h, &[0.5, f32::NAN, 2.0], 0xabc, 3),
+            Err(WireError::NonFinite {
+                field: "params",
+                index: 1
+            })
+        );
+        let bad_eps = PolicyHeader {
+            eps_start: 2.0,
+            ..h
+        };
+        assert!(matches!(
+            validate_policy(&bad_eps, &params, 0xabc, 3),
+            Err(WireError::OutOfRange {
+                field: "eps_start",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn hello_answers() {
+        let req = HelloRequest::new(5, 99, DIMS);
+        let ok = req.answer(DIMS);
+        assert_eq!(ok.validate(), Ok(()));
+        assert_eq!((ok.status, ok.nonce, ok.actor_id), (HELLO_ACCEPTED, 99, 5));
+        let wide = Dims::new(73, 219).unwrap();
+        let refused = req.answer(wide);
+        assert_eq!(refused.status, HELLO_DIMS_MISMATCH);
+        assert_eq!((refused.obs_dim, refused.state_dim), (73, 219));
+        let garbage = HelloRequest { magic: 1, ..req };
+        assert_eq!(garbage.answer(DIMS).status, HELLO_BAD_REQUEST);
+        let stale = HelloRequest {
+            schema_version: 9,
+            ..req
+        };
+        assert_eq!(stale.answer(DIMS).status, HELLO_BAD_REQUEST);
+        let bad_reply = HelloReply { magic: 0, ..ok };
+        assert!(matches!(
+            bad_reply.validate(),
+            Err(WireError::BadMagic { found: 0, .. })
+        ));
+    }
+}
