@@ -1,0 +1,870 @@
+//! EPyMARL's QMIX loss and its gradient, written out for this one architecture.
+//!
+//! Why hand-written: a QMIX update at the task's shapes (32 episodes × 51 steps
+//! × 3 agents) is ~1.7 GFLOP of small matmuls; candle and burn spent 75–113 ms
+//! on it (per-op overhead and autograd bookkeeping, `stack.md`) against ~18 ms
+//! of matmul work. Here every feed-forward layer runs over all timesteps in one
+//! gemm, the GRU recurrence does one gemm per step over all episodes × agents,
+//! and backward reuses the forward's activations. The naive f64 reference in
+//! `reference.rs` and finite differences (tests below) keep it honest.
+//!
+//! Data layout: time-major. Agent rows are `(t·B + b)·n + a`, mixer rows are
+//! `t·B + b`; `T` is the number of transitions (the batch is padded to its
+//! longest episode), so observations have `T + 1` steps.
+
+use fairgne_core::qnet::{
+    AgentDims, AgentLayout, LayoutBuilder, Real, Tensor, View, ViewMut, add_col_sums, gemm,
+    gru_combine, init_uniform, linear,
+};
+use fairgne_core::rng::Rng;
+
+/// Shapes of the mixer (EPyMARL `QMixer` with `hypernet_layers = 2`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MixerDims {
+    pub n_agents: usize,
+    pub state_dim: usize,
+    /// `mixing_embed_dim` (32).
+    pub embed: usize,
+    /// `hypernet_embed` (64).
+    pub hypernet: usize,
+}
+
+impl MixerDims {
+    /// Width of the fused first hypernetwork layer (see [`MixerLayout`]).
+    pub fn hyper_in_width(&self) -> usize {
+        2 * self.hypernet + 2 * self.embed
+    }
+}
+
+/// Named offsets of the mixer's tensors.
+///
+/// The four hypernetworks read the same state, so their first layers are one
+/// `S × (64 + 32 + 64 + 32)` matrix (one gemm forward, one backward) whose column
+/// blocks are, in order: `hyper_w_1.0` (then ReLU), `hyper_b_1` (no activation),
+/// `hyper_w_final.0` (ReLU), `V.0` (ReLU). Each block has fan-in S, so the
+/// default init is the same as for four separate `Linear(S, ·)`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MixerLayout {
+    pub dims: MixerDims,
+    pub hyper_in_w: Tensor,
+    pub hyper_in_b: Tensor,
+    pub w1_w: Tensor,
+    pub w1_b: Tensor,
+    pub w2_w: Tensor,
+    pub w2_b: Tensor,
+    pub v_w: Tensor,
+    pub v_b: Tensor,
+}
+
+impl MixerLayout {
+    pub fn new(dims: MixerDims, base: usize) -> Self {
+        let (s, e, h, n) = (dims.state_dim, dims.embed, dims.hypernet, dims.n_agents);
+        let mut b = LayoutBuilder::new(base);
+        Self {
+            dims,
+            hyper_in_w: b.tensor("mixer.hyper_in.weight", s, dims.hyper_in_width(), s),
+            hyper_in_b: b.tensor("mixer.hyper_in.bias", 1, dims.hyper_in_width(), s),
+            w1_w: b.tensor("mixer.hyper_w_1.2.weight", h, n * e, h),
+            w1_b: b.tensor("mixer.hyper_w_1.2.bias", 1, n * e, h),
+            w2_w: b.tensor("mixer.hyper_w_final.2.weight", h, e, h),
+            w2_b: b.tensor("mixer.hyper_w_final.2.bias", 1, e, h),
+            v_w: b.tensor("mixer.V.2.weight", e, 1, e),
+            v_b: b.tensor("mixer.V.2.bias", 1, 1, e),
+        }
+    }
+    pub fn tensors(&self) -> [&Tensor; 8] {
+        [
+            &self.hyper_in_w,
+            &self.hyper_in_b,
+            &self.w1_w,
+            &self.w1_b,
+            &self.w2_w,
+            &self.w2_b,
+            &self.v_w,
+            &self.v_b,
+        ]
+    }
+    pub fn end(&self) -> usize {
+        self.v_b.offset + self.v_b.len()
+    }
+    /// Column offsets of the fused first layer's blocks: (w1, b1, w2, v).
+    fn blocks(&self) -> (usize, usize, usize, usize) {
+        let (e, h) = (self.dims.embed, self.dims.hypernet);
+        (0, h, h + e, 2 * h + e)
+    }
+}
+
+/// The whole QMIX parameter vector: agent network first (so actors can take
+/// the prefix `[0, agent.len())`), then the mixer.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct QmixLayout {
+    pub agent: AgentLayout,
+    pub mixer: MixerLayout,
+}
+
+impl QmixLayout {
+    pub fn new(
+        agent: AgentDims,
+        mixer_embed: usize,
+        hypernet_embed: usize,
+        state_dim: usize,
+    ) -> Self {
+        let agent = AgentLayout::new(agent, 0);
+        let mixer = MixerLayout::new(
+            MixerDims {
+                n_agents: agent.dims.n_agents,
+                state_dim,
+                embed: mixer_embed,
+                hypernet: hypernet_embed,
+            },
+            agent.end(),
+        );
+        Self { agent, mixer }
+    }
+    pub fn len(&self) -> usize {
+        self.mixer.end()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn tensors(&self) -> Vec<&Tensor> {
+        self.agent
+            .tensors()
+            .into_iter()
+            .chain(self.mixer.tensors())
+            .collect()
+    }
+    /// PyTorch-default initialisation of every tensor.
+    pub fn init<T: Real>(&self, rng: &mut Rng) -> Vec<T> {
+        let mut p = vec![T::ZERO; self.len()];
+        init_uniform(&self.tensors(), &mut p, rng);
+        p
+    }
+}
+
+/// A training batch, time-major, padded to its longest episode.
+#[derive(Debug, Clone, Default)]
+pub struct Batch<T> {
+    /// Episodes B.
+    pub episodes: usize,
+    /// Transitions T (observations have T + 1 steps).
+    pub steps: usize,
+    /// Agent inputs (obs ‖ id [‖ last action]): `(T+1) × B × n × input_dim`.
+    pub inputs: Vec<T>,
+    /// Global states: `(T+1) × B × S`.
+    pub states: Vec<T>,
+    /// Available actions: `(T+1) × B × n × A` (padding: only noop).
+    pub avail: Vec<bool>,
+    /// Actions taken: `T × B × n`.
+    pub actions: Vec<u32>,
+    /// Shaped rewards r̃: `T × B`.
+    pub rewards: Vec<T>,
+    /// 1 where the transition ended the episode by reaching the goal: `T × B`.
+    pub terminated: Vec<T>,
+    /// 1 where the transition exists (not padding): `T × B`.
+    pub mask: Vec<T>,
+}
+
+/// What the loss needs besides the batch.
+#[derive(Debug, Clone, Copy)]
+pub struct LossConfig {
+    pub gamma: f64,
+    pub double_q: bool,
+    /// Run the online and target passes on two threads (same results).
+    pub threads: usize,
+}
+
+/// Forward activations of the agent network over a whole batch.
+#[derive(Debug, Clone, Default)]
+struct AgentCache<T> {
+    a1: Vec<T>,
+    gi: Vec<T>,
+    gh: Vec<T>,
+    /// `(T+2)` blocks of `B·n × H`: block 0 is h₋₁ = 0, block t+1 is h_t.
+    hs: Vec<T>,
+    r: Vec<T>,
+    z: Vec<T>,
+    n: Vec<T>,
+    q: Vec<T>,
+}
+
+/// Hypernetwork outputs for a set of states.
+#[derive(Debug, Clone, Default)]
+struct HyperCache<T> {
+    /// Fused first layer, after its activations: `M × W_in`.
+    hin: Vec<T>,
+    /// Raw (pre-abs) W1: `M × n·E`.
+    w1: Vec<T>,
+    /// Raw (pre-abs) W2: `M × E`.
+    w2: Vec<T>,
+    /// V(s): `M`.
+    v: Vec<T>,
+}
+
+/// Reusable buffers for one loss/gradient evaluation.
+#[derive(Debug, Clone, Default)]
+pub struct Workspace<T> {
+    online: AgentCache<T>,
+    target: AgentCache<T>,
+    hyper_on: HyperCache<T>,
+    hyper_tg: HyperCache<T>,
+    q_taken: Vec<T>,
+    q_next: Vec<T>,
+    /// Mixer hidden pre-activations (online): `M × E`.
+    pre: Vec<T>,
+    pub qtot: Vec<T>,
+    pub qtot_next: Vec<T>,
+    /// TD targets y = r̃ + γ(1 − terminated)·Q_tot′ (`T × B`).
+    pub targets: Vec<T>,
+    dqtot: Vec<T>,
+    dq_taken: Vec<T>,
+    dw1: Vec<T>,
+    dw2: Vec<T>,
+    dhin: Vec<T>,
+    dq: Vec<T>,
+    dh: Vec<T>,
+    dgi: Vec<T>,
+    dgh: Vec<T>,
+    dh_carry: Vec<T>,
+    da1: Vec<T>,
+}
+
+/// Scalars of one loss evaluation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LossStats {
+    pub loss: f64,
+    pub mask_sum: f64,
+    pub td_abs_mean: f64,
+    pub q_taken_mean: f64,
+    pub target_mean: f64,
+}
+
+fn resize<T: Real>(v: &mut Vec<T>, n: usize) {
+    v.resize(n, T::ZERO);
+}
+
+/// Agent network over all `t1` observation steps of a batch (`rb = B·n` rows a step).
+fn agent_forward<T: Real>(
+    l: &AgentLayout,
+    p: &[T],
+    x: &[T],
+    t1: usize,
+    rb: usize,
+    c: &mut AgentCache<T>,
+) {
+    let d = l.dims;
+    let (h, i, a) = (d.hidden, d.input_dim(), d.n_actions);
+    let rows = t1 * rb;
+    resize(&mut c.a1, rows * h);
+    resize(&mut c.gi, rows * 3 * h);
+    resize(&mut c.gh, rows * 3 * h);
+    resize(&mut c.hs, (t1 + 1) * rb * h);
+    resize(&mut c.r, rows * h);
+    resize(&mut c.z, rows * h);
+    resize(&mut c.n, rows * h);
+    resize(&mut c.q, rows * a);
+    // Feed-forward parts over every timestep at once.
+    linear(
+        View::new(x, rows, i),
+        l.fc1_w.of(p),
+        l.fc1_b.of(p),
+        ViewMut::new(&mut c.a1, rows, h),
+    );
+    for v in &mut c.a1 {
+        *v = v.max(T::ZERO);
+    }
+    linear(
+        View::new(&c.a1, rows, h),
+        l.w_ih.of(p),
+        l.b_ih.of(p),
+        ViewMut::new(&mut c.gi, rows, 3 * h),
+    );
+    // The recurrence: one gemm per step over all episodes × agents, from h₋₁ = 0.
+    c.hs[..rb * h].fill(T::ZERO);
+    let (step, gstep) = (rb * h, rb * 3 * h);
+    for t in 0..t1 {
+        let (prev, next) = c.hs.split_at_mut((t + 1) * step);
+        let h_prev = &prev[t * step..];
+        let h_out = &mut next[..step];
+        let gh = &mut c.gh[t * gstep..(t + 1) * gstep];
+        linear(
+            View::new(h_prev, rb, h),
+            l.w_hh.of(p),
+            l.b_hh.of(p),
+            ViewMut::new(gh, rb, 3 * h),
+        );
+        let o = t * step..(t + 1) * step;
+        gru_combine(
+            h,
+            &c.gi[t * gstep..(t + 1) * gstep],
+            gh,
+            h_prev,
+            h_out,
+            &mut c.r[o.clone()],
+            &mut c.z[o.clone()],
+            &mut c.n[o],
+        );
+    }
+    linear(
+        View::new(&c.hs[step..], rows, h),
+        l.fc2_w.of(p),
+        l.fc2_b.of(p),
+        ViewMut::new(&mut c.q, rows, a),
+    );
+}
+
+/// Backward of [`agent_forward`] for the first `tg` steps (the only ones with a
+/// gradient: Q at s_{t+1} for the double-Q argmax is detached). `dq` is `tg·rb × A`.
+/// Accumulates into `g` (the full gradient vector, agent offsets).
+fn agent_backward<T: Real>(
+    l: &AgentLayout,
+    p: &[T],
+    x: &[T],
+    tg: usize,
+    rb: usize,
+    c: &AgentCache<T>,
+    ws: &mut AgentBack<'_, T>,
+    g: &mut [T],
+) {
+    let d = l.dims;
+    let (h, i, a) = (d.hidden, d.input_dim(), d.n_actions);
+    let rows = tg * rb;
+    let step = rb * h;
+    let dq = &ws.dq[..rows * a];
+    // fc2: q = h·W2 + b2.
+    gemm(
+        T::ONE,
+        View::new(&c.hs[step..step + rows * h], rows, h).t(),
+        View::new(dq, rows, a),
+        T::ONE,
+        ViewMut::new(&mut g[l.fc2_w.range()], h, a),
+    );
+    add_col_sums(View::new(dq, rows, a), &mut g[l.fc2_b.range()]);
+    resize(ws.dh, rows * h);
+    gemm(
+        T::ONE,
+        View::new(dq, rows, a),
+        View::new(l.fc2_w.of(p), h, a).t(),
+        T::ZERO,
+        ViewMut::new(ws.dh, rows, h),
+    );
+    // GRU backward through time.
+    resize(ws.dgi, rows * 3 * h);
+    resize(ws.dgh, rows * 3 * h);
+    resize(ws.dh_carry, step);
+    ws.dh_carry.fill(T::ZERO);
+    let one = T::ONE;
+    for t in (0..tg).rev() {
+        let hp = &c.hs[t * step..(t + 1) * step];
+        for row in 0..rb {
+            let o = t * step + row * h;
+            let go = (t * rb + row) * 3 * h;
+            for j in 0..h {
+                let (r, z, n) = (c.r[o + j], c.z[o + j], c.n[o + j]);
+                let dh = ws.dh[o + j] + ws.dh_carry[row * h + j];
+                let ghn = c.gh[go + 2 * h + j];
+                let dn = dh * (one - z);
+                let dz = dh * (hp[row * h + j] - n);
+                let dan = dn * (one - n * n);
+                let dar = dan * ghn * r * (one - r);
+                let daz = dz * z * (one - z);
+                ws.dgi[go + j] = dar;
+                ws.dgi[go + h + j] = daz;
+                ws.dgi[go + 2 * h + j] = dan;
+                ws.dgh[go + j] = dar;
+                ws.dgh[go + h + j] = daz;
+                ws.dgh[go + 2 * h + j] = dan * r;
+                ws.dh_carry[row * h + j] = dh * z;
+            }
+        }
+        // dh_{t−1} += dgh_t · W_hhᵀ
+        gemm(
+            T::ONE,
+            View::new(&ws.dgh[t * rb * 3 * h..(t + 1) * rb * 3 * h], rb, 3 * h),
+            View::new(l.w_hh.of(p), h, 3 * h).t(),
+            T::ONE,
+            ViewMut::new(ws.dh_carry, rb, h),
+        );
+    }
+    // Weight gradients of the recurrence and the input side, over all steps at once.
+    gemm(
+        T::ONE,
+        View::new(&c.hs[..rows * h], rows, h).t(),
+        View::new(ws.dgh, rows, 3 * h),
+        T::ONE,
+        ViewMut::new(&mut g[l.w_hh.range()], h, 3 * h),
+    );
+    add_col_sums(View::new(ws.dgh, rows, 3 * h), &mut g[l.b_hh.range()]);
+    gemm(
+        T::ONE,
+        View::new(&c.a1[..rows * h], rows, h).t(),
+        View::new(ws.dgi, rows, 3 * h),
+        T::ONE,
+        ViewMut::new(&mut g[l.w_ih.range()], h, 3 * h),
+    );
+    add_col_sums(View::new(ws.dgi, rows, 3 * h), &mut g[l.b_ih.range()]);
+    resize(ws.da1, rows * h);
+    gemm(
+        T::ONE,
+        View::new(ws.dgi, rows, 3 * h),
+        View::new(l.w_ih.of(p), h, 3 * h).t(),
+        T::ZERO,
+        ViewMut::new(ws.da1, rows, h),
+    );
+    for (d, &a1) in ws.da1.iter_mut().zip(&c.a1[..rows * h]) {
+        if a1 <= T::ZERO {
+            *d = T::ZERO;
+        }
+    }
+    gemm(
+        T::ONE,
+        View::new(&x[..rows * i], rows, i).t(),
+        View::new(ws.da1, rows, h),
+        T::ONE,
+        ViewMut::new(&mut g[l.fc1_w.range()], i, h),
+    );
+    add_col_sums(View::new(ws.da1, rows, h), &mut g[l.fc1_b.range()]);
+}
+
+/// Borrowed scratch of the agent backward (split off the workspace so it can
+/// run on one thread while the hypernetwork backward runs on another).
+struct AgentBack<'a, T> {
+    dq: &'a [T],
+    dh: &'a mut Vec<T>,
+    dgi: &'a mut Vec<T>,
+    dgh: &'a mut Vec<T>,
+    dh_carry: &'a mut Vec<T>,
+    da1: &'a mut Vec<T>,
+}
+
+/// Hypernetworks for `m` states (`states` is `m × S`, row-major).
+fn hyper_forward<T: Real>(
+    ml: &MixerLayout,
+    p: &[T],
+    states: &[T],
+    m: usize,
+    c: &mut HyperCache<T>,
+) {
+    let md = ml.dims;
+    let (s, e, hy, n) = (md.state_dim, md.embed, md.hypernet, md.n_agents);
+    let win = md.hyper_in_width();
+    let (bw1, bb1, bw2, bv) = ml.blocks();
+    resize(&mut c.hin, m * win);
+    resize(&mut c.w1, m * n * e);
+    resize(&mut c.w2, m * e);
+    resize(&mut c.v, m);
+    linear(
+        View::new(states, m, s),
+        ml.hyper_in_w.of(p),
+        ml.hyper_in_b.of(p),
+        ViewMut::new(&mut c.hin, m, win),
+    );
+    for row in c.hin.chunks_exact_mut(win) {
+        // ReLU on the hidden layers of hyper_w_1, hyper_w_final and V; hyper_b_1 is linear.
+        for v in &mut row[bw1..bb1] {
+            *v = v.max(T::ZERO);
+        }
+        for v in &mut row[bw2..] {
+            *v = v.max(T::ZERO);
+        }
+    }
+    linear(
+        View::strided(&c.hin[bw1..], m, hy, win),
+        ml.w1_w.of(p),
+        ml.w1_b.of(p),
+        ViewMut::new(&mut c.w1, m, n * e),
+    );
+    linear(
+        View::strided(&c.hin[bw2..], m, hy, win),
+        ml.w2_w.of(p),
+        ml.w2_b.of(p),
+        ViewMut::new(&mut c.w2, m, e),
+    );
+    linear(
+        View::strided(&c.hin[bv..], m, e, win),
+        ml.v_w.of(p),
+        ml.v_b.of(p),
+        ViewMut::new(&mut c.v, m, 1),
+    );
+}
+
+/// `Q_tot = ELU(q·|W1| + b1)·|W2| + V` per row; writes the pre-activations if asked.
+fn mix<T: Real>(
+    md: &MixerDims,
+    c: &HyperCache<T>,
+    q: &[T],
+    qtot: &mut [T],
+    mut pre_out: Option<&mut [T]>,
+) {
+    let (e, n) = (md.embed, md.n_agents);
+    let win = md.hyper_in_width();
+    let bb1 = md.hypernet;
+    for m in 0..qtot.len() {
+        let w1 = &c.w1[m * n * e..(m + 1) * n * e];
+        let b1 = &c.hin[m * win + bb1..m * win + bb1 + e];
+        let w2 = &c.w2[m * e..(m + 1) * e];
+        let mut acc = c.v[m];
+        for k in 0..e {
+            let mut pre = b1[k];
+            for a in 0..n {
+                pre += q[m * n + a] * w1[a * e + k].abs();
+            }
+            if let Some(out) = pre_out.as_deref_mut() {
+                out[m * e + k] = pre;
+            }
+            let hid = if pre > T::ZERO {
+                pre
+            } else {
+                pre.exp() - T::ONE
+            };
+            acc += hid * w2[k].abs();
+        }
+        qtot[m] = acc;
+    }
+}
+
+fn sign<T: Real>(x: T) -> T {
+    // d|x|/dx as PyTorch defines it: sign(x), 0 at 0.
+    if x > T::ZERO {
+        T::ONE
+    } else if x < T::ZERO {
+        -T::ONE
+    } else {
+        T::ZERO
+    }
+}
+
+/// Backward of [`mix`]: from dQ_tot to dq (agent Q-values) and to the raw
+/// hypernetwork outputs (written into `dhin`'s b1 block, `dw1`, `dw2`; dV into `dv`).
+fn mix_backward<T: Real>(
+    md: &MixerDims,
+    c: &HyperCache<T>,
+    q: &[T],
+    pre: &[T],
+    dqtot: &[T],
+    dq: &mut [T],
+    dhin: &mut [T],
+    dw1: &mut [T],
+    dw2: &mut [T],
+) {
+    let (e, n) = (md.embed, md.n_agents);
+    let win = md.hyper_in_width();
+    let bb1 = md.hypernet;
+    for m in 0..dqtot.len() {
+        let g = dqtot[m];
+        let w1 = &c.w1[m * n * e..(m + 1) * n * e];
+        let w2 = &c.w2[m * e..(m + 1) * e];
+        for a in 0..n {
+            dq[m * n + a] = T::ZERO;
+        }
+        for k in 0..e {
+            let p = pre[m * e + k];
+            let (hid, dact) = if p > T::ZERO {
+                (p, T::ONE)
+            } else {
+                let ex = p.exp();
+                (ex - T::ONE, ex)
+            };
+            dw2[m * e + k] = g * hid * sign(w2[k]);
+            let dpre = g * w2[k].abs() * dact;
+            dhin[m * win + bb1 + k] = dpre; // d b1
+            for a in 0..n {
+                dw1[m * n * e + a * e + k] = dpre * q[m * n + a] * sign(w1[a * e + k]);
+                dq[m * n + a] += dpre * w1[a * e + k].abs();
+            }
+        }
+    }
+}
+
+/// Backward of [`hyper_forward`]; `dhin`'s b1 block is already filled by
+/// [`mix_backward`], `dv` is dQ_tot (∂Q_tot/∂V = 1).
+fn hyper_backward<T: Real>(
+    ml: &MixerLayout,
+    p: &[T],
+    states: &[T],
+    m: usize,
+    c: &HyperCache<T>,
+    dw1: &[T],
+    dw2: &[T],
+    dv: &[T],
+    dhin: &mut [T],
+    g: &mut [T],
+) {
+    let md = ml.dims;
+    let (s, e, hy, n) = (md.state_dim, md.embed, md.hypernet, md.n_agents);
+    let win = md.hyper_in_width();
+    let (bw1, bb1, bw2, bv) = ml.blocks();
+    let second = [
+        (bw1, hy, &ml.w1_w, &ml.w1_b, dw1, n * e),
+        (bw2, hy, &ml.w2_w, &ml.w2_b, dw2, e),
+        (bv, e, &ml.v_w, &ml.v_b, dv, 1),
+    ];
+    for (col, width, w, b, dout, nout) in second {
+        gemm(
+            T::ONE,
+            View::strided(&c.hin[col..], m, width, win).t(),
+            View::new(dout, m, nout),
+            T::ONE,
+            ViewMut::new(&mut g[w.range()], width, nout),
+        );
+        add_col_sums(View::new(dout, m, nout), &mut g[b.range()]);
+        gemm(
+            T::ONE,
+            View::new(dout, m, nout),
+            View::new(w.of(p), width, nout).t(),
+            T::ZERO,
+            ViewMut::strided(&mut dhin[col..], m, width, win),
+        );
+    }
+    for (d, h) in dhin.chunks_exact_mut(win).zip(c.hin.chunks_exact(win)) {
+        for j in (bw1..bb1).chain(bw2..win) {
+            if h[j] <= T::ZERO {
+                d[j] = T::ZERO;
+            }
+        }
+    }
+    gemm(
+        T::ONE,
+        View::new(states, m, s).t(),
+        View::new(dhin, m, win),
+        T::ONE,
+        ViewMut::new(&mut g[ml.hyper_in_w.range()], s, win),
+    );
+    add_col_sums(View::new(dhin, m, win), &mut g[ml.hyper_in_b.range()]);
+}
+
+/// Runs two closures, on two threads if `threads > 1`.
+fn join<A: Send, B: Send>(
+    threads: usize,
+    a: impl FnOnce() -> A + Send,
+    b: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    if threads > 1 {
+        std::thread::scope(|s| {
+            let hb = s.spawn(b);
+            let ra = a();
+            (ra, hb.join().expect("qmix worker thread panicked"))
+        })
+    } else {
+        (a(), b())
+    }
+}
+
+/// The QMIX TD loss `Σ mask·(Q_tot(s_t, u_t) − y_t)² / Σ mask` with
+/// `y_t = r̃_t + γ(1 − terminated_t)·Q_tot^target(s_{t+1}, u*)`, and its gradient
+/// with respect to `params` written into `grad` (overwritten). `u*` is the
+/// online network's argmax over the available actions at s_{t+1} (double Q) or
+/// the target's own masked max.
+pub fn loss_and_grad<T: Real>(
+    layout: &QmixLayout,
+    params: &[T],
+    target: &[T],
+    batch: &Batch<T>,
+    cfg: &LossConfig,
+    ws: &mut Workspace<T>,
+    grad: Option<&mut [T]>,
+) -> LossStats {
+    let (al, ml) = (&layout.agent, &layout.mixer);
+    let ad = al.dims;
+    let (n, na, s) = (ad.n_agents, ad.n_actions, ml.dims.state_dim);
+    let (b, tt) = (batch.episodes, batch.steps);
+    let t1 = tt + 1;
+    let rb = b * n;
+    let mrows = tt * b; // mixer rows: one per transition
+    let x = &batch.inputs[..];
+
+    // 1. Agent networks over the whole episode from h = 0, and the hypernetworks
+    //    (which depend only on the state): online on s_0..s_{T−1}, target on s_1..s_T.
+    {
+        let Workspace {
+            online,
+            target: tgc,
+            hyper_on,
+            hyper_tg,
+            ..
+        } = ws;
+        join(
+            cfg.threads,
+            || {
+                agent_forward(al, params, x, t1, rb, online);
+                hyper_forward(ml, params, &batch.states[..mrows * s], mrows, hyper_on);
+            },
+            || {
+                agent_forward(al, target, x, t1, rb, tgc);
+                hyper_forward(ml, target, &batch.states[b * s..], mrows, hyper_tg);
+            },
+        );
+    }
+
+    // 2. Chosen-action Q (online) at t, and the bootstrap action's target Q at t+1.
+    resize(&mut ws.q_taken, mrows * n);
+    resize(&mut ws.q_next, mrows * n);
+    for t in 0..tt {
+        for row in 0..rb {
+            let r = t * rb + row;
+            let u = batch.actions[r] as usize;
+            ws.q_taken[r] = ws.online.q[r * na + u];
+            let nr = (t + 1) * rb + row;
+            let avail = &batch.avail[nr * na..(nr + 1) * na];
+            let q_sel = if cfg.double_q {
+                &ws.online.q
+            } else {
+                &ws.target.q
+            };
+            let u_star = fairgne_core::qnet::greedy(&q_sel[nr * na..(nr + 1) * na], avail);
+            ws.q_next[r] = ws.target.q[nr * na + u_star];
+        }
+    }
+
+    // 3. Mix, targets, masked TD error.
+    let md = ml.dims;
+    resize(&mut ws.qtot, mrows);
+    resize(&mut ws.qtot_next, mrows);
+    resize(&mut ws.pre, mrows * md.embed);
+    mix(
+        &md,
+        &ws.hyper_on,
+        &ws.q_taken,
+        &mut ws.qtot,
+        Some(&mut ws.pre),
+    );
+    mix(&md, &ws.hyper_tg, &ws.q_next, &mut ws.qtot_next, None);
+    resize(&mut ws.targets, mrows);
+    resize(&mut ws.dqtot, mrows);
+    let gamma = T::from_f64(cfg.gamma);
+    let mask_sum: f64 = batch.mask[..mrows].iter().map(|m| m.to_f64()).sum();
+    let denom = mask_sum.max(1.0);
+    let (mut sq, mut abs, mut qsum, mut ysum) = (0.0, 0.0, 0.0, 0.0);
+    let two_over = T::from_f64(2.0 / denom);
+    for m in 0..mrows {
+        let y = batch.rewards[m] + gamma * (T::ONE - batch.terminated[m]) * ws.qtot_next[m];
+        ws.targets[m] = y;
+        let delta = (ws.qtot[m] - y) * batch.mask[m];
+        ws.dqtot[m] = two_over * delta;
+        sq += delta.to_f64() * delta.to_f64();
+        abs += delta.to_f64().abs();
+        let mk = batch.mask[m].to_f64();
+        qsum += ws.qtot[m].to_f64() * mk;
+        ysum += y.to_f64() * mk;
+    }
+    let stats = LossStats {
+        loss: sq / denom,
+        mask_sum,
+        td_abs_mean: abs / denom,
+        q_taken_mean: qsum / denom,
+        target_mean: ysum / denom,
+    };
+    let Some(grad) = grad else { return stats };
+
+    // 4. Backward: mixer → dq (agent) and hypernetwork outputs; then both in parallel.
+    grad.fill(T::ZERO);
+    let win = md.hyper_in_width();
+    resize(&mut ws.dq_taken, mrows * n);
+    resize(&mut ws.dw1, mrows * n * md.embed);
+    resize(&mut ws.dw2, mrows * md.embed);
+    resize(&mut ws.dhin, mrows * win);
+    mix_backward(
+        &md,
+        &ws.hyper_on,
+        &ws.q_taken,
+        &ws.pre,
+        &ws.dqtot,
+        &mut ws.dq_taken,
+        &mut ws.dhin,
+        &mut ws.dw1,
+        &mut ws.dw2,
+    );
+    resize(&mut ws.dq, tt * rb * na);
+    ws.dq.fill(T::ZERO);
+    for r in 0..tt * rb {
+        ws.dq[r * na + batch.actions[r] as usize] = ws.dq_taken[r];
+    }
+    let (g_agent, g_mixer) = grad.split_at_mut(ml.hyper_in_w.offset);
+    let Workspace {
+        online,
+        hyper_on,
+        dqtot,
+        dw1,
+        dw2,
+        dhin,
+        dq,
+        dh,
+        dgi,
+        dgh,
+        dh_carry,
+        da1,
+        ..
+    } = ws;
+    let mut back = AgentBack {
+        dq: &dq[..],
+        dh,
+        dgi,
+        dgh,
+        dh_carry,
+        da1,
+    };
+    join(
+        cfg.threads,
+        || agent_backward(al, params, x, tt, rb, online, &mut back, g_agent),
+        || {
+            // The mixer's gradient slice is offset: give hyper_backward a view
+            // that starts where the mixer starts, with shifted tensors.
+            let shifted = shift_mixer(ml);
+            let p_mixer = &params[ml.hyper_in_w.offset..];
+            hyper_backward(
+                &shifted,
+                p_mixer,
+                &batch.states[..mrows * s],
+                mrows,
+                hyper_on,
+                dw1,
+                dw2,
+                dqtot,
+                dhin,
+                g_mixer,
+            )
+        },
+    );
+    stats
+}
+
+/// The mixer layout re-based at offset 0 (for the split gradient slice).
+fn shift_mixer(ml: &MixerLayout) -> MixerLayout {
+    MixerLayout::new(ml.dims, 0)
+}
+
+/// Monotonicity check helper: `∂Q_tot/∂q_a` for every mixer row, by the
+/// analytic backward (used by tests and diagnostics).
+pub fn mixer_dq<T: Real>(
+    layout: &QmixLayout,
+    params: &[T],
+    states: &[T],
+    q: &[T],
+) -> (Vec<T>, Vec<T>) {
+    let ml = &layout.mixer;
+    let md = ml.dims;
+    let m = q.len() / md.n_agents;
+    let mut c = HyperCache::default();
+    hyper_forward(ml, params, states, m, &mut c);
+    let mut qtot = vec![T::ZERO; m];
+    let mut pre = vec![T::ZERO; m * md.embed];
+    mix(&md, &c, q, &mut qtot, Some(&mut pre));
+    let ones = vec![T::ONE; m];
+    let mut dq = vec![T::ZERO; m * md.n_agents];
+    let mut dhin = vec![T::ZERO; m * md.hyper_in_width()];
+    let mut dw1 = vec![T::ZERO; m * md.n_agents * md.embed];
+    let mut dw2 = vec![T::ZERO; m * md.embed];
+    mix_backward(
+        &md, &c, q, &pre, &ones, &mut dq, &mut dhin, &mut dw1, &mut dw2,
+    );
+    (qtot, dq)
+}
+
+/// Q-values of the online agent network for every step of a batch
+/// (`(T+1)·B·n × A`), for tests that compare against step-by-step acting.
+pub fn agent_q_all<T: Real>(layout: &AgentLayout, params: &[T], batch: &Batch<T>) -> Vec<T> {
+    let mut c = AgentCache::default();
+    let rb = batch.episodes * layout.dims.n_agents;
+    agent_forward(layout, params, &batch.inputs, batch.steps + 1, rb, &mut c);
+    c.q
+}
