@@ -1,6 +1,562 @@
-//! fairgne-dual-coordinator (skeleton: the service is built by a later issue).
+//! `fairgne-dual-coordinator`: the shared multiplier λ as a gRPC service.
+//!
+//! Settings come from flags, their `FAIRGNE_COORD_*` environment variables, an optional
+//! TOML file (`--config`), and the defaults, in that order of precedence. On start it
+//! prints one line `listening on ADDR` on stdout (logs go to stderr), so a caller that
+//! asked for port 0 can find the port; `--addr-file` writes the same address to a file.
 
-fn main() -> std::process::ExitCode {
-    eprintln!("fairgne-dual-coordinator: not built yet (see the open issues)");
-    std::process::ExitCode::from(2)
+mod metrics;
+mod service;
+mod state;
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{Context as _, bail};
+use clap::{Parser, ValueEnum};
+use fairgne_core::dual::{DualConfig, DualRule};
+use fairgne_proto::v1::dual_coordinator_server::DualCoordinatorServer;
+use serde::{Deserialize, Serialize};
+use tokio::sync::watch;
+use tokio_stream::StreamExt as _;
+
+use crate::service::{Service, Shared};
+use crate::state::{Coordinator, Limits, Store};
+
+const DEFAULT_LISTEN: &str = "127.0.0.1:50051";
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum RuleKind {
+    Projected,
+    Pid,
+}
+
+#[derive(Debug, Parser)]
+#[command(name = "fairgne-dual-coordinator", version, about)]
+struct Cli {
+    /// TOML config file (keys as in `Settings`; unknown keys are errors).
+    #[arg(long, env = "FAIRGNE_COORD_CONFIG")]
+    config: Option<PathBuf>,
+    /// gRPC listen address [default: 127.0.0.1:50051]; port 0 picks a free port.
+    #[arg(long, env = "FAIRGNE_COORD_LISTEN")]
+    listen: Option<SocketAddr>,
+    /// Also write the bound address to this file (atomically) once listening.
+    #[arg(long, env = "FAIRGNE_COORD_ADDR_FILE")]
+    addr_file: Option<PathBuf>,
+    /// Directory for the durable state; without it the state lives in memory only.
+    #[arg(long, env = "FAIRGNE_COORD_STATE_DIR")]
+    state_dir: Option<PathBuf>,
+    /// File holding a bearer token required by ReportEpisodes and SetTau.
+    #[arg(long, env = "FAIRGNE_COORD_AUTH_TOKEN_FILE")]
+    auth_token_file: Option<PathBuf>,
+    /// Serve Prometheus text metrics at http://ADDR/metrics.
+    #[arg(long, env = "FAIRGNE_COORD_METRICS_ADDR")]
+    metrics_addr: Option<SocketAddr>,
+    /// Log format on stderr [default: text].
+    #[arg(long, env = "FAIRGNE_COORD_LOG_FORMAT")]
+    log_format: Option<LogFormat>,
+    /// Most episodes in one ReportEpisodes call [default: 1024].
+    #[arg(long, env = "FAIRGNE_COORD_MAX_BATCH")]
+    max_batch: Option<usize>,
+    /// Most distinct actor ids kept in the dedup table [default: 10000].
+    #[arg(long, env = "FAIRGNE_COORD_MAX_ACTORS")]
+    max_actors: Option<usize>,
+    /// Accepted episodes in the GetStats window [default: 100].
+    #[arg(long, env = "FAIRGNE_COORD_STATS_WINDOW")]
+    stats_window: Option<usize>,
+    /// ε of the KKT-satisfaction rate, λ·|τ − F(w_T)| ≤ ε [default: 0.1].
+    #[arg(long, env = "FAIRGNE_COORD_KKT_EPSILON")]
+    kkt_epsilon: Option<f64>,
+    /// Fairness threshold τ [default: 0.85].
+    #[arg(long, env = "FAIRGNE_COORD_TAU")]
+    tau: Option<f64>,
+    /// Discount γ of the constraint [default: 0.99].
+    #[arg(long, env = "FAIRGNE_COORD_GAMMA")]
+    gamma: Option<f64>,
+    /// Dual step size η [default: 0.01].
+    #[arg(long, env = "FAIRGNE_COORD_ETA")]
+    eta: Option<f64>,
+    /// Upper bound λ_max [default: 20].
+    #[arg(long, env = "FAIRGNE_COORD_LAMBDA_MAX")]
+    lambda_max: Option<f64>,
+    /// Initial λ_0 [default: 0].
+    #[arg(long, env = "FAIRGNE_COORD_LAMBDA_0")]
+    lambda_0: Option<f64>,
+    /// M: accepted episodes per update [default: 8].
+    #[arg(long, env = "FAIRGNE_COORD_UPDATE_EVERY")]
+    update_every: Option<u32>,
+    /// Normalise each episode's ḡ by Σγ^t·active_t [default: false].
+    #[arg(long, env = "FAIRGNE_COORD_NORMALIZE", num_args = 0..=1, default_missing_value = "true")]
+    normalize: Option<bool>,
+    /// Update rule [default: projected].
+    #[arg(long, env = "FAIRGNE_COORD_RULE")]
+    rule: Option<RuleKind>,
+    /// PID proportional gain [default: 0].
+    #[arg(long, env = "FAIRGNE_COORD_KP")]
+    kp: Option<f64>,
+    /// PID integral gain [default: η].
+    #[arg(long, env = "FAIRGNE_COORD_KI")]
+    ki: Option<f64>,
+    /// PID derivative gain [default: 0].
+    #[arg(long, env = "FAIRGNE_COORD_KD")]
+    kd: Option<f64>,
+    /// PID EMA coefficient on ḡ for P and D, in [0, 1) [default: 0].
+    #[arg(long, env = "FAIRGNE_COORD_EMA")]
+    ema: Option<f64>,
+}
+
+/// The resolved settings; also the TOML config file's schema (every key optional).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct Settings {
+    listen: SocketAddr,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    addr_file: Option<PathBuf>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    state_dir: Option<PathBuf>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    auth_token_file: Option<PathBuf>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    metrics_addr: Option<SocketAddr>,
+    log_format: LogFormat,
+    max_batch: usize,
+    max_actors: usize,
+    stats_window: usize,
+    kkt_epsilon: f64,
+    dual: DualConfig,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Self {
+            listen: DEFAULT_LISTEN.parse().unwrap_or_else(|_| unreachable!()),
+            addr_file: None,
+            state_dir: None,
+            auth_token_file: None,
+            metrics_addr: None,
+            log_format: LogFormat::Text,
+            max_batch: 1024,
+            max_actors: 10_000,
+            stats_window: 100,
+            kkt_epsilon: 0.1,
+            dual: DualConfig::default(),
+        }
+    }
+}
+
+fn range_err(key: &str, range: &str, v: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::anyhow!("{key} must be in {range}, got {v}")
+}
+
+impl Settings {
+    fn resolve(cli: Cli) -> anyhow::Result<Self> {
+        let mut s = match &cli.config {
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("reading config file {}", path.display()))?;
+                toml::from_str::<Settings>(&text)
+                    .with_context(|| format!("parsing config file {}", path.display()))?
+            }
+            None => Settings::default(),
+        };
+        macro_rules! take {
+            ($($field:ident),*) => { $( if let Some(v) = cli.$field { s.$field = v; } )* };
+        }
+        take!(
+            listen,
+            log_format,
+            max_batch,
+            max_actors,
+            stats_window,
+            kkt_epsilon
+        );
+        macro_rules! take_opt {
+            ($($field:ident),*) => { $( if cli.$field.is_some() { s.$field = cli.$field; } )* };
+        }
+        take_opt!(addr_file, state_dir, auth_token_file, metrics_addr);
+        let d = &mut s.dual;
+        macro_rules! take_dual {
+            ($($field:ident),*) => { $( if let Some(v) = cli.$field { d.$field = v; } )* };
+        }
+        take_dual!(
+            tau,
+            gamma,
+            eta,
+            lambda_max,
+            lambda_0,
+            update_every,
+            normalize
+        );
+        match cli.rule {
+            Some(RuleKind::Projected) => d.rule = DualRule::Projected,
+            Some(RuleKind::Pid) if !matches!(d.rule, DualRule::Pid { .. }) => {
+                d.rule = DualRule::Pid {
+                    kp: 0.0,
+                    ki: d.eta,
+                    kd: 0.0,
+                    ema: 0.0,
+                };
+            }
+            _ => {}
+        }
+        match &mut d.rule {
+            DualRule::Pid { kp, ki, kd, ema } => {
+                if let Some(v) = cli.kp {
+                    *kp = v;
+                }
+                if let Some(v) = cli.ki {
+                    *ki = v;
+                }
+                if let Some(v) = cli.kd {
+                    *kd = v;
+                }
+                if let Some(v) = cli.ema {
+                    *ema = v;
+                }
+            }
+            DualRule::Projected => {
+                if cli.kp.is_some() || cli.ki.is_some() || cli.kd.is_some() || cli.ema.is_some() {
+                    bail!("--kp/--ki/--kd/--ema need --rule pid");
+                }
+            }
+        }
+        s.validate()?;
+        Ok(s)
+    }
+
+    fn validate(&self) -> anyhow::Result<()> {
+        self.dual
+            .validate()
+            .map_err(|e| anyhow::anyhow!("dual.{e}"))?;
+        if !(1..=1_000_000).contains(&self.max_batch) {
+            return Err(range_err("max_batch", "[1, 1000000]", self.max_batch));
+        }
+        if self.max_actors == 0 {
+            return Err(range_err("max_actors", "[1, inf)", self.max_actors));
+        }
+        if self.stats_window > 1_000_000 {
+            return Err(range_err("stats_window", "[0, 1000000]", self.stats_window));
+        }
+        if !(self.kkt_epsilon.is_finite() && self.kkt_epsilon >= 0.0) {
+            return Err(range_err("kkt_epsilon", "[0, inf)", self.kkt_epsilon));
+        }
+        Ok(())
+    }
+
+    fn limits(&self) -> Limits {
+        Limits {
+            max_batch: self.max_batch,
+            max_actors: self.max_actors,
+            stats_window: self.stats_window,
+            kkt_epsilon: self.kkt_epsilon,
+        }
+    }
+}
+
+fn init_tracing(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    match format {
+        LogFormat::Text => builder.init(),
+        LogFormat::Json => builder.json().flatten_event(true).init(),
+    }
+}
+
+fn read_token(path: &Path) -> anyhow::Result<String> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading auth token file {}", path.display()))?;
+    let token = text.trim();
+    if token.is_empty() {
+        bail!("auth token file {} is empty", path.display());
+    }
+    if token.chars().any(|c| c.is_control() || c == ' ') {
+        bail!(
+            "auth token file {} holds whitespace or control characters inside the token",
+            path.display()
+        );
+    }
+    Ok(token.to_string())
+}
+
+fn write_atomically(path: &Path, text: &str) -> anyhow::Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text)
+        .and_then(|()| std::fs::rename(&tmp, path))
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// Installs the SIGINT/SIGTERM handlers now (so a signal that arrives during start-up is
+/// not fatal) and returns a future that resolves on the first of them.
+fn shutdown_signal() -> anyhow::Result<impl Future<Output = ()>> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut term = signal(SignalKind::terminate()).context("installing the SIGTERM handler")?;
+    let mut int = signal(SignalKind::interrupt()).context("installing the SIGINT handler")?;
+    Ok(async move {
+        tokio::select! {
+            _ = term.recv() => tracing::info!(signal = "SIGTERM", "shutdown requested"),
+            _ = int.recv() => tracing::info!(signal = "SIGINT", "shutdown requested"),
+        }
+    })
+}
+
+async fn run(settings: Settings) -> anyhow::Result<()> {
+    let signal = shutdown_signal()?;
+    let token = settings
+        .auth_token_file
+        .as_deref()
+        .map(read_token)
+        .transpose()?;
+
+    let store = settings.state_dir.as_deref().map(Store::open).transpose()?;
+    let coord = match store.as_ref().map(Store::load).transpose()?.flatten() {
+        Some(p) => {
+            let path = store.as_ref().map(Store::path).unwrap_or_default();
+            let mut saved = p.config.clone();
+            saved.tau = settings.dual.tau;
+            if saved != settings.dual {
+                tracing::warn!(
+                    saved = ?p.config,
+                    now = ?settings.dual,
+                    "dual config differs from the one the state was written under; using the new one"
+                );
+            }
+            let c = Coordinator::from_persisted(settings.dual.clone(), settings.limits(), p)
+                .with_context(|| {
+                    format!("state file {} does not fit the config", path.display())
+                })?;
+            tracing::info!(
+                path = %path.display(),
+                lambda = c.controller.lambda(),
+                version = c.controller.version(),
+                accepted = c.counters.accepted,
+                "resumed"
+            );
+            c
+        }
+        None => {
+            if store.is_none() {
+                tracing::warn!("no --state-dir: state is kept in memory only and lost on exit");
+            }
+            Coordinator::new(settings.dual.clone(), settings.limits())?
+        }
+    };
+    if let Some(dir) = &settings.state_dir {
+        let resolved = toml::to_string(&settings).context("serialising the resolved config")?;
+        write_atomically(&dir.join("coordinator.resolved.toml"), &resolved)?;
+    }
+
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let shared = Shared::new(coord, store, token, stop_rx.clone());
+    tokio::spawn(service::persist_loop(shared.clone()));
+    // Writes the state file at once: a fresh directory gets one, an unwritable one fails now.
+    shared
+        .flush()
+        .await
+        .map_err(|e| anyhow::anyhow!("{}", e.message()))?;
+
+    let listener = tokio::net::TcpListener::bind(settings.listen)
+        .await
+        .with_context(|| format!("binding {}", settings.listen))?;
+    let addr = listener.local_addr().context("reading the bound address")?;
+
+    if let Some(maddr) = settings.metrics_addr {
+        let ml = tokio::net::TcpListener::bind(maddr)
+            .await
+            .with_context(|| format!("binding metrics address {maddr}"))?;
+        let bound = ml.local_addr().context("reading the metrics address")?;
+        tracing::info!(addr = %bound, "metrics endpoint up");
+        println!("metrics on {bound}");
+        tokio::spawn(metrics::serve(ml, shared.clone(), stop_rx.clone()));
+    }
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<DualCoordinatorServer<Service>>().await;
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(fairgne_proto::v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .context("building the reflection service")?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(fairgne_proto::v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .context("building the reflection service")?;
+
+    // Nagle's algorithm plus delayed ACKs would add ~40 ms to small unary replies.
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
+        if let Ok(s) = &s {
+            let _ = s.set_nodelay(true);
+        }
+        s
+    });
+
+    println!("listening on {addr}");
+    if let Some(path) = &settings.addr_file {
+        write_atomically(path, &format!("{addr}\n"))?;
+    }
+    let (lambda, version) = {
+        let g = shared.lock();
+        (g.coord.controller.lambda(), g.coord.controller.version())
+    };
+    tracing::info!(
+        %addr,
+        lambda,
+        version,
+        auth = settings.auth_token_file.is_some(),
+        "coordinator serving"
+    );
+
+    let shutdown = {
+        let health = health.clone();
+        async move {
+            signal.await;
+            health
+                .set_not_serving::<DualCoordinatorServer<Service>>()
+                .await;
+            // Ends the WatchLambda streams, which would otherwise hold the server open.
+            let _ = stop_tx.send(true);
+        }
+    };
+    tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(DualCoordinatorServer::new(Service::new(shared.clone())))
+        .serve_with_incoming_shutdown(incoming, shutdown)
+        .await
+        .context("serving gRPC")?;
+
+    shared
+        .flush()
+        .await
+        .map_err(|e| anyhow::anyhow!("final state write: {}", e.message()))?;
+    let g = shared.lock();
+    tracing::info!(
+        lambda = g.coord.controller.lambda(),
+        version = g.coord.controller.version(),
+        accepted = g.coord.counters.accepted,
+        "stopped"
+    );
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let settings = match Settings::resolve(cli) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("fairgne-dual-coordinator: error: {e:#}");
+            return ExitCode::from(2);
+        }
+    };
+    init_tracing(settings.log_format);
+    let rt = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("fairgne-dual-coordinator: error: starting the runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match rt.block_on(run(settings)) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!(error = format!("{e:#}"), "exiting");
+            eprintln!("fairgne-dual-coordinator: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(args: &[&str]) -> anyhow::Result<Settings> {
+        let mut argv = vec!["fairgne-dual-coordinator"];
+        argv.extend_from_slice(args);
+        Settings::resolve(Cli::try_parse_from(argv)?)
+    }
+
+    #[test]
+    fn defaults() {
+        let s = parse(&[]).unwrap();
+        assert_eq!(s.listen.to_string(), "127.0.0.1:50051");
+        assert_eq!(s.dual, DualConfig::default());
+        assert_eq!(
+            (s.max_batch, s.stats_window, s.kkt_epsilon),
+            (1024, 100, 0.1)
+        );
+    }
+
+    #[test]
+    fn flags_override_file_and_pid_defaults() {
+        let dir = std::env::temp_dir().join(format!("fairgne-coord-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("c.toml");
+        std::fs::write(&f, "max_batch = 7\n[dual]\neta = 0.5\nupdate_every = 3\n").unwrap();
+        let s = parse(&[
+            "--config",
+            f.to_str().unwrap(),
+            "--rule",
+            "pid",
+            "--kd",
+            "0.2",
+        ])
+        .unwrap();
+        assert_eq!(s.max_batch, 7);
+        assert_eq!(s.dual.update_every, 3);
+        assert_eq!(
+            s.dual.rule,
+            DualRule::Pid {
+                kp: 0.0,
+                ki: 0.5,
+                kd: 0.2,
+                ema: 0.0
+            }
+        );
+        let s = parse(&[
+            "--config",
+            f.to_str().unwrap(),
+            "--max-batch",
+            "9",
+            "--normalize",
+        ])
+        .unwrap();
+        assert_eq!((s.max_batch, s.dual.normalize), (9, true));
+        // Unknown keys are errors naming the file.
+        std::fs::write(&f, "[dual]\netaa = 0.5\n").unwrap();
+        let e = format!(
+            "{:#}",
+            parse(&["--config", f.to_str().unwrap()]).unwrap_err()
+        );
+        assert!(e.contains("c.toml") && e.contains("etaa"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn out_of_range_names_the_key() {
+        let e = parse(&["--tau", "1.5"]).unwrap_err().to_string();
+        assert_eq!(e, "dual.tau must be in (0, 1], got 1.5");
+        let e = parse(&["--max-batch", "0"]).unwrap_err().to_string();
+        assert_eq!(e, "max_batch must be in [1, 1000000], got 0");
+        assert!(parse(&["--kp", "1"]).is_err());
+        let e = parse(&["--rule", "pid", "--ema", "1"])
+            .unwrap_err()
+            .to_string();
+        assert_eq!(e, "dual.rule.ema must be in [0, 1), got 1");
+    }
 }

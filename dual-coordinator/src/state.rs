@@ -1,0 +1,523 @@
+//! The coordinator's state: the dual controller plus everything that must survive a
+//! restart (counters, the dedup table, λ history, recent-episode window), and its
+//! on-disk format.
+//!
+//! File format (`<state-dir>/coordinator-state.json`): one header line
+//! `fairgne-dual-state v1 <body length> <FNV-1a 64 of the body, hex>` and the JSON body.
+//! A file whose length or checksum does not match, or whose JSON has unknown or missing
+//! fields, is refused with its path — never silently reset.
+
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context as _, bail};
+use fairgne_core::dual::{DualConfig, DualController, DualError, DualState, EpisodeSummary};
+use serde::{Deserialize, Serialize};
+
+/// How many λ updates the history keeps individually.
+pub const HISTORY_LEN: usize = 64;
+/// Ids seen above an actor's contiguous prefix kept before the prefix is forced forward.
+pub const MAX_OUT_OF_ORDER: usize = 4096;
+
+const MAGIC: &str = "fairgne-dual-state v1";
+pub const STATE_FILE: &str = "coordinator-state.json";
+
+/// Settings of the service that shape the state (not the dual rule itself).
+#[derive(Debug, Clone)]
+pub struct Limits {
+    pub max_batch: usize,
+    pub max_actors: usize,
+    pub stats_window: usize,
+    pub kkt_epsilon: f64,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Counters {
+    pub accepted: u64,
+    pub duplicates: u64,
+    pub refused_episodes: u64,
+    pub refused_batches: u64,
+}
+
+/// The episode ids seen from one actor: every id below `low`, plus `above`.
+///
+/// Actors number episodes 0, 1, 2, … so `above` stays small (only ids that arrived out of
+/// order). If it grows past [`MAX_OUT_OF_ORDER`] the prefix jumps to its smallest element:
+/// an id older than that window is then taken as seen (counted as a duplicate), which
+/// bounds memory for an actor that starts at a large id or skips ids.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActorSeen {
+    pub low: u64,
+    pub above: BTreeSet<u64>,
+}
+
+impl ActorSeen {
+    fn contains(&self, id: u64) -> bool {
+        id < self.low || self.above.contains(&id)
+    }
+
+    fn insert(&mut self, id: u64) {
+        // Invariant: every element of `above` is > `low`.
+        if id == self.low {
+            self.low += 1;
+        } else if id > self.low {
+            self.above.insert(id);
+        }
+        if self.above.len() > MAX_OUT_OF_ORDER
+            && let Some(&first) = self.above.first()
+        {
+            self.low = first;
+        }
+        while self.above.remove(&self.low) {
+            self.low += 1;
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LambdaPoint {
+    pub version: u64,
+    pub lambda: f64,
+    pub tau: f64,
+    pub g_bar: f64,
+    pub update: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct History {
+    pub min: f64,
+    pub max: f64,
+    /// Σ λ after each update (for the mean).
+    pub sum: f64,
+    pub recent: VecDeque<LambdaPoint>,
+}
+
+/// What the recent-episode statistics need of one accepted episode, judged with the λ and
+/// τ in effect when it was accepted.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecentEpisode {
+    pub final_jfi: f64,
+    pub success: bool,
+    pub constraint_ok: bool,
+    pub kkt_ok: bool,
+    pub ret: f64,
+    pub length: u32,
+    pub lambda_lag: u64,
+}
+
+/// Everything written to disk.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Persisted {
+    /// The dual config the state was written under (a change is logged on resume).
+    pub config: DualConfig,
+    pub dual: DualState,
+    pub counters: Counters,
+    pub dedup: BTreeMap<String, ActorSeen>,
+    pub history: History,
+    pub window: VecDeque<RecentEpisode>,
+}
+
+/// Why a batch was refused; nothing of it was applied.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Refusal {
+    Invalid(String),
+    TooManyActors(String),
+}
+
+/// What one accepted batch did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BatchOutcome {
+    pub accepted: u32,
+    pub duplicates: u32,
+    pub lambda: f64,
+    pub version: u64,
+}
+
+/// The live state: controller + the rest of [`Persisted`].
+#[derive(Debug)]
+pub struct Coordinator {
+    pub controller: DualController,
+    pub counters: Counters,
+    pub dedup: BTreeMap<String, ActorSeen>,
+    pub history: History,
+    pub window: VecDeque<RecentEpisode>,
+    pub limits: Limits,
+}
+
+impl Coordinator {
+    pub fn new(cfg: DualConfig, limits: Limits) -> Result<Self, DualError> {
+        let controller = DualController::new(cfg)?;
+        let l0 = controller.lambda();
+        Ok(Self {
+            controller,
+            counters: Counters::default(),
+            dedup: BTreeMap::new(),
+            history: History {
+                min: l0,
+                max: l0,
+                sum: 0.0,
+                recent: VecDeque::new(),
+            },
+            window: VecDeque::new(),
+            limits,
+        })
+    }
+
+    pub fn from_persisted(
+        cfg: DualConfig,
+        limits: Limits,
+        p: Persisted,
+    ) -> Result<Self, DualError> {
+        let controller = DualController::from_state(cfg, p.dual)?;
+        let mut window = p.window;
+        while window.len() > limits.stats_window {
+            window.pop_front();
+        }
+        Ok(Self {
+            controller,
+            counters: p.counters,
+            dedup: p.dedup,
+            history: p.history,
+            window,
+            limits,
+        })
+    }
+
+    pub fn to_persisted(&self) -> Persisted {
+        Persisted {
+            config: self.controller.config().clone(),
+            dual: self.controller.state().clone(),
+            counters: self.counters.clone(),
+            dedup: self.dedup.clone(),
+            history: self.history.clone(),
+            window: self.window.clone(),
+        }
+    }
+
+    /// Records a batch refused before it reached [`Coordinator::apply`] (e.g. too large).
+    pub fn count_refused(&mut self, episodes: usize) {
+        self.counters.refused_batches += 1;
+        self.counters.refused_episodes += episodes as u64;
+    }
+
+    /// Validates the whole batch, then applies it: nothing is applied if any episode is
+    /// invalid. `episodes` were already converted from the wire; conversion errors are
+    /// refusals too (use [`Coordinator::count_refused`]).
+    pub fn apply(&mut self, episodes: &[EpisodeSummary]) -> Result<BatchOutcome, Refusal> {
+        if episodes.len() > self.limits.max_batch {
+            self.count_refused(episodes.len());
+            return Err(Refusal::Invalid(format!(
+                "episodes: batch of {} exceeds the limit of {}",
+                episodes.len(),
+                self.limits.max_batch
+            )));
+        }
+        for (i, ep) in episodes.iter().enumerate() {
+            if let Err(e) = ep.validate() {
+                self.count_refused(episodes.len());
+                return Err(Refusal::Invalid(format!("episodes[{i}].{e}")));
+            }
+        }
+        let new_actors: BTreeSet<&str> = episodes
+            .iter()
+            .map(|e| e.actor_id.as_str())
+            .filter(|a| !self.dedup.contains_key(*a))
+            .collect();
+        if self.dedup.len() + new_actors.len() > self.limits.max_actors {
+            self.count_refused(episodes.len());
+            return Err(Refusal::TooManyActors(format!(
+                "episodes: {} new actor ids would exceed the limit of {} actors",
+                new_actors.len(),
+                self.limits.max_actors
+            )));
+        }
+
+        let (mut accepted, mut duplicates) = (0u32, 0u32);
+        for ep in episodes {
+            let seen = self.dedup.entry(ep.actor_id.clone()).or_default();
+            if seen.contains(ep.episode_id) {
+                duplicates += 1;
+                continue;
+            }
+            seen.insert(ep.episode_id);
+            accepted += 1;
+            self.record_episode(ep);
+            if let Some(u) = self.controller.observe(ep) {
+                let h = &mut self.history;
+                h.min = h.min.min(u.lambda);
+                h.max = h.max.max(u.lambda);
+                h.sum += u.lambda;
+                h.recent.push_back(LambdaPoint {
+                    version: u.version,
+                    lambda: u.lambda,
+                    tau: u.tau,
+                    g_bar: u.g_bar,
+                    update: self.controller.state().updates,
+                });
+                if h.recent.len() > HISTORY_LEN {
+                    h.recent.pop_front();
+                }
+                tracing::info!(
+                    lambda = u.lambda,
+                    version = u.version,
+                    g_bar = u.g_bar,
+                    tau = u.tau,
+                    changed = u.changed,
+                    "dual update"
+                );
+            }
+        }
+        self.counters.accepted += u64::from(accepted);
+        self.counters.duplicates += u64::from(duplicates);
+        Ok(BatchOutcome {
+            accepted,
+            duplicates,
+            lambda: self.controller.lambda(),
+            version: self.controller.version(),
+        })
+    }
+
+    fn record_episode(&mut self, ep: &EpisodeSummary) {
+        if self.limits.stats_window == 0 {
+            return;
+        }
+        let (lambda, tau) = (self.controller.lambda(), self.controller.tau());
+        self.window.push_back(RecentEpisode {
+            final_jfi: ep.final_jfi,
+            success: ep.success,
+            constraint_ok: ep.final_jfi >= tau,
+            kkt_ok: lambda * (tau - ep.final_jfi).abs() <= self.limits.kkt_epsilon,
+            ret: ep.ret,
+            length: ep.length,
+            lambda_lag: self.controller.version().saturating_sub(ep.lambda_version),
+        });
+        while self.window.len() > self.limits.stats_window {
+            self.window.pop_front();
+        }
+    }
+
+    pub fn lambda_mean(&self) -> f64 {
+        let n = self.controller.state().updates;
+        if n == 0 {
+            self.controller.config().lambda_0
+        } else {
+            self.history.sum / n as f64
+        }
+    }
+}
+
+/// 64-bit FNV-1a: enough to catch a torn or hand-edited file (not an adversary).
+pub fn fnv1a64(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+pub fn encode(p: &Persisted) -> anyhow::Result<Vec<u8>> {
+    let body = serde_json::to_vec(p).context("serialising the coordinator state")?;
+    let mut out = format!("{MAGIC} {} {:016x}\n", body.len(), fnv1a64(&body)).into_bytes();
+    out.extend_from_slice(&body);
+    Ok(out)
+}
+
+pub fn decode(bytes: &[u8], path: &Path) -> anyhow::Result<Persisted> {
+    let shown = path.display();
+    let Some(nl) = bytes.iter().position(|&b| b == b'\n') else {
+        bail!("corrupt state file {shown}: no header line");
+    };
+    let header = std::str::from_utf8(&bytes[..nl])
+        .with_context(|| format!("corrupt state file {shown}: header is not UTF-8"))?;
+    let body = &bytes[nl + 1..];
+    let mut parts = header.rsplitn(3, ' ');
+    let (Some(sum), Some(len), Some(magic)) = (parts.next(), parts.next(), parts.next()) else {
+        bail!("corrupt state file {shown}: bad header {header:?}");
+    };
+    if magic != MAGIC {
+        bail!("corrupt state file {shown}: expected header {MAGIC:?}, got {magic:?}");
+    }
+    let len: usize = len
+        .parse()
+        .with_context(|| format!("corrupt state file {shown}: bad length {len:?}"))?;
+    if body.len() != len {
+        bail!(
+            "corrupt state file {shown}: body is {} bytes, header says {len} (torn write?)",
+            body.len()
+        );
+    }
+    let sum = u64::from_str_radix(sum, 16)
+        .with_context(|| format!("corrupt state file {shown}: bad checksum {sum:?}"))?;
+    if fnv1a64(body) != sum {
+        bail!("corrupt state file {shown}: checksum mismatch");
+    }
+    serde_json::from_slice(body).with_context(|| format!("corrupt state file {shown}"))
+}
+
+/// Atomic, durable replacement of the state file: write a temp file, fsync it, rename it
+/// over the old one, fsync the directory (so the rename itself survives a power cut).
+#[derive(Debug, Clone)]
+pub struct Store {
+    dir: PathBuf,
+}
+
+impl Store {
+    pub fn open(dir: &Path) -> anyhow::Result<Self> {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("creating state directory {}", dir.display()))?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+        })
+    }
+
+    pub fn path(&self) -> PathBuf {
+        self.dir.join(STATE_FILE)
+    }
+
+    pub fn load(&self) -> anyhow::Result<Option<Persisted>> {
+        let path = self.path();
+        match std::fs::read(&path) {
+            Ok(bytes) => decode(&bytes, &path).map(Some),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e).with_context(|| format!("reading state file {}", path.display())),
+        }
+    }
+
+    pub fn save(&self, bytes: &[u8]) -> anyhow::Result<()> {
+        let path = self.path();
+        let tmp = self.dir.join(format!("{STATE_FILE}.tmp"));
+        let write = || -> std::io::Result<()> {
+            let mut f = std::fs::File::create(&tmp)?;
+            f.write_all(bytes)?;
+            f.sync_all()?;
+            std::fs::rename(&tmp, &path)?;
+            std::fs::File::open(&self.dir)?.sync_all()
+        };
+        write().with_context(|| format!("writing state file {}", path.display()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limits() -> Limits {
+        Limits {
+            max_batch: 4,
+            max_actors: 2,
+            stats_window: 3,
+            kkt_epsilon: 0.1,
+        }
+    }
+
+    fn ep(actor: &str, id: u64, f: f64) -> EpisodeSummary {
+        EpisodeSummary {
+            actor_id: actor.into(),
+            episode_id: id,
+            disc_f_active: f * 10.0,
+            disc_active: 10.0,
+            final_jfi: f,
+            success: id.is_multiple_of(2),
+            ret: 1.0,
+            length: 10,
+            lambda_version: 0,
+        }
+    }
+
+    fn cfg() -> DualConfig {
+        DualConfig {
+            update_every: 2,
+            eta: 0.1,
+            ..DualConfig::default()
+        }
+    }
+
+    #[test]
+    fn dedup_prefix_and_out_of_order() {
+        let mut s = ActorSeen::default();
+        for id in [0, 1, 3, 5] {
+            s.insert(id);
+        }
+        assert_eq!(s.low, 2);
+        assert_eq!(s.above, BTreeSet::from([3, 5]));
+        s.insert(2);
+        assert_eq!((s.low, s.above.len()), (4, 1));
+        assert!(s.contains(3) && s.contains(5) && !s.contains(4) && !s.contains(6));
+        // An actor starting far from 0 does not grow the set without bound.
+        let mut s = ActorSeen::default();
+        for id in 1_000_000..1_000_000 + 3 * MAX_OUT_OF_ORDER as u64 {
+            s.insert(id);
+        }
+        assert!(s.above.len() <= MAX_OUT_OF_ORDER);
+        assert!(s.contains(1_000_000 + 3 * MAX_OUT_OF_ORDER as u64 - 1));
+    }
+
+    #[test]
+    fn batch_is_all_or_nothing() {
+        let mut c = Coordinator::new(cfg(), limits()).unwrap();
+        let mut bad = ep("a", 1, 0.5);
+        bad.final_jfi = 1.5;
+        let err = c.apply(&[ep("a", 0, 0.5), bad]).unwrap_err();
+        assert!(matches!(&err, Refusal::Invalid(m) if m.starts_with("episodes[1].final_jfi")));
+        assert_eq!(c.counters.accepted, 0);
+        assert!(c.dedup.is_empty());
+        assert_eq!(c.controller.state().pending.len(), 0);
+        assert_eq!(
+            (c.counters.refused_batches, c.counters.refused_episodes),
+            (1, 2)
+        );
+        // Over the size limit.
+        let big: Vec<_> = (0..5).map(|i| ep("a", i, 0.5)).collect();
+        assert!(matches!(c.apply(&big), Err(Refusal::Invalid(m)) if m.contains("limit of 4")));
+        // Too many actors.
+        let three = [ep("a", 0, 0.5), ep("b", 0, 0.5), ep("c", 0, 0.5)];
+        assert!(matches!(c.apply(&three), Err(Refusal::TooManyActors(_))));
+        assert_eq!(c.counters.accepted, 0);
+    }
+
+    #[test]
+    fn duplicates_within_and_across_batches() {
+        let mut c = Coordinator::new(cfg(), limits()).unwrap();
+        // g = 8.5 − 5 = 3.5 per episode; the second accepted one triggers λ = 0.35.
+        let o = c.apply(&[ep("a", 0, 0.5), ep("a", 0, 0.5)]).unwrap();
+        assert_eq!((o.accepted, o.duplicates, o.version), (1, 1, 0));
+        let o = c.apply(&[ep("a", 0, 0.5), ep("a", 1, 0.5)]).unwrap();
+        assert_eq!((o.accepted, o.duplicates, o.version), (1, 1, 1));
+        assert!((o.lambda - 0.35).abs() < 1e-12);
+        assert_eq!(c.counters.duplicates, 2);
+        assert_eq!(c.history.recent.len(), 1);
+        // Window stats judged at acceptance: ep 2 at λ 0.35: |0.85 − 0.5|·0.35 = 0.1225 > 0.1.
+        c.apply(&[ep("a", 2, 0.5)]).unwrap();
+        let w: Vec<_> = c.window.iter().map(|r| r.kkt_ok).collect();
+        assert_eq!(w, [true, true, false]);
+    }
+
+    #[test]
+    fn encode_decode_round_trip_and_corruption() {
+        let mut c = Coordinator::new(cfg(), limits()).unwrap();
+        c.apply(&[ep("a", 0, 0.5), ep("a", 1, 0.9), ep("b", 7, 0.2)])
+            .unwrap();
+        let p = c.to_persisted();
+        let bytes = encode(&p).unwrap();
+        let path = Path::new("/x/state.json");
+        assert_eq!(decode(&bytes, path).unwrap(), p);
+        // Torn: truncated body.
+        let e = decode(&bytes[..bytes.len() - 3], path).unwrap_err();
+        assert!(format!("{e:#}").contains("/x/state.json"), "{e:#}");
+        // Flipped byte in the body.
+        let mut b = bytes.clone();
+        let last = b.len() - 2;
+        b[last] ^= 1;
+        assert!(format!("{:#}", decode(&b, path).unwrap_err()).contains("checksum"));
+        assert!(decode(b"", path).is_err());
+        assert!(decode(b"hello\n{}", path).is_err());
+    }
+}
