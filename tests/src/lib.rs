@@ -1,1 +1,280 @@
-//! Helpers for integration tests that spawn the real binaries (to be written).
+//! Helpers for integration tests that spawn the real fairgne binaries.
+//!
+//! Binaries are looked up in `$FAIRGNE_BIN_DIR` if set, else next to the test executable:
+//! `target/<profile>/deps/<test>` → `target/<profile>/<binary>`. Cargo does not build other
+//! packages' binaries for a test of this crate, so run `cargo build --workspace --bins`
+//! (same profile) first; a missing binary fails with a message saying so.
+
+use std::io::{BufRead as _, BufReader, Read as _};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, bail};
+
+/// The directory holding the workspace's binaries.
+pub fn bin_dir() -> anyhow::Result<PathBuf> {
+    if let Some(dir) = std::env::var_os("FAIRGNE_BIN_DIR") {
+        return Ok(PathBuf::from(dir));
+    }
+    let exe = std::env::current_exe().context("locating the test executable")?;
+    let deps = exe
+        .parent()
+        .context("test executable has no parent directory")?;
+    let dir = if deps.file_name().is_some_and(|n| n == "deps") {
+        deps.parent().unwrap_or(deps)
+    } else {
+        deps
+    };
+    Ok(dir.to_path_buf())
+}
+
+/// The path of binary `name`, or an error telling how to build it.
+pub fn bin_path(name: &str) -> anyhow::Result<PathBuf> {
+    let path = bin_dir()?.join(name);
+    if !path.is_file() {
+        bail!(
+            "binary {} not found; run `cargo build --workspace --bins` first (same profile as \
+             the tests), or point FAIRGNE_BIN_DIR at the directory holding it",
+            path.display()
+        );
+    }
+    Ok(path)
+}
+
+/// A directory under the system temp dir, removed on drop.
+#[derive(Debug)]
+pub struct TempDir {
+    path: PathBuf,
+}
+
+impl TempDir {
+    pub fn new(tag: &str) -> anyhow::Result<Self> {
+        static N: AtomicU64 = AtomicU64::new(0);
+        let n = N.fetch_add(1, Ordering::Relaxed);
+        let path =
+            std::env::temp_dir().join(format!("fairgne-test-{tag}-{}-{n}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&path);
+        std::fs::create_dir_all(&path).with_context(|| format!("creating {}", path.display()))?;
+        Ok(Self { path })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.path);
+    }
+}
+
+#[derive(Debug, Default)]
+struct Output {
+    stdout: Vec<String>,
+    stdout_closed: bool,
+}
+
+/// A spawned binary whose stdout lines and stderr are collected; killed on drop.
+#[derive(Debug)]
+pub struct Spawned {
+    name: String,
+    child: Child,
+    out: Arc<(Mutex<Output>, Condvar)>,
+    stderr: Arc<Mutex<String>>,
+}
+
+impl Spawned {
+    pub fn spawn(name: &str, args: &[String]) -> anyhow::Result<Self> {
+        let path = bin_path(name)?;
+        let mut child = Command::new(&path)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("spawning {}", path.display()))?;
+        let out = Arc::new((Mutex::new(Output::default()), Condvar::new()));
+        let stderr = Arc::new(Mutex::new(String::new()));
+        if let Some(stdout) = child.stdout.take() {
+            let out = out.clone();
+            std::thread::spawn(move || {
+                for line in BufReader::new(stdout).lines() {
+                    let Ok(line) = line else { break };
+                    let (m, cv) = &*out;
+                    m.lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .stdout
+                        .push(line);
+                    cv.notify_all();
+                }
+                let (m, cv) = &*out;
+                m.lock().unwrap_or_else(|e| e.into_inner()).stdout_closed = true;
+                cv.notify_all();
+            });
+        }
+        if let Some(mut err) = child.stderr.take() {
+            let stderr = stderr.clone();
+            std::thread::spawn(move || {
+                let mut buf = [0u8; 4096];
+                while let Ok(n) = err.read(&mut buf) {
+                    if n == 0 {
+                        break;
+                    }
+                    stderr
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .push_str(&String::from_utf8_lossy(&buf[..n]));
+                }
+            });
+        }
+        Ok(Self {
+            name: name.to_string(),
+            child,
+            out,
+            stderr,
+        })
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Waits for a stdout line starting with `prefix` and returns the rest of it.
+    pub fn wait_for_line(&self, prefix: &str, timeout: Duration) -> anyhow::Result<String> {
+        let deadline = Instant::now() + timeout;
+        let (m, cv) = &*self.out;
+        let mut g = m.lock().unwrap_or_else(|e| e.into_inner());
+        loop {
+            if let Some(l) = g.stdout.iter().find_map(|l| l.strip_prefix(prefix)) {
+                return Ok(l.trim().to_string());
+            }
+            let now = Instant::now();
+            if g.stdout_closed || now >= deadline {
+                drop(g);
+                bail!(
+                    "{} printed no line starting with {prefix:?} (stdout {}); stderr:\n{}",
+                    self.name,
+                    if now >= deadline {
+                        "timed out"
+                    } else {
+                        "closed"
+                    },
+                    self.stderr()
+                );
+            }
+            g = cv
+                .wait_timeout(g, deadline - now)
+                .map(|(g, _)| g)
+                .unwrap_or_else(|e| e.into_inner().0);
+        }
+    }
+
+    pub fn stderr(&self) -> String {
+        self.stderr
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+
+    /// SIGKILL: no chance to flush anything.
+    pub fn kill9(&mut self) -> anyhow::Result<()> {
+        self.child.kill().context("sending SIGKILL")?;
+        self.child.wait().context("reaping the killed child")?;
+        Ok(())
+    }
+
+    /// SIGTERM via `kill(1)` (std has no portable way to send it).
+    pub fn terminate(&mut self) -> anyhow::Result<()> {
+        let st = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status()
+            .context("running kill -TERM")?;
+        if !st.success() {
+            bail!("kill -TERM {} failed: {st}", self.child.id());
+        }
+        Ok(())
+    }
+
+    pub fn wait_exit(&mut self, timeout: Duration) -> anyhow::Result<ExitStatus> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(st) = self.child.try_wait().context("waiting for the child")? {
+                return Ok(st);
+            }
+            if Instant::now() >= deadline {
+                bail!("{} did not exit within {timeout:?}", self.name);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Spawned {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+pub const COORDINATOR_BIN: &str = "fairgne-dual-coordinator";
+
+/// A running `fairgne-dual-coordinator` on a free loopback port.
+#[derive(Debug)]
+pub struct CoordinatorProcess {
+    pub process: Spawned,
+    pub addr: SocketAddr,
+    pub metrics_addr: Option<SocketAddr>,
+}
+
+impl CoordinatorProcess {
+    /// Starts it with `--listen 127.0.0.1:0` plus `args`, and waits for the bound address.
+    pub fn start(args: &[&str]) -> anyhow::Result<Self> {
+        let mut all = vec!["--listen".to_string(), "127.0.0.1:0".to_string()];
+        all.extend(args.iter().map(|s| s.to_string()));
+        let process = Spawned::spawn(COORDINATOR_BIN, &all)?;
+        let addr = process
+            .wait_for_line("listening on ", Duration::from_secs(30))?
+            .parse()
+            .context("parsing the listening address")?;
+        let metrics_addr = if args.contains(&"--metrics-addr") {
+            Some(
+                process
+                    .wait_for_line("metrics on ", Duration::from_secs(5))?
+                    .parse()
+                    .context("parsing the metrics address")?,
+            )
+        } else {
+            None
+        };
+        Ok(Self {
+            process,
+            addr,
+            metrics_addr,
+        })
+    }
+
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+}
+
+/// A plain HTTP/1.1 GET, enough for a metrics endpoint.
+pub fn http_get(addr: SocketAddr, path: &str) -> anyhow::Result<String> {
+    use std::io::Write as _;
+    let mut s = std::net::TcpStream::connect(addr).with_context(|| format!("connecting {addr}"))?;
+    s.set_read_timeout(Some(Duration::from_secs(10)))?;
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nhost: {addr}\r\nconnection: close\r\n\r\n"
+    )?;
+    let mut body = String::new();
+    s.read_to_string(&mut body)?;
+    Ok(body)
+}
