@@ -272,7 +272,7 @@ mod tests {
     fn bfs_destination_worked_examples() {
         // From (0,3) with (0,4) blocked, the only way out is (0,2); going round the
         // bottom, cart_right is first reached at (3,3) (queue order worked out by hand in
-        // tests/spec.rs::move_through_the_only_corridor_ends_on_3_3).
+        // sim.rs, `move_through_the_only_corridor_and_blocked_in_it`).
         assert_eq!(
             bfs_destination(t(0, 3), bit(t(0, 4)), Station::CartRight),
             Some(t(3, 3))

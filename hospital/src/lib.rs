@@ -19,6 +19,16 @@
 //!   spec's sum of sub-step differences, without the rounding of a running sum.
 //! - Extras' `round` is the number of rounds done (0 after reset, `t` after step `t`).
 //! - Observation groups are laid out first index major (`loc[agent][station]`, ...).
+//! - `move_item` while holding is always valid (place on an empty station, else stack on
+//!   its top): there are only three items, so no stack-height limit is needed or applied.
+//! - The board stays "placed" for the rest of the episode: nothing can take it out from
+//!   under a patient who cannot be unstacked.
+//! - Compress keeps both of the spec's tests (`not tired` for validity, `energy >= cost`
+//!   for the effect) although with the end-of-round rule `tired = energy < cost` the
+//!   second always holds when the first does. `tired` at reset follows the same rule.
+//! - Scenario validation: counts and `episode_limit` >= 1; `energy_cost <= energy_max`
+//!   (otherwise nobody could ever compress); `energy_cost = 0` / `energy_recharge = 0` are
+//!   allowed (no fatigue / no recovery).
 
 mod error;
 mod grid;
