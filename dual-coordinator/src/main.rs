@@ -401,10 +401,11 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
         s
     });
 
-    println!("listening on {addr}");
+    // The file first: whoever sees the line may rely on the file too.
     if let Some(path) = &settings.addr_file {
         write_atomically(path, &format!("{addr}\n"))?;
     }
+    println!("listening on {addr}");
     let (lambda, version) = {
         let g = shared.lock();
         (g.coord.controller.lambda(), g.coord.controller.version())

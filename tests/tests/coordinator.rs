@@ -331,7 +331,10 @@ async fn token_is_enforced_on_writes() {
     let dir = TempDir::new("token").unwrap();
     let token_file = dir.path().join("token");
     std::fs::write(&token_file, "s3cret-token\n").unwrap();
+    let addr_file = dir.path().join("addr");
     let coord = CoordinatorProcess::start(&[
+        "--addr-file",
+        addr_file.to_str().unwrap(),
         "--auth-token-file",
         token_file.to_str().unwrap(),
         "--update-every",
@@ -340,6 +343,9 @@ async fn token_is_enforced_on_writes() {
         "1",
     ])
     .unwrap();
+    // Written before the `listening on` line.
+    let written = std::fs::read_to_string(&addr_file).unwrap();
+    assert_eq!(written.trim(), coord.addr.to_string());
     let mut c = client(&coord).await;
     let err = c
         .report_episodes(batch(vec![ep("a", 0, 0.5, 1.0)]))
