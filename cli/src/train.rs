@@ -1,8 +1,123 @@
-//! `fairgne train` (to be written).
+//! `fairgne train`: in-process training (learner, acting and the dual update in
+//! one process), writing a run folder. The distributed launcher comes later.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use fairgne_learner::config::{TrainConfig, builtin};
+use fairgne_learner::run::{RunOptions, read_run_config, run_in_process};
 
 #[derive(Debug, clap::Args)]
-pub struct TrainArgs {}
+pub struct TrainArgs {
+    /// Run acting, the QMIX learner and the dual update in this one process
+    /// (the only mode built so far).
+    #[arg(long)]
+    in_process: bool,
+    /// A TOML config file, or the name of a built-in one (qmix, gini-10, gini-50,
+    /// fair-gne-tau-0.85, fair-gne-tau-0.75, fair-gne-tau-0.65, fair-gne-tau-0.55).
+    #[arg(long, default_value = "fair-gne-tau-0.85")]
+    config: String,
+    /// Override run.t_max (env steps); with --resume this may extend a run.
+    #[arg(long)]
+    t_max: Option<u64>,
+    /// Override run.seed.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// The run folder (default runs/<config>-s<seed>-<unix time>).
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Continue the run in --run-dir from its checkpoint (its config.toml is used).
+    #[arg(long)]
+    resume: bool,
+    /// Override qmix.threads (1 or 2) — use 1 when two runs share two cores.
+    #[arg(long)]
+    threads: Option<usize>,
+    /// No progress line on stderr.
+    #[arg(long)]
+    quiet: bool,
+}
 
-pub fn run(_args: TrainArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`fairgne train` is not built yet")
+fn load_config(spec: &str) -> anyhow::Result<(TrainConfig, String)> {
+    let path = Path::new(spec);
+    if path.exists() || spec.ends_with(".toml") {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading config {}", path.display()))?;
+        let cfg =
+            TrainConfig::from_toml(&text).with_context(|| format!("config {}", path.display()))?;
+        let name = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "run".into());
+        return Ok((cfg, name));
+    }
+    let text = builtin(spec)?;
+    let cfg = TrainConfig::from_toml(text).with_context(|| format!("built-in config {spec}"))?;
+    Ok((cfg, spec.to_string()))
+}
+
+pub fn run(args: TrainArgs) -> anyhow::Result<()> {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .try_init();
+    if !args.in_process {
+        bail!(
+            "distributed training (actor, learner and dual-coordinator services) is not built yet; \
+             run `fairgne train --in-process` to train in one process"
+        );
+    }
+    let (mut cfg, label, dir) = if args.resume {
+        let Some(dir) = args.run_dir.clone() else {
+            bail!("--resume needs --run-dir (the folder of the run to continue)");
+        };
+        let cfg = read_run_config(&dir).with_context(|| format!("resuming {}", dir.display()))?;
+        if args.seed.is_some_and(|s| s != cfg.run.seed) {
+            bail!(
+                "--seed differs from the seed of the run in {}",
+                dir.display()
+            );
+        }
+        let label = dir
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        (cfg, label, dir)
+    } else {
+        let (mut cfg, label) = load_config(&args.config)?;
+        if let Some(seed) = args.seed {
+            cfg.run.seed = seed;
+        }
+        let dir = args.run_dir.clone().unwrap_or_else(|| {
+            let secs = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0);
+            PathBuf::from("runs").join(format!("{label}-s{}-{secs}", cfg.run.seed))
+        });
+        (cfg, label, dir)
+    };
+    if let Some(t) = args.t_max {
+        cfg.run.t_max = t;
+    }
+    if let Some(th) = args.threads {
+        cfg.qmix.threads = th;
+    }
+    cfg.validate().context("config")?;
+    let opts = RunOptions {
+        dir: dir.clone(),
+        resume: args.resume,
+        label,
+        progress: !args.quiet,
+        stop_after_evals: None,
+    };
+    tracing::info!(dir = %dir.display(), shaping = cfg.shaping.name(), seed = cfg.run.seed, t_max = cfg.run.t_max, "training in process");
+    let evals =
+        run_in_process(cfg, &opts).with_context(|| format!("training run in {}", dir.display()))?;
+    if let Some(last) = evals.last() {
+        println!("{}", serde_json::to_string(last)?);
+    }
+    Ok(())
 }

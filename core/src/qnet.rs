@@ -87,8 +87,11 @@ pub trait Real:
 #[inline(always)]
 pub fn exp_f32(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
-    // Round to nearest through the 1.5·2^23 trick (vectorises; `round` may not).
-    let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+    // Round x·log2(e) to the nearest integer n with the 1.5·2^23 trick: the sum's
+    // low mantissa bits *are* n, so no (scalar, saturating) float→int cast is needed.
+    let t = x * std::f32::consts::LOG2_E + 12_582_912.0;
+    let n = t - 12_582_912.0;
+    let ni = (t.to_bits() as i32).wrapping_sub(0x4B40_0000);
     let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
     let p = 1.0
         + r * (1.0
@@ -96,7 +99,7 @@ pub fn exp_f32(x: f32) -> f32 {
                 + r * (1.0 / 6.0
                     + r * (1.0 / 24.0
                         + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r * (1.0 / 5040.0)))))));
-    let scale = f32::from_bits(((n as i32 + 127) << 23) as u32);
+    let scale = f32::from_bits(((ni + 127) << 23) as u32);
     p * scale
 }
 
@@ -194,6 +197,44 @@ impl Real for f64 {
             matrixmultiply::dgemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc)
         }
     }
+}
+
+/// Defines `fn name<T: Real>(..)` whose body is compiled three times — for
+/// AVX-512, AVX2 and the baseline — and picks the best one the CPU has at run
+/// time. Used for the element-wise loops (GRU gates, sparse layers), which the
+/// baseline x86-64 target only vectorises 4 wide. Rust never contracts `a·b + c`
+/// into an FMA, so every variant computes bit-identical results.
+#[macro_export]
+macro_rules! multiversion {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident<$t:ident: Real>($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$meta])*
+        $vis fn $name<$t: $crate::qnet::Real>($($arg: $ty),*) {
+            #[inline(always)]
+            fn imp<$t: $crate::qnet::Real>($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+                unsafe fn avx512<$t: $crate::qnet::Real>($($arg: $ty),*) {
+                    imp($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2<$t: $crate::qnet::Real>($($arg: $ty),*) {
+                    imp($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                {
+                    // SAFETY: the CPU has the features (checked just above).
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                    // SAFETY: as above.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            imp($($arg),*)
+        }
+    };
 }
 
 /// A read-only strided matrix view.
@@ -328,16 +369,26 @@ pub fn linear<T: Real>(x: View<'_, T>, w: &[T], b: &[T], out: ViewMut<'_, T>) {
     let n = b.len();
     let (rows, rs) = (out.rows, out.rs);
     let data = out.data;
-    for r in 0..rows {
-        data[r * rs..r * rs + n].copy_from_slice(b);
-    }
     gemm(
         T::ONE,
         x,
         View::new(w, x.cols, n),
-        T::ONE,
+        T::ZERO,
         ViewMut::strided(data, rows, n, rs),
     );
+    add_bias(&mut data[..], rows, rs, b);
+}
+
+multiversion! {
+/// `out[r, :n] += b` for `rows` rows of stride `rs`.
+pub fn add_bias<T: Real>(out: &mut [T], rows: usize, rs: usize, b: &[T]) {
+    let n = b.len();
+    for r in 0..rows {
+        for (o, &bj) in out[r * rs..r * rs + n].iter_mut().zip(b) {
+            *o += bj;
+        }
+    }
+}
 }
 
 /// `db[j] += Σ_r g[r, j]`.
@@ -516,42 +567,168 @@ pub fn write_input<T: Real>(
     }
 }
 
-/// PyTorch `GRUCell` on a batch of rows, from the two projections:
-/// `gi = x·W_ih + b_ih`, `gh = h·W_hh + b_hh` (each `rows × 3H`, blocks r, z, n):
-/// `r = σ(gi_r + gh_r)`, `z = σ(gi_z + gh_z)`, `n = tanh(gi_n + r ⊙ gh_n)`,
-/// `h' = (1 − z) ⊙ n + z ⊙ h`. Writes `r`, `z`, `n` (`rows × H`) for backward.
+multiversion! {
+/// PyTorch `GRUCell` on a batch of rows, from the two bias-free projections
+/// `gi = x·W_ih`, `gh = h·W_hh` (each `rows × 3H`, blocks r, z, n):
+/// `r = σ(gi_r + b_ir + gh_r + b_hr)`, `z = σ(gi_z + b_iz + gh_z + b_hz)`,
+/// `n = tanh(gi_n + b_in + r ⊙ (gh_n + b_hn))`, `h' = (1 − z) ⊙ n + z ⊙ h`.
+/// Writes `r`, `z`, `n` (`rows × H`) for backward. The biases are added here,
+/// not by the gemms, so no separate pass copies them into every row.
 pub fn gru_combine<T: Real>(
     hidden: usize,
     gi: &[T],
+    b_ih: &[T],
     gh: &[T],
+    b_hh: &[T],
     h_prev: &[T],
     h_out: &mut [T],
     r_out: &mut [T],
     z_out: &mut [T],
     n_out: &mut [T],
 ) {
-    let rows = h_prev.len() / hidden;
+    let h = hidden;
+    let rows = h_prev.len() / h;
+    let (bir, biz, bin) = (&b_ih[..h], &b_ih[h..2 * h], &b_ih[2 * h..3 * h]);
+    let (bhr, bhz, bhn) = (&b_hh[..h], &b_hh[h..2 * h], &b_hh[2 * h..3 * h]);
     for row in 0..rows {
-        let gi = &gi[row * 3 * hidden..(row + 1) * 3 * hidden];
-        let gh = &gh[row * 3 * hidden..(row + 1) * 3 * hidden];
-        let hp = &h_prev[row * hidden..(row + 1) * hidden];
-        let o = row * hidden..(row + 1) * hidden;
-        let (ho, ro, zo, no) = (
-            &mut h_out[o.clone()],
-            &mut r_out[o.clone()],
-            &mut z_out[o.clone()],
-            &mut n_out[o],
-        );
-        for j in 0..hidden {
-            let r = (gi[j] + gh[j]).sigmoid();
-            let z = (gi[hidden + j] + gh[hidden + j]).sigmoid();
-            let n = (gi[2 * hidden + j] + r * gh[2 * hidden + j]).tanh();
+        let gi = &gi[row * 3 * h..(row + 1) * 3 * h];
+        let gh = &gh[row * 3 * h..(row + 1) * 3 * h];
+        let (gir, giz, gin) = (&gi[..h], &gi[h..2 * h], &gi[2 * h..3 * h]);
+        let (ghr, ghz, ghn) = (&gh[..h], &gh[h..2 * h], &gh[2 * h..3 * h]);
+        let hp = &h_prev[row * h..(row + 1) * h];
+        let ho = &mut h_out[row * h..(row + 1) * h];
+        let ro = &mut r_out[row * h..(row + 1) * h];
+        let zo = &mut z_out[row * h..(row + 1) * h];
+        let no = &mut n_out[row * h..(row + 1) * h];
+        for j in 0..h {
+            let r = (gir[j] + bir[j] + ghr[j] + bhr[j]).sigmoid();
+            let z = (giz[j] + biz[j] + ghz[j] + bhz[j]).sigmoid();
+            let n = (gin[j] + bin[j] + r * (ghn[j] + bhn[j])).tanh();
             ro[j] = r;
             zo[j] = z;
             no[j] = n;
             ho[j] = (T::ONE - z) * n + z * hp[j];
         }
     }
+}
+}
+
+/// A row-compressed sparse matrix. Observations and states are mostly 0/1
+/// one-hot groups (~27% non-zero), so the input layers (fc1 and the fused
+/// hypernetwork layer) multiply only the non-zeros.
+#[derive(Debug, Clone, Default)]
+pub struct Csr<T> {
+    pub rows: usize,
+    pub cols: usize,
+    pub row_ptr: Vec<u32>,
+    pub col: Vec<u32>,
+    pub val: Vec<T>,
+}
+
+impl<T: Real> Csr<T> {
+    /// Rebuilds from a dense row-major `rows × cols` matrix (reusing the buffers).
+    pub fn fill_from_dense(&mut self, data: &[T], rows: usize, cols: usize) {
+        self.rows = rows;
+        self.cols = cols;
+        self.row_ptr.clear();
+        self.row_ptr.push(0);
+        // Branch-free: write every entry, advance only past non-zeros (27%
+        // random density would mispredict a branch half the time).
+        self.col.resize(rows * cols, 0);
+        self.val.resize(rows * cols, T::ZERO);
+        let mut nnz = 0;
+        for r in 0..rows {
+            for (c, &v) in data[r * cols..(r + 1) * cols].iter().enumerate() {
+                self.col[nnz] = c as u32;
+                self.val[nnz] = v;
+                nnz += (v != T::ZERO) as usize;
+            }
+            self.row_ptr.push(nnz as u32);
+        }
+        self.col.truncate(nnz);
+        self.val.truncate(nnz);
+    }
+
+    /// `out[r, :] = b + Σ_k x[r0 + r, k]·W[k, :]` for `r` in `0..out_rows`
+    /// (`W` is `cols × n`, `out` is `out_rows × n`).
+    pub fn linear_rows(&self, r0: usize, out_rows: usize, w: &[T], b: &[T], out: &mut [T]) {
+        csr_linear_rows(&self.row_ptr, &self.col, &self.val, r0, out_rows, w, b, out);
+    }
+
+    /// `dW[k, :] += Σ_r x[r0 + r, k]·dy[r, :]` (the weight gradient `Xᵀ·dY`).
+    pub fn accumulate_xt_dy(&self, r0: usize, dy_rows: usize, dy: &[T], dw: &mut [T]) {
+        csr_accumulate(&self.row_ptr, &self.col, &self.val, r0, dy_rows, dy, dw);
+    }
+}
+
+multiversion! {
+fn csr_linear_rows<T: Real>(
+    row_ptr: &[u32],
+    col: &[u32],
+    val: &[T],
+    r0: usize,
+    out_rows: usize,
+    w: &[T],
+    b: &[T],
+    out: &mut [T],
+) {
+    let n = b.len();
+    for r in 0..out_rows {
+        let o = &mut out[r * n..(r + 1) * n];
+        o.copy_from_slice(b);
+        let (s, e) = (row_ptr[r0 + r] as usize, row_ptr[r0 + r + 1] as usize);
+        for (&k, &v) in col[s..e].iter().zip(&val[s..e]) {
+            let wr = &w[k as usize * n..(k as usize + 1) * n];
+            for (oj, &wj) in o.iter_mut().zip(wr) {
+                *oj += v * wj;
+            }
+        }
+    }
+}
+}
+
+multiversion! {
+fn csr_accumulate<T: Real>(
+    row_ptr: &[u32],
+    col: &[u32],
+    val: &[T],
+    r0: usize,
+    dy_rows: usize,
+    dy: &[T],
+    dw: &mut [T],
+) {
+    let n = dy.len() / dy_rows.max(1);
+    for r in 0..dy_rows {
+        let d = &dy[r * n..(r + 1) * n];
+        let (s, e) = (row_ptr[r0 + r] as usize, row_ptr[r0 + r + 1] as usize);
+        for (&k, &v) in col[s..e].iter().zip(&val[s..e]) {
+            let g = &mut dw[k as usize * n..(k as usize + 1) * n];
+            for (gj, &dj) in g.iter_mut().zip(d) {
+                *gj += v * dj;
+            }
+        }
+    }
+}
+}
+
+multiversion! {
+/// `out = x·W + b` for a handful of rows (acting): row-by-row axpy over the
+/// non-zero inputs, which beats a packed gemm at this size.
+pub fn linear_small<T: Real>(x: &[T], k: usize, w: &[T], b: &[T], out: &mut [T]) {
+    let n = b.len();
+    let rows = x.len() / k;
+    for r in 0..rows {
+        let o = &mut out[r * n..(r + 1) * n];
+        o.copy_from_slice(b);
+        for (i, &v) in x[r * k..(r + 1) * k].iter().enumerate() {
+            if v != T::ZERO {
+                for (oj, &wj) in o.iter_mut().zip(&w[i * n..(i + 1) * n]) {
+                    *oj += v * wj;
+                }
+            }
+        }
+    }
+}
 }
 
 /// Scratch buffers for [`agent_step`], sized for `rows` agents.
@@ -564,6 +741,7 @@ pub struct StepScratch<T> {
     r: Vec<T>,
     z: Vec<T>,
     n: Vec<T>,
+    zeros: Vec<T>,
 }
 
 /// One forward step of the agent network for `rows` agents at once (the
@@ -587,34 +765,28 @@ pub fn agent_step<T: Real>(
     s.a1.resize(rows * hd, T::ZERO);
     s.gi.resize(rows * 3 * hd, T::ZERO);
     s.gh.resize(rows * 3 * hd, T::ZERO);
+    s.zeros.resize(3 * hd, T::ZERO);
     for v in [&mut s.h_new, &mut s.r, &mut s.z, &mut s.n] {
         v.resize(rows * hd, T::ZERO);
     }
-    linear(
-        View::new(x, rows, i),
+    linear_small(
+        x,
+        i,
         layout.fc1_w.of(params),
         layout.fc1_b.of(params),
-        ViewMut::new(&mut s.a1, rows, hd),
+        &mut s.a1,
     );
     for v in &mut s.a1 {
         *v = v.max(T::ZERO);
     }
-    linear(
-        View::new(&s.a1, rows, hd),
-        layout.w_ih.of(params),
-        layout.b_ih.of(params),
-        ViewMut::new(&mut s.gi, rows, 3 * hd),
-    );
-    linear(
-        View::new(h, rows, hd),
-        layout.w_hh.of(params),
-        layout.b_hh.of(params),
-        ViewMut::new(&mut s.gh, rows, 3 * hd),
-    );
+    linear_small(&s.a1, hd, layout.w_ih.of(params), &s.zeros, &mut s.gi);
+    linear_small(h, hd, layout.w_hh.of(params), &s.zeros, &mut s.gh);
     gru_combine(
         hd,
         &s.gi,
+        layout.b_ih.of(params),
         &s.gh,
+        layout.b_hh.of(params),
         h,
         &mut s.h_new,
         &mut s.r,
@@ -622,12 +794,7 @@ pub fn agent_step<T: Real>(
         &mut s.n,
     );
     h.copy_from_slice(&s.h_new);
-    linear(
-        View::new(h, rows, hd),
-        layout.fc2_w.of(params),
-        layout.fc2_b.of(params),
-        ViewMut::new(q, rows, d.n_actions),
-    );
+    linear_small(h, hd, layout.fc2_w.of(params), layout.fc2_b.of(params), q);
 }
 
 /// Greedy action among the available ones (first maximum on ties, like

@@ -13,7 +13,7 @@
 //! longest episode), so observations have `T + 1` steps.
 
 use fairgne_core::qnet::{
-    AgentDims, AgentLayout, LayoutBuilder, Real, Tensor, View, ViewMut, add_col_sums, gemm,
+    AgentDims, AgentLayout, Csr, LayoutBuilder, Real, Tensor, View, ViewMut, add_col_sums, gemm,
     gru_combine, init_uniform, linear,
 };
 use fairgne_core::rng::Rng;
@@ -204,6 +204,10 @@ struct HyperCache<T> {
 /// Reusable buffers for one loss/gradient evaluation.
 #[derive(Debug, Clone, Default)]
 pub struct Workspace<T> {
+    /// The batch's agent inputs and states as sparse matrices (built once per
+    /// evaluation, shared by the online and target passes and by backward).
+    xs: Csr<T>,
+    ss: Csr<T>,
     online: AgentCache<T>,
     target: AgentCache<T>,
     hyper_on: HyperCache<T>,
@@ -227,6 +231,7 @@ pub struct Workspace<T> {
     dgh: Vec<T>,
     dh_carry: Vec<T>,
     da1: Vec<T>,
+    w_hh_t: Vec<T>,
 }
 
 /// Scalars of one loss evaluation.
@@ -243,17 +248,18 @@ fn resize<T: Real>(v: &mut Vec<T>, n: usize) {
     v.resize(n, T::ZERO);
 }
 
-/// Agent network over all `t1` observation steps of a batch (`rb = B·n` rows a step).
+/// Agent network over all `t1` observation steps of a batch (`rb = B·n` rows a
+/// step); `xs` is the batch's agent inputs as a sparse matrix.
 fn agent_forward<T: Real>(
     l: &AgentLayout,
     p: &[T],
-    x: &[T],
+    xs: &Csr<T>,
     t1: usize,
     rb: usize,
     c: &mut AgentCache<T>,
 ) {
     let d = l.dims;
-    let (h, i, a) = (d.hidden, d.input_dim(), d.n_actions);
+    let (h, a) = (d.hidden, d.n_actions);
     let rows = t1 * rb;
     resize(&mut c.a1, rows * h);
     resize(&mut c.gi, rows * 3 * h);
@@ -264,40 +270,41 @@ fn agent_forward<T: Real>(
     resize(&mut c.n, rows * h);
     resize(&mut c.q, rows * a);
     // Feed-forward parts over every timestep at once.
-    linear(
-        View::new(x, rows, i),
-        l.fc1_w.of(p),
-        l.fc1_b.of(p),
-        ViewMut::new(&mut c.a1, rows, h),
-    );
+    xs.linear_rows(0, rows, l.fc1_w.of(p), l.fc1_b.of(p), &mut c.a1);
     for v in &mut c.a1 {
         *v = v.max(T::ZERO);
     }
-    linear(
+    // Bias-free input projection; GRUCell adds b_ih and b_hh in `gru_combine`.
+    gemm(
+        T::ONE,
         View::new(&c.a1, rows, h),
-        l.w_ih.of(p),
-        l.b_ih.of(p),
+        View::new(l.w_ih.of(p), h, 3 * h),
+        T::ZERO,
         ViewMut::new(&mut c.gi, rows, 3 * h),
     );
     // The recurrence: one gemm per step over all episodes × agents, from h₋₁ = 0.
     c.hs[..rb * h].fill(T::ZERO);
     let (step, gstep) = (rb * h, rb * 3 * h);
+    let (b_ih, b_hh) = (l.b_ih.of(p), l.b_hh.of(p));
     for t in 0..t1 {
         let (prev, next) = c.hs.split_at_mut((t + 1) * step);
         let h_prev = &prev[t * step..];
         let h_out = &mut next[..step];
         let gh = &mut c.gh[t * gstep..(t + 1) * gstep];
-        linear(
+        gemm(
+            T::ONE,
             View::new(h_prev, rb, h),
-            l.w_hh.of(p),
-            l.b_hh.of(p),
+            View::new(l.w_hh.of(p), h, 3 * h),
+            T::ZERO,
             ViewMut::new(gh, rb, 3 * h),
         );
         let o = t * step..(t + 1) * step;
         gru_combine(
             h,
             &c.gi[t * gstep..(t + 1) * gstep],
+            b_ih,
             gh,
+            b_hh,
             h_prev,
             h_out,
             &mut c.r[o.clone()],
@@ -319,7 +326,7 @@ fn agent_forward<T: Real>(
 fn agent_backward<T: Real>(
     l: &AgentLayout,
     p: &[T],
-    x: &[T],
+    xs: &Csr<T>,
     tg: usize,
     rb: usize,
     c: &AgentCache<T>,
@@ -327,7 +334,7 @@ fn agent_backward<T: Real>(
     g: &mut [T],
 ) {
     let d = l.dims;
-    let (h, i, a) = (d.hidden, d.input_dim(), d.n_actions);
+    let (h, a) = (d.hidden, d.n_actions);
     let rows = tg * rb;
     let step = rb * h;
     let dq = &ws.dq[..rows * a];
@@ -353,35 +360,35 @@ fn agent_backward<T: Real>(
     resize(ws.dgh, rows * 3 * h);
     resize(ws.dh_carry, step);
     ws.dh_carry.fill(T::ZERO);
-    let one = T::ONE;
-    for t in (0..tg).rev() {
-        let hp = &c.hs[t * step..(t + 1) * step];
-        for row in 0..rb {
-            let o = t * step + row * h;
-            let go = (t * rb + row) * 3 * h;
-            for j in 0..h {
-                let (r, z, n) = (c.r[o + j], c.z[o + j], c.n[o + j]);
-                let dh = ws.dh[o + j] + ws.dh_carry[row * h + j];
-                let ghn = c.gh[go + 2 * h + j];
-                let dn = dh * (one - z);
-                let dz = dh * (hp[row * h + j] - n);
-                let dan = dn * (one - n * n);
-                let dar = dan * ghn * r * (one - r);
-                let daz = dz * z * (one - z);
-                ws.dgi[go + j] = dar;
-                ws.dgi[go + h + j] = daz;
-                ws.dgi[go + 2 * h + j] = dan;
-                ws.dgh[go + j] = dar;
-                ws.dgh[go + h + j] = daz;
-                ws.dgh[go + 2 * h + j] = dan * r;
-                ws.dh_carry[row * h + j] = dh * z;
-            }
+    // W_hhᵀ once, so the per-step gemm below reads a row-major B.
+    resize(ws.w_hh_t, 3 * h * h);
+    let w_hh = l.w_hh.of(p);
+    for i in 0..h {
+        for j in 0..3 * h {
+            ws.w_hh_t[j * h + i] = w_hh[i * 3 * h + j];
         }
+    }
+    let bhn = &l.b_hh.of(p)[2 * h..3 * h];
+    for t in (0..tg).rev() {
+        let (o, go) = (t * step, t * rb * 3 * h);
+        gru_backward_step(
+            h,
+            &c.r[o..o + step],
+            &c.z[o..o + step],
+            &c.n[o..o + step],
+            &c.hs[o..o + step],
+            &c.gh[go..go + rb * 3 * h],
+            bhn,
+            &ws.dh[o..o + step],
+            ws.dh_carry,
+            &mut ws.dgi[go..go + rb * 3 * h],
+            &mut ws.dgh[go..go + rb * 3 * h],
+        );
         // dh_{t−1} += dgh_t · W_hhᵀ
         gemm(
             T::ONE,
             View::new(&ws.dgh[t * rb * 3 * h..(t + 1) * rb * 3 * h], rb, 3 * h),
-            View::new(l.w_hh.of(p), h, 3 * h).t(),
+            View::new(ws.w_hh_t, 3 * h, h),
             T::ONE,
             ViewMut::new(ws.dh_carry, rb, h),
         );
@@ -416,20 +423,66 @@ fn agent_backward<T: Real>(
             *d = T::ZERO;
         }
     }
-    gemm(
-        T::ONE,
-        View::new(&x[..rows * i], rows, i).t(),
-        View::new(ws.da1, rows, h),
-        T::ONE,
-        ViewMut::new(&mut g[l.fc1_w.range()], i, h),
-    );
+    xs.accumulate_xt_dy(0, rows, ws.da1, &mut g[l.fc1_w.range()]);
     add_col_sums(View::new(ws.da1, rows, h), &mut g[l.fc1_b.range()]);
+}
+
+fairgne_core::multiversion! {
+/// GRUCell backward for one step of all rows: from dh (from the output layer
+/// plus the carry from step t+1) to the gate pre-activation gradients `dgi`
+/// (input side) and `dgh` (hidden side, `r ⊙ ·` on the n block); `carry`
+/// becomes the direct part `dh ⊙ z` of dh_{t−1}.
+fn gru_backward_step<T: Real>(
+    h: usize,
+    r: &[T],
+    z: &[T],
+    n: &[T],
+    hp: &[T],
+    gh: &[T],
+    bhn: &[T],
+    dh_in: &[T],
+    carry: &mut [T],
+    dgi: &mut [T],
+    dgh: &mut [T],
+) {
+    let one = T::ONE;
+    let rows = r.len() / h;
+    let bhn = &bhn[..h];
+    for row in 0..rows {
+        let o = row * h;
+        let go = row * 3 * h;
+        let (r, z, n, hp) = (&r[o..o + h], &z[o..o + h], &n[o..o + h], &hp[o..o + h]);
+        let ghn = &gh[go + 2 * h..go + 3 * h];
+        let dh_in = &dh_in[o..o + h];
+        let carry = &mut carry[o..o + h];
+        let (dgi_r, rest) = dgi[go..go + 3 * h].split_at_mut(h);
+        let (dgi_z, dgi_n) = rest.split_at_mut(h);
+        let (dgh_r, rest) = dgh[go..go + 3 * h].split_at_mut(h);
+        let (dgh_z, dgh_n) = rest.split_at_mut(h);
+        for j in 0..h {
+            let dh = dh_in[j] + carry[j];
+            let dn = dh * (one - z[j]);
+            let dz = dh * (hp[j] - n[j]);
+            let dan = dn * (one - n[j] * n[j]);
+            let dar = dan * (ghn[j] + bhn[j]) * r[j] * (one - r[j]);
+            let daz = dz * z[j] * (one - z[j]);
+            dgi_r[j] = dar;
+            dgi_z[j] = daz;
+            dgi_n[j] = dan;
+            dgh_r[j] = dar;
+            dgh_z[j] = daz;
+            dgh_n[j] = dan * r[j];
+            carry[j] = dh * z[j];
+        }
+    }
+}
 }
 
 /// Borrowed scratch of the agent backward (split off the workspace so it can
 /// run on one thread while the hypernetwork backward runs on another).
 struct AgentBack<'a, T> {
     dq: &'a [T],
+    w_hh_t: &'a mut Vec<T>,
     dh: &'a mut Vec<T>,
     dgi: &'a mut Vec<T>,
     dgh: &'a mut Vec<T>,
@@ -437,28 +490,24 @@ struct AgentBack<'a, T> {
     da1: &'a mut Vec<T>,
 }
 
-/// Hypernetworks for `m` states (`states` is `m × S`, row-major).
+/// Hypernetworks for the `m` states starting at row `r0` of `states`.
 fn hyper_forward<T: Real>(
     ml: &MixerLayout,
     p: &[T],
-    states: &[T],
+    states: &Csr<T>,
+    r0: usize,
     m: usize,
     c: &mut HyperCache<T>,
 ) {
     let md = ml.dims;
-    let (s, e, hy, n) = (md.state_dim, md.embed, md.hypernet, md.n_agents);
+    let (e, hy, n) = (md.embed, md.hypernet, md.n_agents);
     let win = md.hyper_in_width();
     let (bw1, bb1, bw2, bv) = ml.blocks();
     resize(&mut c.hin, m * win);
     resize(&mut c.w1, m * n * e);
     resize(&mut c.w2, m * e);
     resize(&mut c.v, m);
-    linear(
-        View::new(states, m, s),
-        ml.hyper_in_w.of(p),
-        ml.hyper_in_b.of(p),
-        ViewMut::new(&mut c.hin, m, win),
-    );
+    states.linear_rows(r0, m, ml.hyper_in_w.of(p), ml.hyper_in_b.of(p), &mut c.hin);
     for row in c.hin.chunks_exact_mut(win) {
         // ReLU on the hidden layers of hyper_w_1, hyper_w_final and V; hyper_b_1 is linear.
         for v in &mut row[bw1..bb1] {
@@ -581,7 +630,7 @@ fn mix_backward<T: Real>(
 fn hyper_backward<T: Real>(
     ml: &MixerLayout,
     p: &[T],
-    states: &[T],
+    states: &Csr<T>,
     m: usize,
     c: &HyperCache<T>,
     dw1: &[T],
@@ -591,7 +640,7 @@ fn hyper_backward<T: Real>(
     g: &mut [T],
 ) {
     let md = ml.dims;
-    let (s, e, hy, n) = (md.state_dim, md.embed, md.hypernet, md.n_agents);
+    let (e, hy, n) = (md.embed, md.hypernet, md.n_agents);
     let win = md.hyper_in_width();
     let (bw1, bb1, bw2, bv) = ml.blocks();
     let second = [
@@ -623,13 +672,7 @@ fn hyper_backward<T: Real>(
             }
         }
     }
-    gemm(
-        T::ONE,
-        View::new(states, m, s).t(),
-        View::new(dhin, m, win),
-        T::ONE,
-        ViewMut::new(&mut g[ml.hyper_in_w.range()], s, win),
-    );
+    states.accumulate_xt_dy(0, m, dhin, &mut g[ml.hyper_in_w.range()]);
     add_col_sums(View::new(dhin, m, win), &mut g[ml.hyper_in_b.range()]);
 }
 
@@ -671,27 +714,35 @@ pub fn loss_and_grad<T: Real>(
     let t1 = tt + 1;
     let rb = b * n;
     let mrows = tt * b; // mixer rows: one per transition
-    let x = &batch.inputs[..];
+    let inp = ad.input_dim();
+    ws.xs.fill_from_dense(&batch.inputs, t1 * rb, inp);
+    ws.ss.fill_from_dense(&batch.states, t1 * b, s);
+    let inp = ad.input_dim();
+    ws.xs.fill_from_dense(&batch.inputs, t1 * rb, inp);
+    ws.ss.fill_from_dense(&batch.states, t1 * b, s);
 
     // 1. Agent networks over the whole episode from h = 0, and the hypernetworks
     //    (which depend only on the state): online on s_0..s_{T−1}, target on s_1..s_T.
     {
         let Workspace {
+            xs,
+            ss,
             online,
             target: tgc,
             hyper_on,
             hyper_tg,
             ..
         } = ws;
+        let (xs, ss) = (&*xs, &*ss);
         join(
             cfg.threads,
             || {
-                agent_forward(al, params, x, t1, rb, online);
-                hyper_forward(ml, params, &batch.states[..mrows * s], mrows, hyper_on);
+                agent_forward(al, params, xs, t1, rb, online);
+                hyper_forward(ml, params, ss, 0, mrows, hyper_on);
             },
             || {
-                agent_forward(al, target, x, t1, rb, tgc);
-                hyper_forward(ml, target, &batch.states[b * s..], mrows, hyper_tg);
+                agent_forward(al, target, xs, t1, rb, tgc);
+                hyper_forward(ml, target, ss, b, mrows, hyper_tg);
             },
         );
     }
@@ -793,10 +844,15 @@ pub fn loss_and_grad<T: Real>(
         dgh,
         dh_carry,
         da1,
+        w_hh_t,
+        xs,
+        ss,
         ..
     } = ws;
+    let (xs, ss) = (&*xs, &*ss);
     let mut back = AgentBack {
         dq: &dq[..],
+        w_hh_t,
         dh,
         dgi,
         dgh,
@@ -805,23 +861,14 @@ pub fn loss_and_grad<T: Real>(
     };
     join(
         cfg.threads,
-        || agent_backward(al, params, x, tt, rb, online, &mut back, g_agent),
+        || agent_backward(al, params, xs, tt, rb, online, &mut back, g_agent),
         || {
             // The mixer's gradient slice is offset: give hyper_backward a view
             // that starts where the mixer starts, with shifted tensors.
             let shifted = shift_mixer(ml);
             let p_mixer = &params[ml.hyper_in_w.offset..];
             hyper_backward(
-                &shifted,
-                p_mixer,
-                &batch.states[..mrows * s],
-                mrows,
-                hyper_on,
-                dw1,
-                dw2,
-                dqtot,
-                dhin,
-                g_mixer,
+                &shifted, p_mixer, ss, mrows, hyper_on, dw1, dw2, dqtot, dhin, g_mixer,
             )
         },
     );
@@ -845,7 +892,9 @@ pub fn mixer_dq<T: Real>(
     let md = ml.dims;
     let m = q.len() / md.n_agents;
     let mut c = HyperCache::default();
-    hyper_forward(ml, params, states, m, &mut c);
+    let mut ss = Csr::default();
+    ss.fill_from_dense(states, m, md.state_dim);
+    hyper_forward(ml, params, &ss, 0, m, &mut c);
     let mut qtot = vec![T::ZERO; m];
     let mut pre = vec![T::ZERO; m * md.embed];
     mix(&md, &c, q, &mut qtot, Some(&mut pre));
@@ -865,6 +914,12 @@ pub fn mixer_dq<T: Real>(
 pub fn agent_q_all<T: Real>(layout: &AgentLayout, params: &[T], batch: &Batch<T>) -> Vec<T> {
     let mut c = AgentCache::default();
     let rb = batch.episodes * layout.dims.n_agents;
-    agent_forward(layout, params, &batch.inputs, batch.steps + 1, rb, &mut c);
+    let mut xs = Csr::default();
+    xs.fill_from_dense(
+        &batch.inputs,
+        (batch.steps + 1) * rb,
+        layout.dims.input_dim(),
+    );
+    agent_forward(layout, params, &xs, batch.steps + 1, rb, &mut c);
     c.q
 }

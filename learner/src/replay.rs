@@ -1,0 +1,390 @@
+//! Episodes, the episode replay buffer, and batch assembly with reward shaping
+//! at sample time.
+//!
+//! An episode holds T transitions and T + 1 observation steps (like EPyMARL's
+//! `EpisodeBatch`): the observation, state and mask *after* the last round are
+//! kept so a truncated episode can bootstrap. Rewards are stored raw, with
+//! F(w_t), G(w_t) and active_t = Σw_t > 0, so the learner shapes with the
+//! newest λ whenever it samples.
+
+use fairgne_core::qnet::{AgentDims, write_input};
+use fairgne_core::rng::Rng;
+use fairgne_hospital::{Hospital, HospitalError, N_ACTIONS, N_AGENTS, Scenario, StepOutcome};
+
+use crate::qmix::Batch;
+
+/// One complete episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    /// Transitions T.
+    pub len: usize,
+    /// `(T+1) × n × obs_dim`.
+    pub obs: Vec<f32>,
+    /// `(T+1) × state_dim`.
+    pub state: Vec<f32>,
+    /// `(T+1) × n × A`.
+    pub avail: Vec<bool>,
+    /// `T × n`.
+    pub actions: Vec<u8>,
+    /// Raw team reward r_t, F(w_t), G(w_t), Σw_t > 0 after each round.
+    pub reward: Vec<f64>,
+    pub jfi: Vec<f64>,
+    pub gini: Vec<f64>,
+    pub active: Vec<bool>,
+    /// The last round reached the goal (otherwise the episode was truncated).
+    pub terminated: bool,
+}
+
+/// Builds an [`Episode`] while it is played.
+#[derive(Debug, Clone)]
+pub struct EpisodeRecorder {
+    ep: Episode,
+    obs_dim: usize,
+    state_dim: usize,
+}
+
+impl EpisodeRecorder {
+    pub fn new(scenario: &Scenario) -> Self {
+        let ep = Episode {
+            len: 0,
+            obs: Vec::new(),
+            state: Vec::new(),
+            avail: Vec::new(),
+            actions: Vec::new(),
+            reward: Vec::new(),
+            jfi: Vec::new(),
+            gini: Vec::new(),
+            active: Vec::new(),
+            terminated: false,
+        };
+        Self {
+            ep,
+            obs_dim: scenario.obs_dim(),
+            state_dim: scenario.state_dim(),
+        }
+    }
+
+    /// Records the environment's current observation step.
+    pub fn observe(&mut self, env: &Hospital) {
+        let e = &mut self.ep;
+        let o = e.obs.len();
+        e.obs.resize(o + N_AGENTS * self.obs_dim, 0.0);
+        for a in 0..N_AGENTS {
+            env.write_obs(
+                a,
+                &mut e.obs[o + a * self.obs_dim..o + (a + 1) * self.obs_dim],
+            );
+            e.avail.extend_from_slice(&env.avail_actions(a));
+        }
+        let s = e.state.len();
+        e.state.resize(s + self.state_dim, 0.0);
+        env.write_state(&mut e.state[s..]);
+    }
+
+    /// Records one round's actions and outcome.
+    pub fn step(&mut self, actions: [usize; N_AGENTS], out: &StepOutcome) {
+        let e = &mut self.ep;
+        e.len += 1;
+        e.actions.extend(actions.iter().map(|&a| a as u8));
+        e.reward.push(out.reward);
+        e.jfi.push(out.jfi);
+        e.gini.push(out.gini);
+        e.active.push(out.active());
+        e.terminated = out.terminated;
+    }
+
+    pub fn finish(self) -> Episode {
+        debug_assert_eq!(self.ep.state.len(), (self.ep.len + 1) * self.state_dim);
+        self.ep
+    }
+}
+
+impl Episode {
+    /// Re-plays recorded actions through the (deterministic) simulator: how a
+    /// checkpoint restores the replay buffer from a few bytes per round.
+    pub fn replay(scenario: &Scenario, actions: &[u8]) -> Result<Self, HospitalError> {
+        let mut env = Hospital::new(*scenario)?;
+        let mut rec = EpisodeRecorder::new(scenario);
+        rec.observe(&env);
+        for round in actions.chunks_exact(N_AGENTS) {
+            let mut acts = [0usize; N_AGENTS];
+            for (a, &u) in acts.iter_mut().zip(round) {
+                *a = u as usize;
+            }
+            let out = env.step(acts)?;
+            rec.step(acts, &out);
+            rec.observe(&env);
+        }
+        Ok(rec.finish())
+    }
+}
+
+/// Reward shaping applied when a batch is assembled.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Shaper {
+    None,
+    /// r − λ·G(w_t)·active_t
+    Gini {
+        lambda: f64,
+    },
+    /// r − λ·(τ − F(w_t))·active_t
+    FairGne {
+        lambda: f64,
+        tau: f64,
+    },
+}
+
+impl Shaper {
+    pub fn shape(&self, r: f64, jfi: f64, gini: f64, active: bool) -> f64 {
+        let act = if active { 1.0 } else { 0.0 };
+        match *self {
+            Shaper::None => r,
+            Shaper::Gini { lambda } => r - lambda * gini * act,
+            Shaper::FairGne { lambda, tau } => r - lambda * (tau - jfi) * act,
+        }
+    }
+}
+
+/// A ring buffer of whole episodes.
+#[derive(Debug, Clone)]
+pub struct ReplayBuffer {
+    capacity: usize,
+    episodes: Vec<Episode>,
+    /// Slot the next episode overwrites once the buffer is full.
+    next: usize,
+}
+
+impl ReplayBuffer {
+    pub fn new(capacity: usize) -> Self {
+        assert!(capacity > 0, "replay capacity must be positive");
+        Self {
+            capacity,
+            episodes: Vec::with_capacity(capacity.min(1 << 16)),
+            next: 0,
+        }
+    }
+    pub fn len(&self) -> usize {
+        self.episodes.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.episodes.is_empty()
+    }
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+    pub fn next_slot(&self) -> usize {
+        self.next
+    }
+    pub fn get(&self, i: usize) -> &Episode {
+        &self.episodes[i]
+    }
+    /// Inserts, overwriting the oldest episode once full.
+    pub fn push(&mut self, ep: Episode) {
+        if self.episodes.len() < self.capacity {
+            self.episodes.push(ep);
+        } else {
+            self.episodes[self.next] = ep;
+        }
+        self.next = (self.next + 1) % self.capacity;
+    }
+    /// `k` distinct slots, uniformly (EPyMARL's `uniform_sample` without replacement).
+    pub fn sample(&self, rng: &mut Rng, k: usize) -> Vec<usize> {
+        rng.sample_without_replacement(self.episodes.len(), k)
+    }
+    /// Rebuilds a buffer from its slots' recorded actions (checkpoint restore).
+    pub fn restore(capacity: usize, next: usize, slots: Vec<Episode>) -> Self {
+        Self {
+            capacity,
+            episodes: slots,
+            next,
+        }
+    }
+}
+
+/// Assembles a training batch (time-major, padded to the longest episode) and
+/// shapes the rewards with `shaper`. Padding steps have zero inputs and only
+/// noop available (so the argmax is defined) and mask 0.
+pub fn assemble(
+    dims: &AgentDims,
+    state_dim: usize,
+    episodes: &[&Episode],
+    shaper: Shaper,
+    truncation_as_terminal: bool,
+    out: &mut Batch<f32>,
+) {
+    let (n, na, od) = (dims.n_agents, dims.n_actions, dims.obs_dim);
+    debug_assert_eq!((n, na), (N_AGENTS, N_ACTIONS));
+    let inp = dims.input_dim();
+    let b = episodes.len();
+    let tt = episodes.iter().map(|e| e.len).max().unwrap_or(0);
+    let t1 = tt + 1;
+    out.episodes = b;
+    out.steps = tt;
+    out.inputs.clear();
+    out.inputs.resize(t1 * b * n * inp, 0.0);
+    out.states.clear();
+    out.states.resize(t1 * b * state_dim, 0.0);
+    out.avail.clear();
+    out.avail.resize(t1 * b * n * na, false);
+    out.actions.clear();
+    out.actions.resize(tt * b * n, 0);
+    for v in [&mut out.rewards, &mut out.terminated, &mut out.mask] {
+        v.clear();
+        v.resize(tt * b, 0.0);
+    }
+    for (e, ep) in episodes.iter().enumerate() {
+        for t in 0..t1 {
+            let row0 = (t * b + e) * n;
+            if t <= ep.len {
+                for a in 0..n {
+                    let row = row0 + a;
+                    let obs = &ep.obs[(t * n + a) * od..(t * n + a + 1) * od];
+                    let last = if t > 0 {
+                        Some(ep.actions[(t - 1) * n + a] as usize)
+                    } else {
+                        None
+                    };
+                    write_input(
+                        dims,
+                        obs,
+                        a,
+                        last,
+                        &mut out.inputs[row * inp..(row + 1) * inp],
+                    );
+                    out.avail[row * na..(row + 1) * na]
+                        .copy_from_slice(&ep.avail[(t * n + a) * na..(t * n + a + 1) * na]);
+                }
+                let m = t * b + e;
+                out.states[m * state_dim..(m + 1) * state_dim]
+                    .copy_from_slice(&ep.state[t * state_dim..(t + 1) * state_dim]);
+            } else {
+                for a in 0..n {
+                    out.avail[(row0 + a) * na] = true;
+                }
+            }
+            if t < ep.len {
+                let m = t * b + e;
+                for a in 0..n {
+                    out.actions[row0 + a] = ep.actions[t * n + a] as u32;
+                }
+                out.rewards[m] =
+                    shaper.shape(ep.reward[t], ep.jfi[t], ep.gini[t], ep.active[t]) as f32;
+                let last = t + 1 == ep.len;
+                out.terminated[m] = if last && (ep.terminated || truncation_as_terminal) {
+                    1.0
+                } else {
+                    0.0
+                };
+                out.mask[m] = 1.0;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny_episode(len: usize, tag: f32) -> Episode {
+        Episode {
+            len,
+            obs: vec![tag; (len + 1) * N_AGENTS * 2],
+            state: vec![tag; (len + 1) * 6],
+            avail: vec![true; (len + 1) * N_AGENTS * N_ACTIONS],
+            actions: (0..len * N_AGENTS).map(|i| (i % N_ACTIONS) as u8).collect(),
+            reward: vec![1.0; len],
+            jfi: vec![0.5; len],
+            gini: vec![0.25; len],
+            active: (0..len).map(|t| t > 0).collect(),
+            terminated: true,
+        }
+    }
+
+    #[test]
+    fn sampling_is_without_replacement_and_uniform() {
+        let mut buf = ReplayBuffer::new(10);
+        for i in 0..10 {
+            buf.push(tiny_episode(1, i as f32));
+        }
+        let mut rng = Rng::seed_from_u64(9);
+        let mut counts = [0u32; 10];
+        for _ in 0..2000 {
+            let mut s = buf.sample(&mut rng, 4);
+            assert_eq!(s.len(), 4);
+            for &i in &s {
+                counts[i] += 1;
+            }
+            s.sort_unstable();
+            s.dedup();
+            assert_eq!(s.len(), 4, "a slot was drawn twice in one batch");
+        }
+        // Each slot is in a batch with probability 4/10: 800 of 2000 expected.
+        assert!(
+            counts.iter().all(|&c| (700..900).contains(&c)),
+            "{counts:?}"
+        );
+        // A full batch of the whole buffer is a permutation.
+        let mut all = buf.sample(&mut rng, 10);
+        all.sort_unstable();
+        assert_eq!(all, (0..10).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn full_buffer_overwrites_the_oldest_episode() {
+        let mut buf = ReplayBuffer::new(3);
+        for i in 0..5 {
+            buf.push(tiny_episode(1, i as f32));
+        }
+        assert_eq!(buf.len(), 3);
+        let tags: Vec<f32> = (0..3).map(|i| buf.get(i).obs[0]).collect();
+        assert_eq!(tags, [3.0, 4.0, 2.0]);
+        assert_eq!(buf.next_slot(), 2);
+    }
+
+    #[test]
+    fn assembly_pads_shapes_and_marks_terminals() {
+        let dims = AgentDims {
+            obs_dim: 2,
+            n_agents: N_AGENTS,
+            n_actions: N_ACTIONS,
+            hidden: 4,
+            last_action: false,
+        };
+        let long = tiny_episode(3, 1.0);
+        let mut short = tiny_episode(1, 2.0);
+        short.terminated = false; // truncated
+        let mut b = Batch::default();
+        let shaper = Shaper::FairGne {
+            lambda: 2.0,
+            tau: 0.85,
+        };
+        assemble(&dims, 6, &[&long, &short], shaper, false, &mut b);
+        assert_eq!((b.episodes, b.steps), (2, 3));
+        // t=0 is inactive (Σw = 0): no penalty; t=1: 1 − 2·(0.85 − 0.5) = 0.3.
+        assert_eq!(b.rewards[0], 1.0);
+        assert!((b.rewards[2] - 0.3).abs() < 1e-6);
+        assert_eq!(b.mask, [1.0, 1.0, 1.0, 0.0, 1.0, 0.0]);
+        // The long episode terminated at its last step; the short one was truncated.
+        assert_eq!(b.terminated, [0.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
+        let mut bt = Batch::default();
+        assemble(&dims, 6, &[&long, &short], shaper, true, &mut bt);
+        assert_eq!(bt.terminated, [0.0, 1.0, 0.0, 0.0, 1.0, 0.0]);
+        // Inputs: obs ‖ agent one-hot; the short episode's s_1 is stored, s_2.. are padding.
+        let inp = dims.input_dim();
+        let row = |t: usize, e: usize, a: usize| ((t * 2 + e) * N_AGENTS + a) * inp;
+        assert_eq!(
+            &b.inputs[row(1, 1, 2)..row(1, 1, 2) + inp],
+            &[2.0, 2.0, 0.0, 0.0, 1.0]
+        );
+        assert!(
+            b.inputs[row(2, 1, 0)..row(2, 1, 0) + inp]
+                .iter()
+                .all(|&x| x == 0.0)
+        );
+        let pad_avail = &b.avail[(2 * 2 + 1) * N_AGENTS * N_ACTIONS..][..N_ACTIONS];
+        assert!(pad_avail[0] && pad_avail[1..].iter().all(|&x| !x));
+        let gini = Shaper::Gini { lambda: 10.0 };
+        assert!((gini.shape(1.0, 0.5, 0.25, true) + 1.5).abs() < 1e-12);
+        assert_eq!(gini.shape(1.0, 0.5, 0.25, false), 1.0);
+    }
+}

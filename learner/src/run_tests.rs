@@ -1,0 +1,228 @@
+//! Determinism, checkpoints and resume of the in-process trainer, on a tiny config.
+
+use fairgne_core::rng::Rng;
+use fairgne_hospital::Scenario;
+
+use crate::checkpoint::{decode, encode};
+use crate::config::{QmixConfig, Shaping, TrainConfig};
+use crate::learner::Learner;
+use crate::qmix::Batch;
+use crate::replay::{Episode, EpisodeRecorder, Shaper, assemble};
+use crate::run::{RunOptions, run_in_process};
+use crate::trainer::{Actor, EvalMetrics, Trainer};
+
+fn tiny(t_max: u64) -> TrainConfig {
+    let mut cfg = TrainConfig::default();
+    cfg.qmix.hidden_dim = 8;
+    cfg.qmix.mixing_embed_dim = 4;
+    cfg.qmix.hypernet_embed = 8;
+    cfg.qmix.batch_size = 4;
+    cfg.qmix.buffer_size = 12;
+    cfg.qmix.threads = 1;
+    cfg.qmix.epsilon_anneal_time = 500;
+    cfg.dual.update_every = 2;
+    cfg.dual.eta = 0.05;
+    cfg.run.t_max = t_max;
+    cfg.run.seed = 5;
+    cfg.run.eval_every = 400;
+    cfg.run.eval_episodes = 2;
+    cfg.run.checkpoint_every = 400;
+    cfg
+}
+
+fn run_all(t: &mut Trainer) -> Vec<EvalMetrics> {
+    let mut out = Vec::new();
+    while let Some(m) = t.next_eval() {
+        t.checkpoint_due();
+        out.push(m.without_timing());
+    }
+    out
+}
+
+fn temp_dir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("fairgne-learner-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn a_seeded_run_repeated_gives_identical_metrics() {
+    let a = run_all(&mut Trainer::new(tiny(1200)).unwrap());
+    let b = run_all(&mut Trainer::new(tiny(1200)).unwrap());
+    assert_eq!(a.len(), 4, "evaluations at 0, 400, 800 and the end");
+    assert_eq!(a, b);
+    assert!(a.last().unwrap().updates > 0, "the run trained");
+    // λ moved (fair_gne with a quick dual step) and another seed gives another run.
+    assert!(a.iter().any(|m| m.lambda_version > 0));
+    let mut other = tiny(1200);
+    other.run.seed = 6;
+    assert_ne!(run_all(&mut Trainer::new(other).unwrap()), a);
+}
+
+#[test]
+fn checkpoint_round_trip_is_bit_identical_and_resumes_the_same_run() {
+    let mut t = Trainer::new(tiny(1600)).unwrap();
+    t.next_eval();
+    t.next_eval();
+    t.next_eval(); // at ≥ 800 env steps
+    let bytes = encode(&t);
+    let mut r = decode(&bytes, t.cfg.clone()).unwrap();
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&r.learner.params), bits(&t.learner.params));
+    assert_eq!(bits(&r.learner.target), bits(&t.learner.target));
+    assert_eq!(bits(&r.learner.adam.m), bits(&t.learner.adam.m));
+    assert_eq!(bits(&r.learner.adam.v), bits(&t.learner.adam.v));
+    assert_eq!(r.learner.adam.step, t.learner.adam.step);
+    assert_eq!(r.learner.updates, t.learner.updates);
+    assert_eq!(r.progress, t.progress);
+    assert_eq!(r.dual.state(), t.dual.state());
+    assert_eq!(r.buffer.len(), t.buffer.len());
+    for i in 0..t.buffer.len() {
+        assert_eq!(
+            r.buffer.get(i),
+            t.buffer.get(i),
+            "replay slot {i} rebuilt from its actions"
+        );
+    }
+    // Same outputs: the loss on a batch and the greedy episode both match.
+    let eps: Vec<&Episode> = (0..4).map(|i| t.buffer.get(i)).collect();
+    let mut batch = Batch::default();
+    let dims = t.learner.layout.agent.dims;
+    assemble(
+        &dims,
+        t.cfg.scenario.state_dim(),
+        &eps,
+        Shaper::None,
+        false,
+        &mut batch,
+    );
+    assert_eq!(
+        r.learner.loss(&batch).loss.to_bits(),
+        t.learner.loss(&batch).loss.to_bits()
+    );
+    // Continuing both gives the same remaining evaluations.
+    assert_eq!(run_all(&mut r), run_all(&mut t));
+    // A changed config is refused; a corrupted file is refused.
+    let mut changed = t.cfg.clone();
+    changed.qmix.lr = 0.01;
+    assert!(decode(&bytes, changed).is_err());
+    let mut corrupt = bytes.clone();
+    let mid = corrupt.len() / 2;
+    corrupt[mid] ^= 1;
+    assert!(
+        decode(&corrupt, t.cfg.clone())
+            .unwrap_err()
+            .to_string()
+            .contains("checksum")
+    );
+}
+
+#[test]
+fn an_interrupted_run_resumed_from_its_folder_matches_an_uninterrupted_one() {
+    let full_dir = temp_dir("full");
+    let opts = |dir: &std::path::Path, resume, stop| RunOptions {
+        dir: dir.to_path_buf(),
+        resume,
+        label: "test".into(),
+        progress: false,
+        stop_after_evals: stop,
+    };
+    let mut full_cfg = tiny(1600);
+    full_cfg.run.checkpoint_every = 800;
+    let full = run_in_process(full_cfg, &opts(&full_dir, false, None)).unwrap();
+    let part_dir = temp_dir("part");
+    // Interrupted after the evaluation at 1200 env steps; the last checkpoint is
+    // from the one at 800, so a resume must drop the 1200 line and redo it.
+    let mut cfg = tiny(1600);
+    cfg.run.checkpoint_every = 800;
+    let first = run_in_process(cfg.clone(), &opts(&part_dir, false, Some(4))).unwrap();
+    assert_eq!(first.len(), 4);
+    // Starting again in a used folder without --resume is refused.
+    assert!(run_in_process(cfg.clone(), &opts(&part_dir, false, None)).is_err());
+    run_in_process(cfg.clone(), &opts(&part_dir, true, None)).unwrap();
+    let read = |d: &std::path::Path| -> Vec<EvalMetrics> {
+        std::fs::read_to_string(d.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<EvalMetrics>(l)
+                    .unwrap()
+                    .without_timing()
+            })
+            .collect()
+    };
+    let resumed = read(&part_dir);
+    assert_eq!(resumed, read(&full_dir));
+    assert_eq!(resumed.len(), full.len());
+    let _ = std::fs::remove_dir_all(&full_dir);
+    let _ = std::fs::remove_dir_all(&part_dir);
+}
+
+#[test]
+fn target_network_is_copied_every_interval_updates_only() {
+    let scenario = Scenario::default();
+    let q = QmixConfig {
+        hidden_dim: 8,
+        mixing_embed_dim: 4,
+        hypernet_embed: 8,
+        target_update_interval: 3,
+        threads: 1,
+        ..QmixConfig::default()
+    };
+    let mut learner = Learner::new(&q, &scenario, &mut Rng::seed_from_u64(2));
+    let initial = learner.target.clone();
+    assert_eq!(learner.params, initial, "target starts as a copy");
+    let mut env = fairgne_hospital::Hospital::new(scenario).unwrap();
+    let mut actor = Actor::default();
+    let mut rng = Rng::seed_from_u64(3);
+    let mut eps = Vec::new();
+    for _ in 0..2 {
+        let mut rec = EpisodeRecorder::new(&scenario);
+        let agent_len = learner.layout.agent.len();
+        actor.play(
+            &mut env,
+            &learner.layout.agent,
+            &learner.params[..agent_len],
+            1.0,
+            &mut rng,
+            Some(&mut rec),
+            |_| {},
+        );
+        eps.push(rec.finish());
+    }
+    let refs: Vec<&Episode> = eps.iter().collect();
+    let mut batch = Batch::default();
+    assemble(
+        &learner.layout.agent.dims,
+        scenario.state_dim(),
+        &refs,
+        Shaper::None,
+        false,
+        &mut batch,
+    );
+    for u in 1..=7u64 {
+        let stats = learner.update(&batch);
+        assert_eq!(stats.target_updated, u % 3 == 0, "update {u}");
+        if u % 3 == 0 {
+            assert_eq!(learner.target, learner.params, "update {u}");
+        } else {
+            assert_ne!(learner.target, learner.params, "update {u}");
+        }
+        if u < 3 {
+            assert_eq!(learner.target, initial);
+        }
+    }
+}
+
+#[test]
+fn shaping_modes_change_only_the_reward_the_learner_sees() {
+    // The gini and qmix configs train without touching λ.
+    let mut cfg = tiny(500);
+    cfg.shaping = Shaping::Gini { lambda: 10.0 };
+    let m = run_all(&mut Trainer::new(cfg).unwrap());
+    assert!(m.iter().all(|e| e.lambda == 10.0 && e.lambda_version == 0));
+    let mut cfg = tiny(500);
+    cfg.shaping = Shaping::None;
+    let m = run_all(&mut Trainer::new(cfg).unwrap());
+    assert!(m.iter().all(|e| e.lambda == 0.0 && e.kkt_sat == 1.0));
+}

@@ -1,0 +1,477 @@
+//! The in-process Fair-GNE loop (Algorithm 1 with QMIX as the backbone):
+//! play a training episode with the current agent network and ε, store it,
+//! feed its constraint summary to the dual controller, and do one QMIX update
+//! on a batch shaped with the newest λ; evaluate every `eval_every` env steps.
+//!
+//! Everything random draws from seeded streams of `fairgne_core::rng::Rng`
+//! (initialisation, acting, replay sampling, evaluation), and the update is
+//! deterministic, so a seeded run is reproducible bit for bit.
+
+use fairgne_core::dual::{ConstraintAccumulator, DualController, DualState};
+use fairgne_core::qnet::{AgentLayout, StepScratch, agent_step, epsilon_greedy, write_input};
+use fairgne_core::rng::Rng;
+use fairgne_hospital::{Hospital, N_ACTIONS, N_AGENTS};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{Shaping, TrainConfig};
+use crate::learner::Learner;
+use crate::qmix::Batch;
+use crate::replay::{EpisodeRecorder, ReplayBuffer, Shaper, assemble};
+
+/// The outcome of one played episode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Played {
+    pub ret: f64,
+    pub len: u32,
+    pub success: bool,
+    pub final_jfi: f64,
+}
+
+/// Acting buffers: one agent network unroll for the three agents.
+#[derive(Debug, Clone, Default)]
+pub struct Actor {
+    obs: Vec<f32>,
+    x: Vec<f32>,
+    h: Vec<f32>,
+    q: Vec<f32>,
+    scratch: StepScratch<f32>,
+}
+
+impl Actor {
+    /// Plays one episode from reset with ε-greedy over the available actions;
+    /// `on_round` sees each round's outcome, `rec` records the episode.
+    pub fn play(
+        &mut self,
+        env: &mut Hospital,
+        layout: &AgentLayout,
+        params: &[f32],
+        epsilon: f64,
+        rng: &mut Rng,
+        mut rec: Option<&mut EpisodeRecorder>,
+        mut on_round: impl FnMut(&fairgne_hospital::StepOutcome),
+    ) -> Played {
+        let d = layout.dims;
+        let (od, inp, hd) = (d.obs_dim, d.input_dim(), d.hidden);
+        self.obs.resize(od, 0.0);
+        self.x.resize(N_AGENTS * inp, 0.0);
+        self.h.clear();
+        self.h.resize(N_AGENTS * hd, 0.0);
+        self.q.resize(N_AGENTS * N_ACTIONS, 0.0);
+        env.reset();
+        if let Some(r) = rec.as_deref_mut() {
+            r.observe(env);
+        }
+        let mut last: Option<[usize; N_AGENTS]> = None;
+        let (mut ret, mut len) = (0.0, 0u32);
+        loop {
+            for a in 0..N_AGENTS {
+                env.write_obs(a, &mut self.obs);
+                write_input(
+                    &d,
+                    &self.obs,
+                    a,
+                    last.map(|l| l[a]),
+                    &mut self.x[a * inp..(a + 1) * inp],
+                );
+            }
+            agent_step(
+                layout,
+                params,
+                &self.x,
+                &mut self.h,
+                &mut self.q,
+                &mut self.scratch,
+            );
+            let mut acts = [0usize; N_AGENTS];
+            for (a, act) in acts.iter_mut().enumerate() {
+                let avail = env.avail_actions(a);
+                *act = epsilon_greedy(
+                    &self.q[a * N_ACTIONS..(a + 1) * N_ACTIONS],
+                    &avail,
+                    epsilon,
+                    rng,
+                );
+            }
+            let out = env
+                .step(acts)
+                .expect("actions are in range and the episode is running");
+            ret += out.reward;
+            len += 1;
+            on_round(&out);
+            if let Some(r) = rec.as_deref_mut() {
+                r.step(acts, &out);
+                r.observe(env);
+            }
+            last = Some(acts);
+            if out.done() {
+                return Played {
+                    ret,
+                    len,
+                    success: out.success,
+                    final_jfi: out.jfi,
+                };
+            }
+        }
+    }
+}
+
+/// Counters and random streams: what a checkpoint must carry besides weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Progress {
+    pub t_env: u64,
+    pub episodes: u64,
+    pub evals: u64,
+    pub next_eval: u64,
+    pub next_checkpoint: u64,
+    pub act_rng: Rng,
+    pub sample_rng: Rng,
+    pub eval_rng: Rng,
+}
+
+/// Training-episode statistics since the last evaluation.
+#[derive(Debug, Clone, Default)]
+struct Window {
+    episodes: u64,
+    success: f64,
+    jfi: f64,
+    ret: f64,
+    len: f64,
+    lambda: f64,
+    updates: u64,
+    loss: f64,
+    grad_norm: f64,
+    t_env_start: u64,
+    wall_start: f64,
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalMetrics {
+    pub env_steps: u64,
+    pub episodes: u64,
+    pub updates: u64,
+    /// Evaluation (ε = run.eval_epsilon): success rate, mean final F(w_T).
+    pub success: f64,
+    pub jfi: f64,
+    /// λ averaged over the training episodes since the previous evaluation
+    /// (the fixed λ for `gini`, 0 for `none`).
+    pub lambda: f64,
+    pub lambda_now: f64,
+    pub lambda_version: u64,
+    pub tau: f64,
+    /// Share of evaluation episodes with F(w_T) ≥ τ.
+    pub constraint_sat: f64,
+    /// Share of evaluation episodes with λ·|τ − F(w_T)| ≤ run.kkt_epsilon.
+    pub kkt_sat: f64,
+    /// Raw (unshaped) evaluation return and episode length.
+    #[serde(rename = "return")]
+    pub ret: f64,
+    pub length: f64,
+    pub epsilon: f64,
+    pub train_episodes: u64,
+    pub train_success: f64,
+    pub train_jfi: f64,
+    pub train_return: f64,
+    pub train_length: f64,
+    pub loss: f64,
+    pub grad_norm: f64,
+    pub updates_per_s: f64,
+    pub env_steps_per_s: f64,
+    pub wall_s: f64,
+}
+
+impl EvalMetrics {
+    /// The metrics with the wall-clock fields zeroed (for determinism checks).
+    pub fn without_timing(&self) -> Self {
+        Self {
+            updates_per_s: 0.0,
+            env_steps_per_s: 0.0,
+            wall_s: 0.0,
+            ..self.clone()
+        }
+    }
+}
+
+/// The whole in-process trainer.
+#[derive(Debug)]
+pub struct Trainer {
+    pub cfg: TrainConfig,
+    pub learner: Learner,
+    pub buffer: ReplayBuffer,
+    pub dual: DualController,
+    pub progress: Progress,
+    env: Hospital,
+    eval_env: Hospital,
+    actor: Actor,
+    batch: Batch<f32>,
+    window: Window,
+    clock: std::time::Instant,
+    /// Wall time of earlier sessions of this run (resumed runs).
+    pub wall_offset: f64,
+}
+
+impl Trainer {
+    /// A fresh run.
+    pub fn new(cfg: TrainConfig) -> Result<Self, crate::TrainError> {
+        cfg.validate()?;
+        let seed = cfg.run.seed;
+        let mut init_rng = Rng::derive(seed, 0);
+        let learner = Learner::new(&cfg.qmix, &cfg.scenario, &mut init_rng);
+        let dual = DualController::new(cfg.dual.clone())?;
+        let progress = Progress {
+            t_env: 0,
+            episodes: 0,
+            evals: 0,
+            next_eval: 0,
+            next_checkpoint: cfg.run.checkpoint_every.max(1),
+            act_rng: Rng::derive(seed, 1),
+            sample_rng: Rng::derive(seed, 2),
+            eval_rng: Rng::derive(seed, 3),
+        };
+        Self::assemble_parts(cfg, learner, None, dual, progress)
+    }
+
+    pub(crate) fn assemble_parts(
+        cfg: TrainConfig,
+        learner: Learner,
+        buffer: Option<ReplayBuffer>,
+        dual: DualController,
+        progress: Progress,
+    ) -> Result<Self, crate::TrainError> {
+        let env = Hospital::new(cfg.scenario)?;
+        let eval_env = Hospital::new(cfg.scenario)?;
+        let buffer = buffer.unwrap_or_else(|| ReplayBuffer::new(cfg.qmix.buffer_size));
+        Ok(Self {
+            window: Window {
+                t_env_start: progress.t_env,
+                ..Window::default()
+            },
+            cfg,
+            learner,
+            buffer,
+            dual,
+            progress,
+            env,
+            eval_env,
+            actor: Actor::default(),
+            batch: Batch::default(),
+            clock: std::time::Instant::now(),
+            wall_offset: 0.0,
+        })
+    }
+
+    /// After a resume: the statistics window starts now, at the restored wall time.
+    pub(crate) fn reset_window_clock(&mut self) {
+        self.window = Window {
+            t_env_start: self.progress.t_env,
+            wall_start: self.wall_s(),
+            ..Window::default()
+        };
+    }
+
+    pub fn wall_s(&self) -> f64 {
+        self.wall_offset + self.clock.elapsed().as_secs_f64()
+    }
+
+    /// The λ the shaping uses now (the fixed one for `gini`).
+    pub fn lambda(&self) -> f64 {
+        match self.cfg.shaping {
+            Shaping::None => 0.0,
+            Shaping::Gini { lambda } => lambda,
+            Shaping::FairGne => self.dual.lambda(),
+        }
+    }
+
+    fn shaper(&self) -> Shaper {
+        match self.cfg.shaping {
+            Shaping::None => Shaper::None,
+            Shaping::Gini { lambda } => Shaper::Gini { lambda },
+            Shaping::FairGne => Shaper::FairGne {
+                lambda: self.dual.lambda(),
+                tau: self.dual.tau(),
+            },
+        }
+    }
+
+    pub fn dual_state(&self) -> &DualState {
+        self.dual.state()
+    }
+
+    pub fn done(&self) -> bool {
+        self.progress.t_env >= self.cfg.run.t_max && self.progress.next_eval > self.progress.t_env
+    }
+
+    /// Runs until the next evaluation is due and performs it; `None` once the
+    /// run is complete. The caller writes metrics and checkpoints in between.
+    pub fn next_eval(&mut self) -> Option<EvalMetrics> {
+        if self.done() {
+            return None;
+        }
+        let t_max = self.cfg.run.t_max;
+        while self.progress.t_env < self.progress.next_eval.min(t_max) {
+            self.train_episode();
+        }
+        Some(self.evaluate())
+    }
+
+    /// Whether a checkpoint is due after the evaluation just done.
+    pub fn checkpoint_due(&mut self) -> bool {
+        let p = &mut self.progress;
+        let due = p.t_env >= p.next_checkpoint || p.t_env >= self.cfg.run.t_max;
+        if due {
+            let every = self.cfg.run.checkpoint_every.max(1);
+            while p.next_checkpoint <= p.t_env {
+                p.next_checkpoint += every;
+            }
+        }
+        due
+    }
+
+    fn train_episode(&mut self) {
+        let q = &self.cfg.qmix;
+        // EPyMARL fixes ε for a whole episode at the env step count it started at.
+        let epsilon = q.epsilon(self.progress.t_env);
+        let lambda = self.lambda();
+        let mut rec = EpisodeRecorder::new(&self.cfg.scenario);
+        let mut acc = ConstraintAccumulator::new(self.dual.config().gamma);
+        let agent_len = self.learner.layout.agent.len();
+        let played = self.actor.play(
+            &mut self.env,
+            &self.learner.layout.agent,
+            &self.learner.params[..agent_len],
+            epsilon,
+            &mut self.progress.act_rng,
+            Some(&mut rec),
+            |out| acc.push(out.jfi, out.active()),
+        );
+        self.progress.t_env += played.len as u64;
+        self.progress.episodes += 1;
+        let w = &mut self.window;
+        w.episodes += 1;
+        w.success += played.success as u8 as f64;
+        w.jfi += played.final_jfi;
+        w.ret += played.ret;
+        w.len += played.len as f64;
+        w.lambda += lambda;
+        // The dual step (eq. 13) from this process's own training episodes.
+        if self.cfg.shaping == Shaping::FairGne {
+            let summary = acc.finish(
+                "in-process",
+                self.progress.episodes,
+                played.final_jfi,
+                played.success,
+                played.ret,
+                played.len,
+                self.dual.version(),
+            );
+            if summary.validate().is_ok() {
+                if let Some(u) = self.dual.observe(&summary) {
+                    tracing::debug!(
+                        lambda = u.lambda,
+                        version = u.version,
+                        g_bar = u.g_bar,
+                        "dual update"
+                    );
+                }
+            } else {
+                tracing::warn!(
+                    episode = self.progress.episodes,
+                    "episode summary refused by the dual controller"
+                );
+            }
+        }
+        self.buffer.push(rec.finish());
+        // One update per collected episode once a batch can be drawn.
+        let bs = self.cfg.qmix.batch_size;
+        if self.buffer.len() >= bs {
+            let idx = self.buffer.sample(&mut self.progress.sample_rng, bs);
+            let eps: Vec<_> = idx.iter().map(|&i| self.buffer.get(i)).collect();
+            assemble(
+                &self.learner.layout.agent.dims,
+                self.cfg.scenario.state_dim(),
+                &eps,
+                self.shaper(),
+                self.cfg.qmix.truncation_as_terminal,
+                &mut self.batch,
+            );
+            let stats = self.learner.update(&self.batch);
+            let w = &mut self.window;
+            w.updates += 1;
+            w.loss += stats.loss.loss;
+            w.grad_norm += stats.grad_norm;
+        }
+    }
+
+    fn evaluate(&mut self) -> EvalMetrics {
+        let r = &self.cfg.run;
+        let (n, eps, kkt_eps) = (r.eval_episodes, r.eval_epsilon, r.kkt_epsilon);
+        let lambda_now = self.lambda();
+        let tau = self.dual.tau();
+        let agent_len = self.learner.layout.agent.len();
+        let (mut succ, mut jfi, mut ret, mut len, mut csat, mut kkt) =
+            (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        for _ in 0..n {
+            let p = self.actor.play(
+                &mut self.eval_env,
+                &self.learner.layout.agent,
+                &self.learner.params[..agent_len],
+                eps,
+                &mut self.progress.eval_rng,
+                None,
+                |_| {},
+            );
+            succ += p.success as u8 as f64;
+            jfi += p.final_jfi;
+            ret += p.ret;
+            len += p.len as f64;
+            csat += (p.final_jfi >= tau) as u8 as f64;
+            kkt += (lambda_now * (tau - p.final_jfi).abs() <= kkt_eps) as u8 as f64;
+        }
+        let nf = n as f64;
+        let wall = self.wall_s();
+        let w = std::mem::take(&mut self.window);
+        let we = w.episodes.max(1) as f64;
+        let dt = (wall - w.wall_start).max(1e-9);
+        let m = EvalMetrics {
+            env_steps: self.progress.t_env,
+            episodes: self.progress.episodes,
+            updates: self.learner.updates,
+            success: succ / nf,
+            jfi: jfi / nf,
+            lambda: if w.episodes > 0 {
+                w.lambda / we
+            } else {
+                lambda_now
+            },
+            lambda_now,
+            lambda_version: self.dual.version(),
+            tau,
+            constraint_sat: csat / nf,
+            kkt_sat: kkt / nf,
+            ret: ret / nf,
+            length: len / nf,
+            epsilon: self.cfg.qmix.epsilon(self.progress.t_env),
+            train_episodes: w.episodes,
+            train_success: w.success / we,
+            train_jfi: w.jfi / we,
+            train_return: w.ret / we,
+            train_length: w.len / we,
+            loss: w.loss / w.updates.max(1) as f64,
+            grad_norm: w.grad_norm / w.updates.max(1) as f64,
+            updates_per_s: w.updates as f64 / dt,
+            env_steps_per_s: (self.progress.t_env - w.t_env_start) as f64 / dt,
+            wall_s: wall,
+        };
+        self.window = Window {
+            t_env_start: self.progress.t_env,
+            wall_start: wall,
+            ..Window::default()
+        };
+        self.progress.evals += 1;
+        let every = self.cfg.run.eval_every;
+        while self.progress.next_eval <= self.progress.t_env {
+            self.progress.next_eval += every;
+        }
+        m
+    }
+}
