@@ -6,4 +6,5 @@
 pub mod dual;
 pub mod qnet;
 pub mod rng;
+pub mod shm;
 pub mod wire;

@@ -129,8 +129,9 @@ pub struct Transition {
 }
 
 /// The weights' header: the user header of the policy service, whose payload is the flat
-/// `[f32]` parameter vector in `crate::qnet`'s layout.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+/// `[f32]` parameter vector in `crate::qnet`'s layout. (`Default` — all zero, an invalid
+/// header — only because iceoryx2 initialises a loaned sample's header with it.)
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("fairgne.wire.PolicyHeader.v1")]
 pub struct PolicyHeader {

@@ -1,0 +1,850 @@
+//! The two iceoryx2 services between actors and the learner, opened with the settings the
+//! system needs (iceoryx2 0.10's defaults are wrong for it), plus the start-up handshake,
+//! dead-node cleanup and shutdown integration.
+//!
+//! | service | pattern | payload | settings |
+//! |---|---|---|---|
+//! | `{prefix}/transitions` | publish–subscribe | [`Transition`] | lossless: no safe overflow, publishers `RetryUntilDelivered`; `max_publishers = max_actors + spare_ports` |
+//! | `{prefix}/policy` | publish–subscribe | `[f32]` + [`PolicyHeader`] | history 1, buffer 1, safe overflow: a subscriber always gets the newest weights, a new one at once |
+//! | `{prefix}/hello` | request–response | [`HelloRequest`] → [`HelloReply`] | the start-up handshake of the transition stream |
+//!
+//! # Why a handshake
+//!
+//! iceoryx2 only blocks a `RetryUntilDelivered` publisher on a full buffer once the
+//! subscriber side of their connection exists, i.e. once the subscriber has updated its
+//! connections (`receive()` does) after the publisher appeared. Until then samples pile up in
+//! the connection's buffer and, once it is full, are dropped with `send()` returning `Ok(0)`.
+//! So an actor, after creating its publisher, sends a [`HelloRequest`] and waits for the
+//! [`HelloReply`]; the learner updates its subscriber's connections *before* replying, so a
+//! reply proves every later transition is delivered or blocks — never silently lost. The
+//! reply also refuses an actor whose scenario has other obs/state dims than the learner's.
+//!
+//! # Shutdown and signals
+//!
+//! iceoryx2 installs its own handlers for SIGINT, SIGTERM and several other signals the first
+//! time it touches its signal module (on `Node::wait`, a `WaitSet`, or creating zeroed shared
+//! memory — which happens inside port creation, at a time the application does not control).
+//! Installed after tokio's handlers, they would silently replace them and Ctrl-C would be
+//! lost. [`claim_signals_first`] makes iceoryx2 install its handlers at a known moment; tokio
+//! (signal-hook) registered afterwards chains to them, so both see every signal. Nodes are
+//! then created with [`SignalHandlingMode::Disabled`]: the binary owns shutdown through a
+//! [`StopFlag`], which also ends a `send()` blocked on a full buffer.
+//!
+//! # Dead peers
+//!
+//! After `kill -9` a node is reported dead within ~0.5 s, but its ports stay registered —
+//! and a publisher blocked on a dead subscriber's full buffer stays blocked — until someone
+//! runs the dead-node cleanup. Every process calls [`cleanup_dead_nodes`] every
+//! `cleanup_interval_ms` (the actor from a thread of its own, so it also runs while the
+//! rollout thread is blocked in `send`). Actor nodes are named [`actor_node_name`] so the
+//! learner can tell which actor died ([`parse_actor_node_name`]) and discard its partial
+//! episodes.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use iceoryx2::node::NodeView;
+use iceoryx2::port::BackpressureAction;
+use iceoryx2::port::client::Client;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::server::Server;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use serde::{Deserialize, Serialize};
+
+use crate::wire::{
+    Dims, HELLO_ACCEPTED, HELLO_DIMS_MISMATCH, HelloReply, HelloRequest, PolicyHeader, Transition,
+    WireError, validate_policy,
+};
+
+/// The iceoryx2 service flavour: inter-process, ports not `Send` (each lives on the thread
+/// that created it).
+pub type Ipc = ipc::Service;
+
+/// Transport settings; every process of one system must use the same values (the first
+/// process to open a service fixes its limits, and a later one that asks for more is
+/// refused).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ShmConfig {
+    /// Service-name prefix: `{prefix}/transitions`, `{prefix}/policy`, `{prefix}/hello`.
+    /// Distinct prefixes keep parallel runs (and tests) apart on one host.
+    pub prefix: String,
+    /// Most actors connected at once.
+    pub max_actors: usize,
+    /// Extra publisher slots, for an actor restarted before its dead predecessor is cleaned
+    /// up, and for tools.
+    pub spare_ports: usize,
+    /// Most transition subscribers: the learner, a restarted learner before its dead
+    /// predecessor is cleaned up, and a monitor.
+    pub max_subscribers: usize,
+    /// Transitions buffered per actor → learner connection before the actor blocks.
+    pub buffer_size: usize,
+    /// How often each process runs the dead-node cleanup.
+    pub cleanup_interval_ms: u64,
+    /// How long an actor waits for a handshake reply before asking again.
+    pub hello_retry_ms: u64,
+}
+
+impl Default for ShmConfig {
+    fn default() -> Self {
+        Self {
+            prefix: "fairgne".to_string(),
+            max_actors: 16,
+            spare_ports: 4,
+            max_subscribers: 3,
+            buffer_size: 512,
+            cleanup_interval_ms: 500,
+            hello_retry_ms: 200,
+        }
+    }
+}
+
+/// iceoryx2 keeps service names in a fixed-size string; leave room for the suffixes.
+const MAX_PREFIX_LEN: usize = 200;
+
+impl ShmConfig {
+    pub fn validate(&self) -> Result<(), ShmError> {
+        let bad = |key, reason: String| Err(ShmError::Config { key, reason });
+        if self.prefix.is_empty() || self.prefix.len() > MAX_PREFIX_LEN {
+            return bad(
+                "prefix",
+                format!(
+                    "must be 1..={MAX_PREFIX_LEN} bytes, got {}",
+                    self.prefix.len()
+                ),
+            );
+        }
+        if let Some(c) = self
+            .prefix
+            .chars()
+            .find(|c| !(c.is_ascii_alphanumeric() || "-_./".contains(*c)))
+        {
+            return bad(
+                "prefix",
+                format!("may hold only A-Z a-z 0-9 - _ . /, got {c:?}"),
+            );
+        }
+        for (key, value, max) in [
+            ("max_actors", self.max_actors, 1024),
+            ("max_subscribers", self.max_subscribers, 64),
+            ("buffer_size", self.buffer_size, 1 << 16),
+        ] {
+            if value == 0 || value > max {
+                return bad(key, format!("must be in 1..={max}, got {value}"));
+            }
+        }
+        if self.spare_ports > 1024 {
+            return bad(
+                "spare_ports",
+                format!("must be in 0..=1024, got {}", self.spare_ports),
+            );
+        }
+        for (key, value) in [
+            ("cleanup_interval_ms", self.cleanup_interval_ms),
+            ("hello_retry_ms", self.hello_retry_ms),
+        ] {
+            if !(1..=60_000).contains(&value) {
+                return bad(key, format!("must be in 1..=60000, got {value}"));
+            }
+        }
+        Ok(())
+    }
+
+    fn max_publishers(&self) -> usize {
+        self.max_actors + self.spare_ports
+    }
+
+    /// Every node that may attach to one of the services at once.
+    fn max_nodes(&self) -> usize {
+        self.max_publishers() + self.max_subscribers + 2
+    }
+
+    fn service_name(&self, suffix: &str) -> Result<ServiceName, ShmError> {
+        let name = format!("{}/{suffix}", self.prefix);
+        ServiceName::new(&name).map_err(|e| iox(format!("service name {name:?}"), e))
+    }
+
+    pub fn cleanup_interval(&self) -> Duration {
+        Duration::from_millis(self.cleanup_interval_ms)
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ShmError {
+    #[error("transport config: {key} {reason}")]
+    Config { key: &'static str, reason: String },
+    #[error("iceoryx2: {what}: {detail}")]
+    Iceoryx { what: String, detail: String },
+    #[error("stopped by a shutdown request")]
+    Stopped,
+    #[error(
+        "the learner refused actor {actor_id}: it expects obs_dim {learner_obs} / state_dim \
+         {learner_state}, this actor's scenario has {obs_dim} / {state_dim}"
+    )]
+    DimsRefused {
+        actor_id: u32,
+        obs_dim: u32,
+        state_dim: u32,
+        learner_obs: u32,
+        learner_state: u32,
+    },
+    #[error("the learner answered the handshake with status {status} (malformed request)")]
+    HandshakeRefused { status: u32 },
+    #[error("refused message: {0}")]
+    Wire(#[from] WireError),
+}
+
+fn iox(what: impl Into<String>, e: impl std::fmt::Debug) -> ShmError {
+    ShmError::Iceoryx {
+        what: what.into(),
+        detail: format!("{e:?}"),
+    }
+}
+
+/// A shared shutdown request, set by the binary's signal handling and polled by loops (and
+/// by a transition publisher blocked on a full buffer).
+#[derive(Debug, Clone, Default)]
+pub struct StopFlag(Arc<AtomicBool>);
+
+impl StopFlag {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    pub fn request(&self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+
+    pub fn is_requested(&self) -> bool {
+        self.0.load(Ordering::SeqCst)
+    }
+}
+
+/// Makes iceoryx2 install its signal handlers now. Call it first thing in `main`, before
+/// tokio (or anything else) registers handlers for SIGINT/SIGTERM: handlers registered
+/// later chain to iceoryx2's, whereas iceoryx2's, installed later, would replace them.
+pub fn claim_signals_first() -> Result<(), ShmError> {
+    let node = NodeBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<Ipc>()
+        .map_err(|e| iox("create node", e))?;
+    // The first termination check instantiates iceoryx2's signal handler.
+    let _ = node.wait(Duration::ZERO);
+    Ok(())
+}
+
+/// A node named `name` whose signal handling is left to the application (see the module
+/// docs).
+pub fn create_node(name: &str) -> Result<Node<Ipc>, ShmError> {
+    let node_name = NodeName::new(name).map_err(|e| iox(format!("node name {name:?}"), e))?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|e| iox(format!("create node {name:?}"), e))
+}
+
+/// The node name of actor `actor_id`.
+pub fn actor_node_name(actor_id: u32) -> String {
+    format!("fairgne-actor-{actor_id}")
+}
+
+/// The actor id in a node name made by [`actor_node_name`].
+pub fn parse_actor_node_name(name: &str) -> Option<u32> {
+    name.strip_prefix("fairgne-actor-")?.parse().ok()
+}
+
+/// What one dead-node cleanup found.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct DeadNodes {
+    /// Names of the dead nodes seen (cleaned or not).
+    pub names: Vec<String>,
+    pub cleaned: u64,
+    pub failed: u64,
+}
+
+/// Finds nodes whose process died and removes their ports and files, so their slots free
+/// up and publishers blocked on their buffers resume. Any thread may call it (it needs no
+/// node); iceoryx2 serialises concurrent cleanups.
+pub fn cleanup_dead_nodes() -> DeadNodes {
+    let mut out = DeadNodes::default();
+    let listed = Node::<Ipc>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            if let Some(details) = view.details() {
+                out.names.push(details.name().as_str().to_string());
+            }
+            match view.try_remove_stale_resources() {
+                Ok(()) => out.cleaned += 1,
+                Err(_) => out.failed += 1,
+            }
+        }
+        CallbackProgression::Continue
+    });
+    if listed.is_err() {
+        out.failed += 1;
+    }
+    out
+}
+
+/// A node registered on this host.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NodeInfo {
+    /// Empty when the node's details are unreadable.
+    pub name: String,
+    /// `false`: its process died and nobody has cleaned it up yet.
+    pub alive: bool,
+}
+
+/// Every node on this host (all prefixes), alive or dead-but-not-cleaned; nodes whose
+/// state cannot be read are left out.
+pub fn list_nodes() -> Vec<NodeInfo> {
+    let mut out = Vec::new();
+    let _ = Node::<Ipc>::list(Config::global_config(), |state| {
+        let (details, alive) = match &state {
+            NodeState::Alive(view) => (view.details(), true),
+            NodeState::Dead(view) => (view.details(), false),
+            _ => return CallbackProgression::Continue,
+        };
+        out.push(NodeInfo {
+            name: details
+                .as_ref()
+                .map(|d| d.name().as_str().to_string())
+                .unwrap_or_default(),
+            alive,
+        });
+        CallbackProgression::Continue
+    });
+    out
+}
+
+/// Runs [`cleanup_dead_nodes`] every `interval` on a thread of its own until `stop`; each
+/// non-empty result goes to `report`.
+pub fn spawn_cleaner(
+    interval: Duration,
+    stop: StopFlag,
+    mut report: impl FnMut(DeadNodes) + Send + 'static,
+) -> std::io::Result<std::thread::JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name("iox-cleanup".to_string())
+        .spawn(move || {
+            let tick = Duration::from_millis(20).min(interval);
+            let mut next = Instant::now() + interval;
+            while !stop.is_requested() {
+                std::thread::sleep(tick);
+                if Instant::now() >= next {
+                    let dead = cleanup_dead_nodes();
+                    if !dead.names.is_empty() || dead.failed > 0 {
+                        report(dead);
+                    }
+                    next = Instant::now() + interval;
+                }
+            }
+        })
+}
+
+fn transition_service(
+    node: &Node<Ipc>,
+    cfg: &ShmConfig,
+) -> Result<PubSubFactory<Ipc, Transition, ()>, ShmError> {
+    cfg.validate()?;
+    node.service_builder(&cfg.service_name("transitions")?)
+        .publish_subscribe::<Transition>()
+        .enable_safe_overflow(false)
+        .max_publishers(cfg.max_publishers())
+        .max_subscribers(cfg.max_subscribers)
+        .max_nodes(cfg.max_nodes())
+        .subscriber_max_buffer_size(cfg.buffer_size)
+        .history_size(0)
+        .open_or_create()
+        .map_err(|e| iox(format!("open {}/transitions", cfg.prefix), e))
+}
+
+type HelloFactory = iceoryx2::service::port_factory::request_response::PortFactory<
+    Ipc,
+    HelloRequest,
+    (),
+    HelloReply,
+    (),
+>;
+
+fn hello_service(node: &Node<Ipc>, cfg: &ShmConfig) -> Result<HelloFactory, ShmError> {
+    node.service_builder(&cfg.service_name("hello")?)
+        .request_response::<HelloRequest, HelloReply>()
+        .max_clients(cfg.max_publishers())
+        .max_servers(cfg.max_subscribers)
+        .max_nodes(cfg.max_nodes())
+        .open_or_create()
+        .map_err(|e| iox(format!("open {}/hello", cfg.prefix), e))
+}
+
+/// The actor's end of the transition stream.
+pub struct TransitionPublisher {
+    publisher: Publisher<Ipc, Transition, ()>,
+    client: Client<Ipc, HelloRequest, (), HelloReply, ()>,
+    _service: PubSubFactory<Ipc, Transition, ()>,
+    _hello: HelloFactory,
+    stop: StopFlag,
+    retry: Duration,
+    actor_id: u32,
+    sent: u64,
+    undelivered: u64,
+}
+
+impl TransitionPublisher {
+    /// Opens (or creates) the services and this actor's publisher. A `send` blocked on a full
+    /// buffer gives up with [`ShmError::Stopped`] once `stop` is requested.
+    pub fn open(
+        node: &Node<Ipc>,
+        cfg: &ShmConfig,
+        actor_id: u32,
+        stop: StopFlag,
+    ) -> Result<Self, ShmError> {
+        let service = transition_service(node, cfg)?;
+        let hello = hello_service(node, cfg)?;
+        let blocked_stop = stop.clone();
+        let publisher = service
+            .publisher_builder()
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            // Called on every retry while a subscriber's buffer is full.
+            .set_backpressure_handler(move |_| {
+                if blocked_stop.is_requested() {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    BackpressureAction::Retry
+                }
+            })
+            .create()
+            .map_err(|e| iox("create transition publisher", e))?;
+        let client = hello
+            .client_builder()
+            .create()
+            .map_err(|e| iox("create hello client", e))?;
+        Ok(Self {
+            publisher,
+            client,
+            _service: service,
+            _hello: hello,
+            stop,
+            retry: Duration::from_millis(cfg.hello_retry_ms),
+            actor_id,
+            sent: 0,
+            undelivered: 0,
+        })
+    }
+
+    /// Asks the learner, until it answers or `stop`, to connect to this publisher; `dims`
+    /// are this actor's. Afterwards no transition is lost while that learner lives.
+    /// `on_wait` is called after every unanswered try (for a log line).
+    pub fn handshake(
+        &self,
+        dims: Dims,
+        mut on_wait: impl FnMut(u32),
+    ) -> Result<HelloReply, ShmError> {
+        let mut tries = 0u32;
+        loop {
+            if self.stop.is_requested() {
+                return Err(ShmError::Stopped);
+            }
+            tries += 1;
+            let nonce = (u64::from(self.actor_id) << 32) | u64::from(tries);
+            let pending = self
+                .client
+                .send_copy(HelloRequest::new(self.actor_id, nonce, dims))
+                .map_err(|e| iox("send hello", e))?;
+            let deadline = Instant::now() + self.retry;
+            while Instant::now() < deadline && !self.stop.is_requested() {
+                let response = pending.receive().map_err(|e| iox("receive hello", e))?;
+                let Some(response) = response else {
+                    std::thread::sleep(Duration::from_millis(1));
+                    continue;
+                };
+                let reply = *response.payload();
+                if reply.validate().is_err() || reply.nonce != nonce {
+                    continue;
+                }
+                return match reply.status {
+                    HELLO_ACCEPTED => Ok(reply),
+                    HELLO_DIMS_MISMATCH => Err(ShmError::DimsRefused {
+                        actor_id: self.actor_id,
+                        obs_dim: dims.obs_dim as u32,
+                        state_dim: dims.state_dim as u32,
+                        learner_obs: reply.obs_dim,
+                        learner_state: reply.state_dim,
+                    }),
+                    status => Err(ShmError::HandshakeRefused { status }),
+                };
+            }
+            on_wait(tries);
+        }
+    }
+
+    /// Publishes one transition and returns to how many subscribers it went. Blocks while a
+    /// connected subscriber's buffer is full (backpressure) until it drains, the subscriber's
+    /// node is cleaned up as dead, or `stop` ([`ShmError::Stopped`]). `Ok(0)` means no
+    /// learner is connected: the message is gone (the learner discards the rest of an
+    /// episode whose start it missed).
+    pub fn send(&mut self, msg: &Transition) -> Result<usize, ShmError> {
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| iox("loan transition", e))?;
+        let sample = sample.write_payload(*msg);
+        match sample.send() {
+            Ok(n) => {
+                self.sent += 1;
+                if n == 0 {
+                    self.undelivered += 1;
+                }
+                Ok(n)
+            }
+            Err(_) if self.stop.is_requested() => Err(ShmError::Stopped),
+            Err(e) => Err(iox("send transition", e)),
+        }
+    }
+
+    /// (sent, sent to nobody).
+    pub fn counts(&self) -> (u64, u64) {
+        (self.sent, self.undelivered)
+    }
+}
+
+/// Counters of a [`TransitionSubscriber`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SubscriberStats {
+    pub received: u64,
+    pub valid: u64,
+    /// Dropped by validation.
+    pub invalid: u64,
+    pub handshakes_accepted: u64,
+    pub handshakes_refused: u64,
+}
+
+/// The learner's end of the transition stream, with the handshake server.
+pub struct TransitionSubscriber {
+    subscriber: Subscriber<Ipc, Transition, ()>,
+    server: Server<Ipc, HelloRequest, (), HelloReply, ()>,
+    _service: PubSubFactory<Ipc, Transition, ()>,
+    _hello: HelloFactory,
+    dims: Dims,
+    stats: SubscriberStats,
+    last_invalid: Option<WireError>,
+    scratch: Box<Transition>,
+}
+
+impl TransitionSubscriber {
+    /// `dims` are the learner's; messages and actors with others are refused.
+    pub fn open(node: &Node<Ipc>, cfg: &ShmConfig, dims: Dims) -> Result<Self, ShmError> {
+        let service = transition_service(node, cfg)?;
+        let hello = hello_service(node, cfg)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(cfg.buffer_size)
+            .create()
+            .map_err(|e| iox("create transition subscriber", e))?;
+        let server = hello
+            .server_builder()
+            .create()
+            .map_err(|e| iox("create hello server", e))?;
+        // Connect to the publishers that exist already, so their buffered samples are kept.
+        subscriber
+            .update_connections()
+            .map_err(|e| iox("connect transition subscriber", e))?;
+        Ok(Self {
+            subscriber,
+            server,
+            _service: service,
+            _hello: hello,
+            dims,
+            stats: SubscriberStats::default(),
+            last_invalid: None,
+            scratch: Box::new(Transition::new(0, 0, 0, dims)),
+        })
+    }
+
+    /// Answers pending handshakes, then receives up to `max` transitions: each is copied out
+    /// of shared memory (so a publisher cannot change it after validation), validated, and
+    /// handed to `on_valid` if it passes; the rest are counted. Returns how many were
+    /// received. Call it often: actors block while their buffers are full.
+    pub fn poll(
+        &mut self,
+        max: usize,
+        mut on_valid: impl FnMut(&Transition),
+    ) -> Result<usize, ShmError> {
+        self.answer_handshakes()?;
+        let mut n = 0;
+        while n < max {
+            let Some(sample) = self
+                .subscriber
+                .receive()
+                .map_err(|e| iox("receive transition", e))?
+            else {
+                break;
+            };
+            *self.scratch = *sample.payload();
+            drop(sample);
+            n += 1;
+            self.stats.received += 1;
+            match self.scratch.validate(self.dims) {
+                Ok(()) => {
+                    self.stats.valid += 1;
+                    on_valid(&self.scratch);
+                }
+                Err(e) => {
+                    self.stats.invalid += 1;
+                    self.last_invalid = Some(e);
+                }
+            }
+        }
+        Ok(n)
+    }
+
+    fn answer_handshakes(&mut self) -> Result<(), ShmError> {
+        while let Some(request) = self.server.receive().map_err(|e| iox("receive hello", e))? {
+            // Connect to the asking actor's publisher before saying so.
+            self.subscriber
+                .update_connections()
+                .map_err(|e| iox("connect transition subscriber", e))?;
+            let reply = request.payload().answer(self.dims);
+            if reply.status == HELLO_ACCEPTED {
+                self.stats.handshakes_accepted += 1;
+            } else {
+                self.stats.handshakes_refused += 1;
+            }
+            // The actor may be gone already; it will ask again if it is not.
+            let _ = request.send_copy(reply);
+        }
+        Ok(())
+    }
+
+    pub fn stats(&self) -> SubscriberStats {
+        self.stats
+    }
+
+    /// Why the most recent refused message was refused.
+    pub fn last_invalid(&self) -> Option<&WireError> {
+        self.last_invalid.as_ref()
+    }
+}
+
+type PolicyFactory = PubSubFactory<Ipc, [f32], PolicyHeader>;
+
+fn policy_service(node: &Node<Ipc>, cfg: &ShmConfig) -> Result<PolicyFactory, ShmError> {
+    cfg.validate()?;
+    node.service_builder(&cfg.service_name("policy")?)
+        .publish_subscribe::<[f32]>()
+        .user_header::<PolicyHeader>()
+        // Only the newest weights matter: overwrite, keep one for late subscribers.
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .max_publishers(cfg.max_subscribers)
+        .max_subscribers(cfg.max_publishers())
+        .max_nodes(cfg.max_nodes())
+        .open_or_create()
+        .map_err(|e| iox(format!("open {}/policy", cfg.prefix), e))
+}
+
+/// The learner's end of the policy broadcast.
+pub struct PolicyPublisher {
+    publisher: Publisher<Ipc, [f32], PolicyHeader>,
+    _service: PolicyFactory,
+}
+
+impl PolicyPublisher {
+    /// `param_count` sizes the first allocation; larger vectors still fit (power-of-two
+    /// growth).
+    pub fn open(node: &Node<Ipc>, cfg: &ShmConfig, param_count: usize) -> Result<Self, ShmError> {
+        let service = policy_service(node, cfg)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(param_count.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(|e| iox("create policy publisher", e))?;
+        Ok(Self {
+            publisher,
+            _service: service,
+        })
+    }
+
+    /// Publishes `params` under `header` (whose `param_count` must match); returns the number
+    /// of subscribers reached.
+    pub fn publish(&self, header: &PolicyHeader, params: &[f32]) -> Result<usize, ShmError> {
+        if header.param_count != params.len() as u64 {
+            return Err(WireError::ParamCount {
+                header: header.param_count,
+                payload: params.len(),
+            }
+            .into());
+        }
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(params.len())
+            .map_err(|e| iox("loan policy", e))?;
+        *sample.user_header_mut() = *header;
+        let sample = sample.write_from_slice(params);
+        sample.send().map_err(|e| iox("send policy", e))
+    }
+
+    /// Delivers the stored newest weights to subscribers that appeared since the last
+    /// `publish`. iceoryx2 hands history out only when the *publisher* updates its
+    /// connections, so the learner must call this regularly (e.g. every loop turn): an idle
+    /// learner would otherwise never serve a new actor, which waits for weights.
+    pub fn update_connections(&self) -> Result<(), ShmError> {
+        self.publisher
+            .update_connections()
+            .map_err(|e| iox("policy connections", e))
+    }
+}
+
+/// The actor's end of the policy broadcast.
+pub struct PolicySubscriber {
+    subscriber: Subscriber<Ipc, [f32], PolicyHeader>,
+    _service: PolicyFactory,
+    layout_hash: u64,
+    param_count: usize,
+    scratch: Vec<f32>,
+    invalid: u64,
+    last_invalid: Option<WireError>,
+}
+
+impl PolicySubscriber {
+    /// Accepts only weights for the network with `layout_hash` and `param_count`.
+    pub fn open(
+        node: &Node<Ipc>,
+        cfg: &ShmConfig,
+        layout_hash: u64,
+        param_count: usize,
+    ) -> Result<Self, ShmError> {
+        let service = policy_service(node, cfg)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .map_err(|e| iox("create policy subscriber", e))?;
+        Ok(Self {
+            subscriber,
+            _service: service,
+            layout_hash,
+            param_count,
+            scratch: Vec::with_capacity(param_count),
+            invalid: 0,
+            last_invalid: None,
+        })
+    }
+
+    /// The newest valid weights that arrived since the last call, copied into `params`
+    /// (left untouched when there are none). Refused ones are counted.
+    pub fn try_latest(&mut self, params: &mut Vec<f32>) -> Result<Option<PolicyHeader>, ShmError> {
+        let mut newest = None;
+        while let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| iox("receive policy", e))?
+        {
+            // Copy first, validate the copy: the publisher could still write the original.
+            let header = *sample.user_header();
+            self.scratch.clear();
+            self.scratch.extend_from_slice(sample.payload());
+            drop(sample);
+            match validate_policy(&header, &self.scratch, self.layout_hash, self.param_count) {
+                Ok(()) => {
+                    std::mem::swap(params, &mut self.scratch);
+                    newest = Some(header);
+                }
+                Err(e) => {
+                    self.invalid += 1;
+                    self.last_invalid = Some(e);
+                }
+            }
+        }
+        Ok(newest)
+    }
+
+    /// Refused policy messages so far.
+    pub fn invalid(&self) -> u64 {
+        self.invalid
+    }
+
+    pub fn last_invalid(&self) -> Option<&WireError> {
+        self.last_invalid.as_ref()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn config_defaults_validate_and_refusals_name_the_key() {
+        assert!(ShmConfig::default().validate().is_ok());
+        let refusal = |cfg: ShmConfig| match cfg.validate() {
+            Err(ShmError::Config { key, reason }) => format!("{key}: {reason}"),
+            other => panic!("expected a config error, got {other:?}"),
+        };
+        let d = ShmConfig::default;
+        assert_eq!(
+            refusal(ShmConfig {
+                prefix: String::new(),
+                ..d()
+            }),
+            "prefix: must be 1..=200 bytes, got 0"
+        );
+        assert_eq!(
+            refusal(ShmConfig {
+                prefix: "a b".into(),
+                ..d()
+            }),
+            "prefix: may hold only A-Z a-z 0-9 - _ . /, got ' '"
+        );
+        assert_eq!(
+            refusal(ShmConfig {
+                max_actors: 0,
+                ..d()
+            }),
+            "max_actors: must be in 1..=1024, got 0"
+        );
+        assert_eq!(
+            refusal(ShmConfig {
+                buffer_size: 1 << 20,
+                ..d()
+            }),
+            "buffer_size: must be in 1..=65536, got 1048576"
+        );
+        assert_eq!(
+            refusal(ShmConfig {
+                cleanup_interval_ms: 0,
+                ..d()
+            }),
+            "cleanup_interval_ms: must be in 1..=60000, got 0"
+        );
+        // Defaults: 16 actors + 4 spare publishers, 3 subscribers, and 2 more nodes.
+        assert_eq!(d().max_publishers(), 20);
+        assert_eq!(d().max_nodes(), 25);
+    }
+
+    #[test]
+    fn config_deserializes_with_defaults_and_denies_unknown_keys() {
+        use serde::de::value::{Error, MapDeserializer};
+        let parse = |pairs: Vec<(&'static str, &'static str)>| {
+            ShmConfig::deserialize(MapDeserializer::<_, Error>::new(pairs.into_iter()))
+        };
+        let cfg = parse(vec![("prefix", "run7")]).unwrap();
+        assert_eq!(cfg.prefix, "run7");
+        assert_eq!(cfg.buffer_size, 512);
+        let err = parse(vec![("prefixx", "a")]).unwrap_err().to_string();
+        assert!(err.contains("unknown field `prefixx`"), "{err}");
+    }
+
+    #[test]
+    fn actor_node_names_round_trip() {
+        assert_eq!(actor_node_name(12), "fairgne-actor-12");
+        assert_eq!(parse_actor_node_name("fairgne-actor-12"), Some(12));
+        assert_eq!(parse_actor_node_name("fairgne-learner"), None);
+        assert_eq!(parse_actor_node_name("fairgne-actor-x"), None);
+    }
+}

@@ -1,0 +1,474 @@
+//! The iceoryx2 transport between real processes (the test binary re-executes itself as the
+//! peer) and threads: lossless delivery under backpressure, the handshake, policy history,
+//! refusal of garbage, shutdown of a blocked send, and recovery from a learner killed with
+//! SIGKILL.
+
+use std::collections::HashMap;
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use fairgne_core::shm::{
+    self, PolicyPublisher, PolicySubscriber, ShmConfig, ShmError, StopFlag, TransitionPublisher,
+    TransitionSubscriber,
+};
+use fairgne_core::wire::{Dims, PolicyHeader, Transition, WireError, flags};
+use iceoryx2::prelude::*;
+
+const DIMS: Dims = Dims {
+    obs_dim: 58,
+    state_dim: 174,
+};
+/// Rounds per episode in the streamed test episodes (plus one last message each).
+const ROUNDS: u32 = 9;
+
+fn config(test: &str, buffer_size: usize) -> ShmConfig {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .subsec_nanos();
+    ShmConfig {
+        prefix: format!("fairgne-test/{test}-{}-{nanos}", std::process::id()),
+        buffer_size,
+        cleanup_interval_ms: 50,
+        hello_retry_ms: 50,
+        ..ShmConfig::default()
+    }
+}
+
+/// Message `k` of a stream of episodes with `ROUNDS` rounds: episode k / (ROUNDS+1),
+/// t = k % (ROUNDS+1), the last one of each episode flagged LAST.
+fn message(actor_id: u32, k: u64) -> Transition {
+    let per = u64::from(ROUNDS) + 1;
+    let t = (k % per) as u32;
+    let mut m = Transition::new(actor_id, k / per, t, DIMS);
+    for agent in 0..3 {
+        m.avail[agent][0] = 1;
+        m.obs_mut(agent)[0] = k as f32;
+    }
+    m.state_mut()[0] = t as f32;
+    m.jfi = 1.0;
+    if t == ROUNDS {
+        m.flags |= flags::LAST | flags::TRUNCATED;
+    } else {
+        m.reward = -0.01 * f64::from(t);
+        if t == ROUNDS - 1 {
+            m.flags |= flags::TRUNCATED;
+        }
+    }
+    m
+}
+
+/// Kills the whole test process if a test hangs (a blocked send that never returns), so the
+/// failure is visible instead of a stuck CI job.
+fn watchdog(limit: Duration) {
+    std::thread::spawn(move || {
+        std::thread::sleep(limit);
+        eprintln!("watchdog: test did not finish within {limit:?}");
+        std::process::abort();
+    });
+}
+
+fn spawn_child(role: &str, cfg: &ShmConfig, extra: &[(&str, String)]) -> Child {
+    let mut cmd = Command::new(std::env::current_exe().unwrap());
+    cmd.args([
+        "--exact",
+        "child_entry",
+        "--ignored",
+        "--nocapture",
+        "--test-threads=1",
+    ])
+    .env("FAIRGNE_SHM_CHILD", role)
+    .env("FAIRGNE_SHM_PREFIX", &cfg.prefix)
+    .env("FAIRGNE_SHM_BUFFER", cfg.buffer_size.to_string())
+    .stdout(Stdio::piped());
+    for (k, v) in extra {
+        cmd.env(k, v);
+    }
+    cmd.spawn().unwrap()
+}
+
+/// Reads the child's stdout until a line containing `prefix`, returning what follows it.
+fn read_line_starting(child: &mut Child, prefix: &str) -> String {
+    let out = child.stdout.as_mut().unwrap();
+    let mut reader = BufReader::new(out);
+    let mut line = String::new();
+    let mut seen = String::new();
+    loop {
+        line.clear();
+        if reader.read_line(&mut line).unwrap() == 0 {
+            panic!("child ended without printing {prefix:?}; it printed:\n{seen}");
+        }
+        seen.push_str(&line);
+        // libtest may print "test child_entry ... " in front of the child's first line.
+        if let Some(at) = line.find(prefix) {
+            return line[at + prefix.len()..].trim_end().to_string();
+        }
+    }
+}
+
+/// The peer process: run only when re-executed by a test (`FAIRGNE_SHM_CHILD` set).
+#[test]
+#[ignore = "helper process for the other tests"]
+fn child_entry() {
+    let Ok(role) = std::env::var("FAIRGNE_SHM_CHILD") else {
+        return;
+    };
+    let cfg = ShmConfig {
+        prefix: std::env::var("FAIRGNE_SHM_PREFIX").unwrap(),
+        buffer_size: std::env::var("FAIRGNE_SHM_BUFFER")
+            .unwrap()
+            .parse()
+            .unwrap(),
+        hello_retry_ms: 50,
+        ..ShmConfig::default()
+    };
+    match role.as_str() {
+        // Sends N messages as actor 3 after the handshake, then reports its counts.
+        "publisher" => {
+            let n: u64 = std::env::var("FAIRGNE_SHM_N").unwrap().parse().unwrap();
+            let node = shm::create_node(&shm::actor_node_name(3)).unwrap();
+            let mut publisher = TransitionPublisher::open(&node, &cfg, 3, StopFlag::new()).unwrap();
+            publisher.handshake(DIMS, |_| {}).unwrap();
+            for k in 0..n {
+                publisher.send(&message(3, k)).unwrap();
+            }
+            let (sent, undelivered) = publisher.counts();
+            println!("counts {sent} {undelivered}");
+        }
+        // A learner that answers handshakes but never takes a transition, until killed.
+        "stalled-learner" => {
+            let node = shm::create_node("fairgne-test-stalled-learner").unwrap();
+            let mut subscriber = TransitionSubscriber::open(&node, &cfg, DIMS).unwrap();
+            println!("ready");
+            loop {
+                subscriber.poll(0, |_| {}).unwrap();
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        other => panic!("unknown child role {other}"),
+    }
+}
+
+#[test]
+fn lossless_stream_between_processes_under_backpressure() {
+    watchdog(Duration::from_secs(120));
+    // A buffer of 8 against 5000 messages: the publisher blocks hundreds of times.
+    let cfg = config("lossless", 8);
+    let node = shm::create_node("fairgne-test-learner").unwrap();
+    let mut subscriber = TransitionSubscriber::open(&node, &cfg, DIMS).unwrap();
+    let n: u64 = 5000;
+    let mut child = spawn_child("publisher", &cfg, &[("FAIRGNE_SHM_N", n.to_string())]);
+
+    let mut got: Vec<Transition> = Vec::new();
+    let started = Instant::now();
+    while (got.len() as u64) < n && started.elapsed() < Duration::from_secs(60) {
+        subscriber.poll(64, |m| got.push(*m)).unwrap();
+        // Slower than the publisher, so its buffer fills and it must wait.
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    let counts = read_line_starting(&mut child, "counts ");
+    assert!(child.wait().unwrap().success());
+
+    assert_eq!(counts, format!("{n} 0"), "sent, sent to nobody");
+    assert_eq!(got.len() as u64, n);
+    // In order, none lost or duplicated, contents intact.
+    for (k, m) in got.iter().enumerate() {
+        assert_eq!(*m, message(3, k as u64), "message {k}");
+    }
+    let stats = subscriber.stats();
+    assert_eq!((stats.valid, stats.invalid), (n, 0));
+    assert_eq!(stats.handshakes_accepted, 1);
+}
+
+#[test]
+fn handshake_refuses_an_actor_with_other_dims() {
+    watchdog(Duration::from_secs(60));
+    let cfg = config("dims", 16);
+    let stop = StopFlag::new();
+    let learner = {
+        let (cfg, stop) = (cfg.clone(), stop.clone());
+        std::thread::spawn(move || {
+            let node = shm::create_node("fairgne-test-learner-dims").unwrap();
+            let wide = Dims::new(73, 219).unwrap();
+            let mut subscriber = TransitionSubscriber::open(&node, &cfg, wide).unwrap();
+            while !stop.is_requested() {
+                subscriber.poll(16, |_| {}).unwrap();
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            subscriber.stats()
+        })
+    };
+    let node = shm::create_node(&shm::actor_node_name(9)).unwrap();
+    let publisher = TransitionPublisher::open(&node, &cfg, 9, StopFlag::new()).unwrap();
+    let err = publisher.handshake(DIMS, |_| {}).unwrap_err();
+    stop.request();
+    let stats = learner.join().unwrap();
+    match err {
+        ShmError::DimsRefused {
+            actor_id,
+            obs_dim,
+            state_dim,
+            learner_obs,
+            learner_state,
+        } => assert_eq!(
+            (actor_id, obs_dim, state_dim, learner_obs, learner_state),
+            (9, 58, 174, 73, 219)
+        ),
+        other => panic!("expected DimsRefused, got {other:?}"),
+    }
+    assert_eq!(
+        (stats.handshakes_accepted, stats.handshakes_refused),
+        (0, 1)
+    );
+}
+
+#[test]
+fn handshake_gives_up_on_stop_when_no_learner_answers() {
+    let cfg = config("nolearner", 16);
+    let node = shm::create_node(&shm::actor_node_name(4)).unwrap();
+    let stop = StopFlag::new();
+    let publisher = TransitionPublisher::open(&node, &cfg, 4, stop.clone()).unwrap();
+    let mut waits = 0;
+    let err = publisher
+        .handshake(DIMS, |tries| {
+            waits = tries;
+            if tries == 3 {
+                stop.request();
+            }
+        })
+        .unwrap_err();
+    assert!(matches!(err, ShmError::Stopped), "{err:?}");
+    assert_eq!(waits, 3);
+}
+
+#[test]
+fn garbage_is_counted_and_never_delivered() {
+    let cfg = config("garbage", 16);
+    let node = shm::create_node("fairgne-test-garbage").unwrap();
+    let mut subscriber = TransitionSubscriber::open(&node, &cfg, DIMS).unwrap();
+    // A raw publisher on the same service, as a buggy or hostile process would open it.
+    let service = node
+        .service_builder(&ServiceName::new(&format!("{}/transitions", cfg.prefix)).unwrap())
+        .publish_subscribe::<Transition>()
+        .open()
+        .unwrap();
+    let raw = service.publisher_builder().create().unwrap();
+    let mut bad_magic = message(1, 0);
+    bad_magic.magic = 0x1234_5678;
+    let mut nan = message(1, 1);
+    nan.reward = f64::NAN;
+    let mut wrong_dims = message(1, 2);
+    wrong_dims.obs_dim = 73;
+    for m in [message(1, 0), bad_magic, nan, message(1, 1), wrong_dims] {
+        raw.send_copy(m).unwrap();
+    }
+    let mut got = Vec::new();
+    subscriber.poll(100, |m| got.push(*m)).unwrap();
+    assert_eq!(got, vec![message(1, 0), message(1, 1)]);
+    let stats = subscriber.stats();
+    assert_eq!((stats.received, stats.valid, stats.invalid), (5, 2, 3));
+    assert!(matches!(
+        subscriber.last_invalid(),
+        Some(WireError::DimsMismatch { obs_dim: 73, .. })
+    ));
+}
+
+#[test]
+fn policy_history_reaches_a_late_subscriber_and_bad_weights_are_refused() {
+    let cfg = config("policy", 16);
+    let node = shm::create_node("fairgne-test-policy").unwrap();
+    let layout = 0xfeed_beef_u64;
+    let publisher = PolicyPublisher::open(&node, &cfg, 4).unwrap();
+    publisher
+        .publish(&PolicyHeader::new(1, 100, layout, 4), &[1.0, 2.0, 3.0, 4.0])
+        .unwrap();
+    publisher
+        .publish(&PolicyHeader::new(2, 200, layout, 4), &[5.0, 6.0, 7.0, 8.0])
+        .unwrap();
+
+    // Created after both publications: history 1 gives it the newest only.
+    let mut subscriber = PolicySubscriber::open(&node, &cfg, layout, 4).unwrap();
+    let mut params = vec![0.0; 4];
+    assert_eq!(subscriber.try_latest(&mut params).unwrap(), None);
+    publisher.update_connections().unwrap();
+    let header = subscriber.try_latest(&mut params).unwrap().unwrap();
+    assert_eq!((header.policy_version, header.t_env), (2, 200));
+    assert_eq!(params, [5.0, 6.0, 7.0, 8.0]);
+    assert_eq!(subscriber.try_latest(&mut params).unwrap(), None);
+
+    // Another network's weights, and NaN weights: refused, params untouched.
+    publisher
+        .publish(&PolicyHeader::new(3, 300, layout ^ 1, 4), &[0.0; 4])
+        .unwrap();
+    assert_eq!(subscriber.try_latest(&mut params).unwrap(), None);
+    publisher
+        .publish(
+            &PolicyHeader::new(4, 400, layout, 4),
+            &[0.0, f32::NAN, 0.0, 0.0],
+        )
+        .unwrap();
+    assert_eq!(subscriber.try_latest(&mut params).unwrap(), None);
+    assert_eq!(params, [5.0, 6.0, 7.0, 8.0]);
+    assert_eq!(subscriber.invalid(), 2);
+    assert!(matches!(
+        subscriber.last_invalid(),
+        Some(WireError::NonFinite {
+            field: "params",
+            index: 1
+        })
+    ));
+
+    // A header that lies about its payload is refused before anything is sent.
+    assert!(matches!(
+        publisher.publish(&PolicyHeader::new(5, 0, layout, 3), &[0.0; 4]),
+        Err(ShmError::Wire(WireError::ParamCount {
+            header: 3,
+            payload: 4
+        }))
+    ));
+
+    // Weights of a bigger network than first sized for still go out (power-of-two growth).
+    let big: Vec<f32> = (0..1000).map(|i| i as f32).collect();
+    let mut wide = PolicySubscriber::open(&node, &cfg, layout, 1000).unwrap();
+    publisher
+        .publish(&PolicyHeader::new(6, 600, layout, 1000), &big)
+        .unwrap();
+    let mut got = Vec::new();
+    assert_eq!(
+        wide.try_latest(&mut got).unwrap().unwrap().policy_version,
+        6
+    );
+    assert_eq!(got, big);
+}
+
+#[test]
+fn stop_ends_a_send_blocked_on_a_full_buffer() {
+    watchdog(Duration::from_secs(60));
+    let cfg = config("stop", 8);
+    let learner_stop = StopFlag::new();
+    let learner = {
+        let (cfg, stop) = (cfg.clone(), learner_stop.clone());
+        std::thread::spawn(move || {
+            let node = shm::create_node("fairgne-test-learner-stop").unwrap();
+            let mut subscriber = TransitionSubscriber::open(&node, &cfg, DIMS).unwrap();
+            // Answers handshakes, takes no transitions.
+            while !stop.is_requested() {
+                subscriber.poll(0, |_| {}).unwrap();
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        })
+    };
+    let node = shm::create_node(&shm::actor_node_name(5)).unwrap();
+    let stop = StopFlag::new();
+    let mut publisher = TransitionPublisher::open(&node, &cfg, 5, stop.clone()).unwrap();
+    publisher.handshake(DIMS, |_| {}).unwrap();
+    for k in 0..8 {
+        assert_eq!(publisher.send(&message(5, k)).unwrap(), 1, "message {k}");
+    }
+    let stopper = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(200));
+            stop.request();
+        })
+    };
+    // The buffer holds 8: the ninth waits until the stop request.
+    let err = publisher.send(&message(5, 8)).unwrap_err();
+    assert!(matches!(err, ShmError::Stopped), "{err:?}");
+    stopper.join().unwrap();
+    learner_stop.request();
+    learner.join().unwrap();
+}
+
+#[test]
+fn a_killed_learner_is_cleaned_up_and_the_blocked_actor_resumes() {
+    watchdog(Duration::from_secs(120));
+    let cfg = config("killed", 8);
+    let mut child = spawn_child("stalled-learner", &cfg, &[]);
+    read_line_starting(&mut child, "ready");
+
+    let stop = StopFlag::new();
+    let dead_seen = Arc::new(Mutex::new(Vec::<String>::new()));
+    let cleaner = {
+        let dead_seen = dead_seen.clone();
+        shm::spawn_cleaner(cfg.cleanup_interval(), stop.clone(), move |dead| {
+            dead_seen.lock().unwrap().extend(dead.names)
+        })
+        .unwrap()
+    };
+    let node = shm::create_node(&shm::actor_node_name(6)).unwrap();
+    let mut publisher = TransitionPublisher::open(&node, &cfg, 6, stop.clone()).unwrap();
+    publisher.handshake(DIMS, |_| {}).unwrap();
+    for k in 0..8 {
+        assert_eq!(publisher.send(&message(6, k)).unwrap(), 1);
+    }
+    let child = Arc::new(Mutex::new(child));
+    let killer = {
+        let child = child.clone();
+        std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(300));
+            let mut child = child.lock().unwrap();
+            child.kill().unwrap(); // SIGKILL
+            child.wait().unwrap();
+        })
+    };
+    // Blocks on the stalled learner's full buffer until it is killed and cleaned up; then
+    // nobody is connected.
+    assert_eq!(publisher.send(&message(6, 8)).unwrap(), 0);
+    assert_eq!(publisher.send(&message(6, 9)).unwrap(), 0);
+    killer.join().unwrap();
+    stop.request();
+    cleaner.join().unwrap();
+    assert_eq!(publisher.counts(), (10, 2));
+    // Cleaned up — by our cleaner, or by any other process creating a node meanwhile
+    // (iceoryx2 cleans on node creation), so which one saw it is not asserted.
+    let dead = dead_seen.lock().unwrap().clone();
+    let left = shm::list_nodes();
+    assert!(
+        !left
+            .iter()
+            .any(|n| n.name == "fairgne-test-stalled-learner"),
+        "still listed: {left:?} (our cleaner saw {dead:?})"
+    );
+    assert!(
+        left.iter()
+            .any(|n| n.alive && n.name == shm::actor_node_name(6)),
+        "{left:?}"
+    );
+
+    // A new learner connects, and after a handshake the stream is lossless again.
+    let learner_stop = StopFlag::new();
+    let received = Arc::new(Mutex::new(HashMap::<u64, Transition>::new()));
+    let learner = {
+        let (cfg, stop, received) = (cfg.clone(), learner_stop.clone(), received.clone());
+        std::thread::spawn(move || {
+            let node = shm::create_node("fairgne-test-learner-2").unwrap();
+            let mut subscriber = TransitionSubscriber::open(&node, &cfg, DIMS).unwrap();
+            while !stop.is_requested() {
+                subscriber
+                    .poll(64, |m| {
+                        received
+                            .lock()
+                            .unwrap()
+                            .insert(m.episode_id * 100 + u64::from(m.t), *m);
+                    })
+                    .unwrap();
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        })
+    };
+    let mut publisher = TransitionPublisher::open(&node, &cfg, 6, StopFlag::new()).unwrap();
+    publisher.handshake(DIMS, |_| {}).unwrap();
+    for k in 100..200 {
+        assert_eq!(publisher.send(&message(6, k)).unwrap(), 1);
+    }
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while received.lock().unwrap().len() < 100 && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    learner_stop.request();
+    learner.join().unwrap();
+    assert_eq!(received.lock().unwrap().len(), 100);
+}
