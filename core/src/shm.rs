@@ -55,6 +55,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use serde::{Deserialize, Serialize};
 
+use crate::qnet::AgentLayout;
 use crate::wire::{
     Dims, HELLO_ACCEPTED, HELLO_DIMS_MISMATCH, HelloReply, HelloRequest, PolicyHeader, Transition,
     WireError, validate_policy,
@@ -705,21 +706,23 @@ impl PolicyPublisher {
 pub struct PolicySubscriber {
     subscriber: Subscriber<Ipc, [f32], PolicyHeader>,
     _service: PolicyFactory,
-    layout_hash: u64,
-    param_count: usize,
+    obs_dim: usize,
     scratch: Vec<f32>,
     invalid: u64,
     last_invalid: Option<WireError>,
 }
 
+/// Weights that passed validation: the header and the layout to run them with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReceivedPolicy {
+    pub header: PolicyHeader,
+    pub layout: AgentLayout,
+}
+
 impl PolicySubscriber {
-    /// Accepts only weights for the network with `layout_hash` and `param_count`.
-    pub fn open(
-        node: &Node<Ipc>,
-        cfg: &ShmConfig,
-        layout_hash: u64,
-        param_count: usize,
-    ) -> Result<Self, ShmError> {
+    /// Accepts only weights of a network for observations of `obs_dim` features (the
+    /// actor's scenario); the network's other dims come with the weights.
+    pub fn open(node: &Node<Ipc>, cfg: &ShmConfig, obs_dim: usize) -> Result<Self, ShmError> {
         let service = policy_service(node, cfg)?;
         let subscriber = service
             .subscriber_builder()
@@ -729,9 +732,8 @@ impl PolicySubscriber {
         Ok(Self {
             subscriber,
             _service: service,
-            layout_hash,
-            param_count,
-            scratch: Vec::with_capacity(param_count),
+            obs_dim,
+            scratch: Vec::new(),
             invalid: 0,
             last_invalid: None,
         })
@@ -739,7 +741,10 @@ impl PolicySubscriber {
 
     /// The newest valid weights that arrived since the last call, copied into `params`
     /// (left untouched when there are none). Refused ones are counted.
-    pub fn try_latest(&mut self, params: &mut Vec<f32>) -> Result<Option<PolicyHeader>, ShmError> {
+    pub fn try_latest(
+        &mut self,
+        params: &mut Vec<f32>,
+    ) -> Result<Option<ReceivedPolicy>, ShmError> {
         let mut newest = None;
         while let Some(sample) = self
             .subscriber
@@ -751,10 +756,10 @@ impl PolicySubscriber {
             self.scratch.clear();
             self.scratch.extend_from_slice(sample.payload());
             drop(sample);
-            match validate_policy(&header, &self.scratch, self.layout_hash, self.param_count) {
-                Ok(()) => {
+            match validate_policy(&header, &self.scratch, self.obs_dim) {
+                Ok(layout) => {
                     std::mem::swap(params, &mut self.scratch);
-                    newest = Some(header);
+                    newest = Some(ReceivedPolicy { header, layout });
                 }
                 Err(e) => {
                     self.invalid += 1;

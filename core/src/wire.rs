@@ -37,12 +37,12 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-/// Agents per team (the hospital scenario's fixed team size).
-pub const N_AGENTS: usize = 3;
-/// Actions per agent.
-pub const N_ACTIONS: usize = 10;
+use crate::qnet::{AgentDims, AgentLayout};
+
+pub use fairgne_hospital::{N_ACTIONS, N_AGENTS};
+
 /// The longest per-agent observation (58 base features + 15 extras).
-pub const MAX_OBS: usize = 73;
+pub const MAX_OBS: usize = fairgne_hospital::OBS_BASE + fairgne_hospital::EXTRAS;
 /// The longest global state (all agents' observations side by side).
 pub const MAX_STATE: usize = N_AGENTS * MAX_OBS;
 
@@ -128,9 +128,11 @@ pub struct Transition {
     pub state: [f32; MAX_STATE],
 }
 
-/// The weights' header: the user header of the policy service, whose payload is the flat
-/// `[f32]` parameter vector in `crate::qnet`'s layout. (`Default` — all zero, an invalid
-/// header — only because iceoryx2 initialises a loaned sample's header with it.)
+/// The weights' header: the user header of the policy service, whose payload is the agent
+/// network's flat `[f32]` parameter vector in the order of `qnet::AgentLayout::new(dims, 0)`.
+/// It carries the network's shape, so an actor needs no learner config to run it.
+/// (`Default` — all zero, an invalid header — only because iceoryx2 initialises a loaned
+/// sample's header with it.)
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
 #[type_name("fairgne.wire.PolicyHeader.v1")]
@@ -143,16 +145,24 @@ pub struct PolicyHeader {
     pub policy_version: u64,
     /// Global env step count when the weights were published; drives ε.
     pub t_env: u64,
-    /// Identifies the parameter layout (network shape and order); an actor refuses weights
-    /// whose layout differs from the one it computes from its own config.
+    /// [`agent_layout_hash`] of the layout the parameters are in.
     pub layout_hash: u64,
     /// Number of `f32` parameters in the payload.
     pub param_count: u64,
-    /// ε schedule, owned by the learner so actors cannot disagree with it:
-    /// ε(t) = max(eps_finish, eps_start − (eps_start − eps_finish)·t / eps_anneal_steps).
-    pub eps_start: f32,
-    pub eps_finish: f32,
+    /// ε schedule, owned by the learner so actors cannot disagree with it (the same
+    /// formula and f64 arithmetic as the learner's config, so a lockstep run draws the same
+    /// actions as the in-process one); see [`PolicyHeader::epsilon`].
+    pub eps_start: f64,
+    pub eps_finish: f64,
     pub eps_anneal_steps: u64,
+    /// The agent network's shape (`qnet::AgentDims`).
+    pub obs_dim: u32,
+    pub n_agents: u32,
+    pub n_actions: u32,
+    pub hidden: u32,
+    /// 1 when the input includes the previous action's one-hot, else 0.
+    pub last_action: u32,
+    pub _pad: u32,
 }
 
 /// Start-up handshake, actor → learner (iceoryx2 request–response). Sent after the actor has
@@ -272,7 +282,20 @@ pub enum WireError {
     },
     #[error("header says {header} parameters, payload holds {payload}")]
     ParamCount { header: u64, payload: usize },
-    #[error("{found} parameters, this network has {expected}")]
+    #[error(
+        "network obs_dim {obs_dim}, agents {n_agents}, actions {n_actions}, hidden {hidden}, \
+         last_action {last_action}: this actor needs obs_dim {expected_obs}, {N_AGENTS} agents, \
+         {N_ACTIONS} actions, hidden 1..={MAX_HIDDEN}, last_action 0 or 1"
+    )]
+    NetworkShape {
+        obs_dim: u32,
+        n_agents: u32,
+        n_actions: u32,
+        hidden: u32,
+        last_action: u32,
+        expected_obs: usize,
+    },
+    #[error("{found} parameters, the layout the header describes has {expected}")]
     ParamCountMismatch { found: u64, expected: usize },
     #[error("parameter layout hash {found:#018x}, this network's is {expected:#018x}")]
     LayoutMismatch { found: u64, expected: u64 },
@@ -511,45 +534,120 @@ impl Transition {
     }
 }
 
+/// FNV-1a (64 bit) over the layout's tensors — names, offsets, shapes — and the input
+/// options: two processes agree on it exactly when they read a parameter vector the same
+/// way.
+pub fn agent_layout_hash(layout: &AgentLayout) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for &b in bytes {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    };
+    let d = &layout.dims;
+    for v in [
+        d.obs_dim,
+        d.n_agents,
+        d.n_actions,
+        d.hidden,
+        d.last_action as usize,
+    ] {
+        eat(&(v as u64).to_le_bytes());
+    }
+    for t in layout.tensors() {
+        eat(t.name.as_bytes());
+        for v in [t.offset, t.rows, t.cols] {
+            eat(&(v as u64).to_le_bytes());
+        }
+    }
+    h
+}
+
+/// The most hidden units a received header may ask for (bounds the actor's allocation).
+pub const MAX_HIDDEN: usize = 4096;
+
 impl PolicyHeader {
-    /// A header with EPyMARL's default ε schedule (1.0 → 0.05 over 50k steps).
-    pub fn new(policy_version: u64, t_env: u64, layout_hash: u64, param_count: usize) -> Self {
+    /// The header for the agent network `layout` (which must start at offset 0), with the ε
+    /// schedule `(start, finish, anneal_steps)`.
+    pub fn for_agent(
+        layout: &AgentLayout,
+        policy_version: u64,
+        t_env: u64,
+        epsilon: (f64, f64, u64),
+    ) -> Self {
+        let d = &layout.dims;
         Self {
             magic: POLICY_MAGIC,
             schema_version: SCHEMA_VERSION,
             policy_version,
             t_env,
-            layout_hash,
-            param_count: param_count as u64,
-            eps_start: 1.0,
-            eps_finish: 0.05,
-            eps_anneal_steps: 50_000,
+            layout_hash: agent_layout_hash(layout),
+            param_count: layout.len() as u64,
+            eps_start: epsilon.0,
+            eps_finish: epsilon.1,
+            eps_anneal_steps: epsilon.2,
+            obs_dim: d.obs_dim as u32,
+            n_agents: d.n_agents as u32,
+            n_actions: d.n_actions as u32,
+            hidden: d.hidden as u32,
+            last_action: u32::from(d.last_action),
+            _pad: 0,
         }
     }
 
-    /// ε(t) = max(eps_finish, eps_start − (eps_start − eps_finish)·t / eps_anneal_steps);
-    /// `eps_anneal_steps = 0` means ε = eps_finish from the start.
-    pub fn epsilon(&self, t_env: u64) -> f32 {
+    /// The network shape the header describes.
+    pub fn agent_dims(&self) -> AgentDims {
+        AgentDims {
+            obs_dim: self.obs_dim as usize,
+            n_agents: self.n_agents as usize,
+            n_actions: self.n_actions as usize,
+            hidden: self.hidden as usize,
+            last_action: self.last_action == 1,
+        }
+    }
+
+    /// ε at global step `t_env`: EPyMARL's linear decay, computed exactly as the learner's
+    /// `QmixConfig::epsilon` does; `eps_anneal_steps = 0` means ε = eps_finish throughout.
+    pub fn epsilon(&self, t_env: u64) -> f64 {
         if self.eps_anneal_steps == 0 {
             return self.eps_finish;
         }
         let frac = (t_env as f64 / self.eps_anneal_steps as f64).min(1.0);
-        let eps = self.eps_start as f64 - (self.eps_start as f64 - self.eps_finish as f64) * frac;
-        (eps as f32).max(self.eps_finish)
+        self.eps_start + (self.eps_finish - self.eps_start) * frac
     }
 }
 
-/// Checks a received policy against the network the receiver runs: header, ε schedule,
-/// parameter count (header, payload and expected agree), layout hash, finite weights.
+/// Checks received weights against the receiver's scenario (`obs_dim`) and returns the
+/// layout to run them with: header, ε schedule, network shape, parameter count (header,
+/// payload and layout agree), layout hash, finite weights.
 pub fn validate_policy(
     header: &PolicyHeader,
     params: &[f32],
-    expected_layout_hash: u64,
-    expected_param_count: usize,
-) -> Result<(), WireError> {
+    obs_dim: usize,
+) -> Result<AgentLayout, WireError> {
     check_header(header.magic, POLICY_MAGIC, header.schema_version)?;
     if header.policy_version == 0 {
         return Err(WireError::ZeroPolicyVersion);
+    }
+    check_unit("eps_start", header.eps_start)?;
+    check_unit("eps_finish", header.eps_finish)?;
+    let dims = header.agent_dims();
+    if dims.obs_dim != obs_dim
+        || dims.n_agents != N_AGENTS
+        || dims.n_actions != N_ACTIONS
+        || dims.hidden == 0
+        || dims.hidden > MAX_HIDDEN
+        || header.last_action > 1
+    {
+        return Err(WireError::NetworkShape {
+            obs_dim: header.obs_dim,
+            n_agents: header.n_agents,
+            n_actions: header.n_actions,
+            hidden: header.hidden,
+            last_action: header.last_action,
+            expected_obs: obs_dim,
+        });
     }
     if header.param_count != params.len() as u64 {
         return Err(WireError::ParamCount {
@@ -557,21 +655,22 @@ pub fn validate_policy(
             payload: params.len(),
         });
     }
-    if header.param_count != expected_param_count as u64 {
+    let layout = AgentLayout::new(dims, 0);
+    if header.param_count != layout.len() as u64 {
         return Err(WireError::ParamCountMismatch {
             found: header.param_count,
-            expected: expected_param_count,
+            expected: layout.len(),
         });
     }
-    if header.layout_hash != expected_layout_hash {
+    let expected = agent_layout_hash(&layout);
+    if header.layout_hash != expected {
         return Err(WireError::LayoutMismatch {
             found: header.layout_hash,
-            expected: expected_layout_hash,
+            expected,
         });
     }
-    check_unit("eps_start", header.eps_start as f64)?;
-    check_unit("eps_finish", header.eps_finish as f64)?;
-    check_finite("params", params)
+    check_finite("params", params)?;
+    Ok(layout)
 }
 
 impl HelloRequest {
@@ -657,7 +756,7 @@ mod tests {
         assert_eq!(std::mem::align_of::<Transition>(), 8);
         assert_eq!(std::mem::offset_of!(Transition, obs), 128);
         assert_eq!(std::mem::offset_of!(Transition, state), 128 + 3 * 73 * 4);
-        assert_eq!(std::mem::size_of::<PolicyHeader>(), 56);
+        assert_eq!(std::mem::size_of::<PolicyHeader>(), 88);
         assert_eq!(std::mem::size_of::<HelloRequest>(), 32);
         assert_eq!(std::mem::size_of::<HelloReply>(), 32);
         assert_eq!(TRANSITION_MAGIC.to_le_bytes(), *b"FGNT");
@@ -881,14 +980,28 @@ mod tests {
         assert_eq!(m.validate(DIMS), Ok(()));
     }
 
+    fn small_layout() -> AgentLayout {
+        AgentLayout::new(
+            AgentDims {
+                obs_dim: 58,
+                n_agents: 3,
+                n_actions: 10,
+                hidden: 4,
+                last_action: false,
+            },
+            0,
+        )
+    }
+
     #[test]
     fn epsilon_schedule_is_linear_then_flat() {
-        let h = PolicyHeader::new(1, 0, 0, 0);
+        let h = PolicyHeader::for_agent(&small_layout(), 1, 0, (1.0, 0.05, 50_000));
         assert_eq!(h.epsilon(0), 1.0);
-        // 1 − 0.95·0.5 = 0.525
-        assert!((h.epsilon(25_000) - 0.525).abs() < 1e-6);
-        assert_eq!(h.epsilon(50_000), 0.05);
-        assert_eq!(h.epsilon(10_000_000), 0.05);
+        // 1 + (0.05 − 1)·0.5 = 0.525
+        assert!((h.epsilon(25_000) - 0.525).abs() < 1e-12);
+        // Exactly the learner's f64 arithmetic (which lands a hair above 0.05).
+        assert_eq!(h.epsilon(50_000), 1.0 + (0.05 - 1.0) * 1.0);
+        assert_eq!(h.epsilon(10_000_000), h.epsilon(50_000));
         let flat = PolicyHeader {
             eps_anneal_steps: 0,
             ..h
@@ -897,76 +1010,135 @@ mod tests {
     }
 
     #[test]
+    fn layout_hash_tells_layouts_apart() {
+        let base = small_layout();
+        let h = agent_layout_hash(&base);
+        assert_eq!(h, agent_layout_hash(&small_layout()));
+        let mut dims = base.dims;
+        dims.hidden = 5;
+        assert_ne!(h, agent_layout_hash(&AgentLayout::new(dims, 0)));
+        let mut dims = base.dims;
+        dims.last_action = true;
+        assert_ne!(h, agent_layout_hash(&AgentLayout::new(dims, 0)));
+        assert_ne!(h, agent_layout_hash(&AgentLayout::new(base.dims, 8)));
+    }
+
+    #[test]
     fn policy_validation() {
-        let params = [0.5f32, -1.0, 2.0];
-        let h = PolicyHeader::new(3, 1000, 0xabc, 3);
-        assert_eq!(validate_policy(&h, &params, 0xabc, 3), Ok(()));
+        let layout = small_layout();
+        // fc1 (58+3)·4+4, GRU 2·(4·12+12), fc2 4·10+10
+        assert_eq!(layout.len(), 248 + 120 + 50);
+        let params: Vec<f32> = (0..layout.len()).map(|i| i as f32 * 1e-3).collect();
+        let h = PolicyHeader::for_agent(&layout, 3, 1000, (1.0, 0.05, 50_000));
+        assert_eq!((h.param_count, h.hidden, h.obs_dim), (418, 4, 58));
+        assert_eq!(validate_policy(&h, &params, 58), Ok(layout.clone()));
         let bytes: [u8; std::mem::size_of::<PolicyHeader>()] = unsafe { std::mem::transmute(h) };
         let back: PolicyHeader = unsafe { std::mem::transmute(bytes) };
         assert_eq!(back, h);
 
-        let bad_magic = PolicyHeader {
-            magic: TRANSITION_MAGIC,
-            ..h
-        };
+        let check = |h: PolicyHeader, p: &[f32]| validate_policy(&h, p, 58).map(|_| ());
         assert!(matches!(
-            validate_policy(&bad_magic, &params, 0xabc, 3),
+            check(
+                PolicyHeader {
+                    magic: TRANSITION_MAGIC,
+                    ..h
+                },
+                &params
+            ),
             Err(WireError::BadMagic { .. })
         ));
-        let bad_version = PolicyHeader {
-            schema_version: 0,
-            ..h
-        };
         assert!(matches!(
-            validate_policy(&bad_version, &params, 0xabc, 3),
+            check(
+                PolicyHeader {
+                    schema_version: 0,
+                    ..h
+                },
+                &params
+            ),
             Err(WireError::SchemaVersion { found: 0, .. })
         ));
         assert_eq!(
-            validate_policy(
-                &PolicyHeader {
+            check(
+                PolicyHeader {
                     policy_version: 0,
                     ..h
                 },
-                &params,
-                0xabc,
-                3
+                &params
             ),
             Err(WireError::ZeroPolicyVersion)
         );
+        // Weights for the 73-feature scenario offered to a 58-feature actor.
+        assert!(matches!(
+            validate_policy(&h, &params, 73),
+            Err(WireError::NetworkShape {
+                obs_dim: 58,
+                expected_obs: 73,
+                ..
+            })
+        ));
+        for bad in [
+            PolicyHeader { n_agents: 2, ..h },
+            PolicyHeader { n_actions: 9, ..h },
+            PolicyHeader { hidden: 0, ..h },
+            PolicyHeader {
+                hidden: 1 << 20,
+                ..h
+            },
+            PolicyHeader {
+                last_action: 2,
+                ..h
+            },
+        ] {
+            assert!(
+                matches!(check(bad, &params), Err(WireError::NetworkShape { .. })),
+                "{bad:?}"
+            );
+        }
         assert_eq!(
-            validate_policy(&h, &params[..2], 0xabc, 3),
+            check(h, &params[..417]),
             Err(WireError::ParamCount {
-                header: 3,
-                payload: 2
+                header: 418,
+                payload: 417
             })
         );
+        // The header claims hidden 5 but counts hidden 4's parameters.
         assert_eq!(
-            validate_policy(&h, &params, 0xabc, 4),
+            check(PolicyHeader { hidden: 5, ..h }, &params),
             Err(WireError::ParamCountMismatch {
-                found: 3,
-                expected: 4
+                found: 418,
+                expected: (58 + 3) * 5 + 5 + 2 * (5 * 15 + 15) + 5 * 10 + 10
             })
         );
         assert_eq!(
-            validate_policy(&h, &params, 0xabd, 3),
+            check(
+                PolicyHeader {
+                    layout_hash: h.layout_hash ^ 1,
+                    ..h
+                },
+                &params
+            ),
             Err(WireError::LayoutMismatch {
-                found: 0xabc,
-                expected: 0xabd
+                found: h.layout_hash ^ 1,
+                expected: h.layout_hash
             })
         );
+        let mut nan = params.clone();
+        nan[7] = f32::NAN;
         assert_eq!(
-            validate_policy(&h, &[0.5, f32::NAN, 2.0], 0xabc, 3),
+            check(h, &nan),
             Err(WireError::NonFinite {
                 field: "params",
-                index: 1
+                index: 7
             })
         );
-        let bad_eps = PolicyHeader {
-            eps_start: 2.0,
-            ..h
-        };
         assert!(matches!(
-            validate_policy(&bad_eps, &params, 0xabc, 3),
+            check(
+                PolicyHeader {
+                    eps_start: 2.0,
+                    ..h
+                },
+                &params
+            ),
             Err(WireError::OutOfRange {
                 field: "eps_start",
                 ..

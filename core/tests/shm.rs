@@ -9,6 +9,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use fairgne_core::qnet::{AgentDims, AgentLayout};
 use fairgne_core::shm::{
     self, PolicyPublisher, PolicySubscriber, ShmConfig, ShmError, StopFlag, TransitionPublisher,
     TransitionSubscriber,
@@ -275,42 +276,61 @@ fn garbage_is_counted_and_never_delivered() {
     ));
 }
 
+fn agent_layout(hidden: usize) -> AgentLayout {
+    AgentLayout::new(
+        AgentDims {
+            obs_dim: 58,
+            n_agents: 3,
+            n_actions: 10,
+            hidden,
+            last_action: false,
+        },
+        0,
+    )
+}
+
+fn weights(layout: &AgentLayout, scale: f32) -> Vec<f32> {
+    (0..layout.len()).map(|i| i as f32 * scale).collect()
+}
+
 #[test]
 fn policy_history_reaches_a_late_subscriber_and_bad_weights_are_refused() {
     let cfg = config("policy", 16);
     let node = shm::create_node("fairgne-test-policy").unwrap();
-    let layout = 0xfeed_beef_u64;
-    let publisher = PolicyPublisher::open(&node, &cfg, 4).unwrap();
+    let layout = agent_layout(4);
+    let eps = (1.0, 0.05, 50_000);
+    let header = |version, t_env| PolicyHeader::for_agent(&layout, version, t_env, eps);
+    let publisher = PolicyPublisher::open(&node, &cfg, layout.len()).unwrap();
     publisher
-        .publish(&PolicyHeader::new(1, 100, layout, 4), &[1.0, 2.0, 3.0, 4.0])
+        .publish(&header(1, 100), &weights(&layout, 1.0))
         .unwrap();
     publisher
-        .publish(&PolicyHeader::new(2, 200, layout, 4), &[5.0, 6.0, 7.0, 8.0])
+        .publish(&header(2, 200), &weights(&layout, 2.0))
         .unwrap();
 
     // Created after both publications: history 1 gives it the newest only.
-    let mut subscriber = PolicySubscriber::open(&node, &cfg, layout, 4).unwrap();
-    let mut params = vec![0.0; 4];
+    let mut subscriber = PolicySubscriber::open(&node, &cfg, 58).unwrap();
+    let mut params = Vec::new();
     assert_eq!(subscriber.try_latest(&mut params).unwrap(), None);
     publisher.update_connections().unwrap();
-    let header = subscriber.try_latest(&mut params).unwrap().unwrap();
-    assert_eq!((header.policy_version, header.t_env), (2, 200));
-    assert_eq!(params, [5.0, 6.0, 7.0, 8.0]);
+    let got = subscriber.try_latest(&mut params).unwrap().unwrap();
+    assert_eq!((got.header.policy_version, got.header.t_env), (2, 200));
+    assert_eq!(got.layout, layout);
+    assert_eq!(params, weights(&layout, 2.0));
     assert_eq!(subscriber.try_latest(&mut params).unwrap(), None);
 
-    // Another network's weights, and NaN weights: refused, params untouched.
-    publisher
-        .publish(&PolicyHeader::new(3, 300, layout ^ 1, 4), &[0.0; 4])
-        .unwrap();
+    // A header with a wrong layout hash, and NaN weights: refused, params untouched.
+    let lying = PolicyHeader {
+        layout_hash: header(3, 300).layout_hash ^ 1,
+        ..header(3, 300)
+    };
+    publisher.publish(&lying, &weights(&layout, 3.0)).unwrap();
     assert_eq!(subscriber.try_latest(&mut params).unwrap(), None);
-    publisher
-        .publish(
-            &PolicyHeader::new(4, 400, layout, 4),
-            &[0.0, f32::NAN, 0.0, 0.0],
-        )
-        .unwrap();
+    let mut nan = weights(&layout, 4.0);
+    nan[1] = f32::NAN;
+    publisher.publish(&header(4, 400), &nan).unwrap();
     assert_eq!(subscriber.try_latest(&mut params).unwrap(), None);
-    assert_eq!(params, [5.0, 6.0, 7.0, 8.0]);
+    assert_eq!(params, weights(&layout, 2.0));
     assert_eq!(subscriber.invalid(), 2);
     assert!(matches!(
         subscriber.last_invalid(),
@@ -322,25 +342,24 @@ fn policy_history_reaches_a_late_subscriber_and_bad_weights_are_refused() {
 
     // A header that lies about its payload is refused before anything is sent.
     assert!(matches!(
-        publisher.publish(&PolicyHeader::new(5, 0, layout, 3), &[0.0; 4]),
-        Err(ShmError::Wire(WireError::ParamCount {
-            header: 3,
-            payload: 4
-        }))
+        publisher.publish(&header(5, 0), &[0.0; 4]),
+        Err(ShmError::Wire(WireError::ParamCount { .. }))
     ));
 
-    // Weights of a bigger network than first sized for still go out (power-of-two growth).
-    let big: Vec<f32> = (0..1000).map(|i| i as f32).collect();
-    let mut wide = PolicySubscriber::open(&node, &cfg, layout, 1000).unwrap();
+    // A bigger network than first sized for still goes out (power-of-two growth).
+    let big = agent_layout(64);
+    let mut wide = PolicySubscriber::open(&node, &cfg, 58).unwrap();
     publisher
-        .publish(&PolicyHeader::new(6, 600, layout, 1000), &big)
+        .publish(
+            &PolicyHeader::for_agent(&big, 6, 600, eps),
+            &weights(&big, 1e-3),
+        )
         .unwrap();
     let mut got = Vec::new();
-    assert_eq!(
-        wide.try_latest(&mut got).unwrap().unwrap().policy_version,
-        6
-    );
-    assert_eq!(got, big);
+    let received = wide.try_latest(&mut got).unwrap().unwrap();
+    assert_eq!(received.header.policy_version, 6);
+    assert_eq!(received.layout.dims.hidden, 64);
+    assert_eq!(got, weights(&big, 1e-3));
 }
 
 #[test]
