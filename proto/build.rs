@@ -4,15 +4,17 @@
 use protox::prost::Message as _;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protos = ["fairgne/v1/coordinator.proto"];
+    let protos = ["fairgne/v1/coordinator.proto", "fairgne/v1/bench.proto"];
     for p in protos {
         println!("cargo:rerun-if-changed={p}");
     }
     let fds = protox::compile(protos, ["."])?;
+    // Reflection describes the served API, not the transport benchmark's service.
+    let served = protox::compile(["fairgne/v1/coordinator.proto"], ["."])?;
     let out_dir = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
     std::fs::write(
         out_dir.join("fairgne_v1_descriptor.bin"),
-        fds.encode_to_vec(),
+        served.encode_to_vec(),
     )?;
     tonic_prost_build::configure()
         .build_client(true)
