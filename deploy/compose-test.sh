@@ -1,0 +1,171 @@
+#!/usr/bin/env bash
+# DRAFT — not executable on purpose (.ci/run calls this file only when it is executable):
+# it cannot pass until fairgne-learner and fairgne-actor exist. Before `chmod +x`:
+#   * check the learner's and actor's flags in deploy/docker-compose.yml against their
+#     --help (written from the issue, before the binaries existed);
+#   * check LEARNER_UPDATES_METRIC below against the learner's /metrics;
+#   * run it by hand twice, once with a deliberate failure, and look for leftovers.
+#
+# The compose cluster, for real: builds the image offline, brings the stack up, waits until
+# the learner has done updates and the coordinator has moved λ, kills an actor's process
+# and sees the container restarted and training continue, restarts the coordinator
+# container and sees λ and version preserved, then `down -v`. Bounded in time; removes its
+# containers, network, volumes and image even when it fails. Skips (exit 0, reason
+# printed) when no Docker engine or Compose answers.
+set -euo pipefail
+
+repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$repo"
+
+skip() {
+  echo "compose-test: SKIP: $*"
+  exit 0
+}
+fail() {
+  echo "compose-test: FAIL: $*" >&2
+  exit 1
+}
+log() { printf '[compose-test %4ss] %s\n' "$SECONDS" "$*"; }
+
+command -v docker >/dev/null || skip "docker is not on PATH"
+timeout 20 docker info >/dev/null 2>&1 || skip "no Docker engine answers (docker info)"
+if docker compose version >/dev/null 2>&1; then
+  compose=(docker compose)
+elif command -v docker-compose >/dev/null; then
+  compose=(docker-compose)
+else
+  skip "neither 'docker compose' nor 'docker-compose' is installed"
+fi
+
+# The whole test, start to `down`, must end within this many seconds.
+budget=${FAIRGNE_COMPOSE_TEST_BUDGET:-600}
+project=fairgne-ci-$$-$RANDOM
+image=fairgne-ci:$project
+work=$(mktemp -d)
+dc=("${compose[@]}" -p "$project" -f deploy/docker-compose.yml)
+export FAIRGNE_IMAGE=$image FAIRGNE_ACTORS=2 RUST_LOG=info
+
+cleanup() {
+  local rc=$?
+  if ((rc != 0)); then
+    log "failed; last logs:"
+    timeout 30 "${dc[@]}" logs --no-color --tail 40 2>&1 || true
+  fi
+  timeout 120 "${dc[@]}" down -v --remove-orphans --timeout 10 >/dev/null 2>&1 || true
+  # Whatever `down` missed (a hung engine call, a container started by hand).
+  docker ps -aq --filter "label=com.docker.compose.project=$project" | xargs -r docker rm -f >/dev/null 2>&1 || true
+  docker network ls -q --filter "label=com.docker.compose.project=$project" | xargs -r docker network rm >/dev/null 2>&1 || true
+  docker volume ls -q --filter "label=com.docker.compose.project=$project" | xargs -r docker volume rm >/dev/null 2>&1 || true
+  docker image rm "$image" >/dev/null 2>&1 || true
+  rm -rf "$work"
+  exit "$rc"
+}
+trap cleanup EXIT
+trap 'exit 130' INT TERM
+
+left() { echo $((budget - SECONDS)); }
+# wait_for DESCRIPTION SECONDS COMMAND...: polls once a second; fails past the deadline.
+wait_for() {
+  local what=$1 limit=$2
+  shift 2
+  ((limit > $(left))) && limit=$(left)
+  local until=$((SECONDS + limit))
+  until "$@" >/dev/null 2>&1; do
+    ((SECONDS < until)) || fail "timed out after ${limit}s waiting for: $what"
+    sleep 1
+  done
+  log "ok: $what"
+}
+
+# A short run: small batch and replay so updates start within seconds.
+cat >"$work/config.toml" <<'TOML'
+[scenario]
+team = "specialists"
+task = "rescue_breath"
+
+[qmix]
+batch_size = 4
+buffer_size = 200
+
+[run]
+t_max = 200000
+eval_every = 5000
+eval_episodes = 5
+checkpoint_every = 2000
+
+[shaping]
+mode = "fair_gne"
+
+[dual]
+tau = 0.99
+update_every = 2
+TOML
+# The containers run as uid 10001: mktemp's 0700 folder would hide the file from them.
+chmod 0755 "$work"
+chmod 0644 "$work/config.toml"
+export FAIRGNE_CONFIG=$work/config.toml
+
+log "building $image offline"
+FAIRGNE_IMAGE=$image timeout "$(left)" deploy/offline-image.sh
+
+# Reads a metric of a service over the project network (nothing is published to the host).
+LEARNER_UPDATES_METRIC=fairgne_learner_updates_total
+metric() {
+  local service=$1 port=$2 name=$3
+  "${dc[@]}" exec -T "$service" curl -fsS "http://127.0.0.1:$port/metrics" |
+    awk -v n="$name" '$1 == n { print $2; found = 1 } END { exit !found }'
+}
+metric_above() { # metric_above SERVICE PORT NAME THRESHOLD
+  local v
+  v=$(metric "$1" "$2" "$3") || return 1
+  awk -v v="$v" -v t="$4" 'BEGIN { exit !(v > t) }'
+}
+healthy() { [[ $(docker inspect -f '{{.State.Health.Status}}' "$1" 2>/dev/null) == healthy ]]; }
+container() { "${dc[@]}" ps -q "$1" | head -n 1; }
+
+log "up"
+timeout "$(left)" "${dc[@]}" up -d
+coord=$(container dual-coordinator)
+wait_for "coordinator healthy" 60 healthy "$coord"
+wait_for "learner healthy" 90 healthy "$(container learner)"
+wait_for "learner updates > 0" 180 metric_above learner 9101 "$LEARNER_UPDATES_METRIC" 0
+wait_for "coordinator moved lambda (tau 0.99 is unreachable)" 180 \
+  metric_above dual-coordinator 9100 fairgne_dual_lambda 0
+
+log "kill -9 one actor's process (docker kill would count as a manual stop: no restart)"
+actor=$(container actor)
+restarts0=$(docker inspect -f '{{.RestartCount}}' "$actor")
+# (bash's builtin kill: the image has no procps)
+docker exec "$actor" bash -c 'for p in /proc/[0-9]*; do
+  if [[ $(tr "\0" " " <"$p/cmdline") == fairgne-actor* ]]; then kill -KILL "${p#/proc/}"; fi
+done'
+restarted() { (($(docker inspect -f '{{.RestartCount}}' "$actor") > restarts0)) &&
+  [[ $(docker inspect -f '{{.State.Status}}' "$actor") == running ]]; }
+wait_for "killed actor restarted (restart: on-failure)" 60 restarted
+updates=$(metric learner 9101 "$LEARNER_UPDATES_METRIC")
+wait_for "training continues (learner updates > $updates)" 120 \
+  metric_above learner 9101 "$LEARNER_UPDATES_METRIC" "$updates"
+
+log "restart the coordinator container"
+timeout 60 "${dc[@]}" restart dual-coordinator >/dev/null
+wait_for "coordinator healthy again" 60 healthy "$coord"
+# The graceful stop writes the state; the restart must resume exactly that λ and version.
+logs=$(docker logs "$coord" 2>&1)
+stopped=$(grep -E ' stopped lambda=' <<<"$logs" | tail -n 1 | grep -oE 'lambda=[^ ]+ version=[0-9]+') ||
+  fail "no 'stopped' line in the coordinator's log"
+resumed=$(grep -E ' resumed ' <<<"$logs" | tail -n 1 | grep -oE 'lambda=[^ ]+ version=[0-9]+') ||
+  fail "no 'resumed' line in the coordinator's log"
+[[ $stopped == "$resumed" ]] || fail "coordinator stopped at '$stopped' but resumed at '$resumed'"
+[[ $stopped != *"version=0" ]] || fail "lambda never moved before the restart ($stopped)"
+log "ok: coordinator resumed at $resumed"
+updates=$(metric learner 9101 "$LEARNER_UPDATES_METRIC")
+wait_for "training continues after the coordinator restart" 120 \
+  metric_above learner 9101 "$LEARNER_UPDATES_METRIC" "$updates"
+
+log "down -v"
+timeout 120 "${dc[@]}" down -v --timeout 30 >/dev/null
+leftover=$(docker ps -aq --filter "label=com.docker.compose.project=$project"
+  docker network ls -q --filter "label=com.docker.compose.project=$project"
+  docker volume ls -q --filter "label=com.docker.compose.project=$project")
+[[ -z $leftover ]] || fail "left behind after down -v: $leftover"
+log "pass"
