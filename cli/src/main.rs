@@ -5,6 +5,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod env_cmd;
+mod launch;
 mod train;
 
 #[derive(Debug, Parser)]

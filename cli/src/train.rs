@@ -35,6 +35,9 @@ pub struct TrainArgs {
     /// No progress line on stderr.
     #[arg(long)]
     quiet: bool,
+    /// Distributed-mode flags (--actors, --lockstep, …).
+    #[command(flatten)]
+    launch: crate::launch::LaunchArgs,
 }
 
 fn load_config(spec: &str) -> anyhow::Result<(TrainConfig, String)> {
@@ -63,12 +66,6 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .try_init();
-    if !args.in_process {
-        bail!(
-            "distributed training (actor, learner and dual-coordinator services) is not built yet; \
-             run `fairgne train --in-process` to train in one process"
-        );
-    }
     let (mut cfg, label, dir) = if args.resume {
         let Some(dir) = args.run_dir.clone() else {
             bail!("--resume needs --run-dir (the folder of the run to continue)");
@@ -106,6 +103,16 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         cfg.qmix.threads = th;
     }
     cfg.validate().context("config")?;
+    if !args.in_process {
+        let (resume, quiet) = (args.resume, args.quiet);
+        return crate::launch::run(crate::launch::Launch {
+            cfg,
+            dir,
+            resume,
+            quiet,
+            args: args.launch,
+        });
+    }
     let opts = RunOptions {
         dir: dir.clone(),
         resume: args.resume,

@@ -1,6 +1,224 @@
-//! fairgne-learner (skeleton: the service is built by a later issue).
+//! `fairgne-learner`: the learner service of the distributed system.
+//!
+//! Subscribes to the actors' transitions over iceoryx2, trains QMIX on every completed
+//! episode (shaping with the coordinator's newest λ), publishes the agent weights, and writes
+//! the run folder (`config.toml`, `metrics.jsonl`, `checkpoint.bin`) exactly as
+//! `fairgne train --in-process` does. Prints `ready` on stdout once its iceoryx2 services are
+//! open (and `metrics on ADDR` first with `--metrics-addr`); logs go to stderr.
 
-fn main() -> std::process::ExitCode {
-    eprintln!("fairgne-learner: not built yet (see the open issues)");
-    std::process::ExitCode::from(2)
+mod service;
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{Context as _, bail};
+use clap::{Parser, ValueEnum};
+use fairgne_core::shm::{self, ShmConfig, StopFlag};
+use fairgne_learner::config::{TrainConfig, builtin};
+
+use service::coord::Endpoint;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "fairgne-learner",
+    version,
+    about = "fairgne learner service: QMIX on transitions from iceoryx2"
+)]
+struct Cli {
+    /// Training config: a TOML file or a built-in name (fair-gne-tau-0.85, qmix, …).
+    /// Required for a fresh run; with --resume the run folder's config.toml is used, and a
+    /// --config given then may change only run.t_max and qmix.threads.
+    #[arg(long, env = "FAIRGNE_LEARNER_CONFIG")]
+    config: Option<String>,
+    /// The run folder (config.toml, metrics.jsonl, checkpoint.bin).
+    #[arg(long, env = "FAIRGNE_LEARNER_RUN_DIR")]
+    run_dir: PathBuf,
+    /// Continue the run in --run-dir from its checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Override run.t_max.
+    #[arg(long)]
+    t_max: Option<u64>,
+    /// Override run.seed (fresh runs only).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// The dual coordinator's gRPC address (`http://HOST:PORT`).
+    #[arg(
+        long,
+        env = "FAIRGNE_LEARNER_COORDINATOR",
+        conflicts_with = "coordinator_addr_file"
+    )]
+    coordinator: Option<String>,
+    /// A file holding the coordinator's `HOST:PORT`, re-read at every reconnect.
+    #[arg(long, env = "FAIRGNE_LEARNER_COORDINATOR_ADDR_FILE")]
+    coordinator_addr_file: Option<PathBuf>,
+    /// iceoryx2 service-name prefix; every process of one system uses the same.
+    #[arg(long, env = "FAIRGNE_SHM_PREFIX", default_value = "fairgne")]
+    shm_prefix: String,
+    /// Most actors connected at once (must match the actors').
+    #[arg(long, env = "FAIRGNE_SHM_MAX_ACTORS", default_value_t = ShmConfig::default().max_actors)]
+    max_actors: usize,
+    /// Lockstep: one actor that waits for new weights after every episode; the learner
+    /// reports each episode to the coordinator itself and shapes with the λ that follows it,
+    /// so a seeded run matches `fairgne train --in-process`.
+    #[arg(long)]
+    lockstep: bool,
+    /// Serve Prometheus text metrics at http://ADDR/metrics (port 0 picks one).
+    #[arg(long, env = "FAIRGNE_LEARNER_METRICS_ADDR")]
+    metrics_addr: Option<SocketAddr>,
+    /// Also write the bound metrics address to this file.
+    #[arg(long)]
+    metrics_addr_file: Option<PathBuf>,
+    /// Discard a partial episode after this long without a message, in ms.
+    #[arg(long, default_value_t = 30_000)]
+    episode_timeout_ms: u64,
+    /// Complete episodes buffered ahead of training (then actors wait), 1..=100000.
+    #[arg(long, default_value_t = 64)]
+    max_queue: usize,
+    /// Append one JSON line per trained or discarded episode to this file.
+    #[arg(long)]
+    episode_log: Option<PathBuf>,
+    /// Log format on stderr (RUST_LOG sets levels).
+    #[arg(long, value_enum, default_value = "text")]
+    log_format: LogFormat,
+}
+
+fn init_tracing(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let b = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = match format {
+        LogFormat::Text => b.try_init(),
+        LogFormat::Json => b.json().try_init(),
+    };
+}
+
+fn load_config(spec: &str) -> anyhow::Result<TrainConfig> {
+    let path = std::path::Path::new(spec);
+    if path.exists() || spec.ends_with(".toml") {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading config {}", path.display()))?;
+        return TrainConfig::from_toml(&text).with_context(|| format!("config {}", path.display()));
+    }
+    TrainConfig::from_toml(builtin(spec)?).with_context(|| format!("built-in config {spec}"))
+}
+
+fn options(cli: Cli) -> anyhow::Result<service::Options> {
+    let mut config = match &cli.config {
+        Some(spec) => Some(load_config(spec)?),
+        None if cli.resume => None,
+        None => bail!("a fresh run needs --config FILE|NAME"),
+    };
+    if cli.resume && cli.seed.is_some() {
+        bail!("--seed cannot change on --resume");
+    }
+    if cli.t_max.is_some() && config.is_none() {
+        config = Some(fairgne_learner::run::read_run_config(&cli.run_dir)?);
+    }
+    if let Some(c) = config.as_mut() {
+        if let Some(t) = cli.t_max {
+            c.run.t_max = t;
+        }
+        if let Some(s) = cli.seed {
+            c.run.seed = s;
+        }
+        c.validate().context("config")?;
+    }
+    if cli.episode_timeout_ms == 0 || cli.episode_timeout_ms > 3_600_000 {
+        bail!(
+            "--episode-timeout-ms must be in 1..=3600000, got {}",
+            cli.episode_timeout_ms
+        );
+    }
+    if !(1..=100_000).contains(&cli.max_queue) {
+        bail!("--max-queue must be in 1..=100000, got {}", cli.max_queue);
+    }
+    let shm = ShmConfig {
+        prefix: cli.shm_prefix,
+        max_actors: cli.max_actors,
+        ..ShmConfig::default()
+    };
+    shm.validate().context("transport settings")?;
+    let coordinator = match (cli.coordinator, cli.coordinator_addr_file) {
+        (Some(url), _) => Some(Endpoint::Url(url)),
+        (None, Some(f)) => Some(Endpoint::AddrFile(f)),
+        (None, None) => None,
+    };
+    Ok(service::Options {
+        config,
+        run_dir: cli.run_dir,
+        resume: cli.resume,
+        coordinator,
+        shm,
+        lockstep: cli.lockstep,
+        metrics_addr: cli.metrics_addr,
+        metrics_addr_file: cli.metrics_addr_file,
+        episode_timeout: Duration::from_millis(cli.episode_timeout_ms),
+        max_queue: cli.max_queue,
+        episode_log: cli.episode_log,
+    })
+}
+
+/// SIGINT/SIGTERM set `stop`; a thread of its own waits for them.
+fn install_signals(stop: StopFlag) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("signal runtime")?;
+    // Register on this thread, before anything can arrive, then wait on another.
+    let (mut term, mut int) = rt
+        .block_on(async {
+            use tokio::signal::unix::{SignalKind, signal};
+            Ok::<_, std::io::Error>((
+                signal(SignalKind::terminate())?,
+                signal(SignalKind::interrupt())?,
+            ))
+        })
+        .context("installing the SIGINT/SIGTERM handlers")?;
+    std::thread::Builder::new()
+        .name("signals".to_string())
+        .spawn(move || {
+            rt.block_on(async {
+                tokio::select! {
+                    _ = term.recv() => tracing::info!(signal = "SIGTERM", "shutdown requested"),
+                    _ = int.recv() => tracing::info!(signal = "SIGINT", "shutdown requested"),
+                }
+            });
+            stop.request();
+        })
+        .context("spawning the signal thread")?;
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    // First: iceoryx2 installs its signal handlers now, so tokio's, registered next, chain
+    // to them instead of being replaced later (see fairgne_core::shm).
+    if let Err(e) = shm::claim_signals_first() {
+        eprintln!("fairgne-learner: error: {e}");
+        return ExitCode::FAILURE;
+    }
+    let cli = Cli::parse();
+    init_tracing(cli.log_format);
+    let stop = StopFlag::new();
+    let result = install_signals(stop.clone())
+        .and_then(|()| options(cli))
+        .and_then(|opts| service::run(opts, stop));
+    match result {
+        Ok(_) => ExitCode::SUCCESS,
+        Err(err) => {
+            tracing::error!(error = %format!("{err:#}"), "learner failed");
+            eprintln!("fairgne-learner: error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
 }

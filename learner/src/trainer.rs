@@ -327,6 +327,57 @@ impl Trainer {
         due
     }
 
+    /// Whether an evaluation is due now (the condition that ends `next_eval`'s
+    /// training loop; true at the start of a fresh run).
+    pub fn eval_due(&self) -> bool {
+        self.progress.t_env >= self.progress.next_eval.min(self.cfg.run.t_max)
+    }
+
+    /// Learns from an episode played elsewhere (the distributed learner service):
+    /// the same counters, window statistics, replay insert and single update as
+    /// `train_episode`, without acting and without the dual step (the coordinator
+    /// owns λ there; set `self.dual` to its newest value before calling). `lambda`
+    /// is the λ in force when the episode was played. Returns whether an update
+    /// was done. (Added for the learner service; keep in step with `train_episode`.)
+    pub fn learn_from(&mut self, ep: crate::replay::Episode, played: Played, lambda: f64) -> bool {
+        self.progress.t_env += played.len as u64;
+        self.progress.episodes += 1;
+        let w = &mut self.window;
+        w.episodes += 1;
+        w.success += played.success as u8 as f64;
+        w.jfi += played.final_jfi;
+        w.ret += played.ret;
+        w.len += played.len as f64;
+        w.lambda += lambda;
+        self.buffer.push(ep);
+        let bs = self.cfg.qmix.batch_size;
+        if self.buffer.len() < bs {
+            return false;
+        }
+        let idx = self.buffer.sample(&mut self.progress.sample_rng, bs);
+        let eps: Vec<_> = idx.iter().map(|&i| self.buffer.get(i)).collect();
+        assemble(
+            &self.learner.layout.agent.dims,
+            self.cfg.scenario.state_dim(),
+            &eps,
+            self.shaper(),
+            self.cfg.qmix.truncation_as_terminal,
+            &mut self.batch,
+        );
+        let stats = self.learner.update(&self.batch);
+        let w = &mut self.window;
+        w.updates += 1;
+        w.loss += stats.loss.loss;
+        w.grad_norm += stats.grad_norm;
+        true
+    }
+
+    /// Evaluates now and advances the evaluation schedule (the learner service
+    /// calls it when `eval_due`).
+    pub fn evaluate_now(&mut self) -> EvalMetrics {
+        self.evaluate()
+    }
+
     fn train_episode(&mut self) {
         let q = &self.cfg.qmix;
         // EPyMARL fixes ε for a whole episode at the env step count it started at.

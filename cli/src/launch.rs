@@ -1,0 +1,623 @@
+//! `fairgne train` without `--in-process`: the whole distributed system on this machine.
+//!
+//! Starts the dual coordinator (port 0, its address in `RUN/coordinator.addr`, its state in
+//! `RUN/coordinator/`), the learner and N actors as child processes found next to this
+//! executable, all on a fresh iceoryx2 service prefix; prints one progress line from the
+//! learner's metrics endpoint; forwards SIGINT/SIGTERM to every child and waits for them.
+//! A child that dies unexpectedly is restarted (the learner with `--resume`, the
+//! coordinator from its state, an actor as a new incarnation) up to `--max-restarts`
+//! times; after that the launcher stops the rest and exits non-zero naming it.
+
+use std::fs::File;
+use std::io::{IsTerminal as _, Read as _, Write as _};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicI32, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, bail};
+use fairgne_learner::config::TrainConfig;
+use fairgne_learner::run::{CHECKPOINT, METRICS};
+
+pub const COORDINATOR_BIN: &str = "fairgne-dual-coordinator";
+pub const LEARNER_BIN: &str = "fairgne-learner";
+pub const ACTOR_BIN: &str = "fairgne-actor";
+
+/// The launcher's own flags (the rest of `fairgne train` resolves the config and folder).
+#[derive(Debug, Clone, clap::Args)]
+pub struct LaunchArgs {
+    /// Actor processes (distributed mode).
+    #[arg(long, default_value_t = 2)]
+    pub actors: usize,
+    /// One actor that waits for new weights after every episode: a seeded run then gives
+    /// the same metrics as --in-process with the same seed.
+    #[arg(long)]
+    pub lockstep: bool,
+    /// Restarts allowed per service before the run is given up.
+    #[arg(long, default_value_t = 3)]
+    pub max_restarts: u32,
+    /// Where the service binaries are (default: next to this executable).
+    #[arg(long, env = "FAIRGNE_BIN_DIR")]
+    pub bin_dir: Option<PathBuf>,
+}
+
+/// The launcher's view of one run.
+pub struct Launch {
+    pub cfg: TrainConfig,
+    pub dir: PathBuf,
+    pub resume: bool,
+    pub quiet: bool,
+    pub args: LaunchArgs,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Role {
+    Coordinator,
+    Learner,
+    Actor(usize),
+}
+
+impl Role {
+    fn name(self) -> String {
+        match self {
+            Role::Coordinator => "dual-coordinator".to_string(),
+            Role::Learner => "learner".to_string(),
+            Role::Actor(i) => format!("actor-{i}"),
+        }
+    }
+}
+
+struct Service {
+    role: Role,
+    bin: PathBuf,
+    log: PathBuf,
+    child: Child,
+    restarts: u32,
+    started: Instant,
+}
+
+/// Signal number received by the launcher (0: none).
+static SIGNAL: AtomicI32 = AtomicI32::new(0);
+
+extern "C" fn on_signal(sig: libc::c_int) {
+    SIGNAL.store(sig, Ordering::SeqCst);
+}
+
+fn install_signal_handlers() -> anyhow::Result<()> {
+    for sig in [libc::SIGINT, libc::SIGTERM] {
+        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+        let prev = unsafe { libc::signal(sig, on_signal as *const () as libc::sighandler_t) };
+        if prev == libc::SIG_ERR {
+            bail!("installing the handler of signal {sig}");
+        }
+    }
+    Ok(())
+}
+
+fn send_signal(child: &Child, sig: libc::c_int) {
+    // SAFETY: kill(2) on our own child's pid; a stale pid is at worst ESRCH.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, sig);
+    }
+}
+
+fn bin_dir(args: &LaunchArgs) -> anyhow::Result<PathBuf> {
+    if let Some(d) = &args.bin_dir {
+        return Ok(d.clone());
+    }
+    let exe = std::env::current_exe().context("locating the fairgne executable")?;
+    Ok(exe
+        .parent()
+        .context("the fairgne executable has no folder")?
+        .to_path_buf())
+}
+
+fn find_bin(dir: &Path, name: &str) -> anyhow::Result<PathBuf> {
+    let p = dir.join(name);
+    if !p.is_file() {
+        bail!(
+            "{} not found next to fairgne (looked in {}); build the workspace's binaries \
+             (`cargo build --release --workspace --bins`) or set FAIRGNE_BIN_DIR",
+            name,
+            dir.display()
+        );
+    }
+    Ok(p)
+}
+
+/// A fresh iceoryx2 service prefix: runs (and tests) on one host never share services.
+fn fresh_prefix() -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0);
+    format!(
+        "fairgne-{}-{:x}",
+        std::process::id(),
+        nanos & 0xffff_ffff_ffff
+    )
+}
+
+#[derive(serde::Serialize)]
+struct CoordinatorFile<'a> {
+    listen: &'a str,
+    state_dir: &'a Path,
+    kkt_epsilon: f64,
+    dual: &'a fairgne_core::dual::DualConfig,
+}
+
+fn wait_for_file(path: &Path, timeout: Duration, svc: &mut Service) -> anyhow::Result<String> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Ok(s) = std::fs::read_to_string(path)
+            && !s.trim().is_empty()
+        {
+            return Ok(s.trim().to_string());
+        }
+        if let Some(st) = svc.child.try_wait()? {
+            bail!(
+                "{} exited during start-up ({st}); see {}{}",
+                svc.role.name(),
+                svc.log.display(),
+                log_tail(&svc.log)
+            );
+        }
+        if Instant::now() >= deadline {
+            bail!(
+                "{} did not write {} within {timeout:?}; see {}",
+                svc.role.name(),
+                path.display(),
+                svc.log.display()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn log_tail(path: &Path) -> String {
+    let mut s = String::new();
+    if let Ok(mut f) = File::open(path) {
+        let _ = f.read_to_string(&mut s);
+    }
+    let lines: Vec<&str> = s.lines().collect();
+    let tail = &lines[lines.len().saturating_sub(5)..];
+    if tail.is_empty() {
+        String::new()
+    } else {
+        format!(":\n  {}", tail.join("\n  "))
+    }
+}
+
+struct System {
+    dir: PathBuf,
+    prefix: String,
+    lockstep: bool,
+    n_actors: usize,
+    services: Vec<Service>,
+}
+
+impl System {
+    fn args(&self, role: Role, resume: bool) -> Vec<String> {
+        let d = |p: &str| self.dir.join(p).display().to_string();
+        let mut a: Vec<String> = Vec::new();
+        let mut push = |xs: &[&str]| a.extend(xs.iter().map(|s| s.to_string()));
+        match role {
+            Role::Coordinator => {
+                push(&[
+                    "--config",
+                    &d("coordinator.toml"),
+                    "--addr-file",
+                    &d("coordinator.addr"),
+                ]);
+            }
+            Role::Learner => {
+                push(&[
+                    "--config",
+                    &d("config.toml"),
+                    "--run-dir",
+                    &d(""),
+                    "--coordinator-addr-file",
+                    &d("coordinator.addr"),
+                    "--shm-prefix",
+                    &self.prefix,
+                    "--max-actors",
+                    &self.n_actors.max(1).to_string(),
+                    "--metrics-addr",
+                    "127.0.0.1:0",
+                    "--metrics-addr-file",
+                    &d("learner.metrics-addr"),
+                ]);
+                if self.lockstep {
+                    push(&["--lockstep"]);
+                }
+                if resume {
+                    push(&["--resume"]);
+                }
+            }
+            Role::Actor(i) => {
+                push(&[
+                    "--config",
+                    &d("config.toml"),
+                    "--actor-id",
+                    &i.to_string(),
+                    "--shm-prefix",
+                    &self.prefix,
+                    "--coordinator-addr-file",
+                    &d("coordinator.addr"),
+                    "--max-actors",
+                    &self.n_actors.max(1).to_string(),
+                ]);
+                if self.lockstep {
+                    push(&["--lockstep"]);
+                }
+            }
+        }
+        a
+    }
+
+    fn spawn(&self, role: Role, bin: &Path, resume: bool) -> anyhow::Result<(Child, PathBuf)> {
+        let log = self.dir.join("logs").join(format!("{}.log", role.name()));
+        let out = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log)
+            .with_context(|| format!("opening {}", log.display()))?;
+        let err = out.try_clone().context("log file handle")?;
+        let child = Command::new(bin)
+            .args(self.args(role, resume))
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err)
+            .spawn()
+            .with_context(|| format!("starting {}", bin.display()))?;
+        Ok((child, log))
+    }
+
+    fn start(&mut self, role: Role, bin: &Path, resume: bool) -> anyhow::Result<usize> {
+        let (child, log) = self.spawn(role, bin, resume)?;
+        self.services.push(Service {
+            role,
+            bin: bin.to_path_buf(),
+            log,
+            child,
+            restarts: 0,
+            started: Instant::now(),
+        });
+        Ok(self.services.len() - 1)
+    }
+
+    /// Signals every live child (actors first, so the learner sees no half episodes after
+    /// its last checkpoint, the coordinator last) and waits up to `grace`, then kills.
+    fn stop_all(&mut self, sig: libc::c_int, grace: Duration) -> Vec<(String, Option<ExitStatus>)> {
+        let order = |r: Role| match r {
+            Role::Actor(_) => 0,
+            Role::Learner => 1,
+            Role::Coordinator => 2,
+        };
+        self.services.sort_by_key(|s| order(s.role));
+        let mut out = Vec::new();
+        for phase in 0..3 {
+            let deadline = Instant::now() + grace;
+            for s in self.services.iter_mut().filter(|s| order(s.role) == phase) {
+                if let Ok(None) = s.child.try_wait() {
+                    send_signal(&s.child, sig);
+                }
+            }
+            for s in self.services.iter_mut().filter(|s| order(s.role) == phase) {
+                let st = loop {
+                    match s.child.try_wait() {
+                        Ok(Some(st)) => break Some(st),
+                        Ok(None) if Instant::now() < deadline => {
+                            std::thread::sleep(Duration::from_millis(20))
+                        }
+                        Ok(None) => {
+                            let _ = s.child.kill();
+                            break s.child.wait().ok();
+                        }
+                        Err(_) => break None,
+                    }
+                };
+                out.push((s.role.name(), st));
+            }
+        }
+        out
+    }
+}
+
+fn scrape(addr: SocketAddr) -> Option<std::collections::HashMap<String, f64>> {
+    let mut s = std::net::TcpStream::connect_timeout(&addr, Duration::from_millis(300)).ok()?;
+    s.set_read_timeout(Some(Duration::from_millis(500))).ok()?;
+    write!(
+        s,
+        "GET /metrics HTTP/1.1\r\nhost: {addr}\r\nconnection: close\r\n\r\n"
+    )
+    .ok()?;
+    let mut body = String::new();
+    s.read_to_string(&mut body).ok()?;
+    let mut m = std::collections::HashMap::new();
+    for line in body.lines().filter(|l| l.starts_with("fairgne_learner_")) {
+        if let Some((k, v)) = line.rsplit_once(' ')
+            && let Ok(v) = v.parse::<f64>()
+        {
+            m.insert(k.trim_start_matches("fairgne_learner_").to_string(), v);
+        }
+    }
+    Some(m)
+}
+
+/// The progress line: env steps, episodes/s, success, JFI, λ, ETA.
+struct Progress {
+    last: Option<(Instant, f64, f64)>,
+    steps_rate: f64,
+    eps_rate: f64,
+}
+
+impl Progress {
+    fn line(&mut self, m: &std::collections::HashMap<String, f64>) -> String {
+        let g = |k: &str| m.get(k).copied().unwrap_or(0.0);
+        let (t_env, t_max, eps) = (g("t_env"), g("t_max"), g("episodes_total"));
+        let now = Instant::now();
+        if let Some((t0, s0, e0)) = self.last {
+            let dt = now.duration_since(t0).as_secs_f64().max(1e-3);
+            // Smoothed over ~5 scrapes so the line does not jitter.
+            let a = 0.3;
+            self.steps_rate = a * ((t_env - s0) / dt) + (1.0 - a) * self.steps_rate;
+            self.eps_rate = a * ((eps - e0) / dt) + (1.0 - a) * self.eps_rate;
+        }
+        self.last = Some((now, t_env, eps));
+        let eta = if self.steps_rate > 1e-9 {
+            let s = ((t_max - t_env).max(0.0) / self.steps_rate) as u64;
+            format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+        } else {
+            "--:--:--".to_string()
+        };
+        format!(
+            "env steps {}/{} ({:.0}/s) | {:.1} episodes/s | success {:.2} | JFI {:.3} | λ {:.3} | ETA {eta}",
+            t_env as u64,
+            t_max as u64,
+            self.steps_rate,
+            self.eps_rate,
+            g("eval{stat=\"success\"}"),
+            g("eval{stat=\"jfi\"}"),
+            g("lambda"),
+        )
+    }
+}
+
+/// Whether metrics.jsonl ends with the evaluation at t_max (the learner finished, rather
+/// than being stopped by someone else's signal).
+fn reached_t_max(metrics: &Path, t_max: u64) -> bool {
+    let text = std::fs::read_to_string(metrics).unwrap_or_default();
+    text.lines()
+        .last()
+        .and_then(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .and_then(|v| v.get("env_steps").and_then(|x| x.as_u64()))
+        .is_some_and(|s| s >= t_max)
+}
+
+pub fn run(l: Launch) -> anyhow::Result<()> {
+    let args = &l.args;
+    if args.actors == 0 || args.actors > 1024 {
+        bail!("--actors must be in 1..=1024, got {}", args.actors);
+    }
+    if args.lockstep && args.actors != 1 {
+        bail!(
+            "--lockstep runs exactly one actor (got --actors {})",
+            args.actors
+        );
+    }
+    let bins = bin_dir(args)?;
+    let coord_bin = find_bin(&bins, COORDINATOR_BIN)?;
+    let learner_bin = find_bin(&bins, LEARNER_BIN)?;
+    let actor_bin = find_bin(&bins, ACTOR_BIN)?;
+    let dir = &l.dir;
+    let metrics_path = dir.join(METRICS);
+    if l.resume {
+        if !dir.join(CHECKPOINT).is_file() {
+            bail!("{} holds no checkpoint to resume", dir.display());
+        }
+    } else if metrics_path.exists() || dir.join(CHECKPOINT).exists() {
+        bail!(
+            "run folder {} already holds a run; pass --resume to continue it or choose another --run-dir",
+            dir.display()
+        );
+    }
+    std::fs::create_dir_all(dir.join("logs"))
+        .with_context(|| format!("creating {}", dir.display()))?;
+    // Absolute paths: children get them on their command lines.
+    let dir = std::fs::canonicalize(dir).with_context(|| format!("resolving {}", dir.display()))?;
+    std::fs::write(dir.join("config.toml"), l.cfg.to_toml()).context("writing config.toml")?;
+    let state_dir = dir.join("coordinator");
+    let coord_toml = toml::to_string(&CoordinatorFile {
+        listen: "127.0.0.1:0",
+        state_dir: &state_dir,
+        kkt_epsilon: l.cfg.run.kkt_epsilon,
+        dual: &l.cfg.dual,
+    })
+    .context("coordinator config")?;
+    std::fs::write(dir.join("coordinator.toml"), coord_toml).context("writing coordinator.toml")?;
+    for stale in ["coordinator.addr", "learner.metrics-addr"] {
+        let _ = std::fs::remove_file(dir.join(stale));
+    }
+    install_signal_handlers()?;
+
+    let mut sys = System {
+        dir: dir.clone(),
+        prefix: fresh_prefix(),
+        lockstep: args.lockstep,
+        n_actors: args.actors,
+        services: Vec::new(),
+    };
+    tracing::info!(dir = %dir.display(), actors = args.actors, prefix = %sys.prefix, lockstep = args.lockstep, "starting the services");
+    let started = (|| -> anyhow::Result<SocketAddr> {
+        let c = sys.start(Role::Coordinator, &coord_bin, false)?;
+        let addr = wait_for_file(
+            &dir.join("coordinator.addr"),
+            Duration::from_secs(30),
+            &mut sys.services[c],
+        )?;
+        tracing::info!(%addr, "coordinator up");
+        let li = sys.start(Role::Learner, &learner_bin, l.resume)?;
+        let maddr = wait_for_file(
+            &dir.join("learner.metrics-addr"),
+            Duration::from_secs(60),
+            &mut sys.services[li],
+        )?;
+        let maddr: SocketAddr = maddr.parse().context("the learner's metrics address")?;
+        for i in 0..args.actors {
+            sys.start(Role::Actor(i), &actor_bin, false)?;
+        }
+        Ok(maddr)
+    })();
+    let maddr = match started {
+        Ok(a) => a,
+        Err(e) => {
+            sys.stop_all(libc::SIGTERM, Duration::from_secs(5));
+            return Err(e);
+        }
+    };
+    eprintln!(
+        "fairgne: training {} with {} actor(s){}; run folder {} (logs in logs/)",
+        l.cfg.shaping.name(),
+        args.actors,
+        if args.lockstep { " in lockstep" } else { "" },
+        dir.display()
+    );
+
+    let tty = std::io::stderr().is_terminal();
+    let mut progress = Progress {
+        last: None,
+        steps_rate: 0.0,
+        eps_rate: 0.0,
+    };
+    let mut last_print = Instant::now() - Duration::from_secs(60);
+    let mut last_scrape = Instant::now() - Duration::from_secs(60);
+    let failure: Option<String> = loop {
+        let sig = SIGNAL.load(Ordering::SeqCst);
+        if sig != 0 {
+            if tty && !l.quiet {
+                eprintln!();
+            }
+            let name = if sig == libc::SIGINT {
+                "SIGINT"
+            } else {
+                "SIGTERM"
+            };
+            eprintln!("fairgne: {name}: stopping every service");
+            let ends = sys.stop_all(sig, Duration::from_secs(30));
+            let bad: Vec<String> = ends
+                .iter()
+                .filter(|(_, st)| !st.is_some_and(|s| s.success()))
+                .map(|(n, st)| {
+                    format!(
+                        "{n} ({})",
+                        st.map(|s| s.to_string())
+                            .unwrap_or_else(|| "unknown".into())
+                    )
+                })
+                .collect();
+            if !bad.is_empty() {
+                eprintln!(
+                    "fairgne: not every service stopped cleanly: {}",
+                    bad.join(", ")
+                );
+            }
+            eprintln!(
+                "fairgne: stopped; continue with `fairgne train --resume --run-dir {}`",
+                dir.display()
+            );
+            std::process::exit(128 + sig);
+        }
+        // Children that ended.
+        let mut failed = None;
+        let mut finished = false;
+        for idx in 0..sys.services.len() {
+            let Some(st) = sys.services[idx]
+                .child
+                .try_wait()
+                .context("waiting for a child")?
+            else {
+                continue;
+            };
+            let role = sys.services[idx].role;
+            if role == Role::Learner
+                && st.success()
+                && reached_t_max(&metrics_path, l.cfg.run.t_max)
+            {
+                finished = true;
+                break;
+            }
+            let s = &sys.services[idx];
+            let name = role.name();
+            tracing::warn!(service = %name, status = %st, log = %s.log.display(), "service died");
+            // A service that dies within a second of (re)starting will not come back.
+            let quick = s.started.elapsed() < Duration::from_secs(1) && s.restarts > 0;
+            if s.restarts >= args.max_restarts || quick {
+                failed = Some(format!(
+                    "{name} exited with {st} and did not come back (restarted {} times); see {}{}",
+                    s.restarts,
+                    s.log.display(),
+                    log_tail(&s.log)
+                ));
+                break;
+            }
+            let resume = role == Role::Learner && dir.join(CHECKPOINT).is_file();
+            if role == Role::Learner && !resume {
+                // Died before its first checkpoint: start the run over.
+                let _ = std::fs::remove_file(&metrics_path);
+            }
+            if role == Role::Coordinator {
+                let _ = std::fs::remove_file(dir.join("coordinator.addr"));
+            }
+            let bin = s.bin.clone();
+            let (child, _) = sys.spawn(role, &bin, resume)?;
+            let s = &mut sys.services[idx];
+            s.child = child;
+            s.restarts += 1;
+            s.started = Instant::now();
+            eprintln!(
+                "fairgne: {name} died ({st}); restarted it (restart {} of {})",
+                s.restarts, args.max_restarts
+            );
+        }
+        if finished {
+            if tty && !l.quiet {
+                eprintln!();
+            }
+            break None;
+        }
+        if failed.is_some() {
+            break failed;
+        }
+        if !l.quiet && last_scrape.elapsed() >= Duration::from_secs(1) {
+            last_scrape = Instant::now();
+            if let Some(m) = scrape(maddr) {
+                let line = progress.line(&m);
+                if tty {
+                    eprint!("\r\x1b[2K{line}");
+                    let _ = std::io::stderr().flush();
+                } else if last_print.elapsed() >= Duration::from_secs(10) {
+                    eprintln!("{line}");
+                    last_print = Instant::now();
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let ends = sys.stop_all(libc::SIGTERM, Duration::from_secs(30));
+    if let Some(why) = failure {
+        bail!("{why}");
+    }
+    for (name, st) in &ends {
+        if name != "learner" && !st.is_some_and(|s| s.success()) {
+            tracing::warn!(service = %name, status = ?st, "service did not stop cleanly");
+        }
+    }
+    let text = std::fs::read_to_string(&metrics_path).unwrap_or_default();
+    if let Some(last) = text.lines().last() {
+        println!("{last}");
+    }
+    eprintln!("fairgne: finished; run folder {}", dir.display());
+    Ok(())
+}

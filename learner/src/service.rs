@@ -1,0 +1,553 @@
+//! The learner service: transitions in over iceoryx2, episodes assembled and trained on
+//! (one update per completed episode, shaped at sample time with the newest λ), weights out
+//! on the policy service, and the run folder written exactly as `run_in_process` writes it.
+//!
+//! Everything that touches the iceoryx2 ports runs on the one training thread (the ports
+//! are not `Send`); the λ watch, the metrics endpoint and the dead-node cleanup have threads
+//! of their own and talk to it through shared state and a channel.
+
+pub mod assemble;
+pub mod coord;
+pub mod metrics;
+
+use std::collections::VecDeque;
+use std::io::Write as _;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, bail};
+use fairgne_core::dual::{ConstraintAccumulator, DualController, DualState};
+use fairgne_core::shm::{
+    self, PolicyPublisher, ShmConfig, StopFlag, TransitionSubscriber, parse_actor_node_name,
+};
+use fairgne_core::wire::{Dims, PolicyHeader, Transition};
+use fairgne_learner::checkpoint::{decode, encode, write_atomic};
+use fairgne_learner::config::{Shaping, TrainConfig};
+use fairgne_learner::run::{CHECKPOINT, CONFIG, METRICS, read_run_config};
+use fairgne_learner::trainer::{EvalMetrics, Trainer};
+
+use assemble::{Assembler, Completed, Discarded};
+use coord::{Endpoint, LambdaView, Reporter, WatchShared};
+use metrics::Stats;
+
+/// The node name of the learner.
+pub const NODE_NAME: &str = "fairgne-learner";
+/// Holds the number of times a learner started on this run folder (policy version epochs).
+pub const EPOCH_FILE: &str = "learner.epoch";
+/// Policy versions are `epoch · POLICY_EPOCH + seq`, so they only grow across restarts.
+pub const POLICY_EPOCH: u64 = 1_000_000_000;
+
+/// The coordinator's actor id for transition actor id `n` (how actors report themselves).
+pub fn coordinator_actor_id(n: u32) -> String {
+    format!("actor-{n}")
+}
+
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// The config to start a fresh run with (ignored with `resume`: the run folder's is used).
+    pub config: Option<TrainConfig>,
+    pub run_dir: PathBuf,
+    pub resume: bool,
+    pub coordinator: Option<Endpoint>,
+    pub shm: ShmConfig,
+    pub lockstep: bool,
+    pub metrics_addr: Option<SocketAddr>,
+    pub metrics_addr_file: Option<PathBuf>,
+    /// A partial episode with no message for this long is discarded.
+    pub episode_timeout: Duration,
+    /// Complete episodes buffered ahead of training before the learner stops reading the
+    /// stream (and actors block on backpressure).
+    pub max_queue: usize,
+    /// One JSON line per episode outcome (trained / discarded), for audits and tests.
+    pub episode_log: Option<PathBuf>,
+}
+
+/// How the service ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// Reached t_max and wrote the final evaluation and checkpoint.
+    Finished,
+    /// A shutdown request; a checkpoint was written.
+    Interrupted,
+}
+
+fn load_trainer(opts: &Options) -> anyhow::Result<Trainer> {
+    let dir = &opts.run_dir;
+    let ckpt = dir.join(CHECKPOINT);
+    let metrics_path = dir.join(METRICS);
+    if opts.resume {
+        let cfg = read_run_config(dir).with_context(|| format!("resuming {}", dir.display()))?;
+        let cfg = match &opts.config {
+            // A longer run may be asked for (the checkpoint allows a new t_max only).
+            Some(c) => c.clone(),
+            None => cfg,
+        };
+        let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
+        let t = decode(&bytes, cfg).with_context(|| format!("checkpoint {}", ckpt.display()))?;
+        // As run_in_process does: evaluations after the checkpoint are done again.
+        let text = std::fs::read_to_string(&metrics_path).unwrap_or_default();
+        let kept: Vec<&str> = text.lines().take(t.progress.evals as usize).collect();
+        if (kept.len() as u64) < t.progress.evals {
+            bail!(
+                "{} has {} evaluations, the checkpoint was written after {}",
+                metrics_path.display(),
+                kept.len(),
+                t.progress.evals
+            );
+        }
+        let mut s = kept.join("\n");
+        if !s.is_empty() {
+            s.push('\n');
+        }
+        write_atomic(&metrics_path, s.as_bytes())?;
+        tracing::info!(dir = %dir.display(), t_env = t.progress.t_env, updates = t.learner.updates, "resumed");
+        Ok(t)
+    } else {
+        let Some(cfg) = opts.config.clone() else {
+            bail!("a fresh run needs --config");
+        };
+        if metrics_path.exists() || ckpt.exists() {
+            bail!(
+                "run folder {} already holds a run; pass --resume to continue it or choose another --run-dir",
+                dir.display()
+            );
+        }
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        Ok(Trainer::new(cfg)?)
+    }
+}
+
+/// Bumps and returns this run folder's learner epoch.
+fn next_epoch(dir: &Path) -> anyhow::Result<u64> {
+    let path = dir.join(EPOCH_FILE);
+    let prev = match std::fs::read_to_string(&path) {
+        Ok(s) => s
+            .trim()
+            .parse::<u64>()
+            .with_context(|| format!("{} does not hold a number", path.display()))?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let epoch = prev + 1;
+    write_atomic(&path, format!("{epoch}\n").as_bytes())?;
+    Ok(epoch)
+}
+
+/// Sets the trainer's multiplier to the coordinator's (the shaping and the metrics read it).
+fn apply_lambda(t: &mut Trainer, v: LambdaView) {
+    let cur = t.dual.state();
+    if cur.version == v.version && cur.lambda == v.lambda && cur.tau == v.tau {
+        return;
+    }
+    let state = DualState {
+        lambda: v.lambda,
+        version: v.version,
+        tau: v.tau,
+        pending_tau: None,
+        pending: Vec::new(),
+        // The controller's integrator lives in the coordinator; keep the field in range.
+        integral: v.lambda.min(t.cfg.dual.lambda_max),
+        ema_error: None,
+        updates: v.updates,
+    };
+    match DualController::from_state(t.cfg.dual.clone(), state) {
+        Ok(d) => t.dual = d,
+        Err(e) => {
+            tracing::warn!(error = %e, lambda = v.lambda, "coordinator lambda does not fit this run's dual config; kept the old one")
+        }
+    }
+}
+
+struct Service {
+    opts: Options,
+    trainer: Trainer,
+    stats: metrics::Shared,
+    stop: StopFlag,
+    epoch: u64,
+    seq: u64,
+    metrics_file: std::fs::File,
+    episode_log: Option<std::fs::File>,
+    watch: Option<Arc<WatchShared>>,
+    reporter: Option<Reporter>,
+    local: Stats,
+}
+
+impl Service {
+    fn policy_version(&self) -> u64 {
+        self.epoch * POLICY_EPOCH + self.seq
+    }
+
+    fn publish(&mut self, publisher: &PolicyPublisher) -> anyhow::Result<()> {
+        let t0 = Instant::now();
+        self.seq += 1;
+        let q = &self.trainer.cfg.qmix;
+        let header = PolicyHeader::for_agent(
+            &self.trainer.learner.layout.agent,
+            self.policy_version(),
+            self.trainer.progress.t_env,
+            (q.epsilon_start, q.epsilon_finish, q.epsilon_anneal_time),
+        );
+        publisher
+            .publish(&header, self.trainer.learner.agent_params())
+            .context("publishing the policy")?;
+        self.local.policy_version = self.policy_version();
+        self.local.policy_publications += 1;
+        self.local.secs_publish += t0.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    fn log_episode(&mut self, line: serde_json::Value) {
+        if let Some(f) = self.episode_log.as_mut()
+            && let Err(e) = writeln!(f, "{line}")
+        {
+            tracing::warn!(error = %e, "episode log write failed");
+        }
+    }
+
+    fn discarded(&mut self, d: &[Discarded]) {
+        for x in d {
+            self.local.discarded[x.reason as usize] += 1;
+            tracing::info!(
+                actor = x.actor_id,
+                episode = x.episode_id,
+                reason = x.reason.name(),
+                messages = x.messages,
+                "episode discarded"
+            );
+            self.log_episode(serde_json::json!({
+                "outcome": "discarded", "actor": x.actor_id, "episode": x.episode_id,
+                "reason": x.reason.name(), "messages": x.messages,
+            }));
+        }
+    }
+
+    fn write_metrics(&mut self, m: &EvalMetrics) -> anyhow::Result<()> {
+        let line = serde_json::to_string(m).expect("metrics serialise");
+        writeln!(self.metrics_file, "{line}").context("writing metrics.jsonl")?;
+        self.metrics_file.flush().context("writing metrics.jsonl")?;
+        let l = &mut self.local;
+        l.evals += 1;
+        l.eval_success = m.success;
+        l.eval_jfi = m.jfi;
+        l.eval_constraint_sat = m.constraint_sat;
+        l.eval_kkt_sat = m.kkt_sat;
+        l.eval_return = m.ret;
+        tracing::info!(
+            env_steps = m.env_steps,
+            episodes = m.episodes,
+            updates = m.updates,
+            success = m.success,
+            jfi = m.jfi,
+            lambda = m.lambda,
+            constraint_sat = m.constraint_sat,
+            kkt_sat = m.kkt_sat,
+            "evaluation"
+        );
+        Ok(())
+    }
+
+    fn checkpoint(&mut self) -> anyhow::Result<()> {
+        let t0 = Instant::now();
+        let path = self.opts.run_dir.join(CHECKPOINT);
+        write_atomic(&path, &encode(&self.trainer))?;
+        self.local.secs_checkpoint += t0.elapsed().as_secs_f64();
+        tracing::info!(
+            t_env = self.trainer.progress.t_env,
+            updates = self.trainer.learner.updates,
+            "checkpoint written"
+        );
+        Ok(())
+    }
+
+    /// Evaluates (and checkpoints when due) if an evaluation is due.
+    fn maybe_evaluate(&mut self) -> anyhow::Result<bool> {
+        if self.trainer.done() || !self.trainer.eval_due() {
+            return Ok(false);
+        }
+        let t0 = Instant::now();
+        let m = self.trainer.evaluate_now();
+        self.local.secs_eval += t0.elapsed().as_secs_f64();
+        self.write_metrics(&m)?;
+        if self.trainer.checkpoint_due() {
+            self.checkpoint()?;
+        }
+        Ok(true)
+    }
+
+    fn sync_stats(&mut self, sub: &TransitionSubscriber, asm: &Assembler, queued: usize) {
+        let t = &self.trainer;
+        let l = &mut self.local;
+        l.t_env = t.progress.t_env;
+        l.t_max = t.cfg.run.t_max;
+        l.episodes = t.progress.episodes;
+        l.updates = t.learner.updates;
+        l.lambda = t.lambda();
+        l.lambda_version = t.dual.version();
+        l.tau = t.dual.tau();
+        let s = sub.stats();
+        l.transitions_received = s.received;
+        l.transitions_valid = s.valid;
+        l.transitions_invalid = s.invalid;
+        l.handshakes_accepted = s.handshakes_accepted;
+        l.handshakes_refused = s.handshakes_refused;
+        l.orphan_messages = asm.orphan_messages;
+        l.open_episodes = asm.open_episodes() as u64;
+        l.queued_episodes = queued as u64;
+        l.wall_s = t.wall_s();
+        if let Some(w) = &self.watch {
+            l.coordinator_connected = w.connected.load(Ordering::Relaxed);
+            l.coordinator_reconnects = w.reconnects.load(Ordering::Relaxed);
+        }
+        if let Some(r) = &self.reporter {
+            l.coordinator_reconnects = r.reconnects;
+        }
+        *self.stats.lock().unwrap_or_else(|e| e.into_inner()) = l.clone();
+    }
+
+    /// Trains on one complete episode.
+    fn learn(&mut self, c: Completed) -> anyhow::Result<bool> {
+        let fair = self.trainer.cfg.shaping == Shaping::FairGne;
+        if self.opts.lockstep && fair {
+            // Shape with exactly the λ after this episode's report, as the in-process loop
+            // does after its dual step.
+            let t0 = Instant::now();
+            let mut acc = ConstraintAccumulator::new(self.trainer.cfg.dual.gamma);
+            for (&f, &a) in c.episode.jfi.iter().zip(&c.episode.active) {
+                acc.push(f, a);
+            }
+            let summary = acc.finish(
+                coordinator_actor_id(c.actor_id),
+                c.episode_id,
+                c.played.final_jfi,
+                c.played.success,
+                c.played.ret,
+                c.played.len,
+                c.lambda_version,
+            );
+            let reporter = self
+                .reporter
+                .as_mut()
+                .expect("lockstep fair_gne has a reporter");
+            let Some((lambda, version)) = reporter.report(&summary, &self.stop) else {
+                return Ok(false);
+            };
+            let tau = self.trainer.dual.tau();
+            let updates = self.trainer.dual.state().updates;
+            apply_lambda(
+                &mut self.trainer,
+                LambdaView {
+                    lambda,
+                    version,
+                    tau,
+                    updates,
+                },
+            );
+            self.local.secs_report += t0.elapsed().as_secs_f64();
+        }
+        let (actor, episode, len) = (c.actor_id, c.episode_id, c.played.len);
+        let cur = self.policy_version();
+        self.local.policy_lag_sum += cur.saturating_sub(c.policy_version).min(POLICY_EPOCH - 1);
+        self.local.lambda_lag_sum += self.trainer.dual.version().saturating_sub(c.lambda_version);
+        let t0 = Instant::now();
+        let updated = self
+            .trainer
+            .learn_from(c.episode, c.played, c.lambda_at_start);
+        self.local.secs_update += t0.elapsed().as_secs_f64();
+        self.log_episode(serde_json::json!({
+            "outcome": "trained", "actor": actor, "episode": episode, "len": len,
+            "t_env": self.trainer.progress.t_env, "updates": self.trainer.learner.updates,
+        }));
+        Ok(updated)
+    }
+}
+
+const POLL_MAX: usize = 1024;
+
+/// Runs the service until t_max or `stop`.
+pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
+    let trainer = load_trainer(&opts)?;
+    let cfg = trainer.cfg.clone();
+    let fair = cfg.shaping == Shaping::FairGne;
+    if fair && opts.coordinator.is_none() {
+        bail!(
+            "shaping mode fair_gne takes λ from the dual coordinator: pass --coordinator or --coordinator-addr-file"
+        );
+    }
+    let dir = opts.run_dir.clone();
+    write_atomic(&dir.join(CONFIG), cfg.to_toml().as_bytes())?;
+    let epoch = next_epoch(&dir)?;
+    let metrics_path = dir.join(METRICS);
+    let metrics_file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .with_context(|| format!("opening {}", metrics_path.display()))?;
+    let episode_log = match &opts.episode_log {
+        Some(p) => Some(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(p)
+                .with_context(|| format!("opening {}", p.display()))?,
+        ),
+        None => None,
+    };
+
+    let dims = Dims::new(cfg.scenario.obs_dim(), cfg.scenario.state_dim())
+        .context("the scenario's dims do not fit the wire format")?;
+    let node = shm::create_node(NODE_NAME).context("iceoryx2 node")?;
+    let mut sub =
+        TransitionSubscriber::open(&node, &opts.shm, dims).context("transition service")?;
+    let publisher = PolicyPublisher::open(&node, &opts.shm, trainer.learner.agent_params().len())
+        .context("policy service")?;
+    let (dead_tx, dead_rx) = std::sync::mpsc::channel::<String>();
+    let _cleaner = shm::spawn_cleaner(opts.shm.cleanup_interval(), stop.clone(), move |dead| {
+        for name in dead.names {
+            let _ = dead_tx.send(name);
+        }
+    })
+    .context("spawning the dead-node cleaner")?;
+
+    let stats: metrics::Shared = Default::default();
+    if let Some(addr) = opts.metrics_addr {
+        let bound = metrics::serve(addr, stats.clone(), stop.clone())?;
+        if let Some(f) = &opts.metrics_addr_file {
+            write_atomic(f, format!("{bound}\n").as_bytes())?;
+        }
+        println!("metrics on {bound}");
+    }
+
+    let seed = cfg.run.seed ^ (epoch << 32) ^ 0x6c65_6172;
+    let (watch, reporter) = match (&opts.coordinator, fair, opts.lockstep) {
+        (Some(ep), true, false) => {
+            let shared = Arc::new(WatchShared::default());
+            coord::spawn_watcher(ep.clone(), stop.clone(), shared.clone(), seed)?;
+            (Some(shared), None)
+        }
+        (Some(ep), true, true) => (None, Some(Reporter::new(ep.clone(), seed)?)),
+        _ => (None, None),
+    };
+    tracing::info!(
+        dir = %dir.display(), shaping = cfg.shaping.name(), lockstep = opts.lockstep,
+        t_env = trainer.progress.t_env, t_max = cfg.run.t_max, epoch, prefix = %opts.shm.prefix,
+        "learner up"
+    );
+    let mut svc = Service {
+        opts,
+        trainer,
+        stats,
+        stop: stop.clone(),
+        epoch,
+        seq: 0,
+        metrics_file,
+        episode_log,
+        watch,
+        reporter,
+        local: Stats::default(),
+    };
+    svc.publish(&publisher)?;
+    println!("ready");
+    let _ = std::io::stdout().flush();
+
+    let mut asm = Assembler::new(dims.obs_dim, dims.state_dim, cfg.scenario.episode_limit);
+    let mut queue: VecDeque<Completed> = VecDeque::new();
+    let (mut done_buf, mut gone_buf) = (Vec::new(), Vec::new());
+    let mut last_sync = Instant::now();
+    let mut dead_actors: u64 = 0;
+    if svc.maybe_evaluate()? {
+        asm.touch_all(Instant::now());
+    }
+    let outcome = loop {
+        if svc.trainer.done() {
+            break Outcome::Finished;
+        }
+        if stop.is_requested() {
+            break Outcome::Interrupted;
+        }
+        while let Ok(name) = dead_rx.try_recv() {
+            if let Some(id) = parse_actor_node_name(&name) {
+                dead_actors += 1;
+                tracing::warn!(actor = id, node = %name, "actor node died");
+                asm.actor_gone(id, &mut gone_buf);
+            }
+        }
+        let t0 = Instant::now();
+        let mut received = 0;
+        if queue.len() < svc.opts.max_queue {
+            let lambda = svc.trainer.lambda();
+            let now = Instant::now();
+            received = sub
+                .poll(POLL_MAX, |m: &Transition| {
+                    asm.push(m, now, lambda, &mut done_buf, &mut gone_buf)
+                })
+                .context("receiving transitions")?;
+            if received < POLL_MAX {
+                asm.expire(now, svc.opts.episode_timeout, &mut gone_buf);
+            }
+            queue.extend(done_buf.drain(..));
+        }
+        publisher
+            .update_connections()
+            .context("policy connections")?;
+        svc.local.secs_poll += t0.elapsed().as_secs_f64();
+        if !gone_buf.is_empty() {
+            let gone = std::mem::take(&mut gone_buf);
+            svc.discarded(&gone);
+        }
+        svc.local.dead_actors = dead_actors;
+        if let Some(w) = &svc.watch {
+            let latest = *w.latest.lock().unwrap_or_else(|e| e.into_inner());
+            if let Some(v) = latest {
+                apply_lambda(&mut svc.trainer, v);
+            }
+        }
+        if let Some(c) = queue.pop_front() {
+            let updated = svc.learn(c)?;
+            if stop.is_requested() {
+                break Outcome::Interrupted;
+            }
+            let evaluated = svc.maybe_evaluate()?;
+            // Lockstep: the actor waits for a new version after every episode.
+            if updated || svc.opts.lockstep || svc.trainer.done() {
+                svc.publish(&publisher)?;
+            }
+            if evaluated {
+                asm.touch_all(Instant::now());
+            }
+        } else if received == 0 {
+            let t0 = Instant::now();
+            std::thread::sleep(Duration::from_micros(200));
+            svc.local.secs_idle += t0.elapsed().as_secs_f64();
+        }
+        if last_sync.elapsed() >= Duration::from_millis(100) {
+            svc.sync_stats(&sub, &asm, queue.len());
+            last_sync = Instant::now();
+        }
+    };
+    if outcome == Outcome::Interrupted {
+        // progress.evals matches the metrics lines written, so this resumes cleanly.
+        svc.checkpoint()?;
+    }
+    svc.local.done = outcome == Outcome::Finished;
+    svc.sync_stats(&sub, &asm, queue.len());
+    stop.request();
+    tracing::info!(
+        t_env = svc.trainer.progress.t_env, updates = svc.trainer.learner.updates,
+        episodes = svc.trainer.progress.episodes, outcome = ?outcome, "learner stopped"
+    );
+    println!(
+        "{} t_env {} updates {} episodes {}",
+        if outcome == Outcome::Finished {
+            "finished"
+        } else {
+            "stopped"
+        },
+        svc.trainer.progress.t_env,
+        svc.trainer.learner.updates,
+        svc.trainer.progress.episodes
+    );
+    Ok(outcome)
+}

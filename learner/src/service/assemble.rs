@@ -1,0 +1,490 @@
+//! Episodes from the per-step transition stream, keyed by (actor id, episode id).
+//!
+//! The invariant this module keeps: *an episode is handed on only when every message
+//! `t = 0, 1, …, T` arrived in order and the last one closed it*. Anything else — a gap,
+//! a restart of the same key, a message after the end, an episode longer than the
+//! scenario allows, an actor that vanished, an episode that went quiet — discards the
+//! partial episode and counts it by reason. Messages reaching here already passed
+//! `Transition::validate` (the subscriber drops and counts malformed ones).
+
+use std::collections::{HashMap, HashSet};
+use std::time::{Duration, Instant};
+
+use fairgne_core::wire::{N_ACTIONS, N_AGENTS, Transition};
+use fairgne_learner::replay::Episode;
+use fairgne_learner::trainer::Played;
+
+/// Why a partial episode was thrown away.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Discard {
+    /// A message with `t` other than the next one expected.
+    Gap,
+    /// A new `t = 0` for a key whose episode was still open.
+    Restarted,
+    /// A step message after the step that ended the episode.
+    AfterEnd,
+    /// More rounds than the scenario's episode limit.
+    TooLong,
+    /// No message for the idle timeout.
+    Timeout,
+    /// The actor's iceoryx2 node died.
+    ActorGone,
+    /// Messages of an episode whose start this learner never saw (it started, or the
+    /// stream was lost, before this learner connected).
+    MissedStart,
+}
+
+impl Discard {
+    pub const ALL: [Discard; 7] = [
+        Discard::Gap,
+        Discard::Restarted,
+        Discard::AfterEnd,
+        Discard::TooLong,
+        Discard::Timeout,
+        Discard::ActorGone,
+        Discard::MissedStart,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Discard::Gap => "gap",
+            Discard::Restarted => "restarted",
+            Discard::AfterEnd => "after_end",
+            Discard::TooLong => "too_long",
+            Discard::Timeout => "timeout",
+            Discard::ActorGone => "actor_gone",
+            Discard::MissedStart => "missed_start",
+        }
+    }
+}
+
+/// A complete episode, ready to train on.
+#[derive(Debug, Clone)]
+pub struct Completed {
+    pub actor_id: u32,
+    pub episode_id: u64,
+    pub episode: Episode,
+    pub played: Played,
+    /// The λ the learner held when the episode's first message arrived.
+    pub lambda_at_start: f64,
+    /// Policy and λ versions of the first round (staleness metrics).
+    pub policy_version: u64,
+    pub lambda_version: u64,
+}
+
+/// One discarded partial episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Discarded {
+    pub actor_id: u32,
+    pub episode_id: u64,
+    pub reason: Discard,
+    /// Messages of it that had arrived.
+    pub messages: u32,
+}
+
+#[derive(Debug)]
+struct Partial {
+    ep: Episode,
+    /// The `t` the next message must carry.
+    next_t: u32,
+    /// The step that ended the episode arrived (only `LAST` may follow).
+    ended: bool,
+    success: bool,
+    ret: f64,
+    last_seen: Instant,
+    lambda_at_start: f64,
+    policy_version: u64,
+    lambda_version: u64,
+}
+
+/// Bounds the set of keys remembered as "start missed" (so a long orphan fragment counts
+/// once); cleared when full — the worst case is counting one fragment twice.
+const MAX_ORPHAN_KEYS: usize = 4096;
+
+#[derive(Debug)]
+pub struct Assembler {
+    obs_dim: usize,
+    state_dim: usize,
+    /// Most rounds an episode may have.
+    episode_limit: u32,
+    open: HashMap<(u32, u64), Partial>,
+    orphans: HashSet<(u32, u64)>,
+    /// Messages that belonged to no open episode.
+    pub orphan_messages: u64,
+}
+
+impl Assembler {
+    pub fn new(obs_dim: usize, state_dim: usize, episode_limit: u32) -> Self {
+        Self {
+            obs_dim,
+            state_dim,
+            episode_limit,
+            open: HashMap::new(),
+            orphans: HashSet::new(),
+            orphan_messages: 0,
+        }
+    }
+
+    /// Episodes in progress.
+    pub fn open_episodes(&self) -> usize {
+        self.open.len()
+    }
+
+    /// Takes one validated message. A completed episode goes to `done`, a discarded one to
+    /// `discarded`. `lambda` is the learner's λ now (recorded at an episode's start).
+    pub fn push(
+        &mut self,
+        m: &Transition,
+        now: Instant,
+        lambda: f64,
+        done: &mut Vec<Completed>,
+        discarded: &mut Vec<Discarded>,
+    ) {
+        let key = (m.actor_id, m.episode_id);
+        if m.is_first() {
+            if let Some(old) = self.open.remove(&key) {
+                discarded.push(self.discard(key, old, Discard::Restarted));
+            }
+            self.orphans.remove(&key);
+            let p = Partial {
+                ep: Episode {
+                    len: 0,
+                    obs: Vec::new(),
+                    state: Vec::new(),
+                    avail: Vec::new(),
+                    actions: Vec::new(),
+                    reward: Vec::new(),
+                    jfi: Vec::new(),
+                    gini: Vec::new(),
+                    active: Vec::new(),
+                    terminated: false,
+                },
+                next_t: 0,
+                ended: false,
+                success: false,
+                ret: 0.0,
+                last_seen: now,
+                lambda_at_start: lambda,
+                policy_version: m.policy_version,
+                lambda_version: m.lambda_version,
+            };
+            self.open.insert(key, p);
+        }
+        let Some(mut p) = self.open.remove(&key) else {
+            self.orphan_messages += 1;
+            if self.orphans.len() >= MAX_ORPHAN_KEYS {
+                self.orphans.clear();
+            }
+            if m.is_last() {
+                // The fragment is over: count it once, at its end or at its first message.
+                if !self.orphans.remove(&key) {
+                    discarded.push(orphan(key, 1));
+                }
+            } else if self.orphans.insert(key) {
+                discarded.push(orphan(key, 1));
+            }
+            return;
+        };
+        if m.t != p.next_t {
+            discarded.push(self.discard(key, p, Discard::Gap));
+            // The rest of this episode is an orphan fragment; don't count it again.
+            if !m.is_last() {
+                self.orphans.insert(key);
+            }
+            return;
+        }
+        if p.ended && !m.is_last() {
+            discarded.push(self.discard(key, p, Discard::AfterEnd));
+            self.orphans.insert(key);
+            return;
+        }
+        if !p.ended && m.is_last() {
+            // validate() guarantees LAST carries an end flag, but the previous step did not.
+            discarded.push(self.discard(key, p, Discard::Gap));
+            return;
+        }
+        if !m.is_last() && p.next_t >= self.episode_limit {
+            discarded.push(self.discard(key, p, Discard::TooLong));
+            self.orphans.insert(key);
+            return;
+        }
+        p.last_seen = now;
+        self.observe(&mut p.ep, m);
+        if m.is_last() {
+            let ep = p.ep;
+            let played = Played {
+                ret: p.ret,
+                len: ep.len as u32,
+                success: p.success,
+                final_jfi: *ep.jfi.last().expect("an ended episode has a round"),
+            };
+            done.push(Completed {
+                actor_id: key.0,
+                episode_id: key.1,
+                episode: ep,
+                played,
+                lambda_at_start: p.lambda_at_start,
+                policy_version: p.policy_version,
+                lambda_version: p.lambda_version,
+            });
+            return;
+        }
+        // A step message: round t's actions and outcome.
+        let e = &mut p.ep;
+        e.len += 1;
+        e.actions.extend_from_slice(&m.actions);
+        e.reward.push(m.reward);
+        e.jfi.push(m.jfi);
+        e.gini.push(m.gini);
+        e.active.push(m.active());
+        // In-process sums the return round by round in the same order.
+        p.ret += m.reward;
+        if m.terminated() || m.truncated() {
+            p.ended = true;
+            p.success = m.success();
+            e.terminated = m.terminated();
+        }
+        p.next_t += 1;
+        self.open.insert(key, p);
+    }
+
+    /// Appends the observation step a message carries (before round `t`, or after the last).
+    fn observe(&self, e: &mut Episode, m: &Transition) {
+        for a in 0..N_AGENTS {
+            e.obs.extend_from_slice(&m.obs(a)[..self.obs_dim]);
+        }
+        for a in 0..N_AGENTS {
+            e.avail.extend((0..N_ACTIONS).map(|u| m.is_available(a, u)));
+        }
+        e.state.extend_from_slice(&m.state()[..self.state_dim]);
+    }
+
+    fn discard(&self, key: (u32, u64), p: Partial, reason: Discard) -> Discarded {
+        Discarded {
+            actor_id: key.0,
+            episode_id: key.1,
+            reason,
+            messages: p.next_t,
+        }
+    }
+
+    /// Discards every open episode of `actor_id` (its process died).
+    pub fn actor_gone(&mut self, actor_id: u32, discarded: &mut Vec<Discarded>) {
+        let keys: Vec<_> = self
+            .open
+            .keys()
+            .filter(|k| k.0 == actor_id)
+            .copied()
+            .collect();
+        for key in keys {
+            let p = self.open.remove(&key).expect("key listed above");
+            discarded.push(self.discard(key, p, Discard::ActorGone));
+        }
+    }
+
+    /// Discards open episodes with no message for `idle`. Call it only after the stream was
+    /// drained, so a message waiting in shared memory is not mistaken for silence.
+    pub fn expire(&mut self, now: Instant, idle: Duration, discarded: &mut Vec<Discarded>) {
+        let keys: Vec<_> = self
+            .open
+            .iter()
+            .filter(|(_, p)| now.saturating_duration_since(p.last_seen) >= idle)
+            .map(|(k, _)| *k)
+            .collect();
+        for key in keys {
+            let p = self.open.remove(&key).expect("key listed above");
+            discarded.push(self.discard(key, p, Discard::Timeout));
+        }
+    }
+
+    /// Pushes back the idle clock of every open episode (after the learner itself was busy
+    /// and did not read the stream, e.g. during an evaluation).
+    pub fn touch_all(&mut self, now: Instant) {
+        for p in self.open.values_mut() {
+            p.last_seen = now;
+        }
+    }
+}
+
+fn orphan(key: (u32, u64), messages: u32) -> Discarded {
+    Discarded {
+        actor_id: key.0,
+        episode_id: key.1,
+        reason: Discard::MissedStart,
+        messages,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fairgne_core::wire::{Dims, flags};
+
+    const DIMS: Dims = Dims {
+        obs_dim: 2,
+        state_dim: 6,
+    };
+
+    /// Message `t` of an episode of `len` rounds; round t's reward is t + 1, F = 0.1·(t+1).
+    fn msg(actor: u32, ep: u64, t: u32, len: u32) -> Transition {
+        let mut m = Transition::new(actor, ep, t, DIMS);
+        for a in 0..N_AGENTS {
+            let mut avail = [false; N_ACTIONS];
+            avail[0] = true;
+            avail[a + 1] = true;
+            m.set_avail(a, &avail);
+            m.obs_mut(a).fill((t * 10 + a as u32) as f32);
+        }
+        m.state_mut().fill(t as f32);
+        if t < len {
+            m.actions = [1, 2, 0];
+            m.reward = f64::from(t + 1);
+            m.jfi = 0.1 * f64::from(t + 1);
+            m.gini = 0.05;
+            m.set_flag(flags::ACTIVE, t > 0);
+        }
+        if t + 1 >= len {
+            m.set_flag(flags::TERMINATED, true);
+            m.set_flag(flags::SUCCESS, true);
+            m.jfi = 0.1 * f64::from(len);
+        }
+        if t == len {
+            m.set_flag(flags::LAST, true);
+        }
+        assert_eq!(m.validate(DIMS), Ok(()), "test message t={t}");
+        m
+    }
+
+    fn feed(a: &mut Assembler, ms: &[Transition]) -> (Vec<Completed>, Vec<Discarded>) {
+        let (mut done, mut gone) = (Vec::new(), Vec::new());
+        for m in ms {
+            a.push(m, Instant::now(), 0.5, &mut done, &mut gone);
+        }
+        (done, gone)
+    }
+
+    fn episode(actor: u32, ep: u64, len: u32) -> Vec<Transition> {
+        (0..=len).map(|t| msg(actor, ep, t, len)).collect()
+    }
+
+    #[test]
+    fn a_complete_episode_is_assembled_like_the_in_process_recorder() {
+        let mut a = Assembler::new(2, 6, 20);
+        let (done, gone) = feed(&mut a, &episode(3, 7, 2));
+        assert!(gone.is_empty());
+        assert_eq!(done.len(), 1);
+        let c = &done[0];
+        assert_eq!((c.actor_id, c.episode_id, c.lambda_at_start), (3, 7, 0.5));
+        let e = &c.episode;
+        assert_eq!(e.len, 2);
+        // 3 observation steps × 3 agents × 2 features; t=2, agent 1 → 21.
+        assert_eq!(e.obs.len(), 18);
+        assert_eq!(e.obs[2 * 6 + 2], 21.0);
+        assert_eq!(
+            e.state,
+            [0.0; 6]
+                .iter()
+                .chain(&[1.0; 6])
+                .chain(&[2.0; 6])
+                .copied()
+                .collect::<Vec<_>>()
+        );
+        assert_eq!(e.avail.len(), 3 * 3 * 10);
+        assert!(e.avail[0] && e.avail[1] && !e.avail[2] && e.avail[10 + 2]);
+        assert_eq!(e.actions, [1, 2, 0, 1, 2, 0]);
+        assert_eq!(e.reward, [1.0, 2.0]);
+        assert_eq!(e.active, [false, true]);
+        assert!(e.terminated);
+        assert_eq!(c.played.ret, 3.0);
+        assert_eq!(c.played.len, 2);
+        assert!(c.played.success);
+        assert_eq!(c.played.final_jfi, 0.2);
+        assert_eq!(a.open_episodes(), 0);
+    }
+
+    #[test]
+    fn interleaved_episodes_of_several_actors_assemble_independently() {
+        let mut a = Assembler::new(2, 6, 20);
+        let (e1, e2) = (episode(0, 1, 3), episode(1, 1, 2));
+        let mut ms = Vec::new();
+        for t in 0..4 {
+            ms.push(e1[t]);
+            if t < 3 {
+                ms.push(e2[t]);
+            }
+        }
+        let (done, gone) = feed(&mut a, &ms);
+        assert!(gone.is_empty());
+        let keys: Vec<_> = done.iter().map(|c| (c.actor_id, c.episode.len)).collect();
+        assert_eq!(keys, [(1, 2), (0, 3)]);
+    }
+
+    #[test]
+    fn gaps_restarts_and_missed_starts_are_discarded_and_counted_once() {
+        let mut a = Assembler::new(2, 6, 20);
+        let e = episode(0, 5, 4);
+        // t = 2 is lost: a gap; the rest of the episode is one fragment, not counted again.
+        let ms = [e[0], e[1], e[3], e[4]];
+        let (done, gone) = feed(&mut a, &ms);
+        assert!(done.is_empty());
+        assert_eq!(gone.len(), 1);
+        assert_eq!((gone[0].reason, gone[0].messages), (Discard::Gap, 2));
+        // A learner that joins mid-episode: one missed-start discard for the fragment.
+        let (done, gone) = feed(&mut a, &episode(1, 9, 3)[1..]);
+        assert!(done.is_empty());
+        assert_eq!(
+            gone.iter().map(|d| d.reason).collect::<Vec<_>>(),
+            [Discard::MissedStart]
+        );
+        // The gap's closing message and the fragment's three.
+        assert_eq!(a.orphan_messages, 1 + 3);
+        // The same key restarted at t = 0 before its end.
+        let e = episode(2, 1, 3);
+        let (done, gone) = feed(&mut a, &[e[0], e[1], e[0], e[1], e[2], e[3]]);
+        assert_eq!(
+            gone.iter().map(|d| d.reason).collect::<Vec<_>>(),
+            [Discard::Restarted]
+        );
+        assert_eq!(done.len(), 1);
+    }
+
+    #[test]
+    fn too_long_after_end_vanished_actors_and_timeouts_are_discarded() {
+        let mut a = Assembler::new(2, 6, 2);
+        // Limit 2 rounds: the third step is refused.
+        let long = episode(0, 1, 3);
+        let (done, gone) = feed(&mut a, &long);
+        assert!(done.is_empty());
+        assert_eq!(gone[0].reason, Discard::TooLong);
+        // A step after the ending step.
+        let mut a = Assembler::new(2, 6, 20);
+        let e = episode(0, 2, 2);
+        let mut extra = msg(0, 2, 2, 5);
+        extra.flags &= !flags::LAST;
+        let (_, gone) = feed(&mut a, &[e[0], e[1], extra]);
+        assert_eq!(gone[0].reason, Discard::AfterEnd);
+        // Actor 4 dies with two episodes open; actor 5's stays.
+        let (_, gone) = feed(&mut a, &[msg(4, 1, 0, 9), msg(4, 2, 0, 9), msg(5, 1, 0, 9)]);
+        assert!(gone.is_empty());
+        let mut gone = Vec::new();
+        a.actor_gone(4, &mut gone);
+        assert_eq!(gone.len(), 2);
+        assert!(
+            gone.iter()
+                .all(|d| d.reason == Discard::ActorGone && d.actor_id == 4)
+        );
+        assert_eq!(a.open_episodes(), 1);
+        // Quiet for longer than the timeout.
+        let later = Instant::now() + Duration::from_secs(10);
+        let mut gone = Vec::new();
+        a.expire(later, Duration::from_secs(60), &mut gone);
+        assert!(gone.is_empty());
+        a.expire(later, Duration::from_secs(5), &mut gone);
+        assert_eq!(gone.len(), 1);
+        assert_eq!((gone[0].actor_id, gone[0].reason), (5, Discard::Timeout));
+        // Its late messages are a fragment now.
+        let (done, gone) = feed(&mut a, &episode(5, 1, 9)[1..]);
+        assert!(done.is_empty());
+        assert_eq!(gone.len(), 1);
+    }
+}

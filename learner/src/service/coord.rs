@@ -1,0 +1,321 @@
+//! The learner's side of the dual coordinator: a `WatchLambda` subscription on a thread of
+//! its own (reconnecting with jittered exponential backoff), and, in lockstep mode, a
+//! synchronous `ReportEpisodes` of each completed episode.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::{Context as _, bail};
+use fairgne_core::dual::EpisodeSummary;
+use fairgne_core::rng::Rng;
+use fairgne_core::shm::StopFlag;
+use fairgne_proto::v1 as pb;
+use pb::dual_coordinator_client::DualCoordinatorClient;
+use tonic::transport::{Channel, Endpoint as TonicEndpoint};
+
+/// Where the coordinator is.
+#[derive(Debug, Clone)]
+pub enum Endpoint {
+    /// `http://host:port` (or `host:port`).
+    Url(String),
+    /// A file holding `host:port`, re-read at every connection attempt, so a coordinator
+    /// restarted on another port (port 0) is found again.
+    AddrFile(PathBuf),
+}
+
+impl Endpoint {
+    fn url(&self) -> anyhow::Result<String> {
+        let raw = match self {
+            Endpoint::Url(u) => u.clone(),
+            Endpoint::AddrFile(p) => std::fs::read_to_string(p)
+                .with_context(|| format!("reading the coordinator address from {}", p.display()))?
+                .trim()
+                .to_string(),
+        };
+        if raw.is_empty() {
+            bail!("empty coordinator address");
+        }
+        Ok(if raw.contains("://") {
+            raw
+        } else {
+            format!("http://{raw}")
+        })
+    }
+
+    async fn connect(&self) -> anyhow::Result<DualCoordinatorClient<Channel>> {
+        let url = self.url()?;
+        let channel = TonicEndpoint::from_shared(url.clone())
+            .with_context(|| format!("coordinator address {url:?}"))?
+            .connect_timeout(Duration::from_secs(2))
+            .tcp_nodelay(true)
+            .connect()
+            .await
+            .with_context(|| format!("connecting to the coordinator at {url}"))?;
+        Ok(DualCoordinatorClient::new(channel))
+    }
+}
+
+/// Jittered exponential backoff (linkerd2-proxy's `exp-backoff`): the n-th wait is uniform
+/// in [d/2, d] with d = min(max, base·2^n), so many clients that lost the same server do
+/// not come back in step.
+#[derive(Debug, Clone)]
+pub struct Backoff {
+    base: Duration,
+    max: Duration,
+    attempt: u32,
+    rng: Rng,
+}
+
+impl Backoff {
+    pub fn new(base: Duration, max: Duration, seed: u64) -> Self {
+        Self {
+            base,
+            max,
+            attempt: 0,
+            rng: Rng::seed_from_u64(seed),
+        }
+    }
+
+    pub fn next_delay(&mut self) -> Duration {
+        let exp = self
+            .base
+            .saturating_mul(1u32 << self.attempt.min(20))
+            .min(self.max);
+        self.attempt = self.attempt.saturating_add(1);
+        exp.mul_f64(0.5 + 0.5 * self.rng.next_f64())
+    }
+
+    pub fn reset(&mut self) {
+        self.attempt = 0;
+    }
+}
+
+/// The newest value of the multiplier the learner knows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LambdaView {
+    pub lambda: f64,
+    pub version: u64,
+    pub tau: f64,
+    pub updates: u64,
+}
+
+/// What the watcher thread shares with the training loop.
+#[derive(Debug, Default)]
+pub struct WatchShared {
+    pub latest: Mutex<Option<LambdaView>>,
+    pub connected: AtomicBool,
+    /// Connection attempts that failed or streams that broke.
+    pub reconnects: AtomicU64,
+}
+
+async fn sleep_unless_stopped(d: Duration, stop: &StopFlag) {
+    let deadline = tokio::time::Instant::now() + d;
+    while !stop.is_requested() && tokio::time::Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(20).min(d)).await;
+    }
+}
+
+/// Follows `WatchLambda` until `stop`, keeping the newest value in `shared`.
+pub fn spawn_watcher(
+    endpoint: Endpoint,
+    stop: StopFlag,
+    shared: Arc<WatchShared>,
+    seed: u64,
+) -> anyhow::Result<std::thread::JoinHandle<()>> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the coordinator client runtime")?;
+    std::thread::Builder::new()
+        .name("lambda-watch".to_string())
+        .spawn(move || {
+            rt.block_on(async move {
+                let mut backoff =
+                    Backoff::new(Duration::from_millis(100), Duration::from_secs(5), seed);
+                while !stop.is_requested() {
+                    match watch_once(&endpoint, &stop, &shared, &mut backoff).await {
+                        Ok(()) => {}
+                        Err(e) => {
+                            shared.connected.store(false, Ordering::Relaxed);
+                            shared.reconnects.fetch_add(1, Ordering::Relaxed);
+                            let wait = backoff.next_delay();
+                            tracing::warn!(error = %format!("{e:#}"), retry_in_ms = wait.as_millis() as u64, "lambda watch lost");
+                            sleep_unless_stopped(wait, &stop).await;
+                        }
+                    }
+                }
+                shared.connected.store(false, Ordering::Relaxed);
+            });
+        })
+        .context("spawning the lambda watcher")
+}
+
+async fn watch_once(
+    endpoint: &Endpoint,
+    stop: &StopFlag,
+    shared: &WatchShared,
+    backoff: &mut Backoff,
+) -> anyhow::Result<()> {
+    let mut client = endpoint.connect().await?;
+    let mut stream = client
+        .watch_lambda(pb::WatchLambdaRequest {})
+        .await
+        .context("WatchLambda")?
+        .into_inner();
+    loop {
+        if stop.is_requested() {
+            return Ok(());
+        }
+        let msg = tokio::select! {
+            m = stream.message() => m.context("WatchLambda stream")?,
+            _ = tokio::time::sleep(Duration::from_millis(100)) => continue,
+        };
+        let Some(u) = msg else {
+            bail!("the coordinator ended the stream");
+        };
+        if !(u.lambda.is_finite() && u.lambda >= 0.0 && u.tau > 0.0 && u.tau <= 1.0) {
+            tracing::warn!(
+                lambda = u.lambda,
+                tau = u.tau,
+                "ignoring an out-of-range lambda update"
+            );
+            continue;
+        }
+        if !shared.connected.swap(true, Ordering::Relaxed) {
+            tracing::info!(
+                lambda = u.lambda,
+                version = u.version,
+                "lambda watch connected"
+            );
+            backoff.reset();
+        }
+        let view = LambdaView {
+            lambda: u.lambda,
+            version: u.version,
+            tau: u.tau,
+            updates: u.updates,
+        };
+        *shared.latest.lock().unwrap_or_else(|e| e.into_inner()) = Some(view);
+    }
+}
+
+/// Synchronous episode reports for lockstep mode (called from the training thread).
+pub struct Reporter {
+    rt: tokio::runtime::Runtime,
+    endpoint: Endpoint,
+    client: Option<DualCoordinatorClient<Channel>>,
+    backoff: Backoff,
+    pub reconnects: u64,
+}
+
+impl Reporter {
+    pub fn new(endpoint: Endpoint, seed: u64) -> anyhow::Result<Self> {
+        Ok(Self {
+            rt: tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .context("starting the report runtime")?,
+            endpoint,
+            client: None,
+            backoff: Backoff::new(Duration::from_millis(100), Duration::from_secs(5), seed),
+            reconnects: 0,
+        })
+    }
+
+    /// Reports `ep` (idempotent: the actor reports the same (actor id, episode id), and
+    /// whichever arrives second is a duplicate) and returns (λ, version) after it, retrying
+    /// until it succeeds. `None` when `stop` was requested first.
+    pub fn report(&mut self, ep: &EpisodeSummary, stop: &StopFlag) -> Option<(f64, u64)> {
+        let req = pb::ReportEpisodesRequest {
+            episodes: vec![pb::EpisodeSummary {
+                actor_id: ep.actor_id.clone(),
+                episode_id: ep.episode_id,
+                disc_f_active: ep.disc_f_active,
+                disc_active: ep.disc_active,
+                final_jfi: ep.final_jfi,
+                success: ep.success,
+                ret: ep.ret,
+                length: ep.length,
+                lambda_version: ep.lambda_version,
+            }],
+        };
+        while !stop.is_requested() {
+            let result: anyhow::Result<pb::ReportEpisodesResponse> = self.rt.block_on(async {
+                if self.client.is_none() {
+                    self.client = Some(self.endpoint.connect().await?);
+                }
+                let client = self.client.as_mut().expect("connected above");
+                let reply = tokio::time::timeout(
+                    Duration::from_secs(10),
+                    client.report_episodes(req.clone()),
+                )
+                .await
+                .context("ReportEpisodes timed out")?
+                .context("ReportEpisodes")?;
+                Ok(reply.into_inner())
+            });
+            match result {
+                Ok(r) => {
+                    self.backoff.reset();
+                    return Some((r.lambda, r.version));
+                }
+                Err(e) => {
+                    // An INVALID_ARGUMENT would repeat forever; the summary is built from
+                    // validated transitions, so that is a bug worth a loud log, not a hang.
+                    self.client = None;
+                    self.reconnects += 1;
+                    let wait = self.backoff.next_delay();
+                    tracing::warn!(error = %format!("{e:#}"), retry_in_ms = wait.as_millis() as u64, "episode report failed");
+                    let deadline = std::time::Instant::now() + wait;
+                    while !stop.is_requested() && std::time::Instant::now() < deadline {
+                        std::thread::sleep(Duration::from_millis(20));
+                    }
+                }
+            }
+        }
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_doubles_within_jitter_caps_and_resets() {
+        let mut b = Backoff::new(Duration::from_millis(100), Duration::from_millis(1000), 7);
+        let bounds = [100, 200, 400, 800, 1000, 1000];
+        for hi in bounds {
+            let d = b.next_delay().as_secs_f64() * 1000.0;
+            assert!(
+                d >= hi as f64 / 2.0 - 1e-9 && d <= hi as f64 + 1e-9,
+                "{d} not in [{}, {hi}]",
+                hi / 2
+            );
+        }
+        b.reset();
+        let d = b.next_delay().as_millis();
+        assert!((50..=100).contains(&d), "{d}");
+    }
+
+    #[test]
+    fn endpoint_reads_the_address_file_each_time() {
+        let dir = std::env::temp_dir().join(format!("fairgne-learner-ep-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("addr");
+        std::fs::write(&f, "127.0.0.1:5000\n").unwrap();
+        let e = Endpoint::AddrFile(f.clone());
+        assert_eq!(e.url().unwrap(), "http://127.0.0.1:5000");
+        std::fs::write(&f, "127.0.0.1:6000").unwrap();
+        assert_eq!(e.url().unwrap(), "http://127.0.0.1:6000");
+        std::fs::write(&f, "").unwrap();
+        assert!(e.url().is_err());
+        assert_eq!(
+            Endpoint::Url("http://h:1".into()).url().unwrap(),
+            "http://h:1"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

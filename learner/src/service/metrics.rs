@@ -1,0 +1,323 @@
+//! The learner's counters and a minimal Prometheus text endpoint (`GET /metrics`) on a
+//! thread of its own: a blocking std listener is enough for one small page per scrape.
+
+use std::fmt::Write as _;
+use std::io::{Read as _, Write as _};
+use std::net::{SocketAddr, TcpListener};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::Context as _;
+use fairgne_core::shm::StopFlag;
+
+use super::assemble::Discard;
+
+/// Everything the endpoint shows; the training loop overwrites it as it goes.
+#[derive(Debug, Clone, Default)]
+pub struct Stats {
+    pub t_env: u64,
+    pub t_max: u64,
+    pub episodes: u64,
+    pub updates: u64,
+    pub evals: u64,
+    pub policy_version: u64,
+    pub policy_publications: u64,
+    pub lambda: f64,
+    pub lambda_version: u64,
+    pub tau: f64,
+    pub transitions_received: u64,
+    pub transitions_valid: u64,
+    pub transitions_invalid: u64,
+    pub handshakes_accepted: u64,
+    pub handshakes_refused: u64,
+    pub orphan_messages: u64,
+    pub discarded: [u64; Discard::ALL.len()],
+    pub open_episodes: u64,
+    pub queued_episodes: u64,
+    pub dead_actors: u64,
+    pub coordinator_connected: bool,
+    pub coordinator_reconnects: u64,
+    /// Seconds spent per activity of the training thread.
+    pub secs_update: f64,
+    pub secs_eval: f64,
+    pub secs_poll: f64,
+    pub secs_report: f64,
+    pub secs_checkpoint: f64,
+    pub secs_publish: f64,
+    pub secs_idle: f64,
+    /// Sum over trained episodes of (current policy seq − the seq they were played with).
+    pub policy_lag_sum: u64,
+    pub lambda_lag_sum: u64,
+    pub eval_success: f64,
+    pub eval_jfi: f64,
+    pub eval_constraint_sat: f64,
+    pub eval_kkt_sat: f64,
+    pub eval_return: f64,
+    pub wall_s: f64,
+    pub done: bool,
+}
+
+pub type Shared = Arc<Mutex<Stats>>;
+
+pub fn render(s: &Stats) -> String {
+    let mut out = String::new();
+    let mut metric = |name: &str, kind: &str, help: &str, samples: &[(String, f64)]| {
+        let _ = writeln!(out, "# HELP fairgne_learner_{name} {help}");
+        let _ = writeln!(out, "# TYPE fairgne_learner_{name} {kind}");
+        for (labels, v) in samples {
+            let _ = writeln!(out, "fairgne_learner_{name}{labels} {v}");
+        }
+    };
+    let one = |v: f64| [(String::new(), v)];
+    metric(
+        "t_env",
+        "counter",
+        "env steps of trained episodes",
+        &one(s.t_env as f64),
+    );
+    metric(
+        "t_max",
+        "gauge",
+        "env steps the run trains for",
+        &one(s.t_max as f64),
+    );
+    metric(
+        "episodes_total",
+        "counter",
+        "episodes trained on",
+        &one(s.episodes as f64),
+    );
+    metric(
+        "updates_total",
+        "counter",
+        "QMIX updates",
+        &one(s.updates as f64),
+    );
+    metric(
+        "evals_total",
+        "counter",
+        "evaluations done",
+        &one(s.evals as f64),
+    );
+    metric(
+        "policy_version",
+        "gauge",
+        "version of the newest published weights",
+        &one(s.policy_version as f64),
+    );
+    metric(
+        "policy_publications_total",
+        "counter",
+        "weights published",
+        &one(s.policy_publications as f64),
+    );
+    metric(
+        "lambda",
+        "gauge",
+        "multiplier the shaping uses now",
+        &one(s.lambda),
+    );
+    metric(
+        "lambda_version",
+        "gauge",
+        "version of that multiplier",
+        &one(s.lambda_version as f64),
+    );
+    metric(
+        "tau",
+        "gauge",
+        "fairness threshold the shaping uses",
+        &one(s.tau),
+    );
+    metric(
+        "transitions_total",
+        "counter",
+        "transition messages received, by validation outcome",
+        &[
+            ("{outcome=\"valid\"}".into(), s.transitions_valid as f64),
+            ("{outcome=\"invalid\"}".into(), s.transitions_invalid as f64),
+        ],
+    );
+    metric(
+        "handshakes_total",
+        "counter",
+        "actor handshakes, by outcome",
+        &[
+            (
+                "{outcome=\"accepted\"}".into(),
+                s.handshakes_accepted as f64,
+            ),
+            ("{outcome=\"refused\"}".into(), s.handshakes_refused as f64),
+        ],
+    );
+    metric(
+        "orphan_messages_total",
+        "counter",
+        "valid messages of no open episode",
+        &one(s.orphan_messages as f64),
+    );
+    let discarded: Vec<(String, f64)> = Discard::ALL
+        .iter()
+        .map(|d| {
+            (
+                format!("{{reason=\"{}\"}}", d.name()),
+                s.discarded[*d as usize] as f64,
+            )
+        })
+        .collect();
+    metric(
+        "episodes_discarded_total",
+        "counter",
+        "partial episodes thrown away, by reason",
+        &discarded,
+    );
+    metric(
+        "open_episodes",
+        "gauge",
+        "episodes being assembled",
+        &one(s.open_episodes as f64),
+    );
+    metric(
+        "queued_episodes",
+        "gauge",
+        "complete episodes waiting for an update",
+        &one(s.queued_episodes as f64),
+    );
+    metric(
+        "dead_actors_total",
+        "counter",
+        "actor nodes seen dead",
+        &one(s.dead_actors as f64),
+    );
+    metric(
+        "coordinator_connected",
+        "gauge",
+        "1 while the lambda watch is connected",
+        &one(if s.coordinator_connected { 1.0 } else { 0.0 }),
+    );
+    metric(
+        "coordinator_reconnects_total",
+        "counter",
+        "lost coordinator connections",
+        &one(s.coordinator_reconnects as f64),
+    );
+    metric(
+        "busy_seconds_total",
+        "counter",
+        "training-thread time by activity",
+        &[
+            ("{activity=\"update\"}".into(), s.secs_update),
+            ("{activity=\"eval\"}".into(), s.secs_eval),
+            ("{activity=\"poll\"}".into(), s.secs_poll),
+            ("{activity=\"report\"}".into(), s.secs_report),
+            ("{activity=\"checkpoint\"}".into(), s.secs_checkpoint),
+            ("{activity=\"publish\"}".into(), s.secs_publish),
+            ("{activity=\"idle\"}".into(), s.secs_idle),
+        ],
+    );
+    metric(
+        "policy_lag_sum",
+        "counter",
+        "sum of policy lag (publications) of trained episodes",
+        &one(s.policy_lag_sum as f64),
+    );
+    metric(
+        "lambda_lag_sum",
+        "counter",
+        "sum of lambda-version lag of trained episodes",
+        &one(s.lambda_lag_sum as f64),
+    );
+    metric(
+        "eval",
+        "gauge",
+        "last evaluation",
+        &[
+            ("{stat=\"success\"}".into(), s.eval_success),
+            ("{stat=\"jfi\"}".into(), s.eval_jfi),
+            ("{stat=\"constraint_sat\"}".into(), s.eval_constraint_sat),
+            ("{stat=\"kkt_sat\"}".into(), s.eval_kkt_sat),
+            ("{stat=\"return\"}".into(), s.eval_return),
+        ],
+    );
+    metric(
+        "wall_seconds",
+        "gauge",
+        "wall time of the run",
+        &one(s.wall_s),
+    );
+    metric(
+        "done",
+        "gauge",
+        "1 once the run reached t_max",
+        &one(if s.done { 1.0 } else { 0.0 }),
+    );
+    out
+}
+
+/// Binds `addr` and serves `render(stats)` until `stop`; returns the bound address.
+pub fn serve(addr: SocketAddr, stats: Shared, stop: StopFlag) -> anyhow::Result<SocketAddr> {
+    let listener =
+        TcpListener::bind(addr).with_context(|| format!("binding metrics address {addr}"))?;
+    let bound = listener
+        .local_addr()
+        .context("reading the metrics address")?;
+    listener.set_nonblocking(true).context("metrics listener")?;
+    std::thread::Builder::new()
+        .name("metrics".to_string())
+        .spawn(move || {
+            while !stop.is_requested() {
+                match listener.accept() {
+                    Ok((mut conn, _)) => {
+                        let _ = conn.set_nonblocking(false);
+                        let _ = conn.set_read_timeout(Some(Duration::from_secs(2)));
+                        let mut buf = [0u8; 2048];
+                        let n = conn.read(&mut buf).unwrap_or(0);
+                        let req = String::from_utf8_lossy(&buf[..n]);
+                        let (status, body) = if req.starts_with("GET /metrics") {
+                            let s = stats.lock().unwrap_or_else(|e| e.into_inner()).clone();
+                            ("200 OK", render(&s))
+                        } else {
+                            ("404 Not Found", "not found: try /metrics\n".to_string())
+                        };
+                        let _ = write!(
+                            conn,
+                            "HTTP/1.1 {status}\r\ncontent-type: text/plain; version=0.0.4\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}",
+                            body.len()
+                        );
+                    }
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                        std::thread::sleep(Duration::from_millis(20));
+                    }
+                    Err(e) => {
+                        tracing::warn!(error = %e, "metrics accept failed");
+                        std::thread::sleep(Duration::from_millis(100));
+                    }
+                }
+            }
+        })
+        .context("spawning the metrics thread")?;
+    Ok(bound)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn render_names_every_discard_reason_and_the_counters() {
+        let mut s = Stats {
+            t_env: 1234,
+            lambda: 0.25,
+            ..Stats::default()
+        };
+        s.discarded[Discard::ActorGone as usize] = 2;
+        let text = render(&s);
+        assert!(text.contains("fairgne_learner_t_env 1234\n"), "{text}");
+        assert!(text.contains("fairgne_learner_lambda 0.25\n"));
+        assert!(
+            text.contains("fairgne_learner_episodes_discarded_total{reason=\"actor_gone\"} 2\n")
+        );
+        assert!(text.contains("fairgne_learner_episodes_discarded_total{reason=\"timeout\"} 0\n"));
+        assert!(text.contains("# TYPE fairgne_learner_updates_total counter\n"));
+    }
+}
