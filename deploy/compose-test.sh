@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # DRAFT — not executable on purpose (.ci/run calls this file only when it is executable):
-# it cannot pass until fairgne-learner and fairgne-actor exist. Before `chmod +x`:
-#   * check the learner's and actor's flags in deploy/docker-compose.yml against their
-#     --help (written from the issue, before the binaries existed);
-#   * check LEARNER_UPDATES_METRIC below against the learner's /metrics;
+# it cannot pass until fairgne-actor exists. Before `chmod +x`:
+#   * check the actor's flags in deploy/docker-compose.yml against `fairgne-actor --help`
+#     (written before the binary existed; the learner's are checked, and the learner runs
+#     healthy in the stack with this file's config);
 #   * run it by hand twice, once with a deliberate failure, and look for leftovers.
 #
 # The compose cluster, for real: builds the image offline, brings the stack up, waits until

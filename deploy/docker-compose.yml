@@ -7,6 +7,7 @@
 # (`up --build` rebuilds it). Settings, from the environment or a .env file:
 #   FAIRGNE_ACTORS   number of actor containers                         [2]
 #                    (or `up --scale actor=N`, also on a running stack)
+#   FAIRGNE_MAX_ACTORS most actors at once, sizes the iceoryx2 services   [16]
 #   FAIRGNE_CONFIG   training config: absolute, or ./-relative to deploy/ [./configs/fair-gne-tau-0.85.toml]
 #   FAIRGNE_RUN      run folder name inside the `runs` volume           [default]
 #   FAIRGNE_IMAGE    image                                              [fairgne:latest]
@@ -37,6 +38,15 @@
 
 x-service: &service
   image: ${FAIRGNE_IMAGE:-fairgne:latest}
+  # On every service, not only one: docker-compose 1.x would otherwise try to *pull* the
+  # image for the first service it creates. Once one service has built it, the others find
+  # it present.
+  build:
+    context: ..
+    dockerfile: deploy/Dockerfile
+    args:
+      RUST_IMAGE: ${RUST_IMAGE:-rust:1.95-slim-bookworm}
+      RUNTIME_IMAGE: ${RUNTIME_IMAGE:-debian:bookworm-slim}
   # tini as PID 1: forwards SIGTERM to the service and reaps children.
   init: true
   restart: on-failure
@@ -74,12 +84,6 @@ services:
 
   dual-coordinator:
     <<: *service
-    build:
-      context: ..
-      dockerfile: deploy/Dockerfile
-      args:
-        RUST_IMAGE: ${RUST_IMAGE:-rust:1.95-slim-bookworm}
-        RUNTIME_IMAGE: ${RUNTIME_IMAGE:-debian:bookworm-slim}
     # The [dual] table of the training config (τ, η, λ_max, ...) becomes the coordinator's
     # config, so the one mounted file decides for every service.
     command:
@@ -118,6 +122,8 @@ services:
       - --coordinator=http://dual-coordinator:50051
       # 0.0.0.0 for the same reason as the coordinator's address; not published by default.
       - --metrics-addr=0.0.0.0:9101
+      # Sizes the iceoryx2 services; the actors pass the same (they must match).
+      - --max-actors=${FAIRGNE_MAX_ACTORS:-16}
       # A restart (restart: on-failure) runs this same command: continue from the last
       # checkpoint in the run folder, or start fresh when there is none.
       - --resume
@@ -148,10 +154,17 @@ services:
       # restarted learner goes away and comes back under them).
       learner:
         condition: service_started
+    # Every replica runs this one command, so each derives its actor id (a u32) from its
+    # hostname: the container id, distinct per container and kept across its restarts.
     command:
-      - fairgne-actor
-      - --config=/etc/fairgne/config.toml
-      - --coordinator=http://dual-coordinator:50051
+      - bash
+      - -c
+      - >-
+        exec fairgne-actor
+        --actor-id="$$((16#$${HOSTNAME:0:8}))"
+        --config=/etc/fairgne/config.toml
+        --coordinator=http://dual-coordinator:50051
+        --max-actors=${FAIRGNE_MAX_ACTORS:-16}
     volumes:
       - *config
       - *iceoryx2

@@ -135,11 +135,11 @@ cp deploy/image/* "$ctx/image/"
 revision=$(git -C "$repo" describe --always --dirty 2>/dev/null || echo unknown)
 log "docker build -f deploy/Dockerfile.runtime --build-arg RUNTIME_IMAGE=$base -t $image"
 previous=$(docker image inspect --format '{{.Id}}' "$image" 2>/dev/null || true)
-docker build --quiet -f deploy/Dockerfile.runtime \
+docker build -f deploy/Dockerfile.runtime \
   --build-arg "RUNTIME_IMAGE=$base" \
   --label "org.opencontainers.image.revision=$revision" \
   --label "org.opencontainers.image.base.name=$base" \
-  -t "$image" "$ctx" >/dev/null
+  -t "$image" "$ctx"
 # Re-runs would otherwise pile up the untagged images they replace.
 if [[ -n $previous && $previous != "$(docker image inspect --format '{{.Id}}' "$image")" ]] &&
   [[ $(docker image inspect --format '{{len .RepoTags}}' "$previous" 2>/dev/null) == 0 ]]; then
@@ -157,10 +157,11 @@ for b in "${bins[@]}"; do
   fi
 done
 log "in the image: all ${#bins[@]} binaries link"
-# fairgne-learner and fairgne-actor join this list once they parse flags.
-for b in fairgne-dual-coordinator fairgne; do
-  out=$(docker run --rm --network none "$image" "$b" --version 2>&1) ||
-    die "$b --version failed inside $image: $out"
+# fairgne-actor joins this list once it parses flags.
+# stdout only: iceoryx2 warns on stderr that it runs without a config file.
+for b in fairgne-dual-coordinator fairgne-learner fairgne; do
+  out=$(docker run --rm --network none "$image" "$b" --version 2>"$cache/smoke.err") ||
+    die "$b --version failed inside $image: $out $(cat "$cache/smoke.err")"
   log "in the image: $out"
 done
 size=$(docker image inspect --format '{{.Size}}' "$image")
