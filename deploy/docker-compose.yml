@@ -84,8 +84,8 @@ services:
 
   dual-coordinator:
     <<: *service
-    # The [dual] table of the training config (τ, η, λ_max, ...) becomes the coordinator's
-    # config, so the one mounted file decides for every service.
+    # The training config's [dual] table (τ, η, λ_max, ...) and [run] kkt_epsilon become
+    # the coordinator's settings, so the one mounted file decides for every service.
     command:
       - fairgne-coordinator-from-config
       - /etc/fairgne/config.toml
@@ -172,9 +172,10 @@ services:
 volumes:
   runs:
   coordinator-state:
-  # iceoryx2's node and service files must vanish together with /dev/shm (a fresh /dev/shm
-  # next to stale service files is a corrupted service), so this volume is a tmpfs: docker
-  # mounts it while any container uses it (`shm` always does) and it is empty on the next up.
+  # iceoryx2's node and service files must vanish together with /dev/shm (after a `down`,
+  # stale files would describe segments that no longer exist), so this volume is a tmpfs:
+  # docker mounts it while any container uses it (`shm` always does), and it starts empty
+  # on the next `up`.
   iceoryx2:
     driver: local
     driver_opts:
