@@ -1,6 +1,334 @@
-//! fairgne-actor (skeleton: the service is built by a later issue).
+//! `fairgne-actor`: hospital rollouts with the learner's newest weights, every step streamed
+//! to the learner over iceoryx2, every episode's constraint summary reported to the dual
+//! coordinator.
+//!
+//! Threads: the rollout (it owns the iceoryx2 ports, which are not `Send`), the dead-node
+//! cleanup, and a small tokio runtime for signals, the `WatchLambda` stream and the
+//! reporter. A SIGINT/SIGTERM stops the rollout (also out of a send blocked on a full
+//! buffer), then the reporter gets `--flush-timeout-ms` to deliver what is queued.
 
-fn main() -> std::process::ExitCode {
-    eprintln!("fairgne-actor: not built yet (see the open issues)");
-    std::process::ExitCode::from(2)
+mod config;
+mod coordinator;
+mod rollout;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use anyhow::{Context as _, bail};
+use clap::Parser;
+use fairgne_core::shm::{self, ShmConfig, StopFlag};
+
+use crate::config::ActorConfig;
+use crate::coordinator::{Endpoint, ReportOptions, ReportQueue};
+use crate::rollout::{RolloutOptions, Stats};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, Parser)]
+#[command(name = "fairgne-actor", version, about)]
+struct Args {
+    /// This actor's id (its iceoryx2 node is `fairgne-actor-ID`, its coordinator id
+    /// `actor-ID`).
+    #[arg(long, env = "FAIRGNE_ACTOR_ID")]
+    actor_id: u32,
+    /// The run's training config (TOML); the actor reads `[scenario]`, `run.seed` and
+    /// `dual.gamma`.
+    #[arg(long, env = "FAIRGNE_ACTOR_CONFIG")]
+    config: Option<PathBuf>,
+    /// A scenario file (bare, or with a `[scenario]` table) replacing the config's.
+    #[arg(long, env = "FAIRGNE_ACTOR_SCENARIO")]
+    scenario: Option<PathBuf>,
+    /// Seed of the acting streams [default: the config's run.seed, else 1].
+    #[arg(long, env = "FAIRGNE_ACTOR_SEED")]
+    seed: Option<u64>,
+    /// Environments stepped by this process, round-robin.
+    #[arg(long, default_value_t = 1, env = "FAIRGNE_ACTOR_ENVS")]
+    envs: u32,
+    /// The coordinator's gRPC address (`http://host:port` or `host:port`).
+    #[arg(
+        long,
+        env = "FAIRGNE_ACTOR_COORDINATOR",
+        conflicts_with = "coordinator_addr_file"
+    )]
+    coordinator: Option<String>,
+    /// A file holding the coordinator's address, read again at every reconnection.
+    #[arg(long, env = "FAIRGNE_ACTOR_COORDINATOR_ADDR_FILE")]
+    coordinator_addr_file: Option<PathBuf>,
+    /// A file holding the coordinator's bearer token (for `ReportEpisodes`).
+    #[arg(long, env = "FAIRGNE_ACTOR_AUTH_TOKEN_FILE")]
+    auth_token_file: Option<PathBuf>,
+    /// iceoryx2 service-name prefix shared by the run's actors and learner.
+    #[arg(
+        long,
+        alias = "service-prefix",
+        default_value = "fairgne",
+        env = "FAIRGNE_SHM_PREFIX"
+    )]
+    shm_prefix: String,
+    /// Actors the run's services are sized for (must match the learner's).
+    #[arg(long, default_value_t = 16, env = "FAIRGNE_MAX_ACTORS")]
+    max_actors: usize,
+    /// After each episode, wait for weights newer than the ones it was played with (one
+    /// actor, one environment: a seeded run then matches the in-process one). The learner
+    /// reports lockstep episodes itself, so the actor does not.
+    #[arg(long)]
+    lockstep: bool,
+    /// Stop after this many finished episodes.
+    #[arg(long)]
+    max_episodes: Option<u64>,
+    /// The first episode id [default: microseconds since the Unix epoch at start, so a
+    /// restarted actor never reuses an id: ids count up by one per episode, and an actor
+    /// finishes far fewer than one episode per microsecond].
+    #[arg(long)]
+    episode_id_base: Option<u64>,
+    /// Most summaries per `ReportEpisodes` call.
+    #[arg(long, default_value_t = 64)]
+    report_batch: usize,
+    /// Most summaries held while the coordinator is away (the oldest are dropped beyond).
+    #[arg(long, default_value_t = 100_000)]
+    report_buffer: usize,
+    /// On shutdown, how long queued summaries may still be delivered.
+    #[arg(long, default_value_t = 5000)]
+    flush_timeout_ms: u64,
+    /// Seconds between status log lines (0: none).
+    #[arg(long, default_value_t = 10)]
+    status_every_s: u64,
+    /// Log format on stderr.
+    #[arg(long, value_enum, default_value = "text", env = "FAIRGNE_LOG_FORMAT")]
+    log_format: LogFormat,
+}
+
+fn init_tracing(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let b = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = match format {
+        LogFormat::Text => b.try_init(),
+        LogFormat::Json => b.json().try_init(),
+    };
+}
+
+fn check_args(a: &Args) -> anyhow::Result<()> {
+    if !(1..=64).contains(&a.envs) {
+        bail!("--envs must be in 1..=64, got {}", a.envs);
+    }
+    if a.lockstep && a.envs != 1 {
+        bail!("--lockstep needs --envs 1, got {}", a.envs);
+    }
+    if !(1..=1024).contains(&a.report_batch) {
+        bail!("--report-batch must be in 1..=1024, got {}", a.report_batch);
+    }
+    if a.report_buffer == 0 {
+        bail!("--report-buffer must be at least 1");
+    }
+    if a.max_episodes == Some(0) {
+        bail!("--max-episodes must be at least 1");
+    }
+    Ok(())
+}
+
+async fn on_signal(stop: StopFlag) {
+    use tokio::signal::unix::{SignalKind, signal};
+    let (Ok(mut term), Ok(mut int)) = (
+        signal(SignalKind::terminate()),
+        signal(SignalKind::interrupt()),
+    ) else {
+        tracing::error!("cannot listen for SIGTERM/SIGINT");
+        return;
+    };
+    let name = tokio::select! {
+        _ = term.recv() => "SIGTERM",
+        _ = int.recv() => "SIGINT",
+    };
+    tracing::info!(signal = name, "shutting down");
+    stop.request();
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    check_args(&args)?;
+    let cfg = ActorConfig::load(args.config.as_deref(), args.scenario.as_deref())?;
+    let seed = args.seed.unwrap_or(cfg.seed);
+    let shm_cfg = ShmConfig {
+        prefix: args.shm_prefix.clone(),
+        max_actors: args.max_actors,
+        ..ShmConfig::default()
+    };
+    shm_cfg.validate().context("transport settings")?;
+    let endpoint = match (&args.coordinator, &args.coordinator_addr_file) {
+        (Some(u), _) => Some(Endpoint::Url(u.clone())),
+        (None, Some(p)) => Some(Endpoint::AddrFile(p.clone())),
+        (None, None) => None,
+    };
+    let token = match &args.auth_token_file {
+        Some(p) => Some(
+            std::fs::read_to_string(p)
+                .with_context(|| format!("reading the auth token from {}", p.display()))?
+                .trim()
+                .to_string(),
+        ),
+        None => None,
+    };
+    if endpoint.is_none() {
+        tracing::warn!("no coordinator given: λ version 0, no episode reports");
+    }
+    let episode_id_base = args.episode_id_base.unwrap_or_else(|| {
+        SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map(|d| d.as_micros() as u64)
+            .unwrap_or(0)
+    });
+    let report = endpoint.is_some() && !args.lockstep;
+    let opts = RolloutOptions {
+        actor_id: args.actor_id,
+        envs: args.envs,
+        seed,
+        scenario: cfg.scenario,
+        shm: shm_cfg.clone(),
+        lockstep: args.lockstep,
+        max_episodes: args.max_episodes,
+        episode_id_base,
+        gamma: cfg.gamma,
+        wait_for_lambda: endpoint.is_some(),
+        report,
+    };
+    tracing::info!(
+        actor_id = args.actor_id,
+        envs = args.envs,
+        seed,
+        prefix = %shm_cfg.prefix,
+        lockstep = args.lockstep,
+        episode_id_base,
+        "fairgne-actor starting"
+    );
+
+    let stop = StopFlag::new();
+    let stats = Arc::new(Stats::default());
+    let queue = Arc::new(ReportQueue::new(args.report_buffer));
+    let (lambda_tx, lambda_rx) = tokio::sync::watch::channel(None);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .context("starting the tokio runtime")?;
+    let _cleaner = shm::spawn_cleaner(shm_cfg.cleanup_interval(), stop.clone(), |dead| {
+        tracing::info!(nodes = ?dead.names, cleaned = dead.cleaned, failed = dead.failed, "dead iceoryx2 nodes cleaned up");
+    })
+    .context("starting the cleanup thread")?;
+    let rollout = {
+        let (stop, queue, stats) = (stop.clone(), queue.clone(), stats.clone());
+        std::thread::Builder::new()
+            .name("rollout".into())
+            .spawn(move || rollout::run(opts, stop, lambda_rx, queue, stats))
+            .context("starting the rollout thread")?
+    };
+    // The rollout thread is per-process seeded; the network tasks' jitter need not be.
+    let jitter_seed = seed ^ (u64::from(args.actor_id) << 32) ^ episode_id_base;
+    rt.block_on(async {
+        tokio::spawn(on_signal(stop.clone()));
+        if let Some(ep) = endpoint.clone() {
+            tokio::spawn(coordinator::watch_lambda(
+                ep,
+                lambda_tx,
+                stop.clone(),
+                jitter_seed,
+            ));
+        }
+        let reporter = report.then(|| {
+            tokio::spawn(coordinator::report(
+                endpoint.clone().expect("a reporter has a coordinator"),
+                queue.clone(),
+                ReportOptions {
+                    batch: args.report_batch,
+                    flush_timeout: Duration::from_millis(args.flush_timeout_ms),
+                    token,
+                },
+                stop.clone(),
+                jitter_seed.wrapping_add(1),
+            ))
+        });
+        if args.status_every_s > 0 {
+            let (stats, queue, stop) = (stats.clone(), queue.clone(), stop.clone());
+            let every = Duration::from_secs(args.status_every_s);
+            tokio::spawn(async move {
+                let mut last = (std::time::Instant::now(), 0u64);
+                while !stop.is_requested() {
+                    tokio::time::sleep(every).await;
+                    let steps = stats.steps.load(Ordering::Relaxed);
+                    let dt = last.0.elapsed().as_secs_f64().max(1e-9);
+                    let (delivered, dropped, refused) = queue.counts();
+                    tracing::info!(
+                        steps,
+                        steps_per_s = ((steps - last.1) as f64 / dt).round(),
+                        episodes = stats.episodes.load(Ordering::Relaxed),
+                        policy_version = stats.policy_version.load(Ordering::Relaxed),
+                        abandoned = stats.abandoned.load(Ordering::Relaxed),
+                        undelivered = stats.undelivered.load(Ordering::Relaxed),
+                        reports_queued = queue.len(),
+                        reports_delivered = delivered,
+                        reports_dropped = dropped,
+                        reports_refused = refused,
+                        "status"
+                    );
+                    last = (std::time::Instant::now(), steps);
+                }
+            });
+        }
+        // Wait for the rollout without holding a runtime worker.
+        let (done_tx, done_rx) = tokio::sync::oneshot::channel();
+        std::thread::spawn(move || {
+            let _ = done_tx.send(rollout.join());
+        });
+        let rollout_result = match done_rx.await {
+            Ok(Ok(r)) => r,
+            Ok(Err(_)) => Err(anyhow::anyhow!("the rollout thread panicked")),
+            Err(_) => Err(anyhow::anyhow!("lost the rollout thread")),
+        };
+        // Whatever ended the rollout ends the rest; the reporter flushes first.
+        stop.request();
+        let report_result = match reporter {
+            Some(h) => h
+                .await
+                .unwrap_or_else(|e| Err(anyhow::anyhow!("reporter task: {e}"))),
+            None => Ok(()),
+        };
+        let (delivered, dropped, refused) = queue.counts();
+        tracing::info!(
+            steps = stats.steps.load(Ordering::Relaxed),
+            episodes = stats.episodes.load(Ordering::Relaxed),
+            reports_delivered = delivered,
+            reports_dropped = dropped,
+            reports_refused = refused,
+            reports_undelivered = queue.len(),
+            "fairgne-actor stopped"
+        );
+        rollout_result.and(report_result)
+    })
+}
+
+fn main() -> ExitCode {
+    // Before tokio registers its signal handlers: see `shm::claim_signals_first`.
+    if let Err(e) = shm::claim_signals_first() {
+        eprintln!("fairgne-actor: {e}");
+        return ExitCode::FAILURE;
+    }
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+    let args = Args::parse();
+    init_tracing(args.log_format);
+    match run(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!(error = %format!("{e:#}"), "fairgne-actor failed");
+            eprintln!("fairgne-actor: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
 }

@@ -324,9 +324,16 @@ fn check_header(magic: u32, expected: u32, version: u32) -> Result<(), WireError
 }
 
 fn check_finite(field: &'static str, values: &[f32]) -> Result<(), WireError> {
-    match values.iter().position(|v| !v.is_finite()) {
-        Some(index) => Err(WireError::NonFinite { field, index }),
-        None => Ok(()),
+    // Branch-free over the whole slice (the compiler vectorises it: this runs on every
+    // received message); the index is looked for only on failure. NaN and ±inf are exactly
+    // the values whose exponent bits are all ones.
+    const EXP: u32 = 0x7f80_0000;
+    let bad = values
+        .iter()
+        .fold(false, |acc, v| acc | (v.to_bits() & EXP == EXP));
+    match bad.then(|| values.iter().position(|v| !v.is_finite())) {
+        Some(Some(index)) => Err(WireError::NonFinite { field, index }),
+        _ => Ok(()),
     }
 }
 

@@ -1,0 +1,523 @@
+//! Actor → learner transport: transitions per second and one-way latency of the real
+//! `wire::Transition` over iceoryx2 (`core::shm`, lossless settings, with the learner's copy
+//! and validation) against the same content over a tonic gRPC client stream on loopback
+//! (`proto/fairgne/v1/bench.proto`, with encoding, decoding and the same validation), in one
+//! run. The receiver ("learner") is a second process: this binary re-executed.
+//!
+//! ```text
+//! cargo bench -p fairgne-actor --bench transport [-- --n 200000 --latency-n 20000 --rate 10000 --reps 3]
+//! ```
+//!
+//! * throughput: the sender pushes `--n` messages as fast as it can; rate = n / (first
+//!   send → last receive);
+//! * latency: the sender paces `--latency-n` messages at `--rate` per second; each carries
+//!   its send time (CLOCK_REALTIME ns, in the `episode_id` field, which the receiver does
+//!   not otherwise need here), the receiver subtracts it from its receive time.
+//!
+//! The iceoryx2 receiver busy-polls (as a learner between updates does); the gRPC receiver
+//! is tokio's event-driven stream.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{Context, Result, bail};
+use fairgne_core::shm::{self, ShmConfig, StopFlag, TransitionPublisher, TransitionSubscriber};
+use fairgne_core::wire::{Dims, MAX_OBS, N_ACTIONS, N_AGENTS, Transition};
+use fairgne_hospital::{Hospital, Scenario};
+use fairgne_proto::v1::transition_bench_client::TransitionBenchClient;
+use fairgne_proto::v1::transition_bench_server::{TransitionBench, TransitionBenchServer};
+use fairgne_proto::v1::{StreamSummary, TransitionMsg};
+
+fn now_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+fn dims() -> Dims {
+    let s = Scenario::default();
+    Dims::new(s.obs_dim(), s.state_dim()).expect("the default scenario fits the wire")
+}
+
+/// 64 real transitions from hospital rounds under a fixed pseudo-random masked policy.
+fn sample_messages() -> Vec<Transition> {
+    let scenario = Scenario::default();
+    let d = dims();
+    let mut env = Hospital::new(scenario).expect("default scenario");
+    let mut rng = fairgne_core::rng::Rng::seed_from_u64(7);
+    let mut out = Vec::new();
+    let mut episode = 0;
+    while out.len() < 64 {
+        let mut m = Transition::new(1, episode, env.t(), d);
+        for a in 0..N_AGENTS {
+            env.write_obs(a, m.obs_mut(a));
+            m.set_avail(a, &env.avail_actions(a));
+        }
+        env.write_state(m.state_mut());
+        let mut actions = [0usize; N_AGENTS];
+        for (a, act) in actions.iter_mut().enumerate() {
+            *act = rng.choose_set(&env.avail_actions(a)).unwrap_or(0);
+            m.actions[a] = *act as u8;
+        }
+        let o = env.step(actions).expect("valid actions");
+        m.reward = o.reward;
+        m.jfi = o.jfi;
+        m.gini = o.gini;
+        m.workloads = o.workloads;
+        m.set_flag(fairgne_core::wire::flags::ACTIVE, o.active());
+        m.set_flag(fairgne_core::wire::flags::TERMINATED, o.terminated);
+        m.set_flag(fairgne_core::wire::flags::TRUNCATED, o.truncated);
+        m.set_flag(fairgne_core::wire::flags::SUCCESS, o.success);
+        out.push(m);
+        if o.done() {
+            env.reset();
+            episode += 1;
+        }
+    }
+    out
+}
+
+fn to_msg(m: &Transition) -> TransitionMsg {
+    let od = m.obs_dim as usize;
+    let mut obs = Vec::with_capacity(N_AGENTS * od);
+    for a in 0..N_AGENTS {
+        obs.extend_from_slice(m.obs(a));
+    }
+    TransitionMsg {
+        magic: m.magic,
+        schema_version: m.schema_version,
+        episode_id: m.episode_id,
+        policy_version: m.policy_version,
+        lambda_version: m.lambda_version,
+        reward: m.reward,
+        jfi: m.jfi,
+        gini: m.gini,
+        actor_id: m.actor_id,
+        t: m.t,
+        flags: m.flags,
+        obs_dim: m.obs_dim,
+        state_dim: m.state_dim,
+        env_index: m.env_index,
+        workloads: m.workloads.to_vec(),
+        actions: m.actions.to_vec(),
+        avail: m.avail.iter().flatten().copied().collect(),
+        obs,
+        state: m.state().to_vec(),
+    }
+}
+
+fn from_msg(p: &TransitionMsg, expect: Dims) -> Result<Transition> {
+    let od = p.obs_dim as usize;
+    if od != expect.obs_dim
+        || p.obs.len() != N_AGENTS * od
+        || p.state.len() != expect.state_dim
+        || p.actions.len() != N_AGENTS
+        || p.avail.len() != N_AGENTS * N_ACTIONS
+        || p.workloads.len() != N_AGENTS
+    {
+        bail!("wrong lengths");
+    }
+    let mut m = Transition::new(p.actor_id, p.episode_id, p.t, expect);
+    m.magic = p.magic;
+    m.schema_version = p.schema_version;
+    m.policy_version = p.policy_version;
+    m.lambda_version = p.lambda_version;
+    m.reward = p.reward;
+    m.jfi = p.jfi;
+    m.gini = p.gini;
+    m.flags = p.flags;
+    m.env_index = p.env_index;
+    m.workloads.copy_from_slice(&p.workloads);
+    m.actions.copy_from_slice(&p.actions);
+    for a in 0..N_AGENTS {
+        m.avail[a].copy_from_slice(&p.avail[a * N_ACTIONS..(a + 1) * N_ACTIONS]);
+        m.obs[a][..od].copy_from_slice(&p.obs[a * od..(a + 1) * od]);
+    }
+    m.state_mut().copy_from_slice(&p.state);
+    debug_assert!(od <= MAX_OBS);
+    m.validate(expect)?;
+    Ok(m)
+}
+
+/// What a receiver measured.
+#[derive(Debug, Clone, Copy)]
+struct Measured {
+    count: u64,
+    first_send_ns: u64,
+    last_recv_ns: u64,
+    p50_ns: u64,
+    p99_ns: u64,
+}
+
+impl Measured {
+    fn rate(&self) -> f64 {
+        self.count as f64 / ((self.last_recv_ns - self.first_send_ns) as f64 * 1e-9)
+    }
+}
+
+/// Latency bookkeeping on the receiving side.
+struct Recorder {
+    lat: Vec<u64>,
+    first_send: u64,
+    last_recv: u64,
+}
+
+impl Recorder {
+    fn new(n: usize) -> Self {
+        Self {
+            lat: Vec::with_capacity(n),
+            first_send: u64::MAX,
+            last_recv: 0,
+        }
+    }
+
+    fn record(&mut self, sent_ns: u64) {
+        let now = now_ns();
+        self.first_send = self.first_send.min(sent_ns);
+        self.last_recv = now;
+        self.lat.push(now.saturating_sub(sent_ns));
+    }
+
+    fn line(mut self) -> String {
+        self.lat.sort_unstable();
+        let n = self.lat.len();
+        let pick = |q: usize| {
+            self.lat
+                .get((n * q / 100).min(n.saturating_sub(1)))
+                .copied()
+        };
+        format!(
+            "result {} {} {} {} {}",
+            n,
+            self.first_send,
+            self.last_recv,
+            pick(50).unwrap_or(0),
+            pick(99).unwrap_or(0)
+        )
+    }
+}
+
+fn parse_result(line: &str) -> Result<Measured> {
+    let v: Vec<u64> = line
+        .split_whitespace()
+        .map(|x| x.parse())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("bad result line {line:?}"))?;
+    let [count, first_send_ns, last_recv_ns, p50_ns, p99_ns] = v[..] else {
+        bail!("bad result line {line:?}");
+    };
+    Ok(Measured {
+        count,
+        first_send_ns,
+        last_recv_ns,
+        p50_ns,
+        p99_ns,
+    })
+}
+
+// ---- receivers (the child process) ----
+
+fn iox_receiver() -> Result<()> {
+    let n: usize = std::env::var("FAIRGNE_BENCH_N")?.parse()?;
+    let cfg = ShmConfig {
+        prefix: std::env::var("FAIRGNE_BENCH_PREFIX")?,
+        ..ShmConfig::default()
+    };
+    let node = shm::create_node("fairgne-bench-learner")?;
+    let mut sub = TransitionSubscriber::open(&node, &cfg, dims())?;
+    println!("ready");
+    let mut rec = Recorder::new(n);
+    while rec.lat.len() < n {
+        let got = sub.poll(1024, |m| rec.record(m.episode_id))?;
+        if got == 0 {
+            std::hint::spin_loop();
+        }
+    }
+    if sub.stats().invalid != 0 {
+        bail!("{} invalid messages", sub.stats().invalid);
+    }
+    println!("{}", rec.line());
+    Ok(())
+}
+
+struct BenchServer {
+    done: tokio::sync::mpsc::Sender<String>,
+}
+
+#[tonic::async_trait]
+impl TransitionBench for BenchServer {
+    async fn stream(
+        &self,
+        request: tonic::Request<tonic::Streaming<TransitionMsg>>,
+    ) -> Result<tonic::Response<StreamSummary>, tonic::Status> {
+        let mut stream = request.into_inner();
+        let expect = dims();
+        let mut rec = Recorder::new(1 << 16);
+        while let Some(msg) = stream.message().await? {
+            let m = from_msg(&msg, expect)
+                .map_err(|e| tonic::Status::invalid_argument(e.to_string()))?;
+            rec.record(m.episode_id);
+        }
+        let received = rec.lat.len() as u64;
+        let _ = self.done.send(rec.line()).await;
+        Ok(tonic::Response::new(StreamSummary { received }))
+    }
+}
+
+fn grpc_receiver() -> Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()?;
+    rt.block_on(async {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        println!("port {}", listener.local_addr()?.port());
+        let (tx, mut rx) = tokio::sync::mpsc::channel(1);
+        let server = tonic::transport::Server::builder()
+            .add_service(TransitionBenchServer::new(BenchServer { done: tx }))
+            .serve_with_incoming_shutdown(
+                tokio_stream::wrappers::TcpListenerStream::new(listener),
+                async move {
+                    if let Some(line) = rx.recv().await {
+                        println!("{line}");
+                    }
+                    // Let the response go out before the server stops.
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                },
+            );
+        server.await?;
+        anyhow::Ok(())
+    })
+}
+
+// ---- senders (this process) ----
+
+fn spawn_receiver(role: &str, envs: &[(&str, String)]) -> Result<Child> {
+    let mut cmd = Command::new(std::env::current_exe()?);
+    cmd.env("FAIRGNE_BENCH_ROLE", role).stdout(Stdio::piped());
+    for (k, v) in envs {
+        cmd.env(k, v);
+    }
+    Ok(cmd.spawn()?)
+}
+
+fn read_prefixed(child: &mut Child, prefix: &str) -> Result<String> {
+    let mut reader = BufReader::new(child.stdout.as_mut().context("child stdout")?);
+    let mut line = String::new();
+    loop {
+        line.clear();
+        if reader.read_line(&mut line)? == 0 {
+            bail!("receiver ended without {prefix:?}");
+        }
+        if let Some(rest) = line.trim_end().strip_prefix(prefix) {
+            return Ok(rest.trim().to_string());
+        }
+    }
+}
+
+/// Waits until `deadline`: sleeps while more than 100 µs remain (so a paced sender leaves
+/// the CPU to the receiver, as an actor stepping its environments would not spin), then
+/// spins the rest (sleeping alone overshoots by the timer slack, ~50 µs).
+fn pace(deadline: Instant) {
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return;
+        }
+        if left > Duration::from_micros(100) {
+            std::thread::sleep(left - Duration::from_micros(100));
+        } else {
+            std::hint::spin_loop();
+        }
+    }
+}
+
+fn iox_run(msgs: &[Transition], n: usize, rate: Option<f64>, run: usize) -> Result<Measured> {
+    let cfg = ShmConfig {
+        prefix: format!("fairgne-bench/{}-{run}", std::process::id()),
+        ..ShmConfig::default()
+    };
+    let mut child = spawn_receiver(
+        "iox",
+        &[
+            ("FAIRGNE_BENCH_N", n.to_string()),
+            ("FAIRGNE_BENCH_PREFIX", cfg.prefix.clone()),
+        ],
+    )?;
+    read_prefixed(&mut child, "ready")?;
+    let node = shm::create_node(&shm::actor_node_name(1))?;
+    let mut publisher = TransitionPublisher::open(&node, &cfg, 1, StopFlag::new())?;
+    publisher.handshake(dims(), |_| {})?;
+    let start = Instant::now();
+    for i in 0..n {
+        if let Some(r) = rate {
+            pace(start + Duration::from_secs_f64(i as f64 / r));
+        }
+        let mut m = msgs[i % msgs.len()];
+        m.episode_id = now_ns();
+        publisher.send(&m)?;
+    }
+    let result = parse_result(&read_prefixed(&mut child, "result")?)?;
+    if !child.wait()?.success() {
+        bail!("iceoryx2 receiver failed");
+    }
+    Ok(result)
+}
+
+fn grpc_run(msgs: &[Transition], n: usize, rate: Option<f64>) -> Result<Measured> {
+    let mut child = spawn_receiver("grpc", &[])?;
+    let port = read_prefixed(&mut child, "port")?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()?;
+    let (tx, rx) = tokio::sync::mpsc::channel::<TransitionMsg>(1024);
+    // The rollout side is a plain thread handing messages to the runtime, as in the actor.
+    let producer = {
+        let msgs = msgs.to_vec();
+        std::thread::spawn(move || {
+            let start = Instant::now();
+            for i in 0..n {
+                if let Some(r) = rate {
+                    pace(start + Duration::from_secs_f64(i as f64 / r));
+                }
+                let mut m = msgs[i % msgs.len()];
+                m.episode_id = now_ns();
+                if tx.blocking_send(to_msg(&m)).is_err() {
+                    break;
+                }
+            }
+        })
+    };
+    let summary = rt.block_on(async {
+        let mut client = TransitionBenchClient::connect(format!("http://127.0.0.1:{port}")).await?;
+        let resp = client
+            .stream(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await?;
+        anyhow::Ok(resp.into_inner())
+    })?;
+    producer.join().expect("producer thread");
+    let result = parse_result(&read_prefixed(&mut child, "result")?)?;
+    if !child.wait()?.success() || summary.received != n as u64 {
+        bail!("grpc receiver failed ({} received)", summary.received);
+    }
+    Ok(result)
+}
+
+/// Per-message CPU cost of the pieces on each path, in this process (ns per message).
+fn costs(msgs: &[Transition]) -> Result<()> {
+    use prost::Message as _;
+    let d = dims();
+    let reps = 200_000;
+    let time = |f: &mut dyn FnMut(usize)| {
+        let t = Instant::now();
+        for i in 0..reps {
+            f(i);
+        }
+        t.elapsed().as_nanos() as f64 / reps as f64
+    };
+    let mut sink = 0u64;
+    let copy_validate = time(&mut |i| {
+        let m = std::hint::black_box(msgs[i % msgs.len()]);
+        sink += m.validate(d).is_ok() as u64;
+    });
+    let encoded: Vec<Vec<u8>> = msgs.iter().map(|m| to_msg(m).encode_to_vec()).collect();
+    let encode = time(&mut |i| {
+        sink += to_msg(&msgs[i % msgs.len()]).encode_to_vec().len() as u64;
+    });
+    let decode = time(&mut |i| {
+        let p = TransitionMsg::decode(&encoded[i % encoded.len()][..]).expect("decodes");
+        sink += from_msg(&p, d).is_ok() as u64;
+    });
+    std::hint::black_box(sink);
+    println!(
+        "cpu per message: iceoryx2 receiver copy+validate {copy_validate:.0} ns; gRPC to_msg+encode {encode:.0} ns, decode+from_msg+validate {decode:.0} ns"
+    );
+    Ok(())
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn main() -> Result<()> {
+    if let Ok(role) = std::env::var("FAIRGNE_BENCH_ROLE") {
+        return match role.as_str() {
+            "iox" => iox_receiver(),
+            "grpc" => grpc_receiver(),
+            other => bail!("unknown role {other}"),
+        };
+    }
+    let (mut n, mut latency_n, mut rate, mut reps) = (200_000usize, 20_000usize, 10_000.0, 3);
+    let args: Vec<String> = std::env::args().collect();
+    let mut i = 1;
+    while i < args.len() {
+        let value = || {
+            args.get(i + 1)
+                .with_context(|| format!("{} needs a value", args[i]))
+        };
+        match args[i].as_str() {
+            "--n" => n = value()?.parse()?,
+            "--latency-n" => latency_n = value()?.parse()?,
+            "--rate" => rate = value()?.parse()?,
+            "--reps" => reps = value()?.parse()?,
+            _ => {
+                i += 1; // `--bench` and other cargo flags
+                continue;
+            }
+        }
+        i += 2;
+    }
+    let msgs = sample_messages();
+    println!(
+        "transport bench: Transition = {} bytes, protobuf = {} bytes; throughput n = {n}, latency n = {latency_n} at {rate}/s, {reps} reps",
+        std::mem::size_of::<Transition>(),
+        prost::Message::encoded_len(&to_msg(&msgs[0])),
+    );
+    costs(&msgs)?;
+    let (mut iox_rate, mut grpc_rate) = (Vec::new(), Vec::new());
+    let (mut iox_p50, mut iox_p99, mut grpc_p50, mut grpc_p99) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for rep in 0..reps {
+        let a = iox_run(&msgs, n, None, 2 * rep)?;
+        let b = grpc_run(&msgs, n, None)?;
+        let c = iox_run(&msgs, latency_n, Some(rate), 2 * rep + 1)?;
+        let d = grpc_run(&msgs, latency_n, Some(rate))?;
+        println!(
+            "rep {rep}: iceoryx2 {:>10.0}/s  gRPC {:>9.0}/s | paced p50/p99 µs: iceoryx2 {:.1}/{:.1}  gRPC {:.1}/{:.1}",
+            a.rate(),
+            b.rate(),
+            c.p50_ns as f64 / 1e3,
+            c.p99_ns as f64 / 1e3,
+            d.p50_ns as f64 / 1e3,
+            d.p99_ns as f64 / 1e3
+        );
+        iox_rate.push(a.rate());
+        grpc_rate.push(b.rate());
+        iox_p50.push(c.p50_ns as f64 / 1e3);
+        iox_p99.push(c.p99_ns as f64 / 1e3);
+        grpc_p50.push(d.p50_ns as f64 / 1e3);
+        grpc_p99.push(d.p99_ns as f64 / 1e3);
+        assert_eq!((a.count, c.count), (n as u64, latency_n as u64));
+    }
+    let (ir, gr) = (median(iox_rate), median(grpc_rate));
+    let (ip50, ip99) = (median(iox_p50), median(iox_p99));
+    let (gp50, gp99) = (median(grpc_p50), median(grpc_p99));
+    println!("median of {reps}:");
+    println!(
+        "  throughput  iceoryx2 {ir:>12.0} transitions/s   gRPC {gr:>10.0} transitions/s   ratio {:.1}x",
+        ir / gr
+    );
+    println!(
+        "  latency p50 iceoryx2 {ip50:>9.1} µs   gRPC {gp50:>9.1} µs   ratio {:.1}x",
+        gp50 / ip50
+    );
+    println!(
+        "  latency p99 iceoryx2 {ip99:>9.1} µs   gRPC {gp99:>9.1} µs   ratio {:.1}x",
+        gp99 / ip99
+    );
+    Ok(())
+}

@@ -1,0 +1,677 @@
+//! The rollout thread: hospital environments stepped with the newest policy, every round
+//! published as a [`Transition`], every finished episode summarised for the coordinator.
+//!
+//! Acting is exactly the in-process trainer's (`fairgne_learner::trainer::Actor::play`):
+//! the GRU state starts at zero each episode, ε is fixed for a whole episode at the env step
+//! count it started at (EPyMARL), and each agent in turn draws once from the environment's
+//! own random stream. So one actor with one environment in lockstep mode (a new policy
+//! after every episode, carrying the learner's t_env) draws the same actions as an
+//! in-process run with the same seed.
+//!
+//! A new policy is taken up at the next episode start of each environment, so one episode
+//! runs under one policy version (the version every one of its transitions carries).
+
+use std::rc::Rc;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+use fairgne_core::dual::{ConstraintAccumulator, EpisodeSummary};
+use fairgne_core::qnet::{AgentLayout, StepScratch, agent_step, epsilon_greedy, write_input};
+use fairgne_core::rng::Rng;
+use fairgne_core::shm::{
+    self, PolicySubscriber, ReceivedPolicy, ShmConfig, ShmError, StopFlag, TransitionPublisher,
+};
+use fairgne_core::wire::{Dims, N_ACTIONS, N_AGENTS, PolicyHeader, Transition, flags};
+use fairgne_hospital::{Hospital, Scenario, StepOutcome};
+
+use crate::coordinator::{LambdaState, ReportQueue};
+
+/// The coordinator's actor id for actor `n` (the learner reports lockstep episodes under
+/// the same name, so duplicates are recognised).
+pub fn coordinator_actor_id(n: u32) -> String {
+    format!("actor-{n}")
+}
+
+/// The random stream of environment `env` of actor `actor`: `(0, 0)` gets stream 1, the
+/// in-process trainer's acting stream, so a lockstep run draws what the in-process run
+/// draws; every other pair gets a stream far from the trainer's 0–3.
+pub fn act_stream(actor: u32, env: u32) -> u64 {
+    1 + (u64::from(actor) << 20) + 16 * u64::from(env)
+}
+
+/// Weights in use, with what ε needs.
+#[derive(Debug, Clone)]
+pub struct Policy {
+    pub header: PolicyHeader,
+    pub layout: AgentLayout,
+    pub params: Vec<f32>,
+    /// This actor's env steps when the weights arrived: ε runs on
+    /// `t_env + (steps now − steps then)` until the next weights.
+    pub steps_at_arrival: u64,
+}
+
+impl Policy {
+    pub fn new(received: ReceivedPolicy, params: Vec<f32>, steps_at_arrival: u64) -> Self {
+        Self {
+            header: received.header,
+            layout: received.layout,
+            params,
+            steps_at_arrival,
+        }
+    }
+
+    pub fn version(&self) -> u64 {
+        self.header.policy_version
+    }
+
+    /// ε for an episode starting when this actor has taken `steps` env steps.
+    pub fn epsilon(&self, steps: u64) -> f64 {
+        let t_env = self.header.t_env + steps.saturating_sub(self.steps_at_arrival);
+        self.header.epsilon(t_env)
+    }
+}
+
+/// What one finished episode adds up to.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ended {
+    pub summary: EpisodeSummary,
+    /// Every round's outcome (for tests and the log line).
+    pub outcomes: Vec<StepOutcome>,
+}
+
+struct Episode {
+    id: u64,
+    policy: Rc<Policy>,
+    epsilon: f64,
+    lambda_version: u64,
+    acc: ConstraintAccumulator,
+    ret: f64,
+    outcomes: Vec<StepOutcome>,
+    last: Option<[usize; N_AGENTS]>,
+}
+
+/// One environment with its random stream, GRU state and episode in progress.
+pub struct EnvRunner {
+    env: Hospital,
+    index: u32,
+    dims: Dims,
+    rng: Rng,
+    x: Vec<f32>,
+    h: Vec<f32>,
+    q: Vec<f32>,
+    scratch: StepScratch<f32>,
+    msg: Box<Transition>,
+    episode: Option<Episode>,
+}
+
+impl EnvRunner {
+    pub fn new(scenario: Scenario, index: u32, rng: Rng) -> anyhow::Result<Self> {
+        let dims = Dims::new(scenario.obs_dim(), scenario.state_dim())
+            .context("the scenario's observation does not fit the wire message")?;
+        let env = Hospital::new(scenario).context("creating the hospital environment")?;
+        Ok(Self {
+            env,
+            index,
+            dims,
+            rng,
+            x: Vec::new(),
+            h: Vec::new(),
+            q: vec![0.0; N_AGENTS * N_ACTIONS],
+            scratch: StepScratch::default(),
+            msg: Box::new(Transition::new(0, 0, 0, dims)),
+            episode: None,
+        })
+    }
+
+    pub fn dims(&self) -> Dims {
+        self.dims
+    }
+
+    pub fn in_episode(&self) -> bool {
+        self.episode.is_some()
+    }
+
+    /// Gives up the episode in progress (its messages already sent are discarded by the
+    /// learner as incomplete).
+    pub fn abandon(&mut self) -> bool {
+        self.episode.take().is_some()
+    }
+
+    /// Starts episode `id` from reset under `policy` with fixed `epsilon`.
+    pub fn begin(
+        &mut self,
+        id: u64,
+        policy: Rc<Policy>,
+        epsilon: f64,
+        lambda_version: u64,
+        gamma: f64,
+    ) {
+        let d = policy.layout.dims;
+        self.x.resize(N_AGENTS * d.input_dim(), 0.0);
+        self.h.clear();
+        self.h.resize(N_AGENTS * d.hidden, 0.0);
+        self.env.reset();
+        self.episode = Some(Episode {
+            id,
+            policy,
+            epsilon,
+            lambda_version,
+            acc: ConstraintAccumulator::new(gamma),
+            ret: 0.0,
+            outcomes: Vec::new(),
+            last: None,
+        });
+    }
+
+    /// Writes the observation, state and masks before the next round into the message.
+    fn observe(&mut self, actor_id: u32, episode_id: u64) {
+        let t = self.env.t();
+        *self.msg = Transition::new(actor_id, episode_id, t, self.dims);
+        self.msg.env_index = self.index;
+        for a in 0..N_AGENTS {
+            self.env.write_obs(a, self.msg.obs_mut(a));
+            self.msg.set_avail(a, &self.env.avail_actions(a));
+        }
+        self.env.write_state(self.msg.state_mut());
+    }
+
+    /// Plays one round of the episode in progress and hands its message to `send` — and,
+    /// if the round ended the episode, the closing message too, and returns the summary.
+    ///
+    /// # Panics
+    /// If no episode is in progress (call [`EnvRunner::begin`] first).
+    pub fn step<E>(
+        &mut self,
+        actor_id: u32,
+        mut send: impl FnMut(&Transition) -> Result<(), E>,
+    ) -> Result<Option<Ended>, E> {
+        let ep_id = self.episode.as_ref().expect("an episode in progress").id;
+        self.observe(actor_id, ep_id);
+        let ep = self.episode.as_mut().expect("an episode in progress");
+        let policy = &ep.policy;
+        let d = policy.layout.dims;
+        let inp = d.input_dim();
+        for a in 0..N_AGENTS {
+            write_input(
+                &d,
+                self.msg.obs(a),
+                a,
+                ep.last.map(|l| l[a]),
+                &mut self.x[a * inp..(a + 1) * inp],
+            );
+        }
+        agent_step(
+            &policy.layout,
+            &policy.params,
+            &self.x,
+            &mut self.h,
+            &mut self.q,
+            &mut self.scratch,
+        );
+        let mut actions = [0usize; N_AGENTS];
+        for (a, act) in actions.iter_mut().enumerate() {
+            let avail = self.env.avail_actions(a);
+            *act = epsilon_greedy(
+                &self.q[a * N_ACTIONS..(a + 1) * N_ACTIONS],
+                &avail,
+                ep.epsilon,
+                &mut self.rng,
+            );
+        }
+        let out = self
+            .env
+            .step(actions)
+            .expect("masked actions are in range and the episode is running");
+        let m = &mut *self.msg;
+        m.policy_version = policy.version();
+        m.lambda_version = ep.lambda_version;
+        for (dst, &a) in m.actions.iter_mut().zip(&actions) {
+            *dst = a as u8;
+        }
+        m.reward = out.reward;
+        m.jfi = out.jfi;
+        m.gini = out.gini;
+        m.workloads = out.workloads;
+        m.set_flag(flags::ACTIVE, out.active());
+        m.set_flag(flags::TERMINATED, out.terminated);
+        m.set_flag(flags::TRUNCATED, out.truncated);
+        m.set_flag(flags::SUCCESS, out.success);
+        send(m)?;
+        ep.acc.push(out.jfi, out.active());
+        ep.ret += out.reward;
+        ep.outcomes.push(out);
+        ep.last = Some(actions);
+        if !out.done() {
+            return Ok(None);
+        }
+        // The closing message: the observation after the final round, for bootstrapping.
+        let (policy_version, lambda_version) = (policy.version(), ep.lambda_version);
+        self.observe(actor_id, ep_id);
+        let m = &mut *self.msg;
+        m.policy_version = policy_version;
+        m.lambda_version = lambda_version;
+        m.jfi = out.jfi;
+        m.gini = out.gini;
+        m.workloads = out.workloads;
+        m.flags = flags::LAST;
+        m.set_flag(flags::TERMINATED, out.terminated);
+        m.set_flag(flags::TRUNCATED, out.truncated);
+        m.set_flag(flags::SUCCESS, out.success);
+        send(m)?;
+        let ep = self.episode.take().expect("an episode in progress");
+        let length = ep.outcomes.len() as u32;
+        let summary = ep.acc.finish(
+            coordinator_actor_id(actor_id),
+            ep.id,
+            out.jfi,
+            out.success,
+            ep.ret,
+            length,
+            ep.lambda_version,
+        );
+        Ok(Some(Ended {
+            summary,
+            outcomes: ep.outcomes,
+        }))
+    }
+}
+
+/// Counters shared with the async side for the log line.
+#[derive(Debug, Default)]
+pub struct Stats {
+    pub steps: AtomicU64,
+    pub episodes: AtomicU64,
+    pub abandoned: AtomicU64,
+    pub undelivered: AtomicU64,
+    pub policy_version: AtomicU64,
+    pub policy_refused: AtomicU64,
+}
+
+/// The rollout thread's settings.
+#[derive(Debug, Clone)]
+pub struct RolloutOptions {
+    pub actor_id: u32,
+    pub envs: u32,
+    pub seed: u64,
+    pub scenario: Scenario,
+    pub shm: ShmConfig,
+    pub lockstep: bool,
+    /// Stop after this many finished episodes.
+    pub max_episodes: Option<u64>,
+    /// The first episode id; later ones count up from it.
+    pub episode_id_base: u64,
+    /// γ until the coordinator sends one (also when there is no coordinator).
+    pub gamma: f64,
+    /// Wait for a first λ from the coordinator before the first transition.
+    pub wait_for_lambda: bool,
+    /// Hand finished episodes to the reporter.
+    pub report: bool,
+}
+
+/// How often a waiting loop looks again, and how often it says that it waits.
+const WAIT_TICK: Duration = Duration::from_millis(1);
+const WAIT_LOG: Duration = Duration::from_secs(5);
+
+struct Rollout<'a> {
+    stop: &'a StopFlag,
+    stats: &'a Stats,
+    policy_sub: PolicySubscriber,
+    params_buf: Vec<f32>,
+    latest: Option<Rc<Policy>>,
+    steps: u64,
+}
+
+impl Rollout<'_> {
+    /// Takes the newest valid weights if any arrived; true if they did.
+    fn poll_policy(&mut self) -> anyhow::Result<bool> {
+        let Some(received) = self
+            .policy_sub
+            .try_latest(&mut self.params_buf)
+            .context("receiving weights")?
+        else {
+            let refused = self.policy_sub.invalid();
+            if refused > self.stats.policy_refused.swap(refused, Ordering::Relaxed) {
+                tracing::warn!(
+                    refused,
+                    reason = %self.policy_sub.last_invalid().map(|e| e.to_string()).unwrap_or_default(),
+                    "weights refused"
+                );
+            }
+            return Ok(false);
+        };
+        let version = received.header.policy_version;
+        let policy = Policy::new(received, std::mem::take(&mut self.params_buf), self.steps);
+        tracing::debug!(version, t_env = policy.header.t_env, "new weights");
+        self.stats.policy_version.store(version, Ordering::Relaxed);
+        self.latest = Some(Rc::new(policy));
+        Ok(true)
+    }
+
+    /// Waits until weights newer than `than` (any, for `None`) are here; false on stop.
+    fn wait_policy(&mut self, than: Option<u64>) -> anyhow::Result<bool> {
+        let mut said = Instant::now();
+        loop {
+            self.poll_policy()?;
+            if let Some(p) = &self.latest
+                && than.is_none_or(|v| p.version() > v)
+            {
+                return Ok(true);
+            }
+            if self.stop.is_requested() {
+                return Ok(false);
+            }
+            if said.elapsed() >= WAIT_LOG {
+                tracing::info!(newer_than = than, "waiting for the learner's weights");
+                said = Instant::now();
+            }
+            std::thread::sleep(WAIT_TICK);
+        }
+    }
+}
+
+/// Runs until `stop`, `max_episodes` or an error. Finished episodes go to `reports`.
+pub fn run(
+    opts: RolloutOptions,
+    stop: StopFlag,
+    lambda: tokio::sync::watch::Receiver<Option<LambdaState>>,
+    reports: Arc<ReportQueue>,
+    stats: Arc<Stats>,
+) -> anyhow::Result<()> {
+    let scenario = opts.scenario;
+    let mut envs = (0..opts.envs)
+        .map(|e| {
+            EnvRunner::new(
+                scenario,
+                e,
+                Rng::derive(opts.seed, act_stream(opts.actor_id, e)),
+            )
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let dims = envs[0].dims();
+    let node = shm::create_node(&shm::actor_node_name(opts.actor_id)).context("iceoryx2 node")?;
+    let mut publisher = TransitionPublisher::open(&node, &opts.shm, opts.actor_id, stop.clone())
+        .context("opening the transition service")?;
+    let policy_sub = PolicySubscriber::open(&node, &opts.shm, dims.obs_dim)
+        .context("opening the policy service")?;
+    let mut r = Rollout {
+        stop: &stop,
+        stats: &stats,
+        policy_sub,
+        params_buf: Vec::new(),
+        latest: None,
+        steps: 0,
+    };
+
+    // A (re)started actor acts only with the current weights and λ, after the handshake.
+    if !r.wait_policy(None)? {
+        return Ok(());
+    }
+    if opts.wait_for_lambda && !wait_lambda(&lambda, &stop) {
+        return Ok(());
+    }
+    if !handshake(&publisher, dims)? {
+        return Ok(());
+    }
+    tracing::info!(
+        policy_version = r.latest.as_ref().map(|p| p.version()),
+        envs = opts.envs,
+        obs_dim = dims.obs_dim,
+        "acting"
+    );
+
+    let mut next_id = opts.episode_id_base;
+    let (mut finished, mut open) = (0u64, 0u64);
+    let quota_left =
+        |finished: u64, open: u64| opts.max_episodes.is_none_or(|n| finished + open < n);
+    'outer: while !stop.is_requested() {
+        if !quota_left(finished, 0) {
+            break;
+        }
+        r.poll_policy()?;
+        for env in envs.iter_mut() {
+            if !env.in_episode() {
+                if !quota_left(finished, open) {
+                    continue; // the other environments finish theirs
+                }
+                let policy = r.latest.clone().expect("weights before the first episode");
+                let (lambda_version, gamma) = match *lambda.borrow() {
+                    Some(l) => (l.version, l.gamma),
+                    None => (0, opts.gamma),
+                };
+                let epsilon = policy.epsilon(r.steps);
+                env.begin(next_id, policy, epsilon, lambda_version, gamma);
+                next_id += 1;
+                open += 1;
+            }
+            let mut delivered_nowhere = false;
+            let ended = env.step(opts.actor_id, |m| {
+                delivered_nowhere |= publisher.send(m)? == 0;
+                Ok::<_, ShmError>(())
+            });
+            let ended = match ended {
+                Ok(e) => e,
+                Err(ShmError::Stopped) => break 'outer,
+                Err(e) => return Err(e).context("publishing a transition"),
+            };
+            r.steps += 1;
+            stats.steps.store(r.steps, Ordering::Relaxed);
+            if delivered_nowhere {
+                // The learner is gone: what is being played now can never be trained on.
+                let abandoned: u64 = envs.iter_mut().map(|e| u64::from(e.abandon())).sum();
+                open = 0;
+                stats
+                    .undelivered
+                    .store(publisher.counts().1, Ordering::Relaxed);
+                stats.abandoned.fetch_add(abandoned, Ordering::Relaxed);
+                tracing::warn!(abandoned, "no learner connected; waiting for one");
+                if !handshake(&publisher, dims)? {
+                    break 'outer;
+                }
+                tracing::info!("learner connected again");
+                continue 'outer;
+            }
+            let Some(end) = ended else { continue };
+            finished += 1;
+            open -= 1;
+            stats.episodes.store(finished, Ordering::Relaxed);
+            tracing::debug!(
+                episode = end.summary.episode_id,
+                len = end.summary.length,
+                ret = end.summary.ret,
+                success = end.summary.success,
+                final_jfi = end.summary.final_jfi,
+                "episode finished"
+            );
+            if opts.report {
+                reports.push(end.summary);
+            }
+            if opts.lockstep && quota_left(finished, open) {
+                let used = r.latest.as_ref().map(|p| p.version());
+                if !r.wait_policy(used)? {
+                    break 'outer;
+                }
+            }
+        }
+    }
+    let (sent, undelivered) = publisher.counts();
+    stats.undelivered.store(undelivered, Ordering::Relaxed);
+    tracing::info!(sent, undelivered, episodes = finished, "rollout stopped");
+    Ok(())
+}
+
+fn wait_lambda(
+    lambda: &tokio::sync::watch::Receiver<Option<LambdaState>>,
+    stop: &StopFlag,
+) -> bool {
+    let mut said = Instant::now();
+    while lambda.borrow().is_none() {
+        if stop.is_requested() {
+            return false;
+        }
+        if said.elapsed() >= WAIT_LOG {
+            tracing::info!("waiting for λ from the coordinator");
+            said = Instant::now();
+        }
+        std::thread::sleep(WAIT_TICK);
+    }
+    true
+}
+
+/// The transition stream's start-up handshake; false on stop.
+fn handshake(publisher: &TransitionPublisher, dims: Dims) -> anyhow::Result<bool> {
+    let mut said = Instant::now();
+    match publisher.handshake(dims, |_| {
+        if said.elapsed() >= WAIT_LOG {
+            tracing::info!("waiting for the learner's handshake");
+            said = Instant::now();
+        }
+    }) {
+        Ok(_) => Ok(true),
+        Err(ShmError::Stopped) => Ok(false),
+        Err(e) => Err(e).context("handshake with the learner"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fairgne_core::wire::{self, agent_layout_hash};
+    use fairgne_learner::config::QmixConfig;
+    use fairgne_learner::learner::Learner;
+    use fairgne_learner::trainer::Actor as InProcessActor;
+
+    fn policy(scenario: &Scenario, t_env: u64) -> Policy {
+        let learner = Learner::new(&QmixConfig::default(), scenario, &mut Rng::derive(5, 0));
+        let layout = learner.layout.agent.clone();
+        let params = learner.agent_params().to_vec();
+        let header = PolicyHeader::for_agent(&layout, 1, t_env, (1.0, 0.05, 50_000));
+        assert_eq!(header.layout_hash, agent_layout_hash(&layout));
+        Policy {
+            header,
+            layout,
+            params,
+            steps_at_arrival: 0,
+        }
+    }
+
+    fn play(runner: &mut EnvRunner, actor: u32) -> (Ended, Vec<Transition>) {
+        let mut msgs = Vec::new();
+        loop {
+            let ended = runner
+                .step(actor, |m| {
+                    msgs.push(*m);
+                    Ok::<_, ()>(())
+                })
+                .unwrap();
+            if let Some(e) = ended {
+                return (e, msgs);
+            }
+        }
+    }
+
+    #[test]
+    fn acts_exactly_like_the_in_process_trainer() {
+        let scenario = Scenario::default();
+        let p = Rc::new(policy(&scenario, 20_000));
+        // ε(20k) = 1 − 0.95·0.4 = 0.62: both the random and the greedy branch are taken.
+        let eps = p.epsilon(0);
+        assert!((eps - 0.62).abs() < 1e-12);
+        let mut theirs_env = Hospital::new(scenario).unwrap();
+        let mut theirs_rng = Rng::derive(9, act_stream(0, 0));
+        let mut runner = EnvRunner::new(scenario, 0, Rng::derive(9, act_stream(0, 0))).unwrap();
+        let mut in_process = InProcessActor::default();
+        for episode in 0..3 {
+            let mut theirs = Vec::new();
+            let played = in_process.play(
+                &mut theirs_env,
+                &p.layout,
+                &p.params,
+                eps,
+                &mut theirs_rng,
+                None,
+                |o| theirs.push(*o),
+            );
+            runner.begin(episode, p.clone(), eps, 0, 0.99);
+            let (ended, _) = play(&mut runner, 0);
+            assert_eq!(ended.outcomes, theirs, "episode {episode}");
+            let s = &ended.summary;
+            assert_eq!(
+                (s.ret, s.length, s.success, s.final_jfi),
+                (played.ret, played.len, played.success, played.final_jfi)
+            );
+        }
+        // The streams of (actor 0, env 0) and the in-process acting stream are one.
+        assert_eq!(act_stream(0, 0), 1);
+        assert_ne!(act_stream(0, 1), act_stream(1, 0));
+    }
+
+    #[test]
+    fn streams_an_episode_of_t_rounds_as_t_plus_one_valid_messages() {
+        let scenario = Scenario {
+            extras: false,
+            episode_limit: 12,
+            ..Scenario::default()
+        };
+        let p = Rc::new(policy(&scenario, 0));
+        let mut runner = EnvRunner::new(scenario, 2, Rng::seed_from_u64(3)).unwrap();
+        let gamma = 0.9;
+        runner.begin(77, p.clone(), 1.0, 5, gamma);
+        let (ended, msgs) = play(&mut runner, 4);
+        let t_rounds = ended.outcomes.len();
+        assert_eq!(msgs.len(), t_rounds + 1);
+        let dims = Dims::new(58, 174).unwrap();
+        let mut disc = (0.0, 0.0, 1.0);
+        for (t, m) in msgs.iter().enumerate() {
+            assert_eq!(m.validate(dims), Ok(()), "message {t}");
+            assert_eq!((m.actor_id, m.episode_id, m.t), (4, 77, t as u32));
+            assert_eq!((m.policy_version, m.lambda_version, m.env_index), (1, 5, 2));
+            assert_eq!(m.is_first(), t == 0);
+            assert_eq!(m.is_last(), t == t_rounds);
+            if t < t_rounds {
+                let o = &ended.outcomes[t];
+                assert_eq!(
+                    (m.reward, m.jfi, m.workloads),
+                    (o.reward, o.jfi, o.workloads)
+                );
+                assert_eq!(m.active(), o.active());
+                assert_eq!(m.has(wire::flags::ENDED), t == t_rounds - 1);
+                if m.active() {
+                    disc.0 += disc.2 * m.jfi;
+                    disc.1 += disc.2;
+                }
+                disc.2 *= gamma;
+            }
+        }
+        // Random play does not save the patient in 12 rounds: truncated.
+        let last = msgs.last().unwrap();
+        assert!(last.truncated() && !last.terminated() && !last.success());
+        assert_eq!(last.actions, [0; N_AGENTS]);
+        assert_eq!(last.jfi, ended.summary.final_jfi);
+        // The closing message carries the observation after the final round.
+        let mut after = vec![0.0; 58];
+        runner.env.write_obs(1, &mut after);
+        assert_eq!(last.obs(1), &after[..]);
+        let s = &ended.summary;
+        assert_eq!(
+            (s.actor_id.as_str(), s.episode_id, s.length),
+            ("actor-4", 77, 12)
+        );
+        assert!((s.disc_f_active - disc.0).abs() < 1e-12);
+        assert!((s.disc_active - disc.1).abs() < 1e-12);
+        assert_eq!(s.lambda_version, 5);
+        assert!(s.validate().is_ok());
+        assert!(!runner.in_episode());
+    }
+
+    #[test]
+    fn epsilon_follows_t_env_plus_own_steps_since_the_weights() {
+        let scenario = Scenario::default();
+        let mut p = policy(&scenario, 10_000);
+        p.steps_at_arrival = 500;
+        // t_env 10000 + (3000 − 500) own steps = 12500: 1 − 0.95·0.25 = 0.7625
+        assert!((p.epsilon(3000) - 0.7625).abs() < 1e-12);
+        assert_eq!(p.epsilon(500), p.header.epsilon(10_000));
+    }
+}
