@@ -98,6 +98,16 @@ fn rollout_batch(scenario: &Scenario, learner: &Learner, rng: &mut Rng) -> Batch
     batch
 }
 
+/// This thread's time on a CPU (Linux schedstat), robust to other load on the machine.
+fn thread_cpu_ns() -> Option<u64> {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
@@ -115,52 +125,73 @@ fn main() {
         scenario.state_dim()
     );
     let mut medians = Vec::new();
+    let mut batch_rng = rng.clone();
     for threads in [1, 2] {
-        let q = QmixConfig {
-            threads,
-            ..QmixConfig::default()
-        };
-        let mut learner = Learner::new(&q, &scenario, &mut Rng::seed_from_u64(7));
-        let input = learner.layout.agent.dims.input_dim();
-        let batch = if std::env::var("SYNTHETIC").is_ok() {
-            random_batch(
-                scenario.obs_dim(),
-                scenario.state_dim(),
-                input,
-                32,
-                50,
-                &mut rng,
-            )
-        } else {
-            rollout_batch(&scenario, &learner, &mut rng)
-        };
-        if threads == 1 {
-            let nz = batch.states.iter().filter(|&&v| v != 0.0).count();
+        for sparse in [true, false] {
+            let q = QmixConfig {
+                threads,
+                ..QmixConfig::default()
+            };
+            let mut learner = Learner::new(&q, &scenario, &mut Rng::seed_from_u64(7));
+            learner.set_sparse_inputs(sparse);
+            let input = learner.layout.agent.dims.input_dim();
+            // Same batch for every variant.
+            let mut brng = batch_rng.clone();
+            let batch = if std::env::var("SYNTHETIC").is_ok() {
+                random_batch(
+                    scenario.obs_dim(),
+                    scenario.state_dim(),
+                    input,
+                    32,
+                    50,
+                    &mut brng,
+                )
+            } else {
+                rollout_batch(&scenario, &learner, &mut brng)
+            };
+            if threads == 1 && sparse {
+                let nz = batch.states.iter().filter(|&&v| v != 0.0).count();
+                println!(
+                    "batch: {} episodes x {} transitions; state density {:.3}",
+                    batch.episodes,
+                    batch.steps,
+                    nz as f64 / batch.states.len() as f64
+                );
+            }
+            for _ in 0..3 {
+                learner.update(&batch);
+            }
+            let cpu0 = thread_cpu_ns();
+            let mut ms: Vec<f64> = (0..iters)
+                .map(|_| {
+                    let t = Instant::now();
+                    std::hint::black_box(learner.update(&batch));
+                    t.elapsed().as_secs_f64() * 1e3
+                })
+                .collect();
+            let cpu = match (cpu0, thread_cpu_ns()) {
+                (Some(a), Some(b)) if threads == 1 => format!(
+                    ", on-CPU {:.2} ms/update",
+                    (b - a) as f64 / 1e6 / iters as f64
+                ),
+                _ => String::new(),
+            };
+            ms.sort_by(|a, b| a.total_cmp(b));
+            let (med, p90) = (percentile(&ms, 0.5), percentile(&ms, 0.9));
             println!(
-                "batch: {} episodes x {} transitions; state density {:.3}",
-                batch.episodes,
-                batch.steps,
-                nz as f64 / batch.states.len() as f64
+                "threads {threads} {}: median {med:.2} ms/update, p90 {p90:.2} ms{cpu} ({iters} updates, {} params)",
+                if sparse {
+                    "sparse inputs"
+                } else {
+                    "dense inputs "
+                },
+                learner.layout.len()
             );
+            medians.push(med);
         }
-        for _ in 0..3 {
-            learner.update(&batch);
-        }
-        let mut ms: Vec<f64> = (0..iters)
-            .map(|_| {
-                let t = Instant::now();
-                std::hint::black_box(learner.update(&batch));
-                t.elapsed().as_secs_f64() * 1e3
-            })
-            .collect();
-        ms.sort_by(|a, b| a.total_cmp(b));
-        let (med, p90) = (percentile(&ms, 0.5), percentile(&ms, 0.9));
-        println!(
-            "threads {threads}: median {med:.2} ms/update, p90 {p90:.2} ms ({iters} updates, {} params)",
-            learner.layout.len()
-        );
-        medians.push(med);
     }
+    batch_rng = Rng::seed_from_u64(0);
+    let _ = batch_rng.next_u64();
     // PyTorch 2.x CPU on this machine (stack.md, bench/qmix_torch.py): 43 ms (1 thread), 47 ms (2).
     let torch_env = std::env::var("TORCH_MS")
         .ok()

@@ -111,14 +111,24 @@ pub enum Shaping {
     /// Fair-GNE: r̃ = r − λ·(τ − F(w_t)) when Σw_t > 0, λ from the dual controller.
     #[default]
     FairGne,
+    /// Diagnostic variant (not the paper's): only the violation is charged,
+    /// r̃ = r − λ·max(0, τ − F(w_t)) when Σw_t > 0, so a fair team earns no bonus
+    /// for prolonging an episode. λ moves exactly as for `fair_gne`.
+    FairGnePenalty,
 }
 
 impl Shaping {
+    /// Whether λ comes from the dual controller (the Fair-GNE modes).
+    pub fn uses_dual(&self) -> bool {
+        matches!(self, Shaping::FairGne | Shaping::FairGnePenalty)
+    }
+
     pub fn name(&self) -> &'static str {
         match self {
             Shaping::None => "none",
             Shaping::Gini { .. } => "gini",
             Shaping::FairGne => "fair_gne",
+            Shaping::FairGnePenalty => "fair_gne_penalty",
         }
     }
 }

@@ -8,6 +8,10 @@ use crate::adam::{Adam, clip_grad_norm};
 use crate::config::QmixConfig;
 use crate::qmix::{Batch, LossConfig, LossStats, QmixLayout, Workspace, loss_and_grad};
 
+/// Whether the input layers go through the sparse path (see `bench` numbers
+/// in `/work/notes/learner.md`); a speed choice only.
+pub const SPARSE_INPUTS: bool = true;
+
 /// What one update did.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct UpdateStats {
@@ -67,6 +71,7 @@ impl Learner {
                 gamma: q.gamma,
                 double_q: q.double_q,
                 threads: q.threads,
+                sparse_inputs: SPARSE_INPUTS,
             },
             grad_norm_clip: q.grad_norm_clip,
             target_update_interval: q.target_update_interval,
@@ -103,6 +108,11 @@ impl Learner {
             grad_norm,
             target_updated,
         }
+    }
+
+    /// Chooses the dense or sparse input layers (benchmarks compare them).
+    pub fn set_sparse_inputs(&mut self, sparse: bool) {
+        self.loss_cfg.sparse_inputs = sparse;
     }
 
     /// The loss on a batch without changing anything (diagnostics, tests).

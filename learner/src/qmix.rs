@@ -172,6 +172,75 @@ pub struct LossConfig {
     pub double_q: bool,
     /// Run the online and target passes on two threads (same results).
     pub threads: usize,
+    /// Multiply the input layers (fc1, the fused hypernetwork layer) through a
+    /// sparse copy of the 0/1 inputs instead of a dense gemm (same results up
+    /// to summation order).
+    pub sparse_inputs: bool,
+}
+
+/// A batch's agent inputs or states, dense or as a sparse copy.
+#[derive(Debug, Clone, Copy)]
+enum Inputs<'a, T> {
+    Dense { data: &'a [T], cols: usize },
+    Sparse(&'a Csr<T>),
+}
+
+impl<T: Real> Inputs<'_, T> {
+    /// `out[r, :] = b + x[r0 + r, :]·W` for `rows` rows.
+    fn linear_rows(&self, r0: usize, rows: usize, w: &[T], b: &[T], out: &mut [T]) {
+        match *self {
+            Inputs::Dense { data, cols } => {
+                let n = b.len();
+                linear(
+                    View::new(&data[r0 * cols..], rows, cols),
+                    w,
+                    b,
+                    ViewMut::new(out, rows, n),
+                );
+            }
+            Inputs::Sparse(c) => c.linear_rows(r0, rows, w, b, out),
+        }
+    }
+    /// `dW += x[r0.., :]ᵀ·dy` over `rows` rows.
+    fn accumulate_xt_dy(&self, r0: usize, rows: usize, dy: &[T], dw: &mut [T]) {
+        match *self {
+            Inputs::Dense { data, cols } => {
+                let n = dy.len() / rows.max(1);
+                gemm(
+                    T::ONE,
+                    View::new(&data[r0 * cols..], rows, cols).t(),
+                    View::new(dy, rows, n),
+                    T::ONE,
+                    ViewMut::new(dw, cols, n),
+                );
+            }
+            Inputs::Sparse(c) => c.accumulate_xt_dy(r0, rows, dy, dw),
+        }
+    }
+}
+
+fn inputs<'a, T: Real>(
+    cfg: &LossConfig,
+    batch: &'a Batch<T>,
+    xs: &'a Csr<T>,
+    ss: &'a Csr<T>,
+    inp: usize,
+    s: usize,
+) -> (Inputs<'a, T>, Inputs<'a, T>) {
+    if cfg.sparse_inputs {
+        (Inputs::Sparse(xs), Inputs::Sparse(ss))
+    } else {
+        (
+            Inputs::Dense {
+                data: &batch.inputs,
+                cols: inp,
+            },
+            Inputs::Dense {
+                data: &batch.states,
+                cols: s,
+            },
+        )
+    }
 }
 
 /// Forward activations of the agent network over a whole batch.
@@ -253,7 +322,7 @@ fn resize<T: Real>(v: &mut Vec<T>, n: usize) {
 fn agent_forward<T: Real>(
     l: &AgentLayout,
     p: &[T],
-    xs: &Csr<T>,
+    xs: &Inputs<'_, T>,
     t1: usize,
     rb: usize,
     c: &mut AgentCache<T>,
@@ -326,7 +395,7 @@ fn agent_forward<T: Real>(
 fn agent_backward<T: Real>(
     l: &AgentLayout,
     p: &[T],
-    xs: &Csr<T>,
+    xs: &Inputs<'_, T>,
     tg: usize,
     rb: usize,
     c: &AgentCache<T>,
@@ -494,7 +563,7 @@ struct AgentBack<'a, T> {
 fn hyper_forward<T: Real>(
     ml: &MixerLayout,
     p: &[T],
-    states: &Csr<T>,
+    states: &Inputs<'_, T>,
     r0: usize,
     m: usize,
     c: &mut HyperCache<T>,
@@ -630,7 +699,7 @@ fn mix_backward<T: Real>(
 fn hyper_backward<T: Real>(
     ml: &MixerLayout,
     p: &[T],
-    states: &Csr<T>,
+    states: &Inputs<'_, T>,
     m: usize,
     c: &HyperCache<T>,
     dw1: &[T],
@@ -715,11 +784,10 @@ pub fn loss_and_grad<T: Real>(
     let rb = b * n;
     let mrows = tt * b; // mixer rows: one per transition
     let inp = ad.input_dim();
-    ws.xs.fill_from_dense(&batch.inputs, t1 * rb, inp);
-    ws.ss.fill_from_dense(&batch.states, t1 * b, s);
-    let inp = ad.input_dim();
-    ws.xs.fill_from_dense(&batch.inputs, t1 * rb, inp);
-    ws.ss.fill_from_dense(&batch.states, t1 * b, s);
+    if cfg.sparse_inputs {
+        ws.xs.fill_from_dense(&batch.inputs, t1 * rb, inp);
+        ws.ss.fill_from_dense(&batch.states, t1 * b, s);
+    }
 
     // 1. Agent networks over the whole episode from h = 0, and the hypernetworks
     //    (which depend only on the state): online on s_0..s_{T−1}, target on s_1..s_T.
@@ -733,7 +801,8 @@ pub fn loss_and_grad<T: Real>(
             hyper_tg,
             ..
         } = ws;
-        let (xs, ss) = (&*xs, &*ss);
+        let (xs, ss) = inputs(cfg, batch, xs, ss, inp, s);
+        let (xs, ss) = (&xs, &ss);
         join(
             cfg.threads,
             || {
@@ -849,7 +918,8 @@ pub fn loss_and_grad<T: Real>(
         ss,
         ..
     } = ws;
-    let (xs, ss) = (&*xs, &*ss);
+    let (xs, ss) = inputs(cfg, batch, xs, ss, inp, s);
+    let (xs, ss) = (&xs, &ss);
     let mut back = AgentBack {
         dq: &dq[..],
         w_hh_t,
@@ -892,8 +962,10 @@ pub fn mixer_dq<T: Real>(
     let md = ml.dims;
     let m = q.len() / md.n_agents;
     let mut c = HyperCache::default();
-    let mut ss = Csr::default();
-    ss.fill_from_dense(states, m, md.state_dim);
+    let ss = Inputs::Dense {
+        data: states,
+        cols: md.state_dim,
+    };
     hyper_forward(ml, params, &ss, 0, m, &mut c);
     let mut qtot = vec![T::ZERO; m];
     let mut pre = vec![T::ZERO; m * md.embed];
@@ -914,12 +986,10 @@ pub fn mixer_dq<T: Real>(
 pub fn agent_q_all<T: Real>(layout: &AgentLayout, params: &[T], batch: &Batch<T>) -> Vec<T> {
     let mut c = AgentCache::default();
     let rb = batch.episodes * layout.dims.n_agents;
-    let mut xs = Csr::default();
-    xs.fill_from_dense(
-        &batch.inputs,
-        (batch.steps + 1) * rb,
-        layout.dims.input_dim(),
-    );
+    let xs = Inputs::Dense {
+        data: &batch.inputs,
+        cols: layout.dims.input_dim(),
+    };
     agent_forward(layout, params, &xs, batch.steps + 1, rb, &mut c);
     c.q
 }

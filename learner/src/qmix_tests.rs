@@ -81,6 +81,7 @@ fn cfg() -> LossConfig {
         gamma: 0.99,
         double_q: true,
         threads: 1,
+        sparse_inputs: false,
     }
 }
 
@@ -96,6 +97,7 @@ fn fast_loss_equals_the_naive_reference() {
             let c = LossConfig {
                 double_q,
                 threads: 1 + trial % 2,
+                sparse_inputs: trial != 1,
                 ..cfg()
             };
             let mut ws = Workspace::default();
@@ -152,6 +154,25 @@ fn gradient_matches_central_finite_differences_for_agent_and_mixer() {
     let mut ws = Workspace::default();
     let mut grad = vec![0.0; layout.len()];
     loss_and_grad(&layout, &p, &tp, &batch, &cfg(), &mut ws, Some(&mut grad));
+    // The sparse input path and two threads give the same gradient.
+    let mut grad_sparse = vec![0.0; layout.len()];
+    let sparse = LossConfig {
+        sparse_inputs: true,
+        threads: 2,
+        ..cfg()
+    };
+    loss_and_grad(
+        &layout,
+        &p,
+        &tp,
+        &batch,
+        &sparse,
+        &mut ws,
+        Some(&mut grad_sparse),
+    );
+    for (a, b) in grad.iter().zip(&grad_sparse) {
+        assert!((a - b).abs() <= 1e-12 * a.abs().max(1.0), "{a} vs {b}");
+    }
     let h = 1e-6;
     let mut worst: f64 = 0.0;
     let mut pp = p.clone();

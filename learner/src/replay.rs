@@ -132,6 +132,11 @@ pub enum Shaper {
         lambda: f64,
         tau: f64,
     },
+    /// r − λ·max(0, τ − F(w_t))·active_t (diagnostic)
+    FairGnePenalty {
+        lambda: f64,
+        tau: f64,
+    },
 }
 
 impl Shaper {
@@ -141,6 +146,7 @@ impl Shaper {
             Shaper::None => r,
             Shaper::Gini { lambda } => r - lambda * gini * act,
             Shaper::FairGne { lambda, tau } => r - lambda * (tau - jfi) * act,
+            Shaper::FairGnePenalty { lambda, tau } => r - lambda * (tau - jfi).max(0.0) * act,
         }
     }
 }
@@ -383,6 +389,22 @@ mod tests {
         );
         let pad_avail = &b.avail[(2 * 2 + 1) * N_AGENTS * N_ACTIONS..][..N_ACTIONS];
         assert!(pad_avail[0] && pad_avail[1..].iter().all(|&x| !x));
+        let pen = Shaper::FairGnePenalty {
+            lambda: 2.0,
+            tau: 0.85,
+        };
+        assert!((pen.shape(1.0, 0.5, 0.0, true) - 0.3).abs() < 1e-12);
+        assert_eq!(pen.shape(1.0, 0.95, 0.0, true), 1.0, "no bonus above tau");
+        assert!(
+            (Shaper::FairGne {
+                lambda: 2.0,
+                tau: 0.85
+            }
+            .shape(1.0, 0.95, 0.0, true)
+                - 1.2)
+                .abs()
+                < 1e-12
+        );
         let gini = Shaper::Gini { lambda: 10.0 };
         assert!((gini.shape(1.0, 0.5, 0.25, true) + 1.5).abs() < 1e-12);
         assert_eq!(gini.shape(1.0, 0.5, 0.25, false), 1.0);

@@ -278,7 +278,7 @@ impl Trainer {
         match self.cfg.shaping {
             Shaping::None => 0.0,
             Shaping::Gini { lambda } => lambda,
-            Shaping::FairGne => self.dual.lambda(),
+            Shaping::FairGne | Shaping::FairGnePenalty => self.dual.lambda(),
         }
     }
 
@@ -287,6 +287,10 @@ impl Trainer {
             Shaping::None => Shaper::None,
             Shaping::Gini { lambda } => Shaper::Gini { lambda },
             Shaping::FairGne => Shaper::FairGne {
+                lambda: self.dual.lambda(),
+                tau: self.dual.tau(),
+            },
+            Shaping::FairGnePenalty => Shaper::FairGnePenalty {
                 lambda: self.dual.lambda(),
                 tau: self.dual.tau(),
             },
@@ -405,7 +409,7 @@ impl Trainer {
         w.len += played.len as f64;
         w.lambda += lambda;
         // The dual step (eq. 13) from this process's own training episodes.
-        if self.cfg.shaping == Shaping::FairGne {
+        if self.cfg.shaping.uses_dual() {
             let summary = acc.finish(
                 "in-process",
                 self.progress.episodes,
