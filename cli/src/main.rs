@@ -9,7 +9,11 @@ mod launch;
 mod train;
 
 #[derive(Debug, Parser)]
-#[command(name = "fairgne", version, about = "Fair-GNE: fairness-constrained multi-agent RL on MARLHospital")]
+#[command(
+    name = "fairgne",
+    version,
+    about = "Fair-GNE: fairness-constrained multi-agent RL on MARLHospital"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

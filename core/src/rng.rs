@@ -92,7 +92,12 @@ impl Rng {
             return None;
         }
         let k = self.index(count);
-        flags.iter().enumerate().filter(|(_, f)| **f).nth(k).map(|(i, _)| i)
+        flags
+            .iter()
+            .enumerate()
+            .filter(|(_, f)| **f)
+            .nth(k)
+            .map(|(i, _)| i)
     }
 
     /// Standard normal via Box–Muller (used only for initialisation).
