@@ -190,6 +190,39 @@ fn main() {
             medians.push(med);
         }
     }
+    // Later in training most episodes are short: 31 of 10 transitions and one of
+    // 50 cost their real length (the batch is packed), not 32 × 50.
+    for threads in [1, 2] {
+        let q = QmixConfig {
+            threads,
+            ..QmixConfig::default()
+        };
+        let mut learner = Learner::new(&q, &scenario, &mut Rng::seed_from_u64(7));
+        let mut brng = batch_rng.clone();
+        let mut batch = rollout_batch(&scenario, &learner, &mut brng);
+        for e in 1..batch.episodes {
+            for t in 10..batch.steps {
+                batch.mask[t * batch.episodes + e] = 0.0;
+            }
+            batch.terminated[9 * batch.episodes + e] = 1.0;
+        }
+        for _ in 0..3 {
+            learner.update(&batch);
+        }
+        let mut ms: Vec<f64> = (0..iters)
+            .map(|_| {
+                let t = Instant::now();
+                std::hint::black_box(learner.update(&batch));
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        ms.sort_by(|a, b| a.total_cmp(b));
+        println!(
+            "threads {threads} short episodes (31 x 10 + 1 x 50 transitions): median {:.2} ms/update, p90 {:.2} ms",
+            percentile(&ms, 0.5),
+            percentile(&ms, 0.9)
+        );
+    }
     batch_rng = Rng::seed_from_u64(0);
     let _ = batch_rng.next_u64();
     // PyTorch 2.x CPU on this machine (stack.md, bench/qmix_torch.py): 43 ms (1 thread), 47 ms (2).

@@ -221,35 +221,163 @@ impl<T: Real> Inputs<'_, T> {
 
 fn inputs<'a, T: Real>(
     cfg: &LossConfig,
-    batch: &'a Batch<T>,
+    pk: &'a Packed<T>,
     xs: &'a Csr<T>,
     ss: &'a Csr<T>,
+    ss_next: &'a Csr<T>,
     inp: usize,
     s: usize,
-) -> (Inputs<'a, T>, Inputs<'a, T>) {
+) -> (Inputs<'a, T>, Inputs<'a, T>, Inputs<'a, T>) {
     if cfg.sparse_inputs {
-        (Inputs::Sparse(xs), Inputs::Sparse(ss))
+        (
+            Inputs::Sparse(xs),
+            Inputs::Sparse(ss),
+            Inputs::Sparse(ss_next),
+        )
     } else {
         (
             Inputs::Dense {
-                data: &batch.inputs,
+                data: &pk.inputs,
                 cols: inp,
             },
             Inputs::Dense {
-                data: &batch.states,
+                data: &pk.states_cur,
+                cols: s,
+            },
+            Inputs::Dense {
+                data: &pk.states_next,
                 cols: s,
             },
         )
     }
 }
 
-/// Forward activations of the agent network over a whole batch.
+/// The batch without its padding. Episodes are sorted longest first, so the
+/// episodes still running at observation step t are a prefix `0..k[t]`: every
+/// per-step block is contiguous, the recurrence at step t reads the first
+/// `k[t]·n` rows of step t−1, and nothing is computed for padding (a batch of
+/// short episodes with one long one costs its real length, not 32 × the longest).
+#[derive(Debug, Clone, Default)]
+struct Packed<T> {
+    /// Packed episode j is the batch's episode `order[j]`.
+    order: Vec<usize>,
+    /// Transitions of the longest episode.
+    steps: usize,
+    /// Live episodes at observation step t (`t` in `0..=steps`).
+    k: Vec<usize>,
+    /// First agent row of observation step t (`n·Σ_{t'<t} k[t']`), `steps + 2` entries.
+    off: Vec<usize>,
+    /// First transition of step t (`Σ_{t'<t} k[t'+1]`), `steps + 1` entries.
+    moff: Vec<usize>,
+    /// Agent inputs and availability, packed agent rows.
+    inputs: Vec<T>,
+    avail: Vec<bool>,
+    /// Per transition: s_t, s_{t+1}, actions (n each), r̃, terminated, and its
+    /// index `t·B + b` in the padded batch.
+    states_cur: Vec<T>,
+    states_next: Vec<T>,
+    actions: Vec<u32>,
+    rewards: Vec<T>,
+    terminated: Vec<T>,
+    padded_index: Vec<usize>,
+}
+
+impl<T: Real> Packed<T> {
+    /// Packs `batch`; an episode's length is its number of unmasked transitions
+    /// (the mask is a prefix of ones), or the batch's full length if `full`.
+    fn fill(
+        &mut self,
+        batch: &Batch<T>,
+        n: usize,
+        n_actions: usize,
+        input_dim: usize,
+        state_dim: usize,
+        full: bool,
+    ) {
+        let (b, tp) = (batch.episodes, batch.steps);
+        let lens: Vec<usize> = (0..b)
+            .map(|e| {
+                if full {
+                    tp
+                } else {
+                    (0..tp)
+                        .filter(|&t| batch.mask[t * b + e] != T::ZERO)
+                        .count()
+                }
+            })
+            .collect();
+        self.order.clear();
+        self.order.extend(0..b);
+        self.order.sort_by_key(|&e| std::cmp::Reverse(lens[e]));
+        let tt = self.order.first().map_or(0, |&e| lens[e]);
+        self.steps = tt;
+        self.k.clear();
+        self.k
+            .extend((0..=tt).map(|t| lens.iter().filter(|&&l| l >= t).count()));
+        self.off.clear();
+        self.off.push(0);
+        for t in 0..=tt {
+            let last = *self.off.last().expect("non-empty");
+            self.off.push(last + self.k[t] * n);
+        }
+        self.moff.clear();
+        self.moff.push(0);
+        for t in 0..tt {
+            let last = *self.moff.last().expect("non-empty");
+            self.moff.push(last + self.k[t + 1]);
+        }
+        let (rows, m) = (self.off[tt + 1], self.moff[tt]);
+        self.inputs.clear();
+        self.inputs.reserve(rows * input_dim);
+        self.avail.clear();
+        self.avail.reserve(rows * n_actions);
+        for t in 0..=tt {
+            for &e in &self.order[..self.k[t]] {
+                let r = (t * b + e) * n;
+                self.inputs
+                    .extend_from_slice(&batch.inputs[r * input_dim..(r + n) * input_dim]);
+                self.avail
+                    .extend_from_slice(&batch.avail[r * n_actions..(r + n) * n_actions]);
+            }
+        }
+        for v in [
+            &mut self.states_cur,
+            &mut self.states_next,
+            &mut self.rewards,
+            &mut self.terminated,
+        ] {
+            v.clear();
+        }
+        self.actions.clear();
+        self.padded_index.clear();
+        self.states_cur.reserve(m * state_dim);
+        self.states_next.reserve(m * state_dim);
+        for t in 0..tt {
+            for &e in &self.order[..self.k[t + 1]] {
+                let (cur, next) = (t * b + e, (t + 1) * b + e);
+                self.states_cur
+                    .extend_from_slice(&batch.states[cur * state_dim..(cur + 1) * state_dim]);
+                self.states_next
+                    .extend_from_slice(&batch.states[next * state_dim..(next + 1) * state_dim]);
+                self.actions
+                    .extend_from_slice(&batch.actions[cur * n..(cur + 1) * n]);
+                self.rewards.push(batch.rewards[cur]);
+                self.terminated.push(batch.terminated[cur]);
+                self.padded_index.push(cur);
+            }
+        }
+    }
+}
+
+/// Forward activations of the agent network over a packed batch.
 #[derive(Debug, Clone, Default)]
 struct AgentCache<T> {
     a1: Vec<T>,
     gi: Vec<T>,
     gh: Vec<T>,
-    /// `(T+2)` blocks of `B·n × H`: block 0 is h₋₁ = 0, block t+1 is h_t.
+    /// h_{t−1} for each packed row of step t (zeros at t = 0).
+    hp: Vec<T>,
+    /// h_t for each packed row.
     hs: Vec<T>,
     r: Vec<T>,
     z: Vec<T>,
@@ -275,8 +403,10 @@ struct HyperCache<T> {
 pub struct Workspace<T> {
     /// The batch's agent inputs and states as sparse matrices (built once per
     /// evaluation, shared by the online and target passes and by backward).
+    pk: Packed<T>,
     xs: Csr<T>,
     ss: Csr<T>,
+    ss_next: Csr<T>,
     online: AgentCache<T>,
     target: AgentCache<T>,
     hyper_on: HyperCache<T>,
@@ -287,8 +417,10 @@ pub struct Workspace<T> {
     pre: Vec<T>,
     pub qtot: Vec<T>,
     pub qtot_next: Vec<T>,
-    /// TD targets y = r̃ + γ(1 − terminated)·Q_tot′ (`T × B`).
+    /// TD targets y = r̃ + γ(1 − terminated)·Q_tot′ in the padded batch's
+    /// layout (`T × B`; 0 where the mask is 0).
     pub targets: Vec<T>,
+    y: Vec<T>,
     dqtot: Vec<T>,
     dq_taken: Vec<T>,
     dw1: Vec<T>,
@@ -317,26 +449,25 @@ fn resize<T: Real>(v: &mut Vec<T>, n: usize) {
     v.resize(n, T::ZERO);
 }
 
-/// Agent network over all `t1` observation steps of a batch (`rb = B·n` rows a
-/// step); `xs` is the batch's agent inputs as a sparse matrix.
+/// Agent network over all observation steps of a packed batch, from h₋₁ = 0.
 fn agent_forward<T: Real>(
     l: &AgentLayout,
     p: &[T],
     xs: &Inputs<'_, T>,
-    t1: usize,
-    rb: usize,
+    pk: &Packed<T>,
     c: &mut AgentCache<T>,
 ) {
     let d = l.dims;
     let (h, a) = (d.hidden, d.n_actions);
-    let rows = t1 * rb;
-    resize(&mut c.a1, rows * h);
+    let t1 = pk.steps + 1;
+    let rows = pk.off[t1];
+    for v in [
+        &mut c.a1, &mut c.hp, &mut c.hs, &mut c.r, &mut c.z, &mut c.n,
+    ] {
+        resize(v, rows * h);
+    }
     resize(&mut c.gi, rows * 3 * h);
     resize(&mut c.gh, rows * 3 * h);
-    resize(&mut c.hs, (t1 + 1) * rb * h);
-    resize(&mut c.r, rows * h);
-    resize(&mut c.z, rows * h);
-    resize(&mut c.n, rows * h);
     resize(&mut c.q, rows * a);
     // Feed-forward parts over every timestep at once.
     xs.linear_rows(0, rows, l.fc1_w.of(p), l.fc1_b.of(p), &mut c.a1);
@@ -351,71 +482,77 @@ fn agent_forward<T: Real>(
         T::ZERO,
         ViewMut::new(&mut c.gi, rows, 3 * h),
     );
-    // The recurrence: one gemm per step over all episodes × agents, from h₋₁ = 0.
-    c.hs[..rb * h].fill(T::ZERO);
-    let (step, gstep) = (rb * h, rb * 3 * h);
+    // The recurrence: one gemm per step over the live episodes × agents.
     let (b_ih, b_hh) = (l.b_ih.of(p), l.b_hh.of(p));
     for t in 0..t1 {
-        let (prev, next) = c.hs.split_at_mut((t + 1) * step);
-        let h_prev = &prev[t * step..];
-        let h_out = &mut next[..step];
-        let gh = &mut c.gh[t * gstep..(t + 1) * gstep];
+        let (r0, r1) = (pk.off[t], pk.off[t + 1]);
+        let nr = r1 - r0;
+        if t == 0 {
+            c.hp[..r1 * h].fill(T::ZERO);
+        } else {
+            let prev = pk.off[t - 1];
+            let (src, dst) = (prev * h..(prev + nr) * h, r0 * h);
+            let (hs, hp) = (&c.hs, &mut c.hp);
+            hp[dst..dst + nr * h].copy_from_slice(&hs[src]);
+        }
+        let gh = &mut c.gh[r0 * 3 * h..r1 * 3 * h];
         gemm(
             T::ONE,
-            View::new(h_prev, rb, h),
+            View::new(&c.hp[r0 * h..r1 * h], nr, h),
             View::new(l.w_hh.of(p), h, 3 * h),
             T::ZERO,
-            ViewMut::new(gh, rb, 3 * h),
+            ViewMut::new(gh, nr, 3 * h),
         );
-        let o = t * step..(t + 1) * step;
+        let o = r0 * h..r1 * h;
         gru_combine(
             h,
-            &c.gi[t * gstep..(t + 1) * gstep],
+            &c.gi[r0 * 3 * h..r1 * 3 * h],
             b_ih,
             gh,
             b_hh,
-            h_prev,
-            h_out,
+            &c.hp[o.clone()],
+            &mut c.hs[o.clone()],
             &mut c.r[o.clone()],
             &mut c.z[o.clone()],
             &mut c.n[o],
         );
     }
     linear(
-        View::new(&c.hs[step..], rows, h),
+        View::new(&c.hs, rows, h),
         l.fc2_w.of(p),
         l.fc2_b.of(p),
         ViewMut::new(&mut c.q, rows, a),
     );
 }
 
-/// Backward of [`agent_forward`] for the first `tg` steps (the only ones with a
-/// gradient: Q at s_{t+1} for the double-Q argmax is detached). `dq` is `tg·rb × A`.
-/// Accumulates into `g` (the full gradient vector, agent offsets).
+/// Backward of [`agent_forward`] through fc2 and time, over the observation
+/// steps that have a transition (Q at s_{t+1} for the double-Q argmax is
+/// detached). `dq` is `off[steps] × A`. Accumulates fc2's gradient into `g`
+/// (the fc2 slice) and leaves the gate gradients `dgi`, `dgh` for
+/// [`agent_backward_rec`] and [`agent_backward_input`].
 fn agent_backward<T: Real>(
     l: &AgentLayout,
     p: &[T],
-    xs: &Inputs<'_, T>,
-    tg: usize,
-    rb: usize,
+    pk: &Packed<T>,
     c: &AgentCache<T>,
     ws: &mut AgentBack<'_, T>,
     g: &mut [T],
 ) {
     let d = l.dims;
     let (h, a) = (d.hidden, d.n_actions);
-    let rows = tg * rb;
-    let step = rb * h;
+    let tg = pk.steps;
+    let rows = pk.off[tg];
     let dq = &ws.dq[..rows * a];
-    // fc2: q = h·W2 + b2.
+    // fc2: q = h·W2 + b2 (`g` is the fc2 slice of the gradient).
+    let (g_w2, g_b2) = g.split_at_mut(l.fc2_w.len());
     gemm(
         T::ONE,
-        View::new(&c.hs[step..step + rows * h], rows, h).t(),
+        View::new(&c.hs[..rows * h], rows, h).t(),
         View::new(dq, rows, a),
         T::ONE,
-        ViewMut::new(&mut g[l.fc2_w.range()], h, a),
+        ViewMut::new(g_w2, h, a),
     );
-    add_col_sums(View::new(dq, rows, a), &mut g[l.fc2_b.range()]);
+    add_col_sums(View::new(dq, rows, a), g_b2);
     resize(ws.dh, rows * h);
     gemm(
         T::ONE,
@@ -424,10 +561,10 @@ fn agent_backward<T: Real>(
         T::ZERO,
         ViewMut::new(ws.dh, rows, h),
     );
-    // GRU backward through time.
+    // GRU backward through time; the carry holds dh_{t−1} from step t's hidden side.
     resize(ws.dgi, rows * 3 * h);
     resize(ws.dgh, rows * 3 * h);
-    resize(ws.dh_carry, step);
+    resize(ws.dh_carry, pk.k[0] * d.n_agents * h);
     ws.dh_carry.fill(T::ZERO);
     // W_hhᵀ once, so the per-step gemm below reads a row-major B.
     resize(ws.w_hh_t, 3 * h * h);
@@ -439,61 +576,96 @@ fn agent_backward<T: Real>(
     }
     let bhn = &l.b_hh.of(p)[2 * h..3 * h];
     for t in (0..tg).rev() {
-        let (o, go) = (t * step, t * rb * 3 * h);
+        let (r0, r1) = (pk.off[t], pk.off[t + 1]);
+        let nr = r1 - r0;
+        // Rows past the live episodes of step t+1 have no carry: they were never written.
+        let (o, go) = (r0 * h..r1 * h, r0 * 3 * h..r1 * 3 * h);
         gru_backward_step(
             h,
-            &c.r[o..o + step],
-            &c.z[o..o + step],
-            &c.n[o..o + step],
-            &c.hs[o..o + step],
-            &c.gh[go..go + rb * 3 * h],
+            &c.r[o.clone()],
+            &c.z[o.clone()],
+            &c.n[o.clone()],
+            &c.hp[o.clone()],
+            &c.gh[go.clone()],
             bhn,
-            &ws.dh[o..o + step],
-            ws.dh_carry,
-            &mut ws.dgi[go..go + rb * 3 * h],
-            &mut ws.dgh[go..go + rb * 3 * h],
+            &ws.dh[o],
+            &mut ws.dh_carry[..nr * h],
+            &mut ws.dgi[go.clone()],
+            &mut ws.dgh[go.clone()],
         );
         // dh_{t−1} += dgh_t · W_hhᵀ
         gemm(
             T::ONE,
-            View::new(&ws.dgh[t * rb * 3 * h..(t + 1) * rb * 3 * h], rb, 3 * h),
+            View::new(&ws.dgh[go], nr, 3 * h),
             View::new(ws.w_hh_t, 3 * h, h),
             T::ONE,
-            ViewMut::new(ws.dh_carry, rb, h),
+            ViewMut::new(&mut ws.dh_carry[..nr * h], nr, h),
         );
     }
-    // Weight gradients of the recurrence and the input side, over all steps at once.
+}
+
+/// After [`agent_backward`]: the recurrence's weight gradients (`W_ih`, `b_ih`,
+/// `W_hh`, `b_hh`) over all steps at once. `g` is the gradient slice that
+/// starts at `l.w_ih.offset` and ends before `fc2`.
+fn agent_backward_rec<T: Real>(
+    l: &AgentLayout,
+    pk: &Packed<T>,
+    c: &AgentCache<T>,
+    dgi: &[T],
+    dgh: &[T],
+    g: &mut [T],
+) {
+    let h = l.dims.hidden;
+    let rows = pk.off[pk.steps];
+    let base = l.w_ih.offset;
+    let at = |t: &Tensor| t.offset - base..t.offset - base + t.len();
     gemm(
         T::ONE,
-        View::new(&c.hs[..rows * h], rows, h).t(),
-        View::new(ws.dgh, rows, 3 * h),
+        View::new(&c.hp[..rows * h], rows, h).t(),
+        View::new(dgh, rows, 3 * h),
         T::ONE,
-        ViewMut::new(&mut g[l.w_hh.range()], h, 3 * h),
+        ViewMut::new(&mut g[at(&l.w_hh)], h, 3 * h),
     );
-    add_col_sums(View::new(ws.dgh, rows, 3 * h), &mut g[l.b_hh.range()]);
+    add_col_sums(View::new(dgh, rows, 3 * h), &mut g[at(&l.b_hh)]);
     gemm(
         T::ONE,
         View::new(&c.a1[..rows * h], rows, h).t(),
-        View::new(ws.dgi, rows, 3 * h),
+        View::new(dgi, rows, 3 * h),
         T::ONE,
-        ViewMut::new(&mut g[l.w_ih.range()], h, 3 * h),
+        ViewMut::new(&mut g[at(&l.w_ih)], h, 3 * h),
     );
-    add_col_sums(View::new(ws.dgi, rows, 3 * h), &mut g[l.b_ih.range()]);
-    resize(ws.da1, rows * h);
+    add_col_sums(View::new(dgi, rows, 3 * h), &mut g[at(&l.b_ih)]);
+}
+
+/// After [`agent_backward`]: back through the input projection and fc1 (its
+/// ReLU and weights). `g` is the gradient slice `[0, l.w_ih.offset)`.
+fn agent_backward_input<T: Real>(
+    l: &AgentLayout,
+    p: &[T],
+    xs: &Inputs<'_, T>,
+    pk: &Packed<T>,
+    c: &AgentCache<T>,
+    dgi: &[T],
+    da1: &mut Vec<T>,
+    g: &mut [T],
+) {
+    let h = l.dims.hidden;
+    let rows = pk.off[pk.steps];
+    resize(da1, rows * h);
     gemm(
         T::ONE,
-        View::new(ws.dgi, rows, 3 * h),
+        View::new(dgi, rows, 3 * h),
         View::new(l.w_ih.of(p), h, 3 * h).t(),
         T::ZERO,
-        ViewMut::new(ws.da1, rows, h),
+        ViewMut::new(da1, rows, h),
     );
-    for (d, &a1) in ws.da1.iter_mut().zip(&c.a1[..rows * h]) {
+    for (d, &a1) in da1.iter_mut().zip(&c.a1[..rows * h]) {
         if a1 <= T::ZERO {
             *d = T::ZERO;
         }
     }
-    xs.accumulate_xt_dy(0, rows, ws.da1, &mut g[l.fc1_w.range()]);
-    add_col_sums(View::new(ws.da1, rows, h), &mut g[l.fc1_b.range()]);
+    xs.accumulate_xt_dy(0, rows, da1, &mut g[l.fc1_w.range()]);
+    add_col_sums(View::new(da1, rows, h), &mut g[l.fc1_b.range()]);
 }
 
 fairgne_core::multiversion! {
@@ -556,7 +728,6 @@ struct AgentBack<'a, T> {
     dgi: &'a mut Vec<T>,
     dgh: &'a mut Vec<T>,
     dh_carry: &'a mut Vec<T>,
-    da1: &'a mut Vec<T>,
 }
 
 /// Hypernetworks for the `m` states starting at row `r0` of `states`.
@@ -766,7 +937,8 @@ fn join<A: Send, B: Send>(
 /// `y_t = r̃_t + γ(1 − terminated_t)·Q_tot^target(s_{t+1}, u*)`, and its gradient
 /// with respect to `params` written into `grad` (overwritten). `u*` is the
 /// online network's argmax over the available actions at s_{t+1} (double Q) or
-/// the target's own masked max.
+/// the target's own masked max. Padding (mask 0) is dropped before anything is
+/// computed, so it costs nothing and cannot leak into the result.
 pub fn loss_and_grad<T: Real>(
     layout: &QmixLayout,
     params: &[T],
@@ -779,39 +951,50 @@ pub fn loss_and_grad<T: Real>(
     let (al, ml) = (&layout.agent, &layout.mixer);
     let ad = al.dims;
     let (n, na, s) = (ad.n_agents, ad.n_actions, ml.dims.state_dim);
-    let (b, tt) = (batch.episodes, batch.steps);
-    let t1 = tt + 1;
-    let rb = b * n;
-    let mrows = tt * b; // mixer rows: one per transition
     let inp = ad.input_dim();
+    ws.pk.fill(batch, n, na, inp, s, false);
+    let pk = &ws.pk;
+    let tt = pk.steps;
+    let rows = pk.off[tt + 1];
+    let mrows = pk.moff[tt]; // mixer rows: one per transition
     if cfg.sparse_inputs {
-        ws.xs.fill_from_dense(&batch.inputs, t1 * rb, inp);
-        ws.ss.fill_from_dense(&batch.states, t1 * b, s);
+        let Workspace {
+            xs, ss, ss_next, ..
+        } = ws;
+        join(
+            cfg.threads,
+            || xs.fill_from_dense(&pk.inputs, rows, inp),
+            || {
+                ss.fill_from_dense(&pk.states_cur, mrows, s);
+                ss_next.fill_from_dense(&pk.states_next, mrows, s);
+            },
+        );
     }
 
     // 1. Agent networks over the whole episode from h = 0, and the hypernetworks
-    //    (which depend only on the state): online on s_0..s_{T−1}, target on s_1..s_T.
+    //    (which depend only on the state): online on s_t, target on s_{t+1}.
     {
         let Workspace {
             xs,
             ss,
+            ss_next,
             online,
             target: tgc,
             hyper_on,
             hyper_tg,
             ..
         } = ws;
-        let (xs, ss) = inputs(cfg, batch, xs, ss, inp, s);
-        let (xs, ss) = (&xs, &ss);
+        let (xs, ss, ss_next) = inputs(cfg, pk, xs, ss, ss_next, inp, s);
+        let (xs, ss, ss_next) = (&xs, &ss, &ss_next);
         join(
             cfg.threads,
             || {
-                agent_forward(al, params, xs, t1, rb, online);
+                agent_forward(al, params, xs, pk, online);
                 hyper_forward(ml, params, ss, 0, mrows, hyper_on);
             },
             || {
-                agent_forward(al, target, xs, t1, rb, tgc);
-                hyper_forward(ml, target, ss, b, mrows, hyper_tg);
+                agent_forward(al, target, xs, pk, tgc);
+                hyper_forward(ml, target, ss_next, 0, mrows, hyper_tg);
             },
         );
     }
@@ -820,23 +1003,26 @@ pub fn loss_and_grad<T: Real>(
     resize(&mut ws.q_taken, mrows * n);
     resize(&mut ws.q_next, mrows * n);
     for t in 0..tt {
-        for row in 0..rb {
-            let r = t * rb + row;
-            let u = batch.actions[r] as usize;
-            ws.q_taken[r] = ws.online.q[r * na + u];
-            let nr = (t + 1) * rb + row;
-            let avail = &batch.avail[nr * na..(nr + 1) * na];
-            let q_sel = if cfg.double_q {
-                &ws.online.q
-            } else {
-                &ws.target.q
-            };
-            let u_star = fairgne_core::qnet::greedy(&q_sel[nr * na..(nr + 1) * na], avail);
-            ws.q_next[r] = ws.target.q[nr * na + u_star];
+        for j in 0..pk.k[t + 1] {
+            let m = pk.moff[t] + j;
+            for a in 0..n {
+                let r = pk.off[t] + j * n + a;
+                let u = pk.actions[m * n + a] as usize;
+                ws.q_taken[m * n + a] = ws.online.q[r * na + u];
+                let nr = pk.off[t + 1] + j * n + a;
+                let avail = &pk.avail[nr * na..(nr + 1) * na];
+                let q_sel = if cfg.double_q {
+                    &ws.online.q
+                } else {
+                    &ws.target.q
+                };
+                let u_star = fairgne_core::qnet::greedy(&q_sel[nr * na..(nr + 1) * na], avail);
+                ws.q_next[m * n + a] = ws.target.q[nr * na + u_star];
+            }
         }
     }
 
-    // 3. Mix, targets, masked TD error.
+    // 3. Mix, targets, TD error over the real transitions.
     let md = ml.dims;
     resize(&mut ws.qtot, mrows);
     resize(&mut ws.qtot_next, mrows);
@@ -849,23 +1035,27 @@ pub fn loss_and_grad<T: Real>(
         Some(&mut ws.pre),
     );
     mix(&md, &ws.hyper_tg, &ws.q_next, &mut ws.qtot_next, None);
-    resize(&mut ws.targets, mrows);
+    resize(&mut ws.y, mrows);
     resize(&mut ws.dqtot, mrows);
     let gamma = T::from_f64(cfg.gamma);
-    let mask_sum: f64 = batch.mask[..mrows].iter().map(|m| m.to_f64()).sum();
+    let mask_sum = mrows as f64;
     let denom = mask_sum.max(1.0);
     let (mut sq, mut abs, mut qsum, mut ysum) = (0.0, 0.0, 0.0, 0.0);
     let two_over = T::from_f64(2.0 / denom);
     for m in 0..mrows {
-        let y = batch.rewards[m] + gamma * (T::ONE - batch.terminated[m]) * ws.qtot_next[m];
-        ws.targets[m] = y;
-        let delta = (ws.qtot[m] - y) * batch.mask[m];
+        let y = pk.rewards[m] + gamma * (T::ONE - pk.terminated[m]) * ws.qtot_next[m];
+        ws.y[m] = y;
+        let delta = ws.qtot[m] - y;
         ws.dqtot[m] = two_over * delta;
         sq += delta.to_f64() * delta.to_f64();
         abs += delta.to_f64().abs();
-        let mk = batch.mask[m].to_f64();
-        qsum += ws.qtot[m].to_f64() * mk;
-        ysum += y.to_f64() * mk;
+        qsum += ws.qtot[m].to_f64();
+        ysum += y.to_f64();
+    }
+    ws.targets.clear();
+    ws.targets.resize(batch.steps * batch.episodes, T::ZERO);
+    for (m, &i) in pk.padded_index.iter().enumerate() {
+        ws.targets[i] = ws.y[m];
     }
     let stats = LossStats {
         loss: sq / denom,
@@ -876,7 +1066,7 @@ pub fn loss_and_grad<T: Real>(
     };
     let Some(grad) = grad else { return stats };
 
-    // 4. Backward: mixer → dq (agent) and hypernetwork outputs; then both in parallel.
+    // 4. Backward: mixer → dq (agent) and hypernetwork outputs; then in parallel.
     grad.fill(T::ZERO);
     let win = md.hyper_in_width();
     resize(&mut ws.dq_taken, mrows * n);
@@ -894,13 +1084,21 @@ pub fn loss_and_grad<T: Real>(
         &mut ws.dw1,
         &mut ws.dw2,
     );
-    resize(&mut ws.dq, tt * rb * na);
-    ws.dq.fill(T::ZERO);
-    for r in 0..tt * rb {
-        ws.dq[r * na + batch.actions[r] as usize] = ws.dq_taken[r];
+    let grad_rows = pk.off[tt];
+    resize(&mut ws.dq, grad_rows * na);
+    ws.dq[..grad_rows * na].fill(T::ZERO);
+    for t in 0..tt {
+        for j in 0..pk.k[t + 1] {
+            let m = pk.moff[t] + j;
+            for a in 0..n {
+                let r = pk.off[t] + j * n + a;
+                ws.dq[r * na + pk.actions[m * n + a] as usize] = ws.dq_taken[m * n + a];
+            }
+        }
     }
     let (g_agent, g_mixer) = grad.split_at_mut(ml.hyper_in_w.offset);
     let Workspace {
+        pk,
         online,
         hyper_on,
         dqtot,
@@ -916,9 +1114,11 @@ pub fn loss_and_grad<T: Real>(
         w_hh_t,
         xs,
         ss,
+        ss_next,
         ..
     } = ws;
-    let (xs, ss) = inputs(cfg, batch, xs, ss, inp, s);
+    let pk = &*pk;
+    let (xs, ss, _) = inputs(cfg, pk, xs, ss, ss_next, inp, s);
     let (xs, ss) = (&xs, &ss);
     let mut back = AgentBack {
         dq: &dq[..],
@@ -927,11 +1127,14 @@ pub fn loss_and_grad<T: Real>(
         dgi,
         dgh,
         dh_carry,
-        da1,
     };
+    // Phase 1: back through time (the agent's long sequential part) beside the
+    // hypernetworks' backward. Phase 2: the agent's weight gradients, split in two.
+    let (g_input, g_rest) = g_agent.split_at_mut(al.w_ih.offset);
+    let (g_rec, g_fc2) = g_rest.split_at_mut(al.fc2_w.offset - al.w_ih.offset);
     join(
         cfg.threads,
-        || agent_backward(al, params, xs, tt, rb, online, &mut back, g_agent),
+        || agent_backward(al, params, pk, online, &mut back, g_fc2),
         || {
             // The mixer's gradient slice is offset: give hyper_backward a view
             // that starts where the mixer starts, with shifted tensors.
@@ -941,6 +1144,12 @@ pub fn loss_and_grad<T: Real>(
                 &shifted, p_mixer, ss, mrows, hyper_on, dw1, dw2, dqtot, dhin, g_mixer,
             )
         },
+    );
+    let (dgi, dgh, online) = (&back.dgi[..], &back.dgh[..], &*online);
+    join(
+        cfg.threads,
+        || agent_backward_rec(al, pk, online, dgi, dgh, g_rec),
+        || agent_backward_input(al, params, xs, pk, online, dgi, da1, g_input),
     );
     stats
 }
@@ -981,15 +1190,18 @@ pub fn mixer_dq<T: Real>(
     (qtot, dq)
 }
 
-/// Q-values of the online agent network for every step of a batch
-/// (`(T+1)·B·n × A`), for tests that compare against step-by-step acting.
+/// Q-values of the online agent network for every step of a batch, padding
+/// included (`(T+1)·B·n × A`), for tests that compare against step-by-step acting.
 pub fn agent_q_all<T: Real>(layout: &AgentLayout, params: &[T], batch: &Batch<T>) -> Vec<T> {
+    let d = layout.dims;
+    let mut pk = Packed::default();
+    // Every episode at full length: the packed layout is then the padded one.
+    pk.fill(batch, d.n_agents, d.n_actions, d.input_dim(), 0, true);
     let mut c = AgentCache::default();
-    let rb = batch.episodes * layout.dims.n_agents;
     let xs = Inputs::Dense {
-        data: &batch.inputs,
-        cols: layout.dims.input_dim(),
+        data: &pk.inputs,
+        cols: d.input_dim(),
     };
-    agent_forward(layout, params, &xs, batch.steps + 1, rb, &mut c);
+    agent_forward(layout, params, &xs, &pk, &mut c);
     c.q
 }

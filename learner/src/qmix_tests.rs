@@ -108,8 +108,10 @@ fn fast_loss_equals_the_naive_reference() {
                 "{} vs {slow}",
                 fast.loss
             );
-            for (y, r) in ws.targets.iter().zip(&ys) {
-                assert!((y - r).abs() < 1e-12, "{y} vs {r}");
+            for ((y, r), m) in ws.targets.iter().zip(&ys).zip(&batch.mask) {
+                if *m != 0.0 {
+                    assert!((y - r).abs() < 1e-12, "{y} vs {r}");
+                }
             }
         }
     }
@@ -298,7 +300,7 @@ fn td_targets_on_a_hand_made_two_step_batch() {
         3.0 + 0.99 * qtot_next_full,   // t=0, ep 2
         4.0,                           // t=1, ep 0: terminated, no bootstrap
         5.0 + 0.99 * qtot_next_full,   // t=1, ep 1: truncated, bootstraps
-        6.0 + 0.99 * qtot_next_full,   // t=1, ep 2: padding (masked out of the loss)
+        0.0,                           // t=1, ep 2: padding, never computed
     ];
     for (got, w) in ws.targets.iter().zip(want) {
         assert!((got - w).abs() < 1e-12, "{got} vs {w}");
