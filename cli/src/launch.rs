@@ -562,11 +562,8 @@ pub fn run(l: Launch) -> anyhow::Result<()> {
                 ));
                 break;
             }
-            let resume = role == Role::Learner && dir.join(CHECKPOINT).is_file();
-            if role == Role::Learner && !resume {
-                // Died before its first checkpoint: start the run over.
-                let _ = std::fs::remove_file(&metrics_path);
-            }
+            // The learner resumes from its checkpoint (or starts over without one).
+            let resume = role == Role::Learner;
             if role == Role::Coordinator {
                 let _ = std::fs::remove_file(dir.join("coordinator.addr"));
             }

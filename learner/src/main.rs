@@ -41,7 +41,8 @@ struct Cli {
     /// The run folder (config.toml, metrics.jsonl, checkpoint.bin).
     #[arg(long, env = "FAIRGNE_LEARNER_RUN_DIR")]
     run_dir: PathBuf,
-    /// Continue the run in --run-dir from its checkpoint.
+    /// Continue the run in --run-dir from its checkpoint (without one, start it fresh: a
+    /// restart may rerun the first command).
     #[arg(long)]
     resume: bool,
     /// Override run.t_max.
@@ -80,8 +81,10 @@ struct Cli {
     /// Discard a partial episode after this long without a message, in ms.
     #[arg(long, default_value_t = 30_000)]
     episode_timeout_ms: u64,
-    /// Complete episodes buffered ahead of training (then actors wait), 1..=100000.
-    #[arg(long, default_value_t = 64)]
+    /// Complete episodes buffered ahead of training, 1..=100000. Beyond it the learner stops
+    /// reading the stream and actors wait on backpressure: a small queue keeps the episodes
+    /// trained on close to the newest weights.
+    #[arg(long, default_value_t = 4)]
     max_queue: usize,
     /// Append one JSON line per trained or discarded episode to this file.
     #[arg(long)]
@@ -94,9 +97,11 @@ struct Cli {
 fn init_tracing(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    // Colours only on a terminal: logs usually go to files that others parse.
     let b = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr);
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()));
     let _ = match format {
         LogFormat::Text => b.try_init(),
         LogFormat::Json => b.json().try_init(),

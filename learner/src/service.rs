@@ -10,7 +10,7 @@ pub mod assemble;
 pub mod coord;
 pub mod metrics;
 
-use std::collections::VecDeque;
+use std::collections::{HashSet, VecDeque};
 use std::io::Write as _;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -78,6 +78,18 @@ fn load_trainer(opts: &Options) -> anyhow::Result<Trainer> {
     let dir = &opts.run_dir;
     let ckpt = dir.join(CHECKPOINT);
     let metrics_path = dir.join(METRICS);
+    if opts.resume && !ckpt.exists() {
+        // A restart that reruns the first command (compose, the launcher) before the first
+        // checkpoint: start the run over.
+        let cfg = match &opts.config {
+            Some(c) => c.clone(),
+            None => read_run_config(dir).with_context(|| format!("resuming {}", dir.display()))?,
+        };
+        tracing::warn!(dir = %dir.display(), "no checkpoint to resume; starting the run fresh");
+        let _ = std::fs::remove_file(&metrics_path);
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        return Ok(Trainer::new(cfg)?);
+    }
     if opts.resume {
         let cfg = read_run_config(dir).with_context(|| format!("resuming {}", dir.display()))?;
         let cfg = match &opts.config {
@@ -190,9 +202,10 @@ impl Service {
             self.trainer.progress.t_env,
             (q.epsilon_start, q.epsilon_finish, q.epsilon_anneal_time),
         );
-        publisher
+        let reached = publisher
             .publish(&header, self.trainer.learner.agent_params())
             .context("publishing the policy")?;
+        self.local.policy_subscribers = reached as u64;
         self.local.policy_version = self.policy_version();
         self.local.policy_publications += 1;
         self.local.secs_publish += t0.elapsed().as_secs_f64();
@@ -347,7 +360,8 @@ impl Service {
             );
             self.local.secs_report += t0.elapsed().as_secs_f64();
         }
-        let (actor, episode, len) = (c.actor_id, c.episode_id, c.played.len);
+        let (actor, episode, len, played_with) =
+            (c.actor_id, c.episode_id, c.played.len, c.policy_version);
         let cur = self.policy_version();
         self.local.policy_lag_sum += cur.saturating_sub(c.policy_version).min(POLICY_EPOCH - 1);
         self.local.lambda_lag_sum += self.trainer.dual.version().saturating_sub(c.lambda_version);
@@ -359,12 +373,14 @@ impl Service {
         self.log_episode(serde_json::json!({
             "outcome": "trained", "actor": actor, "episode": episode, "len": len,
             "t_env": self.trainer.progress.t_env, "updates": self.trainer.learner.updates,
+            "policy_version": played_with,
         }));
         Ok(updated)
     }
 }
 
 const POLL_MAX: usize = 1024;
+const LIVENESS_EVERY: Duration = Duration::from_millis(250);
 
 /// Runs the service until t_max or `stop`.
 pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
@@ -449,6 +465,7 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
         local: Stats::default(),
     };
     svc.publish(&publisher)?;
+    svc.sync_stats(&sub, &Assembler::new(1, 1, 1), 0);
     println!("ready");
     let _ = std::io::stdout().flush();
 
@@ -457,6 +474,8 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
     let (mut done_buf, mut gone_buf) = (Vec::new(), Vec::new());
     let mut last_sync = Instant::now();
     let mut dead_actors: u64 = 0;
+    let mut last_liveness = Instant::now();
+    let mut missing: HashSet<u32> = HashSet::new();
     if svc.maybe_evaluate()? {
         asm.touch_all(Instant::now());
     }
@@ -474,19 +493,52 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
                 asm.actor_gone(id, &mut gone_buf);
             }
         }
+        // Any process may be the one that cleans a dead node up (actors run the cleanup
+        // too), so the report above can miss a death: also look for actors whose node is
+        // gone. Absent twice in a row, 250 ms apart, so one unreadable listing is no death.
+        if last_liveness.elapsed() >= LIVENESS_EVERY && asm.open_episodes() > 0 {
+            last_liveness = Instant::now();
+            let alive: HashSet<u32> = shm::list_nodes()
+                .into_iter()
+                .filter(|n| n.alive)
+                .filter_map(|n| parse_actor_node_name(&n.name))
+                .collect();
+            for id in asm.open_actor_ids() {
+                if alive.contains(&id) {
+                    missing.remove(&id);
+                } else if !missing.insert(id) {
+                    missing.remove(&id);
+                    dead_actors += 1;
+                    tracing::warn!(actor = id, "actor node gone");
+                    asm.actor_gone(id, &mut gone_buf);
+                }
+            }
+        }
         let t0 = Instant::now();
         let mut received = 0;
         if queue.len() < svc.opts.max_queue {
             let lambda = svc.trainer.lambda();
             let now = Instant::now();
-            received = sub
-                .poll(POLL_MAX, |m: &Transition| {
-                    asm.push(m, now, lambda, &mut done_buf, &mut gone_buf)
-                })
-                .context("receiving transitions")?;
-            if received < POLL_MAX {
-                asm.expire(now, svc.opts.episode_timeout, &mut gone_buf);
+            // iceoryx2's receive() serves publishers in a fixed order (the first connection
+            // with data wins), so reading only a little per turn would starve an actor whose
+            // connection comes after others that never run dry. So read up to what all
+            // connections can hold (one buffer per actor); a learner that reads faster than
+            // actors write (any release build) then empties every connection each turn. The
+            // budget keeps actors that write faster than that from burying training.
+            let budget = svc.opts.shm.buffer_size * (asm.open_actor_ids().len() + 1);
+            while received < budget {
+                let n = sub
+                    .poll(POLL_MAX.min(budget - received), |m: &Transition| {
+                        asm.push(m, now, lambda, &mut done_buf, &mut gone_buf)
+                    })
+                    .context("receiving transitions")?;
+                received += n;
+                if n < POLL_MAX.min(budget - received + n) {
+                    break;
+                }
             }
+            asm.expire(now, svc.opts.episode_timeout, &mut gone_buf);
+            svc.local.episodes_assembled += done_buf.len() as u64;
             queue.extend(done_buf.drain(..));
         }
         publisher
@@ -539,7 +591,7 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
         episodes = svc.trainer.progress.episodes, outcome = ?outcome, "learner stopped"
     );
     println!(
-        "{} t_env {} updates {} episodes {}",
+        "{} t_env {} updates {} episodes {} invalid {} discarded {}",
         if outcome == Outcome::Finished {
             "finished"
         } else {
@@ -547,7 +599,9 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
         },
         svc.trainer.progress.t_env,
         svc.trainer.learner.updates,
-        svc.trainer.progress.episodes
+        svc.trainer.progress.episodes,
+        sub.stats().invalid,
+        svc.local.discarded.iter().sum::<u64>()
     );
     Ok(outcome)
 }

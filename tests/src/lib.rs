@@ -278,3 +278,132 @@ pub fn http_get(addr: SocketAddr, path: &str) -> anyhow::Result<String> {
     s.read_to_string(&mut body)?;
     Ok(body)
 }
+
+// ---- The distributed system (learner, actors, `fairgne train`) -------------------------
+
+pub const LEARNER_BIN: &str = "fairgne-learner";
+pub const ACTOR_BIN: &str = "fairgne-actor";
+pub const FAIRGNE_BIN: &str = "fairgne";
+
+/// A training config small enough for a debug build to run in seconds: a narrow network,
+/// batch 4, 4 evaluation episodes.
+pub fn tiny_config(tau: f64, t_max: u64, seed: u64) -> String {
+    format!(
+        "[scenario]\nteam = \"specialists\"\ntask = \"rescue_breath\"\n\
+         [qmix]\nhidden_dim = 16\nmixing_embed_dim = 8\nhypernet_embed = 16\nbatch_size = 4\n\
+         buffer_size = 64\nthreads = 1\nepsilon_anneal_time = 2000\ntarget_update_interval = 5\n\
+         [run]\nt_max = {t_max}\nseed = {seed}\neval_every = 500\neval_episodes = 4\n\
+         checkpoint_every = 500\n\
+         [shaping]\nmode = \"fair_gne\"\n\
+         [dual]\ntau = {tau}\neta = 0.05\nupdate_every = 2\n"
+    )
+}
+
+/// An iceoryx2 service prefix no other test (or run) uses.
+pub fn unique_prefix(tag: &str) -> String {
+    static N: AtomicU64 = AtomicU64::new(0);
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.subsec_nanos())
+        .unwrap_or(0);
+    format!(
+        "fgt-{tag}-{}-{}-{nanos:x}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    )
+}
+
+/// The learner's command line for a run folder.
+pub fn learner_args(
+    config: &Path,
+    run_dir: &Path,
+    coordinator: &str,
+    prefix: &str,
+    extra: &[&str],
+) -> Vec<String> {
+    let mut a: Vec<String> = [
+        "--config",
+        &config.display().to_string(),
+        "--run-dir",
+        &run_dir.display().to_string(),
+        "--coordinator",
+        coordinator,
+        "--shm-prefix",
+        prefix,
+        "--metrics-addr",
+        "127.0.0.1:0",
+        "--episode-log",
+        &run_dir.join("episodes.jsonl").display().to_string(),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    a.extend(extra.iter().map(|s| s.to_string()));
+    a
+}
+
+/// An actor's command line (the flags `fairgne train` uses too).
+pub fn actor_args(
+    config: &Path,
+    actor_id: u32,
+    coordinator: &str,
+    prefix: &str,
+    extra: &[&str],
+) -> Vec<String> {
+    let mut a: Vec<String> = [
+        "--config",
+        &config.display().to_string(),
+        "--actor-id",
+        &actor_id.to_string(),
+        "--coordinator",
+        coordinator,
+        "--shm-prefix",
+        prefix,
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    a.extend(extra.iter().map(|s| s.to_string()));
+    a
+}
+
+/// `GET /metrics`, parsed into `name{labels}` → value (the `fairgne_learner_` prefix
+/// dropped).
+pub fn scrape(addr: SocketAddr) -> anyhow::Result<std::collections::HashMap<String, f64>> {
+    let body = http_get(addr, "/metrics")?;
+    let mut m = std::collections::HashMap::new();
+    for line in body.lines().filter(|l| !l.starts_with('#')) {
+        if let Some((k, v)) = line.rsplit_once(' ')
+            && let Ok(v) = v.parse::<f64>()
+        {
+            let k = k.strip_prefix("fairgne_learner_").unwrap_or(k);
+            m.insert(k.to_string(), v);
+        }
+    }
+    Ok(m)
+}
+
+/// One JSON object per line.
+pub fn read_jsonl(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+/// Polls `cond` every 50 ms until it holds or `timeout` passes.
+pub fn wait_until(
+    timeout: Duration,
+    what: &str,
+    mut cond: impl FnMut() -> bool,
+) -> anyhow::Result<()> {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if cond() {
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    bail!("timed out after {timeout:?} waiting for {what}")
+}

@@ -268,6 +268,11 @@ impl Assembler {
         }
     }
 
+    /// Actor ids with an episode open.
+    pub fn open_actor_ids(&self) -> HashSet<u32> {
+        self.open.keys().map(|k| k.0).collect()
+    }
+
     /// Discards every open episode of `actor_id` (its process died).
     pub fn actor_gone(&mut self, actor_id: u32, discarded: &mut Vec<Discarded>) {
         let keys: Vec<_> = self

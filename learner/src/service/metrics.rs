@@ -18,10 +18,14 @@ pub struct Stats {
     pub t_env: u64,
     pub t_max: u64,
     pub episodes: u64,
+    /// Complete episodes assembled from the stream (trained, queued, or dropped at t_max).
+    pub episodes_assembled: u64,
     pub updates: u64,
     pub evals: u64,
     pub policy_version: u64,
     pub policy_publications: u64,
+    /// Subscribers the last publication reached.
+    pub policy_subscribers: u64,
     pub lambda: f64,
     pub lambda_version: u64,
     pub tau: f64,
@@ -86,6 +90,18 @@ pub fn render(s: &Stats) -> String {
         "counter",
         "episodes trained on",
         &one(s.episodes as f64),
+    );
+    metric(
+        "episodes_assembled_total",
+        "counter",
+        "complete episodes assembled from the stream",
+        &one(s.episodes_assembled as f64),
+    );
+    metric(
+        "policy_subscribers",
+        "gauge",
+        "policy subscribers the last publication reached",
+        &one(s.policy_subscribers as f64),
     );
     metric(
         "updates_total",
@@ -319,5 +335,6 @@ mod tests {
         );
         assert!(text.contains("fairgne_learner_episodes_discarded_total{reason=\"timeout\"} 0\n"));
         assert!(text.contains("# TYPE fairgne_learner_updates_total counter\n"));
+        assert!(text.contains("fairgne_learner_episodes_assembled_total 0\n"));
     }
 }

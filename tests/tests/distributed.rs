@@ -1,0 +1,783 @@
+//! The distributed system end to end: the real `fairgne-dual-coordinator`, `fairgne-learner`
+//! and `fairgne-actor` binaries (and `fairgne train`), talking over iceoryx2 and gRPC on
+//! loopback. Needs `cargo build --workspace --bins` first (see `fairgne_tests::bin_dir`).
+//! Every test uses its own iceoryx2 service prefix and a tiny config (narrow network,
+//! batch 4), so each runs in seconds on a debug build.
+
+use std::collections::HashSet;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use fairgne_tests::{
+    ACTOR_BIN, CoordinatorProcess, FAIRGNE_BIN, LEARNER_BIN, Spawned, TempDir, actor_args,
+    learner_args, read_jsonl, scrape, tiny_config, unique_prefix, wait_until,
+};
+use serde_json::Value;
+
+const MIN: Duration = Duration::from_secs(60);
+
+struct System {
+    dir: TempDir,
+    config: PathBuf,
+    prefix: String,
+    coord: CoordinatorProcess,
+    learner: Spawned,
+    metrics: SocketAddr,
+    actors: Vec<Option<Spawned>>,
+}
+
+fn coordinator_args(dir: &Path, tau: f64, eta: f64) -> Vec<String> {
+    let a: Vec<String> = [
+        "--state-dir",
+        &dir.join("coordinator").display().to_string(),
+        "--metrics-addr",
+        "127.0.0.1:0",
+        "--tau",
+        &tau.to_string(),
+        "--eta",
+        &eta.to_string(),
+        "--update-every",
+        "2",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    a
+}
+
+fn start_coordinator(args: &[String]) -> CoordinatorProcess {
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    CoordinatorProcess::start(&refs).unwrap()
+}
+
+impl System {
+    fn start(
+        tag: &str,
+        tau: f64,
+        eta: f64,
+        t_max: u64,
+        n_actors: u32,
+        learner_extra: &[&str],
+    ) -> Self {
+        let dir = TempDir::new(tag).unwrap();
+        let config = dir.path().join("train.toml");
+        std::fs::write(&config, tiny_config(tau, t_max, 3)).unwrap();
+        let prefix = unique_prefix(tag);
+        let coord = start_coordinator(&coordinator_args(dir.path(), tau, eta));
+        let (learner, metrics) =
+            start_learner(dir.path(), &config, &coord.url(), &prefix, learner_extra);
+        let mut sys = Self {
+            dir,
+            config,
+            prefix,
+            coord,
+            learner,
+            metrics,
+            actors: Vec::new(),
+        };
+        for i in 0..n_actors {
+            let a = sys.spawn_actor(i, &[]);
+            sys.actors.push(Some(a));
+        }
+        sys
+    }
+
+    fn run_dir(&self) -> PathBuf {
+        self.dir.path().join("run")
+    }
+
+    fn spawn_actor(&self, id: u32, extra: &[&str]) -> Spawned {
+        Spawned::spawn(
+            ACTOR_BIN,
+            &actor_args(&self.config, id, &self.coord.url(), &self.prefix, extra),
+        )
+        .unwrap()
+    }
+
+    fn learner_stats(&self) -> std::collections::HashMap<String, f64> {
+        retry_scrape(self.metrics)
+    }
+
+    fn episodes(&self) -> Vec<Value> {
+        read_jsonl(&self.run_dir().join("episodes.jsonl"))
+    }
+
+    fn trained(&self) -> Vec<Value> {
+        self.episodes()
+            .into_iter()
+            .filter(|e| e["outcome"] == "trained")
+            .collect()
+    }
+
+    fn coord_stats(&self) -> std::collections::HashMap<String, f64> {
+        retry_scrape(self.coord.metrics_addr.unwrap())
+    }
+
+    /// The tails of every service's stderr, for failure messages.
+    fn diag(&self) -> String {
+        let tail = |s: String| {
+            let lines: Vec<&str> = s.lines().collect();
+            lines[lines.len().saturating_sub(15)..].join("\n")
+        };
+        let mut out = format!("--- learner:\n{}\n", tail(self.learner.stderr()));
+        for (i, a) in self.actors.iter().enumerate() {
+            if let Some(a) = a {
+                out += &format!("--- actor {i}:\n{}\n", tail(a.stderr()));
+            }
+        }
+        out
+    }
+
+    fn stop_actors(&mut self) {
+        for a in self.actors.iter_mut().flatten() {
+            let _ = a.terminate();
+        }
+        for a in self.actors.iter_mut().flatten() {
+            let st = a.wait_exit(Duration::from_secs(20)).unwrap();
+            assert!(
+                st.success(),
+                "actor did not stop cleanly: {st}; stderr:\n{}",
+                a.stderr()
+            );
+        }
+    }
+}
+
+fn start_learner(
+    dir: &Path,
+    config: &Path,
+    coord: &str,
+    prefix: &str,
+    extra: &[&str],
+) -> (Spawned, SocketAddr) {
+    let run = dir.join("run");
+    let learner = Spawned::spawn(
+        LEARNER_BIN,
+        &learner_args(config, &run, coord, prefix, extra),
+    )
+    .unwrap();
+    let metrics = learner
+        .wait_for_line("metrics on ", Duration::from_secs(30))
+        .unwrap()
+        .parse()
+        .unwrap();
+    learner
+        .wait_for_line("ready", Duration::from_secs(30))
+        .unwrap();
+    (learner, metrics)
+}
+
+/// A scrape that must succeed (a few tries: the endpoints are single-threaded).
+fn retry_scrape(addr: SocketAddr) -> std::collections::HashMap<String, f64> {
+    let mut last = None;
+    for _ in 0..20 {
+        match scrape(addr) {
+            Ok(m) if !m.is_empty() => return m,
+            Ok(_) => {}
+            Err(e) => last = Some(e),
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    panic!("scraping {addr} failed: {last:?}")
+}
+
+/// `key=value` from the last log line containing `marker` (ANSI colours stripped).
+fn log_field(log: &str, marker: &str, key: &str) -> Option<u64> {
+    let mut plain = String::new();
+    let mut esc = false;
+    for c in log.chars() {
+        match (esc, c) {
+            (false, '\x1b') => esc = true,
+            (true, 'm') => esc = false,
+            (true, _) => {}
+            (false, c) => plain.push(c),
+        }
+    }
+    let line = plain.lines().rev().find(|l| l.contains(marker))?;
+    let at = line.find(&format!("{key}="))? + key.len() + 1;
+    line[at..]
+        .split(|c: char| !c.is_ascii_digit())
+        .next()?
+        .parse()
+        .ok()
+}
+
+fn get(m: &std::collections::HashMap<String, f64>, k: &str) -> f64 {
+    m.get(k).copied().unwrap_or(0.0)
+}
+
+/// Waits for the learner to finish the run and returns its metrics.jsonl.
+fn wait_finished(learner: &mut Spawned, run_dir: &Path, t_max: u64) -> Vec<Value> {
+    let st = learner.wait_exit(MIN).unwrap();
+    assert!(
+        st.success(),
+        "learner failed: {st}; stderr:\n{}",
+        learner.stderr()
+    );
+    learner
+        .wait_for_line("finished", Duration::from_secs(1))
+        .unwrap();
+    let m = read_jsonl(&run_dir.join("metrics.jsonl"));
+    assert!(m.last().unwrap()["env_steps"].as_u64().unwrap() >= t_max);
+    m
+}
+
+#[test]
+fn transitions_flow_weights_reach_actors_and_lambda_rises_under_an_unreachable_tau() {
+    let t_max = 6000;
+    let mut sys = System::start("flow", 0.99, 0.05, t_max, 2, &[]);
+    // While it runs: both directions of the shared memory carry traffic.
+    wait_until(MIN, "updates and several publications", || {
+        let m = sys.learner_stats();
+        get(&m, "updates_total") >= 5.0 && get(&m, "policy_publications_total") >= 5.0
+    })
+    .unwrap();
+    let m = sys.learner_stats();
+    assert!(
+        get(&m, "transitions_total{outcome=\"valid\"}") > 100.0,
+        "{m:?}"
+    );
+    assert_eq!(get(&m, "transitions_total{outcome=\"invalid\"}"), 0.0);
+    wait_until(MIN, "both actors' handshakes", || {
+        get(
+            &sys.learner_stats(),
+            "handshakes_total{outcome=\"accepted\"}",
+        ) >= 2.0
+    })
+    .unwrap();
+    let run = sys.run_dir();
+    let metrics = wait_finished(&mut sys.learner, &run, t_max);
+
+    // Every trained episode is whole, both actors contributed, and later episodes were played
+    // with weights the learner published after its first ones.
+    let trained = sys.trained();
+    assert!(
+        trained.len() >= (t_max / 60) as usize,
+        "{} trained",
+        trained.len()
+    );
+    let actors: HashSet<u64> = trained
+        .iter()
+        .map(|e| e["actor"].as_u64().unwrap())
+        .collect();
+    assert_eq!(actors, HashSet::from([0, 1]));
+    let first_version = 1_000_000_001u64;
+    let newest = trained
+        .iter()
+        .map(|e| e["policy_version"].as_u64().unwrap())
+        .max()
+        .unwrap();
+    assert!(
+        newest > first_version + 5,
+        "actors kept the first weights: newest {newest}: {:?}\n{}",
+        trained
+            .iter()
+            .map(|e| (
+                e["actor"].as_u64().unwrap(),
+                e["episode"].as_u64().unwrap() % 1000,
+                e["policy_version"].as_u64().unwrap() - 1_000_000_000
+            ))
+            .collect::<Vec<_>>(),
+        sys.diag()
+    );
+    assert!(
+        sys.episodes().iter().all(|e| e["outcome"] == "trained"),
+        "an episode was discarded"
+    );
+
+    // τ = 0.99 is unreachable (F < 0.99 most rounds): ḡ > 0 and λ climbs from 0.
+    let c = sys.coord_stats();
+    assert!(get(&c, "fairgne_dual_lambda") > 0.0, "{c:?}");
+    assert!(get(&c, "fairgne_dual_version") >= 2.0);
+    let last = metrics.last().unwrap();
+    assert!(last["lambda_now"].as_f64().unwrap() > 0.0);
+    assert!(last["lambda_version"].as_u64().unwrap() >= 1);
+    assert_eq!(last["tau"].as_f64().unwrap(), 0.99);
+    assert!(last["updates"].as_u64().unwrap() > 0);
+    for key in [
+        "env_steps",
+        "success",
+        "jfi",
+        "lambda",
+        "lambda_version",
+        "constraint_sat",
+        "kkt_sat",
+    ] {
+        assert!(last.get(key).is_some(), "metrics.jsonl lacks {key}");
+    }
+    sys.stop_actors();
+}
+
+#[test]
+fn lambda_stays_zero_under_a_slack_tau() {
+    let t_max = 2000;
+    let mut sys = System::start("slack", 0.01, 0.05, t_max, 2, &[]);
+    let run = sys.run_dir();
+    let metrics = wait_finished(&mut sys.learner, &run, t_max);
+    // F(w) ≥ 1/3 for three agents once any load is non-zero, so ḡ < 0 and λ stays at its
+    // lower bound 0; a pinned λ does not bump the version.
+    let c = sys.coord_stats();
+    assert!(
+        get(&c, "fairgne_dual_episodes_total{outcome=\"accepted\"}") >= 20.0,
+        "{c:?}"
+    );
+    assert_eq!(get(&c, "fairgne_dual_lambda"), 0.0);
+    assert_eq!(get(&c, "fairgne_dual_version"), 0.0);
+    for m in &metrics {
+        assert_eq!(m["lambda"].as_f64().unwrap(), 0.0);
+        assert_eq!(m["lambda_version"].as_u64().unwrap(), 0);
+        assert_eq!(m["kkt_sat"].as_f64().unwrap(), 1.0);
+    }
+    sys.stop_actors();
+}
+
+#[test]
+fn a_killed_actor_s_partial_episode_is_discarded_never_trained_and_a_restart_rejoins() {
+    let mut sys = System::start("killactor", 0.85, 0.05, 1_000_000, 3, &[]);
+    wait_until(MIN, "10 trained episodes", || sys.trained().len() >= 10).unwrap();
+    // Kill actor 1 until it dies mid-episode (it nearly always is: it streams or waits on
+    // backpressure inside an episode; between episodes it only reports).
+    let mut discarded = None;
+    for _ in 0..3 {
+        sys.actors[1].as_mut().unwrap().kill9().unwrap();
+        let found = wait_until(Duration::from_secs(10), "a discard of actor 1", || {
+            sys.episodes()
+                .iter()
+                .any(|e| e["outcome"] == "discarded" && e["actor"] == 1)
+        });
+        if found.is_ok() {
+            discarded = sys
+                .episodes()
+                .into_iter()
+                .find(|e| e["outcome"] == "discarded" && e["actor"] == 1);
+            break;
+        }
+        let a = sys.spawn_actor(1, &[]);
+        sys.actors[1] = Some(a);
+        let before = sys.trained().iter().filter(|e| e["actor"] == 1).count();
+        wait_until(MIN, "actor 1 back", || {
+            sys.trained().iter().filter(|e| e["actor"] == 1).count() > before
+        })
+        .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    }
+    let d = discarded.expect("actor 1 was never killed mid-episode in 3 tries");
+    assert_eq!(d["reason"], "actor_gone", "{d}");
+    // The endpoint is refreshed every 100 ms; the episode log at once.
+    wait_until(Duration::from_secs(5), "the discard in the metrics", || {
+        get(
+            &sys.learner_stats(),
+            "episodes_discarded_total{reason=\"actor_gone\"}",
+        ) >= 1.0
+    })
+    .unwrap();
+    let m = sys.learner_stats();
+    assert!(get(&m, "dead_actors_total") >= 1.0);
+
+    // The run goes on with the other two.
+    let n = sys.trained().len();
+    wait_until(MIN, "training to continue", || sys.trained().len() >= n + 5)
+        .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    // Restarted, actor 1 rejoins with new episodes.
+    let a = sys.spawn_actor(1, &[]);
+    sys.actors[1] = Some(a);
+    let log_len = sys.episodes().len();
+    wait_until(MIN, "actor 1 trained again", || {
+        sys.episodes()[log_len..]
+            .iter()
+            .any(|e| e["outcome"] == "trained" && e["actor"] == 1)
+    })
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    // No trained episode is the discarded one.
+    let bad = (d["actor"].clone(), d["episode"].clone());
+    assert!(
+        !sys.trained()
+            .iter()
+            .any(|e| (e["actor"].clone(), e["episode"].clone()) == bad),
+        "the discarded episode {bad:?} was trained on"
+    );
+    sys.stop_actors();
+    sys.learner.terminate().unwrap();
+    assert!(
+        sys.learner
+            .wait_exit(Duration::from_secs(20))
+            .unwrap()
+            .success()
+    );
+}
+
+#[test]
+fn a_killed_coordinator_comes_back_with_its_lambda_and_nothing_is_counted_twice() {
+    let mut sys = System::start("killcoord", 0.99, 0.002, 1_000_000, 2, &[]);
+    wait_until(MIN, "λ version 3 at the learner", || {
+        get(&sys.learner_stats(), "lambda_version") >= 3.0
+    })
+    .unwrap();
+    // What subscribers were told: WatchLambda streams persisted versions only (the
+    // coordinator's own metrics may run ahead of its disk by one group commit).
+    let seen = get(&sys.learner_stats(), "lambda_version");
+    assert!(seen >= 1.0);
+    let addr = sys.coord.addr;
+    sys.coord.process.kill9().unwrap();
+    std::thread::sleep(Duration::from_millis(700));
+    let args = coordinator_args(sys.dir.path(), 0.99, 0.002);
+    // Same port: the learner and actors were given this address.
+    let mut args2 = vec!["--listen".to_string(), addr.to_string()];
+    args2.extend(args);
+    let proc = Spawned::spawn(fairgne_tests::COORDINATOR_BIN, &args2).unwrap();
+    proc.wait_for_line("listening on ", Duration::from_secs(30))
+        .unwrap();
+    let maddr = proc
+        .wait_for_line("metrics on ", Duration::from_secs(5))
+        .unwrap()
+        .parse()
+        .unwrap();
+    sys.coord = CoordinatorProcess {
+        process: proc,
+        addr,
+        metrics_addr: Some(maddr),
+    };
+    let after = sys.coord_stats();
+    // Restored from disk: at least every version a subscriber saw before the kill.
+    assert!(
+        get(&after, "fairgne_dual_version") >= seen,
+        "learner saw version {seen}, the restarted coordinator has {after:?}"
+    );
+    assert!(get(&after, "fairgne_dual_lambda") > 0.0);
+    let v0 = get(&after, "fairgne_dual_version");
+    // The learner's watch reconnects and follows new versions; the actors report again.
+    wait_until(MIN, "new λ versions reach the learner", || {
+        let m = sys.learner_stats();
+        get(&m, "coordinator_connected") == 1.0 && get(&m, "lambda_version") > v0
+    })
+    .unwrap();
+    assert!(get(&sys.learner_stats(), "coordinator_reconnects_total") >= 1.0);
+    // Every episode the actors finished is counted exactly once, across the outage: stop
+    // them (they flush their report queues) and compare with their own counts.
+    sys.stop_actors();
+    let finished: u64 = sys
+        .actors
+        .iter()
+        .flatten()
+        .map(|a| log_field(&a.stderr(), "fairgne-actor stopped", "episodes").expect("no stop line"))
+        .sum();
+    let c = sys.coord_stats();
+    let accepted = get(&c, "fairgne_dual_episodes_total{outcome=\"accepted\"}");
+    assert_eq!(
+        accepted, finished as f64,
+        "coordinator accepted {accepted}, actors finished {finished}: {c:?}"
+    );
+    sys.learner.terminate().unwrap();
+    assert!(
+        sys.learner
+            .wait_exit(Duration::from_secs(20))
+            .unwrap()
+            .success()
+    );
+}
+
+fn checkpoint_t_env(stderr: &str) -> Vec<u64> {
+    stderr
+        .lines()
+        .filter(|l| l.contains("checkpoint written"))
+        .filter_map(|l| {
+            l.split("t_env=")
+                .nth(1)?
+                .split_whitespace()
+                .next()?
+                .trim_matches(|c: char| !c.is_ascii_digit())
+                .parse()
+                .ok()
+        })
+        .collect()
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_checkpoint_without_going_backwards() {
+    let t_max = 2500;
+    let mut sys = System::start("killlearner", 0.85, 0.05, t_max, 2, &[]);
+    wait_until(MIN, "a checkpoint past 500 steps", || {
+        checkpoint_t_env(&sys.learner.stderr())
+            .iter()
+            .any(|&t| t >= 500)
+    })
+    .unwrap();
+    let ckpt = *checkpoint_t_env(&sys.learner.stderr()).last().unwrap();
+    let ckpt_updates = read_jsonl(&sys.run_dir().join("metrics.jsonl"))
+        .iter()
+        .find(|m| m["env_steps"].as_u64() == Some(ckpt))
+        .map(|m| m["updates"].as_u64().unwrap())
+        .unwrap();
+    sys.learner.kill9().unwrap();
+    let (learner, metrics) = start_learner(
+        sys.dir.path(),
+        &sys.config,
+        &sys.coord.url(),
+        &sys.prefix,
+        &["--resume"],
+    );
+    let resumed = learner.stderr();
+    let line = resumed
+        .lines()
+        .find(|l| l.contains("resumed"))
+        .expect("no resumed line");
+    assert!(line.contains(&format!("t_env={ckpt}")), "{line}");
+    let m = scrape(metrics).unwrap();
+    assert!(get(&m, "t_env") >= ckpt as f64);
+    assert!(get(&m, "updates_total") >= ckpt_updates as f64);
+    sys.learner = learner;
+    sys.metrics = metrics;
+    let run = sys.run_dir();
+    let lines = wait_finished(&mut sys.learner, &run, t_max);
+    // One line per evaluation, in order: the evaluations after the checkpoint were dropped
+    // and redone, never duplicated; t_env and updates only grow.
+    for w in lines.windows(2) {
+        assert!(
+            w[1]["env_steps"].as_u64() > w[0]["env_steps"].as_u64(),
+            "{} then {}",
+            w[0],
+            w[1]
+        );
+        assert!(w[1]["updates"].as_u64() >= w[0]["updates"].as_u64());
+    }
+    // The episode log of both learners: t_env grows, except once, where the restarted one
+    // continues from the checkpoint (redoing what the killed one did after it).
+    let t_env: Vec<u64> = sys
+        .trained()
+        .iter()
+        .map(|e| e["t_env"].as_u64().unwrap())
+        .collect();
+    let drops: Vec<usize> = (1..t_env.len())
+        .filter(|&i| t_env[i] <= t_env[i - 1])
+        .collect();
+    assert!(
+        drops.len() <= 1,
+        "t_env went back more than once: {drops:?}"
+    );
+    if let Some(&i) = drops.first() {
+        assert!(
+            t_env[i] > ckpt && t_env[i] <= ckpt + 50,
+            "restart continued at {} (checkpoint {ckpt})",
+            t_env[i]
+        );
+    }
+    sys.stop_actors();
+}
+
+/// Replaces the timing fields, which differ run to run, by 0.
+fn without_timing(mut v: Value) -> Value {
+    for k in ["updates_per_s", "env_steps_per_s", "wall_s"] {
+        v[k] = Value::from(0.0);
+    }
+    v
+}
+
+fn run_fairgne(args: &[String]) -> Spawned {
+    Spawned::spawn(FAIRGNE_BIN, args).unwrap()
+}
+
+fn train_args(config: &Path, run_dir: &Path, extra: &[&str]) -> Vec<String> {
+    let mut a: Vec<String> = vec![
+        "train".into(),
+        "--config".into(),
+        config.display().to_string(),
+        "--run-dir".into(),
+        run_dir.display().to_string(),
+        "--seed".into(),
+        "11".into(),
+        "--quiet".into(),
+    ];
+    a.extend(extra.iter().map(|s| s.to_string()));
+    a
+}
+
+#[test]
+fn lockstep_with_one_actor_reproduces_the_in_process_metrics() {
+    let dir = TempDir::new("lockstep").unwrap();
+    let config = dir.path().join("train.toml");
+    std::fs::write(&config, tiny_config(0.99, 1500, 3)).unwrap();
+    let (a, b) = (dir.path().join("in-process"), dir.path().join("lockstep"));
+    let mut p = run_fairgne(&train_args(&config, &a, &["--in-process"]));
+    assert!(p.wait_exit(MIN).unwrap().success(), "{}", p.stderr());
+    let mut q = run_fairgne(&train_args(&config, &b, &["--lockstep", "--actors", "1"]));
+    let st = q.wait_exit(MIN).unwrap();
+    assert!(st.success(), "{st}: {}", q.stderr());
+    let ma: Vec<Value> = read_jsonl(&a.join("metrics.jsonl"))
+        .into_iter()
+        .map(without_timing)
+        .collect();
+    let mb: Vec<Value> = read_jsonl(&b.join("metrics.jsonl"))
+        .into_iter()
+        .map(without_timing)
+        .collect();
+    assert_eq!(ma.len(), 4, "evaluations at 0, 500, 1000, 1500");
+    assert!(
+        ma.last().unwrap()["lambda_version"].as_u64().unwrap() > 0,
+        "λ never moved: a weak test"
+    );
+    assert_eq!(ma, mb);
+    // The run folder has what the issue asks for.
+    for f in [
+        "config.toml",
+        "metrics.jsonl",
+        "logs/learner.log",
+        "logs/dual-coordinator.log",
+        "logs/actor-0.log",
+    ] {
+        assert!(b.join(f).is_file(), "{f} missing");
+    }
+}
+
+/// Publishes malformed and orphan messages on the transition service until `stop`:
+/// random bytes, a bad magic, a future schema, other dims, NaN, unavailable actions,
+/// fragments of episodes that never started, and episodes that start and never end.
+fn garbage_publisher(
+    prefix: String,
+    dims: fairgne_core::wire::Dims,
+    stop: fairgne_core::shm::StopFlag,
+) -> std::thread::JoinHandle<u64> {
+    use fairgne_core::shm::{ShmConfig, TransitionPublisher, create_node};
+    use fairgne_core::wire::{Dims, Transition, flags};
+    std::thread::spawn(move || {
+        let node = create_node("fairgne-test-garbage").unwrap();
+        let cfg = ShmConfig {
+            prefix,
+            ..ShmConfig::default()
+        };
+        let mut publisher = TransitionPublisher::open(&node, &cfg, 999, stop.clone()).unwrap();
+        if publisher.handshake(dims, |_| {}).is_err() {
+            return 0;
+        }
+        let mut rng = fairgne_core::rng::Rng::seed_from_u64(5);
+        let mut sent = 0u64;
+        let valid = |t: u32, ep: u64| {
+            let mut m = Transition::new(999, ep, t, dims);
+            for a in 0..3 {
+                let mut avail = [false; 10];
+                avail[0] = true;
+                m.set_avail(a, &avail);
+            }
+            m
+        };
+        let mut k = 0u64;
+        while !stop.is_requested() {
+            k += 1;
+            let mut batch = Vec::new();
+            // Random bytes over the whole message.
+            let mut raw = valid(0, k);
+            // SAFETY: Transition is plain integers and floats (see core::wire): any bytes
+            // are a valid value.
+            let bytes = unsafe {
+                std::slice::from_raw_parts_mut(
+                    (&mut raw as *mut Transition).cast::<u8>(),
+                    std::mem::size_of::<Transition>(),
+                )
+            };
+            for b in bytes.iter_mut() {
+                *b = (rng.next_f64() * 256.0) as u8;
+            }
+            batch.push(raw);
+            let mut m = valid(1, k);
+            m.magic ^= 1;
+            batch.push(m);
+            let mut m = valid(1, k);
+            m.schema_version = 99;
+            batch.push(m);
+            let mut m = Transition::new(
+                999,
+                k,
+                1,
+                Dims::new(dims.obs_dim - 1, dims.state_dim).unwrap(),
+            );
+            m.avail = [[1; 10]; 3];
+            batch.push(m);
+            let mut m = valid(1, k);
+            m.reward = f64::NAN;
+            batch.push(m);
+            let mut m = valid(1, k);
+            m.actions = [3, 0, 0];
+            batch.push(m);
+            // Well-formed, but of no open episode: dropped as orphans.
+            batch.push(valid(5, k));
+            let mut last = valid(6, k);
+            last.flags |= flags::LAST | flags::TRUNCATED;
+            batch.push(last);
+            // An episode that starts and never ends (discarded on timeout, never trained).
+            batch.push(valid(0, 1_000_000 + k));
+            for m in &batch {
+                if publisher.send(m).is_err() {
+                    return sent;
+                }
+                sent += 1;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        sent
+    })
+}
+
+#[test]
+fn a_garbage_publisher_does_not_disturb_a_lockstep_run() {
+    let dir = TempDir::new("garbage").unwrap();
+    let config = dir.path().join("train.toml");
+    std::fs::write(&config, tiny_config(0.99, 1000, 4)).unwrap();
+    // The reference: the same seed in one process.
+    let reference = dir.path().join("in-process");
+    let mut p = run_fairgne(&train_args(&config, &reference, &["--in-process"]));
+    assert!(p.wait_exit(MIN).unwrap().success(), "{}", p.stderr());
+
+    let prefix = unique_prefix("garbage");
+    let coord = start_coordinator(&coordinator_args(dir.path(), 0.99, 0.05));
+    let (mut learner, _) = start_learner(
+        dir.path(),
+        &config,
+        &coord.url(),
+        &prefix,
+        &["--lockstep", "--seed", "11", "--episode-timeout-ms", "500"],
+    );
+    let scenario = fairgne_hospital::Scenario::default();
+    let dims = fairgne_core::wire::Dims::new(scenario.obs_dim(), scenario.state_dim()).unwrap();
+    let stop = fairgne_core::shm::StopFlag::new();
+    let garbage = garbage_publisher(prefix.clone(), dims, stop.clone());
+    std::thread::sleep(Duration::from_millis(300));
+    let cfg_with_seed = dir.path().join("train-s11.toml");
+    std::fs::write(&cfg_with_seed, tiny_config(0.99, 1000, 11)).unwrap();
+    let mut actor = Spawned::spawn(
+        ACTOR_BIN,
+        &actor_args(&cfg_with_seed, 0, &coord.url(), &prefix, &["--lockstep"]),
+    )
+    .unwrap();
+    let run = dir.path().join("run");
+    let metrics = wait_finished(&mut learner, &run, 1000);
+    stop.request();
+    let sent = garbage.join().unwrap();
+    assert!(sent > 100, "the garbage publisher sent only {sent}");
+    let last = learner
+        .wait_for_line("finished", Duration::from_secs(1))
+        .unwrap();
+    let invalid: u64 = last
+        .split_whitespace()
+        .skip_while(|w| *w != "invalid")
+        .nth(1)
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(
+        invalid >= 6 * (sent / 9).saturating_sub(100),
+        "only {invalid} of {sent} refused: {last}"
+    );
+    // No trained episode came from the garbage, and the metrics are the in-process run's.
+    assert!(
+        read_jsonl(&run.join("episodes.jsonl"))
+            .iter()
+            .all(|e| e["outcome"] != "trained" || e["actor"] == 0)
+    );
+    let want: Vec<Value> = read_jsonl(&reference.join("metrics.jsonl"))
+        .into_iter()
+        .map(without_timing)
+        .collect();
+    let got: Vec<Value> = metrics.into_iter().map(without_timing).collect();
+    assert_eq!(got, want);
+    let _ = actor.terminate();
+    let _ = actor.wait_exit(Duration::from_secs(20));
+}
