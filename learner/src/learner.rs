@@ -8,9 +8,10 @@ use crate::adam::{Adam, clip_grad_norm};
 use crate::config::QmixConfig;
 use crate::qmix::{Batch, LossConfig, LossStats, QmixLayout, Workspace, loss_and_grad};
 
-/// Whether the input layers go through the sparse path (see `bench` numbers
-/// in `/work/notes/learner.md`); a speed choice only.
-pub const SPARSE_INPUTS: bool = true;
+/// Whether the input layers (fc1, the fused hypernetwork layer) go through the
+/// sparse path. Measured on the 2-core machine with training paused: dense
+/// gemm 29.0 ms/update vs sparse 33.2 ms (1 thread, full batch), so dense.
+pub const SPARSE_INPUTS: bool = false;
 
 /// What one update did.
 #[derive(Debug, Clone, Copy, PartialEq)]
