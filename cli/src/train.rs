@@ -1,5 +1,6 @@
-//! `fairgne train`: in-process training (learner, acting and the dual update in
-//! one process), writing a run folder. The distributed launcher comes later.
+//! `fairgne train`: with `--in-process`, acting, the QMIX learner and the dual
+//! update in one process, writing a run folder; without it, the distributed
+//! launcher in `launch.rs`.
 
 use std::path::{Path, PathBuf};
 
