@@ -781,3 +781,100 @@ fn a_garbage_publisher_does_not_disturb_a_lockstep_run() {
     let _ = actor.terminate();
     let _ = actor.wait_exit(Duration::from_secs(20));
 }
+
+#[test]
+fn fairgne_train_gives_up_on_a_service_that_does_not_come_back_and_names_it() {
+    let dir = TempDir::new("launch-fail").unwrap();
+    let bins = dir.path().join("bin");
+    std::fs::create_dir_all(&bins).unwrap();
+    for name in [fairgne_tests::COORDINATOR_BIN, LEARNER_BIN] {
+        std::os::unix::fs::symlink(fairgne_tests::bin_path(name).unwrap(), bins.join(name))
+            .unwrap();
+    }
+    let fake = bins.join(ACTOR_BIN);
+    std::fs::write(
+        &fake,
+        "#!/bin/sh\necho 'actor failing on purpose' >&2\nexit 3\n",
+    )
+    .unwrap();
+    let mut perms = std::fs::metadata(&fake).unwrap().permissions();
+    std::os::unix::fs::PermissionsExt::set_mode(&mut perms, 0o755);
+    std::fs::set_permissions(&fake, perms).unwrap();
+    let config = dir.path().join("train.toml");
+    std::fs::write(&config, tiny_config(0.85, 100_000, 1)).unwrap();
+    let run = dir.path().join("run");
+    let bin_arg = bins.display().to_string();
+    let mut p = run_fairgne(&train_args(
+        &config,
+        &run,
+        &[
+            "--actors",
+            "1",
+            "--max-restarts",
+            "2",
+            "--bin-dir",
+            &bin_arg,
+        ],
+    ));
+    let st = p.wait_exit(MIN).unwrap();
+    assert!(!st.success());
+    let err = p.stderr();
+    assert!(
+        err.contains("actor-0 exited with exit status: 3 and did not come back"),
+        "{err}"
+    );
+    assert!(
+        err.contains("actor failing on purpose"),
+        "the error shows the log's tail: {err}"
+    );
+    // The rest was stopped cleanly.
+    let learner_log = std::fs::read_to_string(run.join("logs/learner.log")).unwrap();
+    assert!(learner_log.contains("learner stopped"), "{learner_log}");
+}
+
+#[test]
+fn fairgne_train_forwards_sigterm_to_every_service_and_resumes() {
+    let dir = TempDir::new("launch-term").unwrap();
+    let config = dir.path().join("train.toml");
+    std::fs::write(&config, tiny_config(0.85, 1_000_000, 1)).unwrap();
+    let run = dir.path().join("run");
+    let mut p = run_fairgne(&train_args(&config, &run, &["--actors", "2"]));
+    wait_until(MIN, "two evaluations", || {
+        read_jsonl(&run.join("metrics.jsonl")).len() >= 2
+    })
+    .unwrap();
+    p.terminate().unwrap();
+    let st = p.wait_exit(MIN).unwrap();
+    assert_eq!(st.code(), Some(128 + 15), "{}", p.stderr());
+    let log = |f: &str| std::fs::read_to_string(run.join("logs").join(f)).unwrap();
+    assert!(log("learner.log").contains("learner stopped"));
+    assert!(log("dual-coordinator.log").contains("stopped"));
+    for a in ["actor-0.log", "actor-1.log"] {
+        assert!(log(a).contains("stopped"), "{a}: {}", log(a));
+    }
+    assert!(run.join("checkpoint.bin").is_file());
+    let before = read_jsonl(&run.join("metrics.jsonl"));
+    let t_env = before.last().unwrap()["env_steps"].as_u64().unwrap();
+    // Resume it for 1000 more steps: the same folder, the coordinator's state, the checkpoint.
+    let t_max = (t_env + 1000).to_string();
+    let run_arg = run.display().to_string();
+    let mut q = run_fairgne(&[
+        "train".into(),
+        "--resume".into(),
+        "--run-dir".into(),
+        run_arg,
+        "--t-max".into(),
+        t_max.clone(),
+        "--quiet".into(),
+        "--actors".into(),
+        "2".into(),
+    ]);
+    let st = q.wait_exit(MIN).unwrap();
+    assert!(st.success(), "{st}: {}", q.stderr());
+    let after = read_jsonl(&run.join("metrics.jsonl"));
+    assert!(after.len() > before.len() - 1);
+    assert!(after.last().unwrap()["env_steps"].as_u64().unwrap() >= t_env + 1000);
+    for w in after.windows(2) {
+        assert!(w[1]["env_steps"].as_u64() > w[0]["env_steps"].as_u64());
+    }
+}

@@ -1,0 +1,139 @@
+//! Env steps per second of the whole distributed system (coordinator, learner, N actors,
+//! the real binaries) with 1, 2 and 4 actors while the learner trains the default network
+//! (hidden 64, batch 32, one update per episode), and where the learner's time goes.
+//!
+//! Build the binaries in release first and point the bench at them:
+//! `cargo build --release --workspace --bins && cargo bench -p fairgne-tests --bench system_throughput`
+//! (the bench binary lives in target/release/deps, so `bin_dir` finds target/release).
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::time::{Duration, Instant};
+
+use fairgne_tests::{
+    ACTOR_BIN, CoordinatorProcess, LEARNER_BIN, Spawned, TempDir, actor_args, learner_args, scrape,
+    unique_prefix,
+};
+
+const CONFIG: &str = "[scenario]\nteam = \"specialists\"\ntask = \"rescue_breath\"\n\
+    [qmix]\nbatch_size = 32\nbuffer_size = 5000\nthreads = 1\n\
+    [run]\nt_max = 100000000\neval_every = 100000000\neval_episodes = 5\ncheckpoint_every = 0\n\
+    [shaping]\nmode = \"fair_gne\"\n[dual]\ntau = 0.85\n";
+
+fn median(xs: &mut [f64]) -> f64 {
+    xs.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    xs[xs.len() / 2]
+}
+
+fn get(m: &HashMap<String, f64>, k: &str) -> f64 {
+    m.get(k).copied().unwrap_or(0.0)
+}
+
+const ACTIVITIES: [&str; 7] = [
+    "update",
+    "poll",
+    "publish",
+    "eval",
+    "report",
+    "checkpoint",
+    "idle",
+];
+
+struct Window {
+    steps_per_s: f64,
+    updates_per_s: f64,
+    busy: Vec<f64>,
+    lag: f64,
+}
+
+fn window(addr: SocketAddr, secs: f64) -> Window {
+    let a = scrape(addr).unwrap();
+    let t0 = Instant::now();
+    std::thread::sleep(Duration::from_secs_f64(secs));
+    let b = scrape(addr).unwrap();
+    let dt = t0.elapsed().as_secs_f64();
+    let d = |k: &str| get(&b, k) - get(&a, k);
+    let busy = ACTIVITIES
+        .iter()
+        .map(|x| d(&format!("busy_seconds_total{{activity=\"{x}\"}}")) / dt)
+        .collect();
+    let eps = d("episodes_total").max(1.0);
+    Window {
+        steps_per_s: d("t_env") / dt,
+        updates_per_s: d("updates_total") / dt,
+        busy,
+        lag: d("policy_lag_sum") / eps,
+    }
+}
+
+fn run(n_actors: u32, windows: usize, secs: f64) -> (f64, f64, Vec<f64>, f64) {
+    let dir = TempDir::new("bench-system").unwrap();
+    let config = dir.path().join("train.toml");
+    std::fs::write(&config, CONFIG).unwrap();
+    let prefix = unique_prefix("bench");
+    let coord = CoordinatorProcess::start(&[]).unwrap();
+    let run_dir = dir.path().join("run");
+    let mut args = learner_args(&config, &run_dir, &coord.url(), &prefix, &[]);
+    // No per-episode audit log in a benchmark.
+    let at = args.iter().position(|a| a == "--episode-log").unwrap();
+    args.drain(at..at + 2);
+    let learner = Spawned::spawn(LEARNER_BIN, &args).unwrap();
+    let addr: SocketAddr = learner
+        .wait_for_line("metrics on ", Duration::from_secs(30))
+        .unwrap()
+        .parse()
+        .unwrap();
+    let actors: Vec<Spawned> = (0..n_actors)
+        .map(|i| {
+            Spawned::spawn(
+                ACTOR_BIN,
+                &actor_args(&config, i, &coord.url(), &prefix, &[]),
+            )
+            .unwrap()
+        })
+        .collect();
+    // Warm-up: the replay buffer holds a batch and updates run.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while get(&scrape(addr).unwrap(), "updates_total") < 20.0 {
+        assert!(
+            Instant::now() < deadline,
+            "no updates: {}",
+            learner.stderr()
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let ws: Vec<Window> = (0..windows).map(|_| window(addr, secs)).collect();
+    drop(actors);
+    drop(learner);
+    let mut steps: Vec<f64> = ws.iter().map(|w| w.steps_per_s).collect();
+    let mut ups: Vec<f64> = ws.iter().map(|w| w.updates_per_s).collect();
+    let busy = (0..ACTIVITIES.len())
+        .map(|i| median(&mut ws.iter().map(|w| w.busy[i]).collect::<Vec<_>>()))
+        .collect();
+    let _ = ups.len();
+    let lag = median(&mut ws.iter().map(|w| w.lag).collect::<Vec<_>>());
+    (median(&mut steps), median(&mut ups), busy, lag)
+}
+
+fn main() {
+    let secs: f64 = std::env::var("FAIRGNE_BENCH_SECS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(5.0);
+    let mut base = None;
+    for n in [1u32, 2, 4] {
+        let (steps, ups, busy, lag) = run(n, 3, secs);
+        let b = *base.get_or_insert(steps);
+        let share: Vec<String> = ACTIVITIES
+            .iter()
+            .zip(&busy)
+            .map(|(a, s)| format!("{a} {:.0}%", s * 100.0))
+            .collect();
+        println!(
+            "{n} actor(s): median {steps:.0} env steps/s ({:.2}× 1 actor), {ups:.1} updates/s, \
+             policy lag {lag:.1} publications; learner thread: {}",
+            steps / b,
+            share.join(", ")
+        );
+    }
+}
