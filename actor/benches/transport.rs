@@ -431,9 +431,71 @@ fn costs(msgs: &[Transition]) -> Result<()> {
         let p = TransitionMsg::decode(&encoded[i % encoded.len()][..]).expect("decodes");
         sink += from_msg(&p, d).is_ok() as u64;
     });
+    // The iceoryx2 path in one thread: publish 256, then take them (no contention, no
+    // waiting): what each side costs the CPU per message.
+    let cfg = ShmConfig {
+        prefix: format!("fairgne-bench/costs-{}", std::process::id()),
+        ..ShmConfig::default()
+    };
+    let node = shm::create_node("fairgne-bench-costs")?;
+    let mut sub = TransitionSubscriber::open(&node, &cfg, d)?;
+    let mut publisher = TransitionPublisher::open(&node, &cfg, 1, StopFlag::new())?;
+    // One thread: no handshake (nobody would answer it); the subscriber's first poll
+    // attaches it to the publisher, which is what the handshake proves.
+    sub.poll(usize::MAX, |_| {})?;
+    let (mut t_send, mut t_recv) = (Duration::ZERO, Duration::ZERO);
+    for round in 0..reps / 256 {
+        let t = Instant::now();
+        for i in 0..256 {
+            publisher.send(&msgs[(round + i) % msgs.len()])?;
+        }
+        t_send += t.elapsed();
+        let t = Instant::now();
+        let mut got = 0;
+        while got < 256 {
+            got += sub.poll(256, |m| sink += u64::from(m.t))?;
+        }
+        t_recv += t.elapsed();
+    }
+    let per = |t: Duration| t.as_nanos() as f64 / (reps / 256 * 256) as f64;
+    let (iox_send, iox_recv) = (per(t_send), per(t_recv));
     std::hint::black_box(sink);
+
+    // The gRPC path in one thread: client and server on one current-thread runtime over
+    // loopback TCP, so the wall time is the CPU both ends (and the kernel) spend.
+    let grpc_n = 50_000;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    let grpc_one_thread = rt.block_on(async {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        let (tx, mut rx) = tokio::sync::mpsc::channel(1);
+        tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(TransitionBenchServer::new(BenchServer { done: tx }))
+                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+        );
+        let mut client = TransitionBenchClient::connect(format!("http://{addr}")).await?;
+        let stream: Vec<TransitionMsg> =
+            (0..grpc_n).map(|i| to_msg(&msgs[i % msgs.len()])).collect();
+        let t = Instant::now();
+        let got = client
+            .stream(tokio_stream::iter(stream))
+            .await?
+            .into_inner();
+        let elapsed = t.elapsed();
+        let _ = rx.recv().await;
+        anyhow::ensure!(got.received == grpc_n as u64, "lost messages");
+        anyhow::Ok(elapsed.as_nanos() as f64 / grpc_n as f64)
+    })?;
     println!(
-        "cpu per message: iceoryx2 receiver copy+validate {copy_validate:.0} ns; gRPC to_msg+encode {encode:.0} ns, decode+from_msg+validate {decode:.0} ns"
+        "one thread, per message: iceoryx2 send {iox_send:.0} ns + receive/copy/validate {iox_recv:.0} ns = {:.0} ns; gRPC stream (encode+HTTP/2+TCP+decode+validate) {grpc_one_thread:.0} ns; ratio {:.1}x",
+        iox_send + iox_recv,
+        grpc_one_thread / (iox_send + iox_recv)
+    );
+    println!(
+        "cpu per message: copy+validate alone {copy_validate:.0} ns; gRPC to_msg+encode {encode:.0} ns, decode+from_msg+validate {decode:.0} ns (protobuf only, without HTTP/2)"
     );
     Ok(())
 }
