@@ -264,11 +264,23 @@ impl System {
             .open(&log)
             .with_context(|| format!("opening {}", log.display()))?;
         let err = out.try_clone().context("log file handle")?;
-        let child = Command::new(bin)
-            .args(self.args(role, resume))
+        let mut cmd = Command::new(bin);
+        cmd.args(self.args(role, resume))
             .stdin(Stdio::null())
             .stdout(out)
-            .stderr(err)
+            .stderr(err);
+        // SAFETY: prctl(2) is async-signal-safe; nothing else runs between fork and exec.
+        // A launcher killed with SIGKILL cannot forward anything, so the kernel sends each
+        // child SIGTERM when the launcher dies, and no service outlives the run.
+        unsafe {
+            std::os::unix::process::CommandExt::pre_exec(&mut cmd, || {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+        let child = cmd
             .spawn()
             .with_context(|| format!("starting {}", bin.display()))?;
         Ok((child, log))

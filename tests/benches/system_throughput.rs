@@ -20,6 +20,10 @@ const CONFIG: &str = "[scenario]\nteam = \"specialists\"\ntask = \"rescue_breath
     [run]\nt_max = 100000000\neval_every = 100000000\neval_episodes = 5\ncheckpoint_every = 0\n\
     [shaping]\nmode = \"fair_gne\"\n[dual]\ntau = 0.85\n";
 
+fn no_updates() -> bool {
+    std::env::var_os("FAIRGNE_BENCH_NO_UPDATES").is_some_and(|v| v == "1")
+}
+
 fn median(xs: &mut [f64]) -> f64 {
     xs.sort_by(|a, b| a.partial_cmp(b).unwrap());
     xs[xs.len() / 2]
@@ -46,11 +50,24 @@ struct Window {
     lag: f64,
 }
 
+/// A scrape, retried: the endpoint serves one connection at a time.
+fn scrape_ok(addr: SocketAddr) -> HashMap<String, f64> {
+    for _ in 0..50 {
+        if let Ok(m) = scrape(addr)
+            && !m.is_empty()
+        {
+            return m;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    panic!("cannot scrape {addr}")
+}
+
 fn window(addr: SocketAddr, secs: f64) -> Window {
-    let a = scrape(addr).unwrap();
+    let a = scrape_ok(addr);
     let t0 = Instant::now();
     std::thread::sleep(Duration::from_secs_f64(secs));
-    let b = scrape(addr).unwrap();
+    let b = scrape_ok(addr);
     let dt = t0.elapsed().as_secs_f64();
     let d = |k: &str| get(&b, k) - get(&a, k);
     let busy = ACTIVITIES
@@ -69,7 +86,17 @@ fn window(addr: SocketAddr, secs: f64) -> Window {
 fn run(n_actors: u32, windows: usize, secs: f64) -> (f64, f64, Vec<f64>, f64) {
     let dir = TempDir::new("bench-system").unwrap();
     let config = dir.path().join("train.toml");
-    std::fs::write(&config, CONFIG).unwrap();
+    // With FAIRGNE_BENCH_NO_UPDATES=1 the batch is the whole (never filled) buffer: no
+    // update runs, which shows what the actors and the transport alone sustain.
+    let text = if no_updates() {
+        CONFIG.replace(
+            "batch_size = 32\nbuffer_size = 5000",
+            "batch_size = 1000000\nbuffer_size = 1000000",
+        )
+    } else {
+        CONFIG.to_string()
+    };
+    std::fs::write(&config, text).unwrap();
     let prefix = unique_prefix("bench");
     let coord = CoordinatorProcess::start(&[]).unwrap();
     let run_dir = dir.path().join("run");
@@ -94,7 +121,14 @@ fn run(n_actors: u32, windows: usize, secs: f64) -> (f64, f64, Vec<f64>, f64) {
         .collect();
     // Warm-up: the replay buffer holds a batch and updates run.
     let deadline = Instant::now() + Duration::from_secs(120);
-    while get(&scrape(addr).unwrap(), "updates_total") < 20.0 {
+    let warm = |m: &HashMap<String, f64>| {
+        if no_updates() {
+            get(m, "t_env") >= 5000.0
+        } else {
+            get(m, "updates_total") >= 20.0
+        }
+    };
+    while !warm(&scrape(addr).unwrap_or_default()) {
         assert!(
             Instant::now() < deadline,
             "no updates: {}",
