@@ -151,6 +151,13 @@ async fn on_signal(stop: StopFlag) {
     };
     tracing::info!(signal = name, "shutting down");
     stop.request();
+    // A second signal means "now": skip the report flush.
+    tokio::select! {
+        _ = term.recv() => {}
+        _ = int.recv() => {}
+    }
+    tracing::warn!("second signal: exiting without flushing");
+    std::process::exit(1);
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
@@ -243,7 +250,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             ));
         }
         let reporter = report.then(|| {
-            tokio::spawn(coordinator::report(
+            let reporting = coordinator::report(
                 endpoint.clone().expect("a reporter has a coordinator"),
                 queue.clone(),
                 ReportOptions {
@@ -253,7 +260,16 @@ fn run(args: Args) -> anyhow::Result<()> {
                 },
                 stop.clone(),
                 jitter_seed.wrapping_add(1),
-            ))
+            );
+            let stop = stop.clone();
+            tokio::spawn(async move {
+                let r = reporting.await;
+                // A refused credential ends the actor: its episodes could never count.
+                if r.is_err() {
+                    stop.request();
+                }
+                r
+            })
         });
         if args.status_every_s > 0 {
             let (stats, queue, stop) = (stats.clone(), queue.clone(), stop.clone());

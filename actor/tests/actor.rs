@@ -46,6 +46,12 @@ fn scenario_file() -> PathBuf {
     p
 }
 
+fn token_file(text: &str) -> PathBuf {
+    let p = std::env::temp_dir().join(unique("fairgne-actor-token"));
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
 fn actor(args: &[&str]) -> Child {
     Command::new(env!("CARGO_BIN_EXE_fairgne-actor"))
         .args(args)
@@ -155,6 +161,8 @@ struct FakeCoordinator {
     accepted: Arc<Mutex<Vec<pb::EpisodeSummary>>>,
     calls: Arc<Mutex<u32>>,
     fail_first: u32,
+    /// Reports need `authorization: Bearer <token>`.
+    token: &'static str,
 }
 
 #[tonic::async_trait]
@@ -170,6 +178,13 @@ impl DualCoordinator for FakeCoordinator {
         &self,
         req: Request<pb::ReportEpisodesRequest>,
     ) -> Result<Response<pb::ReportEpisodesResponse>, Status> {
+        let auth = req
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok());
+        if auth != Some(&format!("Bearer {}", self.token)) {
+            return Err(Status::unauthenticated("missing or wrong bearer token"));
+        }
         let mut calls = self.calls.lock().unwrap();
         *calls += 1;
         if *calls <= self.fail_first {
@@ -254,9 +269,11 @@ fn streams_every_step_and_reports_every_episode_once_through_an_outage() {
         accepted: Arc::default(),
         calls: Arc::default(),
         fail_first: 2,
+        token: "s3cret",
     };
     let addr = serve(fake.clone());
     let scenario = scenario_file();
+    let token = token_file("s3cret\n");
     let mut child = actor(&[
         "--actor-id",
         "3",
@@ -274,6 +291,8 @@ fn streams_every_step_and_reports_every_episode_once_through_an_outage() {
         "2",
         "--envs",
         "2",
+        "--auth-token-file",
+        token.to_str().unwrap(),
     ]);
     let st = wait_exit(&mut child, Duration::from_secs(90));
     let log = stderr_of(child);
@@ -406,4 +425,39 @@ fn bad_flags_and_config_exit_non_zero_with_one_clear_line() {
     assert!(!wait_exit(&mut child, Duration::from_secs(10)).success());
     let log = stderr_of(child);
     assert!(log.contains("episode_limt"), "{log}");
+}
+
+#[test]
+fn a_refused_token_stops_the_actor_with_an_error() {
+    let prefix = unique("fairgne-test/token");
+    let learner = FakeLearner::start(&prefix);
+    learner.publish.send(1).unwrap();
+    let addr = serve(FakeCoordinator {
+        accepted: Arc::default(),
+        calls: Arc::default(),
+        fail_first: 0,
+        token: "right",
+    });
+    let scenario = scenario_file();
+    let token = token_file("wrong");
+    let mut child = actor(&[
+        "--actor-id",
+        "8",
+        "--scenario",
+        scenario.to_str().unwrap(),
+        "--coordinator",
+        &addr,
+        "--shm-prefix",
+        &prefix,
+        "--auth-token-file",
+        token.to_str().unwrap(),
+    ]);
+    let st = wait_exit(&mut child, Duration::from_secs(60));
+    let log = stderr_of(child);
+    learner.finish();
+    assert!(!st.success(), "{log}");
+    assert!(
+        log.contains("the coordinator refused this actor's reports: missing or wrong bearer token"),
+        "{log}"
+    );
 }
