@@ -73,7 +73,7 @@ struct Args {
     )]
     shm_prefix: String,
     /// Actors the run's services are sized for (must match the learner's).
-    #[arg(long, default_value_t = 16, env = "FAIRGNE_MAX_ACTORS")]
+    #[arg(long, default_value_t = ShmConfig::default().max_actors, env = "FAIRGNE_SHM_MAX_ACTORS")]
     max_actors: usize,
     /// After each episode, wait for weights newer than the ones it was played with (one
     /// actor, one environment: a seeded run then matches the in-process one). The learner
