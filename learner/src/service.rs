@@ -185,7 +185,16 @@ struct Service {
     watch: Option<Arc<WatchShared>>,
     reporter: Option<Reporter>,
     local: Stats,
+    /// (version, when published), newest last: for the publish → first use latency.
+    published: VecDeque<(u64, Instant)>,
+    /// Versions whose first use was measured already.
+    used: HashSet<u64>,
+    /// Recent publish → first-use latencies, seconds.
+    use_latency: VecDeque<f64>,
 }
+
+/// How many publications and latencies the first-use measurement keeps.
+const USE_WINDOW: usize = 1024;
 
 impl Service {
     fn policy_version(&self) -> u64 {
@@ -206,6 +215,11 @@ impl Service {
             .publish(&header, self.trainer.learner.agent_params())
             .context("publishing the policy")?;
         self.local.policy_subscribers = reached as u64;
+        if self.published.len() >= USE_WINDOW {
+            self.published.pop_front();
+        }
+        self.published
+            .push_back((self.policy_version(), Instant::now()));
         self.local.policy_version = self.policy_version();
         self.local.policy_publications += 1;
         self.local.secs_publish += t0.elapsed().as_secs_f64();
@@ -317,7 +331,35 @@ impl Service {
         if let Some(r) = &self.reporter {
             l.coordinator_reconnects = r.reconnects;
         }
+        if !self.use_latency.is_empty() {
+            let mut xs: Vec<f64> = self.use_latency.iter().copied().collect();
+            xs.sort_by(f64::total_cmp);
+            let q = |p: f64| xs[((xs.len() - 1) as f64 * p).round() as usize];
+            l.policy_use_p50 = q(0.5);
+            l.policy_use_p99 = q(0.99);
+        }
         *self.stats.lock().unwrap_or_else(|e| e.into_inner()) = l.clone();
+    }
+
+    /// The first episode played with each version: how long after its publication the
+    /// learner saw that episode's first message. An upper bound on publish → actor use (it
+    /// adds the time the message waited while the learner trained).
+    fn first_uses(&mut self, versions: &[u64], now: Instant) {
+        for &v in versions {
+            if self.used.len() >= 4 * USE_WINDOW {
+                self.used.clear();
+            }
+            if !self.used.insert(v) {
+                continue;
+            }
+            if let Some((_, t)) = self.published.iter().find(|(pv, _)| *pv == v) {
+                if self.use_latency.len() >= USE_WINDOW {
+                    self.use_latency.pop_front();
+                }
+                self.use_latency
+                    .push_back(now.duration_since(*t).as_secs_f64());
+            }
+        }
     }
 
     /// Trains on one complete episode.
@@ -463,6 +505,9 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
         watch,
         reporter,
         local: Stats::default(),
+        published: VecDeque::new(),
+        used: HashSet::new(),
+        use_latency: VecDeque::new(),
     };
     svc.publish(&publisher)?;
     svc.sync_stats(&sub, &Assembler::new(1, 1, 1), 0);
@@ -475,6 +520,7 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
     let mut last_sync = Instant::now();
     let mut dead_actors: u64 = 0;
     let mut last_liveness = Instant::now();
+    let mut firsts: Vec<u64> = Vec::new();
     let mut missing: HashSet<u32> = HashSet::new();
     if svc.maybe_evaluate()? {
         asm.touch_all(Instant::now());
@@ -529,10 +575,15 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
             while received < budget {
                 let n = sub
                     .poll(POLL_MAX.min(budget - received), |m: &Transition| {
+                        if m.is_first() {
+                            firsts.push(m.policy_version);
+                        }
                         asm.push(m, now, lambda, &mut done_buf, &mut gone_buf)
                     })
                     .context("receiving transitions")?;
                 received += n;
+                svc.first_uses(&firsts, Instant::now());
+                firsts.clear();
                 if n < POLL_MAX.min(budget - received + n) {
                     break;
                 }

@@ -48,6 +48,8 @@ struct Window {
     updates_per_s: f64,
     busy: Vec<f64>,
     lag: f64,
+    /// Publish → first use, p50 and p99 over recent versions (ms).
+    first_use: (f64, f64),
 }
 
 /// A scrape, retried: the endpoint serves one connection at a time.
@@ -80,10 +82,14 @@ fn window(addr: SocketAddr, secs: f64) -> Window {
         updates_per_s: d("updates_total") / dt,
         busy,
         lag: d("policy_lag_sum") / eps,
+        first_use: (
+            get(&b, "policy_first_use_seconds{quantile=\"0.5\"}") * 1e3,
+            get(&b, "policy_first_use_seconds{quantile=\"0.99\"}") * 1e3,
+        ),
     }
 }
 
-fn run(n_actors: u32, windows: usize, secs: f64) -> (f64, f64, Vec<f64>, f64) {
+fn run(n_actors: u32, windows: usize, secs: f64) -> (f64, f64, Vec<f64>, f64, (f64, f64)) {
     let dir = TempDir::new("bench-system").unwrap();
     let config = dir.path().join("train.toml");
     // With FAIRGNE_BENCH_NO_UPDATES=1 the batch is the whole (never filled) buffer: no
@@ -146,7 +152,8 @@ fn run(n_actors: u32, windows: usize, secs: f64) -> (f64, f64, Vec<f64>, f64) {
         .collect();
     let _ = ups.len();
     let lag = median(&mut ws.iter().map(|w| w.lag).collect::<Vec<_>>());
-    (median(&mut steps), median(&mut ups), busy, lag)
+    let first_use = ws.last().map(|w| w.first_use).unwrap_or_default();
+    (median(&mut steps), median(&mut ups), busy, lag, first_use)
 }
 
 fn main() {
@@ -156,7 +163,7 @@ fn main() {
         .unwrap_or(5.0);
     let mut base = None;
     for n in [1u32, 2, 4] {
-        let (steps, ups, busy, lag) = run(n, 3, secs);
+        let (steps, ups, busy, lag, (u50, u99)) = run(n, 3, secs);
         let b = *base.get_or_insert(steps);
         let share: Vec<String> = ACTIVITIES
             .iter()
@@ -165,7 +172,8 @@ fn main() {
             .collect();
         println!(
             "{n} actor(s): median {steps:.0} env steps/s ({:.2}× 1 actor), {ups:.1} updates/s, \
-             policy lag {lag:.1} publications; learner thread: {}",
+             policy lag {lag:.1} publications, publish → first use p50 {u50:.1} ms p99 {u99:.1} ms; \
+             learner thread: {}",
             steps / b,
             share.join(", ")
         );

@@ -51,6 +51,9 @@ pub struct Stats {
     pub secs_idle: f64,
     /// Sum over trained episodes of (current policy seq − the seq they were played with).
     pub policy_lag_sum: u64,
+    /// Publish → first episode with those weights seen by the learner, seconds (recent).
+    pub policy_use_p50: f64,
+    pub policy_use_p99: f64,
     pub lambda_lag_sum: u64,
     pub eval_success: f64,
     pub eval_jfi: f64,
@@ -102,6 +105,15 @@ pub fn render(s: &Stats) -> String {
         "gauge",
         "policy subscribers the last publication reached",
         &one(s.policy_subscribers as f64),
+    );
+    metric(
+        "policy_first_use_seconds",
+        "gauge",
+        "publish to the first transition played with those weights, over recent versions",
+        &[
+            ("{quantile=\"0.5\"}".into(), s.policy_use_p50),
+            ("{quantile=\"0.99\"}".into(), s.policy_use_p99),
+        ],
     );
     metric(
         "updates_total",
