@@ -25,6 +25,9 @@ struct System {
     learner: Spawned,
     metrics: SocketAddr,
     actors: Vec<Option<Spawned>>,
+    /// Actor ids of this test are `id_base + slot`: iceoryx2 node names (`fairgne-actor-ID`)
+    /// are global across prefixes, so tests running side by side use disjoint ids.
+    id_base: u32,
 }
 
 fn coordinator_args(dir: &Path, tau: f64, eta: f64) -> Vec<String> {
@@ -75,6 +78,11 @@ impl System {
             learner,
             metrics,
             actors: Vec::new(),
+            id_base: 100
+                * (1 + tag
+                    .bytes()
+                    .fold(7u32, |h, b| h.wrapping_mul(31).wrapping_add(u32::from(b)))
+                    % 1000),
         };
         for i in 0..n_actors {
             let a = sys.spawn_actor(i, &[]);
@@ -87,7 +95,13 @@ impl System {
         self.dir.path().join("run")
     }
 
-    fn spawn_actor(&self, id: u32, extra: &[&str]) -> Spawned {
+    /// The actor id of slot `slot`.
+    fn id(&self, slot: u32) -> u32 {
+        self.id_base + slot
+    }
+
+    fn spawn_actor(&self, slot: u32, extra: &[&str]) -> Spawned {
+        let id = self.id(slot);
         Spawned::spawn(
             ACTOR_BIN,
             &actor_args(&self.config, id, &self.coord.url(), &self.prefix, extra),
@@ -261,7 +275,7 @@ fn transitions_flow_weights_reach_actors_and_lambda_rises_under_an_unreachable_t
         .iter()
         .map(|e| e["actor"].as_u64().unwrap())
         .collect();
-    assert_eq!(actors, HashSet::from([0, 1]));
+    assert_eq!(actors, HashSet::from([sys.id(0) as u64, sys.id(1) as u64]));
     let first_version = 1_000_000_001u64;
     let newest = trained
         .iter()
@@ -344,20 +358,28 @@ fn a_killed_actor_s_partial_episode_is_discarded_never_trained_and_a_restart_rej
         let found = wait_until(Duration::from_secs(10), "a discard of actor 1", || {
             sys.episodes()
                 .iter()
-                .any(|e| e["outcome"] == "discarded" && e["actor"] == 1)
+                .any(|e| e["outcome"] == "discarded" && e["actor"] == sys.id(1))
         });
         if found.is_ok() {
             discarded = sys
                 .episodes()
                 .into_iter()
-                .find(|e| e["outcome"] == "discarded" && e["actor"] == 1);
+                .find(|e| e["outcome"] == "discarded" && e["actor"] == sys.id(1));
             break;
         }
         let a = sys.spawn_actor(1, &[]);
         sys.actors[1] = Some(a);
-        let before = sys.trained().iter().filter(|e| e["actor"] == 1).count();
+        let before = sys
+            .trained()
+            .iter()
+            .filter(|e| e["actor"] == sys.id(1))
+            .count();
         wait_until(MIN, "actor 1 back", || {
-            sys.trained().iter().filter(|e| e["actor"] == 1).count() > before
+            sys.trained()
+                .iter()
+                .filter(|e| e["actor"] == sys.id(1))
+                .count()
+                > before
         })
         .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
     }
@@ -385,7 +407,7 @@ fn a_killed_actor_s_partial_episode_is_discarded_never_trained_and_a_restart_rej
     wait_until(MIN, "actor 1 trained again", || {
         sys.episodes()[log_len..]
             .iter()
-            .any(|e| e["outcome"] == "trained" && e["actor"] == 1)
+            .any(|e| e["outcome"] == "trained" && e["actor"] == sys.id(1))
     })
     .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
     // No trained episode is the discarded one.
