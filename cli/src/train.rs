@@ -11,7 +11,7 @@ use fairgne_learner::run::{RunOptions, read_run_config, run_in_process};
 #[derive(Debug, clap::Args)]
 pub struct TrainArgs {
     /// Run acting, the QMIX learner and the dual update in this one process
-    /// (the only mode built so far).
+    /// (without it, the coordinator, the learner and the actors run as separate services).
     #[arg(long)]
     in_process: bool,
     /// A TOML config file, or the name of a built-in one (qmix, gini-10, gini-50,
