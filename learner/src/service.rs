@@ -405,7 +405,11 @@ impl Service {
         let (actor, episode, len, played_with) =
             (c.actor_id, c.episode_id, c.played.len, c.policy_version);
         let cur = self.policy_version();
-        self.local.policy_lag_sum += cur.saturating_sub(c.policy_version).min(POLICY_EPOCH - 1);
+        // Lag in publications of this learner; weights of an earlier learner (before a
+        // restart) have no common scale and are left out.
+        if c.policy_version / POLICY_EPOCH == self.epoch {
+            self.local.policy_lag_sum += cur.saturating_sub(c.policy_version);
+        }
         self.local.lambda_lag_sum += self.trainer.dual.version().saturating_sub(c.lambda_version);
         let t0 = Instant::now();
         let updated = self
