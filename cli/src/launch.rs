@@ -269,6 +269,10 @@ impl System {
             .stdin(Stdio::null())
             .stdout(out)
             .stderr(err);
+        // Each child in a process group of its own: a Ctrl-C at the terminal (or a signal to
+        // the launcher's group) then reaches the launcher only, which forwards it once; a
+        // child that got it twice would take the second as "exit now, skip the flush".
+        std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
         // SAFETY: prctl(2) is async-signal-safe; nothing else runs between fork and exec.
         // A launcher killed with SIGKILL cannot forward anything, so the kernel sends each
         // child SIGTERM when the launcher dies, and no service outlives the run.

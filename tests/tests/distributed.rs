@@ -872,8 +872,13 @@ fn fairgne_train_forwards_sigterm_to_every_service_and_resumes() {
     assert!(log("learner.log").contains("learner stopped"));
     assert!(log("dual-coordinator.log").contains("stopped"));
     for a in ["actor-0.log", "actor-1.log"] {
-        assert!(log(a).contains("stopped"), "{a}: {}", log(a));
+        assert!(log(a).contains("fairgne-actor stopped"), "{a}: {}", log(a));
     }
+    assert!(
+        !p.stderr().contains("not every service stopped cleanly"),
+        "{}",
+        p.stderr()
+    );
     assert!(run.join("checkpoint.bin").is_file());
     let before = read_jsonl(&run.join("metrics.jsonl"));
     let t_env = before.last().unwrap()["env_steps"].as_u64().unwrap();
