@@ -592,7 +592,11 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
                     break;
                 }
             }
-            asm.expire(now, svc.opts.episode_timeout, &mut gone_buf);
+            // Only when every connection was emptied: a message still waiting in shared
+            // memory must not count as silence.
+            if received < budget {
+                asm.expire(now, svc.opts.episode_timeout, &mut gone_buf);
+            }
             svc.local.episodes_assembled += done_buf.len() as u64;
             queue.extend(done_buf.drain(..));
         }
