@@ -1,17 +1,19 @@
 #!/usr/bin/env bash
-# DRAFT — not executable on purpose (.ci/run calls this file only when it is executable):
-# it cannot pass until fairgne-actor exists. Before `chmod +x`:
-#   * check the actor's flags in deploy/docker-compose.yml against `fairgne-actor --help`
-#     (written before the binary existed; the learner's are checked, and the learner runs
-#     healthy in the stack with this file's config);
-#   * run it by hand twice, once with a deliberate failure, and look for leftovers.
+# The compose cluster, for real (.ci/run calls this file when it is executable): builds the
+# image offline (deploy/offline-image.sh), brings deploy/docker-compose.yml up with the small
+# config deploy/test/compose-test.toml, waits until the learner has done updates and the
+# coordinator has moved λ (their Prometheus endpoints, read from inside the project
+# network), kills one actor's process and sees the container restarted, the new process
+# acting and the learner's updates still rising, restarts the coordinator container and
+# sees λ, version and the accepted count resumed exactly, then `down -v`.
 #
-# The compose cluster, for real: builds the image offline, brings the stack up, waits until
-# the learner has done updates and the coordinator has moved λ, kills an actor's process
-# and sees the container restarted and training continue, restarts the coordinator
-# container and sees λ and version preserved, then `down -v`. Bounded in time; removes its
-# containers, network, volumes and image even when it fails. Skips (exit 0, reason
-# printed) when no Docker engine or Compose answers.
+# Bounded: every step has a deadline inside one budget (FAIRGNE_COMPOSE_TEST_BUDGET, 900 s,
+# the cold release build included). Removes its containers, network, volumes and image on
+# every exit, failure and Ctrl-C included, and the imported base image if this run created
+# it; the root-filesystem tarball stays cached in target/docker-cache/. Skips (exit 0,
+# reason printed) when no Docker engine answers or no Compose is installed.
+#   FAIRGNE_COMPOSE_TEST_BREAK=STEP  fail on purpose at STEP (up|updates|actor|coordinator),
+#                                    to check the cleanup
 set -euo pipefail
 
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -38,7 +40,7 @@ else
 fi
 
 # The whole test, start to `down`, must end within this many seconds.
-budget=${FAIRGNE_COMPOSE_TEST_BUDGET:-600}
+budget=${FAIRGNE_COMPOSE_TEST_BUDGET:-900}
 project=fairgne-ci-$$-$RANDOM
 image=fairgne-ci:$project
 work=$(mktemp -d)
@@ -57,6 +59,12 @@ cleanup() {
   docker network ls -q --filter "label=com.docker.compose.project=$project" | xargs -r docker network rm >/dev/null 2>&1 || true
   docker volume ls -q --filter "label=com.docker.compose.project=$project" | xargs -r docker volume rm >/dev/null 2>&1 || true
   docker image rm "$image" >/dev/null 2>&1 || true
+  # The engine as this test found it: a base image this run imported goes too (the
+  # tarball it came from stays cached, so the next run imports it again in seconds).
+  if [[ -f $work/offline.log ]]; then
+    grep -oE 'docker import .* -> fairgne-base:[^ ]+' "$work/offline.log" | sed 's/.* -> //' |
+      xargs -r docker image rm >/dev/null 2>&1 || true
+  fi
   rm -rf "$work"
   exit "$rc"
 }
@@ -77,42 +85,20 @@ wait_for() {
   log "ok: $what"
 }
 
-# A short run: small batch and replay so updates start within seconds.
-cat >"$work/config.toml" <<'TOML'
-[scenario]
-team = "specialists"
-task = "rescue_breath"
-
-[qmix]
-batch_size = 4
-buffer_size = 200
-
-[run]
-t_max = 200000
-eval_every = 5000
-eval_episodes = 5
-checkpoint_every = 2000
-
-[shaping]
-mode = "fair_gne"
-
-[dual]
-tau = 0.99
-update_every = 2
-TOML
-# The containers run as uid 10001: mktemp's 0700 folder would hide the file from them.
+# A copy readable by the containers' uid 10001 whatever this checkout's umask was.
+cp deploy/test/compose-test.toml "$work/config.toml"
 chmod 0755 "$work"
 chmod 0644 "$work/config.toml"
 export FAIRGNE_CONFIG=$work/config.toml
 
 log "building $image offline"
-FAIRGNE_IMAGE=$image timeout "$(left)" deploy/offline-image.sh
+FAIRGNE_IMAGE=$image timeout "$(left)" deploy/offline-image.sh 2>&1 | tee "$work/offline.log"
 
 # Reads a metric of a service over the project network (nothing is published to the host).
 LEARNER_UPDATES_METRIC=fairgne_learner_updates_total
 metric() {
   local service=$1 port=$2 name=$3
-  "${dc[@]}" exec -T "$service" curl -fsS "http://127.0.0.1:$port/metrics" |
+  timeout 20 "${dc[@]}" exec -T "$service" curl -fsS "http://127.0.0.1:$port/metrics" |
     awk -v n="$name" '$1 == n { print $2; found = 1 } END { exit !found }'
 }
 metric_above() { # metric_above SERVICE PORT NAME THRESHOLD
@@ -120,28 +106,37 @@ metric_above() { # metric_above SERVICE PORT NAME THRESHOLD
   v=$(metric "$1" "$2" "$3") || return 1
   awk -v v="$v" -v t="$4" 'BEGIN { exit !(v > t) }'
 }
+breaks() { [[ ${FAIRGNE_COMPOSE_TEST_BREAK:-} == "$1" ]] && fail "deliberate failure at step '$1'"; true; }
 healthy() { [[ $(docker inspect -f '{{.State.Health.Status}}' "$1" 2>/dev/null) == healthy ]]; }
 container() { "${dc[@]}" ps -q "$1" | head -n 1; }
 
 log "up"
 timeout "$(left)" "${dc[@]}" up -d
+breaks up
 coord=$(container dual-coordinator)
 wait_for "coordinator healthy" 60 healthy "$coord"
 wait_for "learner healthy" 90 healthy "$(container learner)"
 wait_for "learner updates > 0" 180 metric_above learner 9101 "$LEARNER_UPDATES_METRIC" 0
 wait_for "coordinator moved lambda (tau 0.99 is unreachable)" 180 \
   metric_above dual-coordinator 9100 fairgne_dual_lambda 0
+log "learner updates $(metric learner 9101 "$LEARNER_UPDATES_METRIC"), lambda $(metric dual-coordinator 9100 fairgne_dual_lambda) (version $(metric dual-coordinator 9100 fairgne_dual_version))"
+breaks updates
 
 log "kill -9 one actor's process (docker kill would count as a manual stop: no restart)"
 actor=$(container actor)
 restarts0=$(docker inspect -f '{{.RestartCount}}' "$actor")
 # (bash's builtin kill: the image has no procps)
-docker exec "$actor" bash -c 'for p in /proc/[0-9]*; do
+timeout 20 docker exec "$actor" bash -c 'for p in /proc/[0-9]*; do
   if [[ $(tr "\0" " " <"$p/cmdline") == fairgne-actor* ]]; then kill -KILL "${p#/proc/}"; fi
 done'
 restarted() { (($(docker inspect -f '{{.RestartCount}}' "$actor") > restarts0)) &&
   [[ $(docker inspect -f '{{.State.Status}}' "$actor") == running ]]; }
 wait_for "killed actor restarted (restart: on-failure)" 60 restarted
+# The new process itself trains: a status line since its start with episodes delivered.
+started=$(docker inspect -f '{{.State.StartedAt}}' "$actor")
+acting() { timeout 20 docker logs --since "$started" "$actor" 2>&1 | grep -qE 'status steps=[0-9]+ .* reports_delivered=[1-9]'; }
+wait_for "restarted actor delivers episodes" 60 acting
+breaks actor
 updates=$(metric learner 9101 "$LEARNER_UPDATES_METRIC")
 wait_for "training continues (learner updates > $updates)" 120 \
   metric_above learner 9101 "$LEARNER_UPDATES_METRIC" "$updates"
@@ -149,15 +144,20 @@ wait_for "training continues (learner updates > $updates)" 120 \
 log "restart the coordinator container"
 timeout 60 "${dc[@]}" restart dual-coordinator >/dev/null
 wait_for "coordinator healthy again" 60 healthy "$coord"
+breaks coordinator
 # The graceful stop writes the state; the restart must resume exactly that λ and version.
 logs=$(docker logs "$coord" 2>&1)
-stopped=$(grep -E ' stopped lambda=' <<<"$logs" | tail -n 1 | grep -oE 'lambda=[^ ]+ version=[0-9]+') ||
+stopped=$(grep -E ' stopped lambda=' <<<"$logs" | tail -n 1 | grep -oE 'lambda=[^ ]+ version=[0-9]+ accepted=[0-9]+') ||
   fail "no 'stopped' line in the coordinator's log"
-resumed=$(grep -E ' resumed ' <<<"$logs" | tail -n 1 | grep -oE 'lambda=[^ ]+ version=[0-9]+') ||
+resumed=$(grep -E ' resumed ' <<<"$logs" | tail -n 1 | grep -oE 'lambda=[^ ]+ version=[0-9]+ accepted=[0-9]+') ||
   fail "no 'resumed' line in the coordinator's log"
 [[ $stopped == "$resumed" ]] || fail "coordinator stopped at '$stopped' but resumed at '$resumed'"
-[[ $stopped != *"version=0" ]] || fail "lambda never moved before the restart ($stopped)"
+[[ $stopped != *"version=0 "* ]] || fail "lambda never moved before the restart ($stopped)"
 log "ok: coordinator resumed at $resumed"
+# And what it serves afterwards continues from there (λ may move on; the version only grows).
+v_stopped=$(grep -oE 'version=[0-9]+' <<<"$stopped" | cut -d= -f2)
+wait_for "coordinator serves version >= $v_stopped" 30 \
+  metric_above dual-coordinator 9100 fairgne_dual_version $((v_stopped - 1))
 updates=$(metric learner 9101 "$LEARNER_UPDATES_METRIC")
 wait_for "training continues after the coordinator restart" 120 \
   metric_above learner 9101 "$LEARNER_UPDATES_METRIC" "$updates"
@@ -168,4 +168,4 @@ leftover=$(docker ps -aq --filter "label=com.docker.compose.project=$project"
   docker network ls -q --filter "label=com.docker.compose.project=$project"
   docker volume ls -q --filter "label=com.docker.compose.project=$project")
 [[ -z $leftover ]] || fail "left behind after down -v: $leftover"
-log "pass"
+log "pass ($SECONDS s)"

@@ -8,6 +8,7 @@
 #   FAIRGNE_ACTORS   number of actor containers                         [2]
 #                    (or `up --scale actor=N`, also on a running stack)
 #   FAIRGNE_MAX_ACTORS most actors at once, sizes the iceoryx2 services   [16]
+#   FAIRGNE_SHM_PREFIX iceoryx2 service-name prefix of learner and actors [fairgne]
 #   FAIRGNE_CONFIG   training config: absolute, or ./-relative to deploy/ [./configs/fair-gne-tau-0.85.toml]
 #   FAIRGNE_RUN      run folder name inside the `runs` volume           [default]
 #   FAIRGNE_IMAGE    image                                              [fairgne:latest]
@@ -124,6 +125,8 @@ services:
       - --metrics-addr=0.0.0.0:9101
       # Sizes the iceoryx2 services; the actors pass the same (they must match).
       - --max-actors=${FAIRGNE_MAX_ACTORS:-16}
+      # The iceoryx2 service names; the actors pass the same.
+      - --shm-prefix=${FAIRGNE_SHM_PREFIX:-fairgne}
       # A restart (restart: on-failure) runs this same command: continue from the last
       # checkpoint in the run folder, or start fresh when there is none.
       - --resume
@@ -165,6 +168,7 @@ services:
         --config=/etc/fairgne/config.toml
         --coordinator=http://dual-coordinator:50051
         --max-actors=${FAIRGNE_MAX_ACTORS:-16}
+        --shm-prefix=${FAIRGNE_SHM_PREFIX:-fairgne}
     volumes:
       - *config
       - *iceoryx2

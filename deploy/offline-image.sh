@@ -157,9 +157,8 @@ for b in "${bins[@]}"; do
   fi
 done
 log "in the image: all ${#bins[@]} binaries link"
-# fairgne-actor joins this list once it parses flags.
 # stdout only: iceoryx2 warns on stderr that it runs without a config file.
-for b in fairgne-dual-coordinator fairgne-learner fairgne; do
+for b in "${bins[@]}"; do
   out=$(docker run --rm --network none "$image" "$b" --version 2>"$cache/smoke.err") ||
     die "$b --version failed inside $image: $out $(cat "$cache/smoke.err")"
   log "in the image: $out"
