@@ -108,7 +108,8 @@ metric_above() { # metric_above SERVICE PORT NAME THRESHOLD
 }
 breaks() { [[ ${FAIRGNE_COMPOSE_TEST_BREAK:-} == "$1" ]] && fail "deliberate failure at step '$1'"; true; }
 healthy() { [[ $(docker inspect -f '{{.State.Health.Status}}' "$1" 2>/dev/null) == healthy ]]; }
-container() { "${dc[@]}" ps -q "$1" | head -n 1; }
+# (awk, not head: head would close the pipe early and pipefail turn the SIGPIPE into a failure)
+container() { timeout 20 "${dc[@]}" ps -q "$1" | awk 'NR == 1'; }
 
 log "up"
 timeout "$(left)" "${dc[@]}" up -d
@@ -134,7 +135,8 @@ restarted() { (($(docker inspect -f '{{.RestartCount}}' "$actor") > restarts0)) 
 wait_for "killed actor restarted (restart: on-failure)" 60 restarted
 # The new process itself trains: a status line since its start with episodes delivered.
 started=$(docker inspect -f '{{.State.StartedAt}}' "$actor")
-acting() { timeout 20 docker logs --since "$started" "$actor" 2>&1 | grep -qE 'status steps=[0-9]+ .* reports_delivered=[1-9]'; }
+# (grep without -q reads to the end: no SIGPIPE for pipefail to report)
+acting() { timeout 20 docker logs --since "$started" "$actor" 2>&1 | grep -E 'status steps=[0-9]+ .* reports_delivered=[1-9]' >/dev/null; }
 wait_for "restarted actor delivers episodes" 60 acting
 breaks actor
 updates=$(metric learner 9101 "$LEARNER_UPDATES_METRIC")
