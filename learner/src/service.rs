@@ -25,7 +25,7 @@ use fairgne_core::shm::{
 };
 use fairgne_core::wire::{Dims, PolicyHeader, Transition};
 use fairgne_learner::checkpoint::{decode, encode, write_atomic};
-use fairgne_learner::config::{Shaping, TrainConfig};
+use fairgne_learner::config::TrainConfig;
 use fairgne_learner::run::{CHECKPOINT, CONFIG, METRICS, read_run_config};
 use fairgne_learner::trainer::{EvalMetrics, Trainer};
 
@@ -364,7 +364,7 @@ impl Service {
 
     /// Trains on one complete episode.
     fn learn(&mut self, c: Completed) -> anyhow::Result<bool> {
-        let fair = self.trainer.cfg.shaping == Shaping::FairGne;
+        let fair = self.trainer.cfg.shaping.uses_dual();
         if self.opts.lockstep && fair {
             // Shape with exactly the λ after this episode's report, as the in-process loop
             // does after its dual step.
@@ -432,7 +432,7 @@ const LIVENESS_EVERY: Duration = Duration::from_millis(250);
 pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
     let trainer = load_trainer(&opts)?;
     let cfg = trainer.cfg.clone();
-    let fair = cfg.shaping == Shaping::FairGne;
+    let fair = cfg.shaping.uses_dual();
     if fair && opts.coordinator.is_none() {
         bail!(
             "shaping mode fair_gne takes λ from the dual coordinator: pass --coordinator or --coordinator-addr-file"
