@@ -127,6 +127,7 @@ log "kill -9 one actor's process (docker kill would count as a manual stop: no r
 actor=$(container actor)
 restarts0=$(docker inspect -f '{{.RestartCount}}' "$actor")
 # (bash's builtin kill: the image has no procps)
+# shellcheck disable=SC2016 # expanded by the bash inside the container
 timeout 20 docker exec "$actor" bash -c 'for p in /proc/[0-9]*; do
   if [[ $(tr "\0" " " <"$p/cmdline") == fairgne-actor* ]]; then kill -KILL "${p#/proc/}"; fi
 done'
