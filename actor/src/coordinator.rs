@@ -4,17 +4,15 @@
 //! the coordinator counts each (actor id, episode id) once.
 
 use std::collections::VecDeque;
-use std::path::PathBuf;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, bail};
 use fairgne_core::dual::EpisodeSummary;
-use fairgne_core::rng::Rng;
 use fairgne_core::shm::StopFlag;
 use fairgne_proto::v1 as pb;
 use pb::dual_coordinator_client::DualCoordinatorClient;
-use tonic::transport::{Channel, Endpoint as TonicEndpoint};
+use tonic::transport::Channel;
 
 /// What the actor keeps of the coordinator's stream.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -40,83 +38,8 @@ impl LambdaState {
     }
 }
 
-/// Where the coordinator is.
-#[derive(Debug, Clone)]
-pub enum Endpoint {
-    /// `http://host:port` or `host:port`.
-    Url(String),
-    /// A file holding `host:port`, read again at every connection attempt, so a coordinator
-    /// restarted on another port is found.
-    AddrFile(PathBuf),
-}
-
-impl Endpoint {
-    fn url(&self) -> anyhow::Result<String> {
-        let raw = match self {
-            Endpoint::Url(u) => u.trim().to_string(),
-            Endpoint::AddrFile(p) => std::fs::read_to_string(p)
-                .with_context(|| format!("reading the coordinator address from {}", p.display()))?
-                .trim()
-                .to_string(),
-        };
-        if raw.is_empty() {
-            bail!("empty coordinator address");
-        }
-        Ok(if raw.contains("://") {
-            raw
-        } else {
-            format!("http://{raw}")
-        })
-    }
-
-    async fn connect(&self) -> anyhow::Result<DualCoordinatorClient<Channel>> {
-        let url = self.url()?;
-        let channel = TonicEndpoint::from_shared(url.clone())
-            .with_context(|| format!("coordinator address {url:?}"))?
-            .connect_timeout(Duration::from_secs(2))
-            .timeout(Duration::from_secs(10))
-            .tcp_nodelay(true)
-            .connect()
-            .await
-            .with_context(|| format!("connecting to the coordinator at {url}"))?;
-        Ok(DualCoordinatorClient::new(channel))
-    }
-}
-
-/// Jittered exponential backoff (as linkerd2-proxy's `exp-backoff`): the n-th wait is
-/// uniform in [d/2, d] with d = min(max, base·2^n), so actors that lost the same coordinator
-/// do not come back in step.
-#[derive(Debug, Clone)]
-pub struct Backoff {
-    base: Duration,
-    max: Duration,
-    attempt: u32,
-    rng: Rng,
-}
-
-impl Backoff {
-    pub fn new(base: Duration, max: Duration, seed: u64) -> Self {
-        Self {
-            base,
-            max,
-            attempt: 0,
-            rng: Rng::seed_from_u64(seed),
-        }
-    }
-
-    pub fn next_delay(&mut self) -> Duration {
-        let d = self
-            .base
-            .saturating_mul(1u32 << self.attempt.min(20))
-            .min(self.max);
-        self.attempt = self.attempt.saturating_add(1);
-        d.mul_f64(0.5 + 0.5 * self.rng.next_f64())
-    }
-
-    pub fn reset(&mut self) {
-        self.attempt = 0;
-    }
-}
+pub use fairgne_core::backoff::Backoff;
+pub use fairgne_proto::client::Endpoint;
 
 /// Summaries waiting for the coordinator, oldest first, each with a sequence number so an
 /// acknowledgement removes exactly what was sent even if the oldest were dropped meanwhile.
@@ -247,12 +170,12 @@ pub async fn watch_lambda(
     let mut backoff = Backoff::new(Duration::from_millis(100), Duration::from_secs(5), seed);
     let mut connected_once = false;
     while !stop.is_requested() {
-        let stream = match endpoint.connect().await {
+        let stream = match endpoint.connect(Some(Duration::from_secs(10))).await {
             Ok(mut c) => c
                 .watch_lambda(pb::WatchLambdaRequest {})
                 .await
                 .map_err(anyhow::Error::from),
-            Err(e) => Err(e),
+            Err(e) => Err(anyhow::Error::from(e)),
         };
         match stream {
             Ok(resp) => {
@@ -351,7 +274,7 @@ pub async fn report(
         };
         let c = match &mut client {
             Some(c) => c,
-            None => match endpoint.connect().await {
+            None => match endpoint.connect(Some(Duration::from_secs(10))).await {
                 Ok(c) => client.insert(c),
                 Err(e) => {
                     tracing::warn!(error = %format!("{e:#}"), queued = queue.len(), "reports: coordinator unreachable");

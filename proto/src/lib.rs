@@ -10,3 +10,5 @@ pub mod v1 {
     pub const FILE_DESCRIPTOR_SET: &[u8] =
         include_bytes!(concat!(env!("OUT_DIR"), "/fairgne_v1_descriptor.bin"));
 }
+
+pub mod client;

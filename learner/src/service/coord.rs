@@ -2,95 +2,19 @@
 //! its own (reconnecting with jittered exponential backoff), and, in lockstep mode, a
 //! synchronous `ReportEpisodes` of each completed episode.
 
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::{Context as _, bail};
 use fairgne_core::dual::EpisodeSummary;
-use fairgne_core::rng::Rng;
 use fairgne_core::shm::StopFlag;
 use fairgne_proto::v1 as pb;
 use pb::dual_coordinator_client::DualCoordinatorClient;
-use tonic::transport::{Channel, Endpoint as TonicEndpoint};
+use tonic::transport::Channel;
 
-/// Where the coordinator is.
-#[derive(Debug, Clone)]
-pub enum Endpoint {
-    /// `http://host:port` (or `host:port`).
-    Url(String),
-    /// A file holding `host:port`, re-read at every connection attempt, so a coordinator
-    /// restarted on another port (port 0) is found again.
-    AddrFile(PathBuf),
-}
-
-impl Endpoint {
-    fn url(&self) -> anyhow::Result<String> {
-        let raw = match self {
-            Endpoint::Url(u) => u.clone(),
-            Endpoint::AddrFile(p) => std::fs::read_to_string(p)
-                .with_context(|| format!("reading the coordinator address from {}", p.display()))?
-                .trim()
-                .to_string(),
-        };
-        if raw.is_empty() {
-            bail!("empty coordinator address");
-        }
-        Ok(if raw.contains("://") {
-            raw
-        } else {
-            format!("http://{raw}")
-        })
-    }
-
-    async fn connect(&self) -> anyhow::Result<DualCoordinatorClient<Channel>> {
-        let url = self.url()?;
-        let channel = TonicEndpoint::from_shared(url.clone())
-            .with_context(|| format!("coordinator address {url:?}"))?
-            .connect_timeout(Duration::from_secs(2))
-            .tcp_nodelay(true)
-            .connect()
-            .await
-            .with_context(|| format!("connecting to the coordinator at {url}"))?;
-        Ok(DualCoordinatorClient::new(channel))
-    }
-}
-
-/// Jittered exponential backoff (linkerd2-proxy's `exp-backoff`): the n-th wait is uniform
-/// in [d/2, d] with d = min(max, base·2^n), so many clients that lost the same server do
-/// not come back in step.
-#[derive(Debug, Clone)]
-pub struct Backoff {
-    base: Duration,
-    max: Duration,
-    attempt: u32,
-    rng: Rng,
-}
-
-impl Backoff {
-    pub fn new(base: Duration, max: Duration, seed: u64) -> Self {
-        Self {
-            base,
-            max,
-            attempt: 0,
-            rng: Rng::seed_from_u64(seed),
-        }
-    }
-
-    pub fn next_delay(&mut self) -> Duration {
-        let exp = self
-            .base
-            .saturating_mul(1u32 << self.attempt.min(20))
-            .min(self.max);
-        self.attempt = self.attempt.saturating_add(1);
-        exp.mul_f64(0.5 + 0.5 * self.rng.next_f64())
-    }
-
-    pub fn reset(&mut self) {
-        self.attempt = 0;
-    }
-}
+pub use fairgne_core::backoff::Backoff;
+pub use fairgne_proto::client::Endpoint;
 
 /// The newest value of the multiplier the learner knows.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -158,7 +82,7 @@ async fn watch_once(
     shared: &WatchShared,
     backoff: &mut Backoff,
 ) -> anyhow::Result<()> {
-    let mut client = endpoint.connect().await?;
+    let mut client = endpoint.connect(None).await?;
     let mut stream = client
         .watch_lambda(pb::WatchLambdaRequest {})
         .await
@@ -244,7 +168,7 @@ impl Reporter {
         while !stop.is_requested() {
             let result: anyhow::Result<pb::ReportEpisodesResponse> = self.rt.block_on(async {
                 if self.client.is_none() {
-                    self.client = Some(self.endpoint.connect().await?);
+                    self.client = Some(self.endpoint.connect(None).await?);
                 }
                 let client = self.client.as_mut().expect("connected above");
                 let reply = tokio::time::timeout(
