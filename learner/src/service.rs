@@ -185,6 +185,9 @@ struct Service {
     watch: Option<Arc<WatchShared>>,
     reporter: Option<Reporter>,
     local: Stats,
+    /// The evaluation at t_max is written: the run is complete. (`Trainer::done` alone is
+    /// already true before it when t_max is not a multiple of `eval_every`.)
+    final_evaluated: bool,
     /// (version, when published), newest last: for the publish → first use latency.
     published: VecDeque<(u64, Instant)>,
     /// Versions whose first use was measured already.
@@ -291,13 +294,14 @@ impl Service {
 
     /// Evaluates (and checkpoints when due) if an evaluation is due.
     fn maybe_evaluate(&mut self) -> anyhow::Result<bool> {
-        if self.trainer.done() || !self.trainer.eval_due() {
+        if self.final_evaluated || !self.trainer.eval_due() {
             return Ok(false);
         }
         let t0 = Instant::now();
         let m = self.trainer.evaluate_now();
         self.local.secs_eval += t0.elapsed().as_secs_f64();
         self.write_metrics(&m)?;
+        self.final_evaluated = self.trainer.progress.t_env >= self.trainer.cfg.run.t_max;
         if self.trainer.checkpoint_due() {
             self.checkpoint()?;
         }
@@ -497,6 +501,7 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
         t_env = trainer.progress.t_env, t_max = cfg.run.t_max, epoch, prefix = %opts.shm.prefix,
         "learner up"
     );
+    let trainer_done_at_start = trainer.progress.t_env >= cfg.run.t_max;
     let mut svc = Service {
         opts,
         trainer,
@@ -509,6 +514,8 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
         watch,
         reporter,
         local: Stats::default(),
+        // A checkpoint at or past t_max is only written after the final evaluation.
+        final_evaluated: trainer_done_at_start,
         published: VecDeque::new(),
         used: HashSet::new(),
         use_latency: VecDeque::new(),
@@ -530,7 +537,7 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
         asm.touch_all(Instant::now());
     }
     let outcome = loop {
-        if svc.trainer.done() {
+        if svc.final_evaluated {
             break Outcome::Finished;
         }
         if stop.is_requested() {
@@ -622,7 +629,7 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
             }
             let evaluated = svc.maybe_evaluate()?;
             // Lockstep: the actor waits for a new version after every episode.
-            if updated || svc.opts.lockstep || svc.trainer.done() {
+            if updated || svc.opts.lockstep || svc.final_evaluated {
                 svc.publish(&publisher)?;
             }
             if evaluated {

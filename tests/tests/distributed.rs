@@ -905,3 +905,24 @@ fn fairgne_train_forwards_sigterm_to_every_service_and_resumes() {
         assert!(w[1]["env_steps"].as_u64() > w[0]["env_steps"].as_u64());
     }
 }
+
+/// A t_max that is not a multiple of `eval_every` still ends with the final evaluation,
+/// and the launcher takes the learner's exit at t_max as the end of the run (not a crash
+/// to restart).
+#[test]
+fn fairgne_train_finishes_at_a_t_max_between_evaluations() {
+    let dir = TempDir::new("finish").unwrap();
+    let config = dir.path().join("train.toml");
+    std::fs::write(&config, tiny_config(0.85, 1250, 3)).unwrap();
+    let run = dir.path().join("run");
+    let mut p = run_fairgne(&train_args(&config, &run, &["--actors", "2"]));
+    let st = p.wait_exit(MIN).unwrap();
+    let stderr = p.stderr();
+    assert!(st.success(), "{st}: {stderr}");
+    assert!(!stderr.contains("restarted"), "the learner was restarted: {stderr}");
+    let m = read_jsonl(&run.join("metrics.jsonl"));
+    let steps: Vec<u64> = m.iter().map(|v| v["env_steps"].as_u64().unwrap()).collect();
+    assert_eq!(steps.len(), 4, "evaluations at 0, 500, 1000 and the end: {steps:?}");
+    assert!(steps[3] >= 1250, "{steps:?}");
+    assert!(run.join("checkpoint.bin").is_file());
+}
