@@ -919,10 +919,17 @@ fn fairgne_train_finishes_at_a_t_max_between_evaluations() {
     let st = p.wait_exit(MIN).unwrap();
     let stderr = p.stderr();
     assert!(st.success(), "{st}: {stderr}");
-    assert!(!stderr.contains("restarted"), "the learner was restarted: {stderr}");
+    assert!(
+        !stderr.contains("restarted"),
+        "the learner was restarted: {stderr}"
+    );
     let m = read_jsonl(&run.join("metrics.jsonl"));
     let steps: Vec<u64> = m.iter().map(|v| v["env_steps"].as_u64().unwrap()).collect();
-    assert_eq!(steps.len(), 4, "evaluations at 0, 500, 1000 and the end: {steps:?}");
+    assert_eq!(
+        steps.len(),
+        4,
+        "evaluations at 0, 500, 1000 and the end: {steps:?}"
+    );
     assert!(steps[3] >= 1250, "{steps:?}");
     assert!(run.join("checkpoint.bin").is_file());
 }
