@@ -19,7 +19,7 @@
 # cache. Environment:
 #   FAIRGNE_IMAGE          image to produce                [fairgne:latest]
 #   FAIRGNE_DEBIAN_SUITE   Debian release of the base      [the host's, else bookworm]
-#   FAIRGNE_DEBIAN_MIRROR  where debootstrap gets packages [http://deb.debian.org/debian]
+#   FAIRGNE_DEBIAN_MIRROR  where debootstrap gets packages [the host's own apt source]
 #                          (air-gapped: a local mirror, e.g. file:///srv/debian)
 #   FAIRGNE_ROOTFS_TAR     use this root filesystem tarball instead of running debootstrap
 #                          (air-gapped: make it once elsewhere with this script and copy
@@ -34,7 +34,22 @@ repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$repo"
 
 image=${FAIRGNE_IMAGE:-fairgne:latest}
-mirror=${FAIRGNE_DEBIAN_MIRROR:-http://deb.debian.org/debian}
+# The default is the mirror this host's apt already uses (deb822 `URIs:` or a
+# sources.list `deb` line), so the image comes from the same place as the host's packages.
+host_mirror() {
+  local f
+  for f in /etc/apt/sources.list.d/*.sources; do
+    [ -r "$f" ] && awk '/^URIs:/ {print $2; exit}' "$f" && return 0
+  done
+  if [ -r /etc/apt/sources.list ]; then
+    awk '$1 == "deb" {print ($2 ~ /^\[/ ? $3 : $2); exit}' /etc/apt/sources.list
+  fi
+  return 0
+}
+mirror=${FAIRGNE_DEBIAN_MIRROR:-$(host_mirror | awk 'NR == 1')}
+# Empty: debootstrap's own default mirror.
+mirror_arg=()
+[ -n "$mirror" ] && mirror_arg=("$mirror")
 cache=${FAIRGNE_CACHE_DIR:-$repo/target/docker-cache}
 bins=(fairgne-dual-coordinator fairgne-learner fairgne-actor fairgne)
 # Packages beyond minbase: curl is the healthchecks' HTTP/2 client.
@@ -92,8 +107,8 @@ else
     # A failed earlier run may have left the chroot's /proc mounted; never rm through it.
     if mountpoint -q "$rootfs/proc" 2>/dev/null; then umount "$rootfs/proc"; fi
     rm -rf "$rootfs"
-    log "debootstrap --variant=minbase --include=$include $suite from $mirror"
-    debootstrap --variant=minbase --include="$include" "$suite" "$rootfs" "$mirror" \
+    log "debootstrap --variant=minbase --include=$include $suite from ${mirror:-the default mirror of debootstrap}"
+    debootstrap --variant=minbase --include="$include" "$suite" "$rootfs" "${mirror_arg[@]}" \
       >"$cache/debootstrap-$suite.log" 2>&1 ||
       die "debootstrap failed; see $cache/debootstrap-$suite.log"
     # What a container never needs: package caches and lists, docs, man pages, locales.
