@@ -14,7 +14,7 @@ use fairgne_hospital::{Hospital, HospitalError, N_ACTIONS, N_AGENTS, Scenario, S
 use crate::qmix::Batch;
 
 /// One complete episode.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Episode {
     /// Transitions T.
     pub len: usize,
@@ -45,18 +45,7 @@ pub struct EpisodeRecorder {
 
 impl EpisodeRecorder {
     pub fn new(scenario: &Scenario) -> Self {
-        let ep = Episode {
-            len: 0,
-            obs: Vec::new(),
-            state: Vec::new(),
-            avail: Vec::new(),
-            actions: Vec::new(),
-            reward: Vec::new(),
-            jfi: Vec::new(),
-            gini: Vec::new(),
-            active: Vec::new(),
-            terminated: false,
-        };
+        let ep = Episode::default();
         Self {
             ep,
             obs_dim: scenario.obs_dim(),

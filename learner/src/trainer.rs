@@ -342,8 +342,14 @@ impl Trainer {
     /// `train_episode`, without acting and without the dual step (the coordinator
     /// owns λ there; set `self.dual` to its newest value before calling). `lambda`
     /// is the λ in force when the episode was played. Returns whether an update
-    /// was done. (Added for the learner service; keep in step with `train_episode`.)
+    /// was done. (It shares `count_episode` and `store_and_update` with `train_episode`.)
     pub fn learn_from(&mut self, ep: crate::replay::Episode, played: Played, lambda: f64) -> bool {
+        self.count_episode(&played, lambda);
+        self.store_and_update(ep)
+    }
+
+    /// The counters and evaluation-window statistics of one training episode.
+    fn count_episode(&mut self, played: &Played, lambda: f64) {
         self.progress.t_env += played.len as u64;
         self.progress.episodes += 1;
         let w = &mut self.window;
@@ -353,6 +359,11 @@ impl Trainer {
         w.ret += played.ret;
         w.len += played.len as f64;
         w.lambda += lambda;
+    }
+
+    /// Stores the episode, then does the one update per collected episode once a batch
+    /// can be drawn (shaping with the current λ at sample time). Returns whether it updated.
+    fn store_and_update(&mut self, ep: crate::replay::Episode) -> bool {
         self.buffer.push(ep);
         let bs = self.cfg.qmix.batch_size;
         if self.buffer.len() < bs {
@@ -399,15 +410,7 @@ impl Trainer {
             Some(&mut rec),
             |out| acc.push(out.jfi, out.active()),
         );
-        self.progress.t_env += played.len as u64;
-        self.progress.episodes += 1;
-        let w = &mut self.window;
-        w.episodes += 1;
-        w.success += played.success as u8 as f64;
-        w.jfi += played.final_jfi;
-        w.ret += played.ret;
-        w.len += played.len as f64;
-        w.lambda += lambda;
+        self.count_episode(&played, lambda);
         // The dual step (eq. 13) from this process's own training episodes.
         if self.cfg.shaping.uses_dual() {
             let summary = acc.finish(
@@ -435,26 +438,7 @@ impl Trainer {
                 );
             }
         }
-        self.buffer.push(rec.finish());
-        // One update per collected episode once a batch can be drawn.
-        let bs = self.cfg.qmix.batch_size;
-        if self.buffer.len() >= bs {
-            let idx = self.buffer.sample(&mut self.progress.sample_rng, bs);
-            let eps: Vec<_> = idx.iter().map(|&i| self.buffer.get(i)).collect();
-            assemble(
-                &self.learner.layout.agent.dims,
-                self.cfg.scenario.state_dim(),
-                &eps,
-                self.shaper(),
-                self.cfg.qmix.truncation_as_terminal,
-                &mut self.batch,
-            );
-            let stats = self.learner.update(&self.batch);
-            let w = &mut self.window;
-            w.updates += 1;
-            w.loss += stats.loss.loss;
-            w.grad_norm += stats.grad_norm;
-        }
+        self.store_and_update(rec.finish());
     }
 
     fn evaluate(&mut self) -> EvalMetrics {

@@ -147,18 +147,7 @@ impl Assembler {
             }
             self.orphans.remove(&key);
             let p = Partial {
-                ep: Episode {
-                    len: 0,
-                    obs: Vec::new(),
-                    state: Vec::new(),
-                    avail: Vec::new(),
-                    actions: Vec::new(),
-                    reward: Vec::new(),
-                    jfi: Vec::new(),
-                    gini: Vec::new(),
-                    active: Vec::new(),
-                    terminated: false,
-                },
+                ep: Episode::default(),
                 next_t: 0,
                 ended: false,
                 success: false,
