@@ -217,13 +217,26 @@ fn parse_result(line: &str) -> Result<Measured> {
     })
 }
 
+/// The learner's shm settings; `FAIRGNE_BENCH_BUFFER` overrides the subscriber buffer
+/// (the receiver child inherits it).
+fn shm_defaults() -> ShmConfig {
+    let mut cfg = ShmConfig::default();
+    if let Some(b) = std::env::var("FAIRGNE_BENCH_BUFFER")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        cfg.buffer_size = b;
+    }
+    cfg
+}
+
 // ---- receivers (the child process) ----
 
 fn iox_receiver() -> Result<()> {
     let n: usize = std::env::var("FAIRGNE_BENCH_N")?.parse()?;
     let cfg = ShmConfig {
         prefix: std::env::var("FAIRGNE_BENCH_PREFIX")?,
-        ..ShmConfig::default()
+        ..shm_defaults()
     };
     let node = shm::create_node("fairgne-bench-learner")?;
     let mut sub = TransitionSubscriber::open(&node, &cfg, dims())?;
@@ -337,7 +350,7 @@ fn pace(deadline: Instant) {
 fn iox_run(msgs: &[Transition], n: usize, rate: Option<f64>, run: usize) -> Result<Measured> {
     let cfg = ShmConfig {
         prefix: format!("fairgne-bench/{}-{run}", std::process::id()),
-        ..ShmConfig::default()
+        ..shm_defaults()
     };
     let mut child = spawn_receiver(
         "iox",
@@ -431,11 +444,11 @@ fn costs(msgs: &[Transition]) -> Result<()> {
         let p = TransitionMsg::decode(&encoded[i % encoded.len()][..]).expect("decodes");
         sink += from_msg(&p, d).is_ok() as u64;
     });
-    // The iceoryx2 path in one thread: publish 256, then take them (no contention, no
-    // waiting): what each side costs the CPU per message.
+    // The iceoryx2 path in one thread: publish a round (256, or the buffer if smaller), then
+    // take them (no contention, no waiting): what each side costs the CPU per message.
     let cfg = ShmConfig {
         prefix: format!("fairgne-bench/costs-{}", std::process::id()),
-        ..ShmConfig::default()
+        ..shm_defaults()
     };
     let node = shm::create_node("fairgne-bench-costs")?;
     let mut sub = TransitionSubscriber::open(&node, &cfg, d)?;
@@ -444,20 +457,21 @@ fn costs(msgs: &[Transition]) -> Result<()> {
     // attaches it to the publisher, which is what the handshake proves.
     sub.poll(usize::MAX, |_| {})?;
     let (mut t_send, mut t_recv) = (Duration::ZERO, Duration::ZERO);
-    for round in 0..reps / 256 {
+    let batch = cfg.buffer_size.min(256);
+    for round in 0..reps / batch {
         let t = Instant::now();
-        for i in 0..256 {
+        for i in 0..batch {
             publisher.send(&msgs[(round + i) % msgs.len()])?;
         }
         t_send += t.elapsed();
         let t = Instant::now();
         let mut got = 0;
-        while got < 256 {
-            got += sub.poll(256, |m| sink += u64::from(m.t))?;
+        while got < batch {
+            got += sub.poll(batch, |m| sink += u64::from(m.t))?;
         }
         t_recv += t.elapsed();
     }
-    let per = |t: Duration| t.as_nanos() as f64 / (reps / 256 * 256) as f64;
+    let per = |t: Duration| t.as_nanos() as f64 / (reps / batch * batch) as f64;
     let (iox_send, iox_recv) = (per(t_send), per(t_recv));
     std::hint::black_box(sink);
 

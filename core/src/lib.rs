@@ -7,5 +7,6 @@ pub mod backoff;
 pub mod dual;
 pub mod qnet;
 pub mod rng;
+pub mod sgemm;
 pub mod shm;
 pub mod wire;

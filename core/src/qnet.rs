@@ -142,9 +142,31 @@ impl Real for f32 {
         rsc: isize,
         csc: isize,
     ) {
-        // SAFETY: forwarded contract.
+        // SAFETY: forwarded contract; the direct kernel wrote the leading `done` columns,
+        // `matrixmultiply` takes the rest (offsets stay inside B's and C's columns).
         unsafe {
-            matrixmultiply::sgemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc)
+            let done = crate::sgemm::sgemm_direct(
+                m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc,
+            );
+            if done < n {
+                let (b, c) = (b.offset(done as isize * csb), c.offset(done as isize * csc));
+                matrixmultiply::sgemm(
+                    m,
+                    k,
+                    n - done,
+                    alpha,
+                    a,
+                    rsa,
+                    csa,
+                    b,
+                    rsb,
+                    csb,
+                    beta,
+                    c,
+                    rsc,
+                    csc,
+                )
+            }
         }
     }
 }

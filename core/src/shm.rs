@@ -489,11 +489,20 @@ impl TransitionPublisher {
     /// learner is connected: the message is gone (the learner discards the rest of an
     /// episode whose start it missed).
     pub fn send(&mut self, msg: &Transition) -> Result<usize, ShmError> {
-        let sample = self
+        let mut sample = self
             .publisher
             .loan_uninit()
             .map_err(|e| iox("loan transition", e))?;
-        let sample = sample.write_payload(*msg);
+        // One copy straight into shared memory (`write_payload(*msg)` goes through the stack).
+        // SAFETY: `Transition` is plain old data; the whole payload is written before
+        // `assume_init`.
+        let sample = unsafe {
+            sample
+                .payload_mut()
+                .as_mut_ptr()
+                .copy_from_nonoverlapping(msg, 1);
+            sample.assume_init()
+        };
         match sample.send() {
             Ok(n) => {
                 self.sent += 1;
@@ -585,7 +594,13 @@ impl TransitionSubscriber {
             else {
                 break;
             };
-            *self.scratch = *sample.payload();
+            // SAFETY: `Transition` is plain old data and any bit pattern is a valid value;
+            // one copy out of shared memory into the box (so the publisher cannot change it
+            // after validation).
+            unsafe {
+                std::ptr::from_mut::<Transition>(&mut *self.scratch)
+                    .copy_from_nonoverlapping(sample.payload(), 1);
+            }
             drop(sample);
             n += 1;
             self.stats.received += 1;

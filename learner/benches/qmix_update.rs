@@ -119,6 +119,9 @@ fn main() {
         .unwrap_or(40);
     let scenario = Scenario::default();
     let mut rng = Rng::seed_from_u64(1);
+    if std::env::var("DIRECT_GEMM").is_ok_and(|v| v == "0") {
+        fairgne_core::sgemm::set_enabled(false);
+    }
     println!(
         "qmix update: batch 32 episodes x 50 transitions x {N_AGENTS} agents, obs {}+{N_AGENTS}, state {}, hidden 64, mixer 32/64",
         scenario.obs_dim(),

@@ -293,6 +293,7 @@ impl<T: Real> Packed<T> {
         input_dim: usize,
         state_dim: usize,
         full: bool,
+        threads: usize,
     ) {
         let (b, tp) = (batch.episodes, batch.steps);
         let lens: Vec<usize> = (0..b)
@@ -327,45 +328,66 @@ impl<T: Real> Packed<T> {
             self.moff.push(last + self.k[t + 1]);
         }
         let (rows, m) = (self.off[tt + 1], self.moff[tt]);
-        self.inputs.clear();
-        self.inputs.reserve(rows * input_dim);
-        self.avail.clear();
-        self.avail.reserve(rows * n_actions);
-        for t in 0..=tt {
-            for &e in &self.order[..self.k[t]] {
-                let r = (t * b + e) * n;
-                self.inputs
-                    .extend_from_slice(&batch.inputs[r * input_dim..(r + n) * input_dim]);
-                self.avail
-                    .extend_from_slice(&batch.avail[r * n_actions..(r + n) * n_actions]);
-            }
-        }
-        for v in [
-            &mut self.states_cur,
-            &mut self.states_next,
-            &mut self.rewards,
-            &mut self.terminated,
-        ] {
-            v.clear();
-        }
-        self.actions.clear();
-        self.padded_index.clear();
-        self.states_cur.reserve(m * state_dim);
-        self.states_next.reserve(m * state_dim);
-        for t in 0..tt {
-            for &e in &self.order[..self.k[t + 1]] {
-                let (cur, next) = (t * b + e, (t + 1) * b + e);
-                self.states_cur
-                    .extend_from_slice(&batch.states[cur * state_dim..(cur + 1) * state_dim]);
-                self.states_next
-                    .extend_from_slice(&batch.states[next * state_dim..(next + 1) * state_dim]);
-                self.actions
-                    .extend_from_slice(&batch.actions[cur * n..(cur + 1) * n]);
-                self.rewards.push(batch.rewards[cur]);
-                self.terminated.push(batch.terminated[cur]);
-                self.padded_index.push(cur);
-            }
-        }
+        let Self {
+            order,
+            k,
+            inputs,
+            avail,
+            states_cur,
+            states_next,
+            actions,
+            rewards,
+            terminated,
+            padded_index,
+            ..
+        } = self;
+        let (order, k) = (&order[..], &k[..]);
+        // Agent rows on one thread, mixer rows on the other (disjoint buffers).
+        join(
+            threads,
+            || {
+                inputs.clear();
+                inputs.reserve(rows * input_dim);
+                avail.clear();
+                avail.reserve(rows * n_actions);
+                for t in 0..=tt {
+                    for &e in &order[..k[t]] {
+                        let r = (t * b + e) * n;
+                        inputs.extend_from_slice(&batch.inputs[r * input_dim..(r + n) * input_dim]);
+                        avail.extend_from_slice(&batch.avail[r * n_actions..(r + n) * n_actions]);
+                    }
+                }
+            },
+            || {
+                for v in [
+                    &mut *states_cur,
+                    &mut *states_next,
+                    &mut *rewards,
+                    &mut *terminated,
+                ] {
+                    v.clear();
+                }
+                actions.clear();
+                padded_index.clear();
+                states_cur.reserve(m * state_dim);
+                states_next.reserve(m * state_dim);
+                for t in 0..tt {
+                    for &e in &order[..k[t + 1]] {
+                        let (cur, next) = (t * b + e, (t + 1) * b + e);
+                        states_cur.extend_from_slice(
+                            &batch.states[cur * state_dim..(cur + 1) * state_dim],
+                        );
+                        states_next.extend_from_slice(
+                            &batch.states[next * state_dim..(next + 1) * state_dim],
+                        );
+                        actions.extend_from_slice(&batch.actions[cur * n..(cur + 1) * n]);
+                        rewards.push(batch.rewards[cur]);
+                        terminated.push(batch.terminated[cur]);
+                        padded_index.push(cur);
+                    }
+                }
+            },
+        );
     }
 }
 
@@ -413,8 +435,9 @@ pub struct Workspace<T> {
     hyper_tg: HyperCache<T>,
     q_taken: Vec<T>,
     q_next: Vec<T>,
-    /// Mixer hidden pre-activations (online): `M × E`.
+    /// Mixer hidden pre-activations, online and target: `M × E`.
     pre: Vec<T>,
+    pre_next: Vec<T>,
     pub qtot: Vec<T>,
     pub qtot_next: Vec<T>,
     /// TD targets y = r̃ + γ(1 − terminated)·Q_tot′ in the padded batch's
@@ -777,39 +800,50 @@ fn hyper_forward<T: Real>(
     );
 }
 
-/// `Q_tot = ELU(q·|W1| + b1)·|W2| + V` per row; writes the pre-activations if asked.
-fn mix<T: Real>(
-    md: &MixerDims,
-    c: &HyperCache<T>,
-    q: &[T],
-    qtot: &mut [T],
-    mut pre_out: Option<&mut [T]>,
-) {
+/// ELU(x) and its derivative, both sides computed and one selected (no branch to
+/// mispredict on the sign of a pre-activation, and the loops over the embedding vectorise).
+#[inline(always)]
+fn elu_and_grad<T: Real>(x: T) -> (T, T) {
+    let ex = (if x < T::ZERO { x } else { T::ZERO }).exp();
+    if x > T::ZERO {
+        (x, T::ONE)
+    } else {
+        (ex - T::ONE, ex)
+    }
+}
+
+fairgne_core::multiversion! {
+/// `Q_tot = ELU(q·|W1| + b1)·|W2| + V` per row; writes the pre-activations into `pre`
+/// (`M × E`).
+fn mix<T: Real>(md: &MixerDims, c: &HyperCache<T>, q: &[T], qtot: &mut [T], pre: &mut [T]) {
     let (e, n) = (md.embed, md.n_agents);
     let win = md.hyper_in_width();
     let bb1 = md.hypernet;
     for m in 0..qtot.len() {
         let w1 = &c.w1[m * n * e..(m + 1) * n * e];
-        let b1 = &c.hin[m * win + bb1..m * win + bb1 + e];
         let w2 = &c.w2[m * e..(m + 1) * e];
+        let pre = &mut pre[m * e..(m + 1) * e];
+        pre.copy_from_slice(&c.hin[m * win + bb1..m * win + bb1 + e]);
+        for a in 0..n {
+            let qa = q[m * n + a];
+            for (p, &w) in pre.iter_mut().zip(&w1[a * e..(a + 1) * e]) {
+                *p += qa * w.abs();
+            }
+        }
+        // ELU in blocks of 16 (vectorised), then the sum in order.
         let mut acc = c.v[m];
-        for k in 0..e {
-            let mut pre = b1[k];
-            for a in 0..n {
-                pre += q[m * n + a] * w1[a * e + k].abs();
+        for (pre, w2) in pre.chunks(16).zip(w2.chunks(16)) {
+            let mut hid = [T::ZERO; 16];
+            for (h, &p) in hid.iter_mut().zip(pre) {
+                *h = elu_and_grad(p).0;
             }
-            if let Some(out) = pre_out.as_deref_mut() {
-                out[m * e + k] = pre;
+            for (&h, &w) in hid.iter().zip(w2) {
+                acc += h * w.abs();
             }
-            let hid = if pre > T::ZERO {
-                pre
-            } else {
-                pre.exp() - T::ONE
-            };
-            acc += hid * w2[k].abs();
         }
         qtot[m] = acc;
     }
+}
 }
 
 fn sign<T: Real>(x: T) -> T {
@@ -823,6 +857,7 @@ fn sign<T: Real>(x: T) -> T {
     }
 }
 
+fairgne_core::multiversion! {
 /// Backward of [`mix`]: from dQ_tot to dq (agent Q-values) and to the raw
 /// hypernetwork outputs (written into `dhin`'s b1 block, `dw1`, `dw2`; dV into `dv`).
 fn mix_backward<T: Real>(
@@ -843,34 +878,34 @@ fn mix_backward<T: Real>(
         let g = dqtot[m];
         let w1 = &c.w1[m * n * e..(m + 1) * n * e];
         let w2 = &c.w2[m * e..(m + 1) * e];
-        for a in 0..n {
-            dq[m * n + a] = T::ZERO;
-        }
+        let dpre = &mut dhin[m * win + bb1..m * win + bb1 + e]; // d b1
+        let dw2 = &mut dw2[m * e..(m + 1) * e];
         for k in 0..e {
-            let p = pre[m * e + k];
-            let (hid, dact) = if p > T::ZERO {
-                (p, T::ONE)
-            } else {
-                let ex = p.exp();
-                (ex - T::ONE, ex)
-            };
-            dw2[m * e + k] = g * hid * sign(w2[k]);
-            let dpre = g * w2[k].abs() * dact;
-            dhin[m * win + bb1 + k] = dpre; // d b1
-            for a in 0..n {
-                dw1[m * n * e + a * e + k] = dpre * q[m * n + a] * sign(w1[a * e + k]);
-                dq[m * n + a] += dpre * w1[a * e + k].abs();
+            let (hid, dact) = elu_and_grad(pre[m * e + k]);
+            dw2[k] = g * hid * sign(w2[k]);
+            dpre[k] = g * w2[k].abs() * dact;
+        }
+        for a in 0..n {
+            let qa = q[m * n + a];
+            let w1a = &w1[a * e..(a + 1) * e];
+            let dw1a = &mut dw1[m * n * e + a * e..m * n * e + (a + 1) * e];
+            let mut acc = T::ZERO;
+            for k in 0..e {
+                dw1a[k] = dpre[k] * qa * sign(w1a[k]);
+                acc += dpre[k] * w1a[k].abs();
             }
+            dq[m * n + a] = acc;
         }
     }
 }
+}
 
 /// Backward of [`hyper_forward`]; `dhin`'s b1 block is already filled by
-/// [`mix_backward`], `dv` is dQ_tot (∂Q_tot/∂V = 1).
+/// [`mix_backward`], `dv` is dQ_tot (∂Q_tot/∂V = 1). Leaves `dhin` (after the ReLU) for
+/// [`hyper_input_grad`].
 fn hyper_backward<T: Real>(
     ml: &MixerLayout,
     p: &[T],
-    states: &Inputs<'_, T>,
     m: usize,
     c: &HyperCache<T>,
     dw1: &[T],
@@ -912,8 +947,36 @@ fn hyper_backward<T: Real>(
             }
         }
     }
-    states.accumulate_xt_dy(0, m, dhin, &mut g[ml.hyper_in_w.range()]);
-    add_col_sums(View::new(dhin, m, win), &mut g[ml.hyper_in_b.range()]);
+}
+
+/// After [`hyper_backward`]: the fused hypernetwork input layer's weight gradient
+/// `dW[r0..r1, :] += S[:, r0..r1]ᵀ·dhin` for the state rows `rows` of W (`g_rows` is that
+/// block of the gradient, contiguous), so two threads can take one half each. The sparse
+/// path does all rows at once (`rows` must then be all or nothing).
+fn hyper_input_grad<T: Real>(
+    states: &Inputs<'_, T>,
+    m: usize,
+    dhin: &[T],
+    win: usize,
+    rows: std::ops::Range<usize>,
+    g_rows: &mut [T],
+) {
+    if rows.is_empty() {
+        return;
+    }
+    match *states {
+        Inputs::Dense { data, cols } => gemm(
+            T::ONE,
+            View::strided(&data[rows.start..], m, rows.len(), cols).t(),
+            View::new(dhin, m, win),
+            T::ONE,
+            ViewMut::new(g_rows, rows.len(), win),
+        ),
+        Inputs::Sparse(c) => {
+            assert_eq!(rows.start, 0, "the sparse path takes every row at once");
+            c.accumulate_xt_dy(0, m, dhin, g_rows);
+        }
+    }
 }
 
 /// Runs two closures, on two threads if `threads > 1`.
@@ -952,7 +1015,7 @@ pub fn loss_and_grad<T: Real>(
     let ad = al.dims;
     let (n, na, s) = (ad.n_agents, ad.n_actions, ml.dims.state_dim);
     let inp = ad.input_dim();
-    ws.pk.fill(batch, n, na, inp, s, false);
+    ws.pk.fill(batch, n, na, inp, s, false, cfg.threads);
     let pk = &ws.pk;
     let tt = pk.steps;
     let rows = pk.off[tt + 1];
@@ -1027,14 +1090,25 @@ pub fn loss_and_grad<T: Real>(
     resize(&mut ws.qtot, mrows);
     resize(&mut ws.qtot_next, mrows);
     resize(&mut ws.pre, mrows * md.embed);
-    mix(
-        &md,
-        &ws.hyper_on,
-        &ws.q_taken,
-        &mut ws.qtot,
-        Some(&mut ws.pre),
-    );
-    mix(&md, &ws.hyper_tg, &ws.q_next, &mut ws.qtot_next, None);
+    resize(&mut ws.pre_next, mrows * md.embed);
+    {
+        let Workspace {
+            hyper_on,
+            hyper_tg,
+            q_taken,
+            q_next,
+            qtot,
+            qtot_next,
+            pre,
+            pre_next,
+            ..
+        } = ws;
+        join(
+            cfg.threads,
+            || mix(&md, hyper_on, q_taken, qtot, pre),
+            || mix(&md, hyper_tg, q_next, qtot_next, pre_next),
+        );
+    }
     resize(&mut ws.y, mrows);
     resize(&mut ws.dqtot, mrows);
     let gamma = T::from_f64(cfg.gamma);
@@ -1141,15 +1215,33 @@ pub fn loss_and_grad<T: Real>(
             let shifted = shift_mixer(ml);
             let p_mixer = &params[ml.hyper_in_w.offset..];
             hyper_backward(
-                &shifted, p_mixer, ss, mrows, hyper_on, dw1, dw2, dqtot, dhin, g_mixer,
+                &shifted, p_mixer, mrows, hyper_on, dw1, dw2, dqtot, dhin, g_mixer,
             )
         },
     );
     let (dgi, dgh, online) = (&back.dgi[..], &back.dgh[..], &*online);
+    // The hypernetworks' input-layer gradient (the largest product of the mixer's
+    // backward) is split by state rows over the two sides of phase 2.
+    let shifted = shift_mixer(ml);
+    let (g_hyper_w, g_rest) = g_mixer.split_at_mut(shifted.hyper_in_w.len());
+    let g_hyper_b = &mut g_rest[..shifted.hyper_in_b.len()];
+    let split = match ss {
+        Inputs::Dense { .. } => s / 2,
+        Inputs::Sparse(_) => s,
+    };
+    let (g_hw_a, g_hw_b) = g_hyper_w.split_at_mut(split * win);
+    let dhin = &dhin[..];
     join(
         cfg.threads,
-        || agent_backward_rec(al, pk, online, dgi, dgh, g_rec),
-        || agent_backward_input(al, params, xs, pk, online, dgi, da1, g_input),
+        || {
+            agent_backward_rec(al, pk, online, dgi, dgh, g_rec);
+            hyper_input_grad(ss, mrows, dhin, win, 0..split, g_hw_a);
+        },
+        || {
+            agent_backward_input(al, params, xs, pk, online, dgi, da1, g_input);
+            hyper_input_grad(ss, mrows, dhin, win, split..s, g_hw_b);
+            add_col_sums(View::new(dhin, mrows, win), g_hyper_b);
+        },
     );
     stats
 }
@@ -1178,7 +1270,7 @@ pub fn mixer_dq<T: Real>(
     hyper_forward(ml, params, &ss, 0, m, &mut c);
     let mut qtot = vec![T::ZERO; m];
     let mut pre = vec![T::ZERO; m * md.embed];
-    mix(&md, &c, q, &mut qtot, Some(&mut pre));
+    mix(&md, &c, q, &mut qtot, &mut pre);
     let ones = vec![T::ONE; m];
     let mut dq = vec![T::ZERO; m * md.n_agents];
     let mut dhin = vec![T::ZERO; m * md.hyper_in_width()];
@@ -1196,7 +1288,7 @@ pub fn agent_q_all<T: Real>(layout: &AgentLayout, params: &[T], batch: &Batch<T>
     let d = layout.dims;
     let mut pk = Packed::default();
     // Every episode at full length: the packed layout is then the padded one.
-    pk.fill(batch, d.n_agents, d.n_actions, d.input_dim(), 0, true);
+    pk.fill(batch, d.n_agents, d.n_actions, d.input_dim(), 0, true, 1);
     let mut c = AgentCache::default();
     let xs = Inputs::Dense {
         data: &pk.inputs,

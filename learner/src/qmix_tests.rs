@@ -25,6 +25,7 @@ fn tiny_layout() -> QmixLayout {
 /// (truncated), padded to 4 transitions.
 fn random_batch(layout: &QmixLayout, rng: &mut Rng) -> Batch<f64> {
     let d = layout.agent.dims;
+    let (obs, na) = (d.obs_dim, d.n_actions);
     let (b, tt) = (3, 4);
     let lens = [4, 2, 3];
     let inp = d.input_dim();
@@ -34,7 +35,7 @@ fn random_batch(layout: &QmixLayout, rng: &mut Rng) -> Batch<f64> {
         steps: tt,
         inputs: vec![0.0; (tt + 1) * b * N * inp],
         states: vec![0.0; (tt + 1) * b * s],
-        avail: vec![false; (tt + 1) * b * N * A],
+        avail: vec![false; (tt + 1) * b * N * na],
         actions: vec![0; tt * b * N],
         rewards: vec![0.0; tt * b],
         terminated: vec![0.0; tt * b],
@@ -44,17 +45,17 @@ fn random_batch(layout: &QmixLayout, rng: &mut Rng) -> Batch<f64> {
         for e in 0..b {
             for a in 0..N {
                 let row = (t * b + e) * N + a;
-                for k in 0..OBS {
+                for k in 0..obs {
                     batch.inputs[row * inp + k] = if rng.next_f64() < 0.5 {
                         1.0
                     } else {
                         rng.next_f64()
                     };
                 }
-                batch.inputs[row * inp + OBS + a] = 1.0;
-                batch.avail[row * A] = true;
-                for u in 1..A {
-                    batch.avail[row * A + u] = rng.next_f64() < 0.6;
+                batch.inputs[row * inp + obs + a] = 1.0;
+                batch.avail[row * na] = true;
+                for u in 1..na {
+                    batch.avail[row * na + u] = rng.next_f64() < 0.6;
                 }
             }
             for k in 0..s {
@@ -67,7 +68,7 @@ fn random_batch(layout: &QmixLayout, rng: &mut Rng) -> Batch<f64> {
                 batch.terminated[m] = if e == 0 && t == lens[0] - 1 { 1.0 } else { 0.0 };
                 for a in 0..N {
                     let row = (t * b + e) * N + a;
-                    let avail: Vec<bool> = (0..A).map(|u| batch.avail[row * A + u]).collect();
+                    let avail: Vec<bool> = (0..na).map(|u| batch.avail[row * na + u]).collect();
                     batch.actions[row] = rng.choose_set(&avail).unwrap() as u32;
                 }
             }
@@ -144,6 +145,76 @@ fn f32_fast_path_agrees_with_f64_reference() {
         "{} vs {slow}",
         fast.loss
     );
+}
+
+/// The task's layer sizes (obs 73, 10 actions, GRU 64, mixer 32/64, state 219), where the
+/// f32 products take the packing-free kernel (`fairgne_core::sgemm`).
+fn full_layout() -> QmixLayout {
+    let dims = AgentDims {
+        obs_dim: 73,
+        n_agents: N,
+        n_actions: 10,
+        hidden: 64,
+        last_action: false,
+    };
+    QmixLayout::new(dims, 32, 64, 219)
+}
+
+#[test]
+fn f32_gradient_at_full_size_agrees_with_f64() {
+    let layout = full_layout();
+    let mut rng = Rng::seed_from_u64(11);
+    let p: Vec<f64> = layout.init(&mut rng);
+    let tp: Vec<f64> = layout.init(&mut rng);
+    let batch = random_batch(&layout, &mut rng);
+    let mut g64 = vec![0.0; layout.len()];
+    let slow = loss_and_grad(
+        &layout,
+        &p,
+        &tp,
+        &batch,
+        &cfg(),
+        &mut Workspace::default(),
+        Some(&mut g64),
+    );
+    let to32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    let b32 = Batch {
+        episodes: batch.episodes,
+        steps: batch.steps,
+        inputs: to32(&batch.inputs),
+        states: to32(&batch.states),
+        avail: batch.avail.clone(),
+        actions: batch.actions.clone(),
+        rewards: to32(&batch.rewards),
+        terminated: to32(&batch.terminated),
+        mask: to32(&batch.mask),
+    };
+    let scale = g64.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+    assert!(scale > 0.0);
+    for (threads, sparse_inputs) in [(1, false), (2, false), (2, true)] {
+        let c = LossConfig {
+            threads,
+            sparse_inputs,
+            ..cfg()
+        };
+        let mut g32 = vec![0.0f32; layout.len()];
+        let fast = loss_and_grad(
+            &layout,
+            &to32(&p),
+            &to32(&tp),
+            &b32,
+            &c,
+            &mut Workspace::default(),
+            Some(&mut g32),
+        );
+        assert!((fast.loss - slow.loss).abs() < 1e-4 * slow.loss.max(1.0));
+        for (i, (&a, &b)) in g32.iter().zip(&g64).enumerate() {
+            assert!(
+                (f64::from(a) - b).abs() <= 1e-4 * scale + 1e-3 * b.abs(),
+                "threads {threads} sparse {sparse_inputs}: parameter {i}: {a} vs {b} (scale {scale})"
+            );
+        }
+    }
 }
 
 #[test]

@@ -1,0 +1,386 @@
+//! A packing-free f32 gemm for the learner's products with a short inner dimension.
+//!
+//! `matrixmultiply` packs both operands into panels on every call. That pays off when the
+//! inner dimension k is long, but most of a QMIX update is products with k = 64 or 192
+//! (the GRU's per-step `h·W_hh` over ~100 rows, every layer applied to all timesteps):
+//! there the copies cost about half as much as the arithmetic (`pack_avx512` was 19 % of an
+//! update against 39 % in the kernel). With k this short a row panel of A and a column
+//! panel of B are read straight from memory; B and C must be row-major (unit column stride),
+//! A may have any strides (its elements are broadcast one at a time).
+//!
+//! Each output tile of `MR × NR` is kept in registers (6 × 32 on AVX-512: 12 zmm
+//! accumulators; 6 × 16 on AVX2) and accumulated over p = 0..k in order with fused
+//! multiply-adds, then written as `α·acc + β·C`. The result does not depend on the tiling,
+//! so it is the same whichever tile width runs, for every thread count.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// The inner dimension is cut into blocks of at most this many, so a tile's panel of B
+/// stays in cache; each block after the first accumulates into C.
+pub const MAX_K: usize = 256;
+
+const MR: usize = 6;
+
+/// The largest transposed B (k·n elements) copied to row-major for the direct kernel.
+const MAX_TRANSPOSE: usize = 1 << 16;
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+static ENABLED: AtomicBool = AtomicBool::new(true);
+
+/// Turns the direct kernel on (the default) or off process-wide, so a benchmark can run
+/// the `matrixmultiply`-only baseline in the same process.
+pub fn set_enabled(on: bool) {
+    ENABLED.store(on, Ordering::Relaxed);
+}
+
+pub fn enabled() -> bool {
+    ENABLED.load(Ordering::Relaxed)
+}
+
+/// One `R × NR` tile: `C[..R, ..NR] ← α·A[..R, :k]·B[:k, ..NR] + β·C`.
+///
+/// # Safety
+/// Every index implied by the dimensions and strides is inside its allocation.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile<const R: usize, const NR: usize>(
+    k: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
+    beta: f32,
+    c: *mut f32,
+    rsc: isize,
+) {
+    let mut acc = [[0.0f32; NR]; R];
+    for p in 0..k {
+        // SAFETY: p < k and j < NR stay inside B's rows and this tile's columns.
+        let bp = unsafe { b.offset(p as isize * rsb) };
+        let mut brow = [0.0f32; NR];
+        for (j, v) in brow.iter_mut().enumerate() {
+            *v = unsafe { *bp.add(j) };
+        }
+        for (i, row) in acc.iter_mut().enumerate() {
+            // SAFETY: i < R rows and p < k columns of A.
+            let av = unsafe { *a.offset(i as isize * rsa + p as isize * csa) };
+            for (acc, &bv) in row.iter_mut().zip(&brow) {
+                *acc = av.mul_add(bv, *acc);
+            }
+        }
+    }
+    for (i, row) in acc.iter().enumerate() {
+        // SAFETY: i < R rows and j < NR columns of C.
+        let cp = unsafe { c.offset(i as isize * rsc) };
+        for (j, &v) in row.iter().enumerate() {
+            let out = unsafe { &mut *cp.add(j) };
+            *out = if beta == 0.0 {
+                alpha * v
+            } else {
+                alpha * v + beta * *out
+            };
+        }
+    }
+}
+
+/// All full `NR`-wide column panels of C, row tiles of [`MR`] (the last one shorter).
+/// Returns the number of columns done.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn panels<const NR: usize>(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
+    beta: f32,
+    c: *mut f32,
+    rsc: isize,
+) -> usize {
+    let cols = n / NR * NR;
+    let mut i = 0;
+    while i < m {
+        let rows = (m - i).min(MR);
+        // SAFETY: rows i..i + rows of A and C exist (i + rows ≤ m).
+        let (ai, ci) = unsafe { (a.offset(i as isize * rsa), c.offset(i as isize * rsc)) };
+        let mut j = 0;
+        while j < cols {
+            // SAFETY: columns j..j + NR of B and C exist (j + NR ≤ cols ≤ n).
+            unsafe {
+                let (bj, cij) = (b.add(j), ci.add(j));
+                match rows {
+                    6 => tile::<6, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
+                    5 => tile::<5, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
+                    4 => tile::<4, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
+                    3 => tile::<3, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
+                    2 => tile::<2, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
+                    _ => tile::<1, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
+                }
+            }
+            j += NR;
+        }
+        i += rows;
+    }
+    cols
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn panels_avx512(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
+    beta: f32,
+    c: *mut f32,
+    rsc: isize,
+) -> usize {
+    // SAFETY: forwarded contract.
+    unsafe { panels::<32>(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn panels_avx2(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
+    beta: f32,
+    c: *mut f32,
+    rsc: isize,
+) -> usize {
+    // SAFETY: forwarded contract.
+    unsafe { panels::<16>(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) }
+}
+
+/// `C ← α·A·B + β·C` over the leading column panels of C that this kernel covers, on a
+/// CPU with FMA, for C with unit column stride and B either row-major (unit column
+/// stride) or the transpose of a small row-major matrix. Returns how many leading columns
+/// it wrote (0 when it does not apply); the caller does the rest.
+///
+/// # Safety
+/// Same contract as `matrixmultiply::sgemm`: every index implied by the dimensions and
+/// strides is inside its allocation, and C does not overlap A or B.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn sgemm_direct(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
+    csb: isize,
+    beta: f32,
+    c: *mut f32,
+    rsc: isize,
+    csc: isize,
+) -> usize {
+    if k == 0 || csc != 1 || m == 0 || !enabled() || !supported() {
+        return 0;
+    }
+    if csb != 1 {
+        if rsb != 1 || k * n > MAX_TRANSPOSE {
+            return 0;
+        }
+        // B is the transpose of a row-major matrix (a weight used as Wᵀ): copy it row-major
+        // once, k·n reads against the product's m·k·n.
+        return SCRATCH.with(|cell| {
+            let mut bt = cell.borrow_mut();
+            bt.clear();
+            bt.resize(k * n, 0.0);
+            for j in 0..n {
+                for p in 0..k {
+                    // SAFETY: (p, j) is inside B by the caller's contract.
+                    bt[p * n + j] = unsafe { *b.offset(p as isize + j as isize * csb) };
+                }
+            }
+            // SAFETY: `bt` is k × n row-major; A and C as the caller promised.
+            unsafe {
+                sgemm_direct(
+                    m,
+                    k,
+                    n,
+                    alpha,
+                    a,
+                    rsa,
+                    csa,
+                    bt.as_ptr(),
+                    n as isize,
+                    1,
+                    beta,
+                    c,
+                    rsc,
+                    1,
+                )
+            }
+        });
+    }
+    if k > MAX_K {
+        // Blocks of MAX_K along k, accumulated into C (β for the first only).
+        let mut done = 0;
+        let mut p0 = 0;
+        while p0 < k {
+            let kc = (k - p0).min(MAX_K);
+            let beta = if p0 == 0 { beta } else { 1.0 };
+            // SAFETY: columns p0..p0 + kc of A and rows p0..p0 + kc of B exist.
+            done = unsafe {
+                sgemm_direct(
+                    m,
+                    kc,
+                    n,
+                    alpha,
+                    a.offset(p0 as isize * csa),
+                    rsa,
+                    csa,
+                    b.offset(p0 as isize * rsb),
+                    rsb,
+                    1,
+                    beta,
+                    c,
+                    rsc,
+                    1,
+                )
+            };
+            p0 += kc;
+        }
+        return done;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+            && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU has the features; the rest is the caller's contract.
+            return unsafe { panels_avx512(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above.
+            return unsafe { panels_avx2(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) };
+        }
+    }
+    let _ = (alpha, a, rsa, csa, b, rsb, beta, c, rsc);
+    0
+}
+
+/// Whether this CPU runs the direct kernel (FMA with AVX2 or AVX-512).
+fn supported() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) {
+        for i in 0..m {
+            for j in 0..n {
+                let mut s = 0.0f64;
+                for p in 0..k {
+                    s += a[i * k + p] as f64 * b[p * n + j] as f64;
+                }
+                c[i * n + j] = (s + beta as f64 * c[i * n + j] as f64) as f32;
+            }
+        }
+    }
+
+    #[test]
+    fn direct_matches_naive_on_every_remainder() {
+        let mut rng = crate::rng::Rng::seed_from_u64(3);
+        for &(m, k, n, transposed) in &[
+            (1, 1, 32, false),
+            (7, 5, 64, false),
+            (13, 64, 192, false),
+            (96, 192, 64, true),
+            (5, 256, 33, false),
+            (11, 600, 48, false),
+            (9, 300, 40, true),
+        ] {
+            let a: Vec<f32> = (0..m * k).map(|_| rng.next_f32() - 0.5).collect();
+            let b: Vec<f32> = (0..k * n).map(|_| rng.next_f32() - 0.5).collect();
+            // The same B stored as the transpose of an n × k row-major matrix.
+            let bt: Vec<f32> = (0..n * k).map(|i| b[(i % k) * n + i / k]).collect();
+            let (bp, rsb, csb) = if transposed {
+                (bt.as_ptr(), 1, k as isize)
+            } else {
+                (b.as_ptr(), n as isize, 1)
+            };
+            for beta in [0.0f32, 1.0] {
+                let c0: Vec<f32> = (0..m * n).map(|_| rng.next_f32()).collect();
+                let mut want = c0.clone();
+                naive(m, k, n, &a, &b, beta, &mut want);
+                let mut got = c0.clone();
+                // SAFETY: the slices have exactly these row-major shapes.
+                let cols = unsafe {
+                    sgemm_direct(
+                        m,
+                        k,
+                        n,
+                        1.0,
+                        a.as_ptr(),
+                        k as isize,
+                        1,
+                        bp,
+                        rsb,
+                        csb,
+                        beta,
+                        got.as_mut_ptr(),
+                        n as isize,
+                        1,
+                    )
+                };
+                for i in 0..m {
+                    for j in 0..n {
+                        let idx = i * n + j;
+                        if j < cols {
+                            assert!(
+                                (got[idx] - want[idx]).abs() <= 1e-5 * (1.0 + want[idx].abs()),
+                                "({m},{k},{n}, transposed {transposed}) beta {beta} at ({i},{j}): {} vs {}",
+                                got[idx],
+                                want[idx]
+                            );
+                        } else {
+                            assert_eq!(
+                                got[idx], c0[idx],
+                                "column {j} past the panels is untouched"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
