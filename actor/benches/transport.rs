@@ -360,7 +360,7 @@ fn iox_run(msgs: &[Transition], n: usize, rate: Option<f64>, run: usize) -> Resu
         ],
     )?;
     read_prefixed(&mut child, "ready")?;
-    let node = shm::create_node(&shm::actor_node_name(1))?;
+    let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 1))?;
     let mut publisher = TransitionPublisher::open(&node, &cfg, 1, StopFlag::new())?;
     publisher.handshake(dims(), |_| {})?;
     let start = Instant::now();

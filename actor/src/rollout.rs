@@ -390,7 +390,8 @@ pub fn run(
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     let dims = envs[0].dims();
-    let node = shm::create_node(&shm::actor_node_name(opts.actor_id)).context("iceoryx2 node")?;
+    let node = shm::create_node(&shm::actor_node_name(&opts.shm.prefix, opts.actor_id))
+        .context("iceoryx2 node")?;
     let mut publisher = TransitionPublisher::open(&node, &opts.shm, opts.actor_id, stop.clone())
         .context("opening the transition service")?;
     let policy_sub = PolicySubscriber::open(&node, &opts.shm, dims.obs_dim)

@@ -104,8 +104,9 @@ impl Default for ShmConfig {
     }
 }
 
-/// iceoryx2 keeps service names in a fixed-size string; leave room for the suffixes.
-const MAX_PREFIX_LEN: usize = 200;
+/// iceoryx2 keeps service and node names in fixed-size strings (node names: 128 bytes);
+/// leave room for the suffixes and for [`actor_node_name`]'s `fairgne-actor-{id}@`.
+const MAX_PREFIX_LEN: usize = 100;
 
 impl ShmConfig {
     pub fn validate(&self) -> Result<(), ShmError> {
@@ -249,14 +250,21 @@ pub fn create_node(name: &str) -> Result<Node<Ipc>, ShmError> {
         .map_err(|e| iox(format!("create node {name:?}"), e))
 }
 
-/// The node name of actor `actor_id`.
-pub fn actor_node_name(actor_id: u32) -> String {
-    format!("fairgne-actor-{actor_id}")
+/// The node name of actor `actor_id` of the run whose services live under `prefix`: node
+/// names are host-wide, so two runs with the same actor ids must not see each other's
+/// actors as their own.
+pub fn actor_node_name(prefix: &str, actor_id: u32) -> String {
+    format!("fairgne-actor-{actor_id}@{prefix}")
 }
 
-/// The actor id in a node name made by [`actor_node_name`].
-pub fn parse_actor_node_name(name: &str) -> Option<u32> {
-    name.strip_prefix("fairgne-actor-")?.parse().ok()
+/// The actor id in a node name made by [`actor_node_name`] for this `prefix`; `None` for
+/// any other node, another run's actors included.
+pub fn parse_actor_node_name(prefix: &str, name: &str) -> Option<u32> {
+    let (id, rest) = name.strip_prefix("fairgne-actor-")?.split_once('@')?;
+    if rest != prefix || id.starts_with('+') {
+        return None;
+    }
+    id.parse().ok()
 }
 
 /// What one dead-node cleanup found.
@@ -812,7 +820,7 @@ mod tests {
                 prefix: String::new(),
                 ..d()
             }),
-            "prefix: must be 1..=200 bytes, got 0"
+            "prefix: must be 1..=100 bytes, got 0"
         );
         assert_eq!(
             refusal(ShmConfig {
@@ -861,10 +869,25 @@ mod tests {
     }
 
     #[test]
-    fn actor_node_names_round_trip() {
-        assert_eq!(actor_node_name(12), "fairgne-actor-12");
-        assert_eq!(parse_actor_node_name("fairgne-actor-12"), Some(12));
-        assert_eq!(parse_actor_node_name("fairgne-learner"), None);
-        assert_eq!(parse_actor_node_name("fairgne-actor-x"), None);
+    fn actor_node_names_round_trip_within_their_run_only() {
+        let name = actor_node_name("fairgne/run-7", 12);
+        assert_eq!(name, "fairgne-actor-12@fairgne/run-7");
+        assert_eq!(parse_actor_node_name("fairgne/run-7", &name), Some(12));
+        // Another run's actor 12 is not ours.
+        assert_eq!(parse_actor_node_name("fairgne/run-8", &name), None);
+        assert_eq!(parse_actor_node_name("fairgne/run", &name), None);
+        assert_eq!(parse_actor_node_name("fairgne", "fairgne-learner"), None);
+        assert_eq!(
+            parse_actor_node_name("fairgne", "fairgne-actor-x@fairgne"),
+            None
+        );
+        assert_eq!(parse_actor_node_name("fairgne", "fairgne-actor-12"), None);
+        assert_eq!(
+            parse_actor_node_name("fairgne", "fairgne-actor-+1@fairgne"),
+            None
+        );
+        // The longest prefix the config allows still makes a valid node name.
+        let long = "p".repeat(MAX_PREFIX_LEN);
+        assert!(NodeName::new(&actor_node_name(&long, u32::MAX)).is_ok());
     }
 }

@@ -129,7 +129,7 @@ fn child_entry() {
         // Sends N messages as actor 3 after the handshake, then reports its counts.
         "publisher" => {
             let n: u64 = std::env::var("FAIRGNE_SHM_N").unwrap().parse().unwrap();
-            let node = shm::create_node(&shm::actor_node_name(3)).unwrap();
+            let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 3)).unwrap();
             let mut publisher = TransitionPublisher::open(&node, &cfg, 3, StopFlag::new()).unwrap();
             publisher.handshake(DIMS, |_| {}).unwrap();
             for k in 0..n {
@@ -201,7 +201,7 @@ fn handshake_refuses_an_actor_with_other_dims() {
             subscriber.stats()
         })
     };
-    let node = shm::create_node(&shm::actor_node_name(9)).unwrap();
+    let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 9)).unwrap();
     let publisher = TransitionPublisher::open(&node, &cfg, 9, StopFlag::new()).unwrap();
     let err = publisher.handshake(DIMS, |_| {}).unwrap_err();
     stop.request();
@@ -228,7 +228,7 @@ fn handshake_refuses_an_actor_with_other_dims() {
 #[test]
 fn handshake_gives_up_on_stop_when_no_learner_answers() {
     let cfg = config("nolearner", 16);
-    let node = shm::create_node(&shm::actor_node_name(4)).unwrap();
+    let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 4)).unwrap();
     let stop = StopFlag::new();
     let publisher = TransitionPublisher::open(&node, &cfg, 4, stop.clone()).unwrap();
     let mut waits = 0;
@@ -379,7 +379,7 @@ fn stop_ends_a_send_blocked_on_a_full_buffer() {
             }
         })
     };
-    let node = shm::create_node(&shm::actor_node_name(5)).unwrap();
+    let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 5)).unwrap();
     let stop = StopFlag::new();
     let mut publisher = TransitionPublisher::open(&node, &cfg, 5, stop.clone()).unwrap();
     publisher.handshake(DIMS, |_| {}).unwrap();
@@ -417,7 +417,7 @@ fn a_killed_learner_is_cleaned_up_and_the_blocked_actor_resumes() {
         })
         .unwrap()
     };
-    let node = shm::create_node(&shm::actor_node_name(6)).unwrap();
+    let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 6)).unwrap();
     let mut publisher = TransitionPublisher::open(&node, &cfg, 6, stop.clone()).unwrap();
     publisher.handshake(DIMS, |_| {}).unwrap();
     for k in 0..8 {
@@ -453,7 +453,7 @@ fn a_killed_learner_is_cleaned_up_and_the_blocked_actor_resumes() {
     );
     assert!(
         left.iter()
-            .any(|n| n.alive && n.name == shm::actor_node_name(6)),
+            .any(|n| n.alive && n.name == shm::actor_node_name(&cfg.prefix, 6)),
         "{left:?}"
     );
 

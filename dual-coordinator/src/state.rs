@@ -43,10 +43,13 @@ pub struct Counters {
 
 /// The episode ids seen from one actor: every id below `low`, plus `above`.
 ///
-/// Actors number episodes 0, 1, 2, … so `above` stays small (only ids that arrived out of
-/// order). If it grows past [`MAX_OUT_OF_ORDER`] the prefix jumps to its smallest element:
-/// an id older than that window is then taken as seen (counted as a duplicate), which
-/// bounds memory for an actor that starts at a large id or skips ids.
+/// An actor process numbers its episodes consecutively from a base taken from the clock
+/// when it starts (so a restarted actor never reuses an id), so `above` stays small: only
+/// ids that arrived out of order. An id at least [`MAX_OUT_OF_ORDER`] past `low` is a new
+/// incarnation's numbering: the prefix jumps past it at once, and every older id is taken
+/// as seen (a late report of the previous incarnation is counted as a duplicate, never
+/// twice). If `above` still grows past [`MAX_OUT_OF_ORDER`] the prefix jumps to its smallest
+/// element, which bounds memory whatever ids arrive.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ActorSeen {
@@ -61,7 +64,10 @@ impl ActorSeen {
 
     fn insert(&mut self, id: u64) {
         // Invariant: every element of `above` is > `low`.
-        if id == self.low {
+        if id >= self.low.saturating_add(MAX_OUT_OF_ORDER as u64) {
+            self.above.retain(|&x| x > id);
+            self.low = id + 1;
+        } else if id == self.low {
             self.low += 1;
         } else if id > self.low {
             self.above.insert(id);
@@ -451,13 +457,30 @@ mod tests {
         s.insert(2);
         assert_eq!((s.low, s.above.len()), (4, 1));
         assert!(s.contains(3) && s.contains(5) && !s.contains(4) && !s.contains(6));
-        // An actor starting far from 0 does not grow the set without bound.
+        // An actor starting far from 0 (its ids start at a clock value) keeps the set empty.
         let mut s = ActorSeen::default();
-        for id in 1_000_000..1_000_000 + 3 * MAX_OUT_OF_ORDER as u64 {
+        let base = 1_765_000_000_000_000u64;
+        for id in base..base + 3 * MAX_OUT_OF_ORDER as u64 {
             s.insert(id);
+            assert!(s.above.is_empty(), "id {id}");
         }
-        assert!(s.above.len() <= MAX_OUT_OF_ORDER);
-        assert!(s.contains(1_000_000 + 3 * MAX_OUT_OF_ORDER as u64 - 1));
+        assert!(
+            s.contains(base + 3 * MAX_OUT_OF_ORDER as u64 - 1)
+                && !s.contains(base + 3 * MAX_OUT_OF_ORDER as u64)
+        );
+        // Its restart numbers from a later base: older ids count as seen, new ones do not.
+        let restart = base + 10_000_000;
+        s.insert(restart + 1);
+        assert!(s.contains(restart + 1) && s.contains(base + 5) && !s.contains(restart + 2));
+        s.insert(restart + 3); // out of order within the new incarnation
+        assert!(!s.contains(restart + 2) && s.contains(restart + 3));
+        assert_eq!(s.above.len(), 1);
+        // Ids that skip about (never more than the window) stay bounded too.
+        let mut s = ActorSeen::default();
+        for i in 0..3 * MAX_OUT_OF_ORDER as u64 {
+            s.insert(2 * i + 1);
+        }
+        assert!(s.above.len() <= MAX_OUT_OF_ORDER + 1);
     }
 
     #[test]

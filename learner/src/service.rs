@@ -502,6 +502,7 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
         "learner up"
     );
     let trainer_done_at_start = trainer.progress.t_env >= cfg.run.t_max;
+    let prefix = opts.shm.prefix.clone();
     let mut svc = Service {
         opts,
         trainer,
@@ -544,7 +545,7 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
             break Outcome::Interrupted;
         }
         while let Ok(name) = dead_rx.try_recv() {
-            if let Some(id) = parse_actor_node_name(&name) {
+            if let Some(id) = parse_actor_node_name(&prefix, &name) {
                 dead_actors += 1;
                 tracing::warn!(actor = id, node = %name, "actor node died");
                 asm.actor_gone(id, &mut gone_buf);
@@ -558,7 +559,7 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
             let alive: HashSet<u32> = shm::list_nodes()
                 .into_iter()
                 .filter(|n| n.alive)
-                .filter_map(|n| parse_actor_node_name(&n.name))
+                .filter_map(|n| parse_actor_node_name(&prefix, &n.name))
                 .collect();
             for id in asm.open_actor_ids() {
                 if alive.contains(&id) {
