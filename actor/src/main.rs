@@ -75,6 +75,10 @@ struct Args {
     /// Actors the run's services are sized for (must match the learner's).
     #[arg(long, default_value_t = ShmConfig::default().max_actors, env = "FAIRGNE_SHM_MAX_ACTORS")]
     max_actors: usize,
+    /// Transitions buffered towards the learner before this actor blocks (must match the
+    /// learner's; 1..=65536). A smaller buffer means less stale episodes reach the learner.
+    #[arg(long, default_value_t = ShmConfig::default().buffer_size, env = "FAIRGNE_SHM_BUFFER")]
+    shm_buffer: usize,
     /// After each episode, wait for weights newer than the ones it was played with (one
     /// actor, one environment: a seeded run then matches the in-process one). The learner
     /// reports lockstep episodes itself, so the actor does not.
@@ -167,6 +171,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     let shm_cfg = ShmConfig {
         prefix: args.shm_prefix.clone(),
         max_actors: args.max_actors,
+        buffer_size: args.shm_buffer,
         ..ShmConfig::default()
     };
     shm_cfg.validate().context("transport settings")?;

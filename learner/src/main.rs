@@ -67,6 +67,9 @@ struct Cli {
     /// Most actors connected at once (must match the actors').
     #[arg(long, env = "FAIRGNE_SHM_MAX_ACTORS", default_value_t = ShmConfig::default().max_actors)]
     max_actors: usize,
+    /// Transitions buffered per actor connection (must match the actors'; 1..=65536).
+    #[arg(long, env = "FAIRGNE_SHM_BUFFER", default_value_t = ShmConfig::default().buffer_size)]
+    shm_buffer: usize,
     /// Lockstep: one actor that waits for new weights after every episode; the learner
     /// reports each episode to the coordinator itself and shapes with the λ that follows it,
     /// so a seeded run matches `fairgne train --in-process`.
@@ -151,6 +154,7 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
     let shm = ShmConfig {
         prefix: cli.shm_prefix,
         max_actors: cli.max_actors,
+        buffer_size: cli.shm_buffer,
         ..ShmConfig::default()
     };
     shm.validate().context("transport settings")?;
