@@ -242,10 +242,18 @@ fn iox_receiver() -> Result<()> {
     let mut sub = TransitionSubscriber::open(&node, &cfg, dims())?;
     println!("ready");
     let mut rec = Recorder::new(n);
+    // Pause hints per empty poll: fewer reads of the queue's shared index while the sender
+    // writes it (`FAIRGNE_BENCH_SPIN`, default 1).
+    let spin: usize = std::env::var("FAIRGNE_BENCH_SPIN")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1);
     while rec.lat.len() < n {
         let got = sub.poll(1024, |m| rec.record(m.episode_id))?;
         if got == 0 {
-            std::hint::spin_loop();
+            for _ in 0..spin {
+                std::hint::spin_loop();
+            }
         }
     }
     if sub.stats().invalid != 0 {
