@@ -82,7 +82,10 @@ pub struct ShmConfig {
     /// Most transition subscribers: the learner, a restarted learner before its dead
     /// predecessor is cleaned up, and a monitor.
     pub max_subscribers: usize,
-    /// Transitions buffered per actor → learner connection before the actor blocks.
+    /// Transitions buffered per actor → learner connection before the actor blocks. 64 (about
+    /// one 50-round episode): the learner is the bottleneck, so a full buffer is staleness,
+    /// not throughput — 512 gave the same env steps/s with 4–5× the policy lag
+    /// (`cargo bench -p fairgne-tests --bench system_throughput`, README).
     pub buffer_size: usize,
     /// How often each process runs the dead-node cleanup.
     pub cleanup_interval_ms: u64,
@@ -97,7 +100,7 @@ impl Default for ShmConfig {
             max_actors: 16,
             spare_ports: 4,
             max_subscribers: 3,
-            buffer_size: 512,
+            buffer_size: 64,
             cleanup_interval_ms: 500,
             hello_retry_ms: 200,
         }
@@ -863,7 +866,7 @@ mod tests {
         };
         let cfg = parse(vec![("prefix", "run7")]).unwrap();
         assert_eq!(cfg.prefix, "run7");
-        assert_eq!(cfg.buffer_size, 512);
+        assert_eq!(cfg.buffer_size, 64);
         let err = parse(vec![("prefixx", "a")]).unwrap_err().to_string();
         assert!(err.contains("unknown field `prefixx`"), "{err}");
     }
