@@ -133,47 +133,34 @@ unsafe fn panels<const NR: usize>(
     cols
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn panels_avx512(
-    m: usize,
-    k: usize,
-    n: usize,
-    alpha: f32,
-    a: *const f32,
-    rsa: isize,
-    csa: isize,
-    b: *const f32,
-    rsb: isize,
-    beta: f32,
-    c: *mut f32,
-    rsc: isize,
-) -> usize {
-    // SAFETY: forwarded contract.
-    unsafe { panels::<32>(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) }
+/// [`panels`] compiled for one instruction set, with its tile width.
+macro_rules! panels_for {
+    ($name:ident, $features:literal, $nr:literal) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn $name(
+            m: usize,
+            k: usize,
+            n: usize,
+            alpha: f32,
+            a: *const f32,
+            rsa: isize,
+            csa: isize,
+            b: *const f32,
+            rsb: isize,
+            beta: f32,
+            c: *mut f32,
+            rsc: isize,
+        ) -> usize {
+            // SAFETY: forwarded contract.
+            unsafe { panels::<$nr>(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) }
+        }
+    };
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn panels_avx2(
-    m: usize,
-    k: usize,
-    n: usize,
-    alpha: f32,
-    a: *const f32,
-    rsa: isize,
-    csa: isize,
-    b: *const f32,
-    rsb: isize,
-    beta: f32,
-    c: *mut f32,
-    rsc: isize,
-) -> usize {
-    // SAFETY: forwarded contract.
-    unsafe { panels::<16>(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) }
-}
+panels_for!(panels_avx512, "avx512f,avx512vl,avx2,fma", 32);
+panels_for!(panels_avx2, "avx2,fma", 16);
 
 /// `C ← α·A·B + β·C` over the leading column panels of C that this kernel covers, on a
 /// CPU with FMA, for C with unit column stride and B either row-major (unit column

@@ -118,16 +118,12 @@ fn fast_loss_equals_the_naive_reference() {
     }
 }
 
-#[test]
-fn f32_fast_path_agrees_with_f64_reference() {
-    let layout = tiny_layout();
-    let mut rng = Rng::seed_from_u64(5);
-    let p: Vec<f64> = layout.init(&mut rng);
-    let tp: Vec<f64> = layout.init(&mut rng);
-    let batch = random_batch(&layout, &mut rng);
-    let (slow, _) = reference::loss(&layout, &p, &tp, &batch, 0.99, true);
-    let to32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-    let b32 = Batch {
+fn to32(v: &[f64]) -> Vec<f32> {
+    v.iter().map(|&x| x as f32).collect()
+}
+
+fn batch_f32(batch: &Batch<f64>) -> Batch<f32> {
+    Batch {
         episodes: batch.episodes,
         steps: batch.steps,
         inputs: to32(&batch.inputs),
@@ -137,7 +133,18 @@ fn f32_fast_path_agrees_with_f64_reference() {
         rewards: to32(&batch.rewards),
         terminated: to32(&batch.terminated),
         mask: to32(&batch.mask),
-    };
+    }
+}
+
+#[test]
+fn f32_fast_path_agrees_with_f64_reference() {
+    let layout = tiny_layout();
+    let mut rng = Rng::seed_from_u64(5);
+    let p: Vec<f64> = layout.init(&mut rng);
+    let tp: Vec<f64> = layout.init(&mut rng);
+    let batch = random_batch(&layout, &mut rng);
+    let (slow, _) = reference::loss(&layout, &p, &tp, &batch, 0.99, true);
+    let b32 = batch_f32(&batch);
     let mut ws = Workspace::default();
     let fast = loss_and_grad(&layout, &to32(&p), &to32(&tp), &b32, &cfg(), &mut ws, None);
     assert!(
@@ -177,18 +184,7 @@ fn f32_gradient_at_full_size_agrees_with_f64() {
         &mut Workspace::default(),
         Some(&mut g64),
     );
-    let to32 = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-    let b32 = Batch {
-        episodes: batch.episodes,
-        steps: batch.steps,
-        inputs: to32(&batch.inputs),
-        states: to32(&batch.states),
-        avail: batch.avail.clone(),
-        actions: batch.actions.clone(),
-        rewards: to32(&batch.rewards),
-        terminated: to32(&batch.terminated),
-        mask: to32(&batch.mask),
-    };
+    let b32 = batch_f32(&batch);
     let scale = g64.iter().fold(0.0f64, |m, g| m.max(g.abs()));
     assert!(scale > 0.0);
     for (threads, sparse_inputs) in [(1, false), (2, false), (2, true)] {
