@@ -8,6 +8,8 @@
 //! cargo bench -p fairgne-actor --bench transport [-- --n 200000 --latency-n 20000 --rate 10000 --reps 3]
 //! ```
 //!
+//! `FAIRGNE_BENCH_BUFFER=N` sets the subscriber buffer (default: the learner's, 64).
+//!
 //! * throughput: the sender pushes `--n` messages as fast as it can; rate = n / (first
 //!   send → last receive);
 //! * latency: the sender paces `--latency-n` messages at `--rate` per second; each carries
@@ -242,18 +244,10 @@ fn iox_receiver() -> Result<()> {
     let mut sub = TransitionSubscriber::open(&node, &cfg, dims())?;
     println!("ready");
     let mut rec = Recorder::new(n);
-    // Pause hints per empty poll: fewer reads of the queue's shared index while the sender
-    // writes it (`FAIRGNE_BENCH_SPIN`, default 1).
-    let spin: usize = std::env::var("FAIRGNE_BENCH_SPIN")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(1);
     while rec.lat.len() < n {
         let got = sub.poll(1024, |m| rec.record(m.episode_id))?;
         if got == 0 {
-            for _ in 0..spin {
-                std::hint::spin_loop();
-            }
+            std::hint::spin_loop();
         }
     }
     if sub.stats().invalid != 0 {
