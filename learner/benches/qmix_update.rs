@@ -3,7 +3,9 @@
 //! GRU 64, mixer 32/64, double Q, Adam, grad clip 10. Compare with
 //! `bench/qmix_torch.py` (the same update in PyTorch on the same machine).
 //!
-//! `cargo bench -p fairgne-learner --bench qmix_update [-- ITERS]`
+//! `cargo bench -p fairgne-learner --bench qmix_update [-- ITERS]`; `DIRECT_GEMM=0` runs it
+//! with `matrixmultiply` for every product (without `fairgne_core::sgemm`), for comparison;
+//! `bench/qmix_vs_torch.sh` interleaves it with PyTorch.
 
 use std::time::Instant;
 
