@@ -137,6 +137,14 @@ fn check_args(a: &Args) -> anyhow::Result<()> {
     if a.max_episodes == Some(0) {
         bail!("--max-episodes must be at least 1");
     }
+    // Room for 2^62 episodes below the coordinator's largest id.
+    let max_base = fairgne_core::dual::MAX_EPISODE_ID / 2;
+    if a.episode_id_base.is_some_and(|b| b > max_base) {
+        bail!(
+            "--episode-id-base must be in 0..={max_base}, got {}",
+            a.episode_id_base.unwrap_or_default()
+        );
+    }
     Ok(())
 }
 

@@ -419,6 +419,21 @@ fn bad_flags_and_config_exit_non_zero_with_one_clear_line() {
     assert!(!wait_exit(&mut child, Duration::from_secs(10)).success());
     assert!(stderr_of(child).contains("--envs must be in 1..=64, got 0"));
 
+    let mut child = actor(&[
+        "--actor-id",
+        "1",
+        "--episode-id-base",
+        "18446744073709551615",
+    ]);
+    assert!(!wait_exit(&mut child, Duration::from_secs(10)).success());
+    assert!(stderr_of(child).contains(
+        "--episode-id-base must be in 0..=4611686018427387903, got 18446744073709551615"
+    ));
+
+    let mut child = actor(&["--actor-id", "1", "--shm-buffer", "0"]);
+    assert!(!wait_exit(&mut child, Duration::from_secs(10)).success());
+    assert!(stderr_of(child).contains("buffer_size must be in 1..=65536, got 0"));
+
     let bad = std::env::temp_dir().join(format!("{}.toml", unique("fairgne-actor-bad")));
     std::fs::write(&bad, "[scenario]\nepisode_limt = 3\n").unwrap();
     let mut child = actor(&["--actor-id", "1", "--config", bad.to_str().unwrap()]);

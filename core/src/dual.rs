@@ -197,6 +197,9 @@ pub struct EpisodeSummary {
 
 /// Longest actor id accepted, in bytes (ids are kept per actor in the dedup table).
 pub const MAX_ACTOR_ID_LEN: usize = 256;
+/// The largest episode id a summary may carry (2^63 − 1): the coordinator's per-actor dedup
+/// keeps "every id below N", and N = id + 1 must not overflow.
+pub const MAX_EPISODE_ID: u64 = (1 << 63) - 1;
 
 fn episode_err(field: &'static str, reason: impl Into<String>) -> DualError {
     DualError::Episode {
@@ -234,6 +237,12 @@ impl EpisodeSummary {
                     "must be at most {MAX_ACTOR_ID_LEN} bytes, got {}",
                     self.actor_id.len()
                 ),
+            ));
+        }
+        if self.episode_id > MAX_EPISODE_ID {
+            return Err(episode_err(
+                "episode_id",
+                format!("must be at most 2^63 - 1, got {}", self.episode_id),
             ));
         }
         if self.length == 0 {
@@ -943,6 +952,13 @@ mod tests {
                     ..ok.clone()
                 },
                 "actor_id",
+            ),
+            (
+                EpisodeSummary {
+                    episode_id: MAX_EPISODE_ID + 1,
+                    ..ok.clone()
+                },
+                "episode_id",
             ),
             (
                 EpisodeSummary {

@@ -13,6 +13,7 @@
 //! multiply-adds, then written as `α·acc + β·C`. The result does not depend on the tiling,
 //! so it is the same whichever tile width runs, for every thread count.
 
+use std::sync::OnceLock;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The inner dimension is cut into blocks of at most this many, so a tile's panel of B
@@ -162,6 +163,40 @@ macro_rules! panels_for {
 panels_for!(panels_avx512, "avx512f,avx512vl,avx2,fma", 32);
 panels_for!(panels_avx2, "avx2,fma", 16);
 
+/// [`panels`] for one instruction set.
+type Panels = unsafe fn(
+    usize,
+    usize,
+    usize,
+    f32,
+    *const f32,
+    isize,
+    isize,
+    *const f32,
+    isize,
+    f32,
+    *mut f32,
+    isize,
+) -> usize;
+
+/// The widest tile kernel this CPU runs (FMA with AVX-512 or AVX2), detected once.
+fn kernel() -> Option<Panels> {
+    static KERNEL: OnceLock<Option<Panels>> = OnceLock::new();
+    *KERNEL.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected as has;
+            if has!("avx512f") && has!("avx512vl") && has!("fma") {
+                return Some(panels_avx512 as Panels);
+            }
+            if has!("avx2") && has!("fma") {
+                return Some(panels_avx2 as Panels);
+            }
+        }
+        None
+    })
+}
+
 /// `C ← α·A·B + β·C` over the leading column panels of C that this kernel covers, on a
 /// CPU with FMA, for C with unit column stride and B either row-major (unit column
 /// stride) or the transpose of a small row-major matrix. Returns how many leading columns
@@ -187,105 +222,96 @@ pub unsafe fn sgemm_direct(
     rsc: isize,
     csc: isize,
 ) -> usize {
-    if k == 0 || csc != 1 || m == 0 || !enabled() || !supported() {
+    if k == 0 || m == 0 || csc != 1 || !enabled() {
         return 0;
     }
-    if csb != 1 {
-        if rsb != 1 || k * n > MAX_TRANSPOSE {
-            return 0;
-        }
-        // B is the transpose of a row-major matrix (a weight used as Wᵀ): copy it row-major
-        // once, k·n reads against the product's m·k·n.
-        return SCRATCH.with(|cell| {
-            let mut bt = cell.borrow_mut();
-            bt.clear();
-            bt.resize(k * n, 0.0);
-            for j in 0..n {
-                for p in 0..k {
-                    // SAFETY: (p, j) is inside B by the caller's contract.
-                    bt[p * n + j] = unsafe { *b.offset(p as isize + j as isize * csb) };
-                }
-            }
-            // SAFETY: `bt` is k × n row-major; A and C as the caller promised.
-            unsafe {
-                sgemm_direct(
-                    m,
-                    k,
-                    n,
-                    alpha,
-                    a,
-                    rsa,
-                    csa,
-                    bt.as_ptr(),
-                    n as isize,
-                    1,
-                    beta,
-                    c,
-                    rsc,
-                    1,
-                )
-            }
-        });
+    let Some(panels) = kernel() else {
+        return 0;
+    };
+    if csb == 1 {
+        // SAFETY: the caller's contract.
+        return unsafe { blocked(panels, m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) };
     }
-    if k > MAX_K {
-        // Blocks of MAX_K along k, accumulated into C (β for the first only).
-        let mut done = 0;
-        let mut p0 = 0;
-        while p0 < k {
-            let kc = (k - p0).min(MAX_K);
-            let beta = if p0 == 0 { beta } else { 1.0 };
-            // SAFETY: columns p0..p0 + kc of A and rows p0..p0 + kc of B exist.
-            done = unsafe {
-                sgemm_direct(
-                    m,
-                    kc,
-                    n,
-                    alpha,
-                    a.offset(p0 as isize * csa),
-                    rsa,
-                    csa,
-                    b.offset(p0 as isize * rsb),
-                    rsb,
-                    1,
-                    beta,
-                    c,
-                    rsc,
-                    1,
-                )
-            };
-            p0 += kc;
-        }
-        return done;
+    if rsb != 1 || k * n > MAX_TRANSPOSE {
+        return 0;
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512vl")
-            && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU has the features; the rest is the caller's contract.
-            return unsafe { panels_avx512(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) };
+    // B is the transpose of a row-major matrix (a weight used as Wᵀ): copy it row-major
+    // once, k·n reads against the product's m·k·n.
+    SCRATCH.with(|cell| {
+        let mut bt = cell.borrow_mut();
+        bt.clear();
+        // SAFETY: (p, j) is inside B by the caller's contract.
+        bt.extend(
+            (0..k * n).map(|i| unsafe { *b.offset((i / n) as isize + (i % n) as isize * csb) }),
+        );
+        // SAFETY: `bt` is k × n row-major; A and C as the caller promised.
+        unsafe {
+            blocked(
+                panels,
+                m,
+                k,
+                n,
+                alpha,
+                a,
+                rsa,
+                csa,
+                bt.as_ptr(),
+                n as isize,
+                beta,
+                c,
+                rsc,
+            )
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: as above.
-            return unsafe { panels_avx2(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) };
-        }
-    }
-    let _ = (alpha, a, rsa, csa, b, rsb, beta, c, rsc);
-    0
+    })
 }
 
-/// Whether this CPU runs the direct kernel (FMA with AVX2 or AVX-512).
-fn supported() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+/// `panels` over blocks of at most [`MAX_K`] along k, accumulated into C (β for the first
+/// block only). Returns the columns done.
+///
+/// # Safety
+/// As [`sgemm_direct`], with B row-major.
+#[allow(clippy::too_many_arguments)]
+unsafe fn blocked(
+    panels: Panels,
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
+    beta: f32,
+    c: *mut f32,
+    rsc: isize,
+) -> usize {
+    let mut done = 0;
+    let mut p0 = 0;
+    while p0 < k {
+        let kc = (k - p0).min(MAX_K);
+        let beta = if p0 == 0 { beta } else { 1.0 };
+        // SAFETY: columns p0..p0 + kc of A and rows p0..p0 + kc of B exist; the CPU has the
+        // kernel's features (`kernel`).
+        done = unsafe {
+            panels(
+                m,
+                kc,
+                n,
+                alpha,
+                a.offset(p0 as isize * csa),
+                rsa,
+                csa,
+                b.offset(p0 as isize * rsb),
+                rsb,
+                beta,
+                c,
+                rsc,
+            )
+        };
+        p0 += kc;
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
+    done
 }
 
 #[cfg(test)]

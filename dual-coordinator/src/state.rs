@@ -484,6 +484,22 @@ mod tests {
     }
 
     #[test]
+    fn an_episode_id_past_the_dedup_range_is_refused_and_changes_nothing() {
+        let mut c = Coordinator::new(cfg(), limits()).unwrap();
+        c.apply(&[ep("a", 7, 0.5)]).unwrap();
+        let before = c.dedup.clone();
+        let err = c.apply(&[ep("a", u64::MAX, 0.5)]).unwrap_err();
+        assert!(matches!(&err, Refusal::Invalid(m) if m.starts_with("episodes[0].episode_id")));
+        assert_eq!(c.dedup, before);
+        assert_eq!(c.counters.accepted, 1);
+        // The largest allowed id is taken, and counted once.
+        let max = fairgne_core::dual::MAX_EPISODE_ID;
+        c.apply(&[ep("a", max, 0.5)]).unwrap();
+        c.apply(&[ep("a", max, 0.5)]).unwrap();
+        assert_eq!((c.counters.accepted, c.counters.duplicates), (2, 1));
+    }
+
+    #[test]
     fn batch_is_all_or_nothing() {
         let mut c = Coordinator::new(cfg(), limits()).unwrap();
         let mut bad = ep("a", 1, 0.5);

@@ -1206,13 +1206,13 @@ pub fn loss_and_grad<T: Real>(
     // hypernetworks' backward. Phase 2: the agent's weight gradients, split in two.
     let (g_input, g_rest) = g_agent.split_at_mut(al.w_ih.offset);
     let (g_rec, g_fc2) = g_rest.split_at_mut(al.fc2_w.offset - al.w_ih.offset);
+    // The mixer's gradient slice is offset: the mixer backward sees a layout that starts
+    // where the mixer starts, with shifted tensors.
+    let shifted = shift_mixer(ml);
     join(
         cfg.threads,
         || agent_backward(al, params, pk, online, &mut back, g_fc2),
         || {
-            // The mixer's gradient slice is offset: give hyper_backward a view
-            // that starts where the mixer starts, with shifted tensors.
-            let shifted = shift_mixer(ml);
             let p_mixer = &params[ml.hyper_in_w.offset..];
             hyper_backward(
                 &shifted, p_mixer, mrows, hyper_on, dw1, dw2, dqtot, dhin, g_mixer,
@@ -1222,7 +1222,6 @@ pub fn loss_and_grad<T: Real>(
     let (dgi, dgh, online) = (&back.dgi[..], &back.dgh[..], &*online);
     // The hypernetworks' input-layer gradient (the largest product of the mixer's
     // backward) is split by state rows over the two sides of phase 2.
-    let shifted = shift_mixer(ml);
     let (g_hyper_w, g_rest) = g_mixer.split_at_mut(shifted.hyper_in_w.len());
     let g_hyper_b = &mut g_rest[..shifted.hyper_in_b.len()];
     let split = match ss {
