@@ -5,14 +5,21 @@
 //! run. The receiver ("learner") is a second process: this binary re-executed.
 //!
 //! ```text
-//! cargo bench -p fairgne-actor --bench transport [-- --n 200000 --latency-n 20000 --rate 10000 --reps 3]
+//! cargo bench -p fairgne-actor --bench transport [-- --n 200000 --latency-n 20000 --rate 10000 --reps 3 --batches 1,8,16]
 //! ```
 //!
-//! `FAIRGNE_BENCH_BUFFER=N` sets the subscriber buffer (default: the learner's, 64).
+//! `FAIRGNE_BENCH_BUFFER=N` sets the subscriber buffer (default: the learner's, 64);
+//! `--only iox` (or `grpc`) runs that path's throughput alone, for a profiler.
 //!
 //! * throughput: the sender pushes `--n` messages as fast as it can; rate = n / (first
-//!   send → last receive);
-//! * latency: the sender paces `--latency-n` messages at `--rate` per second; each carries
+//!   send → last receive). Over iceoryx2 it publishes them `K` to a sample for every `K` of
+//!   `--batches`, as an actor with `K` environments publishes a round (1: an actor with one
+//!   environment, every transition its own sample). Over gRPC the same batching: `K`
+//!   transitions to a stream message (`StreamBatches`; 1: `Stream`), on a connection tuned
+//!   for bulk streaming (8 MiB HTTP/2 windows, no Nagle); and, once per rep, one message
+//!   per transition with tonic's defaults, which the earlier figures used;
+//! * latency: the sender paces `--latency-n` messages at `--rate` per second, one per
+//!   sample; each carries
 //!   its send time (CLOCK_REALTIME ns, in the `episode_id` field, which the receiver does
 //!   not otherwise need here), the receiver subtracts it from its receive time.
 //!
@@ -29,7 +36,7 @@ use fairgne_core::wire::{Dims, MAX_OBS, N_ACTIONS, N_AGENTS, Transition};
 use fairgne_hospital::{Hospital, Scenario};
 use fairgne_proto::v1::transition_bench_client::TransitionBenchClient;
 use fairgne_proto::v1::transition_bench_server::{TransitionBench, TransitionBenchServer};
-use fairgne_proto::v1::{StreamSummary, TransitionMsg};
+use fairgne_proto::v1::{StreamSummary, TransitionBatch, TransitionMsg};
 
 fn now_ns() -> u64 {
     SystemTime::now()
@@ -246,7 +253,7 @@ fn iox_receiver() -> Result<()> {
     let mut rec = Recorder::new(n);
     while rec.lat.len() < n {
         let got = sub.poll(1024, |m| rec.record(m.episode_id))?;
-        if got == 0 {
+        if got.samples == 0 {
             std::hint::spin_loop();
         }
     }
@@ -279,6 +286,78 @@ impl TransitionBench for BenchServer {
         let _ = self.done.send(rec.line()).await;
         Ok(tonic::Response::new(StreamSummary { received }))
     }
+
+    async fn stream_batches(
+        &self,
+        request: tonic::Request<tonic::Streaming<TransitionBatch>>,
+    ) -> Result<tonic::Response<StreamSummary>, tonic::Status> {
+        let mut stream = request.into_inner();
+        let expect = dims();
+        let mut rec = Recorder::new(1 << 16);
+        while let Some(batch) = stream.message().await? {
+            for msg in &batch.transitions {
+                let m = from_msg(msg, expect)
+                    .map_err(|e| tonic::Status::invalid_argument(e.to_string()))?;
+                rec.record(m.episode_id);
+            }
+        }
+        let received = rec.lat.len() as u64;
+        let _ = self.done.send(rec.line()).await;
+        Ok(tonic::Response::new(StreamSummary { received }))
+    }
+}
+
+/// The gRPC baseline's settings: tonic's defaults, or tuned for bulk streaming.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Grpc {
+    Defaults,
+    /// 8 MiB HTTP/2 flow-control windows and no Nagle. With tonic's default windows (64 KiB)
+    /// a stream of 1.8 KB messages waits on window updates: tuned, it runs about 2× faster
+    /// (and batched messages 10×).
+    Tuned,
+}
+
+const GRPC_WINDOW: u32 = 8 << 20;
+
+impl Grpc {
+    fn from_env() -> Self {
+        match std::env::var("FAIRGNE_BENCH_GRPC").as_deref() {
+            Ok("defaults") => Self::Defaults,
+            _ => Self::Tuned,
+        }
+    }
+
+    fn env(self) -> (&'static str, String) {
+        let v = if self == Self::Defaults {
+            "defaults"
+        } else {
+            "tuned"
+        };
+        ("FAIRGNE_BENCH_GRPC", v.to_string())
+    }
+
+    fn server(self) -> tonic::transport::Server {
+        let server = tonic::transport::Server::builder();
+        match self {
+            Self::Defaults => server,
+            Self::Tuned => server
+                .tcp_nodelay(true)
+                .initial_stream_window_size(GRPC_WINDOW)
+                .initial_connection_window_size(GRPC_WINDOW),
+        }
+    }
+
+    async fn client(self, url: String) -> Result<TransitionBenchClient<tonic::transport::Channel>> {
+        let endpoint = tonic::transport::Endpoint::from_shared(url)?;
+        let endpoint = match self {
+            Self::Defaults => endpoint,
+            Self::Tuned => endpoint
+                .tcp_nodelay(true)
+                .initial_stream_window_size(GRPC_WINDOW)
+                .initial_connection_window_size(GRPC_WINDOW),
+        };
+        Ok(TransitionBenchClient::new(endpoint.connect().await?))
+    }
 }
 
 fn grpc_receiver() -> Result<()> {
@@ -290,7 +369,8 @@ fn grpc_receiver() -> Result<()> {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         println!("port {}", listener.local_addr()?.port());
         let (tx, mut rx) = tokio::sync::mpsc::channel(1);
-        let server = tonic::transport::Server::builder()
+        let server = Grpc::from_env()
+            .server()
             .add_service(TransitionBenchServer::new(BenchServer { done: tx }))
             .serve_with_incoming_shutdown(
                 tokio_stream::wrappers::TcpListenerStream::new(listener),
@@ -349,7 +429,13 @@ fn pace(deadline: Instant) {
     }
 }
 
-fn iox_run(msgs: &[Transition], n: usize, rate: Option<f64>, run: usize) -> Result<Measured> {
+fn iox_run(
+    msgs: &[Transition],
+    n: usize,
+    batch: usize,
+    rate: Option<f64>,
+    run: usize,
+) -> Result<Measured> {
     let cfg = ShmConfig {
         prefix: format!("fairgne-bench/{}-{run}", std::process::id()),
         ..shm_defaults()
@@ -363,7 +449,7 @@ fn iox_run(msgs: &[Transition], n: usize, rate: Option<f64>, run: usize) -> Resu
     )?;
     read_prefixed(&mut child, "ready")?;
     let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 1))?;
-    let mut publisher = TransitionPublisher::open(&node, &cfg, 1, StopFlag::new())?;
+    let mut publisher = TransitionPublisher::open(&node, &cfg, 1, batch, StopFlag::new())?;
     publisher.handshake(dims(), |_| {})?;
     let start = Instant::now();
     for i in 0..n {
@@ -372,8 +458,9 @@ fn iox_run(msgs: &[Transition], n: usize, rate: Option<f64>, run: usize) -> Resu
         }
         let mut m = msgs[i % msgs.len()];
         m.episode_id = now_ns();
-        publisher.send(&m)?;
+        publisher.push(&m)?; // publishes itself once `batch` are staged
     }
+    publisher.flush()?;
     let result = parse_result(&read_prefixed(&mut child, "result")?)?;
     if !child.wait()?.success() {
         bail!("iceoryx2 receiver failed");
@@ -381,36 +468,64 @@ fn iox_run(msgs: &[Transition], n: usize, rate: Option<f64>, run: usize) -> Resu
     Ok(result)
 }
 
-fn grpc_run(msgs: &[Transition], n: usize, rate: Option<f64>) -> Result<Measured> {
-    let mut child = spawn_receiver("grpc", &[])?;
+/// `batch` = 1: every transition its own stream message (`Stream`); more: `batch` to a
+/// message (`StreamBatches`).
+fn grpc_run(
+    msgs: &[Transition],
+    n: usize,
+    batch: usize,
+    rate: Option<f64>,
+    grpc: Grpc,
+) -> Result<Measured> {
+    let mut child = spawn_receiver("grpc", &[grpc.env()])?;
     let port = read_prefixed(&mut child, "port")?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
         .build()?;
-    let (tx, rx) = tokio::sync::mpsc::channel::<TransitionMsg>(1024);
+    let (tx1, rx1) = tokio::sync::mpsc::channel::<TransitionMsg>(1024);
+    let (txk, rxk) = tokio::sync::mpsc::channel::<TransitionBatch>(1024);
     // The rollout side is a plain thread handing messages to the runtime, as in the actor.
     let producer = {
         let msgs = msgs.to_vec();
         std::thread::spawn(move || {
             let start = Instant::now();
+            let mut staged = Vec::with_capacity(batch);
             for i in 0..n {
                 if let Some(r) = rate {
                     pace(start + Duration::from_secs_f64(i as f64 / r));
                 }
                 let mut m = msgs[i % msgs.len()];
                 m.episode_id = now_ns();
-                if tx.blocking_send(to_msg(&m)).is_err() {
+                let sent = if batch == 1 {
+                    tx1.blocking_send(to_msg(&m)).is_ok()
+                } else {
+                    staged.push(to_msg(&m));
+                    if staged.len() < batch && i + 1 < n {
+                        continue;
+                    }
+                    let transitions = std::mem::replace(&mut staged, Vec::with_capacity(batch));
+                    txk.blocking_send(TransitionBatch { transitions }).is_ok()
+                };
+                if !sent {
                     break;
                 }
             }
         })
     };
     let summary = rt.block_on(async {
-        let mut client = TransitionBenchClient::connect(format!("http://127.0.0.1:{port}")).await?;
-        let resp = client
-            .stream(tokio_stream::wrappers::ReceiverStream::new(rx))
-            .await?;
+        let mut client = grpc.client(format!("http://127.0.0.1:{port}")).await?;
+        let resp = if batch == 1 {
+            drop(rxk);
+            client
+                .stream(tokio_stream::wrappers::ReceiverStream::new(rx1))
+                .await?
+        } else {
+            drop(rx1);
+            client
+                .stream_batches(tokio_stream::wrappers::ReceiverStream::new(rxk))
+                .await?
+        };
         anyhow::Ok(resp.into_inner())
     })?;
     producer.join().expect("producer thread");
@@ -421,8 +536,9 @@ fn grpc_run(msgs: &[Transition], n: usize, rate: Option<f64>) -> Result<Measured
     Ok(result)
 }
 
-/// Per-message CPU cost of the pieces on each path, in this process (ns per message).
-fn costs(msgs: &[Transition]) -> Result<()> {
+/// Per-message CPU cost of the pieces on each path, in this process (ns per message);
+/// iceoryx2 with one transition per sample and with `batch`.
+fn costs(msgs: &[Transition], batch: usize) -> Result<()> {
     use prost::Message as _;
     let d = dims();
     let reps = 200_000;
@@ -446,35 +562,41 @@ fn costs(msgs: &[Transition]) -> Result<()> {
         let p = TransitionMsg::decode(&encoded[i % encoded.len()][..]).expect("decodes");
         sink += from_msg(&p, d).is_ok() as u64;
     });
-    // The iceoryx2 path in one thread: publish a round (256, or the buffer if smaller), then
-    // take them (no contention, no waiting): what each side costs the CPU per message.
-    let cfg = ShmConfig {
-        prefix: format!("fairgne-bench/costs-{}", std::process::id()),
-        ..shm_defaults()
+    // The iceoryx2 path in one thread: publish a round (256 transitions, fewer if the buffer
+    // holds fewer samples), then take them (no contention, no waiting): what each side costs
+    // the CPU per message.
+    let mut iox_cost = |per_sample: usize| -> Result<(f64, f64)> {
+        let cfg = ShmConfig {
+            prefix: format!("fairgne-bench/costs-{}-{per_sample}", std::process::id()),
+            ..shm_defaults()
+        };
+        let node = shm::create_node("fairgne-bench-costs")?;
+        let mut sub = TransitionSubscriber::open(&node, &cfg, d)?;
+        let mut publisher = TransitionPublisher::open(&node, &cfg, 1, per_sample, StopFlag::new())?;
+        // One thread: no handshake (nobody would answer it); the subscriber's first poll
+        // attaches it to the publisher, which is what the handshake proves.
+        sub.poll(usize::MAX, |_| {})?;
+        let (mut t_send, mut t_recv) = (Duration::ZERO, Duration::ZERO);
+        let round = (cfg.buffer_size * per_sample).min(256);
+        for r in 0..reps / round {
+            let t = Instant::now();
+            for i in 0..round {
+                publisher.push(&msgs[(r + i) % msgs.len()])?;
+            }
+            publisher.flush()?;
+            t_send += t.elapsed();
+            let t = Instant::now();
+            let mut got = 0;
+            while got < round {
+                got += sub.poll(round, |m| sink += u64::from(m.t))?.transitions;
+            }
+            t_recv += t.elapsed();
+        }
+        let per = |t: Duration| t.as_nanos() as f64 / (reps / round * round) as f64;
+        Ok((per(t_send), per(t_recv)))
     };
-    let node = shm::create_node("fairgne-bench-costs")?;
-    let mut sub = TransitionSubscriber::open(&node, &cfg, d)?;
-    let mut publisher = TransitionPublisher::open(&node, &cfg, 1, StopFlag::new())?;
-    // One thread: no handshake (nobody would answer it); the subscriber's first poll
-    // attaches it to the publisher, which is what the handshake proves.
-    sub.poll(usize::MAX, |_| {})?;
-    let (mut t_send, mut t_recv) = (Duration::ZERO, Duration::ZERO);
-    let batch = cfg.buffer_size.min(256);
-    for round in 0..reps / batch {
-        let t = Instant::now();
-        for i in 0..batch {
-            publisher.send(&msgs[(round + i) % msgs.len()])?;
-        }
-        t_send += t.elapsed();
-        let t = Instant::now();
-        let mut got = 0;
-        while got < batch {
-            got += sub.poll(batch, |m| sink += u64::from(m.t))?;
-        }
-        t_recv += t.elapsed();
-    }
-    let per = |t: Duration| t.as_nanos() as f64 / (reps / batch * batch) as f64;
-    let (iox_send, iox_recv) = (per(t_send), per(t_recv));
+    let (iox_send, iox_recv) = iox_cost(1)?;
+    let (iox_send_b, iox_recv_b) = iox_cost(batch)?;
     std::hint::black_box(sink);
 
     // The gRPC path in one thread: client and server on one current-thread runtime over
@@ -488,11 +610,12 @@ fn costs(msgs: &[Transition]) -> Result<()> {
         let addr = listener.local_addr()?;
         let (tx, mut rx) = tokio::sync::mpsc::channel(1);
         tokio::spawn(
-            tonic::transport::Server::builder()
+            Grpc::Tuned
+                .server()
                 .add_service(TransitionBenchServer::new(BenchServer { done: tx }))
                 .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
         );
-        let mut client = TransitionBenchClient::connect(format!("http://{addr}")).await?;
+        let mut client = Grpc::Tuned.client(format!("http://{addr}")).await?;
         let stream: Vec<TransitionMsg> =
             (0..grpc_n).map(|i| to_msg(&msgs[i % msgs.len()])).collect();
         let t = Instant::now();
@@ -509,6 +632,10 @@ fn costs(msgs: &[Transition]) -> Result<()> {
         "one thread, per message: iceoryx2 send {iox_send:.0} ns + receive/copy/validate {iox_recv:.0} ns = {:.0} ns; gRPC stream (encode+HTTP/2+TCP+decode+validate) {grpc_one_thread:.0} ns; ratio {:.1}x",
         iox_send + iox_recv,
         grpc_one_thread / (iox_send + iox_recv)
+    );
+    println!(
+        "one thread, per message, {batch} per sample: iceoryx2 send {iox_send_b:.0} ns + receive/copy/validate {iox_recv_b:.0} ns = {:.0} ns",
+        iox_send_b + iox_recv_b
     );
     println!(
         "cpu per message: copy+validate alone {copy_validate:.0} ns; gRPC to_msg+encode {encode:.0} ns, decode+from_msg+validate {decode:.0} ns (protobuf only, without HTTP/2)"
@@ -530,6 +657,8 @@ fn main() -> Result<()> {
         };
     }
     let (mut n, mut latency_n, mut rate, mut reps) = (200_000usize, 20_000usize, 10_000.0, 3);
+    let mut batches = vec![1usize, 8, 16];
+    let mut only: Option<String> = None;
     let args: Vec<String> = std::env::args().collect();
     let mut i = 1;
     while i < args.len() {
@@ -542,6 +671,20 @@ fn main() -> Result<()> {
             "--latency-n" => latency_n = value()?.parse()?,
             "--rate" => rate = value()?.parse()?,
             "--reps" => reps = value()?.parse()?,
+            "--batches" => {
+                batches = value()?
+                    .split(',')
+                    .map(|k| k.trim().parse::<usize>())
+                    .collect::<Result<_, _>>()
+                    .context("--batches takes a comma-separated list of sizes")?;
+                if let Some(k) = batches.iter().find(|k| !(1..=shm::MAX_BATCH).contains(k)) {
+                    bail!(
+                        "--batches: each size must be in 1..={}, got {k}",
+                        shm::MAX_BATCH
+                    );
+                }
+            }
+            "--only" => only = Some(value()?.clone()),
             _ => {
                 i += 1; // `--bench` and other cargo flags
                 continue;
@@ -549,52 +692,88 @@ fn main() -> Result<()> {
         }
         i += 2;
     }
+    anyhow::ensure!(
+        reps > 0 && !batches.is_empty(),
+        "--reps and --batches need at least one"
+    );
     let msgs = sample_messages();
     println!(
-        "transport bench: Transition = {} bytes, protobuf = {} bytes; throughput n = {n}, latency n = {latency_n} at {rate}/s, {reps} reps",
+        "transport bench: Transition = {} bytes, protobuf = {} bytes; throughput n = {n}, iceoryx2 batches {batches:?}, latency n = {latency_n} at {rate}/s, {reps} reps",
         std::mem::size_of::<Transition>(),
         prost::Message::encoded_len(&to_msg(&msgs[0])),
     );
-    costs(&msgs)?;
-    let (mut iox_rate, mut grpc_rate) = (Vec::new(), Vec::new());
+    if let Some(path) = only {
+        // One path's throughput alone (for a profiler): no costs, no latency, no ratio.
+        for rep in 0..reps {
+            for &k in &batches {
+                let m = match path.as_str() {
+                    "iox" => iox_run(&msgs, n, k, None, rep)?,
+                    "grpc" => grpc_run(&msgs, n, k, None, Grpc::Tuned)?,
+                    other => bail!("--only takes iox or grpc, not {other:?}"),
+                };
+                println!("rep {rep}: {path} batch {k}: {:.0}/s", m.rate());
+            }
+        }
+        return Ok(());
+    }
+    costs(&msgs, *batches.iter().max().expect("not empty"))?;
+    let mut iox_rate = vec![Vec::new(); batches.len()];
+    let mut grpc_rate = vec![Vec::new(); batches.len()];
+    let mut grpc_default_rate = Vec::new();
     let (mut iox_p50, mut iox_p99, mut grpc_p50, mut grpc_p99) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut run = 0;
     for rep in 0..reps {
-        let a = iox_run(&msgs, n, None, 2 * rep)?;
-        let b = grpc_run(&msgs, n, None)?;
-        let c = iox_run(&msgs, latency_n, Some(rate), 2 * rep + 1)?;
-        let d = grpc_run(&msgs, latency_n, Some(rate))?;
+        let g = grpc_run(&msgs, n, 1, None, Grpc::Defaults)?;
+        assert_eq!(g.count, n as u64);
+        grpc_default_rate.push(g.rate());
+        let mut line = format!("rep {rep}: gRPC defaults {:.0}/s", g.rate());
+        for (j, &k) in batches.iter().enumerate() {
+            let a = iox_run(&msgs, n, k, None, run)?;
+            run += 1;
+            let b = grpc_run(&msgs, n, k, None, Grpc::Tuned)?;
+            assert_eq!((a.count, b.count), (n as u64, n as u64));
+            line += &format!(" [{k}: iceoryx2 {:.0}/s gRPC {:.0}/s]", a.rate(), b.rate());
+            iox_rate[j].push(a.rate());
+            grpc_rate[j].push(b.rate());
+        }
+        let c = iox_run(&msgs, latency_n, 1, Some(rate), run)?;
+        run += 1;
+        let d = grpc_run(&msgs, latency_n, 1, Some(rate), Grpc::Tuned)?;
         println!(
-            "rep {rep}: iceoryx2 {:>10.0}/s  gRPC {:>9.0}/s | paced p50/p99 µs: iceoryx2 {:.1}/{:.1}  gRPC {:.1}/{:.1}",
-            a.rate(),
-            b.rate(),
+            "{line} | paced p50/p99 µs: iceoryx2 {:.1}/{:.1}  gRPC {:.1}/{:.1}",
             c.p50_ns as f64 / 1e3,
             c.p99_ns as f64 / 1e3,
             d.p50_ns as f64 / 1e3,
             d.p99_ns as f64 / 1e3
         );
-        iox_rate.push(a.rate());
-        grpc_rate.push(b.rate());
         iox_p50.push(c.p50_ns as f64 / 1e3);
         iox_p99.push(c.p99_ns as f64 / 1e3);
         grpc_p50.push(d.p50_ns as f64 / 1e3);
         grpc_p99.push(d.p99_ns as f64 / 1e3);
-        assert_eq!((a.count, c.count), (n as u64, latency_n as u64));
+        assert_eq!(c.count, latency_n as u64);
     }
-    let (ir, gr) = (median(iox_rate), median(grpc_rate));
     let (ip50, ip99) = (median(iox_p50), median(iox_p99));
     let (gp50, gp99) = (median(grpc_p50), median(grpc_p99));
-    println!("median of {reps}:");
+    let gd = median(grpc_default_rate);
+    println!("median of {reps}, transitions/s (gRPC tuned: 8 MiB HTTP/2 windows, no Nagle):");
     println!(
-        "  throughput  iceoryx2 {ir:>12.0} transitions/s   gRPC {gr:>10.0} transitions/s   ratio {:.1}x",
-        ir / gr
+        "  throughput  per sample/message  iceoryx2     gRPC tuned   ratio   | gRPC tonic defaults, one per message: {gd:.0}/s"
     );
+    for ((k, iox), grpc) in batches.iter().zip(iox_rate).zip(grpc_rate) {
+        let (ir, gr) = (median(iox), median(grpc));
+        println!(
+            "              {k:>2}                 {ir:>10.0}   {gr:>10.0}   {:>5.1}x  | ratio {:.1}x",
+            ir / gr,
+            ir / gd
+        );
+    }
     println!(
-        "  latency p50 iceoryx2 {ip50:>9.1} µs   gRPC {gp50:>9.1} µs   ratio {:.1}x",
+        "  latency p50 (one per sample/message) iceoryx2 {ip50:>7.1} µs   gRPC tuned {gp50:>9.1} µs   ratio {:.1}x",
         gp50 / ip50
     );
     println!(
-        "  latency p99 iceoryx2 {ip99:>9.1} µs   gRPC {gp99:>9.1} µs   ratio {:.1}x",
+        "  latency p99 (one per sample/message) iceoryx2 {ip99:>7.1} µs   gRPC tuned {gp99:>9.1} µs   ratio {:.1}x",
         gp99 / ip99
     );
     Ok(())

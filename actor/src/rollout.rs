@@ -392,8 +392,11 @@ pub fn run(
     let dims = envs[0].dims();
     let node = shm::create_node(&shm::actor_node_name(&opts.shm.prefix, opts.actor_id))
         .context("iceoryx2 node")?;
-    let mut publisher = TransitionPublisher::open(&node, &opts.shm, opts.actor_id, stop.clone())
-        .context("opening the transition service")?;
+    // A round stages up to two messages per environment (a step and an episode's last).
+    let max_batch = (2 * envs.len()).min(shm::MAX_BATCH);
+    let mut publisher =
+        TransitionPublisher::open(&node, &opts.shm, opts.actor_id, max_batch, stop.clone())
+            .context("opening the transition service")?;
     let policy_sub = PolicySubscriber::open(&node, &opts.shm, dims.obs_dim)
         .context("opening the policy service")?;
     let mut r = Rollout {
@@ -426,11 +429,15 @@ pub fn run(
     let (mut finished, mut open) = (0u64, 0u64);
     let quota_left =
         |finished: u64, open: u64| opts.max_episodes.is_none_or(|n| finished + open < n);
+    // Episodes whose last message is staged: they count as finished once it is published.
+    let mut ended_now: Vec<Ended> = Vec::with_capacity(envs.len());
     'outer: while !stop.is_requested() {
         if !quota_left(finished, 0) {
             break;
         }
         r.poll_policy()?;
+        // One round: every environment plays one step, its messages are staged …
+        let mut delivered_nowhere = false;
         for env in envs.iter_mut() {
             if !env.in_episode() {
                 if !quota_left(finished, open) {
@@ -446,34 +453,42 @@ pub fn run(
                 next_id += 1;
                 open += 1;
             }
-            let mut delivered_nowhere = false;
             let ended = env.step(opts.actor_id, |m| {
-                delivered_nowhere |= publisher.send(m)? == 0;
+                // A full batch goes out at once (more than MAX_BATCH / 2 environments).
+                delivered_nowhere |= publisher.push(m)? == Some(0);
                 Ok::<_, ShmError>(())
             });
-            let ended = match ended {
-                Ok(e) => e,
+            match ended {
+                Ok(e) => ended_now.extend(e),
                 Err(ShmError::Stopped) => break 'outer,
                 Err(e) => return Err(e).context("publishing a transition"),
-            };
+            }
             r.steps += 1;
             stats.steps.store(r.steps, Ordering::Relaxed);
-            if delivered_nowhere {
-                // The learner is gone: what is being played now can never be trained on.
-                let abandoned: u64 = envs.iter_mut().map(|e| u64::from(e.abandon())).sum();
-                open = 0;
-                stats
-                    .undelivered
-                    .store(publisher.counts().1, Ordering::Relaxed);
-                stats.abandoned.fetch_add(abandoned, Ordering::Relaxed);
-                tracing::warn!(abandoned, "no learner connected; waiting for one");
-                if !handshake(&publisher, dims)? {
-                    break 'outer;
-                }
-                tracing::info!("learner connected again");
-                continue 'outer;
+        }
+        // … and published together before anything else (no message waits past its round).
+        match publisher.flush() {
+            Ok(n) => delivered_nowhere |= n == Some(0),
+            Err(ShmError::Stopped) => break 'outer,
+            Err(e) => return Err(e).context("publishing a round of transitions"),
+        }
+        if delivered_nowhere {
+            // The learner is gone: what is being played now can never be trained on.
+            ended_now.clear();
+            let abandoned: u64 = envs.iter_mut().map(|e| u64::from(e.abandon())).sum();
+            open = 0;
+            stats
+                .undelivered
+                .store(publisher.counts().1, Ordering::Relaxed);
+            stats.abandoned.fetch_add(abandoned, Ordering::Relaxed);
+            tracing::warn!(abandoned, "no learner connected; waiting for one");
+            if !handshake(&publisher, dims)? {
+                break 'outer;
             }
-            let Some(end) = ended else { continue };
+            tracing::info!("learner connected again");
+            continue 'outer;
+        }
+        for end in ended_now.drain(..) {
             finished += 1;
             open -= 1;
             stats.episodes.store(finished, Ordering::Relaxed);
@@ -488,6 +503,7 @@ pub fn run(
             if opts.report {
                 reports.push(end.summary);
             }
+            // Lockstep has one environment: wait for the policy trained on this episode.
             if opts.lockstep && quota_left(finished, open) {
                 let used = r.latest.as_ref().map(|p| p.version());
                 if !r.wait_policy(used)? {

@@ -30,6 +30,10 @@ pub struct LaunchArgs {
     /// Actor processes (distributed mode).
     #[arg(long, default_value_t = 2)]
     pub actors: usize,
+    /// Environments per actor, stepped round by round; each round's transitions go to the
+    /// learner as one shared-memory sample.
+    #[arg(long, default_value_t = 1)]
+    pub envs_per_actor: u32,
     /// One actor that waits for new weights after every episode: a seeded run then gives
     /// the same metrics as --in-process with the same seed.
     #[arg(long)]
@@ -194,6 +198,7 @@ struct System {
     prefix: String,
     lockstep: bool,
     n_actors: usize,
+    envs_per_actor: u32,
     services: Vec<Service>,
 }
 
@@ -247,6 +252,8 @@ impl System {
                     &d("coordinator.addr"),
                     "--max-actors",
                     &self.n_actors.max(1).to_string(),
+                    "--envs",
+                    &self.envs_per_actor.to_string(),
                 ]);
                 if self.lockstep {
                     push(&["--lockstep"]);
@@ -423,6 +430,18 @@ pub fn run(l: Launch) -> anyhow::Result<()> {
             args.actors
         );
     }
+    if !(1..=64).contains(&args.envs_per_actor) {
+        bail!(
+            "--envs-per-actor must be in 1..=64, got {}",
+            args.envs_per_actor
+        );
+    }
+    if args.lockstep && args.envs_per_actor != 1 {
+        bail!(
+            "--lockstep needs --envs-per-actor 1, got {}",
+            args.envs_per_actor
+        );
+    }
     let bins = bin_dir(args)?;
     let coord_bin = find_bin(&bins, COORDINATOR_BIN)?;
     let learner_bin = find_bin(&bins, LEARNER_BIN)?;
@@ -463,6 +482,7 @@ pub fn run(l: Launch) -> anyhow::Result<()> {
         prefix: fresh_prefix(),
         lockstep: args.lockstep,
         n_actors: args.actors,
+        envs_per_actor: args.envs_per_actor,
         services: Vec::new(),
     };
     tracing::info!(dir = %dir.display(), actors = args.actors, prefix = %sys.prefix, lockstep = args.lockstep, "starting the services");

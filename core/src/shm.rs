@@ -4,9 +4,23 @@
 //!
 //! | service | pattern | payload | settings |
 //! |---|---|---|---|
-//! | `{prefix}/transitions` | publish–subscribe | [`Transition`] | lossless: no safe overflow, publishers `RetryUntilDelivered`; `max_publishers = max_actors + spare_ports` |
+//! | `{prefix}/transitions` | publish–subscribe | `[Transition]` (a batch) | lossless: no safe overflow, publishers `RetryUntilDelivered`; `max_publishers = max_actors + spare_ports` |
 //! | `{prefix}/policy` | publish–subscribe | `[f32]` + [`PolicyHeader`] | history 1, buffer 1, safe overflow: a subscriber always gets the newest weights, a new one at once |
 //! | `{prefix}/hello` | request–response | [`HelloRequest`] → [`HelloReply`] | the start-up handshake of the transition stream |
+//!
+//! # Batches
+//!
+//! A sample of the transition service is a slice of 1..=[`MAX_BATCH`] [`Transition`]s, each
+//! a whole, separately validated message. An actor stages the messages of one round of its
+//! environments ([`TransitionPublisher::push`]) and publishes them together
+//! ([`TransitionPublisher::flush`]) before it does anything else, so batching delays no
+//! message past the round that produced it. The reason is cost: every iceoryx2 sample moves
+//! the cache lines of two lock-free queues (submission and completion; their read and write
+//! positions share a line) between the two cores, about 0.7 µs per sample on the project's
+//! VM, against about 0.3 µs to move one 1880-byte transition across: 1.0 M transitions/s
+//! one per sample, 3.4 M/s eight per sample (`cargo bench -p fairgne-actor --bench
+//! transport`). With one environment a round is one message (two at an episode's end) and
+//! a sample carries just that.
 //!
 //! # Why a handshake
 //!
@@ -110,6 +124,13 @@ impl Default for ShmConfig {
 /// iceoryx2 keeps service and node names in fixed-size strings (node names: 128 bytes);
 /// leave room for the suffixes and for [`actor_node_name`]'s `fairgne-actor-{id}@`.
 const MAX_PREFIX_LEN: usize = 100;
+
+/// The most transitions one sample carries. A publisher preallocates
+/// `max_subscribers × (buffer_size + 2) + 2` samples of `max_batch × 1880` bytes (0.75 MiB
+/// with the defaults and a batch of 2, 12 MiB with 32), so it is opened with the batch its
+/// actor needs (two messages per environment: a step and, at an episode's end, its last),
+/// up to this.
+pub const MAX_BATCH: usize = 32;
 
 impl ShmConfig {
     pub fn validate(&self) -> Result<(), ShmError> {
@@ -358,13 +379,12 @@ pub fn spawn_cleaner(
         })
 }
 
-fn transition_service(
-    node: &Node<Ipc>,
-    cfg: &ShmConfig,
-) -> Result<PubSubFactory<Ipc, Transition, ()>, ShmError> {
+type TransitionFactory = PubSubFactory<Ipc, [Transition], ()>;
+
+fn transition_service(node: &Node<Ipc>, cfg: &ShmConfig) -> Result<TransitionFactory, ShmError> {
     cfg.validate()?;
     node.service_builder(&cfg.service_name("transitions")?)
-        .publish_subscribe::<Transition>()
+        .publish_subscribe::<[Transition]>()
         .enable_safe_overflow(false)
         .max_publishers(cfg.max_publishers())
         .max_subscribers(cfg.max_subscribers)
@@ -395,31 +415,43 @@ fn hello_service(node: &Node<Ipc>, cfg: &ShmConfig) -> Result<HelloFactory, ShmE
 
 /// The actor's end of the transition stream.
 pub struct TransitionPublisher {
-    publisher: Publisher<Ipc, Transition, ()>,
+    publisher: Publisher<Ipc, [Transition], ()>,
     client: Client<Ipc, HelloRequest, (), HelloReply, ()>,
-    _service: PubSubFactory<Ipc, Transition, ()>,
+    _service: TransitionFactory,
     _hello: HelloFactory,
     stop: StopFlag,
     retry: Duration,
     actor_id: u32,
+    /// Pushed and not yet published; never more than `max_batch`.
+    staged: Vec<Transition>,
+    max_batch: usize,
     sent: u64,
     undelivered: u64,
 }
 
 impl TransitionPublisher {
-    /// Opens (or creates) the services and this actor's publisher. A `send` blocked on a full
-    /// buffer gives up with [`ShmError::Stopped`] once `stop` is requested.
+    /// Opens (or creates) the services and this actor's publisher, whose samples carry up to
+    /// `max_batch` transitions (1..=[`MAX_BATCH`]). A publication blocked on a full buffer
+    /// gives up with [`ShmError::Stopped`] once `stop` is requested.
     pub fn open(
         node: &Node<Ipc>,
         cfg: &ShmConfig,
         actor_id: u32,
+        max_batch: usize,
         stop: StopFlag,
     ) -> Result<Self, ShmError> {
+        if !(1..=MAX_BATCH).contains(&max_batch) {
+            return Err(ShmError::Config {
+                key: "max_batch",
+                reason: format!("must be in 1..={MAX_BATCH}, got {max_batch}"),
+            });
+        }
         let service = transition_service(node, cfg)?;
         let hello = hello_service(node, cfg)?;
         let blocked_stop = stop.clone();
         let publisher = service
             .publisher_builder()
+            .initial_max_slice_len(max_batch)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             // Called on every retry while a subscriber's buffer is full.
             .set_backpressure_handler(move |_| {
@@ -443,6 +475,8 @@ impl TransitionPublisher {
             stop,
             retry: Duration::from_millis(cfg.hello_retry_ms),
             actor_id,
+            staged: Vec::with_capacity(max_batch),
+            max_batch,
             sent: 0,
             undelivered: 0,
         })
@@ -494,40 +528,85 @@ impl TransitionPublisher {
         }
     }
 
-    /// Publishes one transition and returns to how many subscribers it went. Blocks while a
-    /// connected subscriber's buffer is full (backpressure) until it drains, the subscriber's
-    /// node is cleaned up as dead, or `stop` ([`ShmError::Stopped`]). `Ok(0)` means no
-    /// learner is connected: the message is gone (the learner discards the rest of an
-    /// episode whose start it missed).
+    /// Publishes one transition alone: [`push`](Self::push) then [`flush`](Self::flush)
+    /// (with nothing staged, straight into shared memory). Returns to how many subscribers it
+    /// went.
     pub fn send(&mut self, msg: &Transition) -> Result<usize, ShmError> {
+        if self.staged.is_empty() {
+            return self.publish(std::slice::from_ref(msg));
+        }
+        match self.push(msg)? {
+            Some(n) => Ok(n),                       // that filled the batch
+            None => Ok(self.flush()?.unwrap_or(0)), // never `None`: `msg` is staged
+        }
+    }
+
+    /// Stages a transition for the next [`flush`](Self::flush); once `max_batch` are staged
+    /// it flushes them itself and returns what that flush returned.
+    pub fn push(&mut self, msg: &Transition) -> Result<Option<usize>, ShmError> {
+        if self.max_batch == 1 {
+            return self.publish(std::slice::from_ref(msg)).map(Some);
+        }
+        self.staged.push(*msg);
+        if self.staged.len() >= self.max_batch {
+            return self.flush();
+        }
+        Ok(None)
+    }
+
+    /// Publishes the staged transitions as one sample, in the order they were pushed, and
+    /// returns to how many subscribers it went (`None`: nothing was staged). Blocks while a
+    /// connected subscriber's buffer is full (backpressure) until it drains, the subscriber's
+    /// node is cleaned up as dead, or `stop` ([`ShmError::Stopped`]). `Some(0)` means no
+    /// learner is connected: the batch is gone (the learner discards the rest of an episode
+    /// whose start it missed). The staged transitions are dropped whatever the outcome.
+    pub fn flush(&mut self) -> Result<Option<usize>, ShmError> {
+        if self.staged.is_empty() {
+            return Ok(None);
+        }
+        let staged = std::mem::take(&mut self.staged);
+        let result = self.publish(&staged);
+        self.staged = staged;
+        self.staged.clear();
+        result.map(Some)
+    }
+
+    /// How many transitions are staged.
+    pub fn staged(&self) -> usize {
+        self.staged.len()
+    }
+
+    fn publish(&mut self, msgs: &[Transition]) -> Result<usize, ShmError> {
         let mut sample = self
             .publisher
-            .loan_uninit()
-            .map_err(|e| iox("loan transition", e))?;
-        // One copy straight into shared memory (`write_payload(*msg)` goes through the stack).
-        // SAFETY: `Transition` is plain old data; the whole payload is written before
-        // `assume_init`.
+            .loan_slice_uninit(msgs.len())
+            .map_err(|e| iox("loan transitions", e))?;
+        // One copy straight into shared memory.
+        // SAFETY: `Transition` is plain old data; all `msgs.len()` elements of the payload
+        // are written before `assume_init`.
         let sample = unsafe {
             sample
                 .payload_mut()
                 .as_mut_ptr()
-                .copy_from_nonoverlapping(msg, 1);
+                .cast::<Transition>()
+                .copy_from_nonoverlapping(msgs.as_ptr(), msgs.len());
             sample.assume_init()
         };
         match sample.send() {
             Ok(n) => {
-                self.sent += 1;
+                let count = msgs.len() as u64;
+                self.sent += count;
                 if n == 0 {
-                    self.undelivered += 1;
+                    self.undelivered += count;
                 }
                 Ok(n)
             }
             Err(_) if self.stop.is_requested() => Err(ShmError::Stopped),
-            Err(e) => Err(iox("send transition", e)),
+            Err(e) => Err(iox("send transitions", e)),
         }
     }
 
-    /// (sent, sent to nobody).
+    /// (transitions sent, transitions sent to nobody).
     pub fn counts(&self) -> (u64, u64) {
         (self.sent, self.undelivered)
     }
@@ -536,6 +615,9 @@ impl TransitionPublisher {
 /// Counters of a [`TransitionSubscriber`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct SubscriberStats {
+    /// Samples (batches of transitions) received.
+    pub samples: u64,
+    /// Transitions received, valid or not.
     pub received: u64,
     pub valid: u64,
     /// Dropped by validation.
@@ -544,11 +626,20 @@ pub struct SubscriberStats {
     pub handshakes_refused: u64,
 }
 
+/// What one [`TransitionSubscriber::poll`] took.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Polled {
+    /// Samples (batches) received.
+    pub samples: usize,
+    /// Transitions in them, valid or not.
+    pub transitions: usize,
+}
+
 /// The learner's end of the transition stream, with the handshake server.
 pub struct TransitionSubscriber {
-    subscriber: Subscriber<Ipc, Transition, ()>,
+    subscriber: Subscriber<Ipc, [Transition], ()>,
     server: Server<Ipc, HelloRequest, (), HelloReply, ()>,
-    _service: PubSubFactory<Ipc, Transition, ()>,
+    _service: TransitionFactory,
     _hello: HelloFactory,
     dims: Dims,
     stats: SubscriberStats,
@@ -586,47 +677,51 @@ impl TransitionSubscriber {
         })
     }
 
-    /// Answers pending handshakes, then receives up to `max` transitions: each is copied out
-    /// of shared memory (so a publisher cannot change it after validation), validated, and
-    /// handed to `on_valid` if it passes; the rest are counted. Returns how many were
-    /// received. Call it often: actors block while their buffers are full.
+    /// Answers pending handshakes, then receives up to `max_samples` samples (batches): each
+    /// transition is copied out of shared memory (so a publisher cannot change it after
+    /// validation), validated, and handed to `on_valid` if it passes; the rest are counted.
+    /// Fewer samples than asked means every connection was emptied. Call it often: actors
+    /// block while their buffers are full.
     pub fn poll(
         &mut self,
-        max: usize,
+        max_samples: usize,
         mut on_valid: impl FnMut(&Transition),
-    ) -> Result<usize, ShmError> {
+    ) -> Result<Polled, ShmError> {
         self.answer_handshakes()?;
-        let mut n = 0;
-        while n < max {
+        let mut polled = Polled::default();
+        while polled.samples < max_samples {
             let Some(sample) = self
                 .subscriber
                 .receive()
-                .map_err(|e| iox("receive transition", e))?
+                .map_err(|e| iox("receive transitions", e))?
             else {
                 break;
             };
-            // SAFETY: `Transition` is plain old data and any bit pattern is a valid value;
-            // one copy out of shared memory into the box (so the publisher cannot change it
-            // after validation).
-            unsafe {
-                std::ptr::from_mut::<Transition>(&mut *self.scratch)
-                    .copy_from_nonoverlapping(sample.payload(), 1);
-            }
-            drop(sample);
-            n += 1;
-            self.stats.received += 1;
-            match self.scratch.validate(self.dims) {
-                Ok(()) => {
-                    self.stats.valid += 1;
-                    on_valid(&self.scratch);
+            polled.samples += 1;
+            self.stats.samples += 1;
+            for msg in sample.payload() {
+                // SAFETY: `Transition` is plain old data and any bit pattern is a valid value;
+                // one copy out of shared memory into the box (so the publisher cannot change
+                // it after validation).
+                unsafe {
+                    std::ptr::from_mut::<Transition>(&mut *self.scratch)
+                        .copy_from_nonoverlapping(msg, 1);
                 }
-                Err(e) => {
-                    self.stats.invalid += 1;
-                    self.last_invalid = Some(e);
+                polled.transitions += 1;
+                self.stats.received += 1;
+                match self.scratch.validate(self.dims) {
+                    Ok(()) => {
+                        self.stats.valid += 1;
+                        on_valid(&self.scratch);
+                    }
+                    Err(e) => {
+                        self.stats.invalid += 1;
+                        self.last_invalid = Some(e);
+                    }
                 }
             }
         }
-        Ok(n)
+        Ok(polled)
     }
 
     fn answer_handshakes(&mut self) -> Result<(), ShmError> {

@@ -26,8 +26,9 @@
 //!
 //! One publisher delivers its messages in order and, once the start-up handshake is done
 //! (see `crate::shm`), without loss, so a receiver sees `t = 0, 1, …, T` back to back for
-//! each episode (episodes of several environments of one actor interleave). The receiver's
-//! rules for assembling episodes are in `/work/notes/transport.md`.
+//! each episode (episodes of several environments of one actor interleave; a sample carries
+//! one round of them, see `crate::shm`'s "Batches"). The learner's rules for assembling
+//! episodes are in the docs of its `service::assemble` module.
 //!
 //! # Policy weights
 //!

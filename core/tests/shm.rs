@@ -130,11 +130,25 @@ fn child_entry() {
         "publisher" => {
             let n: u64 = std::env::var("FAIRGNE_SHM_N").unwrap().parse().unwrap();
             let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 3)).unwrap();
-            let mut publisher = TransitionPublisher::open(&node, &cfg, 3, StopFlag::new()).unwrap();
+            let mut publisher =
+                TransitionPublisher::open(&node, &cfg, 3, 5, StopFlag::new()).unwrap();
             publisher.handshake(DIMS, |_| {}).unwrap();
+            // Batches of every size from 1 to 5: a send alone (after what is staged), pushes
+            // that go out when 5 are staged, and explicit flushes.
             for k in 0..n {
-                publisher.send(&message(3, k)).unwrap();
+                let m = message(3, k);
+                match k % 13 {
+                    0 => assert_eq!(publisher.send(&m).unwrap(), 1),
+                    12 => {
+                        publisher.push(&m).unwrap();
+                        publisher.flush().unwrap();
+                    }
+                    _ => {
+                        publisher.push(&m).unwrap();
+                    }
+                }
             }
+            publisher.flush().unwrap();
             let (sent, undelivered) = publisher.counts();
             println!("counts {sent} {undelivered}");
         }
@@ -184,6 +198,62 @@ fn lossless_stream_between_processes_under_backpressure() {
 }
 
 #[test]
+fn batches_keep_order_and_go_out_when_full_or_flushed() {
+    let cfg = config("batch", 16);
+    let node = shm::create_node("fairgne-test-batch").unwrap();
+    let mut subscriber = TransitionSubscriber::open(&node, &cfg, DIMS).unwrap();
+    for bad in [0, shm::MAX_BATCH + 1] {
+        let err = TransitionPublisher::open(&node, &cfg, 2, bad, StopFlag::new())
+            .err()
+            .expect("refused");
+        assert_eq!(
+            err.to_string(),
+            format!(
+                "transport config: max_batch must be in 1..={}, got {bad}",
+                shm::MAX_BATCH
+            )
+        );
+    }
+    let mut publisher = TransitionPublisher::open(&node, &cfg, 2, 3, StopFlag::new()).unwrap();
+    // One thread: the subscriber's first poll attaches it (what the handshake proves).
+    subscriber.poll(usize::MAX, |_| {}).unwrap();
+    let mut got = Vec::new();
+    assert_eq!(publisher.push(&message(2, 0)).unwrap(), None);
+    assert_eq!(publisher.push(&message(2, 1)).unwrap(), None);
+    assert_eq!(publisher.staged(), 2);
+    assert_eq!(
+        subscriber.poll(100, |m| got.push(*m)).unwrap().transitions,
+        0,
+        "staged only"
+    );
+    // The third fills the batch: all three go out.
+    assert_eq!(publisher.push(&message(2, 2)).unwrap(), Some(1));
+    assert_eq!(publisher.staged(), 0);
+    assert_eq!(publisher.flush().unwrap(), None, "nothing staged");
+    // A send goes out after what is staged, in the same sample.
+    assert_eq!(publisher.push(&message(2, 3)).unwrap(), None);
+    assert_eq!(publisher.send(&message(2, 4)).unwrap(), 1);
+    // Two samples: the batch of three, and the staged one with the send.
+    assert_eq!(
+        subscriber.poll(100, |m| got.push(*m)).unwrap(),
+        shm::Polled {
+            samples: 2,
+            transitions: 5
+        }
+    );
+    // A send that fills the batch reports that batch's delivery.
+    publisher.push(&message(2, 5)).unwrap();
+    publisher.push(&message(2, 6)).unwrap();
+    assert_eq!(publisher.send(&message(2, 7)).unwrap(), 1);
+    assert_eq!(
+        subscriber.poll(100, |m| got.push(*m)).unwrap().transitions,
+        3
+    );
+    assert_eq!(got, (0..8).map(|k| message(2, k)).collect::<Vec<_>>());
+    assert_eq!(publisher.counts(), (8, 0));
+}
+
+#[test]
 fn handshake_refuses_an_actor_with_other_dims() {
     watchdog(Duration::from_secs(60));
     let cfg = config("dims", 16);
@@ -202,7 +272,7 @@ fn handshake_refuses_an_actor_with_other_dims() {
         })
     };
     let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 9)).unwrap();
-    let publisher = TransitionPublisher::open(&node, &cfg, 9, StopFlag::new()).unwrap();
+    let publisher = TransitionPublisher::open(&node, &cfg, 9, 1, StopFlag::new()).unwrap();
     let err = publisher.handshake(DIMS, |_| {}).unwrap_err();
     stop.request();
     let stats = learner.join().unwrap();
@@ -230,7 +300,7 @@ fn handshake_gives_up_on_stop_when_no_learner_answers() {
     let cfg = config("nolearner", 16);
     let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 4)).unwrap();
     let stop = StopFlag::new();
-    let publisher = TransitionPublisher::open(&node, &cfg, 4, stop.clone()).unwrap();
+    let publisher = TransitionPublisher::open(&node, &cfg, 4, 1, stop.clone()).unwrap();
     let mut waits = 0;
     let err = publisher
         .handshake(DIMS, |tries| {
@@ -252,18 +322,29 @@ fn garbage_is_counted_and_never_delivered() {
     // A raw publisher on the same service, as a buggy or hostile process would open it.
     let service = node
         .service_builder(&ServiceName::new(&format!("{}/transitions", cfg.prefix)).unwrap())
-        .publish_subscribe::<Transition>()
+        .publish_subscribe::<[Transition]>()
         .open()
         .unwrap();
-    let raw = service.publisher_builder().create().unwrap();
+    let raw = service
+        .publisher_builder()
+        .initial_max_slice_len(8)
+        .create()
+        .unwrap();
     let mut bad_magic = message(1, 0);
     bad_magic.magic = 0x1234_5678;
     let mut nan = message(1, 1);
     nan.reward = f64::NAN;
     let mut wrong_dims = message(1, 2);
     wrong_dims.obs_dim = 73;
-    for m in [message(1, 0), bad_magic, nan, message(1, 1), wrong_dims] {
-        raw.send_copy(m).unwrap();
+    // Bad messages inside a batch are dropped one by one; an empty sample carries nothing.
+    let batches: [&[Transition]; 3] = [
+        &[message(1, 0), bad_magic, nan],
+        &[],
+        &[message(1, 1), wrong_dims],
+    ];
+    for batch in batches {
+        let sample = raw.loan_slice_uninit(batch.len()).unwrap();
+        sample.write_from_slice(batch).send().unwrap();
     }
     let mut got = Vec::new();
     subscriber.poll(100, |m| got.push(*m)).unwrap();
@@ -381,7 +462,7 @@ fn stop_ends_a_send_blocked_on_a_full_buffer() {
     };
     let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 5)).unwrap();
     let stop = StopFlag::new();
-    let mut publisher = TransitionPublisher::open(&node, &cfg, 5, stop.clone()).unwrap();
+    let mut publisher = TransitionPublisher::open(&node, &cfg, 5, 1, stop.clone()).unwrap();
     publisher.handshake(DIMS, |_| {}).unwrap();
     for k in 0..8 {
         assert_eq!(publisher.send(&message(5, k)).unwrap(), 1, "message {k}");
@@ -418,7 +499,7 @@ fn a_killed_learner_is_cleaned_up_and_the_blocked_actor_resumes() {
         .unwrap()
     };
     let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 6)).unwrap();
-    let mut publisher = TransitionPublisher::open(&node, &cfg, 6, stop.clone()).unwrap();
+    let mut publisher = TransitionPublisher::open(&node, &cfg, 6, 1, stop.clone()).unwrap();
     publisher.handshake(DIMS, |_| {}).unwrap();
     for k in 0..8 {
         assert_eq!(publisher.send(&message(6, k)).unwrap(), 1);
@@ -478,7 +559,7 @@ fn a_killed_learner_is_cleaned_up_and_the_blocked_actor_resumes() {
             }
         })
     };
-    let mut publisher = TransitionPublisher::open(&node, &cfg, 6, StopFlag::new()).unwrap();
+    let mut publisher = TransitionPublisher::open(&node, &cfg, 6, 1, StopFlag::new()).unwrap();
     publisher.handshake(DIMS, |_| {}).unwrap();
     for k in 100..200 {
         assert_eq!(publisher.send(&message(6, k)).unwrap(), 1);

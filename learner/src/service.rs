@@ -320,6 +320,7 @@ impl Service {
         l.tau = t.dual.tau();
         let s = sub.stats();
         l.transitions_received = s.received;
+        l.transition_samples = s.samples;
         l.transitions_valid = s.valid;
         l.transitions_invalid = s.invalid;
         l.handshakes_accepted = s.handshakes_accepted;
@@ -429,6 +430,7 @@ impl Service {
     }
 }
 
+/// Samples per `poll` call.
 const POLL_MAX: usize = 1024;
 const LIVENESS_EVERY: Duration = Duration::from_millis(250);
 
@@ -573,31 +575,33 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
             }
         }
         let t0 = Instant::now();
-        let mut received = 0;
+        let mut received = 0; // samples this turn
         if queue.len() < svc.opts.max_queue {
             let lambda = svc.trainer.lambda();
             let now = Instant::now();
             // iceoryx2's receive() serves publishers in a fixed order (the first connection
             // with data wins), so reading only a little per turn would starve an actor whose
             // connection comes after others that never run dry. So read up to what all
-            // connections can hold (one buffer per actor); a learner that reads faster than
-            // actors write (any release build) then empties every connection each turn. The
-            // budget keeps actors that write faster than that from burying training.
+            // connections can hold (one buffer of samples per actor); a learner that reads
+            // faster than actors write (any release build) then empties every connection
+            // each turn. The budget keeps actors that write faster than that from burying
+            // training.
             let budget = svc.opts.shm.buffer_size * (asm.open_actor_ids().len() + 1);
             while received < budget {
-                let n = sub
-                    .poll(POLL_MAX.min(budget - received), |m: &Transition| {
+                let want = POLL_MAX.min(budget - received);
+                let got = sub
+                    .poll(want, |m: &Transition| {
                         if m.is_first() {
                             firsts.push(m.policy_version);
                         }
                         asm.push(m, now, lambda, &mut done_buf, &mut gone_buf)
                     })
                     .context("receiving transitions")?;
-                received += n;
+                received += got.samples;
                 svc.first_uses(&firsts, Instant::now());
                 firsts.clear();
-                if n < POLL_MAX.min(budget - received + n) {
-                    break;
+                if got.samples < want {
+                    break; // every connection is empty
                 }
             }
             // Only when every connection was emptied: a message still waiting in shared
@@ -658,7 +662,7 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
         episodes = svc.trainer.progress.episodes, outcome = ?outcome, "learner stopped"
     );
     println!(
-        "{} t_env {} updates {} episodes {} invalid {} discarded {}",
+        "{} t_env {} updates {} episodes {} invalid {} discarded {} transitions {} samples {}",
         if outcome == Outcome::Finished {
             "finished"
         } else {
@@ -668,7 +672,9 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
         svc.trainer.learner.updates,
         svc.trainer.progress.episodes,
         sub.stats().invalid,
-        svc.local.discarded.iter().sum::<u64>()
+        svc.local.discarded.iter().sum::<u64>(),
+        sub.stats().received,
+        sub.stats().samples
     );
     Ok(outcome)
 }

@@ -658,7 +658,7 @@ fn garbage_publisher(
     dims: fairgne_core::wire::Dims,
     stop: fairgne_core::shm::StopFlag,
 ) -> std::thread::JoinHandle<u64> {
-    use fairgne_core::shm::{ShmConfig, TransitionPublisher, create_node};
+    use fairgne_core::shm::{self, ShmConfig, TransitionPublisher, create_node};
     use fairgne_core::wire::{Dims, Transition, flags};
     std::thread::spawn(move || {
         let node = create_node("fairgne-test-garbage").unwrap();
@@ -666,7 +666,8 @@ fn garbage_publisher(
             prefix,
             ..ShmConfig::default()
         };
-        let mut publisher = TransitionPublisher::open(&node, &cfg, 999, stop.clone()).unwrap();
+        let mut publisher =
+            TransitionPublisher::open(&node, &cfg, 999, shm::MAX_BATCH, stop.clone()).unwrap();
         if publisher.handshake(dims, |_| {}).is_err() {
             return 0;
         }
@@ -726,11 +727,15 @@ fn garbage_publisher(
             batch.push(last);
             // An episode that starts and never ends (discarded on timeout, never trained).
             batch.push(valid(0, 1_000_000 + k));
+            // The garbage goes out in batches, between valid messages, as an actor's would.
             for m in &batch {
-                if publisher.send(m).is_err() {
+                if publisher.push(m).is_err() {
                     return sent;
                 }
                 sent += 1;
+            }
+            if publisher.flush().is_err() {
+                return sent;
             }
             std::thread::sleep(Duration::from_millis(2));
         }
@@ -932,4 +937,40 @@ fn fairgne_train_finishes_at_a_t_max_between_evaluations() {
     );
     assert!(steps[3] >= 1250, "{steps:?}");
     assert!(run.join("checkpoint.bin").is_file());
+}
+
+#[test]
+fn actors_with_several_environments_publish_each_round_as_one_sample() {
+    let dir = TempDir::new("envs").unwrap();
+    let config = dir.path().join("train.toml");
+    std::fs::write(&config, tiny_config(0.85, 1250, 3)).unwrap();
+    let run = dir.path().join("run");
+    let mut p = run_fairgne(&train_args(
+        &config,
+        &run,
+        &["--actors", "2", "--envs-per-actor", "4"],
+    ));
+    let st = p.wait_exit(MIN).unwrap();
+    assert!(st.success(), "{st}: {}", p.stderr());
+    let log = std::fs::read_to_string(run.join("logs/learner.log")).unwrap();
+    let last = log
+        .lines()
+        .find(|l| l.starts_with("finished"))
+        .unwrap_or_else(|| panic!("no final line: {log}"));
+    let field = |name: &str| -> u64 {
+        last.split_whitespace()
+            .skip_while(|w| *w != name)
+            .nth(1)
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    assert_eq!(field("invalid"), 0, "{last}");
+    let (transitions, samples) = (field("transitions"), field("samples"));
+    assert!(transitions >= 1250, "{last}");
+    // A round of 4 environments is one sample of 4 or more transitions (a few rounds are
+    // smaller: environments that stop at the end of the run).
+    assert!(samples * 3 < transitions, "{last}");
+    let m = read_jsonl(&run.join("metrics.jsonl"));
+    assert!(m.last().unwrap()["env_steps"].as_u64().unwrap() >= 1250);
 }

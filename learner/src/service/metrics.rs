@@ -30,6 +30,7 @@ pub struct Stats {
     pub lambda_version: u64,
     pub tau: f64,
     pub transitions_received: u64,
+    pub transition_samples: u64,
     pub transitions_valid: u64,
     pub transitions_invalid: u64,
     pub handshakes_accepted: u64,
@@ -165,6 +166,12 @@ pub fn render(s: &Stats) -> String {
             ("{outcome=\"valid\"}".into(), s.transitions_valid as f64),
             ("{outcome=\"invalid\"}".into(), s.transitions_invalid as f64),
         ],
+    );
+    metric(
+        "transition_samples_total",
+        "counter",
+        "shared-memory samples received (an actor publishes each round of its environments as one)",
+        &one(s.transition_samples as f64),
     );
     metric(
         "handshakes_total",
