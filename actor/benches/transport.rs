@@ -268,6 +268,21 @@ struct BenchServer {
     done: tokio::sync::mpsc::Sender<String>,
 }
 
+/// The receiving side of one gRPC transition: decode, validate, record.
+fn take(rec: &mut Recorder, msg: &TransitionMsg) -> Result<(), tonic::Status> {
+    let m = from_msg(msg, dims()).map_err(|e| tonic::Status::invalid_argument(e.to_string()))?;
+    rec.record(m.episode_id);
+    Ok(())
+}
+
+impl BenchServer {
+    async fn summary(&self, rec: Recorder) -> tonic::Response<StreamSummary> {
+        let received = rec.lat.len() as u64;
+        let _ = self.done.send(rec.line()).await;
+        tonic::Response::new(StreamSummary { received })
+    }
+}
+
 #[tonic::async_trait]
 impl TransitionBench for BenchServer {
     async fn stream(
@@ -275,16 +290,11 @@ impl TransitionBench for BenchServer {
         request: tonic::Request<tonic::Streaming<TransitionMsg>>,
     ) -> Result<tonic::Response<StreamSummary>, tonic::Status> {
         let mut stream = request.into_inner();
-        let expect = dims();
         let mut rec = Recorder::new(1 << 16);
         while let Some(msg) = stream.message().await? {
-            let m = from_msg(&msg, expect)
-                .map_err(|e| tonic::Status::invalid_argument(e.to_string()))?;
-            rec.record(m.episode_id);
+            take(&mut rec, &msg)?;
         }
-        let received = rec.lat.len() as u64;
-        let _ = self.done.send(rec.line()).await;
-        Ok(tonic::Response::new(StreamSummary { received }))
+        Ok(self.summary(rec).await)
     }
 
     async fn stream_batches(
@@ -292,18 +302,13 @@ impl TransitionBench for BenchServer {
         request: tonic::Request<tonic::Streaming<TransitionBatch>>,
     ) -> Result<tonic::Response<StreamSummary>, tonic::Status> {
         let mut stream = request.into_inner();
-        let expect = dims();
         let mut rec = Recorder::new(1 << 16);
         while let Some(batch) = stream.message().await? {
             for msg in &batch.transitions {
-                let m = from_msg(msg, expect)
-                    .map_err(|e| tonic::Status::invalid_argument(e.to_string()))?;
-                rec.record(m.episode_id);
+                take(&mut rec, msg)?;
             }
         }
-        let received = rec.lat.len() as u64;
-        let _ = self.done.send(rec.line()).await;
-        Ok(tonic::Response::new(StreamSummary { received }))
+        Ok(self.summary(rec).await)
     }
 }
 

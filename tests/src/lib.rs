@@ -384,6 +384,15 @@ pub fn scrape(addr: SocketAddr) -> anyhow::Result<std::collections::HashMap<Stri
 }
 
 /// One JSON object per line.
+/// The number after the word `name` in a service's summary line (`… invalid 3 …`).
+pub fn summary_field(line: &str, name: &str) -> u64 {
+    line.split_whitespace()
+        .skip_while(|w| *w != name)
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no number after {name:?} in {line:?}"))
+}
+
 pub fn read_jsonl(path: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path)
         .unwrap_or_default()

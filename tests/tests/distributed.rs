@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use fairgne_tests::{
     ACTOR_BIN, CoordinatorProcess, FAIRGNE_BIN, LEARNER_BIN, Spawned, TempDir, actor_args,
-    learner_args, read_jsonl, scrape, tiny_config, unique_prefix, wait_until,
+    learner_args, read_jsonl, scrape, summary_field, tiny_config, unique_prefix, wait_until,
 };
 use serde_json::Value;
 
@@ -782,13 +782,7 @@ fn a_garbage_publisher_does_not_disturb_a_lockstep_run() {
     let last = learner
         .wait_for_line("finished", Duration::from_secs(1))
         .unwrap();
-    let invalid: u64 = last
-        .split_whitespace()
-        .skip_while(|w| *w != "invalid")
-        .nth(1)
-        .unwrap()
-        .parse()
-        .unwrap();
+    let invalid = summary_field(&last, "invalid");
     assert!(
         invalid >= 6 * (sent / 9).saturating_sub(100),
         "only {invalid} of {sent} refused: {last}"
@@ -957,14 +951,7 @@ fn actors_with_several_environments_publish_each_round_as_one_sample() {
         .lines()
         .find(|l| l.starts_with("finished"))
         .unwrap_or_else(|| panic!("no final line: {log}"));
-    let field = |name: &str| -> u64 {
-        last.split_whitespace()
-            .skip_while(|w| *w != name)
-            .nth(1)
-            .unwrap()
-            .parse()
-            .unwrap()
-    };
+    let field = |name| summary_field(last, name);
     assert_eq!(field("invalid"), 0, "{last}");
     let (transitions, samples) = (field("transitions"), field("samples"));
     assert!(transitions >= 1250, "{last}");
