@@ -617,10 +617,10 @@ impl TransitionPublisher {
 pub struct SubscriberStats {
     /// Samples (batches of transitions) received.
     pub samples: u64,
-    /// Transitions received, valid or not.
+    /// Transitions received (in samples that were not over-long), valid or not.
     pub received: u64,
     pub valid: u64,
-    /// Dropped by validation.
+    /// Dropped by validation (a transition each; an over-long sample, dropped whole, once).
     pub invalid: u64,
     pub handshakes_accepted: u64,
     pub handshakes_refused: u64,
@@ -699,6 +699,19 @@ impl TransitionSubscriber {
             };
             polled.samples += 1;
             self.stats.samples += 1;
+            // The slice length is the publisher's word too: more than any of our publishers
+            // sends is a sample from a broken (or other) build, dropped whole and counted as
+            // one invalid message. (A peer that rewrites iceoryx2's own header while we read
+            // is beyond this check: iceoryx2 trusts the processes that share its memory.)
+            let len = sample.header().number_of_elements();
+            if len > MAX_BATCH as u64 {
+                self.stats.invalid += 1;
+                self.last_invalid = Some(WireError::BatchTooLong {
+                    len,
+                    max: MAX_BATCH,
+                });
+                continue;
+            }
             for msg in sample.payload() {
                 // SAFETY: `Transition` is plain old data and any bit pattern is a valid value;
                 // one copy out of shared memory into the box (so the publisher cannot change

@@ -281,6 +281,8 @@ pub enum WireError {
         min: f64,
         max: f64,
     },
+    #[error("a sample of {len} transitions, more than the {max} a publisher may batch")]
+    BatchTooLong { len: u64, max: usize },
     #[error("header says {header} parameters, payload holds {payload}")]
     ParamCount { header: u64, payload: usize },
     #[error(

@@ -327,7 +327,7 @@ fn garbage_is_counted_and_never_delivered() {
         .unwrap();
     let raw = service
         .publisher_builder()
-        .initial_max_slice_len(8)
+        .initial_max_slice_len(shm::MAX_BATCH + 1)
         .create()
         .unwrap();
     let mut bad_magic = message(1, 0);
@@ -355,6 +355,22 @@ fn garbage_is_counted_and_never_delivered() {
         subscriber.last_invalid(),
         Some(WireError::DimsMismatch { obs_dim: 73, .. })
     ));
+    // A longer batch than any publisher of ours sends is dropped whole, as one message.
+    let long = vec![message(1, 2); shm::MAX_BATCH + 1];
+    let sample = raw.loan_slice_uninit(long.len()).unwrap();
+    sample.write_from_slice(&long).send().unwrap();
+    let polled = subscriber.poll(100, |m| got.push(*m)).unwrap();
+    assert_eq!((polled.samples, polled.transitions), (1, 0));
+    assert_eq!(got.len(), 2, "nothing of it delivered");
+    let stats = subscriber.stats();
+    assert_eq!((stats.received, stats.valid, stats.invalid), (5, 2, 4));
+    assert_eq!(
+        subscriber.last_invalid(),
+        Some(&WireError::BatchTooLong {
+            len: shm::MAX_BATCH as u64 + 1,
+            max: shm::MAX_BATCH
+        })
+    );
 }
 
 fn agent_layout(hidden: usize) -> AgentLayout {
