@@ -75,8 +75,9 @@ struct Args {
     /// Actors the run's services are sized for (must match the learner's).
     #[arg(long, default_value_t = ShmConfig::default().max_actors, env = "FAIRGNE_SHM_MAX_ACTORS")]
     max_actors: usize,
-    /// Transitions buffered towards the learner before this actor blocks (must match the
-    /// learner's; 1..=65536). A smaller buffer means less stale episodes reach the learner.
+    /// Samples (rounds of this actor's environments) buffered towards the learner before
+    /// this actor blocks (must match the learner's; 1..=65536). A smaller buffer means less
+    /// stale episodes reach the learner.
     #[arg(long, default_value_t = ShmConfig::default().buffer_size, env = "FAIRGNE_SHM_BUFFER")]
     shm_buffer: usize,
     /// After each episode, wait for weights newer than the ones it was played with (one

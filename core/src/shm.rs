@@ -96,9 +96,10 @@ pub struct ShmConfig {
     /// Most transition subscribers: the learner, a restarted learner before its dead
     /// predecessor is cleaned up, and a monitor.
     pub max_subscribers: usize,
-    /// Transitions buffered per actor → learner connection before the actor blocks. 64 (about
-    /// one 50-round episode): the learner is the bottleneck, so a full buffer is staleness,
-    /// not throughput — 512 gave the same env steps/s with 4–5× the policy lag
+    /// Samples (rounds of an actor's environments, see "Batches") buffered per actor →
+    /// learner connection before the actor blocks. 64 (about one 50-round episode with one
+    /// environment): the learner is the bottleneck, so a full buffer is staleness, not
+    /// throughput — 512 gave the same env steps/s with 4–5× the policy lag
     /// (`cargo bench -p fairgne-tests --bench system_throughput`, README).
     pub buffer_size: usize,
     /// How often each process runs the dead-node cleanup.

@@ -67,7 +67,8 @@ struct Cli {
     /// Most actors connected at once (must match the actors').
     #[arg(long, env = "FAIRGNE_SHM_MAX_ACTORS", default_value_t = ShmConfig::default().max_actors)]
     max_actors: usize,
-    /// Transitions buffered per actor connection (must match the actors'; 1..=65536).
+    /// Samples (an actor's rounds) buffered per actor connection (must match the actors';
+    /// 1..=65536).
     #[arg(long, env = "FAIRGNE_SHM_BUFFER", default_value_t = ShmConfig::default().buffer_size)]
     shm_buffer: usize,
     /// Lockstep: one actor that waits for new weights after every episode; the learner
