@@ -5,14 +5,15 @@
 //! run. The receiver ("learner") is a second process: this binary re-executed.
 //!
 //! ```text
-//! cargo bench -p fairgne-actor --bench transport [-- --n 200000 --latency-n 20000 --rate 10000 --reps 3 --batches 1,8,16]
+//! cargo bench -p fairgne-actor --bench transport [-- --n 500000 --latency-n 20000 --rate 10000 --reps 3 --batches 1,8,16]
 //! ```
 //!
 //! `FAIRGNE_BENCH_BUFFER=N` sets the subscriber buffer (default: the learner's, 64);
 //! `--only iox` (or `grpc`) runs that path's throughput alone, for a profiler.
 //!
-//! * throughput: the sender pushes `--n` messages as fast as it can; rate = n / (first
-//!   send → last receive). Over iceoryx2 it publishes them `K` to a sample for every `K` of
+//! * throughput: the sender pushes `--n` messages as fast as it can; the first tenth warm
+//!   up, rate = the other 0.9 n / (send of message n/10 → receipt of the last), and no
+//!   side reads the clock per message (see `Recorder`). Over iceoryx2 it publishes them `K` to a sample for every `K` of
 //!   `--batches`, as an actor with `K` environments publishes a round (1: an actor with one
 //!   environment, every transition its own sample). Over gRPC the same batching: `K`
 //!   transitions to a stream message (`StreamBatches`; 1: `Stream`), on a connection tuned
@@ -46,8 +47,11 @@ fn now_ns() -> u64 {
 }
 
 fn dims() -> Dims {
-    let s = Scenario::default();
-    Dims::new(s.obs_dim(), s.state_dim()).expect("the default scenario fits the wire")
+    static DIMS: std::sync::OnceLock<Dims> = std::sync::OnceLock::new();
+    *DIMS.get_or_init(|| {
+        let s = Scenario::default();
+        Dims::new(s.obs_dim(), s.state_dim()).expect("the default scenario fits the wire")
+    })
 }
 
 /// 64 real transitions from hospital rounds under a fixed pseudo-random masked policy.
@@ -154,6 +158,8 @@ fn from_msg(p: &TransitionMsg, expect: Dims) -> Result<Transition> {
 #[derive(Debug, Clone, Copy)]
 struct Measured {
     count: u64,
+    /// Messages between the two clock readings (all but the warm-up).
+    timed: u64,
     first_send_ns: u64,
     last_recv_ns: u64,
     p50_ns: u64,
@@ -162,44 +168,128 @@ struct Measured {
 
 impl Measured {
     fn rate(&self) -> f64 {
-        self.count as f64 / ((self.last_recv_ns - self.first_send_ns) as f64 * 1e-9)
+        self.timed as f64 / ((self.last_recv_ns - self.first_send_ns) as f64 * 1e-9)
     }
 }
 
-/// Latency bookkeeping on the receiving side.
+/// Bookkeeping on the receiving side. A throughput run ([`Timing::Throughput`]) reads the
+/// clock twice in all — the sender stamps message [`warmup`]`(n)`, the receiver notes when
+/// the last arrives — so per-message clock reads (about 25 ns on each side, as much as a
+/// tenth of an iceoryx2 transfer) do not count against either transport, and neither do
+/// start-up costs (first touches of the shared memory, connection set-up, cold caches);
+/// a paced latency run stamps and times every message.
 struct Recorder {
+    timing: Timing,
+    expect: usize,
+    count: usize,
     lat: Vec<u64>,
     first_send: u64,
     last_recv: u64,
 }
 
+/// The messages of a throughput run of `n` before the clock starts: a tenth.
+fn warmup(n: usize) -> usize {
+    n / 10
+}
+
+/// What a run measures; the receiver child learns it from `FAIRGNE_BENCH_TIMING`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Timing {
+    Throughput,
+    Latency,
+}
+
+impl Timing {
+    fn of(rate: Option<f64>) -> Self {
+        if rate.is_some() {
+            Self::Latency
+        } else {
+            Self::Throughput
+        }
+    }
+
+    /// Whether the sender of `n` messages stamps message `i` with its send time.
+    fn stamps(self, i: usize, n: usize) -> bool {
+        self == Self::Latency || i == warmup(n)
+    }
+
+    fn env(self) -> (&'static str, String) {
+        let v = match self {
+            Self::Throughput => "throughput",
+            Self::Latency => "latency",
+        };
+        ("FAIRGNE_BENCH_TIMING", v.to_string())
+    }
+
+    fn from_env() -> Self {
+        match std::env::var("FAIRGNE_BENCH_TIMING").as_deref() {
+            Ok("latency") => Self::Latency,
+            _ => Self::Throughput,
+        }
+    }
+}
+
 impl Recorder {
-    fn new(n: usize) -> Self {
+    fn new(timing: Timing, expect: usize) -> Self {
         Self {
-            lat: Vec::with_capacity(n),
+            timing,
+            expect,
+            count: 0,
+            lat: Vec::with_capacity(if timing == Timing::Latency { expect } else { 0 }),
             first_send: u64::MAX,
             last_recv: 0,
         }
     }
 
+    /// From the child's environment: `FAIRGNE_BENCH_N` messages, `FAIRGNE_BENCH_TIMING`.
+    fn from_env() -> Result<Self> {
+        let expect = std::env::var("FAIRGNE_BENCH_N")?.parse()?;
+        Ok(Self::new(Timing::from_env(), expect))
+    }
+
+    fn done(&self) -> bool {
+        self.count >= self.expect
+    }
+
+    /// `sent_ns`: the message's stamp (meaningful on the first timed message, and on every
+    /// one in a latency run).
     fn record(&mut self, sent_ns: u64) {
-        let now = now_ns();
-        self.first_send = self.first_send.min(sent_ns);
-        self.last_recv = now;
-        self.lat.push(now.saturating_sub(sent_ns));
+        self.count += 1;
+        match self.timing {
+            Timing::Latency => {
+                let now = now_ns();
+                self.first_send = self.first_send.min(sent_ns);
+                self.last_recv = now;
+                self.lat.push(now.saturating_sub(sent_ns));
+            }
+            Timing::Throughput => {
+                if self.count == warmup(self.expect) + 1 {
+                    self.first_send = sent_ns;
+                }
+                if self.count == self.expect {
+                    self.last_recv = now_ns();
+                }
+            }
+        }
     }
 
     fn line(mut self) -> String {
         self.lat.sort_unstable();
         let n = self.lat.len();
+        let count = self.count;
+        let timed = match self.timing {
+            Timing::Throughput => count - warmup(self.expect).min(count),
+            Timing::Latency => count,
+        };
         let pick = |q: usize| {
             self.lat
                 .get((n * q / 100).min(n.saturating_sub(1)))
                 .copied()
         };
         format!(
-            "result {} {} {} {} {}",
-            n,
+            "result {} {} {} {} {} {}",
+            count,
+            timed,
             self.first_send,
             self.last_recv,
             pick(50).unwrap_or(0),
@@ -214,11 +304,12 @@ fn parse_result(line: &str) -> Result<Measured> {
         .map(|x| x.parse())
         .collect::<Result<_, _>>()
         .with_context(|| format!("bad result line {line:?}"))?;
-    let [count, first_send_ns, last_recv_ns, p50_ns, p99_ns] = v[..] else {
+    let [count, timed, first_send_ns, last_recv_ns, p50_ns, p99_ns] = v[..] else {
         bail!("bad result line {line:?}");
     };
     Ok(Measured {
         count,
+        timed,
         first_send_ns,
         last_recv_ns,
         p50_ns,
@@ -242,7 +333,6 @@ fn shm_defaults() -> ShmConfig {
 // ---- receivers (the child process) ----
 
 fn iox_receiver() -> Result<()> {
-    let n: usize = std::env::var("FAIRGNE_BENCH_N")?.parse()?;
     let cfg = ShmConfig {
         prefix: std::env::var("FAIRGNE_BENCH_PREFIX")?,
         ..shm_defaults()
@@ -250,8 +340,8 @@ fn iox_receiver() -> Result<()> {
     let node = shm::create_node("fairgne-bench-learner")?;
     let mut sub = TransitionSubscriber::open(&node, &cfg, dims())?;
     println!("ready");
-    let mut rec = Recorder::new(n);
-    while rec.lat.len() < n {
+    let mut rec = Recorder::from_env()?;
+    while !rec.done() {
         let got = sub.poll(1024, |m| rec.record(m.episode_id))?;
         if got.samples == 0 {
             std::hint::spin_loop();
@@ -266,6 +356,9 @@ fn iox_receiver() -> Result<()> {
 
 struct BenchServer {
     done: tokio::sync::mpsc::Sender<String>,
+    timing: Timing,
+    /// Messages the stream will carry (the throughput clock stops at the last).
+    expect: usize,
 }
 
 /// The receiving side of one gRPC transition: decode, validate, record.
@@ -277,7 +370,7 @@ fn take(rec: &mut Recorder, msg: &TransitionMsg) -> Result<(), tonic::Status> {
 
 impl BenchServer {
     async fn summary(&self, rec: Recorder) -> tonic::Response<StreamSummary> {
-        let received = rec.lat.len() as u64;
+        let received = rec.count as u64;
         let _ = self.done.send(rec.line()).await;
         tonic::Response::new(StreamSummary { received })
     }
@@ -290,7 +383,7 @@ impl TransitionBench for BenchServer {
         request: tonic::Request<tonic::Streaming<TransitionMsg>>,
     ) -> Result<tonic::Response<StreamSummary>, tonic::Status> {
         let mut stream = request.into_inner();
-        let mut rec = Recorder::new(1 << 16);
+        let mut rec = Recorder::new(self.timing, self.expect);
         while let Some(msg) = stream.message().await? {
             take(&mut rec, &msg)?;
         }
@@ -302,7 +395,7 @@ impl TransitionBench for BenchServer {
         request: tonic::Request<tonic::Streaming<TransitionBatch>>,
     ) -> Result<tonic::Response<StreamSummary>, tonic::Status> {
         let mut stream = request.into_inner();
-        let mut rec = Recorder::new(1 << 16);
+        let mut rec = Recorder::new(self.timing, self.expect);
         while let Some(batch) = stream.message().await? {
             for msg in &batch.transitions {
                 take(&mut rec, msg)?;
@@ -366,6 +459,8 @@ impl Grpc {
 }
 
 fn grpc_receiver() -> Result<()> {
+    let expect = std::env::var("FAIRGNE_BENCH_N")?.parse()?;
+    let timing = Timing::from_env();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
@@ -376,7 +471,11 @@ fn grpc_receiver() -> Result<()> {
         let (tx, mut rx) = tokio::sync::mpsc::channel(1);
         let server = Grpc::from_env()
             .server()
-            .add_service(TransitionBenchServer::new(BenchServer { done: tx }))
+            .add_service(TransitionBenchServer::new(BenchServer {
+                done: tx,
+                timing,
+                expect,
+            }))
             .serve_with_incoming_shutdown(
                 tokio_stream::wrappers::TcpListenerStream::new(listener),
                 async move {
@@ -450,20 +549,29 @@ fn iox_run(
         &[
             ("FAIRGNE_BENCH_N", n.to_string()),
             ("FAIRGNE_BENCH_PREFIX", cfg.prefix.clone()),
+            Timing::of(rate).env(),
         ],
     )?;
     read_prefixed(&mut child, "ready")?;
     let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 1))?;
     let mut publisher = TransitionPublisher::open(&node, &cfg, 1, batch, StopFlag::new())?;
     publisher.handshake(dims(), |_| {})?;
+    let timing = Timing::of(rate);
     let start = Instant::now();
     for i in 0..n {
         if let Some(r) = rate {
             pace(start + Duration::from_secs_f64(i as f64 / r));
         }
-        let mut m = msgs[i % msgs.len()];
-        m.episode_id = now_ns();
-        publisher.push(&m)?; // publishes itself once `batch` are staged
+        let m = &msgs[i % msgs.len()];
+        // Publishes itself once `batch` are staged.
+        if timing.stamps(i, n) {
+            publisher.push(&Transition {
+                episode_id: now_ns(),
+                ..*m
+            })?;
+        } else {
+            publisher.push(m)?;
+        }
     }
     publisher.flush()?;
     let result = parse_result(&read_prefixed(&mut child, "result")?)?;
@@ -482,7 +590,11 @@ fn grpc_run(
     rate: Option<f64>,
     grpc: Grpc,
 ) -> Result<Measured> {
-    let mut child = spawn_receiver("grpc", &[grpc.env()])?;
+    let timing = Timing::of(rate);
+    let mut child = spawn_receiver(
+        "grpc",
+        &[grpc.env(), timing.env(), ("FAIRGNE_BENCH_N", n.to_string())],
+    )?;
     let port = read_prefixed(&mut child, "port")?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
@@ -501,7 +613,9 @@ fn grpc_run(
                     pace(start + Duration::from_secs_f64(i as f64 / r));
                 }
                 let mut m = msgs[i % msgs.len()];
-                m.episode_id = now_ns();
+                if timing.stamps(i, n) {
+                    m.episode_id = now_ns();
+                }
                 let sent = if batch == 1 {
                     tx1.blocking_send(to_msg(&m)).is_ok()
                 } else {
@@ -617,7 +731,11 @@ fn costs(msgs: &[Transition], batch: usize) -> Result<()> {
         tokio::spawn(
             Grpc::Tuned
                 .server()
-                .add_service(TransitionBenchServer::new(BenchServer { done: tx }))
+                .add_service(TransitionBenchServer::new(BenchServer {
+                    done: tx,
+                    timing: Timing::Throughput,
+                    expect: grpc_n,
+                }))
                 .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
         );
         let mut client = Grpc::Tuned.client(format!("http://{addr}")).await?;
@@ -654,6 +772,8 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() -> Result<()> {
+    // As the binaries do: iceoryx2's warnings (no config file) would bury the figures.
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     if let Ok(role) = std::env::var("FAIRGNE_BENCH_ROLE") {
         return match role.as_str() {
             "iox" => iox_receiver(),
@@ -661,7 +781,7 @@ fn main() -> Result<()> {
             other => bail!("unknown role {other}"),
         };
     }
-    let (mut n, mut latency_n, mut rate, mut reps) = (200_000usize, 20_000usize, 10_000.0, 3);
+    let (mut n, mut latency_n, mut rate, mut reps) = (500_000usize, 20_000usize, 10_000.0, 3);
     let mut batches = vec![1usize, 8, 16];
     let mut only: Option<String> = None;
     let args: Vec<String> = std::env::args().collect();

@@ -17,10 +17,10 @@
 //! message past the round that produced it. The reason is cost: every iceoryx2 sample moves
 //! the cache lines of two lock-free queues (submission and completion; their read and write
 //! positions share a line) between the two cores, about 0.7 µs per sample on the project's
-//! VM, against about 0.3 µs to move one 1880-byte transition across: 1.0 M transitions/s
-//! one per sample, 3.4 M/s eight per sample (`cargo bench -p fairgne-actor --bench
-//! transport`). With one environment a round is one message (two at an episode's end) and
-//! a sample carries just that.
+//! VM: about 1.0 M transitions/s one per sample, 3.5–3.7 M/s eight or sixteen per sample,
+//! where the subscriber's copy out of shared memory and its validation are the limit
+//! (`cargo bench -p fairgne-actor --bench transport`). With one environment a round is one
+//! message (two at an episode's end) and a sample carries just that.
 //!
 //! # Why a handshake
 //!

@@ -326,17 +326,26 @@ fn check_header(magic: u32, expected: u32, version: u32) -> Result<(), WireError
     Ok(())
 }
 
-fn check_finite(field: &'static str, values: &[f32]) -> Result<(), WireError> {
-    // Branch-free over the whole slice (the compiler vectorises it: this runs on every
-    // received message); the index is looked for only on failure. NaN and ±inf are exactly
-    // the values whose exponent bits are all ones.
+/// Whether no value is NaN or ±inf, branch-free over the whole slice. NaN and ±inf are
+/// exactly the values whose exponent bits are all ones, and adding one exponent step to the
+/// exponent bits carries into bit 31 exactly then: plain integer and/add/or, which the
+/// compiler vectorises with any SIMD set.
+fn all_finite(values: &[f32]) -> bool {
     const EXP: u32 = 0x7f80_0000;
-    let bad = values
+    const STEP: u32 = 0x0080_0000;
+    let carries = values
         .iter()
-        .fold(false, |acc, v| acc | (v.to_bits() & EXP == EXP));
-    match bad.then(|| values.iter().position(|v| !v.is_finite())) {
-        Some(Some(index)) => Err(WireError::NonFinite { field, index }),
-        _ => Ok(()),
+        .fold(0u32, |acc, v| acc | ((v.to_bits() & EXP) + STEP));
+    carries & 0x8000_0000 == 0
+}
+
+fn check_finite(field: &'static str, values: &[f32]) -> Result<(), WireError> {
+    if all_finite(values) {
+        return Ok(());
+    }
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(WireError::NonFinite { field, index }),
+        None => Ok(()),
     }
 }
 
@@ -465,6 +474,46 @@ impl Transition {
     /// indices and masks, finiteness and ranges. Entries past `obs_dim`/`state_dim` are not
     /// read by receivers and not checked.
     pub fn validate(&self, expect: Dims) -> Result<(), WireError> {
+        // Every received message goes through here, so the common case — a valid message —
+        // is one branch-free pass; only a message that fails it is walked again, by
+        // `diagnose`, to say what is wrong. The pass checks every float of `obs` and
+        // `state`, padding included: a NaN in the padding, which `diagnose` ignores, only
+        // costs the second walk.
+        if all_finite(self.obs.as_flattened())
+            & all_finite(&self.state)
+            & self.plainly_valid(expect)
+        {
+            return Ok(());
+        }
+        self.diagnose(expect)
+    }
+
+    /// The checks of [`diagnose`](Self::diagnose) but the floats', without early exits:
+    /// true implies that `diagnose` passes those checks.
+    fn plainly_valid(&self, expect: Dims) -> bool {
+        let header = (self.magic == TRANSITION_MAGIC)
+            & (self.schema_version == SCHEMA_VERSION)
+            & (self.obs_dim as usize == expect.obs_dim)
+            & (self.state_dim as usize == expect.state_dim);
+        let last = self.is_last();
+        let mut avail = true;
+        for agent in 0..N_AGENTS {
+            let row = &self.avail[agent];
+            // All bytes 0 or 1 and one of them 1: their OR is exactly 1.
+            avail &= row.iter().fold(0u8, |acc, &v| acc | v) == 1;
+            let action = self.actions[agent] as usize;
+            avail &= last || row.get(action) == Some(&1);
+        }
+        header
+            & avail
+            & self.validate_flags().is_ok()
+            & self.reward.is_finite()
+            & check_unit("jfi", self.jfi).is_ok()
+            & check_unit("gini", self.gini).is_ok()
+    }
+
+    /// The checks of [`validate`](Self::validate) in order, returning the first failure.
+    fn diagnose(&self, expect: Dims) -> Result<(), WireError> {
         check_header(self.magic, TRANSITION_MAGIC, self.schema_version)?;
         if self.obs_dim as usize != expect.obs_dim || self.state_dim as usize != expect.state_dim {
             return Err(WireError::DimsMismatch {
@@ -790,6 +839,52 @@ mod tests {
         assert_eq!((back.actor_id, back.episode_id, back.t), (7, 42, 3));
         // Padding entries stay zero: only obs_dim are writable through obs_mut.
         assert_eq!(back.obs[1][58], 0.0);
+    }
+
+    /// `validate`'s one-pass fast path must never accept what the field-by-field checks
+    /// refuse, nor refuse what they accept: corrupt well-formed messages a few bytes at a
+    /// time (single bits, whole bytes, NaN/inf floats, in the used and the padding parts)
+    /// and compare the two verdicts.
+    #[test]
+    fn fast_path_agrees_with_the_field_by_field_checks() {
+        const SIZE: usize = std::mem::size_of::<Transition>();
+        let mut rng = crate::rng::Rng::seed_from_u64(11);
+        let (mut refused, mut accepted) = (0, 0);
+        for case in 0..20_000 {
+            let mut m = step();
+            if case % 3 == 0 {
+                m.t = 20;
+                m.flags = flags::LAST | flags::TRUNCATED;
+            }
+            let mut bytes: [u8; SIZE] = unsafe { std::mem::transmute(m) };
+            for _ in 0..=rng.index(3) {
+                let at = rng.index(SIZE);
+                match rng.index(4) {
+                    0 => bytes[at] ^= 1 << rng.index(8),
+                    1 => bytes[at] = rng.next_u64() as u8,
+                    // A NaN or an infinity over a float-aligned spot of obs/state.
+                    _ => {
+                        let float_at = 128 + 4 * rng.index((SIZE - 128) / 4);
+                        let v = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY][rng.index(3)];
+                        bytes[float_at..float_at + 4].copy_from_slice(&v.to_le_bytes());
+                    }
+                }
+            }
+            let m: Transition = unsafe { std::mem::transmute(bytes) };
+            let verdict = m.validate(DIMS);
+            assert_eq!(verdict, m.diagnose(DIMS), "case {case}");
+            if verdict.is_ok() {
+                accepted += 1;
+            } else {
+                refused += 1;
+            }
+        }
+        // Both verdicts occur (the corruptions reach fields that matter and some that do
+        // not: padding, raw ids), so the comparison is not vacuous.
+        assert!(
+            refused > 1000 && accepted > 1000,
+            "{refused} refused, {accepted} accepted"
+        );
     }
 
     #[test]
