@@ -13,16 +13,16 @@
 //!
 //! * throughput: the sender pushes `--n` messages as fast as it can; the first tenth warm
 //!   up, rate = the other 0.9 n / (send of message n/10 → receipt of the last), and no
-//!   side reads the clock per message (see `Recorder`). Over iceoryx2 it publishes them `K` to a sample for every `K` of
-//!   `--batches`, as an actor with `K` environments publishes a round (1: an actor with one
-//!   environment, every transition its own sample). Over gRPC the same batching: `K`
-//!   transitions to a stream message (`StreamBatches`; 1: `Stream`), on a connection tuned
-//!   for bulk streaming (8 MiB HTTP/2 windows, no Nagle); and, once per rep, one message
-//!   per transition with tonic's defaults, which the earlier figures used;
+//!   side reads the clock per message (see `Recorder`). Over iceoryx2 it publishes them `K`
+//!   to a sample for every `K` of `--batches`, as an actor with `K` environments publishes
+//!   a round (1: an actor with one environment, every transition its own sample). Over
+//!   gRPC the same batching: `K` transitions to a stream message (`StreamBatches`; 1:
+//!   `Stream`), on a connection tuned for bulk streaming (8 MiB HTTP/2 windows, no Nagle);
+//!   and, once per rep, one message per transition with tonic's defaults;
 //! * latency: the sender paces `--latency-n` messages at `--rate` per second, one per
-//!   sample; each carries
-//!   its send time (CLOCK_REALTIME ns, in the `episode_id` field, which the receiver does
-//!   not otherwise need here), the receiver subtracts it from its receive time.
+//!   sample; each carries its send time (CLOCK_REALTIME ns, in the `episode_id` field,
+//!   which the receiver does not otherwise need here), the receiver subtracts it from its
+//!   receive time.
 //!
 //! The iceoryx2 receiver busy-polls (as a learner between updates does); the gRPC receiver
 //! is tokio's event-driven stream.
