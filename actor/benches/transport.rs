@@ -818,8 +818,8 @@ fn main() -> Result<()> {
         i += 2;
     }
     anyhow::ensure!(
-        reps > 0 && !batches.is_empty(),
-        "--reps and --batches need at least one"
+        reps > 0 && n > 0 && latency_n > 0 && rate > 0.0 && !batches.is_empty(),
+        "--reps, --n, --latency-n and --rate must be positive, --batches non-empty"
     );
     let msgs = sample_messages();
     println!(

@@ -864,7 +864,8 @@ mod tests {
                     1 => bytes[at] = rng.next_u64() as u8,
                     // A NaN or an infinity over a float-aligned spot of obs/state.
                     _ => {
-                        let float_at = 128 + 4 * rng.index((SIZE - 128) / 4);
+                        const FLOATS: usize = std::mem::offset_of!(Transition, obs);
+                        let float_at = FLOATS + 4 * rng.index((SIZE - FLOATS) / 4);
                         let v = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY][rng.index(3)];
                         bytes[float_at..float_at + 4].copy_from_slice(&v.to_le_bytes());
                     }
