@@ -9,16 +9,21 @@
 //! ```
 //!
 //! `FAIRGNE_BENCH_BUFFER=N` sets the subscriber buffer (default: the learner's, 64);
-//! `--only iox` (or `grpc`) runs that path's throughput alone, for a profiler.
+//! `--only iox` (or `grpc`, or `ring`) runs that path's throughput alone, for a profiler.
 //!
 //! * throughput: the sender pushes `--n` messages as fast as it can; the first tenth warm
 //!   up, rate = the other 0.9 n / (send of message n/10 → receipt of the last), and no
 //!   side reads the clock per message (see `Recorder`). Over iceoryx2 it publishes them `K`
-//!   to a sample for every `K` of `--batches`, as an actor with `K` environments publishes
-//!   a round (1: an actor with one environment, every transition its own sample). Over
+//!   to a sample for every `K` of `--batches` with `send_batch`, straight from where they
+//!   lie, as an actor with `K` environments publishes a round from its buffer (1: an actor
+//!   with one environment, every transition its own sample). Over
 //!   gRPC the same batching: `K` transitions to a stream message (`StreamBatches`; 1:
 //!   `Stream`), on a connection tuned for bulk streaming (8 MiB HTTP/2 windows, no Nagle);
 //!   and, once per rep, one message per transition with tonic's defaults;
+//! * ceiling: the same messages, `K` to a slot, through a bare ring of 16 slots between
+//!   two threads of this process, the consumer doing exactly the iceoryx2 receiver's work
+//!   (copy out, validate, record). No transport does less and still hands the learner a
+//!   validated copy, so this is what moving these bytes between two cores costs here;
 //! * latency: the sender paces `--latency-n` messages at `--rate` per second, one per
 //!   sample; each carries its send time (CLOCK_REALTIME ns, in the `episode_id` field,
 //!   which the receiver does not otherwise need here), the receiver subtracts it from its
@@ -557,28 +562,121 @@ fn iox_run(
     let mut publisher = TransitionPublisher::open(&node, &cfg, 1, batch, StopFlag::new())?;
     publisher.handshake(dims(), |_| {})?;
     let timing = Timing::of(rate);
+    let mut buf = Vec::with_capacity(batch);
     let start = Instant::now();
-    for i in 0..n {
+    for i in (0..n).step_by(batch) {
         if let Some(r) = rate {
             pace(start + Duration::from_secs_f64(i as f64 / r));
         }
-        let m = &msgs[i % msgs.len()];
-        // Publishes itself once `batch` are staged.
-        if timing.stamps(i, n) {
-            publisher.push(&Transition {
-                episode_id: now_ns(),
-                ..*m
-            })?;
-        } else {
-            publisher.push(m)?;
-        }
+        let k = batch.min(n - i);
+        publisher.send_batch(messages(msgs, i, k, n, timing, &mut buf))?;
     }
-    publisher.flush()?;
     let result = parse_result(&read_prefixed(&mut child, "result")?)?;
     if !child.wait()?.success() {
         bail!("iceoryx2 receiver failed");
     }
     Ok(result)
+}
+
+/// Messages `i..i + k` of a run of `n` that cycles through `msgs`: borrowed where they lie
+/// side by side and unstamped (as a round lies in an actor's buffer), else copied into `buf`
+/// with their stamps.
+fn messages<'a>(
+    msgs: &'a [Transition],
+    i: usize,
+    k: usize,
+    n: usize,
+    timing: Timing,
+    buf: &'a mut Vec<Transition>,
+) -> &'a [Transition] {
+    let j = i % msgs.len();
+    if j + k <= msgs.len() && !(i..i + k).any(|x| timing.stamps(x, n)) {
+        return &msgs[j..j + k];
+    }
+    buf.clear();
+    buf.extend((i..i + k).map(|x| {
+        let m = msgs[x % msgs.len()];
+        if timing.stamps(x, n) {
+            Transition {
+                episode_id: now_ns(),
+                ..m
+            }
+        } else {
+            m
+        }
+    }));
+    buf
+}
+
+/// The same copy out, validation and bookkeeping as the iceoryx2 receiver, over a bare
+/// single-producer ring between two threads of this process: what moving these bytes
+/// between two cores costs on this machine, without any transport.
+fn ring_run(msgs: &[Transition], n: usize, batch: usize) -> Result<Measured> {
+    use std::cell::UnsafeCell;
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    const SLOTS: usize = 16;
+    #[repr(align(128))]
+    struct Counter(AtomicU64);
+    struct Ring {
+        head: Counter,
+        tail: Counter,
+        slots: Box<[UnsafeCell<Transition>]>,
+    }
+    // SAFETY: slot `i % SLOTS` is written only by the producer before `head` passes `i`,
+    // and read only by the consumer before `tail` passes `i`.
+    unsafe impl Sync for Ring {}
+    let ring = Arc::new(Ring {
+        head: Counter(AtomicU64::new(0)),
+        tail: Counter(AtomicU64::new(0)),
+        slots: (0..SLOTS * batch)
+            .map(|_| UnsafeCell::new(Transition::new(0, 0, 0, dims())))
+            .collect(),
+    });
+    let samples = n.div_ceil(batch);
+    let producer = {
+        let ring = Arc::clone(&ring);
+        let msgs = msgs.to_vec();
+        std::thread::spawn(move || {
+            let mut buf = Vec::with_capacity(batch);
+            for s in 0..samples {
+                while s as u64 - ring.tail.0.load(Ordering::Acquire) >= SLOTS as u64 {
+                    std::hint::spin_loop();
+                }
+                let i = s * batch;
+                let round = messages(&msgs, i, batch.min(n - i), n, Timing::Throughput, &mut buf);
+                // SAFETY: see `Ring`; one copy, as into an iceoryx2 sample.
+                unsafe {
+                    let slot = UnsafeCell::raw_get(ring.slots.as_ptr().add((s % SLOTS) * batch));
+                    slot.copy_from_nonoverlapping(round.as_ptr(), round.len());
+                }
+                ring.head.0.store(s as u64 + 1, Ordering::Release);
+            }
+        })
+    };
+    let mut rec = Recorder::new(Timing::Throughput, n);
+    let mut scratch = Box::new(Transition::new(0, 0, 0, dims()));
+    let d = dims();
+    for s in 0..samples {
+        while ring.head.0.load(Ordering::Acquire) <= s as u64 {
+            std::hint::spin_loop();
+        }
+        let (base, len) = ((s % SLOTS) * batch, batch.min(n - s * batch));
+        for k in 0..len {
+            // SAFETY: see `Ring`.
+            unsafe {
+                if k + 1 < len {
+                    (*ring.slots[base + k + 1].get()).prefetch();
+                }
+                std::ptr::copy_nonoverlapping(ring.slots[base + k].get(), &mut *scratch, 1);
+            }
+            scratch.validate(d)?;
+            rec.record(scratch.episode_id);
+        }
+        ring.tail.0.store(s as u64 + 1, Ordering::Release);
+    }
+    producer.join().expect("producer thread");
+    parse_result(rec.line().trim_start_matches("result "))
 }
 
 /// `batch` = 1: every transition its own stream message (`Stream`); more: `batch` to a
@@ -697,12 +795,21 @@ fn costs(msgs: &[Transition], batch: usize) -> Result<()> {
         sub.poll(usize::MAX, |_| {})?;
         let (mut t_send, mut t_recv) = (Duration::ZERO, Duration::ZERO);
         let round = (cfg.buffer_size * per_sample).min(256);
+        let mut buf = Vec::with_capacity(per_sample);
         for r in 0..reps / round {
             let t = Instant::now();
-            for i in 0..round {
-                publisher.push(&msgs[(r + i) % msgs.len()])?;
+            for i in (0..round).step_by(per_sample) {
+                let k = per_sample.min(round - i);
+                let at = r * round + i;
+                publisher.send_batch(messages(
+                    msgs,
+                    at,
+                    k,
+                    usize::MAX,
+                    Timing::Throughput,
+                    &mut buf,
+                ))?;
             }
-            publisher.flush()?;
             t_send += t.elapsed();
             let t = Instant::now();
             let mut got = 0;
@@ -834,7 +941,8 @@ fn main() -> Result<()> {
                 let m = match path.as_str() {
                     "iox" => iox_run(&msgs, n, k, None, rep)?,
                     "grpc" => grpc_run(&msgs, n, k, None, Grpc::Tuned)?,
-                    other => bail!("--only takes iox or grpc, not {other:?}"),
+                    "ring" => ring_run(&msgs, n, k)?,
+                    other => bail!("--only takes iox, grpc or ring, not {other:?}"),
                 };
                 println!("rep {rep}: {path} batch {k}: {:.0}/s", m.rate());
             }
@@ -844,6 +952,7 @@ fn main() -> Result<()> {
     costs(&msgs, *batches.iter().max().expect("not empty"))?;
     let mut iox_rate = vec![Vec::new(); batches.len()];
     let mut grpc_rate = vec![Vec::new(); batches.len()];
+    let mut ring_rate = vec![Vec::new(); batches.len()];
     let mut grpc_default_rate = Vec::new();
     let (mut iox_p50, mut iox_p99, mut grpc_p50, mut grpc_p99) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
@@ -857,10 +966,17 @@ fn main() -> Result<()> {
             let a = iox_run(&msgs, n, k, None, run)?;
             run += 1;
             let b = grpc_run(&msgs, n, k, None, Grpc::Tuned)?;
-            assert_eq!((a.count, b.count), (n as u64, n as u64));
-            line += &format!(" [{k}: iceoryx2 {:.0}/s gRPC {:.0}/s]", a.rate(), b.rate());
+            let r = ring_run(&msgs, n, k)?;
+            assert_eq!((a.count, b.count, r.count), (n as u64, n as u64, n as u64));
+            line += &format!(
+                " [{k}: iceoryx2 {:.0}/s gRPC {:.0}/s ring {:.0}/s]",
+                a.rate(),
+                b.rate(),
+                r.rate()
+            );
             iox_rate[j].push(a.rate());
             grpc_rate[j].push(b.rate());
+            ring_rate[j].push(r.rate());
         }
         let c = iox_run(&msgs, latency_n, 1, Some(rate), run)?;
         run += 1;
@@ -883,14 +999,16 @@ fn main() -> Result<()> {
     let gd = median(grpc_default_rate);
     println!("median of {reps}, transitions/s (gRPC tuned: 8 MiB HTTP/2 windows, no Nagle):");
     println!(
-        "  throughput  per sample/message  iceoryx2     gRPC tuned   ratio   | gRPC tonic defaults, one per message: {gd:.0}/s"
+        "  throughput  per sample/message  iceoryx2     gRPC tuned   ratio   | vs gRPC tonic defaults ({gd:.0}/s, one per message) | bare ring (ceiling)  iceoryx2/ring"
     );
-    for ((k, iox), grpc) in batches.iter().zip(iox_rate).zip(grpc_rate) {
-        let (ir, gr) = (median(iox), median(grpc));
+    for (((k, iox), grpc), ring) in batches.iter().zip(iox_rate).zip(grpc_rate).zip(ring_rate) {
+        let (ir, gr, rr) = (median(iox), median(grpc), median(ring));
         println!(
-            "              {k:>2}                 {ir:>10.0}   {gr:>10.0}   {:>5.1}x  | ratio {:.1}x",
+            "              {k:>2}                 {ir:>10.0}   {gr:>10.0}   {:>5.1}x  | {:>5.1}x{:38}| {rr:>10.0}           {:>4.2}",
             ir / gr,
-            ir / gd
+            ir / gd,
+            "",
+            ir / rr
         );
     }
     println!(

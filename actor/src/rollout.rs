@@ -102,7 +102,6 @@ pub struct EnvRunner {
     h: Vec<f32>,
     q: Vec<f32>,
     scratch: StepScratch<f32>,
-    msg: Box<Transition>,
     episode: Option<Episode>,
 }
 
@@ -120,7 +119,6 @@ impl EnvRunner {
             h: Vec::new(),
             q: vec![0.0; N_AGENTS * N_ACTIONS],
             scratch: StepScratch::default(),
-            msg: Box::new(Transition::new(0, 0, 0, dims)),
             episode: None,
         })
     }
@@ -165,30 +163,33 @@ impl EnvRunner {
         });
     }
 
-    /// Writes the observation, state and masks before the next round into the message.
-    fn observe(&mut self, actor_id: u32, episode_id: u64) {
-        let t = self.env.t();
-        *self.msg = Transition::new(actor_id, episode_id, t, self.dims);
-        self.msg.env_index = self.index;
+    /// Appends a message with the observation, state and masks before the next round to
+    /// `out`, written in place; returns its index.
+    fn observe(&mut self, actor_id: u32, episode_id: u64, out: &mut Vec<Transition>) -> usize {
+        out.push(Transition::new(
+            actor_id,
+            episode_id,
+            self.env.t(),
+            self.dims,
+        ));
+        let m = out.last_mut().expect("just pushed");
+        m.env_index = self.index;
         for a in 0..N_AGENTS {
-            self.env.write_obs(a, self.msg.obs_mut(a));
-            self.msg.set_avail(a, &self.env.avail_actions(a));
+            self.env.write_obs(a, m.obs_mut(a));
+            m.set_avail(a, &self.env.avail_actions(a));
         }
-        self.env.write_state(self.msg.state_mut());
+        self.env.write_state(m.state_mut());
+        out.len() - 1
     }
 
-    /// Plays one round of the episode in progress and hands its message to `send` — and,
+    /// Plays one round of the episode in progress and appends its message to `msgs` — and,
     /// if the round ended the episode, the closing message too, and returns the summary.
     ///
     /// # Panics
     /// If no episode is in progress (call [`EnvRunner::begin`] first).
-    pub fn step<E>(
-        &mut self,
-        actor_id: u32,
-        mut send: impl FnMut(&Transition) -> Result<(), E>,
-    ) -> Result<Option<Ended>, E> {
+    pub fn step(&mut self, actor_id: u32, msgs: &mut Vec<Transition>) -> Option<Ended> {
         let ep_id = self.episode.as_ref().expect("an episode in progress").id;
-        self.observe(actor_id, ep_id);
+        let at = self.observe(actor_id, ep_id, msgs);
         let ep = self.episode.as_mut().expect("an episode in progress");
         let policy = &ep.policy;
         let d = policy.layout.dims;
@@ -196,7 +197,7 @@ impl EnvRunner {
         for a in 0..N_AGENTS {
             write_input(
                 &d,
-                self.msg.obs(a),
+                msgs[at].obs(a),
                 a,
                 ep.last.map(|l| l[a]),
                 &mut self.x[a * inp..(a + 1) * inp],
@@ -224,7 +225,7 @@ impl EnvRunner {
             .env
             .step(actions)
             .expect("masked actions are in range and the episode is running");
-        let m = &mut *self.msg;
+        let m = &mut msgs[at];
         m.policy_version = policy.version();
         m.lambda_version = ep.lambda_version;
         for (dst, &a) in m.actions.iter_mut().zip(&actions) {
@@ -238,18 +239,17 @@ impl EnvRunner {
         m.set_flag(flags::TERMINATED, out.terminated);
         m.set_flag(flags::TRUNCATED, out.truncated);
         m.set_flag(flags::SUCCESS, out.success);
-        send(m)?;
         ep.acc.push(out.jfi, out.active());
         ep.ret += out.reward;
         ep.outcomes.push(out);
         ep.last = Some(actions);
         if !out.done() {
-            return Ok(None);
+            return None;
         }
         // The closing message: the observation after the final round, for bootstrapping.
         let (policy_version, lambda_version) = (policy.version(), ep.lambda_version);
-        self.observe(actor_id, ep_id);
-        let m = &mut *self.msg;
+        let at = self.observe(actor_id, ep_id, msgs);
+        let m = &mut msgs[at];
         m.policy_version = policy_version;
         m.lambda_version = lambda_version;
         m.jfi = out.jfi;
@@ -259,7 +259,6 @@ impl EnvRunner {
         m.set_flag(flags::TERMINATED, out.terminated);
         m.set_flag(flags::TRUNCATED, out.truncated);
         m.set_flag(flags::SUCCESS, out.success);
-        send(m)?;
         let ep = self.episode.take().expect("an episode in progress");
         let length = ep.outcomes.len() as u32;
         let summary = ep.acc.finish(
@@ -271,10 +270,10 @@ impl EnvRunner {
             length,
             ep.lambda_version,
         );
-        Ok(Some(Ended {
+        Some(Ended {
             summary,
             outcomes: ep.outcomes,
-        }))
+        })
     }
 }
 
@@ -392,7 +391,7 @@ pub fn run(
     let dims = envs[0].dims();
     let node = shm::create_node(&shm::actor_node_name(&opts.shm.prefix, opts.actor_id))
         .context("iceoryx2 node")?;
-    // A round stages up to two messages per environment (a step and an episode's last).
+    // A round holds up to two messages per environment (a step and an episode's last).
     let max_batch = (2 * envs.len()).min(shm::MAX_BATCH);
     let mut publisher =
         TransitionPublisher::open(&node, &opts.shm, opts.actor_id, max_batch, stop.clone())
@@ -429,15 +428,17 @@ pub fn run(
     let (mut finished, mut open) = (0u64, 0u64);
     let quota_left =
         |finished: u64, open: u64| opts.max_episodes.is_none_or(|n| finished + open < n);
-    // Episodes whose last message is staged: they count as finished once it is published.
+    // Episodes whose last message is in this round: finished once the round is published.
     let mut ended_now: Vec<Ended> = Vec::with_capacity(envs.len());
+    // The round's messages, written in place by the environments (two each at most).
+    let mut round: Vec<Transition> = Vec::with_capacity(2 * envs.len());
     'outer: while !stop.is_requested() {
         if !quota_left(finished, 0) {
             break;
         }
         r.poll_policy()?;
-        // One round: every environment plays one step, its messages are staged …
-        let mut delivered_nowhere = false;
+        // One round: every environment plays one step and writes its messages …
+        round.clear();
         for env in envs.iter_mut() {
             if !env.in_episode() {
                 if !quota_left(finished, open) {
@@ -453,25 +454,17 @@ pub fn run(
                 next_id += 1;
                 open += 1;
             }
-            let ended = env.step(opts.actor_id, |m| {
-                // A full batch goes out at once (more than MAX_BATCH / 2 environments).
-                delivered_nowhere |= publisher.push(m)? == Some(0);
-                Ok::<_, ShmError>(())
-            });
-            match ended {
-                Ok(e) => ended_now.extend(e),
-                Err(ShmError::Stopped) => break 'outer,
-                Err(e) => return Err(e).context("publishing a transition"),
-            }
+            ended_now.extend(env.step(opts.actor_id, &mut round));
             r.steps += 1;
             stats.steps.store(r.steps, Ordering::Relaxed);
         }
-        // … and published together before anything else (no message waits past its round).
-        match publisher.flush() {
-            Ok(n) => delivered_nowhere |= n == Some(0),
+        // … and they are published together before anything else (no message waits past its
+        // round), as one sample or, with more than MAX_BATCH / 2 environments, several.
+        let delivered_nowhere = match publisher.send_batch(&round) {
+            Ok(n) => n == Some(0),
             Err(ShmError::Stopped) => break 'outer,
             Err(e) => return Err(e).context("publishing a round of transitions"),
-        }
+        };
         if delivered_nowhere {
             // The learner is gone: what is being played now can never be trained on.
             ended_now.clear();
@@ -576,13 +569,7 @@ mod tests {
     fn play(runner: &mut EnvRunner, actor: u32) -> (Ended, Vec<Transition>) {
         let mut msgs = Vec::new();
         loop {
-            let ended = runner
-                .step(actor, |m| {
-                    msgs.push(*m);
-                    Ok::<_, ()>(())
-                })
-                .unwrap();
-            if let Some(e) = ended {
+            if let Some(e) = runner.step(actor, &mut msgs) {
                 return (e, msgs);
             }
         }

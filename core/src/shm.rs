@@ -11,16 +11,25 @@
 //! # Batches
 //!
 //! A sample of the transition service is a slice of 1..=[`MAX_BATCH`] [`Transition`]s, each
-//! a whole, separately validated message. An actor stages the messages of one round of its
-//! environments ([`TransitionPublisher::push`]) and publishes them together
-//! ([`TransitionPublisher::flush`]) before it does anything else, so batching delays no
+//! a whole, separately validated message. An actor writes the messages of one round of its
+//! environments into one buffer and publishes them together
+//! ([`TransitionPublisher::send_batch`]) before it does anything else, so batching delays no
 //! message past the round that produced it. The reason is cost: every iceoryx2 sample moves
 //! the cache lines of two lock-free queues (submission and completion; their read and write
 //! positions share a line) between the two cores, about 0.7 µs per sample on the project's
-//! VM: about 1.0 M transitions/s one per sample, 3.5–3.7 M/s eight or sixteen per sample,
-//! where the subscriber's copy out of shared memory and its validation are the limit
-//! (`cargo bench -p fairgne-actor --bench transport`). With one environment a round is one
-//! message (two at an episode's end) and a sample carries just that.
+//! VM: about 1.0–1.2 M transitions/s one per sample, 4.4–5.1 M/s eight or sixteen per
+//! sample (`cargo bench -p fairgne-actor --bench transport`). With one environment a round
+//! is one message (two at an episode's end) and a sample carries just that.
+//!
+//! At eight or more per sample the cost is the message bytes crossing between the cores:
+//! the publisher copies a round once, from the actor's buffer into the loaned sample, and
+//! the subscriber, while it copies one message out and validates it, prefetches the next
+//! ([`Transition::prefetch`]) so that its loads from the publisher's cache overlap the work.
+//! Before both (a staging copy on the publisher, no prefetch) it was 3.7–4.2 M/s, and
+//! either change alone gained nothing, the other side being the limit. Now the publisher's
+//! copy, whose stores must take each line back from the subscriber's cache, is the limit,
+//! with iceoryx2's bookkeeping; a bare two-thread ring doing the same copies reaches
+//! 6.4–7.3 M/s on the same VM (the bench's `ring` column).
 //!
 //! # Why a handshake
 //!
@@ -423,8 +432,6 @@ pub struct TransitionPublisher {
     stop: StopFlag,
     retry: Duration,
     actor_id: u32,
-    /// Pushed and not yet published; never more than `max_batch`.
-    staged: Vec<Transition>,
     max_batch: usize,
     sent: u64,
     undelivered: u64,
@@ -476,7 +483,6 @@ impl TransitionPublisher {
             stop,
             retry: Duration::from_millis(cfg.hello_retry_ms),
             actor_id,
-            staged: Vec::with_capacity(max_batch),
             max_batch,
             sent: 0,
             undelivered: 0,
@@ -529,52 +535,27 @@ impl TransitionPublisher {
         }
     }
 
-    /// Publishes one transition alone: [`push`](Self::push) then [`flush`](Self::flush)
-    /// (with nothing staged, straight into shared memory). Returns to how many subscribers it
-    /// went.
+    /// Publishes one transition as a sample of its own; returns to how many subscribers it
+    /// went (see [`send_batch`](Self::send_batch)).
     pub fn send(&mut self, msg: &Transition) -> Result<usize, ShmError> {
-        if self.staged.is_empty() {
-            return self.publish(std::slice::from_ref(msg));
-        }
-        match self.push(msg)? {
-            Some(n) => Ok(n),                       // that filled the batch
-            None => Ok(self.flush()?.unwrap_or(0)), // never `None`: `msg` is staged
-        }
+        self.publish(std::slice::from_ref(msg))
     }
 
-    /// Stages a transition for the next [`flush`](Self::flush); once `max_batch` are staged
-    /// it flushes them itself and returns what that flush returned.
-    pub fn push(&mut self, msg: &Transition) -> Result<Option<usize>, ShmError> {
-        if self.max_batch == 1 {
-            return self.publish(std::slice::from_ref(msg)).map(Some);
+    /// Publishes `msgs`, in order, as samples of up to `max_batch` transitions, each copied
+    /// once, straight into shared memory (an actor hands over one round of its environments
+    /// this way), and returns to how many subscribers the samples went, the fewest of them
+    /// (`None`: `msgs` was empty). Blocks while a connected subscriber's buffer is full
+    /// (backpressure) until it drains, the subscriber's node is cleaned up as dead, or `stop`
+    /// ([`ShmError::Stopped`]). `Some(0)` means no learner is connected: the transitions are
+    /// gone (the learner discards the rest of an episode whose start it missed). On an error
+    /// the samples before the failing one have gone out.
+    pub fn send_batch(&mut self, msgs: &[Transition]) -> Result<Option<usize>, ShmError> {
+        let mut fewest = None;
+        for chunk in msgs.chunks(self.max_batch) {
+            let n = self.publish(chunk)?;
+            fewest = Some(fewest.map_or(n, |f: usize| f.min(n)));
         }
-        self.staged.push(*msg);
-        if self.staged.len() >= self.max_batch {
-            return self.flush();
-        }
-        Ok(None)
-    }
-
-    /// Publishes the staged transitions as one sample, in the order they were pushed, and
-    /// returns to how many subscribers it went (`None`: nothing was staged). Blocks while a
-    /// connected subscriber's buffer is full (backpressure) until it drains, the subscriber's
-    /// node is cleaned up as dead, or `stop` ([`ShmError::Stopped`]). `Some(0)` means no
-    /// learner is connected: the batch is gone (the learner discards the rest of an episode
-    /// whose start it missed). The staged transitions are dropped whatever the outcome.
-    pub fn flush(&mut self) -> Result<Option<usize>, ShmError> {
-        if self.staged.is_empty() {
-            return Ok(None);
-        }
-        let staged = std::mem::take(&mut self.staged);
-        let result = self.publish(&staged);
-        self.staged = staged;
-        self.staged.clear();
-        result.map(Some)
-    }
-
-    /// How many transitions are staged.
-    pub fn staged(&self) -> usize {
-        self.staged.len()
+        Ok(fewest)
     }
 
     fn publish(&mut self, msgs: &[Transition]) -> Result<usize, ShmError> {
@@ -713,7 +694,13 @@ impl TransitionSubscriber {
                 });
                 continue;
             }
-            for msg in sample.payload() {
+            let payload = sample.payload();
+            for (i, msg) in payload.iter().enumerate() {
+                // The next message's lines start on their way from the publisher's core
+                // while this one is copied and checked (see "Batches").
+                if let Some(next) = payload.get(i + 1) {
+                    next.prefetch();
+                }
                 // SAFETY: `Transition` is plain old data and any bit pattern is a valid value;
                 // one copy out of shared memory into the box (so the publisher cannot change
                 // it after validation).

@@ -402,6 +402,23 @@ impl Transition {
         )
     }
 
+    /// Asks the CPU to start loading this message's cache lines: a hint, with no effect on
+    /// any value (and none at all off x86-64). A reader of a batch calls it on the next
+    /// message while it works on the current one, so the loads from another core's cache
+    /// overlap that work instead of waiting for it.
+    #[inline]
+    pub fn prefetch(&self) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+            let p = std::ptr::from_ref(self).cast::<i8>();
+            for off in (0..size_of::<Self>()).step_by(64) {
+                // SAFETY: `p + off` stays inside `self`, and a prefetch never faults.
+                unsafe { _mm_prefetch::<_MM_HINT_T0>(p.add(off)) };
+            }
+        }
+    }
+
     /// Agent `agent`'s observation (the first `obs_dim` entries).
     pub fn obs(&self, agent: usize) -> &[f32] {
         &self.obs[agent][..self.dims().0]

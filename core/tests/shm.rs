@@ -133,22 +133,20 @@ fn child_entry() {
             let mut publisher =
                 TransitionPublisher::open(&node, &cfg, 3, 5, StopFlag::new()).unwrap();
             publisher.handshake(DIMS, |_| {}).unwrap();
-            // Batches of every size from 1 to 5: a send alone (after what is staged), pushes
-            // that go out when 5 are staged, and explicit flushes.
-            for k in 0..n {
-                let m = message(3, k);
-                match k % 13 {
-                    0 => assert_eq!(publisher.send(&m).unwrap(), 1),
-                    12 => {
-                        publisher.push(&m).unwrap();
-                        publisher.flush().unwrap();
-                    }
-                    _ => {
-                        publisher.push(&m).unwrap();
-                    }
+            // Sends alone and rounds of 2 to 7 (5 + 2 in two samples: max_batch is 5).
+            let mut k = 0;
+            for size in (1..=7).cycle() {
+                if k >= n {
+                    break;
                 }
+                let round: Vec<_> = (k..n.min(k + size)).map(|k| message(3, k)).collect();
+                if size == 1 {
+                    assert_eq!(publisher.send(&round[0]).unwrap(), 1);
+                } else {
+                    assert_eq!(publisher.send_batch(&round).unwrap(), Some(1));
+                }
+                k += round.len() as u64;
             }
-            publisher.flush().unwrap();
             let (sent, undelivered) = publisher.counts();
             println!("counts {sent} {undelivered}");
         }
@@ -198,7 +196,7 @@ fn lossless_stream_between_processes_under_backpressure() {
 }
 
 #[test]
-fn batches_keep_order_and_go_out_when_full_or_flushed() {
+fn batches_keep_order_and_split_at_max_batch() {
     let cfg = config("batch", 16);
     let node = shm::create_node("fairgne-test-batch").unwrap();
     let mut subscriber = TransitionSubscriber::open(&node, &cfg, DIMS).unwrap();
@@ -218,39 +216,36 @@ fn batches_keep_order_and_go_out_when_full_or_flushed() {
     // One thread: the subscriber's first poll attaches it (what the handshake proves).
     subscriber.poll(usize::MAX, |_| {}).unwrap();
     let mut got = Vec::new();
-    assert_eq!(publisher.push(&message(2, 0)).unwrap(), None);
-    assert_eq!(publisher.push(&message(2, 1)).unwrap(), None);
-    assert_eq!(publisher.staged(), 2);
-    assert_eq!(
-        subscriber.poll(100, |m| got.push(*m)).unwrap().transitions,
-        0,
-        "staged only"
-    );
-    // The third fills the batch: all three go out.
-    assert_eq!(publisher.push(&message(2, 2)).unwrap(), Some(1));
-    assert_eq!(publisher.staged(), 0);
-    assert_eq!(publisher.flush().unwrap(), None, "nothing staged");
-    // A send goes out after what is staged, in the same sample.
-    assert_eq!(publisher.push(&message(2, 3)).unwrap(), None);
-    assert_eq!(publisher.send(&message(2, 4)).unwrap(), 1);
-    // Two samples: the batch of three, and the staged one with the send.
+    assert_eq!(publisher.send_batch(&[]).unwrap(), None, "nothing to send");
+    assert_eq!(publisher.counts(), (0, 0));
+    // Two: one sample.
+    let round: Vec<_> = (0..2).map(|k| message(2, k)).collect();
+    assert_eq!(publisher.send_batch(&round).unwrap(), Some(1));
     assert_eq!(
         subscriber.poll(100, |m| got.push(*m)).unwrap(),
         shm::Polled {
-            samples: 2,
-            transitions: 5
+            samples: 1,
+            transitions: 2
         }
     );
-    // A send that fills the batch reports that batch's delivery.
-    publisher.push(&message(2, 5)).unwrap();
-    publisher.push(&message(2, 6)).unwrap();
-    assert_eq!(publisher.send(&message(2, 7)).unwrap(), 1);
+    // Seven with a max_batch of 3: samples of 3, 3 and 1, in order; then a send alone.
+    let round: Vec<_> = (2..9).map(|k| message(2, k)).collect();
+    assert_eq!(publisher.send_batch(&round).unwrap(), Some(1));
+    assert_eq!(publisher.send(&message(2, 9)).unwrap(), 1);
     assert_eq!(
-        subscriber.poll(100, |m| got.push(*m)).unwrap().transitions,
-        3
+        subscriber.poll(100, |m| got.push(*m)).unwrap(),
+        shm::Polled {
+            samples: 4,
+            transitions: 8
+        }
     );
-    assert_eq!(got, (0..8).map(|k| message(2, k)).collect::<Vec<_>>());
-    assert_eq!(publisher.counts(), (8, 0));
+    assert_eq!(got, (0..10).map(|k| message(2, k)).collect::<Vec<_>>());
+    assert_eq!(publisher.counts(), (10, 0));
+    // With nobody subscribed, every sample goes nowhere, and says so.
+    drop(subscriber);
+    let round: Vec<_> = (10..14).map(|k| message(2, k)).collect();
+    assert_eq!(publisher.send_batch(&round).unwrap(), Some(0));
+    assert_eq!(publisher.counts(), (14, 4));
 }
 
 #[test]

@@ -728,15 +728,10 @@ fn garbage_publisher(
             // An episode that starts and never ends (discarded on timeout, never trained).
             batch.push(valid(0, 1_000_000 + k));
             // The garbage goes out in batches, between valid messages, as an actor's would.
-            for m in &batch {
-                if publisher.push(m).is_err() {
-                    return sent;
-                }
-                sent += 1;
-            }
-            if publisher.flush().is_err() {
+            if publisher.send_batch(&batch).is_err() {
                 return sent;
             }
+            sent += batch.len() as u64;
             std::thread::sleep(Duration::from_millis(2));
         }
         sent
