@@ -278,27 +278,36 @@ impl Recorder {
         }
     }
 
-    fn line(mut self) -> String {
+    fn measured(mut self) -> Measured {
         self.lat.sort_unstable();
         let n = self.lat.len();
-        let count = self.count;
+        let count = self.count as u64;
         let timed = match self.timing {
-            Timing::Throughput => count - warmup(self.expect).min(count),
+            Timing::Throughput => count - (warmup(self.expect) as u64).min(count),
             Timing::Latency => count,
         };
         let pick = |q: usize| {
             self.lat
                 .get((n * q / 100).min(n.saturating_sub(1)))
                 .copied()
+                .unwrap_or(0)
         };
-        format!(
-            "result {} {} {} {} {} {}",
+        Measured {
             count,
             timed,
-            self.first_send,
-            self.last_recv,
-            pick(50).unwrap_or(0),
-            pick(99).unwrap_or(0)
+            first_send_ns: self.first_send,
+            last_recv_ns: self.last_recv,
+            p50_ns: pick(50),
+            p99_ns: pick(99),
+        }
+    }
+
+    /// What the receiver child prints; [`parse_result`] reads it back.
+    fn line(self) -> String {
+        let m = self.measured();
+        format!(
+            "result {} {} {} {} {} {}",
+            m.count, m.timed, m.first_send_ns, m.last_recv_ns, m.p50_ns, m.p99_ns
         )
     }
 }
@@ -594,18 +603,18 @@ fn messages<'a>(
         return &msgs[j..j + k];
     }
     buf.clear();
-    buf.extend((i..i + k).map(|x| {
-        let m = msgs[x % msgs.len()];
-        if timing.stamps(x, n) {
-            Transition {
-                episode_id: now_ns(),
-                ..m
-            }
-        } else {
-            m
-        }
-    }));
+    buf.extend((i..i + k).map(|x| message(msgs, x, n, timing)));
     buf
+}
+
+/// Message `i` of a run of `n` that cycles through `msgs`, with its send time if `timing`
+/// stamps it.
+fn message(msgs: &[Transition], i: usize, n: usize, timing: Timing) -> Transition {
+    let mut m = msgs[i % msgs.len()];
+    if timing.stamps(i, n) {
+        m.episode_id = now_ns();
+    }
+    m
 }
 
 /// The same copy out, validation and bookkeeping as the iceoryx2 receiver, over a bare
@@ -676,7 +685,7 @@ fn ring_run(msgs: &[Transition], n: usize, batch: usize) -> Result<Measured> {
         ring.tail.0.store(s as u64 + 1, Ordering::Release);
     }
     producer.join().expect("producer thread");
-    parse_result(rec.line().trim_start_matches("result "))
+    Ok(rec.measured())
 }
 
 /// `batch` = 1: every transition its own stream message (`Stream`); more: `batch` to a
@@ -710,10 +719,7 @@ fn grpc_run(
                 if let Some(r) = rate {
                     pace(start + Duration::from_secs_f64(i as f64 / r));
                 }
-                let mut m = msgs[i % msgs.len()];
-                if timing.stamps(i, n) {
-                    m.episode_id = now_ns();
-                }
+                let m = message(&msgs, i, n, timing);
                 let sent = if batch == 1 {
                     tx1.blocking_send(to_msg(&m)).is_ok()
                 } else {

@@ -383,7 +383,6 @@ pub fn scrape(addr: SocketAddr) -> anyhow::Result<std::collections::HashMap<Stri
     Ok(m)
 }
 
-/// One JSON object per line.
 /// The number after the word `name` in a service's summary line (`… invalid 3 …`).
 pub fn summary_field(line: &str, name: &str) -> u64 {
     line.split_whitespace()
@@ -393,6 +392,7 @@ pub fn summary_field(line: &str, name: &str) -> u64 {
         .unwrap_or_else(|| panic!("no number after {name:?} in {line:?}"))
 }
 
+/// One JSON object per line.
 pub fn read_jsonl(path: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path)
         .unwrap_or_default()
