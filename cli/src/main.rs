@@ -5,7 +5,9 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod env_cmd;
+mod experiment;
 mod launch;
+mod report;
 mod train;
 
 #[derive(Debug, Parser)]
@@ -25,6 +27,8 @@ enum Command {
     Env(env_cmd::EnvArgs),
     /// Train a team (Fair-GNE by default).
     Train(train::TrainArgs),
+    /// Run a grid of configs × seeds (resumable): experiments/paper-table1.toml, …
+    Experiment(experiment::ExperimentArgs),
 }
 
 fn main() -> ExitCode {
@@ -32,6 +36,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Env(args) => env_cmd::run(args),
         Command::Train(args) => train::run(args),
+        Command::Experiment(args) => experiment::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

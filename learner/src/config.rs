@@ -56,8 +56,10 @@ pub struct QmixConfig {
     pub epsilon_finish: f64,
     /// Env steps over which ε falls linearly from start to finish.
     pub epsilon_anneal_time: u64,
-    /// Treat a truncated episode's last step as terminal (EPyMARL's gym wrapper
-    /// does); the default bootstraps through truncation.
+    /// Treat a truncated episode's last step as terminal: the 50-round time limit
+    /// ends the return, as in the code the paper ran (MARLHospital's EPyMARL
+    /// wrapper reports no `episode_limit` flag). `false` bootstraps through the
+    /// limit, where Fair-GNE's bonus λ(F − τ) makes never finishing pay (it stalls).
     pub truncation_as_terminal: bool,
     /// Threads for one update (1 or 2; results are identical).
     pub threads: usize,
@@ -83,7 +85,7 @@ impl Default for QmixConfig {
             epsilon_start: 1.0,
             epsilon_finish: 0.05,
             epsilon_anneal_time: 50_000,
-            truncation_as_terminal: false,
+            truncation_as_terminal: true,
             threads: 2,
         }
     }

@@ -25,6 +25,8 @@ pub struct Played {
     pub len: u32,
     pub success: bool,
     pub final_jfi: f64,
+    /// The per-agent workloads w_T at the end of the episode.
+    pub workloads: [u32; N_AGENTS],
 }
 
 /// Acting buffers: one agent network unroll for the three agents.
@@ -109,6 +111,7 @@ impl Actor {
                     len,
                     success: out.success,
                     final_jfi: out.jfi,
+                    workloads: out.workloads,
                 };
             }
         }
@@ -178,6 +181,35 @@ pub struct EvalMetrics {
     pub updates_per_s: f64,
     pub env_steps_per_s: f64,
     pub wall_s: f64,
+    /// Mean final workload w_T of each agent over the evaluation episodes
+    /// (who does the work).
+    #[serde(default)]
+    pub workloads: [f64; N_AGENTS],
+    /// Every evaluation episode, so any metric (KKT at another ε, say) can be
+    /// recomputed later; λ was `lambda_now` for all of them.
+    #[serde(default)]
+    pub eval: EvalEpisodes,
+}
+
+/// The evaluation episodes of one evaluation, column by column.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct EvalEpisodes {
+    pub final_jfi: Vec<f64>,
+    pub success: Vec<bool>,
+    pub length: Vec<u32>,
+    #[serde(rename = "return")]
+    pub ret: Vec<f64>,
+    pub workloads: Vec<[u32; N_AGENTS]>,
+}
+
+impl EvalEpisodes {
+    fn push(&mut self, p: &Played) {
+        self.final_jfi.push(p.final_jfi);
+        self.success.push(p.success);
+        self.length.push(p.len);
+        self.ret.push(p.ret);
+        self.workloads.push(p.workloads);
+    }
 }
 
 impl EvalMetrics {
@@ -449,6 +481,8 @@ impl Trainer {
         let agent_len = self.learner.layout.agent.len();
         let (mut succ, mut jfi, mut ret, mut len, mut csat, mut kkt) =
             (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut episodes = EvalEpisodes::default();
+        let mut workloads = [0.0; N_AGENTS];
         for _ in 0..n {
             let p = self.actor.play(
                 &mut self.eval_env,
@@ -465,6 +499,10 @@ impl Trainer {
             len += p.len as f64;
             csat += (p.final_jfi >= tau) as u8 as f64;
             kkt += (lambda_now * (tau - p.final_jfi).abs() <= kkt_eps) as u8 as f64;
+            for (sum, &w) in workloads.iter_mut().zip(&p.workloads) {
+                *sum += w as f64;
+            }
+            episodes.push(&p);
         }
         let nf = n as f64;
         let wall = self.wall_s();
@@ -500,6 +538,8 @@ impl Trainer {
             updates_per_s: w.updates as f64 / dt,
             env_steps_per_s: (self.progress.t_env - w.t_env_start) as f64 / dt,
             wall_s: wall,
+            workloads: workloads.map(|w| w / nf),
+            eval: episodes,
         };
         self.window = Window {
             t_env_start: self.progress.t_env,

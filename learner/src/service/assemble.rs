@@ -206,6 +206,7 @@ impl Assembler {
                 len: ep.len as u32,
                 success: p.success,
                 final_jfi: *ep.jfi.last().expect("an ended episode has a round"),
+                workloads: m.workloads,
             };
             done.push(Completed {
                 actor_id: key.0,

@@ -1,0 +1,690 @@
+//! `fairgne experiment GRID.toml`: a grid of configs × seeds, run N at a time, resumable.
+//!
+//! Layout of `--out DIR` (default `runs/experiments/<grid name>`):
+//! `grid.toml` (the grid as given), `configs/<row>.toml` (each row's resolved config),
+//! `<row>/s<seed>/` (an ordinary run folder, plus `experiment.log` with the run's stderr
+//! and `DONE` once it finished). A run with `DONE` is never redone; one with a checkpoint
+//! resumes from it (`fairgne train --resume`); one without is started afresh. Every run
+//! is a child `fairgne train` process that dies with this one (PR_SET_PDEATHSIG), so the
+//! command can be killed at any time and rerun.
+
+use std::collections::BTreeSet;
+use std::io::{IsTerminal as _, Write as _};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, bail};
+use fairgne_learner::config::{TrainConfig, builtin};
+use fairgne_learner::run::{CHECKPOINT, METRICS};
+use fairgne_learner::trainer::EvalMetrics;
+use serde::{Deserialize, Serialize};
+
+/// Marker written into a run folder once its `fairgne train` exited 0.
+pub const DONE: &str = "DONE";
+
+#[derive(Debug, clap::Args)]
+pub struct ExperimentArgs {
+    /// The grid file (see experiments/*.toml).
+    grid: PathBuf,
+    /// Runs at a time; with 2 or more, each run uses one thread (`--threads 1`).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+    jobs: u32,
+    /// in-process (one process per run) or distributed (coordinator, learner, actors).
+    #[arg(long, value_enum)]
+    mode: Option<Mode>,
+    /// Where the grid's runs go (default runs/experiments/<grid name>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Override every row's t_max (env steps).
+    #[arg(long)]
+    t_max: Option<u64>,
+    /// Only the progress summary at the end, no progress line.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    InProcess,
+    Distributed,
+}
+
+/// A grid file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Grid {
+    /// The grid's name (default: the file's stem); names the default output folder.
+    pub name: Option<String>,
+    /// Seeds of every row (a row may name its own).
+    pub seeds: Vec<u64>,
+    /// Env steps of every run (default: each config's run.t_max).
+    pub t_max: Option<u64>,
+    #[serde(default)]
+    pub mode: Option<Mode>,
+    /// `[[row]]` tables.
+    pub row: Vec<Row>,
+}
+
+/// One row: a config and what is changed in it.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Row {
+    /// Folder name and key of the row in the report.
+    pub name: String,
+    /// What the report calls it (default: `name`).
+    pub label: Option<String>,
+    /// A built-in config name, or a TOML file (relative to the grid file).
+    pub config: String,
+    /// Overrides, merged key by key into the config (`set.dual.tau = 0.5`).
+    #[serde(default)]
+    pub set: toml::Table,
+    pub seeds: Option<Vec<u64>>,
+    pub t_max: Option<u64>,
+    /// The row of the paper's Table 1 to set beside this one (`experiments/paper-table1.csv`).
+    pub paper: Option<String>,
+}
+
+impl Row {
+    pub fn label(&self) -> &str {
+        self.label.as_deref().unwrap_or(&self.name)
+    }
+}
+
+/// A grid with every row's config resolved.
+#[derive(Debug, Clone)]
+pub struct Resolved {
+    pub name: String,
+    pub mode: Mode,
+    pub rows: Vec<(Row, TrainConfig)>,
+}
+
+/// A folder-safe name: letters, digits, `.`, `_`, `-`.
+fn check_name(key: &str, name: &str) -> anyhow::Result<()> {
+    let ok = !name.is_empty()
+        && name != "."
+        && name != ".."
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'));
+    if !ok {
+        bail!("`{key}` must be letters, digits, '.', '_' or '-', got {name:?}");
+    }
+    Ok(())
+}
+
+fn merge(base: &mut toml::Table, over: &toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            _ => {
+                base.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+fn config_text(spec: &str, grid_dir: &Path) -> anyhow::Result<String> {
+    if spec.ends_with(".toml") || spec.contains('/') {
+        let path = grid_dir.join(spec);
+        return std::fs::read_to_string(&path)
+            .with_context(|| format!("reading config {}", path.display()));
+    }
+    Ok(builtin(spec)?.to_string())
+}
+
+/// Reads and checks a grid file: every row's config resolved and validated.
+pub fn load(path: &Path) -> anyhow::Result<Resolved> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let grid: Grid = toml::from_str(&text).with_context(|| format!("grid {}", path.display()))?;
+    resolve(grid, path).with_context(|| format!("grid {}", path.display()))
+}
+
+fn resolve(grid: Grid, path: &Path) -> anyhow::Result<Resolved> {
+    let name = match &grid.name {
+        Some(n) => n.clone(),
+        None => path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "grid".into()),
+    };
+    check_name("name", &name)?;
+    if grid.row.is_empty() {
+        bail!("`row`: a grid needs at least one [[row]]");
+    }
+    let grid_dir = path.parent().unwrap_or(Path::new("."));
+    let mut seen = BTreeSet::new();
+    let mut rows = Vec::new();
+    for (i, mut row) in grid.row.into_iter().enumerate() {
+        let key = format!("row[{i}]");
+        check_name(&format!("{key}.name"), &row.name)?;
+        if !seen.insert(row.name.clone()) {
+            bail!("`{key}.name`: row `{}` appears twice", row.name);
+        }
+        let seeds = row.seeds.clone().unwrap_or_else(|| grid.seeds.clone());
+        if seeds.is_empty() {
+            bail!("`{key}.seeds` (or the grid's `seeds`): at least one seed is needed");
+        }
+        if seeds.iter().collect::<BTreeSet<_>>().len() != seeds.len() {
+            bail!("`{key}.seeds`: a seed appears twice in {seeds:?}");
+        }
+        row.seeds = Some(seeds);
+        let text = config_text(&row.config, grid_dir)
+            .with_context(|| format!("`{key}.config` ({})", row.name))?;
+        let mut table: toml::Table = toml::from_str(&text)
+            .with_context(|| format!("`{key}.config` {}: invalid TOML", row.config))?;
+        merge(&mut table, &row.set);
+        let merged = toml::to_string(&table).expect("a TOML table serialises");
+        let mut cfg = TrainConfig::from_toml(&merged)
+            .with_context(|| format!("`{key}` ({}): config {} with `set`", row.name, row.config))?;
+        if let Some(t) = row.t_max.or(grid.t_max) {
+            cfg.run.t_max = t;
+        }
+        cfg.validate()
+            .with_context(|| format!("`{key}` ({})", row.name))?;
+        if let Some(p) = &row.paper {
+            crate::report::paper_row(p).with_context(|| format!("`{key}.paper`"))?;
+        }
+        rows.push((row, cfg));
+    }
+    Ok(Resolved {
+        name,
+        mode: grid.mode.unwrap_or(Mode::InProcess),
+        rows,
+    })
+}
+
+/// One run of the grid.
+#[derive(Debug, Clone)]
+struct Job {
+    row: String,
+    seed: u64,
+    dir: PathBuf,
+    config: PathBuf,
+    t_max: u64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum RunState {
+    Done,
+    Resumable,
+    Fresh,
+}
+
+fn run_state(dir: &Path) -> RunState {
+    if dir.join(DONE).exists() {
+        RunState::Done
+    } else if dir.join(CHECKPOINT).exists() {
+        RunState::Resumable
+    } else {
+        RunState::Fresh
+    }
+}
+
+/// The last evaluation written into a run folder, if any.
+pub fn last_eval(dir: &Path) -> Option<EvalMetrics> {
+    let text = std::fs::read_to_string(dir.join(METRICS)).ok()?;
+    let line = text.lines().rev().find(|l| !l.trim().is_empty())?;
+    serde_json::from_str(line).ok()
+}
+
+/// Writes `grid.toml` and the rows' resolved configs; refuses an output folder whose runs
+/// were made with other configs.
+fn prepare(grid: &Resolved, grid_path: &Path, out: &Path) -> anyhow::Result<Vec<Job>> {
+    let configs = out.join("configs");
+    std::fs::create_dir_all(&configs).with_context(|| format!("creating {}", configs.display()))?;
+    std::fs::copy(grid_path, out.join("grid.toml"))
+        .with_context(|| format!("copying the grid into {}", out.display()))?;
+    let mut jobs = Vec::new();
+    for (row, cfg) in &grid.rows {
+        let config = configs.join(format!("{}.toml", row.name));
+        let text = cfg.to_toml();
+        if let Ok(old) = std::fs::read_to_string(&config)
+            && TrainConfig::from_toml(&old).ok().as_ref() != Some(cfg)
+            && std::fs::read_dir(out.join(&row.name)).is_ok_and(|mut d| d.next().is_some())
+        {
+            bail!(
+                "row `{}` in {} was run with another config ({}); use another --out or remove that row's folder",
+                row.name,
+                out.display(),
+                config.display()
+            );
+        }
+        std::fs::write(&config, text).with_context(|| format!("writing {}", config.display()))?;
+    }
+    // Seed-major order: an interrupted grid has every row at its first seeds.
+    let most = grid
+        .rows
+        .iter()
+        .map(|(r, _)| r.seeds.as_ref().map_or(0, Vec::len))
+        .max();
+    for k in 0..most.unwrap_or(0) {
+        for (row, cfg) in &grid.rows {
+            let Some(&seed) = row.seeds.as_deref().unwrap_or_default().get(k) else {
+                continue;
+            };
+            jobs.push(Job {
+                row: row.name.clone(),
+                seed,
+                dir: out.join(&row.name).join(format!("s{seed}")),
+                config: configs.join(format!("{}.toml", row.name)),
+                t_max: cfg.run.t_max,
+            });
+        }
+    }
+    Ok(jobs)
+}
+
+fn spawn(job: &Job, mode: Mode, threads: Option<usize>) -> anyhow::Result<Child> {
+    let exe = std::env::current_exe().context("locating the fairgne executable")?;
+    let state = run_state(&job.dir);
+    if state == RunState::Fresh && job.dir.exists() {
+        // Interrupted before its first checkpoint: nothing to resume from.
+        std::fs::remove_dir_all(&job.dir)
+            .with_context(|| format!("clearing {}", job.dir.display()))?;
+    }
+    std::fs::create_dir_all(&job.dir).with_context(|| format!("creating {}", job.dir.display()))?;
+    let log_path = job.dir.join("experiment.log");
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
+    let mut cmd = Command::new(exe);
+    cmd.arg("train")
+        .arg("--config")
+        .arg(&job.config)
+        .arg("--seed")
+        .arg(job.seed.to_string())
+        .arg("--t-max")
+        .arg(job.t_max.to_string())
+        .arg("--run-dir")
+        .arg(&job.dir)
+        .arg("--quiet");
+    if mode == Mode::InProcess {
+        cmd.arg("--in-process");
+    }
+    if state == RunState::Resumable {
+        cmd.arg("--resume");
+    }
+    if let Some(t) = threads {
+        cmd.arg("--threads").arg(t.to_string());
+    }
+    cmd.stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::from(log));
+    die_with_parent(&mut cmd);
+    cmd.spawn()
+        .with_context(|| format!("starting the run {}", job.dir.display()))
+}
+
+#[cfg(target_os = "linux")]
+fn die_with_parent(cmd: &mut Command) {
+    use std::os::unix::process::CommandExt as _;
+    // SAFETY: prctl(2) is async-signal-safe; nothing else runs between fork and exec.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn die_with_parent(_cmd: &mut Command) {}
+
+struct Running {
+    job: Job,
+    child: Child,
+    started: Instant,
+    steps_at_start: u64,
+}
+
+/// The grid's progress, printed on one line.
+struct Progress {
+    total: usize,
+    done: usize,
+    failed: Vec<String>,
+    left_steps: u64,
+    steps_this_session: u64,
+    started: Instant,
+    last_print: Instant,
+    tty: bool,
+    quiet: bool,
+}
+
+impl Progress {
+    fn line(&self, running: &[Running]) -> String {
+        let live: u64 = running
+            .iter()
+            .map(|r| {
+                last_eval(&r.job.dir).map_or(0, |m| m.env_steps.saturating_sub(r.steps_at_start))
+            })
+            .sum();
+        let steps = self.steps_this_session + live;
+        let secs = self.started.elapsed().as_secs_f64().max(1e-9);
+        let rate = steps as f64 / secs;
+        let left = self.left_steps.saturating_sub(live);
+        let eta = if rate > 0.0 {
+            format_secs(left as f64 / rate)
+        } else {
+            "?".into()
+        };
+        let left_runs = self.total - self.done - self.failed.len() - running.len();
+        format!(
+            "grid: {} done / {} running / {} left{} | {:.0} env steps/s | ETA {eta}",
+            self.done,
+            running.len(),
+            left_runs,
+            if self.failed.is_empty() {
+                String::new()
+            } else {
+                format!(" / {} failed", self.failed.len())
+            },
+            rate
+        )
+    }
+
+    fn print(&mut self, running: &[Running], force: bool) {
+        if self.quiet {
+            return;
+        }
+        let every = if self.tty { 1.0 } else { 60.0 };
+        if !force && self.last_print.elapsed().as_secs_f64() < every {
+            return;
+        }
+        self.last_print = Instant::now();
+        let line = self.line(running);
+        let mut err = std::io::stderr().lock();
+        if self.tty {
+            let _ = write!(err, "\r\x1b[2K{line}");
+        } else {
+            let _ = writeln!(err, "{line}");
+        }
+        let _ = err.flush();
+    }
+
+    fn say(&self, msg: &str) {
+        let mut err = std::io::stderr().lock();
+        if self.tty && !self.quiet {
+            let _ = write!(err, "\r\x1b[2K");
+        }
+        let _ = writeln!(err, "{msg}");
+    }
+}
+
+fn format_secs(s: f64) -> String {
+    let s = s.max(0.0) as u64;
+    if s >= 3600 {
+        format!("{}h{:02}m", s / 3600, (s % 3600) / 60)
+    } else {
+        format!("{}m{:02}s", s / 60, s % 60)
+    }
+}
+
+/// Stops on SIGINT/SIGTERM: the children get the signal too (same process group for
+/// a terminal's Ctrl-C; forwarded for `kill`), and resume from their checkpoints.
+static STOP: std::sync::atomic::AtomicI32 = std::sync::atomic::AtomicI32::new(0);
+
+extern "C" fn on_signal(sig: libc::c_int) {
+    STOP.store(sig, std::sync::atomic::Ordering::SeqCst);
+}
+
+fn install_signal_handlers() {
+    for sig in [libc::SIGINT, libc::SIGTERM] {
+        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+        unsafe {
+            libc::signal(sig, on_signal as *const () as libc::sighandler_t);
+        }
+    }
+}
+
+fn finished_line(job: &Job, started: Instant) -> String {
+    match last_eval(&job.dir) {
+        Some(m) => format!(
+            "finished {} s{}: success {:.2} jfi {:.2} λ {:.2} csat {:.2} kkt {:.2} at {} env steps ({:.0} s)",
+            job.row,
+            job.seed,
+            m.success,
+            m.jfi,
+            m.lambda,
+            m.constraint_sat,
+            m.kkt_sat,
+            m.env_steps,
+            started.elapsed().as_secs_f64()
+        ),
+        None => format!("finished {} s{}", job.row, job.seed),
+    }
+}
+
+pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
+    let grid = load(&args.grid)?;
+    let mode = args.mode.unwrap_or(grid.mode);
+    let mut grid = grid;
+    if let Some(t) = args.t_max {
+        for (_, cfg) in &mut grid.rows {
+            cfg.run.t_max = t;
+        }
+    }
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs/experiments").join(&grid.name));
+    let jobs = prepare(&grid, &args.grid, &out)?;
+    let threads = (args.jobs >= 2).then_some(1);
+    install_signal_handlers();
+
+    let (mut todo, done): (Vec<Job>, Vec<Job>) = jobs
+        .into_iter()
+        .partition(|j| run_state(&j.dir) != RunState::Done);
+    todo.reverse(); // pop() takes them in grid order
+    let left_steps = todo
+        .iter()
+        .map(|j| {
+            j.t_max
+                .saturating_sub(last_eval(&j.dir).map_or(0, |m| m.env_steps))
+        })
+        .sum();
+    let mut progress = Progress {
+        total: todo.len() + done.len(),
+        done: done.len(),
+        failed: Vec::new(),
+        left_steps,
+        steps_this_session: 0,
+        started: Instant::now(),
+        last_print: Instant::now() - Duration::from_secs(3600),
+        tty: std::io::stderr().is_terminal(),
+        quiet: args.quiet,
+    };
+    progress.say(&format!(
+        "grid {} ({:?}): {} runs, {} already done, {} to run, {} at a time, in {}",
+        grid.name,
+        mode,
+        progress.total,
+        progress.done,
+        todo.len(),
+        args.jobs,
+        out.display()
+    ));
+    let mut running: Vec<Running> = Vec::new();
+    loop {
+        let stopping = STOP.load(std::sync::atomic::Ordering::SeqCst) != 0;
+        while !stopping && running.len() < args.jobs as usize {
+            let Some(job) = todo.pop() else { break };
+            let steps_at_start = last_eval(&job.dir).map_or(0, |m| m.env_steps);
+            let child = spawn(&job, mode, threads)?;
+            running.push(Running {
+                job,
+                child,
+                started: Instant::now(),
+                steps_at_start,
+            });
+        }
+        if running.is_empty() {
+            break;
+        }
+        reap(&mut running, &mut progress, stopping)?;
+        progress.print(&running, false);
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    progress.print(&running, true);
+    if !progress.quiet && progress.tty {
+        eprintln!();
+    }
+    if let sig @ 1.. = STOP.load(std::sync::atomic::Ordering::SeqCst) {
+        bail!(
+            "stopped by signal {sig}: {} of {} runs done; rerun the same command to continue",
+            progress.done,
+            progress.total
+        );
+    }
+    if !progress.failed.is_empty() {
+        bail!(
+            "{} run(s) failed (see experiment.log in each): {}",
+            progress.failed.len(),
+            progress.failed.join(", ")
+        );
+    }
+    progress.say(&format!(
+        "grid {}: all {} runs done in {}; `fairgne report {}` writes the tables and figures",
+        grid.name,
+        progress.total,
+        out.display(),
+        out.display()
+    ));
+    Ok(())
+}
+
+/// Collects the runs that ended; forwards a stop request to the rest.
+fn reap(running: &mut Vec<Running>, progress: &mut Progress, stopping: bool) -> anyhow::Result<()> {
+    let mut i = 0;
+    while i < running.len() {
+        let r = &mut running[i];
+        if stopping {
+            // SAFETY: kill(2) on our own child's pid.
+            unsafe {
+                libc::kill(r.child.id() as libc::pid_t, libc::SIGTERM);
+            }
+        }
+        let Some(status) = r.child.try_wait().context("waiting for a run")? else {
+            i += 1;
+            continue;
+        };
+        let r = running.swap_remove(i);
+        let steps = last_eval(&r.job.dir).map_or(0, |m| m.env_steps);
+        let gained = steps.saturating_sub(r.steps_at_start);
+        progress.steps_this_session += gained;
+        progress.left_steps = progress.left_steps.saturating_sub(gained);
+        if status.success() && steps >= r.job.t_max {
+            std::fs::write(r.job.dir.join(DONE), format!("{steps}\n"))
+                .with_context(|| format!("marking {} done", r.job.dir.display()))?;
+            progress.done += 1;
+            progress.say(&finished_line(&r.job, r.started));
+        } else if !stopping {
+            let what = format!("{} s{} ({status})", r.job.row, r.job.seed);
+            progress.say(&format!(
+                "run {what} failed: see {}",
+                r.job.dir.join("experiment.log").display()
+            ));
+            progress.failed.push(what);
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid(text: &str) -> anyhow::Result<Resolved> {
+        let g: Grid = toml::from_str(text)?;
+        resolve(g, Path::new("experiments/x.toml"))
+    }
+
+    #[test]
+    fn rows_merge_their_overrides_into_the_config() {
+        let g = grid(
+            "seeds = [1, 2]\nt_max = 5000\n[[row]]\nname = \"a\"\nconfig = \"fair-gne-tau-0.85\"\n\
+             set = { dual = { tau = 0.6 }, run = { eval_every = 1000 } }\n\
+             [[row]]\nname = \"b\"\nconfig = \"gini-10\"\nseeds = [3]\nt_max = 200\n",
+        )
+        .unwrap();
+        assert_eq!(g.name, "x");
+        assert_eq!(g.mode, Mode::InProcess);
+        let (a, ca) = &g.rows[0];
+        assert_eq!(a.seeds.as_deref(), Some(&[1, 2][..]));
+        assert_eq!(
+            (ca.dual.tau, ca.run.eval_every, ca.run.t_max),
+            (0.6, 1000, 5000)
+        );
+        assert_eq!(ca.dual.eta, 0.01, "keys not set keep the config's value");
+        let (b, cb) = &g.rows[1];
+        assert_eq!(b.seeds.as_deref(), Some(&[3][..]));
+        assert_eq!(cb.run.t_max, 200);
+    }
+
+    #[test]
+    fn bad_grids_are_refused_naming_the_key() {
+        let err = |text: &str| format!("{:#}", grid(text).unwrap_err());
+        let e = err("seeds = [1]\nbogus = 2\n[[row]]\nname = \"a\"\nconfig = \"qmix\"\n");
+        assert!(e.contains("unknown field `bogus`"), "{e}");
+        let e = err("seeds = [1]\n[[row]]\nname = \"a\"\nconfig = \"qmix\"\nsed = [1]\n");
+        assert!(e.contains("unknown field `sed`"), "{e}");
+        let e = err("seeds = [1]\n[[row]]\nname = \"a\"\nconfig = \"nope\"\n");
+        assert!(
+            e.contains("row[0].config") && e.contains("unknown built-in config `nope`"),
+            "{e}"
+        );
+        let e = err("seeds = []\n[[row]]\nname = \"a\"\nconfig = \"qmix\"\n");
+        assert!(
+            e.contains("row[0].seeds") && e.contains("at least one seed"),
+            "{e}"
+        );
+        let e = err("seeds = [1]\n[[row]]\nname = \"a\"\nconfig = \"qmix\"\nseeds = []\n");
+        assert!(e.contains("row[0].seeds"), "{e}");
+        let e = err("seeds = [1, 1]\n[[row]]\nname = \"a\"\nconfig = \"qmix\"\n");
+        assert!(e.contains("appears twice"), "{e}");
+        let e = err("seeds = [1]\n[[row]]\nname = \"a/b\"\nconfig = \"qmix\"\n");
+        assert!(e.contains("row[0].name"), "{e}");
+        let e = err("seeds = [1]\n[[row]]\nname = \"a\"\nconfig = \"qmix\"\n\
+             [[row]]\nname = \"a\"\nconfig = \"qmix\"\n");
+        assert!(e.contains("row[1].name") && e.contains("twice"), "{e}");
+        let e = err("seeds = [1]\nrow = []\n");
+        assert!(e.contains("at least one [[row]]"), "{e}");
+        let e = err(
+            "seeds = [1]\n[[row]]\nname = \"a\"\nconfig = \"qmix\"\nset = { qmix = { learning_rate = 1 } }\n",
+        );
+        assert!(e.contains("row[0]") && e.contains("learning_rate"), "{e}");
+        let e = err(
+            "seeds = [1]\n[[row]]\nname = \"a\"\nconfig = \"qmix\"\nset = { dual = { tau = 2.0 } }\n",
+        );
+        assert!(e.contains("row[0]") && e.contains("tau"), "{e}");
+        let e = err("seeds = [1]\n[[row]]\nname = \"a\"\nconfig = \"qmix\"\npaper = \"nope\"\n");
+        assert!(e.contains("row[0].paper") && e.contains("nope"), "{e}");
+    }
+
+    #[test]
+    fn the_shipped_grids_resolve() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../experiments");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                load(&path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+                n += 1;
+            }
+        }
+        assert!(n >= 4, "{n} grids in {}", dir.display());
+        let t = load(&dir.join("paper-table1.toml")).unwrap();
+        assert_eq!(t.rows.len(), 7);
+        assert!(
+            t.rows
+                .iter()
+                .all(|(r, c)| r.seeds.as_deref() == Some(&[1, 2, 3][..])
+                    && c.run.t_max == 700_000
+                    && c.qmix.truncation_as_terminal)
+        );
+    }
+}
