@@ -7,7 +7,9 @@ use clap::{Parser, Subcommand};
 mod env_cmd;
 mod experiment;
 mod launch;
+mod plots;
 mod report;
+mod stats;
 mod train;
 
 #[derive(Debug, Parser)]
@@ -29,6 +31,8 @@ enum Command {
     Train(train::TrainArgs),
     /// Run a grid of configs × seeds (resumable): experiments/paper-table1.toml, …
     Experiment(experiment::ExperimentArgs),
+    /// Tables, statistics and figures of an experiment folder.
+    Report(report::ReportArgs),
 }
 
 fn main() -> ExitCode {
@@ -37,6 +41,7 @@ fn main() -> ExitCode {
         Command::Env(args) => env_cmd::run(args),
         Command::Train(args) => train::run(args),
         Command::Experiment(args) => experiment::run(args),
+        Command::Report(args) => report::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,9 +1,39 @@
 //! `fairgne report DIR`: the tables, statistics and figures of an experiment grid.
+//!
+//! Reads `DIR/grid.toml`, `DIR/configs/<row>.toml` and every run folder `DIR/<row>/s<seed>/`
+//! (`metrics.jsonl`), and writes `table.md`, `runs.csv`, `comparisons.csv`, `curves.png`
+//! and `tradeoff.png` (into DIR, or `--out`). Every number comes from the evaluations the
+//! runs wrote, per evaluation episode where it matters (KKT satisfaction at other ε).
 
-use anyhow::bail;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context as _, bail};
+use fairgne_hospital::N_AGENTS;
+use fairgne_learner::config::{Shaping, TrainConfig};
+use fairgne_learner::run::METRICS;
+use fairgne_learner::trainer::EvalMetrics;
+
+use crate::experiment::{DONE, Grid};
+use crate::stats::{cohens_d, mean, std, welch};
 
 /// The paper's Table 1, transcribed (`experiments/paper-table1.csv`).
 pub const PAPER_TABLE1: &str = include_str!("../../experiments/paper-table1.csv");
+
+#[derive(Debug, clap::Args)]
+pub struct ReportArgs {
+    /// The grid's output folder (`fairgne experiment --out`).
+    dir: PathBuf,
+    /// Where to write the report (default: DIR).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// KKT tolerances ε (on λ·|τ − F(w_T)|) to show beside the runs' own.
+    #[arg(long, value_delimiter = ',', default_value = "0.1,0.5,2.0")]
+    kkt_eps: Vec<f64>,
+    /// Evaluations averaged in the "last evaluations" columns.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..))]
+    last: u64,
+}
 
 /// One row of the paper's Table 1 (None where the paper has "-").
 #[derive(Debug, Clone, PartialEq)]
@@ -47,5 +77,582 @@ pub fn paper_row(name: &str) -> anyhow::Result<PaperRow> {
                 .collect::<Vec<_>>()
                 .join(", ")
         ),
+    }
+}
+
+/// Whether a row's λ moves (Fair-GNE) or is a fixed penalty (QMIX is Gini λ = 0).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    FairGne,
+    Fixed,
+}
+
+/// One run's evaluations.
+#[derive(Debug, Clone)]
+pub struct RunData {
+    pub seed: u64,
+    pub done: bool,
+    pub evals: Vec<EvalMetrics>,
+}
+
+/// One row with its runs.
+#[derive(Debug, Clone)]
+pub struct RowData {
+    pub name: String,
+    pub label: String,
+    pub kind: Kind,
+    pub paper: Option<PaperRow>,
+    pub t_max: u64,
+    pub runs: Vec<RunData>,
+}
+
+/// The statistics of one run: the final evaluation and the mean of the last ones.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Summary {
+    pub success: f64,
+    pub jfi: f64,
+    pub lambda: f64,
+    pub constraint_sat: f64,
+    pub kkt_sat: f64,
+}
+
+impl Summary {
+    fn of(m: &EvalMetrics) -> Self {
+        Self {
+            success: m.success,
+            jfi: m.jfi,
+            lambda: m.lambda,
+            constraint_sat: m.constraint_sat,
+            kkt_sat: m.kkt_sat,
+        }
+    }
+
+    fn mean_of(ms: &[EvalMetrics]) -> Self {
+        let avg = |f: fn(&EvalMetrics) -> f64| mean(&ms.iter().map(f).collect::<Vec<_>>());
+        Self {
+            success: avg(|m| m.success),
+            jfi: avg(|m| m.jfi),
+            lambda: avg(|m| m.lambda),
+            constraint_sat: avg(|m| m.constraint_sat),
+            kkt_sat: avg(|m| m.kkt_sat),
+        }
+    }
+}
+
+/// KKT satisfaction of one evaluation recomputed at tolerance `eps`: the share of its
+/// episodes with λ·|τ − F(w_T)| ≤ ε (λ = `lambda_now`, fixed during an evaluation).
+pub fn kkt_at(m: &EvalMetrics, eps: f64) -> f64 {
+    let f = &m.eval.final_jfi;
+    if f.is_empty() {
+        return f64::NAN;
+    }
+    let ok = f
+        .iter()
+        .filter(|&&fj| m.lambda_now * (m.tau - fj).abs() <= eps)
+        .count();
+    ok as f64 / f.len() as f64
+}
+
+impl RunData {
+    pub fn last(&self) -> &EvalMetrics {
+        self.evals
+            .last()
+            .expect("runs without evaluations are skipped")
+    }
+
+    fn last_n(&self, n: u64) -> &[EvalMetrics] {
+        let k = self.evals.len().saturating_sub(n as usize);
+        &self.evals[k..]
+    }
+}
+
+fn read_run(dir: &Path, seed: u64) -> anyhow::Result<Option<RunData>> {
+    let path = dir.join(METRICS);
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(None);
+    };
+    let mut evals = Vec::new();
+    for (i, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let m: EvalMetrics = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}", path.display(), i + 1))?;
+        evals.push(m);
+    }
+    if evals.is_empty() {
+        return Ok(None);
+    }
+    Ok(Some(RunData {
+        seed,
+        done: dir.join(DONE).exists(),
+        evals,
+    }))
+}
+
+/// Reads the grid folder: every row with the runs that have written an evaluation.
+pub fn load(dir: &Path) -> anyhow::Result<(String, Vec<RowData>)> {
+    let grid_path = dir.join("grid.toml");
+    let text = std::fs::read_to_string(&grid_path).with_context(|| {
+        format!(
+            "reading {} (is this a `fairgne experiment` folder?)",
+            grid_path.display()
+        )
+    })?;
+    let grid: Grid =
+        toml::from_str(&text).with_context(|| format!("grid {}", grid_path.display()))?;
+    let name = grid.name.clone().unwrap_or_else(|| {
+        dir.file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    });
+    let mut rows = Vec::new();
+    for row in &grid.row {
+        let cfg_path = dir.join("configs").join(format!("{}.toml", row.name));
+        let cfg_text = std::fs::read_to_string(&cfg_path)
+            .with_context(|| format!("reading {}", cfg_path.display()))?;
+        let cfg = TrainConfig::from_toml(&cfg_text)
+            .with_context(|| format!("config {}", cfg_path.display()))?;
+        let kind = match cfg.shaping {
+            Shaping::FairGne | Shaping::FairGnePenalty => Kind::FairGne,
+            Shaping::None | Shaping::Gini { .. } => Kind::Fixed,
+        };
+        let seeds = row.seeds.clone().unwrap_or_else(|| grid.seeds.clone());
+        let mut runs = Vec::new();
+        for seed in seeds {
+            let run_dir = dir.join(&row.name).join(format!("s{seed}"));
+            if let Some(r) = read_run(&run_dir, seed)? {
+                runs.push(r);
+            }
+        }
+        rows.push(RowData {
+            name: row.name.clone(),
+            label: row.label().to_string(),
+            kind,
+            paper: row.paper.as_deref().map(paper_row).transpose()?,
+            t_max: cfg.run.t_max,
+            runs,
+        });
+    }
+    Ok((name, rows))
+}
+
+/// One line of `comparisons.csv`.
+#[derive(Debug, Clone)]
+pub struct Comparison {
+    pub row: String,
+    pub baseline: String,
+    pub metric: &'static str,
+    pub mean_row: f64,
+    pub mean_baseline: f64,
+    pub t: f64,
+    pub df: f64,
+    pub p: f64,
+    pub alpha: f64,
+    pub significant: bool,
+    pub cohens_d: f64,
+}
+
+/// Welch's t-test of every Fair-GNE row against every fixed-penalty row, on the final
+/// success and the final JFI of each seed; Bonferroni over the comparisons of one metric
+/// (α = 0.05 / their number; the paper uses 0.05 / 3 = 0.0167 for three).
+pub fn comparisons(rows: &[RowData]) -> Vec<Comparison> {
+    let finals = |r: &RowData, f: fn(&EvalMetrics) -> f64| -> Vec<f64> {
+        r.runs.iter().map(|run| f(run.last())).collect()
+    };
+    let metrics: [(&'static str, fn(&EvalMetrics) -> f64); 2] =
+        [("success", |m| m.success), ("jfi", |m| m.jfi)];
+    let fair: Vec<&RowData> = rows.iter().filter(|r| r.kind == Kind::FairGne).collect();
+    let fixed: Vec<&RowData> = rows.iter().filter(|r| r.kind == Kind::Fixed).collect();
+    let m = (fair.len() * fixed.len()).max(1);
+    let alpha = 0.05 / m as f64;
+    let mut out = Vec::new();
+    for (metric, f) in metrics {
+        for a in &fair {
+            for b in &fixed {
+                let (xa, xb) = (finals(a, f), finals(b, f));
+                let w = welch(&xa, &xb);
+                let (t, df, p) = w.map_or((f64::NAN, f64::NAN, f64::NAN), |w| (w.t, w.df, w.p));
+                out.push(Comparison {
+                    row: a.name.clone(),
+                    baseline: b.name.clone(),
+                    metric,
+                    mean_row: mean(&xa),
+                    mean_baseline: mean(&xb),
+                    t,
+                    df,
+                    p,
+                    alpha,
+                    significant: p < alpha,
+                    cohens_d: cohens_d(&xa, &xb),
+                });
+            }
+        }
+    }
+    out
+}
+
+fn pm(x: &[f64]) -> String {
+    if x.is_empty() {
+        return "–".into();
+    }
+    if x.len() == 1 {
+        return format!("{:.2}", x[0]);
+    }
+    format!("{:.2} ± {:.2}", mean(x), std(x))
+}
+
+fn paper_pm(v: (f64, Option<f64>)) -> String {
+    match v {
+        (m, _) if m.is_nan() => "–".into(),
+        (m, Some(s)) => format!("{m:.2} ± {s:.2}"),
+        (m, None) => format!("{m:.2}"),
+    }
+}
+
+fn opt(v: Option<f64>) -> String {
+    v.map_or("–".into(), |x| format!("{x:.2}"))
+}
+
+fn num(x: f64) -> String {
+    if x.is_nan() {
+        "nan".into()
+    } else if x.is_infinite() {
+        if x > 0.0 { "inf".into() } else { "-inf".into() }
+    } else {
+        format!("{x:.4}")
+    }
+}
+
+fn seeds_cell(r: &RowData) -> String {
+    let done = r.runs.iter().filter(|x| x.done).count();
+    let seeds: Vec<String> = r.runs.iter().map(|x| x.seed.to_string()).collect();
+    let mut s = seeds.join(", ");
+    if done < r.runs.len() {
+        let least = r.runs.iter().map(|x| x.last().env_steps).min().unwrap_or(0);
+        let _ = write!(
+            s,
+            " ({done} finished; ≥ {}k of {}k steps)",
+            least / 1000,
+            r.t_max / 1000
+        );
+    }
+    s
+}
+
+fn col(r: &RowData, f: impl Fn(&RunData) -> f64) -> Vec<f64> {
+    r.runs.iter().map(f).collect()
+}
+
+/// `table.md`: the paper's table with ours beside it, the last evaluations, who does the
+/// work, KKT at several ε, and the significance tests.
+pub fn table_md(
+    name: &str,
+    rows: &[RowData],
+    cmp: &[Comparison],
+    kkt_eps: &[f64],
+    last: u64,
+) -> String {
+    let mut s = String::new();
+    let runs: usize = rows.iter().map(|r| r.runs.len()).sum();
+    let done: usize = rows
+        .iter()
+        .map(|r| r.runs.iter().filter(|x| x.done).count())
+        .sum();
+    let _ = writeln!(s, "# {name}\n");
+    let _ = writeln!(
+        s,
+        "{runs} runs with evaluations, {done} finished. Mean ± sample std (n − 1) over seeds. \
+         \"paper\" columns: the paper's Table 1 (`experiments/paper-table1.csv`).\n"
+    );
+    let _ = writeln!(s, "## Final evaluation, ours beside the paper\n");
+    let _ = writeln!(
+        s,
+        "| row | seeds | success | paper | JFI | paper | λ | paper | constraint sat | paper | KKT sat | paper |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for r in rows.iter().filter(|r| !r.runs.is_empty()) {
+        let f = |g: fn(&Summary) -> f64| pm(&col(r, |x| g(&Summary::of(x.last()))));
+        let p = r.paper.as_ref();
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            r.label,
+            seeds_cell(r),
+            f(|m| m.success),
+            p.map_or("–".into(), |p| paper_pm(p.success)),
+            f(|m| m.jfi),
+            p.map_or("–".into(), |p| paper_pm(p.jfi)),
+            f(|m| m.lambda),
+            p.map_or("–".into(), |p| paper_pm(p.lambda)),
+            f(|m| m.constraint_sat),
+            p.map_or("–".into(), |p| opt(p.constraint_sat)),
+            f(|m| m.kkt_sat),
+            p.map_or("–".into(), |p| opt(p.kkt_sat)),
+        );
+    }
+    let kkt0 = rows
+        .iter()
+        .flat_map(|r| r.runs.first())
+        .map(|x| x.last().tau)
+        .next()
+        .unwrap_or(0.85);
+    let _ = writeln!(
+        s,
+        "\nsuccess and JFI: the evaluation's 50 episodes at ε = 0.1 (success rate, mean final \
+         F(w_T)); λ: mean over the training episodes since the previous evaluation; constraint \
+         sat: share of episodes with F(w_T) ≥ τ (τ = the row's, {kkt0} for fixed-penalty rows); \
+         KKT sat: share with λ·|τ − F(w_T)| ≤ the run's `kkt_epsilon` (0.1).\n"
+    );
+    let _ = writeln!(s, "## Mean of the last {last} evaluations\n");
+    let _ = writeln!(s, "| row | success | JFI | λ | constraint sat | KKT sat |");
+    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    for r in rows.iter().filter(|r| !r.runs.is_empty()) {
+        let f = |g: fn(&Summary) -> f64| pm(&col(r, |x| g(&Summary::mean_of(x.last_n(last)))));
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} |",
+            r.label,
+            f(|m| m.success),
+            f(|m| m.jfi),
+            f(|m| m.lambda),
+            f(|m| m.constraint_sat),
+            f(|m| m.kkt_sat)
+        );
+    }
+    write_workloads(&mut s, rows);
+    write_kkt(&mut s, rows, kkt_eps, last);
+    write_comparisons(&mut s, rows, cmp);
+    s
+}
+
+fn write_workloads(s: &mut String, rows: &[RowData]) {
+    let _ = writeln!(
+        s,
+        "\n## Who does the work: mean final workload w_T per agent (final evaluation)\n"
+    );
+    let head: Vec<String> = (0..N_AGENTS).map(|a| format!("agent {a}")).collect();
+    let _ = writeln!(
+        s,
+        "| row | {} | share of agent 0 / 1 / 2 | JFI |",
+        head.join(" | ")
+    );
+    let _ = writeln!(s, "|---|{}---|---|", "---|".repeat(N_AGENTS));
+    for r in rows.iter().filter(|r| !r.runs.is_empty()) {
+        let w: Vec<Vec<f64>> = (0..N_AGENTS)
+            .map(|a| col(r, |x| x.last().workloads[a]))
+            .collect();
+        let total: f64 = w.iter().map(|x| mean(x)).sum();
+        let shares: Vec<String> = w
+            .iter()
+            .map(|x| {
+                if total > 0.0 {
+                    format!("{:.0} %", 100.0 * mean(x) / total)
+                } else {
+                    "–".into()
+                }
+            })
+            .collect();
+        let cells: Vec<String> = w.iter().map(|x| pm(x)).collect();
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} |",
+            r.label,
+            cells.join(" | "),
+            shares.join(" / "),
+            pm(&col(r, |x| x.last().jfi))
+        );
+    }
+}
+
+fn write_kkt(s: &mut String, rows: &[RowData], kkt_eps: &[f64], last: u64) {
+    let _ = writeln!(
+        s,
+        "\n## KKT satisfaction at several tolerances ε (λ·|τ − F(w_T)| ≤ ε; the paper gives no ε)\n"
+    );
+    let head: Vec<String> = kkt_eps
+        .iter()
+        .map(|e| format!("ε = {e} (final) | ε = {e} (last {last})"))
+        .collect();
+    let _ = writeln!(s, "| row | {} |", head.join(" | "));
+    let _ = writeln!(s, "|---|{}", "---|---|".repeat(kkt_eps.len()));
+    for r in rows.iter().filter(|r| !r.runs.is_empty()) {
+        let cells: Vec<String> = kkt_eps
+            .iter()
+            .map(|&e| {
+                let fin = pm(&col(r, |x| kkt_at(x.last(), e)));
+                let avg = pm(&col(r, |x| {
+                    mean(
+                        &x.last_n(last)
+                            .iter()
+                            .map(|m| kkt_at(m, e))
+                            .collect::<Vec<_>>(),
+                    )
+                }));
+                format!("{fin} | {avg}")
+            })
+            .collect();
+        let _ = writeln!(s, "| {} | {} |", r.label, cells.join(" | "));
+    }
+}
+
+fn write_comparisons(s: &mut String, rows: &[RowData], cmp: &[Comparison]) {
+    let label = |n: &str| {
+        rows.iter()
+            .find(|r| r.name == n)
+            .map_or(n.to_string(), |r| r.label.clone())
+    };
+    let alpha = cmp.first().map_or(0.05, |c| c.alpha);
+    let _ = writeln!(
+        s,
+        "\n## Fair-GNE against the fixed penalties: Welch's t-test on the final evaluation\n"
+    );
+    let _ = writeln!(
+        s,
+        "Each Fair-GNE row against each fixed-penalty row, per metric; Bonferroni over the \
+         comparisons of a metric: α = 0.05 / {} = {alpha:.4}. d: Cohen's d (pooled std). \
+         **bold**: p < α.\n",
+        (0.05 / alpha).round()
+    );
+    let _ = writeln!(
+        s,
+        "| row | baseline | metric | mean | baseline mean | t | df | p | d |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    for c in cmp {
+        let p = if c.significant {
+            format!("**{}**", num(c.p))
+        } else {
+            num(c.p)
+        };
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {:.2} | {:.2} | {} | {} | {p} | {} |",
+            label(&c.row),
+            label(&c.baseline),
+            c.metric,
+            c.mean_row,
+            c.mean_baseline,
+            num(c.t),
+            num(c.df),
+            num(c.cohens_d)
+        );
+    }
+}
+
+pub fn runs_csv(rows: &[RowData]) -> String {
+    let mut s =
+        String::from("row,seed,env_steps,success,jfi,lambda,constraint_sat,kkt_sat,wall_s\n");
+    for r in rows {
+        for run in &r.runs {
+            let m = run.last();
+            let _ = writeln!(
+                s,
+                "{},{},{},{},{},{},{},{},{:.1}",
+                r.name,
+                run.seed,
+                m.env_steps,
+                m.success,
+                m.jfi,
+                m.lambda,
+                m.constraint_sat,
+                m.kkt_sat,
+                m.wall_s
+            );
+        }
+    }
+    s
+}
+
+pub fn comparisons_csv(cmp: &[Comparison]) -> String {
+    let mut s = String::from("row,baseline,metric,t,df,p,alpha,significant,cohens_d\n");
+    for c in cmp {
+        let _ = writeln!(
+            s,
+            "{},{},{},{},{},{},{},{},{}",
+            c.row,
+            c.baseline,
+            c.metric,
+            num(c.t),
+            num(c.df),
+            num(c.p),
+            num(c.alpha),
+            c.significant,
+            num(c.cohens_d)
+        );
+    }
+    s
+}
+
+pub fn run(args: ReportArgs) -> anyhow::Result<()> {
+    for &e in &args.kkt_eps {
+        if !(e.is_finite() && e >= 0.0) {
+            bail!("--kkt-eps: each ε must be a number >= 0, got {e}");
+        }
+    }
+    let (name, rows) = load(&args.dir)?;
+    if rows.iter().all(|r| r.runs.is_empty()) {
+        bail!(
+            "no run in {} has written an evaluation yet",
+            args.dir.display()
+        );
+    }
+    let out = args.out.clone().unwrap_or_else(|| args.dir.clone());
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let cmp = comparisons(&rows);
+    let write = |file: &str, text: String| -> anyhow::Result<()> {
+        let p = out.join(file);
+        std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))
+    };
+    write(
+        "table.md",
+        table_md(&name, &rows, &cmp, &args.kkt_eps, args.last),
+    )?;
+    write("runs.csv", runs_csv(&rows))?;
+    write("comparisons.csv", comparisons_csv(&cmp))?;
+    crate::plots::curves(&rows, &out.join("curves.png"))?;
+    crate::plots::tradeoff(&rows, &out.join("tradeoff.png"))?;
+    println!(
+        "wrote table.md, runs.csv, comparisons.csv, curves.png, tradeoff.png to {}",
+        out.display()
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_papers_table_is_complete() {
+        let rows = paper_rows();
+        assert_eq!(rows.len(), 7);
+        let r = paper_row("fair-gne-tau-0.85").unwrap();
+        assert_eq!(
+            (r.success, r.jfi, r.lambda),
+            ((0.86, Some(0.05)), (0.89, Some(0.09)), (19.0, Some(0.4)))
+        );
+        assert_eq!((r.constraint_sat, r.kkt_sat), (Some(0.88), Some(0.95)));
+        let g = paper_row("gini-10").unwrap();
+        assert_eq!((g.lambda, g.constraint_sat), ((10.0, None), None));
+        assert!(format!("{:#}", paper_row("x").unwrap_err()).contains("gini-0"));
+    }
+
+    #[test]
+    fn kkt_is_recomputed_from_the_episodes() {
+        let mut m: EvalMetrics = serde_json::from_str(
+            r#"{"env_steps":1,"episodes":1,"updates":0,"success":0,"jfi":0,"lambda":2,"lambda_now":2,
+            "lambda_version":1,"tau":0.8,"constraint_sat":0,"kkt_sat":0,"return":0,"length":0,
+            "epsilon":0,"train_episodes":0,"train_success":0,"train_jfi":0,"train_return":0,
+            "train_length":0,"loss":0,"grad_norm":0,"updates_per_s":0,"env_steps_per_s":0,"wall_s":0}"#,
+        )
+        .unwrap();
+        assert!(kkt_at(&m, 0.1).is_nan(), "no episodes kept: unknown, not 0");
+        // λ·|τ − F| = 2·{0.0, 0.1, 0.3, 0.8} = {0, 0.2, 0.6, 1.6}.
+        m.eval.final_jfi = vec![0.8, 0.7, 0.5, 0.0];
+        assert_eq!(kkt_at(&m, 0.1), 0.25);
+        assert_eq!(kkt_at(&m, 0.5), 0.5);
+        assert_eq!(kkt_at(&m, 2.0), 1.0);
     }
 }

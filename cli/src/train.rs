@@ -66,6 +66,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        // Colour only for a terminal (`fairgne experiment` sends this to experiment.log).
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .try_init();
     let (mut cfg, label, dir) = if args.resume {
         let Some(dir) = args.run_dir.clone() else {

@@ -50,3 +50,42 @@ fn launcher_flags_out_of_range_are_refused_by_name() {
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
+
+/// Hardening #18, item 11: an error's text is printed once (it was `X: X`), and logs
+/// written to a file or pipe carry no ANSI colour codes.
+#[test]
+fn errors_are_printed_once_and_piped_logs_are_plain() {
+    let empty =
+        std::env::temp_dir().join(format!("fairgne-train-cli-{}-empty", std::process::id()));
+    std::fs::create_dir_all(&empty).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_fairgne"))
+        .args(["train", "--in-process", "--resume", "--run-dir"])
+        .arg(&empty)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert_eq!(err.matches("No such file or directory").count(), 1, "{err}");
+    assert!(err.contains("config.toml"), "{err}");
+
+    let dir = empty.join("run");
+    let out = Command::new(env!("CARGO_BIN_EXE_fairgne"))
+        .args([
+            "train",
+            "--in-process",
+            "--quiet",
+            "--config",
+            "qmix",
+            "--t-max",
+            "60",
+        ])
+        .args(["--run-dir"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("training in process"), "{err}");
+    assert!(!err.contains('\x1b'), "ANSI codes in piped logs: {err:?}");
+    let _ = std::fs::remove_dir_all(&empty);
+}

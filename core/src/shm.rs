@@ -231,7 +231,14 @@ pub enum ShmError {
     #[error("the learner answered the handshake with status {status} (malformed request)")]
     HandshakeRefused { status: u32 },
     #[error("refused message: {0}")]
-    Wire(#[from] WireError),
+    Wire(WireError),
+}
+
+// By hand, not `#[from]`: the message holds the inner text, so it is no `source()` too.
+impl From<WireError> for ShmError {
+    fn from(e: WireError) -> Self {
+        ShmError::Wire(e)
+    }
 }
 
 fn iox(what: impl Into<String>, e: impl std::fmt::Debug) -> ShmError {

@@ -212,7 +212,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
     let tmp = path.with_extension("tmp");
     let io = |e| TrainError::Io {
         path: tmp.clone(),
-        source: e,
+        error: e,
     };
     let mut f = std::fs::File::create(&tmp).map_err(io)?;
     f.write_all(bytes).map_err(io)?;
@@ -220,6 +220,6 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
     drop(f);
     std::fs::rename(&tmp, path).map_err(|e| TrainError::Io {
         path: path.to_path_buf(),
-        source: e,
+        error: e,
     })
 }

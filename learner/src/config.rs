@@ -7,10 +7,12 @@ use fairgne_core::dual::{DualConfig, DualError};
 use fairgne_hospital::{HospitalError, Scenario};
 use serde::{Deserialize, Serialize};
 
+/// Each message holds the inner error's text; none is also a `source()` (an error chain
+/// would print it twice).
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("invalid TOML: {0}")]
-    Parse(#[from] toml::de::Error),
+    Parse(toml::de::Error),
     #[error("`{key}` must be in {range}, got {value}")]
     OutOfRange {
         key: String,
@@ -18,11 +20,29 @@ pub enum ConfigError {
         value: String,
     },
     #[error("[scenario]: {0}")]
-    Scenario(#[from] HospitalError),
+    Scenario(HospitalError),
     #[error("[dual]: {0}")]
-    Dual(#[from] DualError),
+    Dual(DualError),
     #[error("unknown built-in config `{name}`; built-in configs: {known}")]
     UnknownBuiltin { name: String, known: String },
+}
+
+impl From<toml::de::Error> for ConfigError {
+    fn from(e: toml::de::Error) -> Self {
+        ConfigError::Parse(e)
+    }
+}
+
+impl From<HospitalError> for ConfigError {
+    fn from(e: HospitalError) -> Self {
+        ConfigError::Scenario(e)
+    }
+}
+
+impl From<DualError> for ConfigError {
+    fn from(e: DualError) -> Self {
+        ConfigError::Dual(e)
+    }
 }
 
 /// QMIX hyperparameters (EPyMARL `qmix.yaml` with the paper's Table 2).

@@ -20,22 +20,36 @@ mod run_tests;
 
 use std::path::PathBuf;
 
-/// What in-process training can fail with.
+/// What in-process training can fail with. Each message already holds the inner
+/// error's text, so no variant also reports it as `source()` (which would print it twice
+/// in an error chain: "X: X").
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     #[error(transparent)]
     Config(#[from] config::ConfigError),
     #[error("dual controller: {0}")]
-    Dual(#[from] fairgne_core::dual::DualError),
+    Dual(fairgne_core::dual::DualError),
     #[error("simulator: {0}")]
-    Hospital(#[from] fairgne_hospital::HospitalError),
-    #[error("{}: {source}", path.display())]
+    Hospital(fairgne_hospital::HospitalError),
+    #[error("{}: {error}", path.display())]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("checkpoint: {0}")]
     Checkpoint(String),
     #[error("run folder {} already holds a run; pass --resume to continue it or choose another --run-dir", .0.display())]
     RunDirInUse(PathBuf),
+}
+
+impl From<fairgne_core::dual::DualError> for TrainError {
+    fn from(e: fairgne_core::dual::DualError) -> Self {
+        TrainError::Dual(e)
+    }
+}
+
+impl From<fairgne_hospital::HospitalError> for TrainError {
+    fn from(e: fairgne_hospital::HospitalError) -> Self {
+        TrainError::Hospital(e)
+    }
 }

@@ -31,7 +31,7 @@ pub const CONFIG: &str = "config.toml";
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
     move |e| TrainError::Io {
         path: path.to_path_buf(),
-        source: e,
+        error: e,
     }
 }
 

@@ -19,10 +19,11 @@ pub enum Endpoint {
 
 #[derive(Debug, thiserror::Error)]
 pub enum EndpointError {
-    #[error("reading the coordinator address from {path}: {source}")]
+    // `error`, not `source`: the message holds it (a source too would print it twice).
+    #[error("reading the coordinator address from {path}: {error}")]
     AddrFile {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("empty coordinator address")]
     Empty,
@@ -44,9 +45,9 @@ impl Endpoint {
         let raw = match self {
             Endpoint::Url(u) => u.trim().to_string(),
             Endpoint::AddrFile(p) => std::fs::read_to_string(p)
-                .map_err(|source| EndpointError::AddrFile {
+                .map_err(|error| EndpointError::AddrFile {
                     path: p.clone(),
-                    source,
+                    error,
                 })?
                 .trim()
                 .to_string(),
