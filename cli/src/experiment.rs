@@ -315,31 +315,17 @@ fn spawn(job: &Job, mode: Mode, threads: Option<usize>) -> anyhow::Result<Child>
     cmd.stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::from(log));
-    die_with_parent(&mut cmd);
+    crate::launch::die_with_parent(&mut cmd);
     cmd.spawn()
         .with_context(|| format!("starting the run {}", job.dir.display()))
 }
-
-#[cfg(target_os = "linux")]
-fn die_with_parent(cmd: &mut Command) {
-    use std::os::unix::process::CommandExt as _;
-    // SAFETY: prctl(2) is async-signal-safe; nothing else runs between fork and exec.
-    unsafe {
-        cmd.pre_exec(|| {
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-            Ok(())
-        });
-    }
-}
-
-#[cfg(not(target_os = "linux"))]
-fn die_with_parent(_cmd: &mut Command) {}
 
 struct Running {
     job: Job,
     child: Child,
     started: Instant,
     steps_at_start: u64,
+    signalled: bool,
 }
 
 /// The grid's progress, printed on one line.
@@ -424,23 +410,6 @@ fn format_secs(s: f64) -> String {
     }
 }
 
-/// Stops on SIGINT/SIGTERM: the children get the signal too (same process group for
-/// a terminal's Ctrl-C; forwarded for `kill`), and resume from their checkpoints.
-static STOP: std::sync::atomic::AtomicI32 = std::sync::atomic::AtomicI32::new(0);
-
-extern "C" fn on_signal(sig: libc::c_int) {
-    STOP.store(sig, std::sync::atomic::Ordering::SeqCst);
-}
-
-fn install_signal_handlers() {
-    for sig in [libc::SIGINT, libc::SIGTERM] {
-        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-        unsafe {
-            libc::signal(sig, on_signal as *const () as libc::sighandler_t);
-        }
-    }
-}
-
 fn finished_line(job: &Job, started: Instant) -> String {
     match last_eval(&job.dir) {
         Some(m) => format!(
@@ -474,7 +443,8 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|| PathBuf::from("runs/experiments").join(&grid.name));
     let jobs = prepare(&grid, &args.grid, &out)?;
     let threads = (args.jobs >= 2).then_some(1);
-    install_signal_handlers();
+    // On SIGINT/SIGTERM the runs get SIGTERM and resume from their checkpoints next time.
+    crate::launch::install_signal_handlers()?;
 
     let (mut todo, done): (Vec<Job>, Vec<Job>) = jobs
         .into_iter()
@@ -510,7 +480,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
     ));
     let mut running: Vec<Running> = Vec::new();
     loop {
-        let stopping = STOP.load(std::sync::atomic::Ordering::SeqCst) != 0;
+        let stopping = crate::launch::received_signal() != 0;
         while !stopping && running.len() < args.jobs as usize {
             let Some(job) = todo.pop() else { break };
             let steps_at_start = last_eval(&job.dir).map_or(0, |m| m.env_steps);
@@ -520,6 +490,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
                 child,
                 started: Instant::now(),
                 steps_at_start,
+                signalled: false,
             });
         }
         if running.is_empty() {
@@ -533,7 +504,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
     if !progress.quiet && progress.tty {
         eprintln!();
     }
-    if let sig @ 1.. = STOP.load(std::sync::atomic::Ordering::SeqCst) {
+    if let sig @ 1.. = crate::launch::received_signal() {
         bail!(
             "stopped by signal {sig}: {} of {} runs done; rerun the same command to continue",
             progress.done,
@@ -562,11 +533,10 @@ fn reap(running: &mut Vec<Running>, progress: &mut Progress, stopping: bool) -> 
     let mut i = 0;
     while i < running.len() {
         let r = &mut running[i];
-        if stopping {
-            // SAFETY: kill(2) on our own child's pid.
-            unsafe {
-                libc::kill(r.child.id() as libc::pid_t, libc::SIGTERM);
-            }
+        if stopping && !r.signalled {
+            // Once: a launcher takes a second signal as "exit now, skip the flush".
+            crate::launch::send_signal(&r.child, libc::SIGTERM);
+            r.signalled = true;
         }
         let Some(status) = r.child.try_wait().context("waiting for a run")? else {
             i += 1;

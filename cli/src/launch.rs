@@ -81,14 +81,19 @@ struct Service {
     started: Instant,
 }
 
-/// Signal number received by the launcher (0: none).
+/// Signal number received by the launcher or `fairgne experiment` (0: none).
 static SIGNAL: AtomicI32 = AtomicI32::new(0);
+
+/// The SIGINT/SIGTERM received since the handlers were installed (0: none).
+pub(crate) fn received_signal() -> i32 {
+    SIGNAL.load(Ordering::SeqCst)
+}
 
 extern "C" fn on_signal(sig: libc::c_int) {
     SIGNAL.store(sig, Ordering::SeqCst);
 }
 
-fn install_signal_handlers() -> anyhow::Result<()> {
+pub(crate) fn install_signal_handlers() -> anyhow::Result<()> {
     for sig in [libc::SIGINT, libc::SIGTERM] {
         // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
         let prev = unsafe { libc::signal(sig, on_signal as *const () as libc::sighandler_t) };
@@ -99,10 +104,24 @@ fn install_signal_handlers() -> anyhow::Result<()> {
     Ok(())
 }
 
-fn send_signal(child: &Child, sig: libc::c_int) {
+pub(crate) fn send_signal(child: &Child, sig: libc::c_int) {
     // SAFETY: kill(2) on our own child's pid; a stale pid is at worst ESRCH.
     unsafe {
         libc::kill(child.id() as libc::pid_t, sig);
+    }
+}
+
+/// The child gets SIGTERM from the kernel when this process dies: a launcher (or grid)
+/// killed with SIGKILL cannot forward anything, and no child outlives it.
+pub(crate) fn die_with_parent(cmd: &mut Command) {
+    // SAFETY: prctl(2) is async-signal-safe; nothing else runs between fork and exec.
+    unsafe {
+        std::os::unix::process::CommandExt::pre_exec(cmd, || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
     }
 }
 
@@ -280,17 +299,7 @@ impl System {
         // the launcher's group) then reaches the launcher only, which forwards it once; a
         // child that got it twice would take the second as "exit now, skip the flush".
         std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
-        // SAFETY: prctl(2) is async-signal-safe; nothing else runs between fork and exec.
-        // A launcher killed with SIGKILL cannot forward anything, so the kernel sends each
-        // child SIGTERM when the launcher dies, and no service outlives the run.
-        unsafe {
-            std::os::unix::process::CommandExt::pre_exec(&mut cmd, || {
-                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                Ok(())
-            });
-        }
+        die_with_parent(&mut cmd);
         let child = cmd
             .spawn()
             .with_context(|| format!("starting {}", bin.display()))?;
@@ -530,7 +539,7 @@ pub fn run(l: Launch) -> anyhow::Result<()> {
     let mut last_print = Instant::now() - Duration::from_secs(60);
     let mut last_scrape = Instant::now() - Duration::from_secs(60);
     let failure: Option<String> = loop {
-        let sig = SIGNAL.load(Ordering::SeqCst);
+        let sig = received_signal();
         if sig != 0 {
             if tty && !l.quiet {
                 eprintln!();
