@@ -263,8 +263,13 @@ pub fn comparisons(rows: &[RowData]) -> Vec<Comparison> {
     };
     let metrics: [(&'static str, fn(&EvalMetrics) -> f64); 2] =
         [("success", |m| m.success), ("jfi", |m| m.jfi)];
-    let fair: Vec<&RowData> = rows.iter().filter(|r| r.kind == Kind::FairGne).collect();
-    let fixed: Vec<&RowData> = rows.iter().filter(|r| r.kind == Kind::Fixed).collect();
+    // Rows without a run yet (an unfinished grid) are left out, and not counted in α.
+    let with_runs = |k: Kind| -> Vec<&RowData> {
+        rows.iter()
+            .filter(|r| r.kind == k && !r.runs.is_empty())
+            .collect()
+    };
+    let (fair, fixed) = (with_runs(Kind::FairGne), with_runs(Kind::Fixed));
     let m = (fair.len() * fixed.len()).max(1);
     let alpha = 0.05 / m as f64;
     let mut out = Vec::new();
@@ -512,7 +517,7 @@ fn write_comparisons(s: &mut String, rows: &[RowData], cmp: &[Comparison]) {
         s,
         "Each Fair-GNE row against each fixed-penalty row, per metric; Bonferroni over the \
          comparisons of a metric: α = 0.05 / {} = {alpha:.4}. d: Cohen's d (pooled std). \
-         **bold**: p < α.\n",
+         **bold**: p < α. A test needs at least two seeds in each row (else nan).\n",
         (0.05 / alpha).round()
     );
     let _ = writeln!(
