@@ -270,8 +270,9 @@ impl EpisodeSummary {
                 ),
             ));
         }
-        // F ≤ 1 term by term, so the F-weighted sum cannot exceed the plain one.
-        if self.disc_f_active > self.disc_active * (1.0 + 1e-9) {
+        // F ≤ 1 term by term, so the F-weighted sum cannot exceed the plain one — exactly,
+        // in floating point too (rounding is monotone), so no slack.
+        if self.disc_f_active > self.disc_active {
             return Err(episode_err(
                 "disc_f_active",
                 format!(
@@ -290,6 +291,57 @@ impl EpisodeSummary {
             return Err(episode_err(
                 "ret",
                 format!("must be finite, got {}", self.ret),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What a coordinator knows beyond an episode's own fields: the γ the sums must be
+/// discounted with and the longest episode it allows. With them, one summary can move λ no
+/// further than the most (un)fair honest episode of the same length.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeBounds {
+    pub gamma: f64,
+    /// The longest episode accepted, in rounds.
+    pub episode_limit: u32,
+}
+
+/// Σ_{t < length} γ^t: the largest Σγ^t·active_t an episode of `length` rounds can have.
+pub fn max_disc_weight(gamma: f64, length: u32) -> f64 {
+    if gamma >= 1.0 {
+        f64::from(length)
+    } else {
+        // Closed form; `powi` keeps γ^length exact enough for the 1e-9 slack below.
+        (1.0 - gamma.powi(length.min(i32::MAX as u32) as i32)) / (1.0 - gamma)
+    }
+}
+
+impl EpisodeSummary {
+    /// [`EpisodeSummary::validate`], then the bounds only the coordinator knows: `length`
+    /// within the episode limit and Σγ^t·active_t within Σ_{t<length} γ^t. Since
+    /// ḡ = τ·Σγ^t·active_t − Σγ^t F·active_t and 0 ≤ Σγ^t F·active_t ≤ Σγ^t·active_t, that
+    /// keeps one episode's ḡ in [(τ − 1)·W, τ·W] with W = Σ_{t<limit} γ^t, as an honest one.
+    pub fn validate_within(&self, b: &EpisodeBounds) -> Result<(), DualError> {
+        self.validate()?;
+        if self.length > b.episode_limit {
+            return Err(episode_err(
+                "length",
+                format!(
+                    "must be at most the episode limit {}, got {}",
+                    b.episode_limit, self.length
+                ),
+            ));
+        }
+        // Rounding slack: the actor sums γ^t term by term, this is the closed form.
+        let w = max_disc_weight(b.gamma, self.length);
+        if self.disc_active > w * (1.0 + 1e-9) {
+            return Err(episode_err(
+                "disc_active",
+                format!(
+                    "must be <= sum of gamma^t over {} rounds ({w}) at gamma {}, got {}",
+                    self.length, b.gamma, self.disc_active
+                ),
             ));
         }
         Ok(())
@@ -1038,5 +1090,45 @@ mod tests {
                 other => panic!("{want}: expected an episode error, got {other:?}"),
             }
         }
+    }
+
+    /// Issue #18, item 1: a summary whose sums exceed what its length and γ allow, or whose
+    /// length exceeds the limit, moved λ to λ_max in one report.
+    #[test]
+    fn summaries_beyond_what_length_and_gamma_allow_are_refused() {
+        let b = EpisodeBounds {
+            gamma: 0.99,
+            episode_limit: 50,
+        };
+        let field = |s: &EpisodeSummary| match s.validate_within(&b) {
+            Err(DualError::Episode { field, .. }) => field,
+            other => panic!("expected an episode error, got {other:?}"),
+        };
+        // The forged report of the issue.
+        let mut forged = ep("a", 1, 0.0, 4e9);
+        forged.length = u32::MAX;
+        assert_eq!(field(&forged), "length");
+        forged.length = 50;
+        assert_eq!(field(&forged), "disc_active");
+        // Exactly the most an honest 50-round episode can weigh: Σ_{t<50} 0.99^t.
+        let mut acc = ConstraintAccumulator::new(0.99);
+        for _ in 0..50 {
+            acc.push(0.0, true);
+        }
+        let honest = acc.finish("a", 2, 0.0, false, 0.0, 50, 0);
+        close(honest.disc_active, max_disc_weight(0.99, 50));
+        honest.validate_within(&b).unwrap();
+        // Slightly above it, for a shorter episode, or F-weighted above the plain sum.
+        let mut over = honest.clone();
+        over.disc_active *= 1.0 + 1e-6;
+        assert_eq!(field(&over), "disc_active");
+        let mut short = honest.clone();
+        short.length = 10;
+        assert_eq!(field(&short), "disc_active");
+        let mut f = ep("a", 3, 5.0, 5.0);
+        f.disc_f_active = f64::from_bits(5.0f64.to_bits() + 1);
+        assert_eq!(field(&f), "disc_f_active");
+        // γ = 1: the bound is the length itself.
+        assert_eq!(max_disc_weight(1.0, 7), 7.0);
     }
 }

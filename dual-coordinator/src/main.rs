@@ -69,6 +69,9 @@ struct Cli {
     /// Most distinct actor ids kept in the dedup table [default: 10000].
     #[arg(long, env = "FAIRGNE_COORD_MAX_ACTORS")]
     max_actors: Option<usize>,
+    /// Longest episode accepted, in rounds [default: 1000].
+    #[arg(long, env = "FAIRGNE_COORD_EPISODE_LIMIT")]
+    episode_limit: Option<u32>,
     /// Accepted episodes in the GetStats window [default: 100].
     #[arg(long, env = "FAIRGNE_COORD_STATS_WINDOW")]
     stats_window: Option<usize>,
@@ -129,6 +132,7 @@ struct Settings {
     log_format: LogFormat,
     max_batch: usize,
     max_actors: usize,
+    episode_limit: u32,
     stats_window: usize,
     kkt_epsilon: f64,
     dual: DualConfig,
@@ -145,6 +149,7 @@ impl Default for Settings {
             log_format: LogFormat::Text,
             max_batch: 1024,
             max_actors: 10_000,
+            episode_limit: 1000,
             stats_window: 100,
             kkt_epsilon: 0.1,
             dual: DualConfig::default(),
@@ -175,6 +180,7 @@ impl Settings {
             log_format,
             max_batch,
             max_actors,
+            episode_limit,
             stats_window,
             kkt_epsilon
         );
@@ -242,6 +248,13 @@ impl Settings {
         if self.max_actors == 0 {
             return Err(range_err("max_actors", "[1, inf)", self.max_actors));
         }
+        if !(1..=1_000_000).contains(&self.episode_limit) {
+            return Err(range_err(
+                "episode_limit",
+                "[1, 1000000]",
+                self.episode_limit,
+            ));
+        }
         if self.stats_window > 1_000_000 {
             return Err(range_err("stats_window", "[0, 1000000]", self.stats_window));
         }
@@ -255,6 +268,7 @@ impl Settings {
         Limits {
             max_batch: self.max_batch,
             max_actors: self.max_actors,
+            episode_limit: self.episode_limit,
             stats_window: self.stats_window,
             kkt_epsilon: self.kkt_epsilon,
         }

@@ -12,7 +12,9 @@ use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, bail};
-use fairgne_core::dual::{DualConfig, DualController, DualError, DualState, EpisodeSummary};
+use fairgne_core::dual::{
+    DualConfig, DualController, DualError, DualState, EpisodeBounds, EpisodeSummary,
+};
 use serde::{Deserialize, Serialize};
 
 /// How many λ updates the history keeps individually.
@@ -27,6 +29,8 @@ pub const STATE_FILE: &str = "coordinator-state.json";
 #[derive(Debug, Clone)]
 pub struct Limits {
     pub max_batch: usize,
+    /// The longest episode accepted, in rounds (bounds what one report can weigh).
+    pub episode_limit: u32,
     pub max_actors: usize,
     pub stats_window: usize,
     pub kkt_epsilon: f64,
@@ -225,10 +229,23 @@ impl Coordinator {
                 self.limits.max_batch
             )));
         }
+        let bounds = EpisodeBounds {
+            gamma: self.controller.config().gamma,
+            episode_limit: self.limits.episode_limit,
+        };
+        let newest = self.controller.version();
         for (i, ep) in episodes.iter().enumerate() {
-            if let Err(e) = ep.validate() {
+            if let Err(e) = ep.validate_within(&bounds) {
                 self.count_refused(episodes.len());
                 return Err(Refusal::Invalid(format!("episodes[{i}].{e}")));
+            }
+            // Versions are published only once durable, so no honest actor can be ahead.
+            if ep.lambda_version > newest {
+                self.count_refused(episodes.len());
+                return Err(Refusal::Invalid(format!(
+                    "episodes[{i}].lambda_version: {} is ahead of the newest version {newest}",
+                    ep.lambda_version
+                )));
             }
         }
         let new_actors: BTreeSet<&str> = episodes
@@ -418,6 +435,7 @@ mod tests {
     fn limits() -> Limits {
         Limits {
             max_batch: 4,
+            episode_limit: 50,
             max_actors: 2,
             stats_window: 3,
             kkt_epsilon: 0.1,
@@ -433,7 +451,7 @@ mod tests {
             final_jfi: f,
             success: id.is_multiple_of(2),
             ret: 1.0,
-            length: 10,
+            length: 20,
             lambda_version: 0,
         }
     }
@@ -497,6 +515,45 @@ mod tests {
         c.apply(&[ep("a", max, 0.5)]).unwrap();
         c.apply(&[ep("a", max, 0.5)]).unwrap();
         assert_eq!((c.counters.accepted, c.counters.duplicates), (2, 1));
+    }
+
+    /// Issue #18, items 1 and 10: one forged episode moved λ to λ_max; a λ version ahead
+    /// of any published one was taken silently.
+    #[test]
+    fn forged_weights_lengths_and_future_versions_are_refused_and_change_nothing() {
+        let mut c = Coordinator::new(cfg(), limits()).unwrap();
+        c.apply(&[ep("a", 0, 0.5)]).unwrap();
+        let before = (c.controller.state().clone(), c.dedup.clone());
+        let mut forged = ep("a", 1, 0.0);
+        forged.disc_active = 4e9;
+        forged.length = u32::MAX;
+        let mut heavy = ep("a", 1, 0.0);
+        heavy.disc_active = 18.3; // > Σ_{t<20} 0.99^t = 18.21
+        let mut future = ep("a", 1, 0.5);
+        future.lambda_version = 1;
+        for (bad, want) in [
+            (
+                forged,
+                "episodes[0].length: must be at most the episode limit 50",
+            ),
+            (heavy, "episodes[0].disc_active: must be <="),
+            (
+                future,
+                "episodes[0].lambda_version: 1 is ahead of the newest version 0",
+            ),
+        ] {
+            match c.apply(&[bad]) {
+                Err(Refusal::Invalid(m)) => assert!(m.starts_with(want), "{m}"),
+                other => panic!("{want}: got {other:?}"),
+            }
+            assert_eq!((c.controller.state().clone(), c.dedup.clone()), before);
+        }
+        assert_eq!(c.counters.refused_episodes, 3);
+        // The version the coordinator has published is fine.
+        c.apply(&[ep("a", 1, 0.5)]).unwrap();
+        let mut now = ep("a", 2, 0.5);
+        now.lambda_version = c.controller.version();
+        assert_eq!(c.apply(&[now]).unwrap().accepted, 1);
     }
 
     #[test]

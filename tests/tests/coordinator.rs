@@ -326,6 +326,48 @@ async fn duplicates_and_invalid_reports_change_nothing() {
     close(r.lambda, 0.07);
 }
 
+/// Issue #18, items 1 and 10: the forged episode of the issue (Σγ^t·active_t = 4e9 over
+/// 2^32 − 1 rounds) moved λ to λ_max in one report; a λ version from the future was taken.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn forged_sums_long_episodes_and_future_versions_are_refused() {
+    let coord =
+        CoordinatorProcess::start(&["--update-every", "1", "--episode-limit", "50"]).unwrap();
+    let mut c = client(&coord).await;
+    let before = constraint(&mut c).await;
+    let mut cases: Vec<(pb::EpisodeSummary, &str)> = Vec::new();
+    let mut e = ep("a", 0, 0.0, 4e9);
+    e.length = u32::MAX;
+    cases.push((e, "length: must be at most the episode limit 50"));
+    let mut e = ep("a", 0, 0.0, 4e9);
+    e.length = 50;
+    cases.push((e, "disc_active: must be <="));
+    // 20 rounds at γ = 0.99 weigh at most 18.21.
+    cases.push((ep("a", 0, 0.0, 18.3), "disc_active: must be <="));
+    let mut e = ep("a", 0, 0.5, 8.0);
+    e.disc_f_active = 8.000001;
+    cases.push((e, "disc_f_active"));
+    let mut e = ep("a", 0, 0.5, 8.0);
+    e.lambda_version = 1;
+    cases.push((e, "lambda_version: 1 is ahead of the newest version 0"));
+    for (bad, want) in cases {
+        let err = c.report_episodes(batch(vec![bad])).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{want}: {err:?}");
+        assert!(
+            err.message().starts_with(&format!("episodes[0].{want}")),
+            "{}",
+            err.message()
+        );
+        assert_eq!(constraint(&mut c).await, before);
+    }
+    // The heaviest honest 20-round episode is taken.
+    let r = c
+        .report_episodes(batch(vec![ep("a", 0, 0.0, 18.2)]))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((r.accepted, r.version), (1, 1));
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn token_is_enforced_on_writes() {
     let dir = TempDir::new("token").unwrap();
