@@ -56,9 +56,10 @@ fn config_err(key: &'static str, range: &'static str, value: impl ToString) -> D
     }
 }
 
-/// The update rule for λ.
+/// The update rule for λ. In TOML: `{ kind = "projected" }` or
+/// `{ kind = "pid", kp, ki, kd, ema }`; a key the kind does not take is an error naming it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(try_from = "RawRule", into = "RawRule")]
 pub enum DualRule {
     /// `λ ← clip(λ + η·ḡ, 0, λ_max)` (the paper's rule).
     #[default]
@@ -82,9 +83,80 @@ pub enum DualRule {
         ki: f64,
         kd: f64,
         /// EMA coefficient in [0, 1); 0 disables smoothing.
-        #[serde(default)]
         ema: f64,
     },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum RuleKind {
+    Projected,
+    Pid,
+}
+
+/// [`DualRule`]'s wire form. serde's `deny_unknown_fields` does not reach into an
+/// internally tagged enum's variants (`{ kind = "projected", ki = 0.5, bogus = 1 }` was
+/// taken), so the rule is read flat, with every key optional, and then checked per kind.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawRule {
+    kind: RuleKind,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    kp: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    ki: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    kd: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    ema: Option<f64>,
+}
+
+impl TryFrom<RawRule> for DualRule {
+    type Error = String;
+
+    fn try_from(r: RawRule) -> Result<Self, String> {
+        let given = [("kp", r.kp), ("ki", r.ki), ("kd", r.kd), ("ema", r.ema)];
+        match r.kind {
+            RuleKind::Projected => match given.iter().find(|(_, v)| v.is_some()) {
+                Some((key, _)) => Err(format!(
+                    "unknown field `{key}` for rule kind \"projected\" (it takes no other key)"
+                )),
+                None => Ok(DualRule::Projected),
+            },
+            RuleKind::Pid => {
+                let need = |key: &str, v: Option<f64>| {
+                    v.ok_or_else(|| format!("missing field `{key}` for rule kind \"pid\""))
+                };
+                Ok(DualRule::Pid {
+                    kp: need("kp", r.kp)?,
+                    ki: need("ki", r.ki)?,
+                    kd: need("kd", r.kd)?,
+                    ema: r.ema.unwrap_or(0.0),
+                })
+            }
+        }
+    }
+}
+
+impl From<DualRule> for RawRule {
+    fn from(r: DualRule) -> Self {
+        match r {
+            DualRule::Projected => RawRule {
+                kind: RuleKind::Projected,
+                kp: None,
+                ki: None,
+                kd: None,
+                ema: None,
+            },
+            DualRule::Pid { kp, ki, kd, ema } => RawRule {
+                kind: RuleKind::Pid,
+                kp: Some(kp),
+                ki: Some(ki),
+                kd: Some(kd),
+                ema: Some(ema),
+            },
+        }
+    }
 }
 
 /// Everything that defines the constraint and how λ moves. Defaults are the paper's.
@@ -1130,5 +1202,54 @@ mod tests {
         assert_eq!(field(&f), "disc_f_active");
         // γ = 1: the bound is the length itself.
         assert_eq!(max_disc_weight(1.0, 7), 7.0);
+    }
+
+    /// Issue #18, item 8: unknown keys inside `rule = { kind = … }` were silently taken.
+    /// One case per variant, and a round trip of each.
+    #[test]
+    fn rule_tables_refuse_keys_their_kind_does_not_take() {
+        let parse = |t: &str| toml::from_str::<DualConfig>(t).map_err(|e| e.to_string());
+        let err = |t: &str| parse(t).unwrap_err();
+        let e = err("rule = { kind = \"projected\", ki = 0.5 }");
+        assert!(
+            e.contains("unknown field `ki` for rule kind \"projected\""),
+            "{e}"
+        );
+        let e = err("rule = { kind = \"projected\", bogus = 1 }");
+        assert!(e.contains("unknown field `bogus`"), "{e}");
+        let e = err("rule = { kind = \"pid\", kp = 0.0, ki = 0.5, kd = 0.0, bogus = 1 }");
+        assert!(e.contains("unknown field `bogus`"), "{e}");
+        let e = err("rule = { kind = \"pid\", kp = 0.0, kd = 0.0 }");
+        assert!(
+            e.contains("missing field `ki` for rule kind \"pid\""),
+            "{e}"
+        );
+        let e = err("rule = { kind = \"bang_bang\" }");
+        assert!(e.contains("bang_bang"), "{e}");
+        for rule in [
+            DualRule::Projected,
+            DualRule::Pid {
+                kp: 0.1,
+                ki: 0.2,
+                kd: 0.3,
+                ema: 0.5,
+            },
+        ] {
+            let c = DualConfig {
+                rule,
+                ..DualConfig::default()
+            };
+            assert_eq!(parse(&toml::to_string(&c).unwrap()), Ok(c));
+        }
+        let pid = parse("rule = { kind = \"pid\", kp = 1.0, ki = 0.5, kd = 0.0 }").unwrap();
+        assert_eq!(
+            pid.rule,
+            DualRule::Pid {
+                kp: 1.0,
+                ki: 0.5,
+                kd: 0.0,
+                ema: 0.0
+            }
+        );
     }
 }

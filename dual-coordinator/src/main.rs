@@ -559,6 +559,25 @@ mod tests {
             parse(&["--config", f.to_str().unwrap()]).unwrap_err()
         );
         assert!(e.contains("c.toml") && e.contains("etaa"), "{e}");
+        // Issue #18, item 8: inside the rule's table too, per kind.
+        for (rule, key) in [
+            ("{ kind = \"projected\", ki = 0.5 }", "ki"),
+            ("{ kind = \"projected\", bogus = 1 }", "bogus"),
+            (
+                "{ kind = \"pid\", kp = 0.0, ki = 0.5, kd = 0.0, bogus = 1 }",
+                "bogus",
+            ),
+        ] {
+            std::fs::write(&f, format!("[dual]\nrule = {rule}\n")).unwrap();
+            let e = format!(
+                "{:#}",
+                parse(&["--config", f.to_str().unwrap()]).unwrap_err()
+            );
+            assert!(
+                e.contains("c.toml") && e.contains(&format!("unknown field `{key}`")),
+                "{e}"
+            );
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -104,7 +104,7 @@ impl QmixConfig {
 
 /// How the learner shapes the raw reward when it samples a batch.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-#[serde(tag = "mode", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(try_from = "RawShaping", into = "RawShaping")]
 pub enum Shaping {
     /// Plain QMIX: r̃ = r.
     None,
@@ -117,6 +117,66 @@ pub enum Shaping {
     /// r̃ = r − λ·max(0, τ − F(w_t)) when Σw_t > 0, so a fair team earns no bonus
     /// for prolonging an episode. λ moves exactly as for `fair_gne`.
     FairGnePenalty,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum ShapingMode {
+    None,
+    Gini,
+    FairGne,
+    FairGnePenalty,
+}
+
+/// [`Shaping`]'s TOML form, read flat: serde's `deny_unknown_fields` does not reach into an
+/// internally tagged enum's unit variants (`mode = "fair_gne"` with `lambda = 5` was taken),
+/// so every key is optional here and checked per mode.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawShaping {
+    mode: ShapingMode,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    lambda: Option<f64>,
+}
+
+impl TryFrom<RawShaping> for Shaping {
+    type Error = String;
+
+    fn try_from(r: RawShaping) -> Result<Self, String> {
+        match (r.mode, r.lambda) {
+            (ShapingMode::Gini, Some(lambda)) => Ok(Shaping::Gini { lambda }),
+            (ShapingMode::Gini, None) => Err("missing field `lambda` for mode \"gini\"".into()),
+            (mode, Some(_)) => Err(format!(
+                "unknown field `lambda` for mode \"{}\" (only \"gini\" takes it)",
+                Shaping::from(mode).name()
+            )),
+            (mode, None) => Ok(Shaping::from(mode)),
+        }
+    }
+}
+
+impl From<ShapingMode> for Shaping {
+    fn from(m: ShapingMode) -> Self {
+        match m {
+            ShapingMode::None => Shaping::None,
+            // Only reached with a λ (see `try_from`); 0 is never used.
+            ShapingMode::Gini => Shaping::Gini { lambda: 0.0 },
+            ShapingMode::FairGne => Shaping::FairGne,
+            ShapingMode::FairGnePenalty => Shaping::FairGnePenalty,
+        }
+    }
+}
+
+impl From<Shaping> for RawShaping {
+    fn from(s: Shaping) -> Self {
+        let (mode, lambda) = match s {
+            Shaping::None => (ShapingMode::None, None),
+            Shaping::Gini { lambda } => (ShapingMode::Gini, Some(lambda)),
+            Shaping::FairGne => (ShapingMode::FairGne, None),
+            Shaping::FairGnePenalty => (ShapingMode::FairGnePenalty, None),
+        };
+        RawShaping { mode, lambda }
+    }
 }
 
 impl Shaping {
@@ -411,6 +471,45 @@ mod tests {
         assert_eq!(cfg.dual.tau, 0.85);
         // The resolved config round-trips.
         assert_eq!(TrainConfig::from_toml(&cfg.to_toml()).unwrap(), cfg);
+    }
+
+    /// Issue #18, item 8: keys a shaping mode does not take were silently accepted
+    /// (`mode = "fair_gne"` with `lambda = 5` or `bogus_key = 1`). One case per variant.
+    #[test]
+    fn shaping_tables_refuse_keys_their_mode_does_not_take() {
+        let err = |t: &str| TrainConfig::from_toml(t).unwrap_err().to_string();
+        for mode in ["none", "fair_gne", "fair_gne_penalty"] {
+            let e = err(&format!("[shaping]\nmode = \"{mode}\"\nlambda = 5\n"));
+            assert!(
+                e.contains(&format!("unknown field `lambda` for mode \"{mode}\"")),
+                "{e}"
+            );
+            let e = err(&format!("[shaping]\nmode = \"{mode}\"\nbogus_key = 1\n"));
+            assert!(e.contains("unknown field `bogus_key`"), "{e}");
+        }
+        let e = err("[shaping]\nmode = \"gini\"\nlambda = 5\nbogus_key = 1\n");
+        assert!(e.contains("unknown field `bogus_key`"), "{e}");
+        let e = err("[shaping]\nmode = \"gini\"\n");
+        assert!(
+            e.contains("missing field `lambda` for mode \"gini\""),
+            "{e}"
+        );
+        let e = err("[dual]\nrule = { kind = \"projected\", ki = 0.5, bogus = 1 }\n");
+        assert!(e.contains("unknown field"), "{e}");
+        let gini = TrainConfig::from_toml("[shaping]\nmode = \"gini\"\nlambda = 5\n").unwrap();
+        assert_eq!(gini.shaping, Shaping::Gini { lambda: 5.0 });
+        for s in [
+            Shaping::None,
+            gini.shaping,
+            Shaping::FairGne,
+            Shaping::FairGnePenalty,
+        ] {
+            let cfg = TrainConfig {
+                shaping: s,
+                ..TrainConfig::from_toml("").unwrap()
+            };
+            assert_eq!(TrainConfig::from_toml(&cfg.to_toml()).unwrap(), cfg);
+        }
     }
 
     #[test]
