@@ -58,6 +58,9 @@ struct QueueInner {
     dropped: u64,
     /// Refused by the coordinator as invalid, or by local validation.
     refused: u64,
+    /// Batches the coordinator refused as out of the incarnation's window (or for a retired
+    /// incarnation): each made the reporter start a new incarnation.
+    renewed: u64,
     delivered: u64,
 }
 
@@ -128,6 +131,11 @@ impl ReportQueue {
         self.lock().items.len()
     }
 
+    /// Times the reporter had to start a new incarnation (see [`report`]).
+    pub fn renewed(&self) -> u64 {
+        self.lock().renewed
+    }
+
     /// (delivered, dropped when full, refused).
     pub fn counts(&self) -> (u64, u64, u64) {
         let q = self.lock();
@@ -135,8 +143,9 @@ impl ReportQueue {
     }
 }
 
-fn to_pb(s: &EpisodeSummary) -> pb::EpisodeSummary {
+fn to_pb(s: &EpisodeSummary, incarnation: u64) -> pb::EpisodeSummary {
     pb::EpisodeSummary {
+        incarnation,
         actor_id: s.actor_id.clone(),
         episode_id: s.episode_id,
         disc_f_active: s.disc_f_active,
@@ -228,6 +237,8 @@ pub struct ReportOptions {
     /// After `stop`, how long to keep trying to deliver what is queued.
     pub flush_timeout: Duration,
     pub token: Option<String>,
+    /// This process's run id (see `fairgne_proto::client::new_incarnation`).
+    pub incarnation: u64,
 }
 
 /// Delivers queued summaries until `stop` (then flushes for up to `flush_timeout`). Fails
@@ -242,6 +253,9 @@ pub async fn report(
     let mut backoff = Backoff::new(Duration::from_millis(100), Duration::from_secs(5), seed);
     let mut client: Option<DualCoordinatorClient<Channel>> = None;
     let mut deadline: Option<Instant> = None;
+    let mut incarnation = opts.incarnation;
+    // Set when a new incarnation has not yet had a batch through.
+    let mut fresh = false;
     let auth = match &opts.token {
         Some(t) => Some(
             tonic::metadata::MetadataValue::try_from(format!("Bearer {t}"))
@@ -285,7 +299,7 @@ pub async fn report(
         };
         let n = batch.len();
         let mut req = tonic::Request::new(pb::ReportEpisodesRequest {
-            episodes: batch.iter().map(to_pb).collect(),
+            episodes: batch.iter().map(|s| to_pb(s, incarnation)).collect(),
         });
         if let Some(v) = &auth {
             req.metadata_mut().insert("authorization", v.clone());
@@ -295,6 +309,7 @@ pub async fn report(
                 let r = resp.into_inner();
                 queue.ack(last, true);
                 backoff.reset();
+                fresh = false;
                 tracing::debug!(
                     episodes = n,
                     accepted = r.accepted,
@@ -310,6 +325,30 @@ pub async fn report(
                         "the coordinator refused this actor's reports: {}",
                         s.message()
                     );
+                }
+                tonic::Code::OutOfRange | tonic::Code::FailedPrecondition => {
+                    // Ids out of this incarnation's window (a gap left by dropped reports)
+                    // or a retired incarnation: nothing of the batch was counted, so it is
+                    // safe to resend it under a new incarnation — once.
+                    queue.lock().renewed += 1;
+                    if fresh {
+                        tracing::error!(
+                            episodes = n,
+                            reason = s.message(),
+                            "coordinator refused a batch under a new incarnation too; dropped"
+                        );
+                        queue.ack(last, false);
+                    } else {
+                        let old = incarnation;
+                        incarnation = fairgne_proto::client::new_incarnation();
+                        fresh = true;
+                        tracing::warn!(
+                            old,
+                            incarnation,
+                            reason = s.message(),
+                            "coordinator refused the incarnation's ids; resending under a new incarnation"
+                        );
+                    }
                 }
                 tonic::Code::InvalidArgument => {
                     // Retrying an invalid batch would block every later one.

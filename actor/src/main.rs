@@ -208,6 +208,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             .unwrap_or(0)
     });
     let report = endpoint.is_some() && !args.lockstep;
+    let incarnation = fairgne_proto::client::new_incarnation();
     let opts = RolloutOptions {
         actor_id: args.actor_id,
         envs: args.envs,
@@ -228,6 +229,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         prefix = %shm_cfg.prefix,
         lockstep = args.lockstep,
         episode_id_base,
+        incarnation,
         "fairgne-actor starting"
     );
 
@@ -271,6 +273,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                     batch: args.report_batch,
                     flush_timeout: Duration::from_millis(args.flush_timeout_ms),
                     token,
+                    incarnation,
                 },
                 stop.clone(),
                 jitter_seed.wrapping_add(1),
@@ -306,6 +309,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                         reports_delivered = delivered,
                         reports_dropped = dropped,
                         reports_refused = refused,
+                        reports_renewed = queue.renewed(),
                         "status"
                     );
                     last = (std::time::Instant::now(), steps);
@@ -337,6 +341,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             reports_delivered = delivered,
             reports_dropped = dropped,
             reports_refused = refused,
+            reports_renewed = queue.renewed(),
             reports_undelivered = queue.len(),
             "fairgne-actor stopped"
         );

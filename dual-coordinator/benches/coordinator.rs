@@ -76,6 +76,7 @@ fn ep(actor: &str, id: u64) -> pb::EpisodeSummary {
         ret: -1.0,
         length: 50,
         lambda_version: 0,
+        incarnation: 1,
     }
 }
 

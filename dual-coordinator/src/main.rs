@@ -5,6 +5,7 @@
 //! prints one line `listening on ADDR` on stdout (logs go to stderr), so a caller that
 //! asked for port 0 can find the port; `--addr-file` writes the same address to a file.
 
+mod dedup;
 mod metrics;
 mod service;
 mod state;
@@ -72,6 +73,13 @@ struct Cli {
     /// Longest episode accepted, in rounds [default: 1000].
     #[arg(long, env = "FAIRGNE_COORD_EPISODE_LIMIT")]
     episode_limit: Option<u32>,
+    /// Out-of-order window per incarnation: ids more than this past the first uncounted one
+    /// are refused (OUT_OF_RANGE) [default: 4096].
+    #[arg(long, env = "FAIRGNE_COORD_DEDUP_WINDOW")]
+    dedup_window: Option<u64>,
+    /// Incarnations kept per actor id; the least recently used is retired [default: 4].
+    #[arg(long, env = "FAIRGNE_COORD_MAX_INCARNATIONS")]
+    max_incarnations: Option<usize>,
     /// Accepted episodes in the GetStats window [default: 100].
     #[arg(long, env = "FAIRGNE_COORD_STATS_WINDOW")]
     stats_window: Option<usize>,
@@ -133,6 +141,8 @@ struct Settings {
     max_batch: usize,
     max_actors: usize,
     episode_limit: u32,
+    dedup_window: u64,
+    max_incarnations: usize,
     stats_window: usize,
     kkt_epsilon: f64,
     dual: DualConfig,
@@ -150,6 +160,8 @@ impl Default for Settings {
             max_batch: 1024,
             max_actors: 10_000,
             episode_limit: 1000,
+            dedup_window: 4096,
+            max_incarnations: 4,
             stats_window: 100,
             kkt_epsilon: 0.1,
             dual: DualConfig::default(),
@@ -181,6 +193,8 @@ impl Settings {
             max_batch,
             max_actors,
             episode_limit,
+            dedup_window,
+            max_incarnations,
             stats_window,
             kkt_epsilon
         );
@@ -255,6 +269,20 @@ impl Settings {
                 self.episode_limit,
             ));
         }
+        if !(64..=1 << 20).contains(&self.dedup_window) {
+            return Err(range_err(
+                "dedup_window",
+                "[64, 1048576]",
+                self.dedup_window,
+            ));
+        }
+        if !(1..=1024).contains(&self.max_incarnations) {
+            return Err(range_err(
+                "max_incarnations",
+                "[1, 1024]",
+                self.max_incarnations,
+            ));
+        }
         if self.stats_window > 1_000_000 {
             return Err(range_err("stats_window", "[0, 1000000]", self.stats_window));
         }
@@ -271,6 +299,10 @@ impl Settings {
             episode_limit: self.episode_limit,
             stats_window: self.stats_window,
             kkt_epsilon: self.kkt_epsilon,
+            dedup: crate::dedup::DedupLimits {
+                window: self.dedup_window,
+                max_incarnations: self.max_incarnations,
+            },
         }
     }
 }

@@ -20,7 +20,7 @@ use tokio_stream::Stream;
 use tokio_stream::wrappers::WatchStream;
 use tonic::{Request, Response, Status};
 
-use crate::state::{Coordinator, Refusal, Store, encode};
+use crate::state::{Coordinator, Refusal, Report, Store, encode};
 
 /// Where the persister is: everything up to `done` is on disk; `failed` is the newest
 /// generation whose write failed, with the error.
@@ -209,8 +209,9 @@ impl Service {
     }
 }
 
-fn from_wire(e: pb::EpisodeSummary) -> EpisodeSummary {
-    EpisodeSummary {
+fn from_wire(e: pb::EpisodeSummary) -> Report {
+    let incarnation = e.incarnation;
+    let summary = EpisodeSummary {
         actor_id: e.actor_id,
         episode_id: e.episode_id,
         disc_f_active: e.disc_f_active,
@@ -220,6 +221,10 @@ fn from_wire(e: pb::EpisodeSummary) -> EpisodeSummary {
         ret: e.ret,
         length: e.length,
         lambda_version: e.lambda_version,
+    };
+    Report {
+        incarnation,
+        summary,
     }
 }
 
@@ -295,7 +300,7 @@ impl DualCoordinator for Service {
         req: Request<pb::ReportEpisodesRequest>,
     ) -> Result<Response<pb::ReportEpisodesResponse>, Status> {
         self.shared.check_auth(&req)?;
-        let episodes: Vec<EpisodeSummary> = req
+        let episodes: Vec<Report> = req
             .into_inner()
             .episodes
             .into_iter()
@@ -338,6 +343,22 @@ impl DualCoordinator for Service {
                     "batch refused"
                 );
                 Err(Status::resource_exhausted(m))
+            }
+            Err(Refusal::OutOfWindow(m)) => {
+                tracing::warn!(
+                    reason = m.as_str(),
+                    episodes = episodes.len(),
+                    "batch refused"
+                );
+                Err(Status::out_of_range(m))
+            }
+            Err(Refusal::Retired(m)) => {
+                tracing::warn!(
+                    reason = m.as_str(),
+                    episodes = episodes.len(),
+                    "batch refused"
+                );
+                Err(Status::failed_precondition(m))
             }
         }
     }

@@ -8,6 +8,8 @@
 //! fields, is refused with its path — never silently reset.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
+
+use crate::dedup::{ActorSeen, DedupLimits, DedupRefusal};
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -19,10 +21,8 @@ use serde::{Deserialize, Serialize};
 
 /// How many λ updates the history keeps individually.
 pub const HISTORY_LEN: usize = 64;
-/// Ids seen above an actor's contiguous prefix kept before the prefix is forced forward.
-pub const MAX_OUT_OF_ORDER: usize = 4096;
 
-const MAGIC: &str = "fairgne-dual-state v1";
+const MAGIC: &str = "fairgne-dual-state v2";
 pub const STATE_FILE: &str = "coordinator-state.json";
 
 /// Settings of the service that shape the state (not the dual rule itself).
@@ -34,6 +34,7 @@ pub struct Limits {
     pub max_actors: usize,
     pub stats_window: usize,
     pub kkt_epsilon: f64,
+    pub dedup: DedupLimits,
 }
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -43,48 +44,6 @@ pub struct Counters {
     pub duplicates: u64,
     pub refused_episodes: u64,
     pub refused_batches: u64,
-}
-
-/// The episode ids seen from one actor: every id below `low`, plus `above`.
-///
-/// An actor process numbers its episodes consecutively from a base taken from the clock
-/// when it starts (so a restarted actor never reuses an id), so `above` stays small: only
-/// ids that arrived out of order. An id at least [`MAX_OUT_OF_ORDER`] past `low` is a new
-/// incarnation's numbering: the prefix jumps past it at once, and every older id is taken
-/// as seen (a late report of the previous incarnation is counted as a duplicate, never
-/// twice). If `above` still grows past [`MAX_OUT_OF_ORDER`] the prefix jumps to its smallest
-/// element, which bounds memory whatever ids arrive.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ActorSeen {
-    pub low: u64,
-    pub above: BTreeSet<u64>,
-}
-
-impl ActorSeen {
-    fn contains(&self, id: u64) -> bool {
-        id < self.low || self.above.contains(&id)
-    }
-
-    fn insert(&mut self, id: u64) {
-        // Invariant: every element of `above` is > `low`.
-        if id >= self.low.saturating_add(MAX_OUT_OF_ORDER as u64) {
-            self.above.retain(|&x| x > id);
-            self.low = id + 1;
-        } else if id == self.low {
-            self.low += 1;
-        } else if id > self.low {
-            self.above.insert(id);
-        }
-        if self.above.len() > MAX_OUT_OF_ORDER
-            && let Some(&first) = self.above.first()
-        {
-            self.low = first;
-        }
-        while self.above.remove(&self.low) {
-            self.low += 1;
-        }
-    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -139,6 +98,25 @@ pub struct Persisted {
 pub enum Refusal {
     Invalid(String),
     TooManyActors(String),
+    /// An id beyond its incarnation's out-of-order window or below its first id.
+    OutOfWindow(String),
+    /// A report for an incarnation retired to keep the per-actor bound.
+    Retired(String),
+}
+
+/// One episode summary as the wire gives it: with the reporting process's incarnation
+/// (0 for clients that send none; it is deduplicated like any other).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Report {
+    pub incarnation: u64,
+    pub summary: EpisodeSummary,
+}
+
+/// The dedup verdict on a batch: the touched actors' new records, and per report whether
+/// it was a duplicate.
+struct Judged {
+    actors: BTreeMap<String, ActorSeen>,
+    duplicate: Vec<bool>,
 }
 
 /// What one accepted batch did.
@@ -220,83 +198,28 @@ impl Coordinator {
     /// Validates the whole batch, then applies it: nothing is applied if any episode is
     /// invalid. `episodes` were already converted from the wire; conversion errors are
     /// refusals too (use [`Coordinator::count_refused`]).
-    pub fn apply(&mut self, episodes: &[EpisodeSummary]) -> Result<BatchOutcome, Refusal> {
-        if episodes.len() > self.limits.max_batch {
-            self.count_refused(episodes.len());
-            return Err(Refusal::Invalid(format!(
-                "episodes: batch of {} exceeds the limit of {}",
-                episodes.len(),
-                self.limits.max_batch
-            )));
+    pub fn apply(&mut self, reports: &[Report]) -> Result<BatchOutcome, Refusal> {
+        if let Err(r) = self.check(reports) {
+            self.count_refused(reports.len());
+            return Err(r);
         }
-        let bounds = EpisodeBounds {
-            gamma: self.controller.config().gamma,
-            episode_limit: self.limits.episode_limit,
+        let seen = match self.judge(reports) {
+            Ok(seen) => seen,
+            Err(r) => {
+                self.count_refused(reports.len());
+                return Err(r);
+            }
         };
-        let newest = self.controller.version();
-        for (i, ep) in episodes.iter().enumerate() {
-            if let Err(e) = ep.validate_within(&bounds) {
-                self.count_refused(episodes.len());
-                return Err(Refusal::Invalid(format!("episodes[{i}].{e}")));
-            }
-            // Versions are published only once durable, so no honest actor can be ahead.
-            if ep.lambda_version > newest {
-                self.count_refused(episodes.len());
-                return Err(Refusal::Invalid(format!(
-                    "episodes[{i}].lambda_version: {} is ahead of the newest version {newest}",
-                    ep.lambda_version
-                )));
-            }
-        }
-        let new_actors: BTreeSet<&str> = episodes
-            .iter()
-            .map(|e| e.actor_id.as_str())
-            .filter(|a| !self.dedup.contains_key(*a))
-            .collect();
-        if self.dedup.len() + new_actors.len() > self.limits.max_actors {
-            self.count_refused(episodes.len());
-            return Err(Refusal::TooManyActors(format!(
-                "episodes: {} new actor ids would exceed the limit of {} actors",
-                new_actors.len(),
-                self.limits.max_actors
-            )));
-        }
-
         let (mut accepted, mut duplicates) = (0u32, 0u32);
-        for ep in episodes {
-            let seen = self.dedup.entry(ep.actor_id.clone()).or_default();
-            if seen.contains(ep.episode_id) {
+        for (r, &duplicate) in reports.iter().zip(&seen.duplicate) {
+            if duplicate {
                 duplicates += 1;
-                continue;
-            }
-            seen.insert(ep.episode_id);
-            accepted += 1;
-            self.record_episode(ep);
-            if let Some(u) = self.controller.observe(ep) {
-                let h = &mut self.history;
-                h.min = h.min.min(u.lambda);
-                h.max = h.max.max(u.lambda);
-                h.sum += u.lambda;
-                h.recent.push_back(LambdaPoint {
-                    version: u.version,
-                    lambda: u.lambda,
-                    tau: u.tau,
-                    g_bar: u.g_bar,
-                    update: self.controller.state().updates,
-                });
-                if h.recent.len() > HISTORY_LEN {
-                    h.recent.pop_front();
-                }
-                tracing::info!(
-                    lambda = u.lambda,
-                    version = u.version,
-                    g_bar = u.g_bar,
-                    tau = u.tau,
-                    changed = u.changed,
-                    "dual update"
-                );
+            } else {
+                accepted += 1;
+                self.count_episode(&r.summary);
             }
         }
+        self.dedup.extend(seen.actors);
         self.counters.accepted += u64::from(accepted);
         self.counters.duplicates += u64::from(duplicates);
         Ok(BatchOutcome {
@@ -305,6 +228,120 @@ impl Coordinator {
             lambda: self.controller.lambda(),
             version: self.controller.version(),
         })
+    }
+
+    /// Phase 1: each summary on its own (shape, bounds, version) and the batch's size.
+    fn check(&self, reports: &[Report]) -> Result<(), Refusal> {
+        if reports.len() > self.limits.max_batch {
+            return Err(Refusal::Invalid(format!(
+                "episodes: batch of {} exceeds the limit of {}",
+                reports.len(),
+                self.limits.max_batch
+            )));
+        }
+        let bounds = EpisodeBounds {
+            gamma: self.controller.config().gamma,
+            episode_limit: self.limits.episode_limit,
+        };
+        let newest = self.controller.version();
+        for (i, Report { summary: ep, .. }) in reports.iter().enumerate() {
+            ep.validate_within(&bounds)
+                .map_err(|e| Refusal::Invalid(format!("episodes[{i}].{e}")))?;
+            // Versions are published only once durable, so no honest actor can be ahead.
+            if ep.lambda_version > newest {
+                return Err(Refusal::Invalid(format!(
+                    "episodes[{i}].lambda_version: {} is ahead of the newest version {newest}",
+                    ep.lambda_version
+                )));
+            }
+        }
+        let new_actors: BTreeSet<&str> = reports
+            .iter()
+            .map(|r| r.summary.actor_id.as_str())
+            .filter(|a| !self.dedup.contains_key(*a))
+            .collect();
+        if self.dedup.len() + new_actors.len() > self.limits.max_actors {
+            return Err(Refusal::TooManyActors(format!(
+                "episodes: {} new actor ids would exceed the limit of {} actors",
+                new_actors.len(),
+                self.limits.max_actors
+            )));
+        }
+        Ok(())
+    }
+
+    /// Phase 2: dedup on copies of the touched actors, so a refusal changes nothing.
+    fn judge(&self, reports: &[Report]) -> Result<Judged, Refusal> {
+        // A new incarnation starts at the smallest id the batch has for it.
+        let mut first: BTreeMap<(&str, u64), u64> = BTreeMap::new();
+        for r in reports {
+            let k = (r.summary.actor_id.as_str(), r.incarnation);
+            let f = first.entry(k).or_insert(r.summary.episode_id);
+            *f = (*f).min(r.summary.episode_id);
+        }
+        let seq = self.counters.accepted + self.counters.duplicates;
+        let mut actors: BTreeMap<String, ActorSeen> = BTreeMap::new();
+        let mut duplicate = Vec::with_capacity(reports.len());
+        for (i, r) in reports.iter().enumerate() {
+            let (actor, id, inc) = (&r.summary.actor_id, r.summary.episode_id, r.incarnation);
+            let seen = actors
+                .entry(actor.clone())
+                .or_insert_with(|| self.dedup.get(actor).cloned().unwrap_or_default());
+            let f = first[&(actor.as_str(), inc)];
+            match seen.record(inc, id, f, seq, self.limits.dedup) {
+                Ok(d) => duplicate.push(d),
+                Err(DedupRefusal::BelowFirst { first }) => {
+                    return Err(Refusal::OutOfWindow(format!(
+                        "episodes[{i}].episode_id: {id} is below {first}, the first id \
+                         incarnation {inc} of actor {actor:?} reported"
+                    )));
+                }
+                Err(DedupRefusal::BeyondWindow { low, window }) => {
+                    return Err(Refusal::OutOfWindow(format!(
+                        "episodes[{i}].episode_id: {id} is beyond the out-of-order window of \
+                         {window} ids past {low}, the first id not yet counted for incarnation \
+                         {inc} of actor {actor:?}; report the earlier ids or start a new incarnation"
+                    )));
+                }
+                Err(DedupRefusal::Retired) => {
+                    return Err(Refusal::Retired(format!(
+                        "episodes[{i}].incarnation: {inc} of actor {actor:?} was retired (at most \
+                         {} incarnations are kept per actor); start a new incarnation",
+                        self.limits.dedup.max_incarnations
+                    )));
+                }
+            }
+        }
+        Ok(Judged { actors, duplicate })
+    }
+
+    /// Phase 3: one accepted episode into the statistics and the dual controller.
+    fn count_episode(&mut self, ep: &EpisodeSummary) {
+        self.record_episode(ep);
+        if let Some(u) = self.controller.observe(ep) {
+            let h = &mut self.history;
+            h.min = h.min.min(u.lambda);
+            h.max = h.max.max(u.lambda);
+            h.sum += u.lambda;
+            h.recent.push_back(LambdaPoint {
+                version: u.version,
+                lambda: u.lambda,
+                tau: u.tau,
+                g_bar: u.g_bar,
+                update: self.controller.state().updates,
+            });
+            if h.recent.len() > HISTORY_LEN {
+                h.recent.pop_front();
+            }
+            tracing::info!(
+                lambda = u.lambda,
+                version = u.version,
+                g_bar = u.g_bar,
+                tau = u.tau,
+                changed = u.changed,
+                "dual update"
+            );
+        }
     }
 
     fn record_episode(&mut self, ep: &EpisodeSummary) {
@@ -439,11 +476,15 @@ mod tests {
             max_actors: 2,
             stats_window: 3,
             kkt_epsilon: 0.1,
+            dedup: DedupLimits {
+                window: 4096,
+                max_incarnations: 4,
+            },
         }
     }
 
-    fn ep(actor: &str, id: u64, f: f64) -> EpisodeSummary {
-        EpisodeSummary {
+    fn ep(actor: &str, id: u64, f: f64) -> Report {
+        let summary = EpisodeSummary {
             actor_id: actor.into(),
             episode_id: id,
             disc_f_active: f * 10.0,
@@ -453,6 +494,10 @@ mod tests {
             ret: 1.0,
             length: 20,
             lambda_version: 0,
+        };
+        Report {
+            incarnation: 1,
+            summary,
         }
     }
 
@@ -462,43 +507,6 @@ mod tests {
             eta: 0.1,
             ..DualConfig::default()
         }
-    }
-
-    #[test]
-    fn dedup_prefix_and_out_of_order() {
-        let mut s = ActorSeen::default();
-        for id in [0, 1, 3, 5] {
-            s.insert(id);
-        }
-        assert_eq!(s.low, 2);
-        assert_eq!(s.above, BTreeSet::from([3, 5]));
-        s.insert(2);
-        assert_eq!((s.low, s.above.len()), (4, 1));
-        assert!(s.contains(3) && s.contains(5) && !s.contains(4) && !s.contains(6));
-        // An actor starting far from 0 (its ids start at a clock value) keeps the set empty.
-        let mut s = ActorSeen::default();
-        let base = 1_765_000_000_000_000u64;
-        for id in base..base + 3 * MAX_OUT_OF_ORDER as u64 {
-            s.insert(id);
-            assert!(s.above.is_empty(), "id {id}");
-        }
-        assert!(
-            s.contains(base + 3 * MAX_OUT_OF_ORDER as u64 - 1)
-                && !s.contains(base + 3 * MAX_OUT_OF_ORDER as u64)
-        );
-        // Its restart numbers from a later base: older ids count as seen, new ones do not.
-        let restart = base + 10_000_000;
-        s.insert(restart + 1);
-        assert!(s.contains(restart + 1) && s.contains(base + 5) && !s.contains(restart + 2));
-        s.insert(restart + 3); // out of order within the new incarnation
-        assert!(!s.contains(restart + 2) && s.contains(restart + 3));
-        assert_eq!(s.above.len(), 1);
-        // Ids that skip about (never more than the window) stay bounded too.
-        let mut s = ActorSeen::default();
-        for i in 0..3 * MAX_OUT_OF_ORDER as u64 {
-            s.insert(2 * i + 1);
-        }
-        assert!(s.above.len() <= MAX_OUT_OF_ORDER + 1);
     }
 
     #[test]
@@ -512,9 +520,17 @@ mod tests {
         assert_eq!(c.counters.accepted, 1);
         // The largest allowed id is taken, and counted once.
         let max = fairgne_core::dual::MAX_EPISODE_ID;
-        c.apply(&[ep("a", max, 0.5)]).unwrap();
-        c.apply(&[ep("a", max, 0.5)]).unwrap();
+        // (under its own incarnation: under the first one it is far past the window).
+        let mut m = ep("a", max, 0.5);
+        assert!(matches!(
+            c.apply(&[m.clone()]),
+            Err(Refusal::OutOfWindow(_))
+        ));
+        m.incarnation = 2;
+        c.apply(&[m.clone()]).unwrap();
+        c.apply(&[m]).unwrap();
         assert_eq!((c.counters.accepted, c.counters.duplicates), (2, 1));
+        assert_eq!(c.counters.refused_batches, 2);
     }
 
     /// Issue #18, items 1 and 10: one forged episode moved λ to λ_max; a λ version ahead
@@ -525,12 +541,12 @@ mod tests {
         c.apply(&[ep("a", 0, 0.5)]).unwrap();
         let before = (c.controller.state().clone(), c.dedup.clone());
         let mut forged = ep("a", 1, 0.0);
-        forged.disc_active = 4e9;
-        forged.length = u32::MAX;
+        forged.summary.disc_active = 4e9;
+        forged.summary.length = u32::MAX;
         let mut heavy = ep("a", 1, 0.0);
-        heavy.disc_active = 18.3; // > Σ_{t<20} 0.99^t = 18.21
+        heavy.summary.disc_active = 18.3; // > Σ_{t<20} 0.99^t = 18.21
         let mut future = ep("a", 1, 0.5);
-        future.lambda_version = 1;
+        future.summary.lambda_version = 1;
         for (bad, want) in [
             (
                 forged,
@@ -552,7 +568,7 @@ mod tests {
         // The version the coordinator has published is fine.
         c.apply(&[ep("a", 1, 0.5)]).unwrap();
         let mut now = ep("a", 2, 0.5);
-        now.lambda_version = c.controller.version();
+        now.summary.lambda_version = c.controller.version();
         assert_eq!(c.apply(&[now]).unwrap().accepted, 1);
     }
 
@@ -560,7 +576,7 @@ mod tests {
     fn batch_is_all_or_nothing() {
         let mut c = Coordinator::new(cfg(), limits()).unwrap();
         let mut bad = ep("a", 1, 0.5);
-        bad.final_jfi = 1.5;
+        bad.summary.final_jfi = 1.5;
         let err = c.apply(&[ep("a", 0, 0.5), bad]).unwrap_err();
         assert!(matches!(&err, Refusal::Invalid(m) if m.starts_with("episodes[1].final_jfi")));
         assert_eq!(c.counters.accepted, 0);

@@ -1,7 +1,7 @@
 //! Finding and connecting to the dual coordinator — shared by the actor and the learner.
 
 use std::path::PathBuf;
-use std::time::Duration;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use tonic::transport::{Channel, Endpoint as TonicEndpoint};
 
@@ -85,6 +85,22 @@ impl Endpoint {
             .map_err(|source| EndpointError::Connect { url, source })?;
         Ok(DualCoordinatorClient::new(channel))
     }
+}
+
+/// A random, nonzero 64-bit incarnation for a process that reports episodes: the
+/// coordinator deduplicates per (actor id, incarnation), so a restarted actor never collides
+/// with its previous run. Seeded by the standard library's per-process OS randomness, mixed
+/// with the time and the pid.
+pub fn new_incarnation() -> u64 {
+    use std::hash::{BuildHasher as _, Hasher as _};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    let now = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or_default();
+    h.write_u128(now);
+    h.write_u32(std::process::id());
+    h.finish().max(1)
 }
 
 #[cfg(test)]

@@ -28,6 +28,7 @@ fn ep(actor: &str, id: u64, f: f64, w: f64) -> pb::EpisodeSummary {
         ret: -2.0,
         length: 20,
         lambda_version: 0,
+        incarnation: 1,
     }
 }
 
@@ -366,6 +367,138 @@ async fn forged_sums_long_episodes_and_future_versions_are_refused() {
         .unwrap()
         .into_inner();
     assert_eq!((r.accepted, r.version), (1, 1));
+}
+
+fn from(inc: u64, mut e: pb::EpisodeSummary) -> pb::EpisodeSummary {
+    e.incarnation = inc;
+    e
+}
+
+/// Issue #18, item 2: out-of-order reports were answered OK as duplicates and never
+/// counted (id 5000 then 0…4999; even ids then odd ids). Now every OK is counted, and an id
+/// past the window is refused with OUT_OF_RANGE instead.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn out_of_order_reports_are_counted_or_refused_never_dropped() {
+    let coord = CoordinatorProcess::start(&["--dedup-window", "8192"]).unwrap();
+    let mut c = client(&coord).await;
+    let mut counted = 0u64;
+    // Incarnation 1: id 0 first, then 5000 down to 1, in batches of 50.
+    let mut ids: Vec<u64> = vec![0];
+    ids.extend((1..=5000).rev());
+    for chunk in ids.chunks(50) {
+        let eps = chunk
+            .iter()
+            .map(|&i| from(1, ep("a", i, 0.5, 8.0)))
+            .collect();
+        let r = c.report_episodes(batch(eps)).await.unwrap().into_inner();
+        assert_eq!(r.duplicates, 0);
+        counted += u64::from(r.accepted);
+    }
+    assert_eq!(counted, 5001);
+    // Incarnation 2: 4200 ids, the even ones first.
+    let evens_then_odds = (0..4200u64).step_by(2).chain((1..4200).step_by(2));
+    let ids: Vec<u64> = evens_then_odds.collect();
+    for chunk in ids.chunks(100) {
+        let eps = chunk
+            .iter()
+            .map(|&i| from(2, ep("a", i, 0.5, 8.0)))
+            .collect();
+        let r = c.report_episodes(batch(eps)).await.unwrap().into_inner();
+        assert_eq!((r.accepted, r.duplicates), (chunk.len() as u32, 0));
+    }
+    assert_eq!(stats(&mut c).await.episodes_accepted, 5001 + 4200);
+    // Resent, all of them are duplicates now.
+    let eps: Vec<_> = (0..1000).map(|i| from(2, ep("a", i, 0.5, 8.0))).collect();
+    let r = c.report_episodes(batch(eps)).await.unwrap().into_inner();
+    assert_eq!((r.accepted, r.duplicates), (0, 1000));
+
+    // Past the window, or below the incarnation's first id: refused, nothing counted.
+    let before = stats(&mut c).await;
+    let far = from(2, ep("a", 4200 + 9000, 0.5, 8.0));
+    let err = c
+        .report_episodes(batch(vec![from(2, ep("a", 4200, 0.5, 8.0)), far]))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::OutOfRange, "{err:?}");
+    assert!(
+        err.message().starts_with(
+            "episodes[1].episode_id: 13200 is beyond the out-of-order window of 8192 ids past 4201"
+        ),
+        "{}",
+        err.message()
+    );
+    let c3 = from(3, ep("a", 100, 0.5, 8.0));
+    c.report_episodes(batch(vec![c3])).await.unwrap();
+    let err = c
+        .report_episodes(batch(vec![from(3, ep("a", 99, 0.5, 8.0))]))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::OutOfRange, "{err:?}");
+    assert!(
+        err.message().contains("is below 100, the first id"),
+        "{}",
+        err.message()
+    );
+    let after = stats(&mut c).await;
+    assert_eq!(after.episodes_accepted, before.episodes_accepted + 1);
+}
+
+/// Issue #18, item 3: one report (victim, 2^63 − 1) made every later id of that actor a
+/// duplicate, for good. Now it only pins its own incarnation; incarnations are bounded,
+/// and a retired one's reports are refused with FAILED_PRECONDITION, not counted twice.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_report_cannot_silence_an_actor_and_incarnations_are_bounded() {
+    let dir = TempDir::new("silence").unwrap();
+    let state = dir.path().to_str().unwrap().to_string();
+    let args = ["--state-dir", &state, "--max-incarnations", "2"];
+    let mut coord = CoordinatorProcess::start(&args).unwrap();
+    let mut c = client(&coord).await;
+    let max = (1u64 << 63) - 1;
+    let r = c
+        .report_episodes(batch(vec![from(666, ep("victim", max, 0.5, 8.0))]))
+        .await
+        .unwrap();
+    assert_eq!(r.into_inner().accepted, 1);
+    // The victim's own run, and (after a restart of the coordinator) its next run.
+    let run = |inc: u64, base: u64| -> Vec<pb::EpisodeSummary> {
+        (base..base + 10)
+            .map(|i| from(inc, ep("victim", i, 0.5, 8.0)))
+            .collect()
+    };
+    let r = c
+        .report_episodes(batch(run(11, 1_765_000_000_000_000)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((r.accepted, r.duplicates), (10, 0));
+    coord.process.kill9().unwrap();
+    coord = CoordinatorProcess::start(&args).unwrap();
+    let mut c = client(&coord).await;
+    let r = c
+        .report_episodes(batch(run(12, 1_765_000_100_000_000)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((r.accepted, r.duplicates), (10, 0));
+    // Three incarnations seen, two kept: the least recently used (666) was retired.
+    let err = c
+        .report_episodes(batch(vec![from(666, ep("victim", max, 0.5, 8.0))]))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::FailedPrecondition, "{err:?}");
+    assert!(
+        err.message()
+            .starts_with("episodes[0].incarnation: 666 of actor \"victim\" was retired"),
+        "{}",
+        err.message()
+    );
+    let r = c
+        .report_episodes(batch(run(11, 1_765_000_000_000_000)))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((r.accepted, r.duplicates), (0, 10));
+    assert_eq!(stats(&mut c).await.episodes_accepted, 21);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -132,6 +132,8 @@ pub struct Reporter {
     client: Option<DualCoordinatorClient<Channel>>,
     backoff: Backoff,
     pub reconnects: u64,
+    /// This reporter's run id: the coordinator deduplicates per (actor id, incarnation).
+    incarnation: u64,
 }
 
 impl Reporter {
@@ -145,6 +147,7 @@ impl Reporter {
             client: None,
             backoff: Backoff::new(Duration::from_millis(100), Duration::from_secs(5), seed),
             reconnects: 0,
+            incarnation: fairgne_proto::client::new_incarnation(),
         })
     }
 
@@ -152,8 +155,9 @@ impl Reporter {
     /// whichever arrives second is a duplicate) and returns (λ, version) after it, retrying
     /// until it succeeds. `None` when `stop` was requested first.
     pub fn report(&mut self, ep: &EpisodeSummary, stop: &StopFlag) -> Option<(f64, u64)> {
-        let req = pb::ReportEpisodesRequest {
+        let mut req = pb::ReportEpisodesRequest {
             episodes: vec![pb::EpisodeSummary {
+                incarnation: self.incarnation,
                 actor_id: ep.actor_id.clone(),
                 episode_id: ep.episode_id,
                 disc_f_active: ep.disc_f_active,
@@ -186,6 +190,19 @@ impl Reporter {
                     return Some((r.lambda, r.version));
                 }
                 Err(e) => {
+                    // Out of the incarnation's window or a retired incarnation: nothing was
+                    // counted, so a new incarnation may resend it.
+                    if e.downcast_ref::<tonic::Status>().is_some_and(|s| {
+                        matches!(
+                            s.code(),
+                            tonic::Code::OutOfRange | tonic::Code::FailedPrecondition
+                        )
+                    }) {
+                        self.incarnation = fairgne_proto::client::new_incarnation();
+                        for ep in &mut req.episodes {
+                            ep.incarnation = self.incarnation;
+                        }
+                    }
                     // An INVALID_ARGUMENT would repeat forever; the summary is built from
                     // validated transitions, so that is a bug worth a loud log, not a hang.
                     self.client = None;
