@@ -3,7 +3,8 @@
 //! `cargo bench -p fairgne-dual-coordinator` (env `BENCH_SECS` = seconds per run, default 2;
 //! `BENCH_REPS` = repetitions, default 3). Prints, for 64 concurrent clients each on its
 //! own connection: accepted episode reports per second and per-call p50/p99 latency with
-//! batches of 1 and of 32, durable (state dir, fsync per group commit) and in memory; then
+//! batches of 1 and of 32, durable (state dir, fsync per group commit), with a state that
+//! already holds 10 or 400 actors × 2000 out-of-order ids; then
 //! WatchLambda fan-out latency from the start of the report that makes a new version to
 //! its arrival at each of 64 subscribers.
 
@@ -15,6 +16,26 @@ use pb::dual_coordinator_client::DualCoordinatorClient;
 use std::io::BufRead as _;
 
 const CLIENTS: usize = 64;
+/// Out-of-order ids each prefilled actor leaves in the state.
+const PREFILL_IDS: u64 = 2000;
+
+/// `actors` actor ids, each reporting ids 1, 3, 5, …: none fills the prefix at 0, so every
+/// id stays in the actor's out-of-order set.
+async fn prefill(url: &str, actors: usize) {
+    let mut c = DualCoordinatorClient::connect(url.to_string())
+        .await
+        .expect("connect");
+    for a in 0..actors {
+        let actor = format!("prefill-{a}");
+        let ids: Vec<u64> = (0..PREFILL_IDS).map(|k| 2 * k + 1).collect();
+        for chunk in ids.chunks(1000) {
+            let episodes = chunk.iter().map(|&id| ep(&actor, id)).collect();
+            c.report_episodes(pb::ReportEpisodesRequest { episodes })
+                .await
+                .expect("prefill");
+        }
+    }
+}
 
 struct Server {
     child: Child,
@@ -236,9 +257,12 @@ fn main() {
     println!(
         "fairgne-dual-coordinator loopback bench: {CLIENTS} clients, {secs} s per run, median of {reps}"
     );
-    let mut rates = std::collections::BTreeMap::new();
-    for durable in [true, false] {
-        let server = start(durable, &["--update-every", "8", "--eta", "0.0001"]);
+    // The state's size is what made per-report cost grow (issue #18, item 7): before the
+    // measured runs, `actors` actor ids each report PREFILL_IDS odd ids (out of order, so
+    // each keeps them individually in its dedup set).
+    for actors in [10usize, 400] {
+        let server = start(true, &["--update-every", "8", "--eta", "0.0001"]);
+        rt.block_on(prefill(&server.url, actors));
         for batch in [1usize, 32] {
             let runs: Vec<Run> = (0..reps)
                 .map(|r| rt.block_on(throughput(&server.url, batch, secs, r)))
@@ -247,21 +271,11 @@ fn main() {
             let p50 = median(runs.iter().map(|r| ms(r.p50)).collect());
             let p99 = median(runs.iter().map(|r| ms(r.p99)).collect());
             println!(
-                "report  {:<8} batch {batch:>2}: {rate:>10.0} episodes/s  ({:>8.0} calls/s)  p50 {p50:>7.3} ms  p99 {p99:>7.3} ms",
-                if durable { "durable" } else { "memory" },
+                "report  durable {actors:>3} actors x {PREFILL_IDS} out-of-order ids, batch {batch:>2}: {rate:>10.0} episodes/s  ({:>8.0} calls/s)  p50 {p50:>7.3} ms  p99 {p99:>7.3} ms",
                 rate / batch as f64
             );
-            rates.insert((durable, batch), rate);
         }
     }
-    let r = |d, b| rates.get(&(d, b)).copied().unwrap_or(f64::NAN);
-    println!(
-        "ratios: batch 32 / batch 1 = {:.1}x (durable), {:.1}x (memory); memory / durable = {:.2}x (batch 1), {:.2}x (batch 32)",
-        r(true, 32) / r(true, 1),
-        r(false, 32) / r(false, 1),
-        r(false, 1) / r(true, 1),
-        r(false, 32) / r(true, 32)
-    );
     let server = start(true, &["--update-every", "1", "--eta", "0.001"]);
     let versions = 200;
     let (p50, p99, last50) = rt.block_on(fanout(&server.url, versions));

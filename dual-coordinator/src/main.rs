@@ -9,6 +9,7 @@ mod dedup;
 mod metrics;
 mod service;
 mod state;
+mod store;
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -23,7 +24,8 @@ use tokio::sync::watch;
 use tokio_stream::StreamExt as _;
 
 use crate::service::{Service, Shared};
-use crate::state::{Coordinator, Limits, Store};
+use crate::state::{Coordinator, Limits};
+use crate::store::Store;
 
 const DEFAULT_LISTEN: &str = "127.0.0.1:50051";
 
@@ -364,8 +366,8 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
         .map(read_token)
         .transpose()?;
 
-    let store = settings.state_dir.as_deref().map(Store::open).transpose()?;
-    let coord = match store.as_ref().map(Store::load).transpose()?.flatten() {
+    let mut store = settings.state_dir.as_deref().map(Store::open).transpose()?;
+    let coord = match store.as_mut().map(Store::load).transpose()?.flatten() {
         Some(p) => {
             let path = store.as_ref().map(Store::path).unwrap_or_default();
             let mut saved = p.config.clone();

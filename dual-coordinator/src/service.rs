@@ -1,11 +1,12 @@
 //! The gRPC service and the persister task.
 //!
 //! Write path: a handler applies its batch to the in-memory state under a mutex (short,
-//! no I/O), bumps a generation number and wakes the persister, then waits until that
-//! generation is on disk before replying. The persister writes whatever the state is when
-//! it wakes, so concurrent batches share one fsync (group commit), and an acknowledged
-//! report always survives a kill -9. New λ values are published to `WatchLambda` only
-//! after they are on disk, so no subscriber ever sees a version that a crash could undo.
+//! no I/O), frames what it changed as a log record, bumps a generation number and wakes the
+//! persister, then waits until that generation is on disk before replying. The persister
+//! appends every record waiting when it wakes with one write and one fsync (group commit),
+//! so an acknowledged report always survives a kill -9; now and then it writes a snapshot
+//! instead (see [`crate::store`]). New λ values are published to `WatchLambda` only after
+//! they are on disk, so no subscriber ever sees a version that a crash could undo.
 
 use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -20,7 +21,8 @@ use tokio_stream::Stream;
 use tokio_stream::wrappers::WatchStream;
 use tonic::{Request, Response, Status};
 
-use crate::state::{Coordinator, Refusal, Report, Store, encode};
+use crate::state::{Coordinator, Refusal, Report, encode};
+use crate::store::{Store, frame};
 
 /// Where the persister is: everything up to `done` is on disk; `failed` is the newest
 /// generation whose write failed, with the error.
@@ -36,6 +38,10 @@ pub struct Inner {
     pub coord: Coordinator,
     /// Incremented by every change that must reach the disk.
     pub generation: u64,
+    /// Framed log records not yet written (all generations up to `generation`).
+    pending: Vec<u8>,
+    /// The next write must be a snapshot (start, stop, or after a failed write).
+    snapshot_wanted: bool,
 }
 
 #[derive(Debug)]
@@ -46,7 +52,7 @@ pub struct Shared {
     lambda_tx: watch::Sender<pb::LambdaUpdate>,
     pub subscribers: AtomicU64,
     pub unauthenticated: AtomicU64,
-    store: Option<Store>,
+    store: Option<Arc<Mutex<Store>>>,
     token: Option<String>,
     shutdown: watch::Receiver<bool>,
 }
@@ -73,13 +79,15 @@ impl Shared {
             inner: Mutex::new(Inner {
                 coord,
                 generation: 0,
+                pending: Vec::new(),
+                snapshot_wanted: false,
             }),
             dirty: Notify::new(),
             persisted: watch::Sender::new(PersistStatus::default()),
             lambda_tx: watch::Sender::new(first),
             subscribers: AtomicU64::new(0),
             unauthenticated: AtomicU64::new(0),
-            store,
+            store: store.map(|s| Arc::new(Mutex::new(s))),
             token,
             shutdown,
         })
@@ -92,8 +100,19 @@ impl Shared {
         self.inner.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// Marks the state dirty and returns the generation to wait for.
-    fn touch(inner: &mut Inner) -> u64 {
+    /// Frames what changed as a log record and returns the generation to wait for.
+    fn commit(&self, inner: &mut Inner) -> u64 {
+        let delta = inner.coord.take_delta();
+        if self.store.is_some()
+            && let Err(e) = frame(&delta, &mut inner.pending)
+        {
+            // Cannot happen for a state that serialised before; a snapshot covers it.
+            tracing::error!(
+                error = format!("{e:#}"),
+                "state change not framed; snapshot next"
+            );
+            inner.snapshot_wanted = true;
+        }
         inner.generation += 1;
         inner.generation
     }
@@ -116,9 +135,14 @@ impl Shared {
         }
     }
 
-    /// Writes the current state (if it changed) and waits for it; used at start and stop.
+    /// Writes a snapshot of the current state and waits for it; used at start and stop.
     pub async fn flush(&self) -> Result<(), Status> {
-        let generation = Self::touch(&mut self.lock());
+        let generation = {
+            let mut g = self.lock();
+            g.snapshot_wanted = true;
+            g.generation += 1;
+            g.generation
+        };
         self.wait_persisted(generation).await
     }
 
@@ -153,27 +177,48 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
-/// Writes the state each time it is marked dirty, then publishes what it wrote.
+/// One round of the persister: the records to append, or the state to snapshot.
+enum Write {
+    Append(Vec<u8>),
+    Snapshot(Box<crate::state::Persisted>),
+}
+
+/// Takes what is waiting (under the lock, no I/O): the log records, or — at start and stop,
+/// after a failed write, or once the log has outgrown the snapshot — a copy of the state.
+fn take_write(shared: &Shared, store: Option<&Mutex<Store>>) -> (u64, Write, pb::LambdaUpdate) {
+    let wants = store.is_some_and(|s| s.lock().unwrap_or_else(|e| e.into_inner()).wants_snapshot());
+    let mut g = shared.lock();
+    let pending = std::mem::take(&mut g.pending);
+    let write = if (g.snapshot_wanted || wants) && store.is_some() {
+        g.snapshot_wanted = false;
+        // The snapshot includes every pending record.
+        Write::Snapshot(Box::new(g.coord.to_persisted()))
+    } else {
+        Write::Append(pending)
+    };
+    (g.generation, write, lambda_message(&g.coord))
+}
+
+/// Writes what handlers committed each time it is woken, then publishes what it wrote.
 pub async fn persist_loop(shared: Arc<Shared>) {
     loop {
         shared.dirty.notified().await;
-        let (generation, bytes, message) = {
-            let g = shared.lock();
-            (
-                g.generation,
-                encode(&g.coord.to_persisted()),
-                lambda_message(&g.coord),
-            )
-        };
+        let (generation, write, message) = take_write(&shared, shared.store.as_deref());
         if shared.persisted.borrow().done >= generation {
             continue;
         }
-        let result = match (shared.store.clone(), bytes) {
-            (_, Err(e)) => Err(e),
-            (None, Ok(_)) => Ok(()),
-            (Some(store), Ok(bytes)) => tokio::task::spawn_blocking(move || store.save(&bytes))
-                .await
-                .unwrap_or_else(|e| Err(anyhow::anyhow!("state writer task failed: {e}"))),
+        let result = match shared.store.clone() {
+            None => Ok(()),
+            Some(store) => tokio::task::spawn_blocking(move || {
+                let mut st = store.lock().unwrap_or_else(|e| e.into_inner());
+                match write {
+                    Write::Append(records) if records.is_empty() => Ok(()),
+                    Write::Append(records) => st.append(&records),
+                    Write::Snapshot(p) => encode(&p).and_then(|bytes| st.snapshot(&bytes)),
+                }
+            })
+            .await
+            .unwrap_or_else(|e| Err(anyhow::anyhow!("state writer task failed: {e}"))),
         };
         match result {
             Ok(()) => {
@@ -189,6 +234,8 @@ pub async fn persist_loop(shared: Arc<Shared>) {
             }
             Err(e) => {
                 tracing::error!(error = format!("{e:#}"), generation, "state write failed");
+                // The records taken are gone from memory: only a snapshot can cover them.
+                shared.lock().snapshot_wanted = true;
                 shared.persisted.send_modify(|s| {
                     s.failed = generation;
                     s.error = Some(format!("{e:#}").into());
@@ -310,7 +357,7 @@ impl DualCoordinator for Service {
             let mut g = self.shared.lock();
             let outcome = g.coord.apply(&episodes);
             // Refusals change counters too, and counters must survive a restart.
-            (outcome, Shared::touch(&mut g))
+            (outcome, self.shared.commit(&mut g))
         };
         self.shared.wait_persisted(generation).await?;
         match outcome {
@@ -459,7 +506,7 @@ impl DualCoordinator for Service {
                 lambda: c.lambda(),
                 version: c.version(),
             };
-            (resp, Shared::touch(&mut g))
+            (resp, self.shared.commit(&mut g))
         };
         self.shared.wait_persisted(generation).await?;
         tracing::info!(

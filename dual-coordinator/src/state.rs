@@ -1,17 +1,16 @@
 //! The coordinator's state: the dual controller plus everything that must survive a
-//! restart (counters, the dedup table, λ history, recent-episode window), and its
-//! on-disk format.
+//! restart (counters, the dedup table, λ history, recent-episode window), what one batch
+//! changed of it ([`Delta`], for the log in [`crate::store`]), and the snapshot format.
 //!
-//! File format (`<state-dir>/coordinator-state.json`): one header line
-//! `fairgne-dual-state v1 <body length> <FNV-1a 64 of the body, hex>` and the JSON body.
+//! Snapshot format (`<state-dir>/coordinator-state.json`): one header line
+//! `fairgne-dual-state v2 <body length> <FNV-1a 64 of the body, hex>` and the JSON body.
 //! A file whose length or checksum does not match, or whose JSON has unknown or missing
 //! fields, is refused with its path — never silently reset.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 
 use crate::dedup::{ActorSeen, DedupLimits, DedupRefusal};
-use std::io::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context as _, bail};
 use fairgne_core::dual::{
@@ -23,7 +22,10 @@ use serde::{Deserialize, Serialize};
 pub const HISTORY_LEN: usize = 64;
 
 const MAGIC: &str = "fairgne-dual-state v2";
-pub const STATE_FILE: &str = "coordinator-state.json";
+/// Before incarnations: read, and its per-actor dedup taken as incarnation 0's.
+const MAGIC_V1: &str = "fairgne-dual-state v1";
+/// Most recent-episode entries a replayed log keeps (the largest `stats_window`).
+const MAX_WINDOW: usize = 1_000_000;
 
 /// Settings of the service that shape the state (not the dual rule itself).
 #[derive(Debug, Clone)]
@@ -91,6 +93,55 @@ pub struct Persisted {
     pub dedup: BTreeMap<String, ActorSeen>,
     pub history: History,
     pub window: VecDeque<RecentEpisode>,
+    /// The number of the last [`Delta`] this state includes.
+    pub seq: u64,
+}
+
+/// What one batch (or refusal, or τ request) changed: the small parts whole, the touched
+/// actors' dedup records whole, and what was appended to the history and the window.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Delta {
+    pub seq: u64,
+    pub dual: DualState,
+    pub counters: Counters,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub actors: Vec<(String, ActorSeen)>,
+    pub history_min: f64,
+    pub history_max: f64,
+    pub history_sum: f64,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub points: Vec<LambdaPoint>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub window: Vec<RecentEpisode>,
+}
+
+impl Persisted {
+    /// Applies a logged change (recovery); `d.seq` must follow `self.seq`.
+    pub fn replay(&mut self, d: Delta) {
+        self.seq = d.seq;
+        self.dual = d.dual;
+        self.counters = d.counters;
+        self.dedup.extend(d.actors);
+        let h = &mut self.history;
+        (h.min, h.max, h.sum) = (d.history_min, d.history_max, d.history_sum);
+        h.recent.extend(d.points);
+        while h.recent.len() > HISTORY_LEN {
+            h.recent.pop_front();
+        }
+        self.window.extend(d.window);
+        while self.window.len() > MAX_WINDOW {
+            self.window.pop_front();
+        }
+    }
+}
+
+/// What changed since the last [`Coordinator::take_delta`].
+#[derive(Debug, Default)]
+struct Changes {
+    actors: BTreeSet<String>,
+    points: usize,
+    window: usize,
 }
 
 /// Why a batch was refused; nothing of it was applied.
@@ -137,6 +188,8 @@ pub struct Coordinator {
     pub history: History,
     pub window: VecDeque<RecentEpisode>,
     pub limits: Limits,
+    pub seq: u64,
+    changes: Changes,
 }
 
 impl Coordinator {
@@ -155,6 +208,8 @@ impl Coordinator {
             },
             window: VecDeque::new(),
             limits,
+            seq: 0,
+            changes: Changes::default(),
         })
     }
 
@@ -175,6 +230,8 @@ impl Coordinator {
             history: p.history,
             window,
             limits,
+            seq: p.seq,
+            changes: Changes::default(),
         })
     }
 
@@ -186,6 +243,38 @@ impl Coordinator {
             dedup: self.dedup.clone(),
             history: self.history.clone(),
             window: self.window.clone(),
+            seq: self.seq,
+        }
+    }
+
+    /// Everything changed since the last call, as the next log record.
+    pub fn take_delta(&mut self) -> Delta {
+        let ch = std::mem::take(&mut self.changes);
+        self.seq += 1;
+        let h = &self.history;
+        let tail = |n: usize, len: usize| len - n.min(len);
+        Delta {
+            seq: self.seq,
+            dual: self.controller.state().clone(),
+            counters: self.counters.clone(),
+            actors: ch
+                .actors
+                .into_iter()
+                .filter_map(|a| self.dedup.get(&a).map(|s| (a, s.clone())))
+                .collect(),
+            history_min: h.min,
+            history_max: h.max,
+            history_sum: h.sum,
+            points: h
+                .recent
+                .range(tail(ch.points, h.recent.len())..)
+                .copied()
+                .collect(),
+            window: self
+                .window
+                .range(tail(ch.window, self.window.len())..)
+                .copied()
+                .collect(),
         }
     }
 
@@ -219,6 +308,7 @@ impl Coordinator {
                 self.count_episode(&r.summary);
             }
         }
+        self.changes.actors.extend(seen.actors.keys().cloned());
         self.dedup.extend(seen.actors);
         self.counters.accepted += u64::from(accepted);
         self.counters.duplicates += u64::from(duplicates);
@@ -279,7 +369,7 @@ impl Coordinator {
             let f = first.entry(k).or_insert(r.summary.episode_id);
             *f = (*f).min(r.summary.episode_id);
         }
-        let seq = self.counters.accepted + self.counters.duplicates;
+        let seq = self.seq + 1;
         let mut actors: BTreeMap<String, ActorSeen> = BTreeMap::new();
         let mut duplicate = Vec::with_capacity(reports.len());
         for (i, r) in reports.iter().enumerate() {
@@ -333,6 +423,7 @@ impl Coordinator {
             if h.recent.len() > HISTORY_LEN {
                 h.recent.pop_front();
             }
+            self.changes.points += 1;
             tracing::info!(
                 lambda = u.lambda,
                 version = u.version,
@@ -358,6 +449,7 @@ impl Coordinator {
             length: ep.length,
             lambda_lag: self.controller.version().saturating_sub(ep.lambda_version),
         });
+        self.changes.window += 1;
         while self.window.len() > self.limits.stats_window {
             self.window.pop_front();
         }
@@ -402,7 +494,7 @@ pub fn decode(bytes: &[u8], path: &Path) -> anyhow::Result<Persisted> {
     let (Some(sum), Some(len), Some(magic)) = (parts.next(), parts.next(), parts.next()) else {
         bail!("corrupt state file {shown}: bad header {header:?}");
     };
-    if magic != MAGIC {
+    if magic != MAGIC && magic != MAGIC_V1 {
         bail!("corrupt state file {shown}: expected header {MAGIC:?}, got {magic:?}");
     }
     let len: usize = len
@@ -419,49 +511,58 @@ pub fn decode(bytes: &[u8], path: &Path) -> anyhow::Result<Persisted> {
     if fnv1a64(body) != sum {
         bail!("corrupt state file {shown}: checksum mismatch");
     }
+    if magic == MAGIC_V1 {
+        let old: PersistedV1 =
+            serde_json::from_slice(body).with_context(|| format!("corrupt state file {shown}"))?;
+        return Ok(old.into());
+    }
     serde_json::from_slice(body).with_context(|| format!("corrupt state file {shown}"))
 }
 
-/// Atomic, durable replacement of the state file: write a temp file, fsync it, rename it
-/// over the old one, fsync the directory (so the rename itself survives a power cut).
-#[derive(Debug, Clone)]
-pub struct Store {
-    dir: PathBuf,
+/// The v1 body: one dedup record per actor, ids below `low` plus the set `above`.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PersistedV1 {
+    config: DualConfig,
+    dual: DualState,
+    counters: Counters,
+    dedup: BTreeMap<String, SeenV1>,
+    history: History,
+    window: VecDeque<RecentEpisode>,
 }
 
-impl Store {
-    pub fn open(dir: &Path) -> anyhow::Result<Self> {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("creating state directory {}", dir.display()))?;
-        Ok(Self {
-            dir: dir.to_path_buf(),
-        })
-    }
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SeenV1 {
+    low: u64,
+    above: BTreeSet<u64>,
+}
 
-    pub fn path(&self) -> PathBuf {
-        self.dir.join(STATE_FILE)
-    }
-
-    pub fn load(&self) -> anyhow::Result<Option<Persisted>> {
-        let path = self.path();
-        match std::fs::read(&path) {
-            Ok(bytes) => decode(&bytes, &path).map(Some),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(e).with_context(|| format!("reading state file {}", path.display())),
+impl From<PersistedV1> for Persisted {
+    fn from(v: PersistedV1) -> Self {
+        let dedup = v
+            .dedup
+            .into_iter()
+            .map(|(actor, s)| {
+                let mut inc = crate::dedup::IncarnationSeen::new(0, 0);
+                inc.low = s.low;
+                for id in s.above.into_iter().filter(|&id| id > s.low) {
+                    inc.insert(id);
+                }
+                let mut seen = ActorSeen::default();
+                seen.incarnations.insert(0, inc);
+                (actor, seen)
+            })
+            .collect();
+        Persisted {
+            config: v.config,
+            dual: v.dual,
+            counters: v.counters,
+            dedup,
+            history: v.history,
+            window: v.window,
+            seq: 0,
         }
-    }
-
-    pub fn save(&self, bytes: &[u8]) -> anyhow::Result<()> {
-        let path = self.path();
-        let tmp = self.dir.join(format!("{STATE_FILE}.tmp"));
-        let write = || -> std::io::Result<()> {
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(bytes)?;
-            f.sync_all()?;
-            std::fs::rename(&tmp, &path)?;
-            std::fs::File::open(&self.dir)?.sync_all()
-        };
-        write().with_context(|| format!("writing state file {}", path.display()))
     }
 }
 
