@@ -6,6 +6,7 @@
 //! asked for port 0 can find the port; `--addr-file` writes the same address to a file.
 
 mod dedup;
+mod listener;
 mod metrics;
 mod service;
 mod state;
@@ -14,6 +15,7 @@ mod store;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::time::Duration;
 
 use anyhow::{Context as _, bail};
 use clap::{Parser, ValueEnum};
@@ -21,7 +23,6 @@ use fairgne_core::dual::{DualConfig, DualRule};
 use fairgne_proto::v1::dual_coordinator_server::DualCoordinatorServer;
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
-use tokio_stream::StreamExt as _;
 
 use crate::service::{Service, Shared};
 use crate::state::{Coordinator, Limits};
@@ -82,6 +83,25 @@ struct Cli {
     /// Incarnations kept per actor id; the least recently used is retired [default: 4].
     #[arg(long, env = "FAIRGNE_COORD_MAX_INCARNATIONS")]
     max_incarnations: Option<usize>,
+    /// Most open connections; more are closed at once [default: 512].
+    #[arg(long, env = "FAIRGNE_COORD_MAX_CONNECTIONS")]
+    max_connections: Option<usize>,
+    /// Seconds a connection may read nothing before it is closed [default: 30].
+    #[arg(long, env = "FAIRGNE_COORD_IDLE_TIMEOUT_S")]
+    idle_timeout_s: Option<u64>,
+    /// HTTP/2 ping and TCP keepalive interval in seconds (an unanswered ping closes the
+    /// connection after as long again) [default: 10].
+    #[arg(long, env = "FAIRGNE_COORD_KEEPALIVE_S")]
+    keepalive_s: Option<u64>,
+    /// Most concurrent HTTP/2 streams per connection [default: 64].
+    #[arg(long, env = "FAIRGNE_COORD_MAX_STREAMS")]
+    max_streams: Option<u32>,
+    /// Most WatchLambda subscribers at once; more get RESOURCE_EXHAUSTED [default: 1024].
+    #[arg(long, env = "FAIRGNE_COORD_MAX_SUBSCRIBERS")]
+    max_subscribers: Option<u64>,
+    /// Largest request message in bytes [default: 1048576].
+    #[arg(long, env = "FAIRGNE_COORD_MAX_REQUEST_BYTES")]
+    max_request_bytes: Option<usize>,
     /// Accepted episodes in the GetStats window [default: 100].
     #[arg(long, env = "FAIRGNE_COORD_STATS_WINDOW")]
     stats_window: Option<usize>,
@@ -145,6 +165,12 @@ struct Settings {
     episode_limit: u32,
     dedup_window: u64,
     max_incarnations: usize,
+    max_connections: usize,
+    idle_timeout_s: u64,
+    keepalive_s: u64,
+    max_streams: u32,
+    max_subscribers: u64,
+    max_request_bytes: usize,
     stats_window: usize,
     kkt_epsilon: f64,
     dual: DualConfig,
@@ -164,6 +190,12 @@ impl Default for Settings {
             episode_limit: 1000,
             dedup_window: 4096,
             max_incarnations: 4,
+            max_connections: 512,
+            idle_timeout_s: 30,
+            keepalive_s: 10,
+            max_streams: 64,
+            max_subscribers: 1024,
+            max_request_bytes: 1 << 20,
             stats_window: 100,
             kkt_epsilon: 0.1,
             dual: DualConfig::default(),
@@ -197,6 +229,12 @@ impl Settings {
             episode_limit,
             dedup_window,
             max_incarnations,
+            max_connections,
+            idle_timeout_s,
+            keepalive_s,
+            max_streams,
+            max_subscribers,
+            max_request_bytes,
             stats_window,
             kkt_epsilon
         );
@@ -283,6 +321,45 @@ impl Settings {
                 "max_incarnations",
                 "[1, 1024]",
                 self.max_incarnations,
+            ));
+        }
+        if !(1..=1_000_000).contains(&self.max_connections) {
+            return Err(range_err(
+                "max_connections",
+                "[1, 1000000]",
+                self.max_connections,
+            ));
+        }
+        if !(1..=86_400).contains(&self.idle_timeout_s) {
+            return Err(range_err(
+                "idle_timeout_s",
+                "[1, 86400]",
+                self.idle_timeout_s,
+            ));
+        }
+        // Pings must come more often than the idle timeout, or quiet subscribers are cut.
+        if !(1..self.idle_timeout_s.max(2)).contains(&self.keepalive_s) {
+            return Err(range_err(
+                "keepalive_s",
+                "[1, idle_timeout_s)",
+                self.keepalive_s,
+            ));
+        }
+        if !(1..=10_000).contains(&self.max_streams) {
+            return Err(range_err("max_streams", "[1, 10000]", self.max_streams));
+        }
+        if !(1..=1_000_000).contains(&self.max_subscribers) {
+            return Err(range_err(
+                "max_subscribers",
+                "[1, 1000000]",
+                self.max_subscribers,
+            ));
+        }
+        if !(1024..=64 << 20).contains(&self.max_request_bytes) {
+            return Err(range_err(
+                "max_request_bytes",
+                "[1024, 67108864]",
+                self.max_request_bytes,
             ));
         }
         if self.stats_window > 1_000_000 {
@@ -405,7 +482,13 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
     }
 
     let (stop_tx, stop_rx) = watch::channel(false);
-    let shared = Shared::new(coord, store, token, stop_rx.clone());
+    let shared = Shared::new(
+        coord,
+        store,
+        token,
+        stop_rx.clone(),
+        settings.max_subscribers,
+    );
     tokio::spawn(service::persist_loop(shared.clone()));
     // Writes the state file at once: a fresh directory gets one, an unwritable one fails now.
     shared
@@ -441,13 +524,17 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
         .build_v1alpha()
         .context("building the reflection service")?;
 
-    // Nagle's algorithm plus delayed ACKs would add ~40 ms to small unary replies.
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
-        if let Ok(s) = &s {
-            let _ = s.set_nodelay(true);
-        }
-        s
-    });
+    let keepalive = Duration::from_secs(settings.keepalive_s);
+    let incoming = listener::incoming(
+        listener,
+        listener::ConnLimits {
+            max_connections: settings.max_connections,
+            idle: Duration::from_secs(settings.idle_timeout_s),
+            tcp_keepalive: keepalive,
+        },
+        shared.connections.clone(),
+        stop_rx.clone(),
+    );
 
     // The file first: whoever sees the line may rely on the file too.
     if let Some(path) = &settings.addr_file {
@@ -477,11 +564,22 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
             let _ = stop_tx.send(true);
         }
     };
+    let service = DualCoordinatorServer::new(Service::new(shared.clone()))
+        .max_decoding_message_size(settings.max_request_bytes);
     tonic::transport::Server::builder()
+        // tonic's default is no limit (it overrides hyper's 200); each stream can hold a
+        // request window of buffered bytes, so this bounds memory per connection.
+        .max_concurrent_streams(Some(settings.max_streams))
+        .initial_stream_window_size(Some(64 << 10))
+        .initial_connection_window_size(Some(1 << 20))
+        .http2_max_header_list_size(Some(16 << 10))
+        .http2_max_pending_accept_reset_streams(Some(64))
+        .http2_keepalive_interval(Some(keepalive))
+        .http2_keepalive_timeout(Some(keepalive))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
-        .add_service(DualCoordinatorServer::new(Service::new(shared.clone())))
+        .add_service(service)
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await
         .context("serving gRPC")?;

@@ -51,6 +51,8 @@ pub struct Shared {
     persisted: watch::Sender<PersistStatus>,
     lambda_tx: watch::Sender<pb::LambdaUpdate>,
     pub subscribers: AtomicU64,
+    max_subscribers: u64,
+    pub connections: Arc<crate::listener::ConnStats>,
     pub unauthenticated: AtomicU64,
     store: Option<Arc<Mutex<Store>>>,
     token: Option<String>,
@@ -73,6 +75,7 @@ impl Shared {
         store: Option<Store>,
         token: Option<String>,
         shutdown: watch::Receiver<bool>,
+        max_subscribers: u64,
     ) -> Arc<Self> {
         let first = lambda_message(&coord);
         Arc::new(Self {
@@ -86,6 +89,8 @@ impl Shared {
             persisted: watch::Sender::new(PersistStatus::default()),
             lambda_tx: watch::Sender::new(first),
             subscribers: AtomicU64::new(0),
+            max_subscribers,
+            connections: Arc::default(),
             unauthenticated: AtomicU64::new(0),
             store: store.map(|s| Arc::new(Mutex::new(s))),
             token,
@@ -416,9 +421,22 @@ impl DualCoordinator for Service {
         &self,
         _req: Request<pb::WatchLambdaRequest>,
     ) -> Result<Response<Self::WatchLambdaStream>, Status> {
+        let max = self.shared.max_subscribers;
+        if self
+            .shared
+            .subscribers
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |n| {
+                (n < max).then_some(n + 1)
+            })
+            .is_err()
+        {
+            tracing::warn!(max, "WatchLambda refused: subscriber limit reached");
+            return Err(Status::resource_exhausted(format!(
+                "the coordinator serves at most {max} WatchLambda subscribers"
+            )));
+        }
         let rx = self.shared.lambda_tx.subscribe();
         let mut shutdown = self.shared.shutdown.clone();
-        self.shared.subscribers.fetch_add(1, Ordering::Relaxed);
         Ok(Response::new(Subscription {
             inner: WatchStream::new(rx),
             shutdown: Box::pin(async move {

@@ -91,8 +91,25 @@ pub struct Spawned {
 impl Spawned {
     pub fn spawn(name: &str, args: &[String]) -> anyhow::Result<Self> {
         let path = bin_path(name)?;
-        let mut child = Command::new(&path)
-            .args(args)
+        let mut cmd = Command::new(&path);
+        cmd.args(args);
+        Self::spawn_command(name, &path, cmd)
+    }
+
+    /// Like [`Spawned::spawn`], with the file-descriptor limit (RLIMIT_NOFILE) set to
+    /// `nofile` through `prlimit(1)`, which then execs the binary (same pid).
+    pub fn spawn_with_nofile(name: &str, args: &[String], nofile: u64) -> anyhow::Result<Self> {
+        let path = bin_path(name)?;
+        let mut cmd = Command::new("prlimit");
+        cmd.arg(format!("--nofile={nofile}:{nofile}"))
+            .arg("--")
+            .arg(&path)
+            .args(args);
+        Self::spawn_command(name, &path, cmd)
+    }
+
+    fn spawn_command(name: &str, path: &Path, mut cmd: Command) -> anyhow::Result<Self> {
+        let mut child = cmd
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -415,4 +432,68 @@ pub fn wait_until(
         std::thread::sleep(Duration::from_millis(50));
     }
     bail!("timed out after {timeout:?} waiting for {what}")
+}
+
+/// Resident memory of a process in KiB (`VmRSS` of `/proc/PID/status`).
+pub fn rss_kib(pid: u32) -> anyhow::Result<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .with_context(|| format!("reading /proc/{pid}/status"))?;
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .context("no VmRSS line")
+}
+
+/// CPU time (user + system) a process has used, in seconds (`/proc/PID/stat`).
+pub fn cpu_seconds(pid: u32) -> anyhow::Result<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .with_context(|| format!("reading /proc/{pid}/stat"))?;
+    // Fields after the parenthesised command name; utime and stime are the 12th and 13th.
+    let rest = stat.rsplit_once(')').map(|(_, r)| r).unwrap_or_default();
+    let f: Vec<u64> = rest
+        .split_whitespace()
+        .skip(11)
+        .take(2)
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    anyhow::ensure!(f.len() == 2, "bad /proc/{pid}/stat");
+    // USER_HZ is 100 on Linux.
+    Ok((f[0] + f[1]) as f64 / 100.0)
+}
+
+/// `n` TCP connections to `addr` that never send a byte (loopback only).
+pub fn idle_connections(addr: SocketAddr, n: usize) -> Vec<std::net::TcpStream> {
+    assert!(addr.ip().is_loopback(), "idle connections only to loopback");
+    (0..n)
+        .filter_map(|_| std::net::TcpStream::connect_timeout(&addr, Duration::from_secs(2)).ok())
+        .collect()
+}
+
+/// How many of `conns` the peer has closed (a read returns end of file or an error) within
+/// `wait`.
+pub fn closed_by_peer(conns: &mut [std::net::TcpStream], wait: Duration) -> usize {
+    let deadline = Instant::now() + wait;
+    let mut closed = vec![false; conns.len()];
+    while Instant::now() < deadline && closed.iter().any(|c| !c) {
+        for (c, done) in conns.iter_mut().zip(closed.iter_mut()) {
+            if *done {
+                continue;
+            }
+            let _ = c.set_read_timeout(Some(Duration::from_millis(1)));
+            let mut b = [0u8; 64];
+            match c.read(&mut b) {
+                Ok(0) => *done = true,
+                Ok(_) => {}
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) => {}
+                Err(_) => *done = true,
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    closed.iter().filter(|c| **c).count()
 }
