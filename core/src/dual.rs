@@ -56,9 +56,10 @@ fn config_err(key: &'static str, range: &'static str, value: impl ToString) -> D
     }
 }
 
-/// The update rule for λ.
+/// The update rule for λ. In TOML: `{ kind = "projected" }` or
+/// `{ kind = "pid", kp, ki, kd, ema }`; a key the kind does not take is an error naming it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+#[serde(try_from = "RawRule", into = "RawRule")]
 pub enum DualRule {
     /// `λ ← clip(λ + η·ḡ, 0, λ_max)` (the paper's rule).
     #[default]
@@ -82,9 +83,80 @@ pub enum DualRule {
         ki: f64,
         kd: f64,
         /// EMA coefficient in [0, 1); 0 disables smoothing.
-        #[serde(default)]
         ema: f64,
     },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum RuleKind {
+    Projected,
+    Pid,
+}
+
+/// [`DualRule`]'s wire form. serde's `deny_unknown_fields` does not reach into an
+/// internally tagged enum's variants (`{ kind = "projected", ki = 0.5, bogus = 1 }` was
+/// taken), so the rule is read flat, with every key optional, and then checked per kind.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawRule {
+    kind: RuleKind,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    kp: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    ki: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    kd: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    ema: Option<f64>,
+}
+
+impl TryFrom<RawRule> for DualRule {
+    type Error = String;
+
+    fn try_from(r: RawRule) -> Result<Self, String> {
+        let given = [("kp", r.kp), ("ki", r.ki), ("kd", r.kd), ("ema", r.ema)];
+        match r.kind {
+            RuleKind::Projected => match given.iter().find(|(_, v)| v.is_some()) {
+                Some((key, _)) => Err(format!(
+                    "unknown field `{key}` for rule kind \"projected\" (it takes no other key)"
+                )),
+                None => Ok(DualRule::Projected),
+            },
+            RuleKind::Pid => {
+                let need = |key: &str, v: Option<f64>| {
+                    v.ok_or_else(|| format!("missing field `{key}` for rule kind \"pid\""))
+                };
+                Ok(DualRule::Pid {
+                    kp: need("kp", r.kp)?,
+                    ki: need("ki", r.ki)?,
+                    kd: need("kd", r.kd)?,
+                    ema: r.ema.unwrap_or(0.0),
+                })
+            }
+        }
+    }
+}
+
+impl From<DualRule> for RawRule {
+    fn from(r: DualRule) -> Self {
+        match r {
+            DualRule::Projected => RawRule {
+                kind: RuleKind::Projected,
+                kp: None,
+                ki: None,
+                kd: None,
+                ema: None,
+            },
+            DualRule::Pid { kp, ki, kd, ema } => RawRule {
+                kind: RuleKind::Pid,
+                kp: Some(kp),
+                ki: Some(ki),
+                kd: Some(kd),
+                ema: Some(ema),
+            },
+        }
+    }
 }
 
 /// Everything that defines the constraint and how λ moves. Defaults are the paper's.
@@ -270,8 +342,9 @@ impl EpisodeSummary {
                 ),
             ));
         }
-        // F ≤ 1 term by term, so the F-weighted sum cannot exceed the plain one.
-        if self.disc_f_active > self.disc_active * (1.0 + 1e-9) {
+        // F ≤ 1 term by term, so the F-weighted sum cannot exceed the plain one — exactly,
+        // in floating point too (rounding is monotone), so no slack.
+        if self.disc_f_active > self.disc_active {
             return Err(episode_err(
                 "disc_f_active",
                 format!(
@@ -290,6 +363,57 @@ impl EpisodeSummary {
             return Err(episode_err(
                 "ret",
                 format!("must be finite, got {}", self.ret),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What a coordinator knows beyond an episode's own fields: the γ the sums must be
+/// discounted with and the longest episode it allows. With them, one summary can move λ no
+/// further than the most (un)fair honest episode of the same length.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeBounds {
+    pub gamma: f64,
+    /// The longest episode accepted, in rounds.
+    pub episode_limit: u32,
+}
+
+/// Σ_{t < length} γ^t: the largest Σγ^t·active_t an episode of `length` rounds can have.
+pub fn max_disc_weight(gamma: f64, length: u32) -> f64 {
+    if gamma >= 1.0 {
+        f64::from(length)
+    } else {
+        // Closed form; `powi` keeps γ^length exact enough for the 1e-9 slack below.
+        (1.0 - gamma.powi(length.min(i32::MAX as u32) as i32)) / (1.0 - gamma)
+    }
+}
+
+impl EpisodeSummary {
+    /// [`EpisodeSummary::validate`], then the bounds only the coordinator knows: `length`
+    /// within the episode limit and Σγ^t·active_t within Σ_{t<length} γ^t. Since
+    /// ḡ = τ·Σγ^t·active_t − Σγ^t F·active_t and 0 ≤ Σγ^t F·active_t ≤ Σγ^t·active_t, that
+    /// keeps one episode's ḡ in [(τ − 1)·W, τ·W] with W = Σ_{t<limit} γ^t, as an honest one.
+    pub fn validate_within(&self, b: &EpisodeBounds) -> Result<(), DualError> {
+        self.validate()?;
+        if self.length > b.episode_limit {
+            return Err(episode_err(
+                "length",
+                format!(
+                    "must be at most the episode limit {}, got {}",
+                    b.episode_limit, self.length
+                ),
+            ));
+        }
+        // Rounding slack: the actor sums γ^t term by term, this is the closed form.
+        let w = max_disc_weight(b.gamma, self.length);
+        if self.disc_active > w * (1.0 + 1e-9) {
+            return Err(episode_err(
+                "disc_active",
+                format!(
+                    "must be <= sum of gamma^t over {} rounds ({w}) at gamma {}, got {}",
+                    self.length, b.gamma, self.disc_active
+                ),
             ));
         }
         Ok(())
@@ -1038,5 +1162,94 @@ mod tests {
                 other => panic!("{want}: expected an episode error, got {other:?}"),
             }
         }
+    }
+
+    /// Issue #18, item 1: a summary whose sums exceed what its length and γ allow, or whose
+    /// length exceeds the limit, moved λ to λ_max in one report.
+    #[test]
+    fn summaries_beyond_what_length_and_gamma_allow_are_refused() {
+        let b = EpisodeBounds {
+            gamma: 0.99,
+            episode_limit: 50,
+        };
+        let field = |s: &EpisodeSummary| match s.validate_within(&b) {
+            Err(DualError::Episode { field, .. }) => field,
+            other => panic!("expected an episode error, got {other:?}"),
+        };
+        // The forged report of the issue.
+        let mut forged = ep("a", 1, 0.0, 4e9);
+        forged.length = u32::MAX;
+        assert_eq!(field(&forged), "length");
+        forged.length = 50;
+        assert_eq!(field(&forged), "disc_active");
+        // Exactly the most an honest 50-round episode can weigh: Σ_{t<50} 0.99^t.
+        let mut acc = ConstraintAccumulator::new(0.99);
+        for _ in 0..50 {
+            acc.push(0.0, true);
+        }
+        let honest = acc.finish("a", 2, 0.0, false, 0.0, 50, 0);
+        close(honest.disc_active, max_disc_weight(0.99, 50));
+        honest.validate_within(&b).unwrap();
+        // Slightly above it, for a shorter episode, or F-weighted above the plain sum.
+        let mut over = honest.clone();
+        over.disc_active *= 1.0 + 1e-6;
+        assert_eq!(field(&over), "disc_active");
+        let mut short = honest.clone();
+        short.length = 10;
+        assert_eq!(field(&short), "disc_active");
+        let mut f = ep("a", 3, 5.0, 5.0);
+        f.disc_f_active = f64::from_bits(5.0f64.to_bits() + 1);
+        assert_eq!(field(&f), "disc_f_active");
+        // γ = 1: the bound is the length itself.
+        assert_eq!(max_disc_weight(1.0, 7), 7.0);
+    }
+
+    /// Issue #18, item 8: unknown keys inside `rule = { kind = … }` were silently taken.
+    /// One case per variant, and a round trip of each.
+    #[test]
+    fn rule_tables_refuse_keys_their_kind_does_not_take() {
+        let parse = |t: &str| toml::from_str::<DualConfig>(t).map_err(|e| e.to_string());
+        let err = |t: &str| parse(t).unwrap_err();
+        let e = err("rule = { kind = \"projected\", ki = 0.5 }");
+        assert!(
+            e.contains("unknown field `ki` for rule kind \"projected\""),
+            "{e}"
+        );
+        let e = err("rule = { kind = \"projected\", bogus = 1 }");
+        assert!(e.contains("unknown field `bogus`"), "{e}");
+        let e = err("rule = { kind = \"pid\", kp = 0.0, ki = 0.5, kd = 0.0, bogus = 1 }");
+        assert!(e.contains("unknown field `bogus`"), "{e}");
+        let e = err("rule = { kind = \"pid\", kp = 0.0, kd = 0.0 }");
+        assert!(
+            e.contains("missing field `ki` for rule kind \"pid\""),
+            "{e}"
+        );
+        let e = err("rule = { kind = \"bang_bang\" }");
+        assert!(e.contains("bang_bang"), "{e}");
+        for rule in [
+            DualRule::Projected,
+            DualRule::Pid {
+                kp: 0.1,
+                ki: 0.2,
+                kd: 0.3,
+                ema: 0.5,
+            },
+        ] {
+            let c = DualConfig {
+                rule,
+                ..DualConfig::default()
+            };
+            assert_eq!(parse(&toml::to_string(&c).unwrap()), Ok(c));
+        }
+        let pid = parse("rule = { kind = \"pid\", kp = 1.0, ki = 0.5, kd = 0.0 }").unwrap();
+        assert_eq!(
+            pid.rule,
+            DualRule::Pid {
+                kp: 1.0,
+                ki: 0.5,
+                kd: 0.0,
+                ema: 0.0
+            }
+        );
     }
 }

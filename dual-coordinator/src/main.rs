@@ -5,13 +5,17 @@
 //! prints one line `listening on ADDR` on stdout (logs go to stderr), so a caller that
 //! asked for port 0 can find the port; `--addr-file` writes the same address to a file.
 
+mod dedup;
+mod listener;
 mod metrics;
 mod service;
 mod state;
+mod store;
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::time::Duration;
 
 use anyhow::{Context as _, bail};
 use clap::{Parser, ValueEnum};
@@ -19,10 +23,10 @@ use fairgne_core::dual::{DualConfig, DualRule};
 use fairgne_proto::v1::dual_coordinator_server::DualCoordinatorServer;
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
-use tokio_stream::StreamExt as _;
 
 use crate::service::{Service, Shared};
-use crate::state::{Coordinator, Limits, Store};
+use crate::state::{Coordinator, Limits};
+use crate::store::Store;
 
 const DEFAULT_LISTEN: &str = "127.0.0.1:50051";
 
@@ -69,6 +73,35 @@ struct Cli {
     /// Most distinct actor ids kept in the dedup table [default: 10000].
     #[arg(long, env = "FAIRGNE_COORD_MAX_ACTORS")]
     max_actors: Option<usize>,
+    /// Longest episode accepted, in rounds [default: 1000].
+    #[arg(long, env = "FAIRGNE_COORD_EPISODE_LIMIT")]
+    episode_limit: Option<u32>,
+    /// Out-of-order window per incarnation: ids more than this past the first uncounted one
+    /// are refused (OUT_OF_RANGE) [default: 4096].
+    #[arg(long, env = "FAIRGNE_COORD_DEDUP_WINDOW")]
+    dedup_window: Option<u64>,
+    /// Incarnations kept per actor id; the least recently used is retired [default: 4].
+    #[arg(long, env = "FAIRGNE_COORD_MAX_INCARNATIONS")]
+    max_incarnations: Option<usize>,
+    /// Most open connections; more are closed at once [default: 512].
+    #[arg(long, env = "FAIRGNE_COORD_MAX_CONNECTIONS")]
+    max_connections: Option<usize>,
+    /// Seconds a connection may read nothing before it is closed [default: 30].
+    #[arg(long, env = "FAIRGNE_COORD_IDLE_TIMEOUT_S")]
+    idle_timeout_s: Option<u64>,
+    /// HTTP/2 ping and TCP keepalive interval in seconds (an unanswered ping closes the
+    /// connection after as long again) [default: 10].
+    #[arg(long, env = "FAIRGNE_COORD_KEEPALIVE_S")]
+    keepalive_s: Option<u64>,
+    /// Most concurrent HTTP/2 streams per connection [default: 64].
+    #[arg(long, env = "FAIRGNE_COORD_MAX_STREAMS")]
+    max_streams: Option<u32>,
+    /// Most WatchLambda subscribers at once; more get RESOURCE_EXHAUSTED [default: 1024].
+    #[arg(long, env = "FAIRGNE_COORD_MAX_SUBSCRIBERS")]
+    max_subscribers: Option<u64>,
+    /// Largest request message in bytes [default: 1048576].
+    #[arg(long, env = "FAIRGNE_COORD_MAX_REQUEST_BYTES")]
+    max_request_bytes: Option<usize>,
     /// Accepted episodes in the GetStats window [default: 100].
     #[arg(long, env = "FAIRGNE_COORD_STATS_WINDOW")]
     stats_window: Option<usize>,
@@ -129,6 +162,15 @@ struct Settings {
     log_format: LogFormat,
     max_batch: usize,
     max_actors: usize,
+    episode_limit: u32,
+    dedup_window: u64,
+    max_incarnations: usize,
+    max_connections: usize,
+    idle_timeout_s: u64,
+    keepalive_s: u64,
+    max_streams: u32,
+    max_subscribers: u64,
+    max_request_bytes: usize,
     stats_window: usize,
     kkt_epsilon: f64,
     dual: DualConfig,
@@ -145,6 +187,15 @@ impl Default for Settings {
             log_format: LogFormat::Text,
             max_batch: 1024,
             max_actors: 10_000,
+            episode_limit: 1000,
+            dedup_window: 4096,
+            max_incarnations: 4,
+            max_connections: 512,
+            idle_timeout_s: 30,
+            keepalive_s: 10,
+            max_streams: 64,
+            max_subscribers: 1024,
+            max_request_bytes: 1 << 20,
             stats_window: 100,
             kkt_epsilon: 0.1,
             dual: DualConfig::default(),
@@ -175,6 +226,15 @@ impl Settings {
             log_format,
             max_batch,
             max_actors,
+            episode_limit,
+            dedup_window,
+            max_incarnations,
+            max_connections,
+            idle_timeout_s,
+            keepalive_s,
+            max_streams,
+            max_subscribers,
+            max_request_bytes,
             stats_window,
             kkt_epsilon
         );
@@ -242,6 +302,66 @@ impl Settings {
         if self.max_actors == 0 {
             return Err(range_err("max_actors", "[1, inf)", self.max_actors));
         }
+        if !(1..=1_000_000).contains(&self.episode_limit) {
+            return Err(range_err(
+                "episode_limit",
+                "[1, 1000000]",
+                self.episode_limit,
+            ));
+        }
+        if !(64..=1 << 20).contains(&self.dedup_window) {
+            return Err(range_err(
+                "dedup_window",
+                "[64, 1048576]",
+                self.dedup_window,
+            ));
+        }
+        if !(1..=1024).contains(&self.max_incarnations) {
+            return Err(range_err(
+                "max_incarnations",
+                "[1, 1024]",
+                self.max_incarnations,
+            ));
+        }
+        if !(1..=1_000_000).contains(&self.max_connections) {
+            return Err(range_err(
+                "max_connections",
+                "[1, 1000000]",
+                self.max_connections,
+            ));
+        }
+        if !(1..=86_400).contains(&self.idle_timeout_s) {
+            return Err(range_err(
+                "idle_timeout_s",
+                "[1, 86400]",
+                self.idle_timeout_s,
+            ));
+        }
+        // Pings must come more often than the idle timeout, or quiet subscribers are cut.
+        if !(1..self.idle_timeout_s.max(2)).contains(&self.keepalive_s) {
+            return Err(range_err(
+                "keepalive_s",
+                "[1, idle_timeout_s)",
+                self.keepalive_s,
+            ));
+        }
+        if !(1..=10_000).contains(&self.max_streams) {
+            return Err(range_err("max_streams", "[1, 10000]", self.max_streams));
+        }
+        if !(1..=1_000_000).contains(&self.max_subscribers) {
+            return Err(range_err(
+                "max_subscribers",
+                "[1, 1000000]",
+                self.max_subscribers,
+            ));
+        }
+        if !(1024..=64 << 20).contains(&self.max_request_bytes) {
+            return Err(range_err(
+                "max_request_bytes",
+                "[1024, 67108864]",
+                self.max_request_bytes,
+            ));
+        }
         if self.stats_window > 1_000_000 {
             return Err(range_err("stats_window", "[0, 1000000]", self.stats_window));
         }
@@ -255,8 +375,13 @@ impl Settings {
         Limits {
             max_batch: self.max_batch,
             max_actors: self.max_actors,
+            episode_limit: self.episode_limit,
             stats_window: self.stats_window,
             kkt_epsilon: self.kkt_epsilon,
+            dedup: crate::dedup::DedupLimits {
+                window: self.dedup_window,
+                max_incarnations: self.max_incarnations,
+            },
         }
     }
 }
@@ -320,8 +445,8 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
         .map(read_token)
         .transpose()?;
 
-    let store = settings.state_dir.as_deref().map(Store::open).transpose()?;
-    let coord = match store.as_ref().map(Store::load).transpose()?.flatten() {
+    let mut store = settings.state_dir.as_deref().map(Store::open).transpose()?;
+    let coord = match store.as_mut().map(Store::load).transpose()?.flatten() {
         Some(p) => {
             let path = store.as_ref().map(Store::path).unwrap_or_default();
             let mut saved = p.config.clone();
@@ -359,7 +484,13 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
     }
 
     let (stop_tx, stop_rx) = watch::channel(false);
-    let shared = Shared::new(coord, store, token, stop_rx.clone());
+    let shared = Shared::new(
+        coord,
+        store,
+        token,
+        stop_rx.clone(),
+        settings.max_subscribers,
+    );
     tokio::spawn(service::persist_loop(shared.clone()));
     // Writes the state file at once: a fresh directory gets one, an unwritable one fails now.
     shared
@@ -395,13 +526,17 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
         .build_v1alpha()
         .context("building the reflection service")?;
 
-    // Nagle's algorithm plus delayed ACKs would add ~40 ms to small unary replies.
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
-        if let Ok(s) = &s {
-            let _ = s.set_nodelay(true);
-        }
-        s
-    });
+    let keepalive = Duration::from_secs(settings.keepalive_s);
+    let incoming = listener::incoming(
+        listener,
+        listener::ConnLimits {
+            max_connections: settings.max_connections,
+            idle: Duration::from_secs(settings.idle_timeout_s),
+            tcp_keepalive: keepalive,
+        },
+        shared.connections.clone(),
+        stop_rx.clone(),
+    );
 
     // The file first: whoever sees the line may rely on the file too.
     if let Some(path) = &settings.addr_file {
@@ -431,11 +566,22 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
             let _ = stop_tx.send(true);
         }
     };
+    let service = DualCoordinatorServer::new(Service::new(shared.clone()))
+        .max_decoding_message_size(settings.max_request_bytes);
     tonic::transport::Server::builder()
+        // tonic's default is no limit (it overrides hyper's 200); each stream can hold a
+        // request window of buffered bytes, so this bounds memory per connection.
+        .max_concurrent_streams(Some(settings.max_streams))
+        .initial_stream_window_size(Some(64 << 10))
+        .initial_connection_window_size(Some(1 << 20))
+        .http2_max_header_list_size(Some(16 << 10))
+        .http2_max_pending_accept_reset_streams(Some(64))
+        .http2_keepalive_interval(Some(keepalive))
+        .http2_keepalive_timeout(Some(keepalive))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
-        .add_service(DualCoordinatorServer::new(Service::new(shared.clone())))
+        .add_service(service)
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await
         .context("serving gRPC")?;
@@ -547,6 +693,25 @@ mod tests {
             parse(&["--config", f.to_str().unwrap()]).unwrap_err()
         );
         assert!(e.contains("c.toml") && e.contains("etaa"), "{e}");
+        // Issue #18, item 8: inside the rule's table too, per kind.
+        for (rule, key) in [
+            ("{ kind = \"projected\", ki = 0.5 }", "ki"),
+            ("{ kind = \"projected\", bogus = 1 }", "bogus"),
+            (
+                "{ kind = \"pid\", kp = 0.0, ki = 0.5, kd = 0.0, bogus = 1 }",
+                "bogus",
+            ),
+        ] {
+            std::fs::write(&f, format!("[dual]\nrule = {rule}\n")).unwrap();
+            let e = format!(
+                "{:#}",
+                parse(&["--config", f.to_str().unwrap()]).unwrap_err()
+            );
+            assert!(
+                e.contains("c.toml") && e.contains(&format!("unknown field `{key}`")),
+                "{e}"
+            );
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

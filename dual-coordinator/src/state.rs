@@ -1,35 +1,42 @@
 //! The coordinator's state: the dual controller plus everything that must survive a
-//! restart (counters, the dedup table, λ history, recent-episode window), and its
-//! on-disk format.
+//! restart (counters, the dedup table, λ history, recent-episode window), what one batch
+//! changed of it ([`Delta`], for the log in [`crate::store`]), and the snapshot format.
 //!
-//! File format (`<state-dir>/coordinator-state.json`): one header line
-//! `fairgne-dual-state v1 <body length> <FNV-1a 64 of the body, hex>` and the JSON body.
+//! Snapshot format (`<state-dir>/coordinator-state.json`): one header line
+//! `fairgne-dual-state v2 <body length> <FNV-1a 64 of the body, hex>` and the JSON body.
 //! A file whose length or checksum does not match, or whose JSON has unknown or missing
 //! fields, is refused with its path — never silently reset.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
-use std::io::Write as _;
-use std::path::{Path, PathBuf};
+
+use crate::dedup::{ActorSeen, DedupLimits, DedupRefusal};
+use std::path::Path;
 
 use anyhow::{Context as _, bail};
-use fairgne_core::dual::{DualConfig, DualController, DualError, DualState, EpisodeSummary};
+use fairgne_core::dual::{
+    DualConfig, DualController, DualError, DualState, EpisodeBounds, EpisodeSummary,
+};
 use serde::{Deserialize, Serialize};
 
 /// How many λ updates the history keeps individually.
 pub const HISTORY_LEN: usize = 64;
-/// Ids seen above an actor's contiguous prefix kept before the prefix is forced forward.
-pub const MAX_OUT_OF_ORDER: usize = 4096;
 
-const MAGIC: &str = "fairgne-dual-state v1";
-pub const STATE_FILE: &str = "coordinator-state.json";
+const MAGIC: &str = "fairgne-dual-state v2";
+/// Before incarnations: read, and its per-actor dedup taken as incarnation 0's.
+const MAGIC_V1: &str = "fairgne-dual-state v1";
+/// Most recent-episode entries a replayed log keeps (the largest `stats_window`).
+const MAX_WINDOW: usize = 1_000_000;
 
 /// Settings of the service that shape the state (not the dual rule itself).
 #[derive(Debug, Clone)]
 pub struct Limits {
     pub max_batch: usize,
+    /// The longest episode accepted, in rounds (bounds what one report can weigh).
+    pub episode_limit: u32,
     pub max_actors: usize,
     pub stats_window: usize,
     pub kkt_epsilon: f64,
+    pub dedup: DedupLimits,
 }
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -39,48 +46,6 @@ pub struct Counters {
     pub duplicates: u64,
     pub refused_episodes: u64,
     pub refused_batches: u64,
-}
-
-/// The episode ids seen from one actor: every id below `low`, plus `above`.
-///
-/// An actor process numbers its episodes consecutively from a base taken from the clock
-/// when it starts (so a restarted actor never reuses an id), so `above` stays small: only
-/// ids that arrived out of order. An id at least [`MAX_OUT_OF_ORDER`] past `low` is a new
-/// incarnation's numbering: the prefix jumps past it at once, and every older id is taken
-/// as seen (a late report of the previous incarnation is counted as a duplicate, never
-/// twice). If `above` still grows past [`MAX_OUT_OF_ORDER`] the prefix jumps to its smallest
-/// element, which bounds memory whatever ids arrive.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ActorSeen {
-    pub low: u64,
-    pub above: BTreeSet<u64>,
-}
-
-impl ActorSeen {
-    fn contains(&self, id: u64) -> bool {
-        id < self.low || self.above.contains(&id)
-    }
-
-    fn insert(&mut self, id: u64) {
-        // Invariant: every element of `above` is > `low`.
-        if id >= self.low.saturating_add(MAX_OUT_OF_ORDER as u64) {
-            self.above.retain(|&x| x > id);
-            self.low = id + 1;
-        } else if id == self.low {
-            self.low += 1;
-        } else if id > self.low {
-            self.above.insert(id);
-        }
-        if self.above.len() > MAX_OUT_OF_ORDER
-            && let Some(&first) = self.above.first()
-        {
-            self.low = first;
-        }
-        while self.above.remove(&self.low) {
-            self.low += 1;
-        }
-    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -128,6 +93,55 @@ pub struct Persisted {
     pub dedup: BTreeMap<String, ActorSeen>,
     pub history: History,
     pub window: VecDeque<RecentEpisode>,
+    /// The number of the last [`Delta`] this state includes.
+    pub seq: u64,
+}
+
+/// What one batch (or refusal, or τ request) changed: the small parts whole, the touched
+/// actors' dedup records whole, and what was appended to the history and the window.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Delta {
+    pub seq: u64,
+    pub dual: DualState,
+    pub counters: Counters,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub actors: Vec<(String, ActorSeen)>,
+    pub history_min: f64,
+    pub history_max: f64,
+    pub history_sum: f64,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub points: Vec<LambdaPoint>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub window: Vec<RecentEpisode>,
+}
+
+impl Persisted {
+    /// Applies a logged change (recovery); `d.seq` must follow `self.seq`.
+    pub fn replay(&mut self, d: Delta) {
+        self.seq = d.seq;
+        self.dual = d.dual;
+        self.counters = d.counters;
+        self.dedup.extend(d.actors);
+        let h = &mut self.history;
+        (h.min, h.max, h.sum) = (d.history_min, d.history_max, d.history_sum);
+        h.recent.extend(d.points);
+        while h.recent.len() > HISTORY_LEN {
+            h.recent.pop_front();
+        }
+        self.window.extend(d.window);
+        while self.window.len() > MAX_WINDOW {
+            self.window.pop_front();
+        }
+    }
+}
+
+/// What changed since the last [`Coordinator::take_delta`].
+#[derive(Debug, Default)]
+struct Changes {
+    actors: BTreeSet<String>,
+    points: usize,
+    window: usize,
 }
 
 /// Why a batch was refused; nothing of it was applied.
@@ -135,6 +149,25 @@ pub struct Persisted {
 pub enum Refusal {
     Invalid(String),
     TooManyActors(String),
+    /// An id beyond its incarnation's out-of-order window or below its first id.
+    OutOfWindow(String),
+    /// A report for an incarnation retired to keep the per-actor bound.
+    Retired(String),
+}
+
+/// One episode summary as the wire gives it: with the reporting process's incarnation
+/// (0 for clients that send none; it is deduplicated like any other).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Report {
+    pub incarnation: u64,
+    pub summary: EpisodeSummary,
+}
+
+/// The dedup verdict on a batch: the touched actors' new records, and per report whether
+/// it was a duplicate.
+struct Judged {
+    actors: BTreeMap<String, ActorSeen>,
+    duplicate: Vec<bool>,
 }
 
 /// What one accepted batch did.
@@ -155,6 +188,8 @@ pub struct Coordinator {
     pub history: History,
     pub window: VecDeque<RecentEpisode>,
     pub limits: Limits,
+    pub seq: u64,
+    changes: Changes,
 }
 
 impl Coordinator {
@@ -173,6 +208,8 @@ impl Coordinator {
             },
             window: VecDeque::new(),
             limits,
+            seq: 0,
+            changes: Changes::default(),
         })
     }
 
@@ -193,6 +230,8 @@ impl Coordinator {
             history: p.history,
             window,
             limits,
+            seq: p.seq,
+            changes: Changes::default(),
         })
     }
 
@@ -204,6 +243,38 @@ impl Coordinator {
             dedup: self.dedup.clone(),
             history: self.history.clone(),
             window: self.window.clone(),
+            seq: self.seq,
+        }
+    }
+
+    /// Everything changed since the last call, as the next log record.
+    pub fn take_delta(&mut self) -> Delta {
+        let ch = std::mem::take(&mut self.changes);
+        self.seq += 1;
+        let h = &self.history;
+        let tail = |n: usize, len: usize| len - n.min(len);
+        Delta {
+            seq: self.seq,
+            dual: self.controller.state().clone(),
+            counters: self.counters.clone(),
+            actors: ch
+                .actors
+                .into_iter()
+                .filter_map(|a| self.dedup.get(&a).map(|s| (a, s.clone())))
+                .collect(),
+            history_min: h.min,
+            history_max: h.max,
+            history_sum: h.sum,
+            points: h
+                .recent
+                .range(tail(ch.points, h.recent.len())..)
+                .copied()
+                .collect(),
+            window: self
+                .window
+                .range(tail(ch.window, self.window.len())..)
+                .copied()
+                .collect(),
         }
     }
 
@@ -216,70 +287,29 @@ impl Coordinator {
     /// Validates the whole batch, then applies it: nothing is applied if any episode is
     /// invalid. `episodes` were already converted from the wire; conversion errors are
     /// refusals too (use [`Coordinator::count_refused`]).
-    pub fn apply(&mut self, episodes: &[EpisodeSummary]) -> Result<BatchOutcome, Refusal> {
-        if episodes.len() > self.limits.max_batch {
-            self.count_refused(episodes.len());
-            return Err(Refusal::Invalid(format!(
-                "episodes: batch of {} exceeds the limit of {}",
-                episodes.len(),
-                self.limits.max_batch
-            )));
+    pub fn apply(&mut self, reports: &[Report]) -> Result<BatchOutcome, Refusal> {
+        if let Err(r) = self.check(reports) {
+            self.count_refused(reports.len());
+            return Err(r);
         }
-        for (i, ep) in episodes.iter().enumerate() {
-            if let Err(e) = ep.validate() {
-                self.count_refused(episodes.len());
-                return Err(Refusal::Invalid(format!("episodes[{i}].{e}")));
+        let seen = match self.judge(reports) {
+            Ok(seen) => seen,
+            Err(r) => {
+                self.count_refused(reports.len());
+                return Err(r);
             }
-        }
-        let new_actors: BTreeSet<&str> = episodes
-            .iter()
-            .map(|e| e.actor_id.as_str())
-            .filter(|a| !self.dedup.contains_key(*a))
-            .collect();
-        if self.dedup.len() + new_actors.len() > self.limits.max_actors {
-            self.count_refused(episodes.len());
-            return Err(Refusal::TooManyActors(format!(
-                "episodes: {} new actor ids would exceed the limit of {} actors",
-                new_actors.len(),
-                self.limits.max_actors
-            )));
-        }
-
+        };
         let (mut accepted, mut duplicates) = (0u32, 0u32);
-        for ep in episodes {
-            let seen = self.dedup.entry(ep.actor_id.clone()).or_default();
-            if seen.contains(ep.episode_id) {
+        for (r, &duplicate) in reports.iter().zip(&seen.duplicate) {
+            if duplicate {
                 duplicates += 1;
-                continue;
-            }
-            seen.insert(ep.episode_id);
-            accepted += 1;
-            self.record_episode(ep);
-            if let Some(u) = self.controller.observe(ep) {
-                let h = &mut self.history;
-                h.min = h.min.min(u.lambda);
-                h.max = h.max.max(u.lambda);
-                h.sum += u.lambda;
-                h.recent.push_back(LambdaPoint {
-                    version: u.version,
-                    lambda: u.lambda,
-                    tau: u.tau,
-                    g_bar: u.g_bar,
-                    update: self.controller.state().updates,
-                });
-                if h.recent.len() > HISTORY_LEN {
-                    h.recent.pop_front();
-                }
-                tracing::info!(
-                    lambda = u.lambda,
-                    version = u.version,
-                    g_bar = u.g_bar,
-                    tau = u.tau,
-                    changed = u.changed,
-                    "dual update"
-                );
+            } else {
+                accepted += 1;
+                self.count_episode(&r.summary);
             }
         }
+        self.changes.actors.extend(seen.actors.keys().cloned());
+        self.dedup.extend(seen.actors);
         self.counters.accepted += u64::from(accepted);
         self.counters.duplicates += u64::from(duplicates);
         Ok(BatchOutcome {
@@ -288,6 +318,121 @@ impl Coordinator {
             lambda: self.controller.lambda(),
             version: self.controller.version(),
         })
+    }
+
+    /// Phase 1: each summary on its own (shape, bounds, version) and the batch's size.
+    fn check(&self, reports: &[Report]) -> Result<(), Refusal> {
+        if reports.len() > self.limits.max_batch {
+            return Err(Refusal::Invalid(format!(
+                "episodes: batch of {} exceeds the limit of {}",
+                reports.len(),
+                self.limits.max_batch
+            )));
+        }
+        let bounds = EpisodeBounds {
+            gamma: self.controller.config().gamma,
+            episode_limit: self.limits.episode_limit,
+        };
+        let newest = self.controller.version();
+        for (i, Report { summary: ep, .. }) in reports.iter().enumerate() {
+            ep.validate_within(&bounds)
+                .map_err(|e| Refusal::Invalid(format!("episodes[{i}].{e}")))?;
+            // Versions are published only once durable, so no honest actor can be ahead.
+            if ep.lambda_version > newest {
+                return Err(Refusal::Invalid(format!(
+                    "episodes[{i}].lambda_version: {} is ahead of the newest version {newest}",
+                    ep.lambda_version
+                )));
+            }
+        }
+        let new_actors: BTreeSet<&str> = reports
+            .iter()
+            .map(|r| r.summary.actor_id.as_str())
+            .filter(|a| !self.dedup.contains_key(*a))
+            .collect();
+        if self.dedup.len() + new_actors.len() > self.limits.max_actors {
+            return Err(Refusal::TooManyActors(format!(
+                "episodes: {} new actor ids would exceed the limit of {} actors",
+                new_actors.len(),
+                self.limits.max_actors
+            )));
+        }
+        Ok(())
+    }
+
+    /// Phase 2: dedup on copies of the touched actors, so a refusal changes nothing.
+    fn judge(&self, reports: &[Report]) -> Result<Judged, Refusal> {
+        // A new incarnation starts at the smallest id the batch has for it.
+        let mut first: BTreeMap<(&str, u64), u64> = BTreeMap::new();
+        for r in reports {
+            let k = (r.summary.actor_id.as_str(), r.incarnation);
+            let f = first.entry(k).or_insert(r.summary.episode_id);
+            *f = (*f).min(r.summary.episode_id);
+        }
+        let seq = self.seq + 1;
+        let mut actors: BTreeMap<String, ActorSeen> = BTreeMap::new();
+        let mut duplicate = Vec::with_capacity(reports.len());
+        for (i, r) in reports.iter().enumerate() {
+            let (actor, id, inc) = (&r.summary.actor_id, r.summary.episode_id, r.incarnation);
+            let seen = actors
+                .entry(actor.clone())
+                .or_insert_with(|| self.dedup.get(actor).cloned().unwrap_or_default());
+            let f = first[&(actor.as_str(), inc)];
+            match seen.record(inc, id, f, seq, self.limits.dedup) {
+                Ok(d) => duplicate.push(d),
+                Err(DedupRefusal::BelowFirst { first }) => {
+                    return Err(Refusal::OutOfWindow(format!(
+                        "episodes[{i}].episode_id: {id} is below {first}, the first id \
+                         incarnation {inc} of actor {actor:?} reported"
+                    )));
+                }
+                Err(DedupRefusal::BeyondWindow { low, window }) => {
+                    return Err(Refusal::OutOfWindow(format!(
+                        "episodes[{i}].episode_id: {id} is beyond the out-of-order window of \
+                         {window} ids past {low}, the first id not yet counted for incarnation \
+                         {inc} of actor {actor:?}; report the earlier ids or start a new incarnation"
+                    )));
+                }
+                Err(DedupRefusal::Retired) => {
+                    return Err(Refusal::Retired(format!(
+                        "episodes[{i}].incarnation: {inc} of actor {actor:?} was retired (at most \
+                         {} incarnations are kept per actor); start a new incarnation",
+                        self.limits.dedup.max_incarnations
+                    )));
+                }
+            }
+        }
+        Ok(Judged { actors, duplicate })
+    }
+
+    /// Phase 3: one accepted episode into the statistics and the dual controller.
+    fn count_episode(&mut self, ep: &EpisodeSummary) {
+        self.record_episode(ep);
+        if let Some(u) = self.controller.observe(ep) {
+            let h = &mut self.history;
+            h.min = h.min.min(u.lambda);
+            h.max = h.max.max(u.lambda);
+            h.sum += u.lambda;
+            h.recent.push_back(LambdaPoint {
+                version: u.version,
+                lambda: u.lambda,
+                tau: u.tau,
+                g_bar: u.g_bar,
+                update: self.controller.state().updates,
+            });
+            if h.recent.len() > HISTORY_LEN {
+                h.recent.pop_front();
+            }
+            self.changes.points += 1;
+            tracing::info!(
+                lambda = u.lambda,
+                version = u.version,
+                g_bar = u.g_bar,
+                tau = u.tau,
+                changed = u.changed,
+                "dual update"
+            );
+        }
     }
 
     fn record_episode(&mut self, ep: &EpisodeSummary) {
@@ -304,6 +449,7 @@ impl Coordinator {
             length: ep.length,
             lambda_lag: self.controller.version().saturating_sub(ep.lambda_version),
         });
+        self.changes.window += 1;
         while self.window.len() > self.limits.stats_window {
             self.window.pop_front();
         }
@@ -348,7 +494,7 @@ pub fn decode(bytes: &[u8], path: &Path) -> anyhow::Result<Persisted> {
     let (Some(sum), Some(len), Some(magic)) = (parts.next(), parts.next(), parts.next()) else {
         bail!("corrupt state file {shown}: bad header {header:?}");
     };
-    if magic != MAGIC {
+    if magic != MAGIC && magic != MAGIC_V1 {
         bail!("corrupt state file {shown}: expected header {MAGIC:?}, got {magic:?}");
     }
     let len: usize = len
@@ -365,49 +511,58 @@ pub fn decode(bytes: &[u8], path: &Path) -> anyhow::Result<Persisted> {
     if fnv1a64(body) != sum {
         bail!("corrupt state file {shown}: checksum mismatch");
     }
+    if magic == MAGIC_V1 {
+        let old: PersistedV1 =
+            serde_json::from_slice(body).with_context(|| format!("corrupt state file {shown}"))?;
+        return Ok(old.into());
+    }
     serde_json::from_slice(body).with_context(|| format!("corrupt state file {shown}"))
 }
 
-/// Atomic, durable replacement of the state file: write a temp file, fsync it, rename it
-/// over the old one, fsync the directory (so the rename itself survives a power cut).
-#[derive(Debug, Clone)]
-pub struct Store {
-    dir: PathBuf,
+/// The v1 body: one dedup record per actor, ids below `low` plus the set `above`.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PersistedV1 {
+    config: DualConfig,
+    dual: DualState,
+    counters: Counters,
+    dedup: BTreeMap<String, SeenV1>,
+    history: History,
+    window: VecDeque<RecentEpisode>,
 }
 
-impl Store {
-    pub fn open(dir: &Path) -> anyhow::Result<Self> {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("creating state directory {}", dir.display()))?;
-        Ok(Self {
-            dir: dir.to_path_buf(),
-        })
-    }
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SeenV1 {
+    low: u64,
+    above: BTreeSet<u64>,
+}
 
-    pub fn path(&self) -> PathBuf {
-        self.dir.join(STATE_FILE)
-    }
-
-    pub fn load(&self) -> anyhow::Result<Option<Persisted>> {
-        let path = self.path();
-        match std::fs::read(&path) {
-            Ok(bytes) => decode(&bytes, &path).map(Some),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(e).with_context(|| format!("reading state file {}", path.display())),
+impl From<PersistedV1> for Persisted {
+    fn from(v: PersistedV1) -> Self {
+        let dedup = v
+            .dedup
+            .into_iter()
+            .map(|(actor, s)| {
+                let mut inc = crate::dedup::IncarnationSeen::new(0, 0);
+                inc.low = s.low;
+                for id in s.above.into_iter().filter(|&id| id > s.low) {
+                    inc.insert(id);
+                }
+                let mut seen = ActorSeen::default();
+                seen.incarnations.insert(0, inc);
+                (actor, seen)
+            })
+            .collect();
+        Persisted {
+            config: v.config,
+            dual: v.dual,
+            counters: v.counters,
+            dedup,
+            history: v.history,
+            window: v.window,
+            seq: 0,
         }
-    }
-
-    pub fn save(&self, bytes: &[u8]) -> anyhow::Result<()> {
-        let path = self.path();
-        let tmp = self.dir.join(format!("{STATE_FILE}.tmp"));
-        let write = || -> std::io::Result<()> {
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(bytes)?;
-            f.sync_all()?;
-            std::fs::rename(&tmp, &path)?;
-            std::fs::File::open(&self.dir)?.sync_all()
-        };
-        write().with_context(|| format!("writing state file {}", path.display()))
     }
 }
 
@@ -418,14 +573,19 @@ mod tests {
     fn limits() -> Limits {
         Limits {
             max_batch: 4,
+            episode_limit: 50,
             max_actors: 2,
             stats_window: 3,
             kkt_epsilon: 0.1,
+            dedup: DedupLimits {
+                window: 4096,
+                max_incarnations: 4,
+            },
         }
     }
 
-    fn ep(actor: &str, id: u64, f: f64) -> EpisodeSummary {
-        EpisodeSummary {
+    fn ep(actor: &str, id: u64, f: f64) -> Report {
+        let summary = EpisodeSummary {
             actor_id: actor.into(),
             episode_id: id,
             disc_f_active: f * 10.0,
@@ -433,8 +593,12 @@ mod tests {
             final_jfi: f,
             success: id.is_multiple_of(2),
             ret: 1.0,
-            length: 10,
+            length: 20,
             lambda_version: 0,
+        };
+        Report {
+            incarnation: 1,
+            summary,
         }
     }
 
@@ -444,43 +608,6 @@ mod tests {
             eta: 0.1,
             ..DualConfig::default()
         }
-    }
-
-    #[test]
-    fn dedup_prefix_and_out_of_order() {
-        let mut s = ActorSeen::default();
-        for id in [0, 1, 3, 5] {
-            s.insert(id);
-        }
-        assert_eq!(s.low, 2);
-        assert_eq!(s.above, BTreeSet::from([3, 5]));
-        s.insert(2);
-        assert_eq!((s.low, s.above.len()), (4, 1));
-        assert!(s.contains(3) && s.contains(5) && !s.contains(4) && !s.contains(6));
-        // An actor starting far from 0 (its ids start at a clock value) keeps the set empty.
-        let mut s = ActorSeen::default();
-        let base = 1_765_000_000_000_000u64;
-        for id in base..base + 3 * MAX_OUT_OF_ORDER as u64 {
-            s.insert(id);
-            assert!(s.above.is_empty(), "id {id}");
-        }
-        assert!(
-            s.contains(base + 3 * MAX_OUT_OF_ORDER as u64 - 1)
-                && !s.contains(base + 3 * MAX_OUT_OF_ORDER as u64)
-        );
-        // Its restart numbers from a later base: older ids count as seen, new ones do not.
-        let restart = base + 10_000_000;
-        s.insert(restart + 1);
-        assert!(s.contains(restart + 1) && s.contains(base + 5) && !s.contains(restart + 2));
-        s.insert(restart + 3); // out of order within the new incarnation
-        assert!(!s.contains(restart + 2) && s.contains(restart + 3));
-        assert_eq!(s.above.len(), 1);
-        // Ids that skip about (never more than the window) stay bounded too.
-        let mut s = ActorSeen::default();
-        for i in 0..3 * MAX_OUT_OF_ORDER as u64 {
-            s.insert(2 * i + 1);
-        }
-        assert!(s.above.len() <= MAX_OUT_OF_ORDER + 1);
     }
 
     #[test]
@@ -494,16 +621,63 @@ mod tests {
         assert_eq!(c.counters.accepted, 1);
         // The largest allowed id is taken, and counted once.
         let max = fairgne_core::dual::MAX_EPISODE_ID;
-        c.apply(&[ep("a", max, 0.5)]).unwrap();
-        c.apply(&[ep("a", max, 0.5)]).unwrap();
+        // (under its own incarnation: under the first one it is far past the window).
+        let mut m = ep("a", max, 0.5);
+        assert!(matches!(
+            c.apply(&[m.clone()]),
+            Err(Refusal::OutOfWindow(_))
+        ));
+        m.incarnation = 2;
+        c.apply(&[m.clone()]).unwrap();
+        c.apply(&[m]).unwrap();
         assert_eq!((c.counters.accepted, c.counters.duplicates), (2, 1));
+        assert_eq!(c.counters.refused_batches, 2);
+    }
+
+    /// Issue #18, items 1 and 10: one forged episode moved λ to λ_max; a λ version ahead
+    /// of any published one was taken silently.
+    #[test]
+    fn forged_weights_lengths_and_future_versions_are_refused_and_change_nothing() {
+        let mut c = Coordinator::new(cfg(), limits()).unwrap();
+        c.apply(&[ep("a", 0, 0.5)]).unwrap();
+        let before = (c.controller.state().clone(), c.dedup.clone());
+        let mut forged = ep("a", 1, 0.0);
+        forged.summary.disc_active = 4e9;
+        forged.summary.length = u32::MAX;
+        let mut heavy = ep("a", 1, 0.0);
+        heavy.summary.disc_active = 18.3; // > Σ_{t<20} 0.99^t = 18.21
+        let mut future = ep("a", 1, 0.5);
+        future.summary.lambda_version = 1;
+        for (bad, want) in [
+            (
+                forged,
+                "episodes[0].length: must be at most the episode limit 50",
+            ),
+            (heavy, "episodes[0].disc_active: must be <="),
+            (
+                future,
+                "episodes[0].lambda_version: 1 is ahead of the newest version 0",
+            ),
+        ] {
+            match c.apply(&[bad]) {
+                Err(Refusal::Invalid(m)) => assert!(m.starts_with(want), "{m}"),
+                other => panic!("{want}: got {other:?}"),
+            }
+            assert_eq!((c.controller.state().clone(), c.dedup.clone()), before);
+        }
+        assert_eq!(c.counters.refused_episodes, 3);
+        // The version the coordinator has published is fine.
+        c.apply(&[ep("a", 1, 0.5)]).unwrap();
+        let mut now = ep("a", 2, 0.5);
+        now.summary.lambda_version = c.controller.version();
+        assert_eq!(c.apply(&[now]).unwrap().accepted, 1);
     }
 
     #[test]
     fn batch_is_all_or_nothing() {
         let mut c = Coordinator::new(cfg(), limits()).unwrap();
         let mut bad = ep("a", 1, 0.5);
-        bad.final_jfi = 1.5;
+        bad.summary.final_jfi = 1.5;
         let err = c.apply(&[ep("a", 0, 0.5), bad]).unwrap_err();
         assert!(matches!(&err, Refusal::Invalid(m) if m.starts_with("episodes[1].final_jfi")));
         assert_eq!(c.counters.accepted, 0);
