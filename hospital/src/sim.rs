@@ -589,8 +589,18 @@ impl Hospital {
             "state buffer has the wrong length"
         );
         let d = self.scenario.obs_dim();
+        // The agents' observations differ only in their availability bits: the common part
+        // is written once and copied (vectorised environments write this every step).
+        let (first, rest) = out.split_at_mut(d);
+        self.write_common(first);
+        for chunk in rest.chunks_exact_mut(d) {
+            chunk.copy_from_slice(first);
+        }
         for (i, chunk) in out.chunks_exact_mut(d).enumerate() {
-            self.write_obs(i, chunk);
+            let avail = self.avail_actions(i);
+            for k in 1..N_ACTIONS {
+                chunk[OFF_AVAIL + k - 1] = f32::from(u8::from(avail[k]));
+            }
         }
     }
 

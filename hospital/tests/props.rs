@@ -135,3 +135,36 @@ proptest! {
         }
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(128))]
+
+    /// `write_state` writes the common part once and copies it: it must equal the three
+    /// observations concatenated, in every state random play (deepened by the plan) reaches.
+    #[test]
+    fn state_is_the_observations_concatenated(
+        sc in scenario(),
+        draws in prop::collection::vec(any::<[u16; N_AGENTS]>(), 1..120),
+        prefix in 0usize..=PLAN.len(),
+    ) {
+        let mut env = Hospital::new(sc).unwrap();
+        let d = sc.obs_dim();
+        let (mut obs, mut state) = (vec![0.0f32; sc.state_dim()], vec![1.0f32; sc.state_dim()]);
+        for (round, r) in draws.into_iter().enumerate() {
+            for i in 0..N_AGENTS {
+                env.write_obs(i, &mut obs[i * d..(i + 1) * d]);
+            }
+            env.write_state(&mut state);
+            prop_assert_eq!(&obs, &state);
+            if env.is_done() {
+                break;
+            }
+            let a: [usize; N_AGENTS] = if round < prefix {
+                PLAN[round]
+            } else {
+                std::array::from_fn(|i| pick(&env.avail_actions(i), r[i]))
+            };
+            env.step(a).unwrap();
+        }
+    }
+}
