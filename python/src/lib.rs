@@ -12,11 +12,13 @@
 //! nothing here panics on input (PyO3 would turn a panic into `PanicException` anyway, but
 //! a panic is a bug, not an error message).
 
-use numpy::{PyArray1, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{
+    PyArray1, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods,
+};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::intern;
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyString};
-use pyo3::intern;
 
 use fairgne_hospital::{
     Hospital, HospitalError, N_ACTIONS, N_AGENTS, OBS_BASE, Scenario, StepOutcome,
@@ -66,12 +68,13 @@ fn check_action(agent: usize, action: i64) -> PyResult<usize> {
     }
 }
 
-/// Writes the three observations (`obs`: 3 × obs_dim) and masks (`avail`: 3 × 10).
+/// Writes the three observations (`obs`: 3 × obs_dim, which is the state's layout) and
+/// masks (`avail`: 3 × 10).
 fn observe(env: &Hospital, obs: &mut [f32], avail: &mut [i8]) {
     let d = env.scenario().obs_dim();
+    env.write_state(obs);
     for a in 0..N_AGENTS {
-        let o = &mut obs[a * d..(a + 1) * d];
-        env.write_obs(a, o);
+        let o = &obs[a * d..(a + 1) * d];
         let m = &mut avail[a * N_ACTIONS..(a + 1) * N_ACTIONS];
         m[0] = 1; // noop is always available (§8)
         for k in 1..N_ACTIONS {
@@ -123,7 +126,10 @@ impl Env {
         let gini = fairgne_hospital::gini(&w);
         for a in 0..N_AGENTS {
             let name = self.names[a].bind(py);
-            obs.set_item(name, PyArray1::from_slice(py, &self.obs[a * d..(a + 1) * d]))?;
+            obs.set_item(
+                name,
+                PyArray1::from_slice(py, &self.obs[a * d..(a + 1) * d]),
+            )?;
             let info = PyDict::new(py);
             info.set_item(
                 intern!(py, "action_mask"),
@@ -222,7 +228,10 @@ impl Env {
             PyValueError::new_err(format!(
                 "actions must be a dict mapping each of agent_0..agent_{} to an action, got {}",
                 N_AGENTS - 1,
-                actions.get_type().name().map_or("?".into(), |n| n.to_string())
+                actions
+                    .get_type()
+                    .name()
+                    .map_or("?".into(), |n| n.to_string())
             ))
         })?;
         if actions.len() != N_AGENTS {
@@ -356,7 +365,11 @@ impl VecHospital {
     fn write_env(env: &Hospital, i: usize, obs: &mut [f32], state: &mut [f32], avail: &mut [i8]) {
         let sd = env.scenario().state_dim();
         let o = &mut obs[i * sd..(i + 1) * sd];
-        observe(env, o, &mut avail[i * N_AGENTS * N_ACTIONS..(i + 1) * N_AGENTS * N_ACTIONS]);
+        observe(
+            env,
+            o,
+            &mut avail[i * N_AGENTS * N_ACTIONS..(i + 1) * N_AGENTS * N_ACTIONS],
+        );
         // The state is the observations concatenated (§8): a copy, not a second pass.
         state[i * sd..(i + 1) * sd].copy_from_slice(o);
     }
@@ -365,34 +378,36 @@ impl VecHospital {
         let n = self.envs.len();
         // Any integer dtype is accepted (numpy's random integers are int64, torch's argmax
         // int64, a user's own buffer perhaps int32 or uint8): converted once, here.
+        let shape_err = |shape: &[usize]| {
+            let dims: Vec<String> = shape.iter().map(usize::to_string).collect();
+            let comma = if dims.len() == 1 { "," } else { "" };
+            PyValueError::new_err(format!(
+                "actions must have shape ({n}, {N_AGENTS}), got ({}{comma})",
+                dims.join(", ")
+            ))
+        };
         let arr: PyReadonlyArray2<'_, i64> = match actions.extract() {
             Ok(a) => a,
             Err(_) => {
                 let np = actions.py().import("numpy")?;
-                let kind: String = np
-                    .call_method1("asarray", (actions,))?
-                    .getattr("dtype")?
-                    .getattr("kind")?
-                    .extract()?;
+                let any = np.call_method1("asarray", (actions,))?;
+                let kind: String = any.getattr("dtype")?.getattr("kind")?.extract()?;
                 if kind != "i" && kind != "u" {
                     return Err(PyValueError::new_err(format!(
                         "actions must be an integer array of shape ({n}, {N_AGENTS}), got dtype kind '{kind}'"
                     )));
                 }
-                np.call_method1("asarray", (actions, np.getattr("int64")?))?
+                let shape: Vec<usize> = any.getattr("shape")?.extract()?;
+                if shape != [n, N_AGENTS] {
+                    return Err(shape_err(&shape));
+                }
+                any.call_method1("astype", (np.getattr("int64")?,))?
                     .extract()
-                    .map_err(|_| {
-                        PyValueError::new_err(format!(
-                            "actions must be an integer array of shape ({n}, {N_AGENTS})"
-                        ))
-                    })?
+                    .map_err(|_| shape_err(&shape))?
             }
         };
-        let shape = arr.shape();
-        if shape != [n, N_AGENTS] {
-            return Err(PyValueError::new_err(format!(
-                "actions must have shape ({n}, {N_AGENTS}), got {shape:?}"
-            )));
+        if arr.shape() != [n, N_AGENTS] {
+            return Err(shape_err(arr.shape()));
         }
         let view = arr.as_array();
         let mut out = Vec::with_capacity(n);
@@ -610,7 +625,10 @@ impl VecHospital {
     /// The text drawing of environment `i`.
     fn render(&self, i: usize) -> PyResult<String> {
         self.envs.get(i).map(Hospital::render).ok_or_else(|| {
-            PyValueError::new_err(format!("env index {i} is out of range 0..{}", self.envs.len()))
+            PyValueError::new_err(format!(
+                "env index {i} is out of range 0..{}",
+                self.envs.len()
+            ))
         })
     }
 }
