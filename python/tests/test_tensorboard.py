@@ -117,3 +117,30 @@ def test_tensorboard_crc_matches_ours(tmp_path):
     c = 0xE3069283
     want = (((c >> 15) | (c << 17)) + 0xA282EAD8) & 0xFFFFFFFF
     assert masked_crc32c(b"123456789") == want
+
+
+def test_learner_service_writes_the_same_tags_and_the_coordinators_lambda(fairgne_bin, tmp_path):
+    """`fairgne train` with the local services (coordinator, learner, one actor)."""
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY.format(t_max=600))
+    run = tmp_path / "run"
+    subprocess.run(
+        [fairgne_bin, "train", "--quiet", "--actors", "1", "--config", str(cfg), "--run-dir", str(run)],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
+    acc = load(run)
+    m = metrics(run)
+    for tag, key in TAGS.items():
+        ev = acc.Scalars(tag)
+        assert [e.step for e in ev] == [x["env_steps"] for x in m], tag
+        np.testing.assert_array_equal(np.float32([e.value for e in ev]), np.float32([x[key] for x in m]))
+    # Every version the learner followed from WatchLambda, once each, in order; the λ an
+    # evaluation reports is among them (τ = 0.99 is out of reach, so λ rises).
+    lam = {e.step: e.value for e in acc.Scalars("coordinator/lambda")}
+    steps = [e.step for e in acc.Scalars("coordinator/lambda")]
+    assert steps == sorted(set(steps)) and len(steps) >= 2
+    for x in m:
+        assert np.float32(lam[x["lambda_version"]]) == np.float32(x["lambda_now"])
+    assert max(lam.values()) > 0
