@@ -9,6 +9,7 @@ pub mod learner;
 pub mod qmix;
 pub mod replay;
 pub mod run;
+pub mod tensorboard;
 pub mod trainer;
 
 #[cfg(test)]

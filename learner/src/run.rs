@@ -1,6 +1,7 @@
 //! The run folder of an in-process training run:
 //! `config.toml` (resolved), `metrics.jsonl` (one object per evaluation),
-//! `checkpoint.bin` (atomic), and a progress line per evaluation on stderr.
+//! `checkpoint.bin` (atomic), `tb/events.out.tfevents.*` (the same numbers and λ per dual
+//! update, for TensorBoard), and a progress line per evaluation on stderr.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -8,6 +9,7 @@ use std::path::{Path, PathBuf};
 use crate::TrainError;
 use crate::checkpoint::{decode, encode, write_atomic};
 use crate::config::TrainConfig;
+use crate::tensorboard::{EventWriter, TB_DIR};
 use crate::trainer::{EvalMetrics, Trainer};
 
 #[derive(Debug, Clone)]
@@ -82,11 +84,18 @@ pub fn run_in_process(cfg: TrainConfig, opts: &RunOptions) -> Result<Vec<EvalMet
         .append(true)
         .open(&metrics_path)
         .map_err(io(&metrics_path))?;
+    let tb_dir = dir.join(TB_DIR);
+    let mut tb = EventWriter::create(dir, opts.resume.then_some(trainer.progress.t_env))
+        .map_err(io(&tb_dir))?;
     let mut out = Vec::new();
     while let Some(m) = trainer.next_eval() {
         let line = serde_json::to_string(&m).expect("metrics serialise");
         writeln!(metrics, "{line}").map_err(io(&metrics_path))?;
         metrics.flush().map_err(io(&metrics_path))?;
+        for (version, lambda) in trainer.take_dual_updates() {
+            tb.lambda_update(version, lambda).map_err(io(&tb_dir))?;
+        }
+        tb.eval(&m).map_err(io(&tb_dir))?;
         if opts.progress {
             eprintln!("{}", progress_line(&opts.label, &trainer, &m));
         }

@@ -1,6 +1,7 @@
 //! The learner service: transitions in over iceoryx2, episodes assembled and trained on
 //! (one update per completed episode, shaped at sample time with the newest λ), weights out
-//! on the policy service, and the run folder written exactly as `run_in_process` writes it.
+//! on the policy service, and the run folder written exactly as `run_in_process` writes it
+//! (TensorBoard files included, with the coordinator's λ at each version it publishes).
 //!
 //! Everything that touches the iceoryx2 ports runs on the one training thread (the ports
 //! are not `Send`); the λ watch, the metrics endpoint and the dead-node cleanup have threads
@@ -27,6 +28,7 @@ use fairgne_core::wire::{Dims, PolicyHeader, Transition};
 use fairgne_learner::checkpoint::{decode, encode, write_atomic};
 use fairgne_learner::config::TrainConfig;
 use fairgne_learner::run::{CHECKPOINT, CONFIG, METRICS, read_run_config};
+use fairgne_learner::tensorboard::{EventWriter, TB_DIR};
 use fairgne_learner::trainer::{EvalMetrics, Trainer};
 
 use assemble::{Assembler, Completed, Discarded};
@@ -181,6 +183,9 @@ struct Service {
     epoch: u64,
     seq: u64,
     metrics_file: std::fs::File,
+    tb: EventWriter,
+    /// The newest coordinator version written to TensorBoard.
+    tb_lambda_version: Option<u64>,
     episode_log: Option<std::fs::File>,
     watch: Option<Arc<WatchShared>>,
     reporter: Option<Reporter>,
@@ -258,6 +263,7 @@ impl Service {
         let line = serde_json::to_string(m).expect("metrics serialise");
         writeln!(self.metrics_file, "{line}").context("writing metrics.jsonl")?;
         self.metrics_file.flush().context("writing metrics.jsonl")?;
+        self.tb.eval(m).context("writing the TensorBoard events")?;
         let l = &mut self.local;
         l.evals += 1;
         l.eval_success = m.success;
@@ -276,6 +282,25 @@ impl Service {
             kkt_sat = m.kkt_sat,
             "evaluation"
         );
+        Ok(())
+    }
+
+    /// λ at each coordinator version not written yet (a reconnect resends the current one).
+    fn lambda_to_tensorboard(&mut self, views: &[LambdaView]) -> anyhow::Result<()> {
+        let mut wrote = false;
+        for v in views {
+            if self.tb_lambda_version.is_some_and(|last| v.version <= last) {
+                continue;
+            }
+            self.tb_lambda_version = Some(v.version);
+            self.tb
+                .lambda_update(v.version, v.lambda)
+                .context("writing the TensorBoard events")?;
+            wrote = true;
+        }
+        if wrote {
+            self.tb.flush().context("writing the TensorBoard events")?;
+        }
         Ok(())
     }
 
@@ -396,15 +421,14 @@ impl Service {
             };
             let tau = self.trainer.dual.tau();
             let updates = self.trainer.dual.state().updates;
-            apply_lambda(
-                &mut self.trainer,
-                LambdaView {
-                    lambda,
-                    version,
-                    tau,
-                    updates,
-                },
-            );
+            let view = LambdaView {
+                lambda,
+                version,
+                tau,
+                updates,
+            };
+            apply_lambda(&mut self.trainer, view);
+            self.lambda_to_tensorboard(&[view])?;
             self.local.secs_report += t0.elapsed().as_secs_f64();
         }
         let (actor, episode, len, played_with) =
@@ -453,6 +477,11 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
         .append(true)
         .open(&metrics_path)
         .with_context(|| format!("opening {}", metrics_path.display()))?;
+    let tb = EventWriter::create(
+        &dir,
+        (trainer.progress.t_env > 0).then_some(trainer.progress.t_env),
+    )
+    .with_context(|| format!("creating {}", dir.join(TB_DIR).display()))?;
     let episode_log = match &opts.episode_log {
         Some(p) => Some(
             std::fs::OpenOptions::new()
@@ -513,6 +542,8 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
         epoch,
         seq: 0,
         metrics_file,
+        tb,
+        tb_lambda_version: None,
         episode_log,
         watch,
         reporter,
@@ -625,6 +656,10 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
             let latest = *w.latest.lock().unwrap_or_else(|e| e.into_inner());
             if let Some(v) = latest {
                 apply_lambda(&mut svc.trainer, v);
+            }
+            let seen = std::mem::take(&mut *w.history.lock().unwrap_or_else(|e| e.into_inner()));
+            if !seen.is_empty() {
+                svc.lambda_to_tensorboard(&seen)?;
             }
         }
         if let Some(c) = queue.pop_front() {

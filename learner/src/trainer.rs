@@ -240,6 +240,9 @@ pub struct Trainer {
     clock: std::time::Instant,
     /// Wall time of earlier sessions of this run (resumed runs).
     pub wall_offset: f64,
+    /// (version, λ) of every in-process dual update that changed λ since the caller last
+    /// took them (`take_dual_updates`): TensorBoard's per-update λ curve. Not checkpointed.
+    dual_updates: Vec<(u64, f64)>,
 }
 
 impl Trainer {
@@ -289,6 +292,7 @@ impl Trainer {
             batch: Batch::default(),
             clock: std::time::Instant::now(),
             wall_offset: 0.0,
+            dual_updates: Vec::new(),
         })
     }
 
@@ -327,6 +331,11 @@ impl Trainer {
                 tau: self.dual.tau(),
             },
         }
+    }
+
+    /// The dual updates that changed λ since the last call, oldest first.
+    pub fn take_dual_updates(&mut self) -> Vec<(u64, f64)> {
+        std::mem::take(&mut self.dual_updates)
     }
 
     pub fn dual_state(&self) -> &DualState {
@@ -456,6 +465,9 @@ impl Trainer {
             );
             if summary.validate().is_ok() {
                 if let Some(u) = self.dual.observe(&summary) {
+                    if u.changed {
+                        self.dual_updates.push((u.version, u.lambda));
+                    }
                     tracing::debug!(
                         lambda = u.lambda,
                         version = u.version,

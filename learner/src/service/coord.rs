@@ -25,10 +25,17 @@ pub struct LambdaView {
     pub updates: u64,
 }
 
+/// Bound on `WatchShared::history` if the training loop stops taking it (it takes it
+/// every turn; an evaluation lasts seconds, the coordinator updates a few times a second).
+pub const HISTORY_MAX: usize = 65_536;
+
 /// What the watcher thread shares with the training loop.
 #[derive(Debug, Default)]
 pub struct WatchShared {
     pub latest: Mutex<Option<LambdaView>>,
+    /// Every value received since the training loop last took them (for TensorBoard's
+    /// per-update λ); at most `HISTORY_MAX`, oldest dropped first.
+    pub history: Mutex<Vec<LambdaView>>,
     pub connected: AtomicBool,
     /// Connection attempts that failed or streams that broke.
     pub reconnects: AtomicU64,
@@ -122,6 +129,11 @@ async fn watch_once(
             updates: u.updates,
         };
         *shared.latest.lock().unwrap_or_else(|e| e.into_inner()) = Some(view);
+        let mut h = shared.history.lock().unwrap_or_else(|e| e.into_inner());
+        if h.len() >= HISTORY_MAX {
+            h.remove(0);
+        }
+        h.push(view);
     }
 }
 
