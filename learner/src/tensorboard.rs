@@ -112,7 +112,7 @@ pub fn crc32c(data: &[u8]) -> u32 {
 /// CRC'd data does not make the outer CRC degenerate.
 pub fn masked_crc32c(data: &[u8]) -> u32 {
     let c = crc32c(data);
-    (c.rotate_right(15)).wrapping_add(0xa282_ead8)
+    c.rotate_right(15).wrapping_add(0xa282_ead8)
 }
 
 /// One event file, appended to record by record.

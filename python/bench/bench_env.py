@@ -29,27 +29,34 @@ def masked_choice(rng: np.random.Generator, avail: np.ndarray) -> np.ndarray:
 
 def bench_parallel(steps: int, rng: np.random.Generator) -> float:
     env = fairgne.HospitalParallelEnv()
-    agents = env.possible_agents
+    a0, a1, a2 = env.possible_agents
     _, infos = env.reset()
-    # Actions are drawn in batches ahead, so the timed loop measures the env, not numpy.
+    # The uniform draws come from numpy in one block; per step each agent takes the
+    # floor(u · k)-th of its k available actions (what `Discrete.sample(mask)` does, without
+    # its per-call overhead).
+    u = rng.random((steps, 3))
     t0 = time.perf_counter()
-    for _ in range(steps):
-        avail = np.stack([infos[a]["action_mask"] for a in agents])
-        act = masked_choice(rng, avail)
-        _, _, _, _, infos = env.step({agents[0]: act[0], agents[1]: act[1], agents[2]: act[2]})
+    for t in range(steps):
+        act = []
+        for i, a in enumerate((a0, a1, a2)):
+            ok = infos[a]["action_mask"].nonzero()[0]
+            act.append(ok[int(u[t, i] * len(ok))])
+        _, _, _, _, infos = env.step({a0: act[0], a1: act[1], a2: act[2]})
         if not env.agents:
             _, infos = env.reset()
     return steps / (time.perf_counter() - t0)
 
 
-def bench_parallel_env_only(steps: int) -> float:
-    """The env alone: noop actions, no numpy sampling in the loop."""
+def bench_parallel_env_only(steps: int, rng: np.random.Generator) -> float:
+    """The env alone: actions drawn ahead uniformly from all 10 (a masked-out one runs as
+    noop, as the rules say), so the loop holds no sampling."""
     env = fairgne.HospitalParallelEnv()
     env.reset()
-    acts = {a: 0 for a in env.possible_agents}
+    names = env.possible_agents
+    block = [dict(zip(names, map(int, row))) for row in rng.integers(0, 10, (4096, 3))]
     t0 = time.perf_counter()
-    for _ in range(steps):
-        env.step(acts)
+    for t in range(steps):
+        env.step(block[t & 4095])
         if not env.agents:
             env.reset()
     return steps / (time.perf_counter() - t0)
@@ -64,13 +71,13 @@ def bench_vec(n: int, steps: int, rng: np.random.Generator) -> float:
     return calls * n / (time.perf_counter() - t0)
 
 
-def bench_vec_env_only(n: int, steps: int) -> float:
+def bench_vec_env_only(n: int, steps: int, rng: np.random.Generator) -> float:
     vec = fairgne.VecHospital(n, auto_reset=True)
-    acts = np.zeros((n, 3), dtype=np.int64)
+    block = rng.integers(0, 10, (8, n, 3))
     calls = max(1, steps // n)
     t0 = time.perf_counter()
-    for _ in range(calls):
-        vec.step(acts)
+    for c in range(calls):
+        vec.step(block[c & 7])
     return calls * n / (time.perf_counter() - t0)
 
 
@@ -103,17 +110,17 @@ def main() -> None:
     rng = np.random.default_rng(0)
     rows = [
         ("HospitalParallelEnv, random masked (numpy)", lambda: bench_parallel(args.steps, rng)),
-        ("HospitalParallelEnv, env only (noop)", lambda: bench_parallel_env_only(args.steps)),
+        ("HospitalParallelEnv, env only (actions drawn ahead)", lambda: bench_parallel_env_only(args.steps, rng)),
         ("python dicts only (floor of a Python env)", lambda: bench_python_dicts(args.steps)),
     ]
     for n in (1, 64, 1024):
         steps = args.steps * (20 if n > 1 else 1)
         rows.append((f"VecHospital({n}), random masked (numpy)", lambda n=n, s=steps: bench_vec(n, s, rng)))
-        rows.append((f"VecHospital({n}), env only (noop)", lambda n=n, s=steps: bench_vec_env_only(n, s)))
+        rows.append((f"VecHospital({n}), env only (actions drawn ahead)", lambda n=n, s=steps: bench_vec_env_only(n, s, rng)))
     for name, f in rows:
         f()  # warm-up
         xs = [f() for _ in range(args.reps)]
-        print(f"{name:<46} {statistics.median(xs):>12,.0f} steps/s  (min {min(xs):,.0f}, max {max(xs):,.0f})")
+        print(f"{name:<52} {statistics.median(xs):>12,.0f} steps/s  (min {min(xs):,.0f}, max {max(xs):,.0f})")
 
 
 if __name__ == "__main__":
