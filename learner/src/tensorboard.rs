@@ -269,7 +269,10 @@ mod tests {
         let m = masked_crc32c(b"123456789");
         // Unmasking (TensorFlow's crc32c::Unmask) gives the CRC back.
         assert_eq!(m.wrapping_sub(0xa282_ead8).rotate_left(15), c);
-        assert_eq!(m, ((c >> 15) | (c << 17)).wrapping_add(0xa282_ead8));
+        // TensorFlow's crc32c::Mask as written there (shifts), against our rotate.
+        #[allow(clippy::manual_rotate)]
+        let tf = ((c >> 15) | (c << 17)).wrapping_add(0xa282_ead8);
+        assert_eq!(m, tf);
     }
 
     /// Reads the records back, checking both CRCs of each.
