@@ -8,7 +8,7 @@ use std::sync::Once;
 use anyhow::{Context as _, anyhow};
 use plotters::prelude::*;
 
-use crate::report::{RowData, RunData};
+use crate::report::{Metric, RowData, RunData};
 use crate::stats::{mean, std};
 use fairgne_learner::trainer::EvalMetrics;
 
@@ -73,8 +73,6 @@ fn curve(runs: &[RunData], f: fn(&EvalMetrics) -> f64) -> Curve {
     }
     c
 }
-
-type Metric = (&'static str, fn(&EvalMetrics) -> f64);
 
 const CURVE_METRICS: [Metric; 4] = [
     ("success rate", |m| m.success),

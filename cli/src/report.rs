@@ -104,6 +104,8 @@ pub struct RowData {
     pub paper: Option<PaperRow>,
     pub t_max: u64,
     pub runs: Vec<RunData>,
+    /// Unfinished runs left out because the row has finished ones.
+    pub left_out: usize,
 }
 
 /// The statistics of one run: the final evaluation and the mean of the last ones.
@@ -226,7 +228,17 @@ pub fn load(dir: &Path) -> anyhow::Result<(String, Vec<RowData>)> {
                 runs.push(r);
             }
         }
+        // A row with finished runs is summarised by those alone: an unfinished run's
+        // "final" evaluation is from earlier in training (it is listed as left out).
+        let unfinished = runs.iter().filter(|r| !r.done).count();
+        let left_out = if unfinished < runs.len() {
+            runs.retain(|r| r.done);
+            unfinished
+        } else {
+            0
+        };
         rows.push(RowData {
+            left_out,
             name: row.name.clone(),
             label: row.label().to_string(),
             kind,
@@ -237,6 +249,9 @@ pub fn load(dir: &Path) -> anyhow::Result<(String, Vec<RowData>)> {
     }
     Ok((name, rows))
 }
+
+/// A metric's name and how to read it from an evaluation.
+pub type Metric = (&'static str, fn(&EvalMetrics) -> f64);
 
 /// One line of `comparisons.csv`.
 #[derive(Debug, Clone)]
@@ -261,8 +276,7 @@ pub fn comparisons(rows: &[RowData]) -> Vec<Comparison> {
     let finals = |r: &RowData, f: fn(&EvalMetrics) -> f64| -> Vec<f64> {
         r.runs.iter().map(|run| f(run.last())).collect()
     };
-    let metrics: [(&'static str, fn(&EvalMetrics) -> f64); 2] =
-        [("success", |m| m.success), ("jfi", |m| m.jfi)];
+    let metrics: [Metric; 2] = [("success", |m| m.success), ("jfi", |m| m.jfi)];
     // Rows without a run yet (an unfinished grid) are left out, and not counted in α.
     let with_runs = |k: Kind| -> Vec<&RowData> {
         rows.iter()
@@ -334,6 +348,9 @@ fn seeds_cell(r: &RowData) -> String {
     let done = r.runs.iter().filter(|x| x.done).count();
     let seeds: Vec<String> = r.runs.iter().map(|x| x.seed.to_string()).collect();
     let mut s = seeds.join(", ");
+    if r.left_out > 0 {
+        let _ = write!(s, " ({} unfinished left out)", r.left_out);
+    }
     if done < r.runs.len() {
         let least = r.runs.iter().map(|x| x.last().env_steps).min().unwrap_or(0);
         let _ = write!(

@@ -92,7 +92,9 @@ mod tests {
     /// `scipy.stats.ttest_ind(a, b, equal_var=False)` and its `.df`, on the samples below.
     /// Reference values from scipy 1.17.1, computed outside this code base:
     /// `r = scipy.stats.ttest_ind(a, b, equal_var=False)`, then `r.statistic, r.df, r.pvalue`.
-    const SCIPY: &[(&[f64], &[f64], f64, f64, f64)] = &[
+    /// (a, b, t, df, p).
+    type Case = (&'static [f64], &'static [f64], f64, f64, f64);
+    const SCIPY: &[Case] = &[
         (
             &[0.98, 1.0, 0.98],
             &[0.96, 0.94, 1.0],
