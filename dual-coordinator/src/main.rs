@@ -437,15 +437,8 @@ fn shutdown_signal() -> anyhow::Result<impl Future<Output = ()>> {
     })
 }
 
-async fn run(settings: Settings) -> anyhow::Result<()> {
-    let signal = shutdown_signal()?;
-    let token = settings
-        .auth_token_file
-        .as_deref()
-        .map(read_token)
-        .transpose()?;
-
-    let mut store = settings.state_dir.as_deref().map(Store::open).transpose()?;
+/// The coordinator from its state directory's snapshot and log, or a fresh one.
+fn restore_or_new(settings: &Settings, store: &mut Option<Store>) -> anyhow::Result<Coordinator> {
     let coord = match store.as_mut().map(Store::load).transpose()?.flatten() {
         Some(p) => {
             let path = store.as_ref().map(Store::path).unwrap_or_default();
@@ -478,6 +471,41 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
             Coordinator::new(settings.dual.clone(), settings.limits())?
         }
     };
+    Ok(coord)
+}
+
+/// Server reflection, v1 and v1alpha, so grpcurl needs no `.proto` files.
+fn reflection_services() -> anyhow::Result<(
+    tonic_reflection::server::v1::ServerReflectionServer<
+        impl tonic_reflection::server::v1::ServerReflection,
+    >,
+    tonic_reflection::server::v1alpha::ServerReflectionServer<
+        impl tonic_reflection::server::v1alpha::ServerReflection,
+    >,
+)> {
+    let v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(fairgne_proto::v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .context("building the reflection service")?;
+    let v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(fairgne_proto::v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .context("building the reflection service")?;
+    Ok((v1, v1alpha))
+}
+
+async fn run(settings: Settings) -> anyhow::Result<()> {
+    let signal = shutdown_signal()?;
+    let token = settings
+        .auth_token_file
+        .as_deref()
+        .map(read_token)
+        .transpose()?;
+
+    let mut store = settings.state_dir.as_deref().map(Store::open).transpose()?;
+    let coord = restore_or_new(&settings, &mut store)?;
     if let Some(dir) = &settings.state_dir {
         let resolved = toml::to_string(&settings).context("serialising the resolved config")?;
         write_atomically(&dir.join("coordinator.resolved.toml"), &resolved)?;
@@ -515,16 +543,7 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<DualCoordinatorServer<Service>>().await;
-    let reflection_v1 = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(fairgne_proto::v1::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .context("building the reflection service")?;
-    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(fairgne_proto::v1::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1alpha()
-        .context("building the reflection service")?;
+    let (reflection_v1, reflection_v1alpha) = reflection_services()?;
 
     let keepalive = Duration::from_secs(settings.keepalive_s);
     let incoming = listener::incoming(
