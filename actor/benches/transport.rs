@@ -37,7 +37,8 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result, bail};
-use fairgne_core::shm::{self, ShmConfig, StopFlag, TransitionPublisher, TransitionSubscriber};
+use fairgne_core::shm::{self, ShmConfig, TransitionPublisher, TransitionSubscriber};
+use fairgne_core::shutdown::Shutdown;
 use fairgne_core::wire::{Dims, MAX_OBS, N_ACTIONS, N_AGENTS, Transition};
 use fairgne_hospital::{Hospital, Scenario};
 use fairgne_proto::v1::transition_bench_client::TransitionBenchClient;
@@ -568,7 +569,7 @@ fn iox_run(
     )?;
     read_prefixed(&mut child, "ready")?;
     let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 1))?;
-    let mut publisher = TransitionPublisher::open(&node, &cfg, 1, batch, StopFlag::new())?;
+    let mut publisher = TransitionPublisher::open(&node, &cfg, 1, batch, Shutdown::new())?;
     publisher.handshake(dims(), |_| {})?;
     let timing = Timing::of(rate);
     let mut buf = Vec::with_capacity(batch);
@@ -795,7 +796,7 @@ fn costs(msgs: &[Transition], batch: usize) -> Result<()> {
         };
         let node = shm::create_node("fairgne-bench-costs")?;
         let mut sub = TransitionSubscriber::open(&node, &cfg, d)?;
-        let mut publisher = TransitionPublisher::open(&node, &cfg, 1, per_sample, StopFlag::new())?;
+        let mut publisher = TransitionPublisher::open(&node, &cfg, 1, per_sample, Shutdown::new())?;
         // One thread: no handshake (nobody would answer it); the subscriber's first poll
         // attaches it to the publisher, which is what the handshake proves.
         sub.poll(usize::MAX, |_| {})?;

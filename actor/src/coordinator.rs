@@ -1,45 +1,16 @@
-//! The actor's side of the dual coordinator (tokio tasks): the newest λ from `WatchLambda`,
-//! and episode summaries delivered with `ReportEpisodes` — batched, retried with jittered
-//! exponential backoff, buffered (bounded) while the coordinator is away. Retries are safe:
-//! the coordinator counts each (actor id, episode id) once.
+//! The actor's side of the dual coordinator (tokio tasks on `fairgne_proto::client`): the
+//! newest λ from `WatchLambda` into a watch channel, and episode summaries queued (bounded)
+//! while the coordinator is away, then delivered in batches with retries. Retries are safe:
+//! the coordinator counts each (actor id, incarnation, episode id) once.
 
 use std::collections::VecDeque;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context as _, bail};
 use fairgne_core::dual::EpisodeSummary;
-use fairgne_core::shm::StopFlag;
-use fairgne_proto::v1 as pb;
-use pb::dual_coordinator_client::DualCoordinatorClient;
-use tonic::transport::Channel;
-
-/// What the actor keeps of the coordinator's stream.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct LambdaState {
-    pub lambda: f64,
-    pub version: u64,
-    pub tau: f64,
-    /// The γ episode summaries must be discounted with.
-    pub gamma: f64,
-}
-
-impl LambdaState {
-    /// A stream value the actor can use (finite λ ≥ 0, γ in (0, 1]).
-    fn from_update(u: &pb::LambdaUpdate) -> Option<Self> {
-        (u.lambda.is_finite() && u.lambda >= 0.0 && u.gamma > 0.0 && u.gamma <= 1.0).then_some(
-            Self {
-                lambda: u.lambda,
-                version: u.version,
-                tau: u.tau,
-                gamma: u.gamma,
-            },
-        )
-    }
-}
-
-pub use fairgne_core::backoff::Backoff;
-pub use fairgne_proto::client::Endpoint;
+use fairgne_core::shutdown::Shutdown;
+pub use fairgne_proto::client::{Endpoint, Lambda as LambdaState};
+use fairgne_proto::client::{ReportClient, Sent, Unauthorized, Watched};
 
 /// Summaries waiting for the coordinator, oldest first, each with a sequence number so an
 /// acknowledgement removes exactly what was sent even if the oldest were dropped meanwhile.
@@ -143,91 +114,27 @@ impl ReportQueue {
     }
 }
 
-fn to_pb(s: &EpisodeSummary, incarnation: u64) -> pb::EpisodeSummary {
-    pb::EpisodeSummary {
-        incarnation,
-        actor_id: s.actor_id.clone(),
-        episode_id: s.episode_id,
-        disc_f_active: s.disc_f_active,
-        disc_active: s.disc_active,
-        final_jfi: s.final_jfi,
-        success: s.success,
-        ret: s.ret,
-        length: s.length,
-        lambda_version: s.lambda_version,
-    }
-}
-
-async fn sleep_unless_stopped(d: Duration, stop: &StopFlag) {
-    let end = Instant::now() + d;
-    while !stop.is_requested() {
-        let left = end.saturating_duration_since(Instant::now());
-        if left.is_zero() {
-            return;
-        }
-        tokio::time::sleep(left.min(Duration::from_millis(20))).await;
-    }
-}
-
-/// Keeps `tx` at the coordinator's newest λ until `stop`, reconnecting with backoff.
+/// Keeps `tx` at the coordinator's newest λ until `stop` (`None` while it is away is not
+/// sent: the rollout keeps acting with the last value it had).
 pub async fn watch_lambda(
     endpoint: Endpoint,
     tx: tokio::sync::watch::Sender<Option<LambdaState>>,
-    stop: StopFlag,
+    stop: Shutdown,
     seed: u64,
 ) {
-    let mut backoff = Backoff::new(Duration::from_millis(100), Duration::from_secs(5), seed);
     let mut connected_once = false;
-    while !stop.is_requested() {
-        let stream = match endpoint.connect(Some(Duration::from_secs(10))).await {
-            Ok(mut c) => c
-                .watch_lambda(pb::WatchLambdaRequest {})
-                .await
-                .map_err(anyhow::Error::from),
-            Err(e) => Err(anyhow::Error::from(e)),
-        };
-        match stream {
-            Ok(resp) => {
-                let mut s = resp.into_inner();
-                if connected_once {
-                    tracing::info!("λ stream reconnected");
-                }
+    fairgne_proto::client::watch_lambda(endpoint, stop, seed, |w| match w {
+        Watched::Value(l) => {
+            if !connected_once {
+                tracing::info!(lambda = l.lambda, version = l.version, "λ stream connected");
                 connected_once = true;
-                loop {
-                    let msg = tokio::select! {
-                        m = s.message() => m,
-                        () = async { while !stop.is_requested() { tokio::time::sleep(Duration::from_millis(20)).await } } => return,
-                    };
-                    match msg {
-                        Ok(Some(u)) => match LambdaState::from_update(&u) {
-                            Some(l) => {
-                                backoff.reset();
-                                tracing::debug!(lambda = l.lambda, version = l.version, "λ");
-                                tx.send_replace(Some(l));
-                            }
-                            None => tracing::warn!(
-                                lambda = u.lambda,
-                                gamma = u.gamma,
-                                "λ update ignored (out of range)"
-                            ),
-                        },
-                        Ok(None) => {
-                            tracing::warn!("λ stream ended");
-                            break;
-                        }
-                        Err(e) => {
-                            tracing::warn!(error = %e, "λ stream failed");
-                            break;
-                        }
-                    }
-                }
             }
-            Err(e) => {
-                tracing::warn!(error = %format!("{e:#}"), "λ stream: coordinator unreachable")
-            }
+            tracing::debug!(lambda = l.lambda, version = l.version, "λ");
+            tx.send_replace(Some(l));
         }
-        sleep_unless_stopped(backoff.next_delay(), &stop).await;
-    }
+        Watched::Lost => {}
+    })
+    .await;
 }
 
 /// Reporter settings.
@@ -247,22 +154,13 @@ pub async fn report(
     endpoint: Endpoint,
     queue: std::sync::Arc<ReportQueue>,
     opts: ReportOptions,
-    stop: StopFlag,
+    stop: Shutdown,
     seed: u64,
 ) -> anyhow::Result<()> {
-    let mut backoff = Backoff::new(Duration::from_millis(100), Duration::from_secs(5), seed);
-    let mut client: Option<DualCoordinatorClient<Channel>> = None;
+    let mut backoff = fairgne_proto::client::backoff(seed);
+    let mut client = ReportClient::new(endpoint, opts.token.as_deref(), opts.incarnation)
+        .map_err(anyhow::Error::msg)?;
     let mut deadline: Option<Instant> = None;
-    let mut incarnation = opts.incarnation;
-    // Set when a new incarnation has not yet had a batch through.
-    let mut fresh = false;
-    let auth = match &opts.token {
-        Some(t) => Some(
-            tonic::metadata::MetadataValue::try_from(format!("Bearer {t}"))
-                .context("the auth token is not a valid header value")?,
-        ),
-        None => None,
-    };
     loop {
         if stop.is_requested() && deadline.is_none() {
             deadline = Some(Instant::now() + opts.flush_timeout);
@@ -275,43 +173,23 @@ pub async fn report(
         let Some((last, batch)) = queue.batch(opts.batch) else {
             tokio::select! {
                 () = queue.notify.notified() => {}
-                () = tokio::time::sleep(Duration::from_millis(50)) => {}
+                () = stop.requested(), if deadline.is_none() => {}
             }
             continue;
         };
-        let pause = |backoff: &mut Backoff| {
-            let d = backoff.next_delay();
-            match deadline {
-                Some(end) => d.min(end.saturating_duration_since(Instant::now())),
-                None => d,
-            }
-        };
-        let c = match &mut client {
-            Some(c) => c,
-            None => match endpoint.connect(Some(Duration::from_secs(10))).await {
-                Ok(c) => client.insert(c),
-                Err(e) => {
-                    tracing::warn!(error = %format!("{e:#}"), queued = queue.len(), "reports: coordinator unreachable");
-                    tokio::time::sleep(pause(&mut backoff)).await;
-                    continue;
-                }
-            },
-        };
-        let n = batch.len();
-        let mut req = tonic::Request::new(pb::ReportEpisodesRequest {
-            episodes: batch.iter().map(|s| to_pb(s, incarnation)).collect(),
-        });
-        if let Some(v) = &auth {
-            req.metadata_mut().insert("authorization", v.clone());
-        }
-        match c.report_episodes(req).await {
-            Ok(resp) => {
-                let r = resp.into_inner();
+        let sent =
+            client
+                .send(&batch, Duration::from_secs(10))
+                .await
+                .map_err(|Unauthorized(why)| {
+                    anyhow::anyhow!("the coordinator refused this actor's reports: {why}")
+                })?;
+        match sent {
+            Sent::Delivered(r) => {
                 queue.ack(last, true);
                 backoff.reset();
-                fresh = false;
                 tracing::debug!(
-                    episodes = n,
+                    episodes = batch.len(),
                     accepted = r.accepted,
                     duplicates = r.duplicates,
                     lambda = r.lambda,
@@ -319,57 +197,22 @@ pub async fn report(
                     "reported"
                 );
             }
-            Err(s) => match s.code() {
-                tonic::Code::Unauthenticated | tonic::Code::PermissionDenied => {
-                    bail!(
-                        "the coordinator refused this actor's reports: {}",
-                        s.message()
-                    );
+            Sent::Dropped(why) => {
+                tracing::error!(episodes = batch.len(), reason = %why, "coordinator refused a batch; dropped");
+                queue.ack(last, false);
+            }
+            Sent::Resend => queue.lock().renewed += 1,
+            Sent::Retry(why) => {
+                let mut wait = backoff.next_delay();
+                if let Some(end) = deadline {
+                    wait = wait.min(end.saturating_duration_since(Instant::now()));
                 }
-                tonic::Code::OutOfRange | tonic::Code::FailedPrecondition => {
-                    // Ids out of this incarnation's window (a gap left by dropped reports)
-                    // or a retired incarnation: nothing of the batch was counted, so it is
-                    // safe to resend it under a new incarnation — once.
-                    queue.lock().renewed += 1;
-                    if fresh {
-                        tracing::error!(
-                            episodes = n,
-                            reason = s.message(),
-                            "coordinator refused a batch under a new incarnation too; dropped"
-                        );
-                        queue.ack(last, false);
-                    } else {
-                        let old = incarnation;
-                        incarnation = fairgne_proto::client::new_incarnation();
-                        fresh = true;
-                        tracing::warn!(
-                            old,
-                            incarnation,
-                            reason = s.message(),
-                            "coordinator refused the incarnation's ids; resending under a new incarnation"
-                        );
-                    }
+                tracing::warn!(reason = %why, queued = queue.len(), retry_in_ms = wait.as_millis() as u64, "report failed; retrying");
+                tokio::select! {
+                    () = tokio::time::sleep(wait) => {}
+                    () = stop.requested(), if deadline.is_none() => {}
                 }
-                tonic::Code::InvalidArgument => {
-                    // Retrying an invalid batch would block every later one.
-                    tracing::error!(
-                        episodes = n,
-                        reason = s.message(),
-                        "coordinator refused a batch; dropped"
-                    );
-                    queue.ack(last, false);
-                }
-                code => {
-                    tracing::warn!(
-                        ?code,
-                        reason = s.message(),
-                        queued = queue.len(),
-                        "report failed; retrying"
-                    );
-                    client = None;
-                    tokio::time::sleep(pause(&mut backoff)).await;
-                }
-            },
+            }
         }
     }
     let left = queue.len();
@@ -435,73 +278,5 @@ mod tests {
         q.push(bad);
         assert_eq!(q.len(), 0);
         assert_eq!(q.counts(), (0, 0, 1));
-    }
-
-    #[test]
-    fn backoff_doubles_within_jitter_and_caps() {
-        let mut b = Backoff::new(Duration::from_millis(100), Duration::from_secs(1), 3);
-        let ms: Vec<u128> = (0..6).map(|_| b.next_delay().as_millis()).collect();
-        // Attempt n waits in [d/2, d], d = min(1 s, 100 ms · 2^n).
-        for (n, &m) in ms.iter().enumerate() {
-            let d = (100u128 << n).min(1000);
-            assert!(
-                m >= d / 2 && m <= d,
-                "attempt {n}: {m} ms not in [{}, {d}]",
-                d / 2
-            );
-        }
-        b.reset();
-        assert!(b.next_delay() <= Duration::from_millis(100));
-    }
-
-    #[test]
-    fn lambda_updates_out_of_range_are_ignored() {
-        let ok = pb::LambdaUpdate {
-            lambda: 0.5,
-            version: 3,
-            tau: 0.85,
-            gamma: 0.99,
-            updates: 3,
-        };
-        assert_eq!(
-            LambdaState::from_update(&ok),
-            Some(LambdaState {
-                lambda: 0.5,
-                version: 3,
-                tau: 0.85,
-                gamma: 0.99
-            })
-        );
-        for bad in [
-            pb::LambdaUpdate {
-                lambda: f64::NAN,
-                ..ok
-            },
-            pb::LambdaUpdate { lambda: -1.0, ..ok },
-            pb::LambdaUpdate { gamma: 0.0, ..ok },
-            pb::LambdaUpdate { gamma: 1.5, ..ok },
-        ] {
-            assert_eq!(LambdaState::from_update(&bad), None);
-        }
-    }
-
-    #[test]
-    fn endpoints_read_urls_and_address_files() {
-        assert_eq!(
-            Endpoint::Url("127.0.0.1:5".into()).url().unwrap(),
-            "http://127.0.0.1:5"
-        );
-        assert_eq!(
-            Endpoint::Url("http://h:1".into()).url().unwrap(),
-            "http://h:1"
-        );
-        let p = std::env::temp_dir().join(format!("fairgne-actor-addr-{}", std::process::id()));
-        std::fs::write(&p, "127.0.0.1:7000\n").unwrap();
-        assert_eq!(
-            Endpoint::AddrFile(p.clone()).url().unwrap(),
-            "http://127.0.0.1:7000"
-        );
-        std::fs::write(&p, "").unwrap();
-        assert!(Endpoint::AddrFile(p).url().is_err());
     }
 }

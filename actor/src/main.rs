@@ -19,17 +19,13 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context as _, bail};
 use clap::Parser;
-use fairgne_core::shm::{self, ShmConfig, StopFlag};
+use fairgne_core::shm::{self, ShmConfig};
+use fairgne_core::shutdown::{SecondSignal, Shutdown};
+use fairgne_service::log::LogFormat;
 
 use crate::config::ActorConfig;
 use crate::coordinator::{Endpoint, ReportOptions, ReportQueue};
 use crate::rollout::{RolloutOptions, Stats};
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum LogFormat {
-    Text,
-    Json,
-}
 
 #[derive(Debug, Parser)]
 #[command(name = "fairgne-actor", version, about)]
@@ -110,20 +106,6 @@ struct Args {
     log_format: LogFormat,
 }
 
-fn init_tracing(format: LogFormat) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let b = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        // Colour only for a terminal: run folders' logs/*.log and CI output stay plain.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()));
-    let _ = match format {
-        LogFormat::Text => b.try_init(),
-        LogFormat::Json => b.json().try_init(),
-    };
-}
-
 fn check_args(a: &Args) -> anyhow::Result<()> {
     if !(1..=64).contains(&a.envs) {
         bail!("--envs must be in 1..=64, got {}", a.envs);
@@ -151,41 +133,8 @@ fn check_args(a: &Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-async fn on_signal(stop: StopFlag) {
-    use tokio::signal::unix::{SignalKind, signal};
-    let (Ok(mut term), Ok(mut int)) = (
-        signal(SignalKind::terminate()),
-        signal(SignalKind::interrupt()),
-    ) else {
-        tracing::error!("cannot listen for SIGTERM/SIGINT");
-        return;
-    };
-    let name = tokio::select! {
-        _ = term.recv() => "SIGTERM",
-        _ = int.recv() => "SIGINT",
-    };
-    tracing::info!(signal = name, "shutting down");
-    stop.request();
-    // A second signal means "now": skip the report flush.
-    tokio::select! {
-        _ = term.recv() => {}
-        _ = int.recv() => {}
-    }
-    tracing::warn!("second signal: exiting without flushing");
-    std::process::exit(1);
-}
-
-fn run(args: Args) -> anyhow::Result<()> {
-    check_args(&args)?;
-    let cfg = ActorConfig::load(args.config.as_deref(), args.scenario.as_deref())?;
-    let seed = args.seed.unwrap_or(cfg.seed);
-    let shm_cfg = ShmConfig {
-        prefix: args.shm_prefix.clone(),
-        max_actors: args.max_actors,
-        buffer_size: args.shm_buffer,
-        ..ShmConfig::default()
-    };
-    shm_cfg.validate().context("transport settings")?;
+/// Where to report and with what: the coordinator (if any) and its bearer token.
+fn coordinator_of(args: &Args) -> anyhow::Result<(Option<Endpoint>, Option<String>)> {
     let endpoint = match (&args.coordinator, &args.coordinator_addr_file) {
         (Some(u), _) => Some(Endpoint::Url(u.clone())),
         (None, Some(p)) => Some(Endpoint::AddrFile(p.clone())),
@@ -203,39 +152,93 @@ fn run(args: Args) -> anyhow::Result<()> {
     if endpoint.is_none() {
         tracing::warn!("no coordinator given: λ version 0, no episode reports");
     }
+    Ok((endpoint, token))
+}
+
+/// The rollout's settings from the flags and the run's config.
+fn rollout_options(args: &Args, wait_for_lambda: bool) -> anyhow::Result<RolloutOptions> {
+    let cfg = ActorConfig::load(args.config.as_deref(), args.scenario.as_deref())?;
+    let shm = ShmConfig {
+        prefix: args.shm_prefix.clone(),
+        max_actors: args.max_actors,
+        buffer_size: args.shm_buffer,
+        ..ShmConfig::default()
+    };
+    shm.validate().context("transport settings")?;
     let episode_id_base = args.episode_id_base.unwrap_or_else(|| {
         SystemTime::now()
             .duration_since(UNIX_EPOCH)
             .map(|d| d.as_micros() as u64)
             .unwrap_or(0)
     });
-    let report = endpoint.is_some() && !args.lockstep;
-    let incarnation = fairgne_proto::client::new_incarnation();
-    let opts = RolloutOptions {
+    Ok(RolloutOptions {
         actor_id: args.actor_id,
         envs: args.envs,
-        seed,
+        seed: args.seed.unwrap_or(cfg.seed),
         scenario: cfg.scenario,
-        shm: shm_cfg.clone(),
+        shm,
         lockstep: args.lockstep,
         max_episodes: args.max_episodes,
         episode_id_base,
         gamma: cfg.gamma,
-        wait_for_lambda: endpoint.is_some(),
-        report,
-    };
-    tracing::info!(
-        actor_id = args.actor_id,
-        envs = args.envs,
-        seed,
-        prefix = %shm_cfg.prefix,
-        lockstep = args.lockstep,
-        episode_id_base,
-        incarnation,
-        "fairgne-actor starting"
-    );
+        wait_for_lambda,
+        // The learner reports lockstep episodes itself.
+        report: wait_for_lambda && !args.lockstep,
+    })
+}
 
-    let stop = StopFlag::new();
+/// A status line every `every` until `stop`.
+async fn status_lines(every: Duration, stats: Arc<Stats>, queue: Arc<ReportQueue>, stop: Shutdown) {
+    let mut last = (std::time::Instant::now(), 0u64);
+    loop {
+        tokio::select! {
+            () = tokio::time::sleep(every) => {}
+            () = stop.requested() => return,
+        }
+        let steps = stats.steps.load(Ordering::Relaxed);
+        let dt = last.0.elapsed().as_secs_f64().max(1e-9);
+        let (delivered, dropped, refused) = queue.counts();
+        tracing::info!(
+            steps,
+            steps_per_s = ((steps - last.1) as f64 / dt).round(),
+            episodes = stats.episodes.load(Ordering::Relaxed),
+            policy_version = stats.policy_version.load(Ordering::Relaxed),
+            abandoned = stats.abandoned.load(Ordering::Relaxed),
+            undelivered = stats.undelivered.load(Ordering::Relaxed),
+            reports_queued = queue.len(),
+            reports_delivered = delivered,
+            reports_dropped = dropped,
+            reports_refused = refused,
+            reports_renewed = queue.renewed(),
+            "status"
+        );
+        last = (std::time::Instant::now(), steps);
+    }
+}
+
+/// Waits for the rollout thread without holding a runtime worker.
+async fn join_rollout(rollout: std::thread::JoinHandle<anyhow::Result<()>>) -> anyhow::Result<()> {
+    let (done_tx, done_rx) = tokio::sync::oneshot::channel();
+    std::thread::spawn(move || {
+        let _ = done_tx.send(rollout.join());
+    });
+    match done_rx.await {
+        Ok(Ok(r)) => r,
+        Ok(Err(_)) => Err(anyhow::anyhow!("the rollout thread panicked")),
+        Err(_) => Err(anyhow::anyhow!("lost the rollout thread")),
+    }
+}
+
+fn run(args: Args, stop: Shutdown) -> anyhow::Result<()> {
+    check_args(&args)?;
+    let (endpoint, token) = coordinator_of(&args)?;
+    let opts = rollout_options(&args, endpoint.is_some())?;
+    let (seed, episode_id_base, report) = (opts.seed, opts.episode_id_base, opts.report);
+    let incarnation = fairgne_proto::client::new_incarnation();
+    tracing::info!(
+        actor_id = args.actor_id, envs = args.envs, seed, prefix = %opts.shm.prefix,
+        lockstep = args.lockstep, episode_id_base, incarnation, "fairgne-actor starting"
+    );
     let stats = Arc::new(Stats::default());
     let queue = Arc::new(ReportQueue::new(args.report_buffer));
     let (lambda_tx, lambda_rx) = tokio::sync::watch::channel(None);
@@ -244,7 +247,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         .enable_all()
         .build()
         .context("starting the tokio runtime")?;
-    let _cleaner = shm::spawn_cleaner(shm_cfg.cleanup_interval(), stop.clone(), |dead| {
+    let _cleaner = shm::spawn_cleaner(opts.shm.cleanup_interval(), stop.clone(), |dead| {
         tracing::info!(nodes = ?dead.names, cleaned = dead.cleaned, failed = dead.failed, "dead iceoryx2 nodes cleaned up");
     })
     .context("starting the cleanup thread")?;
@@ -258,7 +261,6 @@ fn run(args: Args) -> anyhow::Result<()> {
     // The rollout thread is per-process seeded; the network tasks' jitter need not be.
     let jitter_seed = seed ^ (u64::from(args.actor_id) << 32) ^ episode_id_base;
     rt.block_on(async {
-        tokio::spawn(on_signal(stop.clone()));
         if let Some(ep) = endpoint.clone() {
             tokio::spawn(coordinator::watch_lambda(
                 ep,
@@ -267,16 +269,17 @@ fn run(args: Args) -> anyhow::Result<()> {
                 jitter_seed,
             ));
         }
-        let reporter = report.then(|| {
+        let reporter = endpoint.filter(|_| report).map(|ep| {
+            let opts = ReportOptions {
+                batch: args.report_batch,
+                flush_timeout: Duration::from_millis(args.flush_timeout_ms),
+                token,
+                incarnation,
+            };
             let reporting = coordinator::report(
-                endpoint.clone().expect("a reporter has a coordinator"),
+                ep,
                 queue.clone(),
-                ReportOptions {
-                    batch: args.report_batch,
-                    flush_timeout: Duration::from_millis(args.flush_timeout_ms),
-                    token,
-                    incarnation,
-                },
+                opts,
                 stop.clone(),
                 jitter_seed.wrapping_add(1),
             );
@@ -291,43 +294,15 @@ fn run(args: Args) -> anyhow::Result<()> {
             })
         });
         if args.status_every_s > 0 {
-            let (stats, queue, stop) = (stats.clone(), queue.clone(), stop.clone());
             let every = Duration::from_secs(args.status_every_s);
-            tokio::spawn(async move {
-                let mut last = (std::time::Instant::now(), 0u64);
-                while !stop.is_requested() {
-                    tokio::time::sleep(every).await;
-                    let steps = stats.steps.load(Ordering::Relaxed);
-                    let dt = last.0.elapsed().as_secs_f64().max(1e-9);
-                    let (delivered, dropped, refused) = queue.counts();
-                    tracing::info!(
-                        steps,
-                        steps_per_s = ((steps - last.1) as f64 / dt).round(),
-                        episodes = stats.episodes.load(Ordering::Relaxed),
-                        policy_version = stats.policy_version.load(Ordering::Relaxed),
-                        abandoned = stats.abandoned.load(Ordering::Relaxed),
-                        undelivered = stats.undelivered.load(Ordering::Relaxed),
-                        reports_queued = queue.len(),
-                        reports_delivered = delivered,
-                        reports_dropped = dropped,
-                        reports_refused = refused,
-                        reports_renewed = queue.renewed(),
-                        "status"
-                    );
-                    last = (std::time::Instant::now(), steps);
-                }
-            });
+            tokio::spawn(status_lines(
+                every,
+                stats.clone(),
+                queue.clone(),
+                stop.clone(),
+            ));
         }
-        // Wait for the rollout without holding a runtime worker.
-        let (done_tx, done_rx) = tokio::sync::oneshot::channel();
-        std::thread::spawn(move || {
-            let _ = done_tx.send(rollout.join());
-        });
-        let rollout_result = match done_rx.await {
-            Ok(Ok(r)) => r,
-            Ok(Err(_)) => Err(anyhow::anyhow!("the rollout thread panicked")),
-            Err(_) => Err(anyhow::anyhow!("lost the rollout thread")),
-        };
+        let rollout_result = join_rollout(rollout).await;
         // Whatever ended the rollout ends the rest; the reporter flushes first.
         stop.request();
         let report_result = match reporter {
@@ -352,15 +327,16 @@ fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn main() -> ExitCode {
-    // Before tokio registers its signal handlers: see `shm::claim_signals_first`.
-    if let Err(e) = shm::claim_signals_first() {
+    // First thing: a second signal skips the report flush and exits at once.
+    let stop = Shutdown::new();
+    if let Err(e) = shm::install_shutdown(&stop, SecondSignal::ExitNow) {
         eprintln!("fairgne-actor: {e}");
         return ExitCode::FAILURE;
     }
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     let args = Args::parse();
-    init_tracing(args.log_format);
-    match run(args) {
+    fairgne_service::log::init(args.log_format);
+    match run(args, stop) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!(error = %format!("{e:#}"), "fairgne-actor failed");

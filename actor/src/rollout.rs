@@ -21,8 +21,9 @@ use fairgne_core::dual::{ConstraintAccumulator, EpisodeSummary};
 use fairgne_core::qnet::{AgentLayout, StepScratch, agent_step, epsilon_greedy, write_input};
 use fairgne_core::rng::Rng;
 use fairgne_core::shm::{
-    self, PolicySubscriber, ReceivedPolicy, ShmConfig, ShmError, StopFlag, TransitionPublisher,
+    self, PolicySubscriber, ReceivedPolicy, ShmConfig, ShmError, TransitionPublisher,
 };
+use fairgne_core::shutdown::Shutdown;
 use fairgne_core::wire::{Dims, N_ACTIONS, N_AGENTS, PolicyHeader, Transition, flags};
 use fairgne_hospital::{Hospital, Scenario, StepOutcome};
 
@@ -314,7 +315,7 @@ const WAIT_TICK: Duration = Duration::from_millis(1);
 const WAIT_LOG: Duration = Duration::from_secs(5);
 
 struct Rollout<'a> {
-    stop: &'a StopFlag,
+    stop: &'a Shutdown,
     stats: &'a Stats,
     policy_sub: PolicySubscriber,
     params_buf: Vec<f32>,
@@ -373,7 +374,7 @@ impl Rollout<'_> {
 /// Runs until `stop`, `max_episodes` or an error. Finished episodes go to `reports`.
 pub fn run(
     opts: RolloutOptions,
-    stop: StopFlag,
+    stop: Shutdown,
     lambda: tokio::sync::watch::Receiver<Option<LambdaState>>,
     reports: Arc<ReportQueue>,
     stats: Arc<Stats>,
@@ -513,7 +514,7 @@ pub fn run(
 
 fn wait_lambda(
     lambda: &tokio::sync::watch::Receiver<Option<LambdaState>>,
-    stop: &StopFlag,
+    stop: &Shutdown,
 ) -> bool {
     let mut said = Instant::now();
     while lambda.borrow().is_none() {

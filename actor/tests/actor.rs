@@ -9,7 +9,8 @@ use std::time::{Duration, Instant};
 
 use fairgne_core::dual::ConstraintAccumulator;
 use fairgne_core::rng::Rng;
-use fairgne_core::shm::{self, PolicyPublisher, ShmConfig, StopFlag, TransitionSubscriber};
+use fairgne_core::shm::{self, PolicyPublisher, ShmConfig, TransitionSubscriber};
+use fairgne_core::shutdown::Shutdown;
 use fairgne_core::wire::{Dims, PolicyHeader, Transition};
 use fairgne_hospital::Scenario;
 use fairgne_learner::config::QmixConfig;
@@ -90,7 +91,7 @@ fn stderr_of(child: Child) -> String {
 /// The stand-in learner: publishes `versions` of real initial weights when told to, and
 /// collects every transition.
 struct FakeLearner {
-    stop: StopFlag,
+    stop: Shutdown,
     publish: std::sync::mpsc::Sender<u64>,
     got: Arc<Mutex<Vec<Transition>>>,
     thread: std::thread::JoinHandle<()>,
@@ -102,7 +103,7 @@ impl FakeLearner {
             prefix: prefix.to_string(),
             ..ShmConfig::default()
         };
-        let stop = StopFlag::new();
+        let stop = Shutdown::new();
         let (publish, rx) = std::sync::mpsc::channel::<u64>();
         let got = Arc::new(Mutex::new(Vec::new()));
         let thread = {

@@ -15,6 +15,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, bail};
+use fairgne_core::shutdown::{SecondSignal, Shutdown, signal_name};
 use fairgne_learner::config::{TrainConfig, builtin};
 use fairgne_learner::run::{CHECKPOINT, METRICS};
 use fairgne_learner::trainer::EvalMetrics;
@@ -443,8 +444,10 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|| PathBuf::from("runs/experiments").join(&grid.name));
     let jobs = prepare(&grid, &args.grid, &out)?;
     let threads = (args.jobs >= 2).then_some(1);
-    // On SIGINT/SIGTERM the runs get SIGTERM and resume from their checkpoints next time.
-    crate::launch::install_signal_handlers()?;
+    // On SIGINT/SIGTERM the runs get SIGTERM (they checkpoint) and resume next time.
+    let stop = Shutdown::new();
+    stop.install_signal_handlers(SecondSignal::Count)
+        .context("installing the signal handlers")?;
 
     let (mut todo, done): (Vec<Job>, Vec<Job>) = jobs
         .into_iter()
@@ -480,7 +483,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
     ));
     let mut running: Vec<Running> = Vec::new();
     loop {
-        let stopping = crate::launch::received_signal() != 0;
+        let stopping = stop.is_requested();
         while !stopping && running.len() < args.jobs as usize {
             let Some(job) = todo.pop() else { break };
             let steps_at_start = last_eval(&job.dir).map_or(0, |m| m.env_steps);
@@ -498,15 +501,16 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
         }
         reap(&mut running, &mut progress, stopping)?;
         progress.print(&running, false);
-        std::thread::sleep(Duration::from_millis(200));
+        stop.sleep(Duration::from_millis(200));
     }
     progress.print(&running, true);
     if !progress.quiet && progress.tty {
         eprintln!();
     }
-    if let sig @ 1.. = crate::launch::received_signal() {
+    if let Some(sig) = stop.signal() {
         bail!(
-            "stopped by signal {sig}: {} of {} runs done; rerun the same command to continue",
+            "stopped by {}: {} of {} runs done; rerun the same command to continue",
+            signal_name(sig),
             progress.done,
             progress.total
         );

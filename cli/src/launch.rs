@@ -13,10 +13,10 @@ use std::io::{IsTerminal as _, Read as _, Write as _};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::atomic::{AtomicI32, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, bail};
+use fairgne_core::shutdown::{SecondSignal, Shutdown, signal_name};
 use fairgne_learner::config::TrainConfig;
 use fairgne_learner::run::{CHECKPOINT, METRICS};
 
@@ -79,29 +79,6 @@ struct Service {
     child: Child,
     restarts: u32,
     started: Instant,
-}
-
-/// Signal number received by the launcher or `fairgne experiment` (0: none).
-static SIGNAL: AtomicI32 = AtomicI32::new(0);
-
-/// The SIGINT/SIGTERM received since the handlers were installed (0: none).
-pub(crate) fn received_signal() -> i32 {
-    SIGNAL.load(Ordering::SeqCst)
-}
-
-extern "C" fn on_signal(sig: libc::c_int) {
-    SIGNAL.store(sig, Ordering::SeqCst);
-}
-
-pub(crate) fn install_signal_handlers() -> anyhow::Result<()> {
-    for sig in [libc::SIGINT, libc::SIGTERM] {
-        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-        let prev = unsafe { libc::signal(sig, on_signal as *const () as libc::sighandler_t) };
-        if prev == libc::SIG_ERR {
-            bail!("installing the handler of signal {sig}");
-        }
-    }
-    Ok(())
 }
 
 pub(crate) fn send_signal(child: &Child, sig: libc::c_int) {
@@ -167,7 +144,24 @@ struct CoordinatorFile<'a> {
     listen: &'a str,
     state_dir: &'a Path,
     kkt_epsilon: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    resume_dual: Option<PathBuf>,
     dual: &'a fairgne_core::dual::DualConfig,
+}
+
+/// The file the coordinator continues the multiplier from on `--resume`: the checkpoint's
+/// dual state (λ, version, pending episodes), so a folder made `--in-process` keeps its λ
+/// and versions go on from the checkpoint's (the coordinator keeps its own state instead
+/// when that is as new).
+fn write_resume_dual(dir: &Path) -> anyhow::Result<PathBuf> {
+    let ckpt = dir.join(CHECKPOINT);
+    let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
+    let dual = fairgne_learner::checkpoint::read_dual_state(&bytes)
+        .with_context(|| format!("reading the multiplier from {}", ckpt.display()))?;
+    let path = dir.join("coordinator-resume.json");
+    let json = serde_json::to_string_pretty(&dual).context("serialising the dual state")?;
+    std::fs::write(&path, json).with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
 }
 
 fn wait_for_file(path: &Path, timeout: Duration, svc: &mut Service) -> anyhow::Result<String> {
@@ -319,9 +313,55 @@ impl System {
         Ok(self.services.len() - 1)
     }
 
+    /// Restarts service `idx`, which ended with `st` (the learner with `--resume`, the
+    /// coordinator from its state, an actor as a new incarnation); the reason to give up
+    /// instead once it used its restarts or died within a second of the last one.
+    fn restart(
+        &mut self,
+        idx: usize,
+        st: ExitStatus,
+        max_restarts: u32,
+    ) -> anyhow::Result<Option<String>> {
+        let s = &self.services[idx];
+        let (role, name) = (s.role, s.role.name());
+        tracing::warn!(service = %name, status = %st, log = %s.log.display(), "service died");
+        let quick = s.started.elapsed() < Duration::from_secs(1) && s.restarts > 0;
+        if s.restarts >= max_restarts || quick {
+            return Ok(Some(format!(
+                "{name} exited with {st} and did not come back (restarted {} times); see {}{}",
+                s.restarts,
+                s.log.display(),
+                log_tail(&s.log)
+            )));
+        }
+        if role == Role::Coordinator {
+            let _ = std::fs::remove_file(self.dir.join("coordinator.addr"));
+        }
+        let bin = s.bin.clone();
+        let (child, _) = self.spawn(role, &bin, role == Role::Learner)?;
+        let s = &mut self.services[idx];
+        s.child = child;
+        s.restarts += 1;
+        s.started = Instant::now();
+        eprintln!(
+            "fairgne: {name} died ({st}); restarted it (restart {} of {max_restarts})",
+            s.restarts
+        );
+        Ok(None)
+    }
+
     /// Signals every live child (actors first, so the learner sees no half episodes after
-    /// its last checkpoint, the coordinator last) and waits up to `grace`, then kills.
-    fn stop_all(&mut self, sig: libc::c_int, grace: Duration) -> Vec<(String, Option<ExitStatus>)> {
+    /// its last checkpoint, the coordinator last) and waits up to `grace`, then kills. A
+    /// second signal to the launcher meanwhile (`stop`) is forwarded to those still running:
+    /// they exit at once.
+    fn stop_all(
+        &mut self,
+        sig: libc::c_int,
+        grace: Duration,
+        stop: Option<&Shutdown>,
+    ) -> Vec<(String, Option<ExitStatus>)> {
+        let insisted = || stop.is_some_and(|s| s.signals() >= 2);
+        let mut forwarded_again = false;
         let order = |r: Role| match r {
             Role::Actor(_) => 0,
             Role::Learner => 1,
@@ -340,6 +380,11 @@ impl System {
                 let st = loop {
                     match s.child.try_wait() {
                         Ok(Some(st)) => break Some(st),
+                        Ok(None) if !forwarded_again && insisted() => {
+                            forwarded_again = true;
+                            eprintln!("fairgne: second signal: the services exit now");
+                            send_signal(&s.child, sig);
+                        }
                         Ok(None) if Instant::now() < deadline => {
                             std::thread::sleep(Duration::from_millis(20))
                         }
@@ -378,14 +423,58 @@ fn scrape(addr: SocketAddr) -> Option<std::collections::HashMap<String, f64>> {
     Some(m)
 }
 
-/// The progress line: env steps, episodes/s, success, JFI, λ, ETA.
-struct Progress {
+/// The progress line: env steps, episodes/s, success, JFI, λ, ETA — scraped from the
+/// learner's metrics endpoint once a second; redrawn in place on a terminal, a line every
+/// 10 s otherwise, nothing with `--quiet`.
+struct ProgressLine {
+    quiet: bool,
+    tty: bool,
     last: Option<(Instant, f64, f64)>,
     steps_rate: f64,
     eps_rate: f64,
+    last_print: Option<Instant>,
+    last_scrape: Option<Instant>,
 }
 
-impl Progress {
+impl ProgressLine {
+    fn new(quiet: bool) -> Self {
+        Self {
+            quiet,
+            tty: std::io::stderr().is_terminal(),
+            last: None,
+            steps_rate: 0.0,
+            eps_rate: 0.0,
+            last_print: None,
+            last_scrape: None,
+        }
+    }
+
+    fn show(&mut self, maddr: SocketAddr) {
+        let since = |t: Option<Instant>| t.map_or(Duration::MAX, |t| t.elapsed());
+        if self.quiet || since(self.last_scrape) < Duration::from_secs(1) {
+            return;
+        }
+        self.last_scrape = Some(Instant::now());
+        let Some(m) = scrape(maddr) else {
+            return;
+        };
+        let line = self.line(&m);
+        if self.tty {
+            eprint!("\r\x1b[2K{line}");
+            let _ = std::io::stderr().flush();
+        } else if since(self.last_print) >= Duration::from_secs(10) {
+            eprintln!("{line}");
+            self.last_print = Some(Instant::now());
+        }
+    }
+
+    /// Ends the redrawn line (what is printed next starts on a line of its own).
+    fn end(&self) {
+        if self.tty && !self.quiet {
+            eprintln!();
+        }
+    }
+
     fn line(&mut self, m: &std::collections::HashMap<String, f64>) -> String {
         let g = |k: &str| m.get(k).copied().unwrap_or(0.0);
         let (t_env, t_max, eps) = (g("t_env"), g("t_max"), g("episodes_total"));
@@ -428,8 +517,25 @@ fn reached_t_max(metrics: &Path, t_max: u64) -> bool {
         .is_some_and(|s| s >= t_max)
 }
 
-pub fn run(l: Launch) -> anyhow::Result<()> {
-    let args = &l.args;
+/// The service binaries this launcher starts.
+struct Binaries {
+    coordinator: PathBuf,
+    learner: PathBuf,
+    actor: PathBuf,
+}
+
+impl Binaries {
+    fn find(args: &LaunchArgs) -> anyhow::Result<Self> {
+        let bins = bin_dir(args)?;
+        Ok(Self {
+            coordinator: find_bin(&bins, COORDINATOR_BIN)?,
+            learner: find_bin(&bins, LEARNER_BIN)?,
+            actor: find_bin(&bins, ACTOR_BIN)?,
+        })
+    }
+}
+
+fn check_args(args: &LaunchArgs) -> anyhow::Result<()> {
     if args.actors == 0 || args.actors > 1024 {
         bail!("--actors must be in 1..=1024, got {}", args.actors);
     }
@@ -451,32 +557,24 @@ pub fn run(l: Launch) -> anyhow::Result<()> {
             args.envs_per_actor
         );
     }
-    let bins = bin_dir(args)?;
-    let coord_bin = find_bin(&bins, COORDINATOR_BIN)?;
-    let learner_bin = find_bin(&bins, LEARNER_BIN)?;
-    let actor_bin = find_bin(&bins, ACTOR_BIN)?;
+    Ok(())
+}
+
+/// Checks the folder against `--resume`, then writes what the services read: the resolved
+/// `config.toml`, `coordinator.toml` (with the checkpoint's multiplier on resume), `logs/`.
+/// Returns the folder's absolute path (children get it on their command lines).
+fn prepare_run_dir(l: &Launch) -> anyhow::Result<PathBuf> {
     let dir = &l.dir;
-    let metrics_path = dir.join(METRICS);
-    if l.resume {
-        if !dir.join(CHECKPOINT).is_file() {
-            bail!("{} holds no checkpoint to resume", dir.display());
-        }
-    } else if metrics_path.exists() || dir.join(CHECKPOINT).exists() {
-        bail!(
-            "run folder {} already holds a run; pass --resume to continue it or choose another --run-dir",
-            dir.display()
-        );
-    }
+    fairgne_learner::run::check_run_dir(dir, l.resume)?;
     std::fs::create_dir_all(dir.join("logs"))
         .with_context(|| format!("creating {}", dir.display()))?;
-    // Absolute paths: children get them on their command lines.
     let dir = std::fs::canonicalize(dir).with_context(|| format!("resolving {}", dir.display()))?;
     std::fs::write(dir.join("config.toml"), l.cfg.to_toml()).context("writing config.toml")?;
-    let state_dir = dir.join("coordinator");
     let coord_toml = toml::to_string(&CoordinatorFile {
         listen: "127.0.0.1:0",
-        state_dir: &state_dir,
+        state_dir: &dir.join("coordinator"),
         kkt_epsilon: l.cfg.run.kkt_epsilon,
+        resume_dual: l.resume.then(|| write_resume_dual(&dir)).transpose()?,
         dual: &l.cfg.dual,
     })
     .context("coordinator config")?;
@@ -484,99 +582,63 @@ pub fn run(l: Launch) -> anyhow::Result<()> {
     for stale in ["coordinator.addr", "learner.metrics-addr"] {
         let _ = std::fs::remove_file(dir.join(stale));
     }
-    install_signal_handlers()?;
+    Ok(dir)
+}
 
-    let mut sys = System {
-        dir: dir.clone(),
-        prefix: fresh_prefix(),
-        lockstep: args.lockstep,
-        n_actors: args.actors,
-        envs_per_actor: args.envs_per_actor,
-        services: Vec::new(),
-    };
-    tracing::info!(dir = %dir.display(), actors = args.actors, prefix = %sys.prefix, lockstep = args.lockstep, "starting the services");
+/// Starts the coordinator, then the learner, then the actors, each once the one before is
+/// up; returns the learner's metrics address. On failure the started ones are stopped.
+fn start_services(sys: &mut System, bins: &Binaries, resume: bool) -> anyhow::Result<SocketAddr> {
+    let dir = sys.dir.clone();
     let started = (|| -> anyhow::Result<SocketAddr> {
-        let c = sys.start(Role::Coordinator, &coord_bin, false)?;
+        let c = sys.start(Role::Coordinator, &bins.coordinator, false)?;
         let addr = wait_for_file(
             &dir.join("coordinator.addr"),
             Duration::from_secs(30),
             &mut sys.services[c],
         )?;
         tracing::info!(%addr, "coordinator up");
-        let li = sys.start(Role::Learner, &learner_bin, l.resume)?;
+        let li = sys.start(Role::Learner, &bins.learner, resume)?;
         let maddr = wait_for_file(
             &dir.join("learner.metrics-addr"),
             Duration::from_secs(60),
             &mut sys.services[li],
         )?;
         let maddr: SocketAddr = maddr.parse().context("the learner's metrics address")?;
-        for i in 0..args.actors {
-            sys.start(Role::Actor(i), &actor_bin, false)?;
+        for i in 0..sys.n_actors {
+            sys.start(Role::Actor(i), &bins.actor, false)?;
         }
         Ok(maddr)
     })();
-    let maddr = match started {
-        Ok(a) => a,
-        Err(e) => {
-            sys.stop_all(libc::SIGTERM, Duration::from_secs(5));
-            return Err(e);
-        }
-    };
-    eprintln!(
-        "fairgne: training {} with {} actor(s){}; run folder {} (logs in logs/)",
-        l.cfg.shaping.name(),
-        args.actors,
-        if args.lockstep { " in lockstep" } else { "" },
-        dir.display()
-    );
+    if started.is_err() {
+        sys.stop_all(libc::SIGTERM, Duration::from_secs(5), None);
+    }
+    started
+}
 
-    let tty = std::io::stderr().is_terminal();
-    let mut progress = Progress {
-        last: None,
-        steps_rate: 0.0,
-        eps_rate: 0.0,
-    };
-    let mut last_print = Instant::now() - Duration::from_secs(60);
-    let mut last_scrape = Instant::now() - Duration::from_secs(60);
-    let failure: Option<String> = loop {
-        let sig = received_signal();
-        if sig != 0 {
-            if tty && !l.quiet {
-                eprintln!();
-            }
-            let name = if sig == libc::SIGINT {
-                "SIGINT"
-            } else {
-                "SIGTERM"
-            };
-            eprintln!("fairgne: {name}: stopping every service");
-            let ends = sys.stop_all(sig, Duration::from_secs(30));
-            let bad: Vec<String> = ends
-                .iter()
-                .filter(|(_, st)| !st.is_some_and(|s| s.success()))
-                .map(|(n, st)| {
-                    format!(
-                        "{n} ({})",
-                        st.map(|s| s.to_string())
-                            .unwrap_or_else(|| "unknown".into())
-                    )
-                })
-                .collect();
-            if !bad.is_empty() {
-                eprintln!(
-                    "fairgne: not every service stopped cleanly: {}",
-                    bad.join(", ")
-                );
-            }
-            eprintln!(
-                "fairgne: stopped; continue with `fairgne train --resume --run-dir {}`",
-                dir.display()
-            );
-            std::process::exit(128 + sig);
+/// How supervision ended.
+enum Ending {
+    /// The learner reached t_max.
+    Finished,
+    /// A service died more often than allowed.
+    Failed(String),
+    /// SIGINT/SIGTERM (the number).
+    Signalled(i32),
+}
+
+/// Restarts what died, shows progress, and returns once the run ends one way or another.
+fn supervise(
+    sys: &mut System,
+    l: &Launch,
+    stop: &Shutdown,
+    maddr: SocketAddr,
+) -> anyhow::Result<Ending> {
+    let metrics_path = sys.dir.join(METRICS);
+    let mut progress = ProgressLine::new(l.quiet);
+    loop {
+        if let Some(sig) = stop.signal() {
+            progress.end();
+            return Ok(Ending::Signalled(sig));
         }
-        // Children that ended.
-        let mut failed = None;
-        let mut finished = false;
         for idx in 0..sys.services.len() {
             let Some(st) = sys.services[idx]
                 .child
@@ -590,76 +652,95 @@ pub fn run(l: Launch) -> anyhow::Result<()> {
                 && st.success()
                 && reached_t_max(&metrics_path, l.cfg.run.t_max)
             {
-                finished = true;
-                break;
+                progress.end();
+                return Ok(Ending::Finished);
             }
-            let s = &sys.services[idx];
-            let name = role.name();
-            tracing::warn!(service = %name, status = %st, log = %s.log.display(), "service died");
-            // A service that dies within a second of (re)starting will not come back.
-            let quick = s.started.elapsed() < Duration::from_secs(1) && s.restarts > 0;
-            if s.restarts >= args.max_restarts || quick {
-                failed = Some(format!(
-                    "{name} exited with {st} and did not come back (restarted {} times); see {}{}",
-                    s.restarts,
-                    s.log.display(),
-                    log_tail(&s.log)
-                ));
-                break;
-            }
-            // The learner resumes from its checkpoint (or starts over without one).
-            let resume = role == Role::Learner;
-            if role == Role::Coordinator {
-                let _ = std::fs::remove_file(dir.join("coordinator.addr"));
-            }
-            let bin = s.bin.clone();
-            let (child, _) = sys.spawn(role, &bin, resume)?;
-            let s = &mut sys.services[idx];
-            s.child = child;
-            s.restarts += 1;
-            s.started = Instant::now();
-            eprintln!(
-                "fairgne: {name} died ({st}); restarted it (restart {} of {})",
-                s.restarts, args.max_restarts
-            );
-        }
-        if finished {
-            if tty && !l.quiet {
-                eprintln!();
-            }
-            break None;
-        }
-        if failed.is_some() {
-            break failed;
-        }
-        if !l.quiet && last_scrape.elapsed() >= Duration::from_secs(1) {
-            last_scrape = Instant::now();
-            if let Some(m) = scrape(maddr) {
-                let line = progress.line(&m);
-                if tty {
-                    eprint!("\r\x1b[2K{line}");
-                    let _ = std::io::stderr().flush();
-                } else if last_print.elapsed() >= Duration::from_secs(10) {
-                    eprintln!("{line}");
-                    last_print = Instant::now();
-                }
+            if let Some(why) = sys.restart(idx, st, l.args.max_restarts)? {
+                return Ok(Ending::Failed(why));
             }
         }
-        std::thread::sleep(Duration::from_millis(100));
+        progress.show(maddr);
+        stop.sleep(Duration::from_millis(100));
+    }
+}
+
+/// Stops the services in order and says how the run ended; a signal ends the process with
+/// status 128 + signal, as a shell expects.
+fn finish(mut sys: System, ending: Ending, stop: &Shutdown) -> anyhow::Result<()> {
+    let sig = match &ending {
+        Ending::Signalled(sig) => {
+            eprintln!("fairgne: {}: stopping every service", signal_name(*sig));
+            *sig
+        }
+        _ => libc::SIGTERM,
     };
-    let ends = sys.stop_all(libc::SIGTERM, Duration::from_secs(30));
-    if let Some(why) = failure {
-        bail!("{why}");
-    }
-    for (name, st) in &ends {
-        if name != "learner" && !st.is_some_and(|s| s.success()) {
-            tracing::warn!(service = %name, status = ?st, "service did not stop cleanly");
+    let ends = sys.stop_all(sig, Duration::from_secs(30), Some(stop));
+    let unclean: Vec<String> = ends
+        .iter()
+        // After t_max the learner has exited already (its status was read before).
+        .filter(|(n, _)| !(matches!(ending, Ending::Finished) && n == "learner"))
+        .filter(|(_, st)| !st.is_some_and(|s| s.success()))
+        .map(|(n, st)| {
+            let st = st
+                .map(|s| s.to_string())
+                .unwrap_or_else(|| "unknown".into());
+            format!("{n} ({st})")
+        })
+        .collect();
+    match ending {
+        Ending::Failed(why) => bail!("{why}"),
+        Ending::Signalled(sig) => {
+            if !unclean.is_empty() {
+                eprintln!(
+                    "fairgne: not every service stopped cleanly: {}",
+                    unclean.join(", ")
+                );
+            }
+            eprintln!(
+                "fairgne: stopped; continue with `fairgne train --resume --run-dir {}`",
+                sys.dir.display()
+            );
+            std::process::exit(128 + sig);
+        }
+        Ending::Finished => {
+            for what in &unclean {
+                tracing::warn!(service = %what, "service did not stop cleanly");
+            }
+            let text = std::fs::read_to_string(sys.dir.join(METRICS)).unwrap_or_default();
+            if let Some(last) = text.lines().last() {
+                println!("{last}");
+            }
+            eprintln!("fairgne: finished; run folder {}", sys.dir.display());
+            Ok(())
         }
     }
-    let text = std::fs::read_to_string(&metrics_path).unwrap_or_default();
-    if let Some(last) = text.lines().last() {
-        println!("{last}");
-    }
-    eprintln!("fairgne: finished; run folder {}", dir.display());
-    Ok(())
+}
+
+pub fn run(l: Launch) -> anyhow::Result<()> {
+    check_args(&l.args)?;
+    let bins = Binaries::find(&l.args)?;
+    let dir = prepare_run_dir(&l)?;
+    // The launcher forwards signals itself: a second one is forwarded again (exit now).
+    let stop = Shutdown::new();
+    stop.install_signal_handlers(SecondSignal::Count)
+        .context("installing the signal handlers")?;
+    let mut sys = System {
+        dir: dir.clone(),
+        prefix: fresh_prefix(),
+        lockstep: l.args.lockstep,
+        n_actors: l.args.actors,
+        envs_per_actor: l.args.envs_per_actor,
+        services: Vec::new(),
+    };
+    tracing::info!(dir = %dir.display(), actors = l.args.actors, prefix = %sys.prefix, lockstep = l.args.lockstep, "starting the services");
+    let maddr = start_services(&mut sys, &bins, l.resume)?;
+    eprintln!(
+        "fairgne: training {} with {} actor(s){}; run folder {} (logs in logs/)",
+        l.cfg.shaping.name(),
+        l.args.actors,
+        if l.args.lockstep { " in lockstep" } else { "" },
+        dir.display()
+    );
+    let ending = supervise(&mut sys, &l, &stop, maddr)?;
+    finish(sys, ending, &stop)
 }

@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
+use fairgne_core::shutdown::{SecondSignal, Shutdown, signal_name};
 use fairgne_learner::config::{TrainConfig, builtin};
 use fairgne_learner::run::{RunOptions, read_run_config, run_in_process};
 
@@ -60,15 +61,7 @@ fn load_config(spec: &str) -> anyhow::Result<(TrainConfig, String)> {
 }
 
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        // Colour only for a terminal (`fairgne experiment` sends this to experiment.log).
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .try_init();
+    fairgne_service::log::init(fairgne_service::log::LogFormat::Text);
     let (mut cfg, label, dir) = if args.resume {
         let Some(dir) = args.run_dir.clone() else {
             bail!("--resume needs --run-dir (the folder of the run to continue)");
@@ -116,16 +109,30 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             args: args.launch,
         });
     }
+    // Ctrl-C (or SIGTERM): stop between two episodes, write a checkpoint, exit 128 + signal;
+    // a second one exits at once.
+    let stop = Shutdown::new();
+    stop.install_signal_handlers(SecondSignal::ExitNow)
+        .context("installing the signal handlers")?;
     let opts = RunOptions {
         dir: dir.clone(),
         resume: args.resume,
         label,
         progress: !args.quiet,
         stop_after_evals: None,
+        stop: stop.clone(),
     };
     tracing::info!(dir = %dir.display(), shaping = cfg.shaping.name(), seed = cfg.run.seed, t_max = cfg.run.t_max, "training in process");
     let evals =
         run_in_process(cfg, &opts).with_context(|| format!("training run in {}", dir.display()))?;
+    if let Some(sig) = stop.signal() {
+        eprintln!(
+            "fairgne: {}: stopped with a checkpoint; continue with `fairgne train --in-process --resume --run-dir {}`",
+            signal_name(sig),
+            dir.display()
+        );
+        std::process::exit(128 + sig);
+    }
     if let Some(last) = evals.last() {
         println!("{}", serde_json::to_string(last)?);
     }

@@ -89,3 +89,63 @@ fn errors_are_printed_once_and_piped_logs_are_plain() {
     assert!(!err.contains('\x1b'), "ANSI codes in piped logs: {err:?}");
     let _ = std::fs::remove_dir_all(&empty);
 }
+
+/// #14: Ctrl-C in `fairgne train --in-process` stops between two episodes, writes a
+/// checkpoint and exits 130; `--resume` then continues from it.
+#[test]
+fn ctrl_c_in_process_writes_a_checkpoint_exits_130_and_resumes() {
+    let dir = std::env::temp_dir().join(format!("fairgne-train-cli-{}-sigint", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = dir.join("tiny.toml");
+    std::fs::write(
+        &config,
+        "[qmix]\nhidden_dim = 8\nmixing_embed_dim = 4\nhypernet_embed = 8\nbatch_size = 4\n\
+         buffer_size = 16\nthreads = 1\n[run]\nt_max = 100000000\nseed = 3\neval_every = 2000\n\
+         eval_episodes = 2\ncheckpoint_every = 100000000\n",
+    )
+    .unwrap();
+    let run = dir.join("run");
+    let child = Command::new(env!("CARGO_BIN_EXE_fairgne"))
+        .args(["train", "--in-process", "--quiet", "--config"])
+        .arg(&config)
+        .arg("--run-dir")
+        .arg(&run)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let metrics = run.join("metrics.jsonl");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    while std::fs::read_to_string(&metrics).map_or(0, |t| t.lines().count()) < 2 {
+        assert!(std::time::Instant::now() < deadline, "no second evaluation");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    assert!(
+        !run.join("checkpoint.bin").exists(),
+        "no checkpoint before the signal"
+    );
+    // SAFETY: kill(2) on our own child.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{err}");
+    assert!(err.contains("SIGINT: stopped with a checkpoint"), "{err}");
+    assert!(run.join("checkpoint.bin").is_file(), "{err}");
+    let evals = std::fs::read_to_string(&metrics).unwrap().lines().count();
+    let resumed = Command::new(env!("CARGO_BIN_EXE_fairgne"))
+        .args(["train", "--in-process", "--quiet", "--resume", "--t-max"])
+        .arg((2000 * (evals + 1)).to_string())
+        .arg("--run-dir")
+        .arg(&run)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&resumed.stderr);
+    assert!(resumed.status.success(), "{err}");
+    assert!(err.contains("resumed"), "{err}");
+    let lines = std::fs::read_to_string(&metrics).unwrap().lines().count();
+    assert!(
+        lines > evals,
+        "{lines} lines after the resume, {evals} before"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

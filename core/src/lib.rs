@@ -9,4 +9,5 @@ pub mod qnet;
 pub mod rng;
 pub mod sgemm;
 pub mod shm;
+pub mod shutdown;
 pub mod wire;

@@ -51,7 +51,7 @@
 //! lost. [`claim_signals_first`] makes iceoryx2 install its handlers at a known moment; tokio
 //! (signal-hook) registered afterwards chains to them, so both see every signal. Nodes are
 //! then created with [`SignalHandlingMode::Disabled`]: the binary owns shutdown through a
-//! [`StopFlag`], which also ends a `send()` blocked on a full buffer.
+//! [`Shutdown`](crate::shutdown::Shutdown), which also ends a `send()` blocked on a full buffer.
 //!
 //! # Dead peers
 //!
@@ -63,8 +63,6 @@
 //! learner can tell which actor died ([`parse_actor_node_name`]) and discard its partial
 //! episodes.
 
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use iceoryx2::node::NodeView;
@@ -79,6 +77,7 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFac
 use serde::{Deserialize, Serialize};
 
 use crate::qnet::AgentLayout;
+use crate::shutdown::{SecondSignal, Shutdown};
 use crate::wire::{
     Dims, HELLO_ACCEPTED, HELLO_DIMS_MISMATCH, HelloReply, HelloRequest, PolicyHeader, Transition,
     WireError, validate_policy,
@@ -248,25 +247,6 @@ fn iox(what: impl Into<String>, e: impl std::fmt::Debug) -> ShmError {
     }
 }
 
-/// A shared shutdown request, set by the binary's signal handling and polled by loops (and
-/// by a transition publisher blocked on a full buffer).
-#[derive(Debug, Clone, Default)]
-pub struct StopFlag(Arc<AtomicBool>);
-
-impl StopFlag {
-    pub fn new() -> Self {
-        Self::default()
-    }
-
-    pub fn request(&self) {
-        self.0.store(true, Ordering::SeqCst);
-    }
-
-    pub fn is_requested(&self) -> bool {
-        self.0.load(Ordering::SeqCst)
-    }
-}
-
 /// Makes iceoryx2 install its signal handlers now. Call it first thing in `main`, before
 /// tokio (or anything else) registers handlers for SIGINT/SIGTERM: handlers registered
 /// later chain to iceoryx2's, whereas iceoryx2's, installed later, would replace them.
@@ -278,6 +258,15 @@ pub fn claim_signals_first() -> Result<(), ShmError> {
     // The first termination check instantiates iceoryx2's signal handler.
     let _ = node.wait(Duration::ZERO);
     Ok(())
+}
+
+/// The signal set-up of a binary that uses iceoryx2: iceoryx2 claims the signals first
+/// ([`claim_signals_first`]), then `shutdown`'s handlers chain to it.
+pub fn install_shutdown(shutdown: &Shutdown, second: SecondSignal) -> Result<(), ShmError> {
+    claim_signals_first()?;
+    shutdown
+        .install_signal_handlers(second)
+        .map_err(|e| iox("installing the SIGINT/SIGTERM handlers", e))
 }
 
 /// A node named `name` whose signal handling is left to the application (see the module
@@ -375,22 +364,16 @@ pub fn list_nodes() -> Vec<NodeInfo> {
 /// non-empty result goes to `report`.
 pub fn spawn_cleaner(
     interval: Duration,
-    stop: StopFlag,
+    stop: Shutdown,
     mut report: impl FnMut(DeadNodes) + Send + 'static,
 ) -> std::io::Result<std::thread::JoinHandle<()>> {
     std::thread::Builder::new()
         .name("iox-cleanup".to_string())
         .spawn(move || {
-            let tick = Duration::from_millis(20).min(interval);
-            let mut next = Instant::now() + interval;
-            while !stop.is_requested() {
-                std::thread::sleep(tick);
-                if Instant::now() >= next {
-                    let dead = cleanup_dead_nodes();
-                    if !dead.names.is_empty() || dead.failed > 0 {
-                        report(dead);
-                    }
-                    next = Instant::now() + interval;
+            while !stop.sleep(interval) {
+                let dead = cleanup_dead_nodes();
+                if !dead.names.is_empty() || dead.failed > 0 {
+                    report(dead);
                 }
             }
         })
@@ -436,7 +419,7 @@ pub struct TransitionPublisher {
     client: Client<Ipc, HelloRequest, (), HelloReply, ()>,
     _service: TransitionFactory,
     _hello: HelloFactory,
-    stop: StopFlag,
+    stop: Shutdown,
     retry: Duration,
     actor_id: u32,
     max_batch: usize,
@@ -453,7 +436,7 @@ impl TransitionPublisher {
         cfg: &ShmConfig,
         actor_id: u32,
         max_batch: usize,
-        stop: StopFlag,
+        stop: Shutdown,
     ) -> Result<Self, ShmError> {
         if !(1..=MAX_BATCH).contains(&max_batch) {
             return Err(ShmError::Config {

@@ -11,9 +11,10 @@ use std::time::{Duration, Instant};
 
 use fairgne_core::qnet::{AgentDims, AgentLayout};
 use fairgne_core::shm::{
-    self, PolicyPublisher, PolicySubscriber, ShmConfig, ShmError, StopFlag, TransitionPublisher,
+    self, PolicyPublisher, PolicySubscriber, ShmConfig, ShmError, TransitionPublisher,
     TransitionSubscriber,
 };
+use fairgne_core::shutdown::Shutdown;
 use fairgne_core::wire::{Dims, PolicyHeader, Transition, WireError, flags};
 use iceoryx2::prelude::*;
 
@@ -131,7 +132,7 @@ fn child_entry() {
             let n: u64 = std::env::var("FAIRGNE_SHM_N").unwrap().parse().unwrap();
             let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 3)).unwrap();
             let mut publisher =
-                TransitionPublisher::open(&node, &cfg, 3, 5, StopFlag::new()).unwrap();
+                TransitionPublisher::open(&node, &cfg, 3, 5, Shutdown::new()).unwrap();
             publisher.handshake(DIMS, |_| {}).unwrap();
             // Sends alone and rounds of 2 to 7 (5 + 2 in two samples: max_batch is 5).
             let mut k = 0;
@@ -201,7 +202,7 @@ fn batches_keep_order_and_split_at_max_batch() {
     let node = shm::create_node("fairgne-test-batch").unwrap();
     let mut subscriber = TransitionSubscriber::open(&node, &cfg, DIMS).unwrap();
     for bad in [0, shm::MAX_BATCH + 1] {
-        let err = TransitionPublisher::open(&node, &cfg, 2, bad, StopFlag::new())
+        let err = TransitionPublisher::open(&node, &cfg, 2, bad, Shutdown::new())
             .err()
             .expect("refused");
         assert_eq!(
@@ -212,7 +213,7 @@ fn batches_keep_order_and_split_at_max_batch() {
             )
         );
     }
-    let mut publisher = TransitionPublisher::open(&node, &cfg, 2, 3, StopFlag::new()).unwrap();
+    let mut publisher = TransitionPublisher::open(&node, &cfg, 2, 3, Shutdown::new()).unwrap();
     // One thread: the subscriber's first poll attaches it (what the handshake proves).
     subscriber.poll(usize::MAX, |_| {}).unwrap();
     let mut got = Vec::new();
@@ -252,7 +253,7 @@ fn batches_keep_order_and_split_at_max_batch() {
 fn handshake_refuses_an_actor_with_other_dims() {
     watchdog(Duration::from_secs(60));
     let cfg = config("dims", 16);
-    let stop = StopFlag::new();
+    let stop = Shutdown::new();
     let learner = {
         let (cfg, stop) = (cfg.clone(), stop.clone());
         std::thread::spawn(move || {
@@ -267,7 +268,7 @@ fn handshake_refuses_an_actor_with_other_dims() {
         })
     };
     let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 9)).unwrap();
-    let publisher = TransitionPublisher::open(&node, &cfg, 9, 1, StopFlag::new()).unwrap();
+    let publisher = TransitionPublisher::open(&node, &cfg, 9, 1, Shutdown::new()).unwrap();
     let err = publisher.handshake(DIMS, |_| {}).unwrap_err();
     stop.request();
     let stats = learner.join().unwrap();
@@ -294,7 +295,7 @@ fn handshake_refuses_an_actor_with_other_dims() {
 fn handshake_gives_up_on_stop_when_no_learner_answers() {
     let cfg = config("nolearner", 16);
     let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 4)).unwrap();
-    let stop = StopFlag::new();
+    let stop = Shutdown::new();
     let publisher = TransitionPublisher::open(&node, &cfg, 4, 1, stop.clone()).unwrap();
     let mut waits = 0;
     let err = publisher
@@ -458,7 +459,7 @@ fn policy_history_reaches_a_late_subscriber_and_bad_weights_are_refused() {
 fn stop_ends_a_send_blocked_on_a_full_buffer() {
     watchdog(Duration::from_secs(60));
     let cfg = config("stop", 8);
-    let learner_stop = StopFlag::new();
+    let learner_stop = Shutdown::new();
     let learner = {
         let (cfg, stop) = (cfg.clone(), learner_stop.clone());
         std::thread::spawn(move || {
@@ -472,7 +473,7 @@ fn stop_ends_a_send_blocked_on_a_full_buffer() {
         })
     };
     let node = shm::create_node(&shm::actor_node_name(&cfg.prefix, 5)).unwrap();
-    let stop = StopFlag::new();
+    let stop = Shutdown::new();
     let mut publisher = TransitionPublisher::open(&node, &cfg, 5, 1, stop.clone()).unwrap();
     publisher.handshake(DIMS, |_| {}).unwrap();
     for k in 0..8 {
@@ -500,7 +501,7 @@ fn a_killed_learner_is_cleaned_up_and_the_blocked_actor_resumes() {
     let mut child = spawn_child("stalled-learner", &cfg, &[]);
     read_line_starting(&mut child, "ready");
 
-    let stop = StopFlag::new();
+    let stop = Shutdown::new();
     let dead_seen = Arc::new(Mutex::new(Vec::<String>::new()));
     let cleaner = {
         let dead_seen = dead_seen.clone();
@@ -550,7 +551,7 @@ fn a_killed_learner_is_cleaned_up_and_the_blocked_actor_resumes() {
     );
 
     // A new learner connects, and after a handshake the stream is lossless again.
-    let learner_stop = StopFlag::new();
+    let learner_stop = Shutdown::new();
     let received = Arc::new(Mutex::new(HashMap::<u64, Transition>::new()));
     let learner = {
         let (cfg, stop, received) = (cfg.clone(), learner_stop.clone(), received.clone());
@@ -570,7 +571,7 @@ fn a_killed_learner_is_cleaned_up_and_the_blocked_actor_resumes() {
             }
         })
     };
-    let mut publisher = TransitionPublisher::open(&node, &cfg, 6, 1, StopFlag::new()).unwrap();
+    let mut publisher = TransitionPublisher::open(&node, &cfg, 6, 1, Shutdown::new()).unwrap();
     publisher.handshake(DIMS, |_| {}).unwrap();
     for k in 100..200 {
         assert_eq!(publisher.send(&message(6, k)).unwrap(), 1);

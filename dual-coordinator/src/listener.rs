@@ -6,6 +6,7 @@
 //! quiet (a `WatchLambda` subscriber) still answers the server's keepalive pings, which are
 //! sent more often than that, so only a silent or dead peer is cut off.
 
+use fairgne_core::shutdown::Shutdown;
 use std::io;
 use std::pin::Pin;
 use std::sync::Arc;
@@ -15,7 +16,7 @@ use std::time::Duration;
 
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc, watch};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc};
 use tokio::time::{Instant, Sleep};
 use tokio_stream::StreamExt as _;
 use tonic::transport::server::{Connected, TcpConnectInfo, TcpIncoming};
@@ -126,7 +127,7 @@ pub fn incoming(
     listener: TcpListener,
     limits: ConnLimits,
     stats: Arc<ConnStats>,
-    mut stop: watch::Receiver<bool>,
+    stop: Shutdown,
 ) -> tokio_stream::wrappers::ReceiverStream<io::Result<Conn>> {
     let (tx, rx) = mpsc::channel(16);
     // Nagle's algorithm plus delayed ACKs would add ~40 ms to small unary replies.
@@ -139,7 +140,7 @@ pub fn incoming(
         loop {
             let next = tokio::select! {
                 n = accepted.next() => n,
-                _ = stop.wait_for(|s| *s) => return,
+                () = stop.requested() => return,
             };
             let stream = match next {
                 None => return,

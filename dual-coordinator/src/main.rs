@@ -12,6 +12,7 @@ mod service;
 mod state;
 mod store;
 
+use fairgne_core::shutdown::{SecondSignal, Shutdown};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -19,23 +20,16 @@ use std::time::Duration;
 
 use anyhow::{Context as _, bail};
 use clap::{Parser, ValueEnum};
-use fairgne_core::dual::{DualConfig, DualRule};
+use fairgne_core::dual::{DualConfig, DualRule, DualState};
 use fairgne_proto::v1::dual_coordinator_server::DualCoordinatorServer;
+use fairgne_service::log::LogFormat;
 use serde::{Deserialize, Serialize};
-use tokio::sync::watch;
 
 use crate::service::{Service, Shared};
 use crate::state::{Coordinator, Limits};
 use crate::store::Store;
 
 const DEFAULT_LISTEN: &str = "127.0.0.1:50051";
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-enum LogFormat {
-    Text,
-    Json,
-}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum RuleKind {
@@ -61,6 +55,11 @@ struct Cli {
     /// File holding a bearer token required by ReportEpisodes and SetTau.
     #[arg(long, env = "FAIRGNE_COORD_AUTH_TOKEN_FILE")]
     auth_token_file: Option<PathBuf>,
+    /// JSON of a run's multiplier state (written by `fairgne train --resume` from the
+    /// checkpoint): the coordinator continues from it when the state dir holds no state, or
+    /// one with a lower version, so a resumed run keeps its λ and never reuses a version.
+    #[arg(long, env = "FAIRGNE_COORD_RESUME_DUAL")]
+    resume_dual: Option<PathBuf>,
     /// Serve Prometheus text metrics at http://ADDR/metrics.
     #[arg(long, env = "FAIRGNE_COORD_METRICS_ADDR")]
     metrics_addr: Option<SocketAddr>,
@@ -158,6 +157,8 @@ struct Settings {
     #[serde(skip_serializing_if = "Option::is_none")]
     auth_token_file: Option<PathBuf>,
     #[serde(skip_serializing_if = "Option::is_none")]
+    resume_dual: Option<PathBuf>,
+    #[serde(skip_serializing_if = "Option::is_none")]
     metrics_addr: Option<SocketAddr>,
     log_format: LogFormat,
     max_batch: usize,
@@ -183,6 +184,7 @@ impl Default for Settings {
             addr_file: None,
             state_dir: None,
             auth_token_file: None,
+            resume_dual: None,
             metrics_addr: None,
             log_format: LogFormat::Text,
             max_batch: 1024,
@@ -241,7 +243,13 @@ impl Settings {
         macro_rules! take_opt {
             ($($field:ident),*) => { $( if cli.$field.is_some() { s.$field = cli.$field; } )* };
         }
-        take_opt!(addr_file, state_dir, auth_token_file, metrics_addr);
+        take_opt!(
+            addr_file,
+            state_dir,
+            auth_token_file,
+            resume_dual,
+            metrics_addr
+        );
         let d = &mut s.dual;
         macro_rules! take_dual {
             ($($field:ident),*) => { $( if let Some(v) = cli.$field { d.$field = v; } )* };
@@ -386,20 +394,6 @@ impl Settings {
     }
 }
 
-fn init_tracing(format: LogFormat) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        // Colour only for a terminal: run folders' logs/*.log and CI output stay plain.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()));
-    match format {
-        LogFormat::Text => builder.init(),
-        LogFormat::Json => builder.json().flatten_event(true).init(),
-    }
-}
-
 fn read_token(path: &Path) -> anyhow::Result<String> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("reading auth token file {}", path.display()))?;
@@ -423,22 +417,40 @@ fn write_atomically(path: &Path, text: &str) -> anyhow::Result<()> {
         .with_context(|| format!("writing {}", path.display()))
 }
 
-/// Installs the SIGINT/SIGTERM handlers now (so a signal that arrives during start-up is
-/// not fatal) and returns a future that resolves on the first of them.
-fn shutdown_signal() -> anyhow::Result<impl Future<Output = ()>> {
-    use tokio::signal::unix::{SignalKind, signal};
-    let mut term = signal(SignalKind::terminate()).context("installing the SIGTERM handler")?;
-    let mut int = signal(SignalKind::interrupt()).context("installing the SIGINT handler")?;
-    Ok(async move {
-        tokio::select! {
-            _ = term.recv() => tracing::info!(signal = "SIGTERM", "shutdown requested"),
-            _ = int.recv() => tracing::info!(signal = "SIGINT", "shutdown requested"),
-        }
-    })
-}
-
 /// The coordinator from its state directory's snapshot and log, or a fresh one.
 fn restore_or_new(settings: &Settings, store: &mut Option<Store>) -> anyhow::Result<Coordinator> {
+    let mut coord = restore_or_new_state(settings, store)?;
+    if let Some(path) = &settings.resume_dual {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading --resume-dual {}", path.display()))?;
+        let dual: DualState = serde_json::from_str(&text)
+            .with_context(|| format!("parsing --resume-dual {}", path.display()))?;
+        let (have, given) = (coord.controller.version(), dual.version);
+        if given > have {
+            coord.adopt_dual(dual).with_context(|| {
+                format!("--resume-dual {} does not fit the config", path.display())
+            })?;
+            tracing::info!(
+                lambda = coord.controller.lambda(),
+                version = given,
+                replaced_version = have,
+                "continuing the run's multiplier from its checkpoint"
+            );
+        } else {
+            tracing::info!(
+                state_version = have,
+                checkpoint_version = given,
+                "the state is as new as the checkpoint's multiplier or newer; keeping it"
+            );
+        }
+    }
+    Ok(coord)
+}
+
+fn restore_or_new_state(
+    settings: &Settings,
+    store: &mut Option<Store>,
+) -> anyhow::Result<Coordinator> {
     let coord = match store.as_mut().map(Store::load).transpose()?.flatten() {
         Some(p) => {
             let path = store.as_ref().map(Store::path).unwrap_or_default();
@@ -496,8 +508,7 @@ fn reflection_services() -> anyhow::Result<(
     Ok((v1, v1alpha))
 }
 
-async fn run(settings: Settings) -> anyhow::Result<()> {
-    let signal = shutdown_signal()?;
+async fn run(settings: Settings, stop: Shutdown) -> anyhow::Result<()> {
     let token = settings
         .auth_token_file
         .as_deref()
@@ -511,14 +522,7 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
         write_atomically(&dir.join("coordinator.resolved.toml"), &resolved)?;
     }
 
-    let (stop_tx, stop_rx) = watch::channel(false);
-    let shared = Shared::new(
-        coord,
-        store,
-        token,
-        stop_rx.clone(),
-        settings.max_subscribers,
-    );
+    let shared = Shared::new(coord, store, token, stop.clone(), settings.max_subscribers);
     tokio::spawn(service::persist_loop(shared.clone()));
     // Writes the state file at once: a fresh directory gets one, an unwritable one fails now.
     shared
@@ -538,7 +542,11 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
         let bound = ml.local_addr().context("reading the metrics address")?;
         tracing::info!(addr = %bound, "metrics endpoint up");
         println!("metrics on {bound}");
-        tokio::spawn(metrics::serve(ml, shared.clone(), stop_rx.clone()));
+        tokio::spawn(fairgne_service::metrics::serve(
+            ml,
+            metrics::renderer(shared.clone()),
+            stop.clone(),
+        ));
     }
 
     let (health, health_service) = tonic_health::server::health_reporter();
@@ -554,7 +562,7 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
             tcp_keepalive: keepalive,
         },
         shared.connections.clone(),
-        stop_rx.clone(),
+        stop.clone(),
     );
 
     // The file first: whoever sees the line may rely on the file too.
@@ -577,12 +585,11 @@ async fn run(settings: Settings) -> anyhow::Result<()> {
     let shutdown = {
         let health = health.clone();
         async move {
-            signal.await;
+            // Also ends the WatchLambda streams, which would otherwise hold the server open.
+            stop.requested().await;
             health
                 .set_not_serving::<DualCoordinatorServer<Service>>()
                 .await;
-            // Ends the WatchLambda streams, which would otherwise hold the server open.
-            let _ = stop_tx.send(true);
         }
     };
     let service = DualCoordinatorServer::new(Service::new(shared.clone()))
@@ -628,7 +635,12 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    init_tracing(settings.log_format);
+    fairgne_service::log::init(settings.log_format);
+    let stop = Shutdown::new();
+    if let Err(e) = stop.install_signal_handlers(SecondSignal::ExitNow) {
+        eprintln!("fairgne-dual-coordinator: error: installing the signal handlers: {e}");
+        return ExitCode::FAILURE;
+    }
     let rt = match tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -639,7 +651,7 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    match rt.block_on(run(settings)) {
+    match rt.block_on(run(settings, stop)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!(error = format!("{e:#}"), "exiting");

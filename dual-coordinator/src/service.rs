@@ -8,6 +8,7 @@
 //! instead (see [`crate::store`]). New λ values are published to `WatchLambda` only after
 //! they are on disk, so no subscriber ever sees a version that a crash could undo.
 
+use fairgne_core::shutdown::Shutdown;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -56,7 +57,7 @@ pub struct Shared {
     pub unauthenticated: AtomicU64,
     store: Option<Arc<Mutex<Store>>>,
     token: Option<String>,
-    shutdown: watch::Receiver<bool>,
+    shutdown: Shutdown,
 }
 
 pub fn lambda_message(c: &Coordinator) -> pb::LambdaUpdate {
@@ -74,7 +75,7 @@ impl Shared {
         coord: Coordinator,
         store: Option<Store>,
         token: Option<String>,
-        shutdown: watch::Receiver<bool>,
+        shutdown: Shutdown,
         max_subscribers: u64,
     ) -> Arc<Self> {
         let first = lambda_message(&coord);
@@ -436,13 +437,9 @@ impl DualCoordinator for Service {
             )));
         }
         let rx = self.shared.lambda_tx.subscribe();
-        let mut shutdown = self.shared.shutdown.clone();
         Ok(Response::new(Subscription {
             inner: WatchStream::new(rx),
-            shutdown: Box::pin(async move {
-                // A dropped sender also means shutdown.
-                let _ = shutdown.wait_for(|s| *s).await;
-            }),
+            shutdown: Box::pin(self.shared.shutdown.requested()),
             shared: self.shared.clone(),
         }))
     }

@@ -213,6 +213,17 @@ impl Coordinator {
         })
     }
 
+    /// Continues from `dual` (a run's checkpoint), keeping the counters and dedup records:
+    /// the multiplier, its version and the episodes pending for the next update are the
+    /// checkpoint's. The caller has checked `dual` is newer than the current state.
+    pub fn adopt_dual(&mut self, dual: DualState) -> Result<(), DualError> {
+        self.controller = DualController::from_state(self.controller.config().clone(), dual)?;
+        let l = self.controller.lambda();
+        self.history.min = self.history.min.min(l);
+        self.history.max = self.history.max.max(l);
+        Ok(())
+    }
+
     pub fn from_persisted(
         cfg: DualConfig,
         limits: Limits,

@@ -20,7 +20,7 @@ use crate::TrainError;
 use crate::config::TrainConfig;
 use crate::learner::Learner;
 use crate::replay::{Episode, ReplayBuffer};
-use crate::trainer::{Progress, Trainer};
+use crate::trainer::{Progress, Trainer, Window};
 
 const MAGIC: &[u8; 8] = b"FGNECKPT";
 const FORMAT: u32 = 1;
@@ -39,6 +39,10 @@ struct Header {
     replay_next: usize,
     replay_len: usize,
     wall_s: f64,
+    /// Training statistics since the last evaluation (absent in older checkpoints, which
+    /// were only written right after one).
+    #[serde(default)]
+    window: Option<Window>,
 }
 
 fn fnv1a(bytes: &[u8]) -> u64 {
@@ -71,6 +75,7 @@ pub fn encode(t: &Trainer) -> Vec<u8> {
         replay_next: t.buffer.next_slot(),
         replay_len: t.buffer.len(),
         wall_s: t.wall_s(),
+        window: Some(t.window().clone()),
     };
     let json = serde_json::to_vec(&header).expect("checkpoint header serialises");
     let mut out = Vec::with_capacity(64 + json.len() + 16 * l.params.len() + 160 * t.buffer.len());
@@ -129,9 +134,8 @@ fn bad(what: impl Into<String>) -> TrainError {
     TrainError::Checkpoint(what.into())
 }
 
-/// Rebuilds a trainer. `cfg` is the config to continue with: it must equal the
-/// checkpoint's except for `run.t_max` (a run may be extended).
-pub fn decode(bytes: &[u8], cfg: TrainConfig) -> Result<Trainer, TrainError> {
+/// The checksummed body's reader, past the header, and the header.
+fn read_header(bytes: &[u8]) -> Result<(Header, Reader<'_>), TrainError> {
     if bytes.len() < 24 || &bytes[..8] != MAGIC {
         return Err(bad("not a fairgne checkpoint (bad magic)"));
     }
@@ -149,6 +153,20 @@ pub fn decode(bytes: &[u8], cfg: TrainConfig) -> Result<Trainer, TrainError> {
             header.format
         )));
     }
+    Ok((header, r))
+}
+
+/// The multiplier's state a checkpoint was written with (λ, version, τ, the episodes
+/// pending for the next update): what a coordinator resuming the run starts from.
+pub fn read_dual_state(bytes: &[u8]) -> Result<DualState, TrainError> {
+    Ok(read_header(bytes)?.0.dual)
+}
+
+/// Rebuilds a trainer. `cfg` is the config to continue with: it must equal the
+/// checkpoint's except for `run.t_max` (a run may be extended).
+pub fn decode(bytes: &[u8], cfg: TrainConfig) -> Result<Trainer, TrainError> {
+    let (header, mut r) = read_header(bytes)?;
+    let body = r.b;
     let saved = TrainConfig::from_toml(&header.config_toml)
         .map_err(|e| bad(format!("embedded config: {e}")))?;
     let mut cmp = saved.clone();
@@ -204,6 +222,9 @@ pub fn decode(bytes: &[u8], cfg: TrainConfig) -> Result<Trainer, TrainError> {
     let mut t = Trainer::assemble_parts(cfg, learner, Some(buffer), dual, header.progress)?;
     t.wall_offset = header.wall_s;
     t.reset_window_clock();
+    if let Some(w) = header.window {
+        t.restore_window(w);
+    }
     Ok(t)
 }
 

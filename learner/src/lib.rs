@@ -41,6 +41,8 @@ pub enum TrainError {
     Checkpoint(String),
     #[error("run folder {} already holds a run; pass --resume to continue it or choose another --run-dir", .0.display())]
     RunDirInUse(PathBuf),
+    #[error("{} holds no checkpoint to resume", .0.display())]
+    NoCheckpoint(PathBuf),
 }
 
 impl From<fairgne_core::dual::DualError> for TrainError {

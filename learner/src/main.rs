@@ -14,17 +14,13 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::{Context as _, bail};
-use clap::{Parser, ValueEnum};
-use fairgne_core::shm::{self, ShmConfig, StopFlag};
+use clap::Parser;
+use fairgne_core::shm::{self, ShmConfig};
+use fairgne_core::shutdown::{SecondSignal, Shutdown};
 use fairgne_learner::config::{TrainConfig, builtin};
+use fairgne_service::log::LogFormat;
 
 use service::coord::Endpoint;
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum LogFormat {
-    Text,
-    Json,
-}
 
 #[derive(Debug, Parser)]
 #[command(
@@ -98,20 +94,6 @@ struct Cli {
     log_format: LogFormat,
 }
 
-fn init_tracing(format: LogFormat) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    // Colours only on a terminal: logs usually go to files that others parse.
-    let b = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()));
-    let _ = match format {
-        LogFormat::Text => b.try_init(),
-        LogFormat::Json => b.json().try_init(),
-    };
-}
-
 fn load_config(spec: &str) -> anyhow::Result<TrainConfig> {
     let path = std::path::Path::new(spec);
     if path.exists() || spec.ends_with(".toml") {
@@ -179,50 +161,16 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
     })
 }
 
-/// SIGINT/SIGTERM set `stop`; a thread of its own waits for them.
-fn install_signals(stop: StopFlag) -> anyhow::Result<()> {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .context("signal runtime")?;
-    // Register on this thread, before anything can arrive, then wait on another.
-    let (mut term, mut int) = rt
-        .block_on(async {
-            use tokio::signal::unix::{SignalKind, signal};
-            Ok::<_, std::io::Error>((
-                signal(SignalKind::terminate())?,
-                signal(SignalKind::interrupt())?,
-            ))
-        })
-        .context("installing the SIGINT/SIGTERM handlers")?;
-    std::thread::Builder::new()
-        .name("signals".to_string())
-        .spawn(move || {
-            rt.block_on(async {
-                tokio::select! {
-                    _ = term.recv() => tracing::info!(signal = "SIGTERM", "shutdown requested"),
-                    _ = int.recv() => tracing::info!(signal = "SIGINT", "shutdown requested"),
-                }
-            });
-            stop.request();
-        })
-        .context("spawning the signal thread")?;
-    Ok(())
-}
-
 fn main() -> ExitCode {
-    // First: iceoryx2 installs its signal handlers now, so tokio's, registered next, chain
-    // to them instead of being replaced later (see fairgne_core::shm).
-    if let Err(e) = shm::claim_signals_first() {
+    // First thing (see fairgne_core::shm): a second signal exits without the checkpoint.
+    let stop = Shutdown::new();
+    if let Err(e) = shm::install_shutdown(&stop, SecondSignal::ExitNow) {
         eprintln!("fairgne-learner: error: {e}");
         return ExitCode::FAILURE;
     }
     let cli = Cli::parse();
-    init_tracing(cli.log_format);
-    let stop = StopFlag::new();
-    let result = install_signals(stop.clone())
-        .and_then(|()| options(cli))
-        .and_then(|opts| service::run(opts, stop));
+    fairgne_service::log::init(cli.log_format);
+    let result = options(cli).and_then(|opts| service::run(opts, stop));
     match result {
         Ok(_) => ExitCode::SUCCESS,
         Err(err) => {

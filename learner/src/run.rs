@@ -6,6 +6,8 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use fairgne_core::shutdown::Shutdown;
+
 use crate::TrainError;
 use crate::checkpoint::{decode, encode, write_atomic};
 use crate::config::TrainConfig;
@@ -24,6 +26,9 @@ pub struct RunOptions {
     /// End this session after this many evaluations, as an interruption would
     /// (time-boxed sessions, and tests of resume).
     pub stop_after_evals: Option<u64>,
+    /// Requested (SIGINT/SIGTERM): the run stops between two training episodes and writes
+    /// a checkpoint, so `--resume` continues it exactly.
+    pub stop: Shutdown,
 }
 
 pub const CHECKPOINT: &str = "checkpoint.bin";
@@ -44,37 +49,56 @@ pub fn read_run_config(dir: &Path) -> Result<TrainConfig, TrainError> {
     Ok(TrainConfig::from_toml(&text)?)
 }
 
+/// The one rule for a run folder: `--resume` needs its checkpoint; a fresh run refuses a
+/// folder that already holds one (metrics or a checkpoint).
+pub fn check_run_dir(dir: &Path, resume: bool) -> Result<(), TrainError> {
+    if resume {
+        if !dir.join(CHECKPOINT).is_file() {
+            return Err(TrainError::NoCheckpoint(dir.to_path_buf()));
+        }
+    } else if dir.join(METRICS).exists() || dir.join(CHECKPOINT).exists() {
+        return Err(TrainError::RunDirInUse(dir.to_path_buf()));
+    }
+    Ok(())
+}
+
+/// The trainer of `dir`'s checkpoint, continued with `cfg` (which may only change
+/// `run.t_max` and the thread count); `metrics.jsonl` is cut back to the evaluations the
+/// checkpoint has seen, since those after it are done again.
+pub fn resume_trainer(dir: &Path, cfg: TrainConfig) -> Result<Trainer, TrainError> {
+    let ckpt = dir.join(CHECKPOINT);
+    let metrics_path = dir.join(METRICS);
+    let bytes = std::fs::read(&ckpt).map_err(io(&ckpt))?;
+    let t = decode(&bytes, cfg)?;
+    let text = std::fs::read_to_string(&metrics_path).unwrap_or_default();
+    let kept: Vec<&str> = text.lines().take(t.progress.evals as usize).collect();
+    if (kept.len() as u64) < t.progress.evals {
+        return Err(TrainError::Checkpoint(format!(
+            "{} has {} evaluations, the checkpoint was written after {}",
+            metrics_path.display(),
+            kept.len(),
+            t.progress.evals
+        )));
+    }
+    let mut s = kept.join("\n");
+    if !s.is_empty() {
+        s.push('\n');
+    }
+    write_atomic(&metrics_path, s.as_bytes())?;
+    tracing::info!(dir = %dir.display(), t_env = t.progress.t_env, updates = t.learner.updates, "resumed");
+    Ok(t)
+}
+
 /// Trains to `cfg.run.t_max`, writing the run folder as it goes; returns every
 /// evaluation of this session.
 pub fn run_in_process(cfg: TrainConfig, opts: &RunOptions) -> Result<Vec<EvalMetrics>, TrainError> {
     let dir = &opts.dir;
     let ckpt = dir.join(CHECKPOINT);
     let metrics_path = dir.join(METRICS);
+    check_run_dir(dir, opts.resume)?;
     let mut trainer = if opts.resume {
-        let bytes = std::fs::read(&ckpt).map_err(io(&ckpt))?;
-        let t = decode(&bytes, cfg.clone())?;
-        // Evaluations after the checkpoint are done again: drop their lines.
-        let text = std::fs::read_to_string(&metrics_path).unwrap_or_default();
-        let kept: Vec<&str> = text.lines().take(t.progress.evals as usize).collect();
-        if (kept.len() as u64) < t.progress.evals {
-            return Err(TrainError::Checkpoint(format!(
-                "{} has {} evaluations, the checkpoint was written after {}",
-                metrics_path.display(),
-                kept.len(),
-                t.progress.evals
-            )));
-        }
-        let mut s = kept.join("\n");
-        if !s.is_empty() {
-            s.push('\n');
-        }
-        write_atomic(&metrics_path, s.as_bytes())?;
-        tracing::info!(dir = %dir.display(), t_env = t.progress.t_env, updates = t.learner.updates, "resumed");
-        t
+        resume_trainer(dir, cfg.clone())?
     } else {
-        if metrics_path.exists() || ckpt.exists() {
-            return Err(TrainError::RunDirInUse(dir.clone()));
-        }
         std::fs::create_dir_all(dir).map_err(io(dir))?;
         Trainer::new(cfg.clone())?
     };
@@ -88,7 +112,7 @@ pub fn run_in_process(cfg: TrainConfig, opts: &RunOptions) -> Result<Vec<EvalMet
     let mut tb = EventWriter::create(dir, opts.resume.then_some(trainer.progress.t_env))
         .map_err(io(&tb_dir))?;
     let mut out = Vec::new();
-    while let Some(m) = trainer.next_eval() {
+    while let Some(m) = trainer.next_eval_unless(&opts.stop) {
         let line = serde_json::to_string(&m).expect("metrics serialise");
         writeln!(metrics, "{line}").map_err(io(&metrics_path))?;
         metrics.flush().map_err(io(&metrics_path))?;
@@ -106,6 +130,13 @@ pub fn run_in_process(cfg: TrainConfig, opts: &RunOptions) -> Result<Vec<EvalMet
         if opts.stop_after_evals.is_some_and(|n| out.len() as u64 >= n) {
             break;
         }
+    }
+    if opts.stop.is_requested() && !trainer.done() {
+        write_atomic(&ckpt, &encode(&trainer))?;
+        tracing::info!(
+            t_env = trainer.progress.t_env,
+            "stopped; checkpoint written"
+        );
     }
     Ok(out)
 }

@@ -1,6 +1,7 @@
 //! Determinism, checkpoints and resume of the in-process trainer, on a tiny config.
 
 use fairgne_core::rng::Rng;
+use fairgne_core::shutdown::Shutdown;
 use fairgne_hospital::Scenario;
 
 use crate::checkpoint::{decode, encode};
@@ -126,6 +127,7 @@ fn an_interrupted_run_resumed_from_its_folder_matches_an_uninterrupted_one() {
         label: "test".into(),
         progress: false,
         stop_after_evals: stop,
+        stop: Shutdown::new(),
     };
     let mut full_cfg = tiny(1600);
     full_cfg.run.checkpoint_every = 800;
@@ -154,6 +156,66 @@ fn an_interrupted_run_resumed_from_its_folder_matches_an_uninterrupted_one() {
     let resumed = read(&part_dir);
     assert_eq!(resumed, read(&full_dir));
     assert_eq!(resumed.len(), full.len());
+    let _ = std::fs::remove_dir_all(&full_dir);
+    let _ = std::fs::remove_dir_all(&part_dir);
+}
+
+/// A stop request (Ctrl-C) between two evaluations: the run writes a checkpoint where it
+/// is, and the resumed run ends exactly as an uninterrupted one (training statistics of the
+/// interrupted interval included).
+#[test]
+fn a_run_stopped_between_evaluations_checkpoints_and_resumes_exactly() {
+    let opts = |dir: &std::path::Path, resume, stop: &Shutdown| RunOptions {
+        dir: dir.to_path_buf(),
+        resume,
+        label: "test".into(),
+        progress: false,
+        stop_after_evals: None,
+        stop: stop.clone(),
+    };
+    let read = |d: &std::path::Path| -> Vec<EvalMetrics> {
+        std::fs::read_to_string(d.join("metrics.jsonl"))
+            .unwrap_or_default()
+            .lines()
+            .map(|l| {
+                serde_json::from_str::<EvalMetrics>(l)
+                    .unwrap()
+                    .without_timing()
+            })
+            .collect()
+    };
+    let mut cfg = tiny(2000);
+    // No checkpoint at any evaluation before the end: only the stop's can resume it.
+    cfg.run.checkpoint_every = 1_000_000;
+    let full_dir = temp_dir("stop-full");
+    run_in_process(cfg.clone(), &opts(&full_dir, false, &Shutdown::new())).unwrap();
+    let part_dir = temp_dir("stop-part");
+    let stop = Shutdown::new();
+    let watcher = {
+        let (stop, metrics) = (stop.clone(), part_dir.join("metrics.jsonl"));
+        std::thread::spawn(move || {
+            // Once the second evaluation is written: the stop lands in the third interval.
+            while std::fs::read_to_string(&metrics).map_or(0, |t| t.lines().count()) < 2 {
+                std::thread::sleep(std::time::Duration::from_millis(1));
+            }
+            stop.request();
+        })
+    };
+    run_in_process(cfg.clone(), &opts(&part_dir, false, &stop)).unwrap();
+    watcher.join().unwrap();
+    let (first, full) = (read(&part_dir), read(&full_dir));
+    assert!(
+        first.len() < full.len(),
+        "stopped before the end: {} of {}",
+        first.len(),
+        full.len()
+    );
+    assert!(
+        part_dir.join("checkpoint.bin").is_file(),
+        "the stop wrote a checkpoint"
+    );
+    run_in_process(cfg, &opts(&part_dir, true, &Shutdown::new())).unwrap();
+    assert_eq!(read(&part_dir), full);
     let _ = std::fs::remove_dir_all(&full_dir);
     let _ = std::fs::remove_dir_all(&part_dir);
 }

@@ -22,12 +22,15 @@ use std::time::{Duration, Instant};
 use anyhow::{Context as _, bail};
 use fairgne_core::dual::{ConstraintAccumulator, DualController, DualState};
 use fairgne_core::shm::{
-    self, PolicyPublisher, ShmConfig, StopFlag, TransitionSubscriber, parse_actor_node_name,
+    self, PolicyPublisher, ShmConfig, TransitionSubscriber, parse_actor_node_name,
 };
+use fairgne_core::shutdown::Shutdown;
 use fairgne_core::wire::{Dims, PolicyHeader, Transition};
-use fairgne_learner::checkpoint::{decode, encode, write_atomic};
+use fairgne_learner::checkpoint::{encode, write_atomic};
 use fairgne_learner::config::TrainConfig;
-use fairgne_learner::run::{CHECKPOINT, CONFIG, METRICS, read_run_config};
+use fairgne_learner::run::{
+    CHECKPOINT, CONFIG, METRICS, check_run_dir, read_run_config, resume_trainer,
+};
 use fairgne_learner::tensorboard::{EventWriter, TB_DIR};
 use fairgne_learner::trainer::{EvalMetrics, Trainer};
 
@@ -92,43 +95,16 @@ fn load_trainer(opts: &Options) -> anyhow::Result<Trainer> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         return Ok(Trainer::new(cfg)?);
     }
+    check_run_dir(dir, opts.resume)?;
     if opts.resume {
         let cfg = read_run_config(dir).with_context(|| format!("resuming {}", dir.display()))?;
-        let cfg = match &opts.config {
-            // A longer run may be asked for (the checkpoint allows a new t_max only).
-            Some(c) => c.clone(),
-            None => cfg,
-        };
-        let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
-        let t = decode(&bytes, cfg).with_context(|| format!("checkpoint {}", ckpt.display()))?;
-        // As run_in_process does: evaluations after the checkpoint are done again.
-        let text = std::fs::read_to_string(&metrics_path).unwrap_or_default();
-        let kept: Vec<&str> = text.lines().take(t.progress.evals as usize).collect();
-        if (kept.len() as u64) < t.progress.evals {
-            bail!(
-                "{} has {} evaluations, the checkpoint was written after {}",
-                metrics_path.display(),
-                kept.len(),
-                t.progress.evals
-            );
-        }
-        let mut s = kept.join("\n");
-        if !s.is_empty() {
-            s.push('\n');
-        }
-        write_atomic(&metrics_path, s.as_bytes())?;
-        tracing::info!(dir = %dir.display(), t_env = t.progress.t_env, updates = t.learner.updates, "resumed");
-        Ok(t)
+        // A longer run may be asked for (the checkpoint allows a new t_max only).
+        let cfg = opts.config.clone().unwrap_or(cfg);
+        Ok(resume_trainer(dir, cfg).with_context(|| format!("checkpoint {}", ckpt.display()))?)
     } else {
         let Some(cfg) = opts.config.clone() else {
             bail!("a fresh run needs --config");
         };
-        if metrics_path.exists() || ckpt.exists() {
-            bail!(
-                "run folder {} already holds a run; pass --resume to continue it or choose another --run-dir",
-                dir.display()
-            );
-        }
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         Ok(Trainer::new(cfg)?)
     }
@@ -179,7 +155,7 @@ struct Service {
     opts: Options,
     trainer: Trainer,
     stats: metrics::Shared,
-    stop: StopFlag,
+    stop: Shutdown,
     epoch: u64,
     seq: u64,
     metrics_file: std::fs::File,
@@ -416,7 +392,7 @@ impl Service {
                 .reporter
                 .as_mut()
                 .expect("lockstep fair_gne has a reporter");
-            let Some((lambda, version)) = reporter.report(&summary, &self.stop) else {
+            let Some((lambda, version)) = reporter.report(&summary, &self.stop)? else {
                 return Ok(false);
             };
             let tau = self.trainer.dual.tau();
@@ -459,7 +435,270 @@ const POLL_MAX: usize = 1024;
 const LIVENESS_EVERY: Duration = Duration::from_millis(250);
 
 /// Runs the service until t_max or `stop`.
-pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
+/// The run folder's files the service appends to.
+struct RunFiles {
+    epoch: u64,
+    metrics: std::fs::File,
+    tb: EventWriter,
+    episode_log: Option<std::fs::File>,
+}
+
+fn open_run_files(opts: &Options, trainer: &Trainer) -> anyhow::Result<RunFiles> {
+    let dir = &opts.run_dir;
+    write_atomic(&dir.join(CONFIG), trainer.cfg.to_toml().as_bytes())?;
+    let epoch = next_epoch(dir)?;
+    let append = |p: &Path| {
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(p)
+            .with_context(|| format!("opening {}", p.display()))
+    };
+    let t_env = trainer.progress.t_env;
+    let tb = EventWriter::create(dir, (t_env > 0).then_some(t_env))
+        .with_context(|| format!("creating {}", dir.join(TB_DIR).display()))?;
+    Ok(RunFiles {
+        epoch,
+        metrics: append(&dir.join(METRICS))?,
+        tb,
+        episode_log: opts.episode_log.as_deref().map(append).transpose()?,
+    })
+}
+
+/// The coordinator side: a λ watcher (asynchronous) or, in lockstep, a reporter that
+/// returns λ after each episode; neither without λ shaping.
+fn coordinator_client(
+    opts: &Options,
+    fair: bool,
+    stop: &Shutdown,
+    seed: u64,
+) -> anyhow::Result<(Option<Arc<WatchShared>>, Option<Reporter>)> {
+    Ok(match (&opts.coordinator, fair, opts.lockstep) {
+        (Some(ep), true, false) => {
+            let shared = Arc::new(WatchShared::default());
+            coord::spawn_watcher(ep.clone(), stop.clone(), shared.clone(), seed)?;
+            (Some(shared), None)
+        }
+        (Some(ep), true, true) => (None, Some(Reporter::new(ep.clone(), seed)?)),
+        _ => (None, None),
+    })
+}
+
+/// Transitions in, episodes out: the assembler, the episodes waiting to be trained on, and
+/// what tells a dead actor (the cleaner's reports, and the node listing).
+struct Intake {
+    prefix: String,
+    asm: Assembler,
+    queue: VecDeque<Completed>,
+    done_buf: Vec<Completed>,
+    gone_buf: Vec<Discarded>,
+    firsts: Vec<u64>,
+    dead_rx: std::sync::mpsc::Receiver<String>,
+    dead_actors: u64,
+    last_liveness: Instant,
+    /// Actors absent from the last node listing (gone if absent from the next too).
+    missing: HashSet<u32>,
+}
+
+impl Intake {
+    /// Discards the open episodes of actors whose node died.
+    fn reap_dead(&mut self) {
+        while let Ok(name) = self.dead_rx.try_recv() {
+            if let Some(id) = parse_actor_node_name(&self.prefix, &name) {
+                self.dead_actors += 1;
+                tracing::warn!(actor = id, node = %name, "actor node died");
+                self.asm.actor_gone(id, &mut self.gone_buf);
+            }
+        }
+    }
+
+    /// Any process may be the one that cleans a dead node up (actors run the cleanup too),
+    /// so [`Intake::reap_dead`] can miss a death: also look for actors whose node is gone.
+    /// Absent twice in a row, 250 ms apart, so one unreadable listing is no death.
+    fn check_liveness(&mut self) {
+        if self.last_liveness.elapsed() < LIVENESS_EVERY || self.asm.open_episodes() == 0 {
+            return;
+        }
+        self.last_liveness = Instant::now();
+        let alive: HashSet<u32> = shm::list_nodes()
+            .into_iter()
+            .filter(|n| n.alive)
+            .filter_map(|n| parse_actor_node_name(&self.prefix, &n.name))
+            .collect();
+        for id in self.asm.open_actor_ids() {
+            if alive.contains(&id) {
+                self.missing.remove(&id);
+            } else if !self.missing.insert(id) {
+                self.missing.remove(&id);
+                self.dead_actors += 1;
+                tracing::warn!(actor = id, "actor node gone");
+                self.asm.actor_gone(id, &mut self.gone_buf);
+            }
+        }
+    }
+
+    /// Reads what the actors sent (unless enough episodes wait already); returns the
+    /// samples read.
+    ///
+    /// iceoryx2's receive() serves publishers in a fixed order (the first connection with
+    /// data wins), so reading only a little per turn would starve an actor whose connection
+    /// comes after others that never run dry. So it reads up to what all connections can
+    /// hold (one buffer of samples per actor); a learner that reads faster than actors write
+    /// (any release build) then empties every connection each turn. The budget keeps actors
+    /// that write faster than that from burying training.
+    fn poll(&mut self, sub: &mut TransitionSubscriber, svc: &mut Service) -> anyhow::Result<usize> {
+        if self.queue.len() >= svc.opts.max_queue {
+            return Ok(0);
+        }
+        let lambda = svc.trainer.lambda();
+        let now = Instant::now();
+        let budget = svc.opts.shm.buffer_size * (self.asm.open_actor_ids().len() + 1);
+        let mut received = 0;
+        while received < budget {
+            let want = POLL_MAX.min(budget - received);
+            let (asm, firsts) = (&mut self.asm, &mut self.firsts);
+            let (done, gone) = (&mut self.done_buf, &mut self.gone_buf);
+            let got = sub
+                .poll(want, |m: &Transition| {
+                    if m.is_first() {
+                        firsts.push(m.policy_version);
+                    }
+                    asm.push(m, now, lambda, done, gone)
+                })
+                .context("receiving transitions")?;
+            received += got.samples;
+            svc.first_uses(&self.firsts, Instant::now());
+            self.firsts.clear();
+            if got.samples < want {
+                break; // every connection is empty
+            }
+        }
+        // Only when every connection was emptied: a message still waiting in shared memory
+        // must not count as silence.
+        if received < budget {
+            self.asm
+                .expire(now, svc.opts.episode_timeout, &mut self.gone_buf);
+        }
+        svc.local.episodes_assembled += self.done_buf.len() as u64;
+        self.queue.extend(self.done_buf.drain(..));
+        Ok(received)
+    }
+}
+
+impl Service {
+    /// The newest λ from the watcher, and every value since the last turn to TensorBoard.
+    fn follow_lambda(&mut self) -> anyhow::Result<()> {
+        let Some(w) = self.watch.clone() else {
+            return Ok(());
+        };
+        let latest = *w.latest.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(v) = latest {
+            apply_lambda(&mut self.trainer, v);
+        }
+        let seen = std::mem::take(&mut *w.history.lock().unwrap_or_else(|e| e.into_inner()));
+        if !seen.is_empty() {
+            self.lambda_to_tensorboard(&seen)?;
+        }
+        Ok(())
+    }
+
+    /// Trains on the oldest waiting episode, evaluates when due, publishes new weights.
+    /// `None` when a stop request arrived meanwhile.
+    fn train_one(
+        &mut self,
+        c: Completed,
+        intake: &mut Intake,
+        publisher: &PolicyPublisher,
+    ) -> anyhow::Result<Option<()>> {
+        let updated = self.learn(c)?;
+        if self.stop.is_requested() {
+            return Ok(None);
+        }
+        let evaluated = self.maybe_evaluate()?;
+        // Lockstep: the actor waits for a new version after every episode.
+        if updated || self.opts.lockstep || self.final_evaluated {
+            self.publish(publisher)?;
+        }
+        if evaluated {
+            intake.asm.touch_all(Instant::now());
+        }
+        Ok(Some(()))
+    }
+
+    /// The last line of a session: on stdout (the launcher and tests read it) and logged.
+    fn say_stopped(&self, outcome: Outcome, sub: &TransitionSubscriber) {
+        let p = &self.trainer.progress;
+        tracing::info!(
+            t_env = p.t_env, updates = self.trainer.learner.updates,
+            episodes = p.episodes, outcome = ?outcome, "learner stopped"
+        );
+        println!(
+            "{} t_env {} updates {} episodes {} invalid {} discarded {} transitions {} samples {}",
+            if outcome == Outcome::Finished {
+                "finished"
+            } else {
+                "stopped"
+            },
+            p.t_env,
+            self.trainer.learner.updates,
+            p.episodes,
+            sub.stats().invalid,
+            self.local.discarded.iter().sum::<u64>(),
+            sub.stats().received,
+            sub.stats().samples
+        );
+    }
+}
+
+/// One turn after another until the final evaluation or a stop request.
+fn serve(
+    svc: &mut Service,
+    intake: &mut Intake,
+    sub: &mut TransitionSubscriber,
+    publisher: &PolicyPublisher,
+) -> anyhow::Result<Outcome> {
+    let mut last_sync = Instant::now();
+    if svc.maybe_evaluate()? {
+        intake.asm.touch_all(Instant::now());
+    }
+    loop {
+        if svc.final_evaluated {
+            return Ok(Outcome::Finished);
+        }
+        if svc.stop.is_requested() {
+            return Ok(Outcome::Interrupted);
+        }
+        intake.reap_dead();
+        intake.check_liveness();
+        let t0 = Instant::now();
+        let received = intake.poll(sub, svc)?;
+        publisher
+            .update_connections()
+            .context("policy connections")?;
+        svc.local.secs_poll += t0.elapsed().as_secs_f64();
+        if !intake.gone_buf.is_empty() {
+            let gone = std::mem::take(&mut intake.gone_buf);
+            svc.discarded(&gone);
+        }
+        svc.local.dead_actors = intake.dead_actors;
+        svc.follow_lambda()?;
+        if let Some(c) = intake.queue.pop_front() {
+            if svc.train_one(c, intake, publisher)?.is_none() {
+                return Ok(Outcome::Interrupted);
+            }
+        } else if received == 0 {
+            let t0 = Instant::now();
+            std::thread::sleep(Duration::from_micros(200));
+            svc.local.secs_idle += t0.elapsed().as_secs_f64();
+        }
+        if last_sync.elapsed() >= Duration::from_millis(100) {
+            svc.sync_stats(sub, &intake.asm, intake.queue.len());
+            last_sync = Instant::now();
+        }
+    }
+}
+
+pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
     let trainer = load_trainer(&opts)?;
     let cfg = trainer.cfg.clone();
     let fair = cfg.shaping.uses_dual();
@@ -468,30 +707,7 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
             "shaping mode fair_gne takes λ from the dual coordinator: pass --coordinator or --coordinator-addr-file"
         );
     }
-    let dir = opts.run_dir.clone();
-    write_atomic(&dir.join(CONFIG), cfg.to_toml().as_bytes())?;
-    let epoch = next_epoch(&dir)?;
-    let metrics_path = dir.join(METRICS);
-    let metrics_file = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&metrics_path)
-        .with_context(|| format!("opening {}", metrics_path.display()))?;
-    let tb = EventWriter::create(
-        &dir,
-        (trainer.progress.t_env > 0).then_some(trainer.progress.t_env),
-    )
-    .with_context(|| format!("creating {}", dir.join(TB_DIR).display()))?;
-    let episode_log = match &opts.episode_log {
-        Some(p) => Some(
-            std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(p)
-                .with_context(|| format!("opening {}", p.display()))?,
-        ),
-        None => None,
-    };
+    let files = open_run_files(&opts, &trainer)?;
 
     let dims = Dims::new(cfg.scenario.obs_dim(), cfg.scenario.state_dim())
         .context("the scenario's dims do not fit the wire format")?;
@@ -517,34 +733,37 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
         println!("metrics on {bound}");
     }
 
-    let seed = cfg.run.seed ^ (epoch << 32) ^ 0x6c65_6172;
-    let (watch, reporter) = match (&opts.coordinator, fair, opts.lockstep) {
-        (Some(ep), true, false) => {
-            let shared = Arc::new(WatchShared::default());
-            coord::spawn_watcher(ep.clone(), stop.clone(), shared.clone(), seed)?;
-            (Some(shared), None)
-        }
-        (Some(ep), true, true) => (None, Some(Reporter::new(ep.clone(), seed)?)),
-        _ => (None, None),
-    };
+    let seed = cfg.run.seed ^ (files.epoch << 32) ^ 0x6c65_6172;
+    let (watch, reporter) = coordinator_client(&opts, fair, &stop, seed)?;
     tracing::info!(
-        dir = %dir.display(), shaping = cfg.shaping.name(), lockstep = opts.lockstep,
-        t_env = trainer.progress.t_env, t_max = cfg.run.t_max, epoch, prefix = %opts.shm.prefix,
-        "learner up"
+        dir = %opts.run_dir.display(), shaping = cfg.shaping.name(), lockstep = opts.lockstep,
+        t_env = trainer.progress.t_env, t_max = cfg.run.t_max, epoch = files.epoch,
+        prefix = %opts.shm.prefix, "learner up"
     );
     let trainer_done_at_start = trainer.progress.t_env >= cfg.run.t_max;
-    let prefix = opts.shm.prefix.clone();
+    let mut intake = Intake {
+        prefix: opts.shm.prefix.clone(),
+        asm: Assembler::new(dims.obs_dim, dims.state_dim, cfg.scenario.episode_limit),
+        queue: VecDeque::new(),
+        done_buf: Vec::new(),
+        gone_buf: Vec::new(),
+        firsts: Vec::new(),
+        dead_rx,
+        dead_actors: 0,
+        last_liveness: Instant::now(),
+        missing: HashSet::new(),
+    };
     let mut svc = Service {
         opts,
         trainer,
         stats,
         stop: stop.clone(),
-        epoch,
+        epoch: files.epoch,
         seq: 0,
-        metrics_file,
-        tb,
+        metrics_file: files.metrics,
+        tb: files.tb,
         tb_lambda_version: None,
-        episode_log,
+        episode_log: files.episode_log,
         watch,
         reporter,
         local: Stats::default(),
@@ -559,157 +778,14 @@ pub fn run(opts: Options, stop: StopFlag) -> anyhow::Result<Outcome> {
     println!("ready");
     let _ = std::io::stdout().flush();
 
-    let mut asm = Assembler::new(dims.obs_dim, dims.state_dim, cfg.scenario.episode_limit);
-    let mut queue: VecDeque<Completed> = VecDeque::new();
-    let (mut done_buf, mut gone_buf) = (Vec::new(), Vec::new());
-    let mut last_sync = Instant::now();
-    let mut dead_actors: u64 = 0;
-    let mut last_liveness = Instant::now();
-    let mut firsts: Vec<u64> = Vec::new();
-    let mut missing: HashSet<u32> = HashSet::new();
-    if svc.maybe_evaluate()? {
-        asm.touch_all(Instant::now());
-    }
-    let outcome = loop {
-        if svc.final_evaluated {
-            break Outcome::Finished;
-        }
-        if stop.is_requested() {
-            break Outcome::Interrupted;
-        }
-        while let Ok(name) = dead_rx.try_recv() {
-            if let Some(id) = parse_actor_node_name(&prefix, &name) {
-                dead_actors += 1;
-                tracing::warn!(actor = id, node = %name, "actor node died");
-                asm.actor_gone(id, &mut gone_buf);
-            }
-        }
-        // Any process may be the one that cleans a dead node up (actors run the cleanup
-        // too), so the report above can miss a death: also look for actors whose node is
-        // gone. Absent twice in a row, 250 ms apart, so one unreadable listing is no death.
-        if last_liveness.elapsed() >= LIVENESS_EVERY && asm.open_episodes() > 0 {
-            last_liveness = Instant::now();
-            let alive: HashSet<u32> = shm::list_nodes()
-                .into_iter()
-                .filter(|n| n.alive)
-                .filter_map(|n| parse_actor_node_name(&prefix, &n.name))
-                .collect();
-            for id in asm.open_actor_ids() {
-                if alive.contains(&id) {
-                    missing.remove(&id);
-                } else if !missing.insert(id) {
-                    missing.remove(&id);
-                    dead_actors += 1;
-                    tracing::warn!(actor = id, "actor node gone");
-                    asm.actor_gone(id, &mut gone_buf);
-                }
-            }
-        }
-        let t0 = Instant::now();
-        let mut received = 0; // samples this turn
-        if queue.len() < svc.opts.max_queue {
-            let lambda = svc.trainer.lambda();
-            let now = Instant::now();
-            // iceoryx2's receive() serves publishers in a fixed order (the first connection
-            // with data wins), so reading only a little per turn would starve an actor whose
-            // connection comes after others that never run dry. So read up to what all
-            // connections can hold (one buffer of samples per actor); a learner that reads
-            // faster than actors write (any release build) then empties every connection
-            // each turn. The budget keeps actors that write faster than that from burying
-            // training.
-            let budget = svc.opts.shm.buffer_size * (asm.open_actor_ids().len() + 1);
-            while received < budget {
-                let want = POLL_MAX.min(budget - received);
-                let got = sub
-                    .poll(want, |m: &Transition| {
-                        if m.is_first() {
-                            firsts.push(m.policy_version);
-                        }
-                        asm.push(m, now, lambda, &mut done_buf, &mut gone_buf)
-                    })
-                    .context("receiving transitions")?;
-                received += got.samples;
-                svc.first_uses(&firsts, Instant::now());
-                firsts.clear();
-                if got.samples < want {
-                    break; // every connection is empty
-                }
-            }
-            // Only when every connection was emptied: a message still waiting in shared
-            // memory must not count as silence.
-            if received < budget {
-                asm.expire(now, svc.opts.episode_timeout, &mut gone_buf);
-            }
-            svc.local.episodes_assembled += done_buf.len() as u64;
-            queue.extend(done_buf.drain(..));
-        }
-        publisher
-            .update_connections()
-            .context("policy connections")?;
-        svc.local.secs_poll += t0.elapsed().as_secs_f64();
-        if !gone_buf.is_empty() {
-            let gone = std::mem::take(&mut gone_buf);
-            svc.discarded(&gone);
-        }
-        svc.local.dead_actors = dead_actors;
-        if let Some(w) = &svc.watch {
-            let latest = *w.latest.lock().unwrap_or_else(|e| e.into_inner());
-            if let Some(v) = latest {
-                apply_lambda(&mut svc.trainer, v);
-            }
-            let seen = std::mem::take(&mut *w.history.lock().unwrap_or_else(|e| e.into_inner()));
-            if !seen.is_empty() {
-                svc.lambda_to_tensorboard(&seen)?;
-            }
-        }
-        if let Some(c) = queue.pop_front() {
-            let updated = svc.learn(c)?;
-            if stop.is_requested() {
-                break Outcome::Interrupted;
-            }
-            let evaluated = svc.maybe_evaluate()?;
-            // Lockstep: the actor waits for a new version after every episode.
-            if updated || svc.opts.lockstep || svc.final_evaluated {
-                svc.publish(&publisher)?;
-            }
-            if evaluated {
-                asm.touch_all(Instant::now());
-            }
-        } else if received == 0 {
-            let t0 = Instant::now();
-            std::thread::sleep(Duration::from_micros(200));
-            svc.local.secs_idle += t0.elapsed().as_secs_f64();
-        }
-        if last_sync.elapsed() >= Duration::from_millis(100) {
-            svc.sync_stats(&sub, &asm, queue.len());
-            last_sync = Instant::now();
-        }
-    };
+    let outcome = serve(&mut svc, &mut intake, &mut sub, &publisher)?;
     if outcome == Outcome::Interrupted {
         // progress.evals matches the metrics lines written, so this resumes cleanly.
         svc.checkpoint()?;
     }
     svc.local.done = outcome == Outcome::Finished;
-    svc.sync_stats(&sub, &asm, queue.len());
+    svc.sync_stats(&sub, &intake.asm, intake.queue.len());
     stop.request();
-    tracing::info!(
-        t_env = svc.trainer.progress.t_env, updates = svc.trainer.learner.updates,
-        episodes = svc.trainer.progress.episodes, outcome = ?outcome, "learner stopped"
-    );
-    println!(
-        "{} t_env {} updates {} episodes {} invalid {} discarded {} transitions {} samples {}",
-        if outcome == Outcome::Finished {
-            "finished"
-        } else {
-            "stopped"
-        },
-        svc.trainer.progress.t_env,
-        svc.trainer.learner.updates,
-        svc.trainer.progress.episodes,
-        sub.stats().invalid,
-        svc.local.discarded.iter().sum::<u64>(),
-        sub.stats().received,
-        sub.stats().samples
-    );
+    svc.say_stopped(outcome, &sub);
     Ok(outcome)
 }

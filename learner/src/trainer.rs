@@ -10,6 +10,7 @@
 use fairgne_core::dual::{ConstraintAccumulator, DualController, DualState};
 use fairgne_core::qnet::{AgentLayout, StepScratch, agent_step, epsilon_greedy, write_input};
 use fairgne_core::rng::Rng;
+use fairgne_core::shutdown::Shutdown;
 use fairgne_hospital::{Hospital, N_ACTIONS, N_AGENTS};
 use serde::{Deserialize, Serialize};
 
@@ -131,9 +132,11 @@ pub struct Progress {
     pub eval_rng: Rng,
 }
 
-/// Training-episode statistics since the last evaluation.
-#[derive(Debug, Clone, Default)]
-struct Window {
+/// Training-episode statistics since the last evaluation (checkpointed, so a run stopped
+/// between evaluations reports the same training statistics at the next one).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct Window {
     episodes: u64,
     success: f64,
     jfi: f64,
@@ -297,6 +300,19 @@ impl Trainer {
     }
 
     /// After a resume: the statistics window starts now, at the restored wall time.
+    pub(crate) fn window(&self) -> &Window {
+        &self.window
+    }
+
+    /// A resumed run's statistics since its last evaluation; the rates restart their clock.
+    pub(crate) fn restore_window(&mut self, w: Window) {
+        self.window = Window {
+            t_env_start: self.progress.t_env,
+            wall_start: self.wall_s(),
+            ..w
+        };
+    }
+
     pub(crate) fn reset_window_clock(&mut self) {
         self.window = Window {
             t_env_start: self.progress.t_env,
@@ -349,11 +365,21 @@ impl Trainer {
     /// Runs until the next evaluation is due and performs it; `None` once the
     /// run is complete. The caller writes metrics and checkpoints in between.
     pub fn next_eval(&mut self) -> Option<EvalMetrics> {
+        self.next_eval_unless(&Shutdown::new())
+    }
+
+    /// [`Trainer::next_eval`], unless `stop` is requested first: it is checked between
+    /// training episodes, so a stopped run is left whole between two episodes, ready for a
+    /// checkpoint.
+    pub fn next_eval_unless(&mut self, stop: &Shutdown) -> Option<EvalMetrics> {
         if self.done() {
             return None;
         }
         let t_max = self.cfg.run.t_max;
         while self.progress.t_env < self.progress.next_eval.min(t_max) {
+            if stop.is_requested() {
+                return None;
+            }
             self.train_episode();
         }
         Some(self.evaluate())

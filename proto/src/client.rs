@@ -1,10 +1,18 @@
-//! Finding and connecting to the dual coordinator — shared by the actor and the learner.
+//! The one client of the dual coordinator, shared by the actor and the learner: finding and
+//! dialling it ([`Endpoint`]), following `WatchLambda` ([`watch_lambda`], one validation
+//! rule: [`Lambda::from_update`]), and reporting episode summaries ([`ReportClient`]: the
+//! conversion, the bearer token, incarnations, and what each refusal means).
 
 use std::path::PathBuf;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
+use fairgne_core::backoff::Backoff;
+use fairgne_core::dual::EpisodeSummary;
+use fairgne_core::shutdown::Shutdown;
+use tonic::metadata::{Ascii, MetadataValue};
 use tonic::transport::{Channel, Endpoint as TonicEndpoint};
 
+use crate::v1 as pb;
 use crate::v1::dual_coordinator_client::DualCoordinatorClient;
 
 /// Where the coordinator is.
@@ -104,6 +112,239 @@ pub fn new_incarnation() -> u64 {
     h.finish().max(1)
 }
 
+/// The coordinator's multiplier as a client may use it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Lambda {
+    pub lambda: f64,
+    pub version: u64,
+    pub tau: f64,
+    /// The γ episode summaries must be discounted with.
+    pub gamma: f64,
+    pub updates: u64,
+}
+
+impl Lambda {
+    /// The one rule for a `LambdaUpdate` a client acts on: λ finite and ≥ 0, τ and γ in
+    /// (0, 1]. Anything else is ignored (and logged) by [`watch_lambda`].
+    pub fn from_update(u: &pb::LambdaUpdate) -> Result<Self, String> {
+        let unit = |x: f64| x > 0.0 && x <= 1.0;
+        if !(u.lambda.is_finite() && u.lambda >= 0.0) {
+            return Err(format!("λ = {} is not a finite number ≥ 0", u.lambda));
+        }
+        if !unit(u.tau) || !unit(u.gamma) {
+            return Err(format!(
+                "τ = {} and γ = {} must be in (0, 1]",
+                u.tau, u.gamma
+            ));
+        }
+        Ok(Self {
+            lambda: u.lambda,
+            version: u.version,
+            tau: u.tau,
+            gamma: u.gamma,
+            updates: u.updates,
+        })
+    }
+}
+
+/// What [`watch_lambda`] tells its caller.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Watched {
+    /// A valid value (the first after a (re)connection included).
+    Value(Lambda),
+    /// The stream broke or could not be opened; it is retried with backoff.
+    Lost,
+}
+
+/// The jittered backoff every coordinator client uses: 100 ms doubling to 5 s.
+pub fn backoff(seed: u64) -> Backoff {
+    Backoff::new(Duration::from_millis(100), Duration::from_secs(5), seed)
+}
+
+/// Follows `WatchLambda` until `stop`, reconnecting with [`backoff`]; every valid value and
+/// every loss goes to `on`.
+pub async fn watch_lambda(
+    endpoint: Endpoint,
+    stop: Shutdown,
+    seed: u64,
+    mut on: impl FnMut(Watched),
+) {
+    let mut backoff = backoff(seed);
+    while !stop.is_requested() {
+        let lost = tokio::select! {
+            r = watch_once(&endpoint, &mut backoff, &mut on) => r,
+            () = stop.requested() => return,
+        };
+        on(Watched::Lost);
+        let wait = backoff.next_delay();
+        tracing::warn!(error = %lost, retry_in_ms = wait.as_millis() as u64, "λ stream lost");
+        tokio::select! {
+            () = tokio::time::sleep(wait) => {}
+            () = stop.requested() => return,
+        }
+    }
+}
+
+/// One connection's stream; returns why it ended.
+async fn watch_once(
+    endpoint: &Endpoint,
+    backoff: &mut Backoff,
+    on: &mut impl FnMut(Watched),
+) -> String {
+    let mut client = match endpoint.connect(None).await {
+        Ok(c) => c,
+        Err(e) => return e.to_string(),
+    };
+    let mut stream = match client.watch_lambda(pb::WatchLambdaRequest {}).await {
+        Ok(r) => r.into_inner(),
+        Err(s) => return format!("WatchLambda: {}", s.message()),
+    };
+    loop {
+        match stream.message().await {
+            Ok(Some(u)) => match Lambda::from_update(&u) {
+                Ok(l) => {
+                    backoff.reset();
+                    on(Watched::Value(l));
+                }
+                Err(why) => tracing::warn!(%why, version = u.version, "λ update ignored"),
+            },
+            Ok(None) => return "the coordinator ended the stream".to_string(),
+            Err(s) => return format!("the stream failed: {}", s.message()),
+        }
+    }
+}
+
+/// An episode summary on the wire, under this process's `incarnation`.
+pub fn summary_to_pb(s: &EpisodeSummary, incarnation: u64) -> pb::EpisodeSummary {
+    pb::EpisodeSummary {
+        incarnation,
+        actor_id: s.actor_id.clone(),
+        episode_id: s.episode_id,
+        disc_f_active: s.disc_f_active,
+        disc_active: s.disc_active,
+        final_jfi: s.final_jfi,
+        success: s.success,
+        ret: s.ret,
+        length: s.length,
+        lambda_version: s.lambda_version,
+    }
+}
+
+/// What became of one batch ([`ReportClient::send`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Sent {
+    /// Counted (or found counted before: a retry is a duplicate).
+    Delivered(pb::ReportEpisodesResponse),
+    /// Refused for good (invalid, or out of window under a fresh incarnation too): retrying
+    /// it would block every later batch.
+    Dropped(String),
+    /// Out of this incarnation's id window, or a retired incarnation: nothing was counted,
+    /// and the client moved to a new incarnation — send the same batch again.
+    Resend,
+    /// Unreachable, timed out or unavailable: back off and send it again.
+    Retry(String),
+}
+
+/// The credentials were refused: no report of this process can ever count.
+#[derive(Debug, thiserror::Error)]
+#[error("the coordinator refused this process's reports: {0}")]
+pub struct Unauthorized(pub String);
+
+/// The reporting side of one process: a lazily (re)connected client, the bearer token, and
+/// the incarnation the coordinator deduplicates under (renewed when it refuses the ids).
+#[derive(Debug)]
+pub struct ReportClient {
+    endpoint: Endpoint,
+    client: Option<DualCoordinatorClient<Channel>>,
+    auth: Option<MetadataValue<Ascii>>,
+    incarnation: u64,
+    /// A new incarnation that has had no batch through yet.
+    fresh: bool,
+    /// Times the incarnation was renewed.
+    pub renewed: u64,
+}
+
+impl ReportClient {
+    /// `token`: the coordinator's bearer token, if it has one.
+    pub fn new(endpoint: Endpoint, token: Option<&str>, incarnation: u64) -> Result<Self, String> {
+        let auth = token
+            .map(|t| MetadataValue::try_from(format!("Bearer {t}")))
+            .transpose()
+            .map_err(|_| "the auth token is not a valid header value".to_string())?;
+        Ok(Self {
+            endpoint,
+            client: None,
+            auth,
+            incarnation,
+            fresh: false,
+            renewed: 0,
+        })
+    }
+
+    pub fn incarnation(&self) -> u64 {
+        self.incarnation
+    }
+
+    /// Sends `batch` once (each call at most `timeout`).
+    pub async fn send(
+        &mut self,
+        batch: &[EpisodeSummary],
+        timeout: Duration,
+    ) -> Result<Sent, Unauthorized> {
+        let client = match &mut self.client {
+            Some(c) => c,
+            None => match self.endpoint.connect(Some(timeout)).await {
+                Ok(c) => self.client.insert(c),
+                Err(e) => return Ok(Sent::Retry(e.to_string())),
+            },
+        };
+        let mut req = tonic::Request::new(pb::ReportEpisodesRequest {
+            episodes: batch
+                .iter()
+                .map(|s| summary_to_pb(s, self.incarnation))
+                .collect(),
+        });
+        if let Some(v) = &self.auth {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        let status = match client.report_episodes(req).await {
+            Ok(resp) => {
+                self.fresh = false;
+                return Ok(Sent::Delivered(resp.into_inner()));
+            }
+            Err(s) => s,
+        };
+        use tonic::Code;
+        Ok(match status.code() {
+            Code::Unauthenticated | Code::PermissionDenied => {
+                return Err(Unauthorized(status.message().to_string()));
+            }
+            Code::OutOfRange | Code::FailedPrecondition if self.fresh => Sent::Dropped(format!(
+                "refused under a new incarnation too: {}",
+                status.message()
+            )),
+            Code::OutOfRange | Code::FailedPrecondition => {
+                let old = self.incarnation;
+                self.incarnation = new_incarnation();
+                self.fresh = true;
+                self.renewed += 1;
+                tracing::warn!(
+                    old,
+                    incarnation = self.incarnation,
+                    reason = status.message(),
+                    "the coordinator refused the incarnation's ids; resending under a new one"
+                );
+                Sent::Resend
+            }
+            Code::InvalidArgument => Sent::Dropped(status.message().to_string()),
+            code => {
+                self.client = None;
+                Sent::Retry(format!("{code:?}: {}", status.message()))
+            }
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -128,5 +369,45 @@ mod tests {
         assert!(matches!(e.url(), Err(EndpointError::Empty)));
         std::fs::remove_file(&p).unwrap();
         assert!(matches!(e.url(), Err(EndpointError::AddrFile { .. })));
+    }
+
+    #[test]
+    fn lambda_updates_out_of_range_are_refused_by_the_one_rule() {
+        let ok = pb::LambdaUpdate {
+            lambda: 0.5,
+            version: 3,
+            tau: 0.85,
+            gamma: 0.99,
+            updates: 7,
+        };
+        let l = Lambda::from_update(&ok).unwrap();
+        assert_eq!(
+            (l.lambda, l.version, l.tau, l.gamma, l.updates),
+            (0.5, 3, 0.85, 0.99, 7)
+        );
+        for (bad, what) in [
+            (pb::LambdaUpdate { lambda: -0.1, ..ok }, "λ = -0.1"),
+            (
+                pb::LambdaUpdate {
+                    lambda: f64::NAN,
+                    ..ok
+                },
+                "λ = NaN",
+            ),
+            (
+                pb::LambdaUpdate {
+                    lambda: f64::INFINITY,
+                    ..ok
+                },
+                "λ = inf",
+            ),
+            (pb::LambdaUpdate { tau: 0.0, ..ok }, "τ = 0"),
+            (pb::LambdaUpdate { tau: 1.5, ..ok }, "τ = 1.5"),
+            (pb::LambdaUpdate { gamma: 0.0, ..ok }, "γ = 0"),
+            (pb::LambdaUpdate { gamma: 1.01, ..ok }, "γ = 1.01"),
+        ] {
+            let e = Lambda::from_update(&bad).unwrap_err();
+            assert!(e.contains(what), "{what}: {e}");
+        }
     }
 }

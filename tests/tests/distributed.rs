@@ -656,7 +656,7 @@ fn lockstep_with_one_actor_reproduces_the_in_process_metrics() {
 fn garbage_publisher(
     prefix: String,
     dims: fairgne_core::wire::Dims,
-    stop: fairgne_core::shm::StopFlag,
+    stop: fairgne_core::shutdown::Shutdown,
 ) -> std::thread::JoinHandle<u64> {
     use fairgne_core::shm::{self, ShmConfig, TransitionPublisher, create_node};
     use fairgne_core::wire::{Dims, Transition, flags};
@@ -759,7 +759,7 @@ fn a_garbage_publisher_does_not_disturb_a_lockstep_run() {
     );
     let scenario = fairgne_hospital::Scenario::default();
     let dims = fairgne_core::wire::Dims::new(scenario.obs_dim(), scenario.state_dim()).unwrap();
-    let stop = fairgne_core::shm::StopFlag::new();
+    let stop = fairgne_core::shutdown::Shutdown::new();
     let garbage = garbage_publisher(prefix.clone(), dims, stop.clone());
     std::thread::sleep(Duration::from_millis(300));
     let cfg_with_seed = dir.path().join("train-s11.toml");
@@ -955,4 +955,67 @@ fn actors_with_several_environments_publish_each_round_as_one_sample() {
     assert!(samples * 3 < transitions, "{last}");
     let m = read_jsonl(&run.join("metrics.jsonl"));
     assert!(m.last().unwrap()["env_steps"].as_u64().unwrap() >= 1250);
+}
+
+/// #18 item 9: `fairgne train --resume` (services) on a folder made `--in-process`
+/// continues the checkpoint's multiplier: versions go on from the checkpoint's, and no
+/// version names two different λ anywhere in the run's metrics.
+#[test]
+fn a_services_resume_of_an_in_process_run_continues_its_multiplier() {
+    let dir = TempDir::new("resume-dual").unwrap();
+    let config = dir.path().join("train.toml");
+    std::fs::write(&config, tiny_config(0.99, 1000, 2)).unwrap();
+    let run = dir.path().join("run");
+    let mut p = run_fairgne(&train_args(&config, &run, &["--in-process"]));
+    let st = p.wait_exit(MIN).unwrap();
+    assert!(st.success(), "{st}: {}", p.stderr());
+    let before = read_jsonl(&run.join("metrics.jsonl"));
+    let last_version = before.last().unwrap()["lambda_version"].as_u64().unwrap();
+    assert!(last_version > 0, "λ never moved in-process: {before:?}");
+
+    let run_arg = run.display().to_string();
+    let mut q = run_fairgne(&[
+        "train".into(),
+        "--resume".into(),
+        "--run-dir".into(),
+        run_arg,
+        "--t-max".into(),
+        "2000".into(),
+        "--quiet".into(),
+        "--actors".into(),
+        "1".into(),
+    ]);
+    let st = q.wait_exit(MIN).unwrap();
+    assert!(st.success(), "{st}: {}", q.stderr());
+    let seed: Value = serde_json::from_str(
+        &std::fs::read_to_string(run.join("coordinator-resume.json")).unwrap(),
+    )
+    .unwrap();
+    let seed_version = seed["version"].as_u64().unwrap();
+    assert!(seed_version >= last_version, "{seed}");
+    let log = std::fs::read_to_string(run.join("logs/dual-coordinator.log")).unwrap();
+    assert!(
+        log.contains("continuing the run's multiplier from its checkpoint"),
+        "{log}"
+    );
+    let after = read_jsonl(&run.join("metrics.jsonl"));
+    assert!(after.len() > before.len(), "no evaluation after the resume");
+    let mut named: std::collections::BTreeMap<u64, f64> = Default::default();
+    for w in after.windows(2) {
+        let v = |m: &Value| m["lambda_version"].as_u64().unwrap();
+        assert!(
+            v(&w[1]) >= v(&w[0]),
+            "the version went back: {} then {}",
+            w[0],
+            w[1]
+        );
+    }
+    for m in &after {
+        let (v, l) = (
+            m["lambda_version"].as_u64().unwrap(),
+            m["lambda"].as_f64().unwrap(),
+        );
+        let first = *named.entry(v).or_insert(l);
+        assert_eq!(first, l, "version {v} names λ = {first} and λ = {l}");
+    }
 }

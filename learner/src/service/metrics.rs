@@ -1,14 +1,12 @@
-//! The learner's counters and a minimal Prometheus text endpoint (`GET /metrics`) on a
-//! thread of its own: a blocking std listener is enough for one small page per scrape.
+//! The learner's counters and their page for the shared `/metrics` endpoint
+//! (`fairgne_service::metrics`).
 
-use std::fmt::Write as _;
-use std::io::{Read as _, Write as _};
-use std::net::{SocketAddr, TcpListener};
+use fairgne_core::shutdown::Shutdown;
+use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
 
 use anyhow::Context as _;
-use fairgne_core::shm::StopFlag;
+use fairgne_service::metrics::{Page, Render};
 
 use super::assemble::Discard;
 
@@ -68,14 +66,9 @@ pub struct Stats {
 pub type Shared = Arc<Mutex<Stats>>;
 
 pub fn render(s: &Stats) -> String {
-    let mut out = String::new();
-    let mut metric = |name: &str, kind: &str, help: &str, samples: &[(String, f64)]| {
-        let _ = writeln!(out, "# HELP fairgne_learner_{name} {help}");
-        let _ = writeln!(out, "# TYPE fairgne_learner_{name} {kind}");
-        for (labels, v) in samples {
-            let _ = writeln!(out, "fairgne_learner_{name}{labels} {v}");
-        }
-    };
+    let mut page = Page::new("fairgne_learner_");
+    let mut metric =
+        |name: &str, kind, help, samples: &[(String, f64)]| page.metric(name, kind, help, samples);
     let one = |v: f64| [(String::new(), v)];
     metric(
         "t_env",
@@ -286,52 +279,15 @@ pub fn render(s: &Stats) -> String {
         "1 once the run reached t_max",
         &one(if s.done { 1.0 } else { 0.0 }),
     );
-    out
+    page.finish()
 }
 
-/// Binds `addr` and serves `render(stats)` until `stop`; returns the bound address.
-pub fn serve(addr: SocketAddr, stats: Shared, stop: StopFlag) -> anyhow::Result<SocketAddr> {
-    let listener =
-        TcpListener::bind(addr).with_context(|| format!("binding metrics address {addr}"))?;
-    let bound = listener
-        .local_addr()
-        .context("reading the metrics address")?;
-    listener.set_nonblocking(true).context("metrics listener")?;
-    std::thread::Builder::new()
-        .name("metrics".to_string())
-        .spawn(move || {
-            while !stop.is_requested() {
-                match listener.accept() {
-                    Ok((mut conn, _)) => {
-                        let _ = conn.set_nonblocking(false);
-                        let _ = conn.set_read_timeout(Some(Duration::from_secs(2)));
-                        let mut buf = [0u8; 2048];
-                        let n = conn.read(&mut buf).unwrap_or(0);
-                        let req = String::from_utf8_lossy(&buf[..n]);
-                        let (status, body) = if req.starts_with("GET /metrics") {
-                            let s = stats.lock().unwrap_or_else(|e| e.into_inner()).clone();
-                            ("200 OK", render(&s))
-                        } else {
-                            ("404 Not Found", "not found: try /metrics\n".to_string())
-                        };
-                        let _ = write!(
-                            conn,
-                            "HTTP/1.1 {status}\r\ncontent-type: text/plain; version=0.0.4\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{body}",
-                            body.len()
-                        );
-                    }
-                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                        std::thread::sleep(Duration::from_millis(20));
-                    }
-                    Err(e) => {
-                        tracing::warn!(error = %e, "metrics accept failed");
-                        std::thread::sleep(Duration::from_millis(100));
-                    }
-                }
-            }
-        })
-        .context("spawning the metrics thread")?;
-    Ok(bound)
+/// Binds `addr` and serves `render(stats)` until `stop` (the shared endpoint, on a thread
+/// of its own); returns the bound address.
+pub fn serve(addr: SocketAddr, stats: Shared, stop: Shutdown) -> anyhow::Result<SocketAddr> {
+    let render: Render = Arc::new(move || render(&stats.lock().unwrap_or_else(|e| e.into_inner())));
+    fairgne_service::metrics::serve_on_thread(addr, render, stop)
+        .with_context(|| format!("serving metrics on {addr}"))
 }
 
 #[cfg(test)]
