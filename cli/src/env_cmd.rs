@@ -329,10 +329,13 @@ mod tests {
         let sc = Scenario::default();
         let a = random_policy(sc, 50, 7).unwrap();
         assert_eq!(a, random_policy(sc, 50, 7).unwrap());
-        assert!((0.0..=1.0).contains(&a.success_rate));
-        assert!(a.mean_length >= 1.0 && a.mean_length <= 50.0);
+        // The seed drives the policy: another seed, other episodes.
+        assert_ne!(a, random_policy(sc, 50, 8).unwrap());
+        let limit = f64::from(sc.episode_limit);
+        assert!(a.mean_length >= 1.0 && a.mean_length <= limit, "{a:?}");
         assert!(a.mean_jfi >= 1.0 / 3.0 - 1e-12 && a.mean_jfi <= 1.0);
-        assert!(random_policy(sc, 0, 7).is_err());
+        let e = random_policy(sc, 0, 7).unwrap_err().to_string();
+        assert_eq!(e, "--episodes must be at least 1, got 0");
     }
 
     #[test]

@@ -950,8 +950,12 @@ mod tests {
             c.set_tau(1.3),
             Err(DualError::Config { key: "tau", .. })
         ));
-        assert!(c.set_tau(f64::NAN).is_err());
-        assert!(c.set_tau(0.0).is_err());
+        for bad in [f64::NAN, 0.0] {
+            assert!(
+                matches!(c.set_tau(bad), Err(DualError::Config { key: "tau", .. })),
+                "{bad}"
+            );
+        }
     }
 
     #[test]
@@ -1054,7 +1058,7 @@ mod tests {
         ];
         for (c, msg) in bad {
             assert_eq!(c.validate().unwrap_err().to_string(), msg);
-            assert!(DualController::new(c).is_err());
+            assert_eq!(DualController::new(c).unwrap_err().to_string(), msg);
         }
     }
 

@@ -970,8 +970,20 @@ mod tests {
                 state_dim: 219
             })
         );
-        assert!(Dims::new(0, 10).is_err());
-        assert!(Dims::new(73, 220).is_err());
+        assert_eq!(
+            Dims::new(0, 10),
+            Err(WireError::DimsTooLarge {
+                obs_dim: 0,
+                state_dim: 10
+            })
+        );
+        assert_eq!(
+            Dims::new(73, 220),
+            Err(WireError::DimsTooLarge {
+                obs_dim: 73,
+                state_dim: 220
+            })
+        );
     }
 
     #[test]

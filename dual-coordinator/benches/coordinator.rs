@@ -1,7 +1,9 @@
 //! Loopback benchmark of the real `fairgne-dual-coordinator` binary.
 //!
 //! `cargo bench -p fairgne-dual-coordinator` (env `BENCH_SECS` = seconds per run, default 2;
-//! `BENCH_REPS` = repetitions, default 3). Prints, for 64 concurrent clients each on its
+//! `BENCH_REPS` = repetitions, default 3; `BENCH_BASELINE_BIN` = another build of the
+//! binary, e.g. an older revision's, measured the same way in the same command, each figure
+//! then followed by the ratio baseline / this build). Prints, for 64 concurrent clients each on its
 //! own connection: accepted episode reports per second and per-call p50/p99 latency with
 //! batches of 1 and of 32, durable (state dir, fsync per group commit), with a state that
 //! already holds 10 or 400 actors × 2000 out-of-order ids; then
@@ -53,8 +55,8 @@ impl Drop for Server {
     }
 }
 
-fn start(durable: bool, extra: &[&str]) -> Server {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_fairgne-dual-coordinator"));
+fn start(bin: &str, durable: bool, extra: &[&str]) -> Server {
+    let mut cmd = Command::new(bin);
     cmd.args(["--listen", "127.0.0.1:0", "--max-actors", "100000"])
         .args(extra)
         .env("RUST_LOG", "warn")
@@ -257,26 +259,43 @@ fn main() {
     println!(
         "fairgne-dual-coordinator loopback bench: {CLIENTS} clients, {secs} s per run, median of {reps}"
     );
+    let this = env!("CARGO_BIN_EXE_fairgne-dual-coordinator").to_string();
+    let baseline = std::env::var("BENCH_BASELINE_BIN").ok();
+    if let Some(b) = &baseline {
+        println!("baseline: {b} (each figure: this build, then baseline / this build)");
+    }
     // The state's size is what made per-report cost grow (issue #18, item 7): before the
     // measured runs, `actors` actor ids each report PREFILL_IDS odd ids (out of order, so
     // each keeps them individually in its dedup set).
     for actors in [10usize, 400] {
-        let server = start(true, &["--update-every", "8", "--eta", "0.0001"]);
-        rt.block_on(prefill(&server.url, actors));
         for batch in [1usize, 32] {
-            let runs: Vec<Run> = (0..reps)
-                .map(|r| rt.block_on(throughput(&server.url, batch, secs, r)))
-                .collect();
-            let rate = median(runs.iter().map(|r| r.per_sec).collect());
-            let p50 = median(runs.iter().map(|r| ms(r.p50)).collect());
-            let p99 = median(runs.iter().map(|r| ms(r.p99)).collect());
+            let measure = |bin: &str| -> (f64, f64, f64) {
+                let server = start(bin, true, &["--update-every", "8", "--eta", "0.0001"]);
+                rt.block_on(prefill(&server.url, actors));
+                let runs: Vec<Run> = (0..reps)
+                    .map(|r| rt.block_on(throughput(&server.url, batch, secs, r)))
+                    .collect();
+                (
+                    median(runs.iter().map(|r| r.per_sec).collect()),
+                    median(runs.iter().map(|r| ms(r.p50)).collect()),
+                    median(runs.iter().map(|r| ms(r.p99)).collect()),
+                )
+            };
+            let (rate, p50, p99) = measure(&this);
+            let vs = baseline.as_deref().map(measure).map_or(String::new(), |(r, a, b)| {
+                format!(
+                    "  | baseline {r:>8.0} episodes/s p50 {a:>7.3} ms p99 {b:>7.3} ms: p50 x{:.1} p99 x{:.1}",
+                    a / p50,
+                    b / p99
+                )
+            });
             println!(
-                "report  durable {actors:>3} actors x {PREFILL_IDS} out-of-order ids, batch {batch:>2}: {rate:>10.0} episodes/s  ({:>8.0} calls/s)  p50 {p50:>7.3} ms  p99 {p99:>7.3} ms",
+                "report  durable {actors:>3} actors x {PREFILL_IDS} out-of-order ids, batch {batch:>2}: {rate:>10.0} episodes/s  ({:>8.0} calls/s)  p50 {p50:>7.3} ms  p99 {p99:>7.3} ms{vs}",
                 rate / batch as f64
             );
         }
     }
-    let server = start(true, &["--update-every", "1", "--eta", "0.001"]);
+    let server = start(&this, true, &["--update-every", "1", "--eta", "0.001"]);
     let versions = 200;
     let (p50, p99, last50) = rt.block_on(fanout(&server.url, versions));
     println!(

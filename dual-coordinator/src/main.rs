@@ -752,7 +752,8 @@ mod tests {
         assert_eq!(e, "dual.tau must be in (0, 1], got 1.5");
         let e = parse(&["--max-batch", "0"]).unwrap_err().to_string();
         assert_eq!(e, "max_batch must be in [1, 1000000], got 0");
-        assert!(parse(&["--kp", "1"]).is_err());
+        let e = parse(&["--kp", "1"]).unwrap_err().to_string();
+        assert_eq!(e, "--kp/--ki/--kd/--ema need --rule pid");
         let e = parse(&["--rule", "pid", "--ema", "1"])
             .unwrap_err()
             .to_string();

@@ -741,7 +741,9 @@ mod tests {
         let last = b.len() - 2;
         b[last] ^= 1;
         assert!(format!("{:#}", decode(&b, path).unwrap_err()).contains("checksum"));
-        assert!(decode(b"", path).is_err());
-        assert!(decode(b"hello\n{}", path).is_err());
+        for junk in [&b""[..], b"hello\n{}"] {
+            let e = format!("{:#}", decode(junk, path).unwrap_err());
+            assert!(e.contains("/x/state.json"), "the error names the file: {e}");
+        }
     }
 }

@@ -4,6 +4,7 @@ use fairgne_core::rng::Rng;
 use fairgne_core::shutdown::Shutdown;
 use fairgne_hospital::Scenario;
 
+use crate::TrainError;
 use crate::checkpoint::{decode, encode};
 use crate::config::{QmixConfig, Shaping, TrainConfig};
 use crate::learner::Learner;
@@ -106,7 +107,11 @@ fn checkpoint_round_trip_is_bit_identical_and_resumes_the_same_run() {
     // A changed config is refused; a corrupted file is refused.
     let mut changed = t.cfg.clone();
     changed.qmix.lr = 0.01;
-    assert!(decode(&bytes, changed).is_err());
+    let e = decode(&bytes, changed).unwrap_err();
+    assert!(
+        matches!(&e, TrainError::Checkpoint(m) if m.contains("the config differs")),
+        "{e}"
+    );
     let mut corrupt = bytes.clone();
     let mid = corrupt.len() / 2;
     corrupt[mid] ^= 1;
@@ -140,7 +145,11 @@ fn an_interrupted_run_resumed_from_its_folder_matches_an_uninterrupted_one() {
     let first = run_in_process(cfg.clone(), &opts(&part_dir, false, Some(4))).unwrap();
     assert_eq!(first.len(), 4);
     // Starting again in a used folder without --resume is refused.
-    assert!(run_in_process(cfg.clone(), &opts(&part_dir, false, None)).is_err());
+    let e = run_in_process(cfg.clone(), &opts(&part_dir, false, None)).unwrap_err();
+    assert!(
+        matches!(&e, TrainError::RunDirInUse(d) if *d == part_dir),
+        "{e}"
+    );
     run_in_process(cfg.clone(), &opts(&part_dir, true, None)).unwrap();
     let read = |d: &std::path::Path| -> Vec<EvalMetrics> {
         std::fs::read_to_string(d.join("metrics.jsonl"))
