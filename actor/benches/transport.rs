@@ -37,13 +37,13 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result, bail};
-use fairgne_core::shm::{self, ShmConfig, TransitionPublisher, TransitionSubscriber};
 use fairgne_core::shutdown::Shutdown;
-use fairgne_core::wire::{Dims, MAX_OBS, N_ACTIONS, N_AGENTS, Transition};
 use fairgne_hospital::{Hospital, Scenario};
 use fairgne_proto::v1::transition_bench_client::TransitionBenchClient;
 use fairgne_proto::v1::transition_bench_server::{TransitionBench, TransitionBenchServer};
 use fairgne_proto::v1::{StreamSummary, TransitionBatch, TransitionMsg};
+use fairgne_transport::shm::{self, ShmConfig, TransitionPublisher, TransitionSubscriber};
+use fairgne_transport::wire::{Dims, MAX_OBS, N_ACTIONS, N_AGENTS, Transition};
 
 fn now_ns() -> u64 {
     SystemTime::now()
@@ -85,10 +85,10 @@ fn sample_messages() -> Vec<Transition> {
         m.jfi = o.jfi;
         m.gini = o.gini;
         m.workloads = o.workloads;
-        m.set_flag(fairgne_core::wire::flags::ACTIVE, o.active());
-        m.set_flag(fairgne_core::wire::flags::TERMINATED, o.terminated);
-        m.set_flag(fairgne_core::wire::flags::TRUNCATED, o.truncated);
-        m.set_flag(fairgne_core::wire::flags::SUCCESS, o.success);
+        m.set_flag(fairgne_transport::wire::flags::ACTIVE, o.active());
+        m.set_flag(fairgne_transport::wire::flags::TERMINATED, o.terminated);
+        m.set_flag(fairgne_transport::wire::flags::TRUNCATED, o.truncated);
+        m.set_flag(fairgne_transport::wire::flags::SUCCESS, o.success);
         out.push(m);
         if o.done() {
             env.reset();

@@ -19,9 +19,9 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context as _, bail};
 use clap::Parser;
-use fairgne_core::shm::{self, ShmConfig};
 use fairgne_core::shutdown::{SecondSignal, Shutdown};
 use fairgne_service::log::LogFormat;
+use fairgne_transport::shm::{self, ShmConfig};
 
 use crate::config::ActorConfig;
 use crate::coordinator::{Endpoint, ReportOptions, ReportQueue};

@@ -20,12 +20,12 @@ use anyhow::Context as _;
 use fairgne_core::dual::{ConstraintAccumulator, EpisodeSummary};
 use fairgne_core::qnet::{AgentLayout, StepScratch, agent_step, epsilon_greedy, write_input};
 use fairgne_core::rng::Rng;
-use fairgne_core::shm::{
+use fairgne_core::shutdown::Shutdown;
+use fairgne_hospital::{Hospital, Scenario, StepOutcome};
+use fairgne_transport::shm::{
     self, PolicySubscriber, ReceivedPolicy, ShmConfig, ShmError, TransitionPublisher,
 };
-use fairgne_core::shutdown::Shutdown;
-use fairgne_core::wire::{Dims, N_ACTIONS, N_AGENTS, PolicyHeader, Transition, flags};
-use fairgne_hospital::{Hospital, Scenario, StepOutcome};
+use fairgne_transport::wire::{Dims, N_ACTIONS, N_AGENTS, PolicyHeader, Transition, flags};
 
 use crate::coordinator::{LambdaState, ReportQueue};
 
@@ -548,10 +548,10 @@ fn handshake(publisher: &TransitionPublisher, dims: Dims) -> anyhow::Result<bool
 #[cfg(test)]
 mod tests {
     use super::*;
-    use fairgne_core::wire::{self, agent_layout_hash};
     use fairgne_learner::config::QmixConfig;
     use fairgne_learner::learner::Learner;
     use fairgne_learner::trainer::Actor as InProcessActor;
+    use fairgne_transport::wire::{self, agent_layout_hash};
 
     fn policy(scenario: &Scenario, t_env: u64) -> Policy {
         let learner = Learner::new(&QmixConfig::default(), scenario, &mut Rng::derive(5, 0));

@@ -9,13 +9,13 @@ use std::time::{Duration, Instant};
 
 use fairgne_core::dual::ConstraintAccumulator;
 use fairgne_core::rng::Rng;
-use fairgne_core::shm::{self, PolicyPublisher, ShmConfig, TransitionSubscriber};
 use fairgne_core::shutdown::Shutdown;
-use fairgne_core::wire::{Dims, PolicyHeader, Transition};
 use fairgne_hospital::Scenario;
 use fairgne_learner::config::QmixConfig;
 use fairgne_learner::learner::Learner;
 use fairgne_proto::v1 as pb;
+use fairgne_transport::shm::{self, PolicyPublisher, ShmConfig, TransitionSubscriber};
+use fairgne_transport::wire::{Dims, PolicyHeader, Transition};
 use pb::dual_coordinator_server::{DualCoordinator, DualCoordinatorServer};
 use tonic::{Request, Response, Status};
 

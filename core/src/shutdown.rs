@@ -12,7 +12,7 @@
 //!   it to its children and decides itself).
 //!
 //! A binary that also uses iceoryx2 installs through
-//! `fairgne_core::shm::install_shutdown`, which lets iceoryx2 claim the signals first (see
+//! `fairgne_transport::shm::install_shutdown`, which lets iceoryx2 claim the signals first (see
 //! `shm`'s module docs): handlers registered after it chain to it, so both see every signal.
 
 use std::future::Future;

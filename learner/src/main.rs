@@ -15,10 +15,10 @@ use std::time::Duration;
 
 use anyhow::{Context as _, bail};
 use clap::Parser;
-use fairgne_core::shm::{self, ShmConfig};
 use fairgne_core::shutdown::{SecondSignal, Shutdown};
 use fairgne_learner::config::{TrainConfig, builtin};
 use fairgne_service::log::LogFormat;
+use fairgne_transport::shm::{self, ShmConfig};
 
 use service::coord::Endpoint;
 
@@ -162,7 +162,7 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
 }
 
 fn main() -> ExitCode {
-    // First thing (see fairgne_core::shm): a second signal exits without the checkpoint.
+    // First thing (see fairgne_transport::shm): a second signal exits without the checkpoint.
     let stop = Shutdown::new();
     if let Err(e) = shm::install_shutdown(&stop, SecondSignal::ExitNow) {
         eprintln!("fairgne-learner: error: {e}");

@@ -21,11 +21,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, bail};
 use fairgne_core::dual::{ConstraintAccumulator, DualController, DualState};
-use fairgne_core::shm::{
-    self, PolicyPublisher, ShmConfig, TransitionSubscriber, parse_actor_node_name,
-};
 use fairgne_core::shutdown::Shutdown;
-use fairgne_core::wire::{Dims, PolicyHeader, Transition};
 use fairgne_learner::checkpoint::{encode, write_atomic};
 use fairgne_learner::config::TrainConfig;
 use fairgne_learner::run::{
@@ -33,6 +29,10 @@ use fairgne_learner::run::{
 };
 use fairgne_learner::tensorboard::{EventWriter, TB_DIR};
 use fairgne_learner::trainer::{EvalMetrics, Trainer};
+use fairgne_transport::shm::{
+    self, PolicyPublisher, ShmConfig, TransitionSubscriber, parse_actor_node_name,
+};
+use fairgne_transport::wire::{Dims, PolicyHeader, Transition};
 
 use assemble::{Assembler, Completed, Discarded};
 use coord::{Endpoint, LambdaView, Reporter, WatchShared};

@@ -8,8 +8,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use fairgne_core::qnet::{AgentDims, AgentLayout};
-use fairgne_core::shm::{PolicyPublisher, PolicySubscriber, ShmConfig, create_node};
-use fairgne_core::wire::PolicyHeader;
+use fairgne_transport::shm::{PolicyPublisher, PolicySubscriber, ShmConfig, create_node};
+use fairgne_transport::wire::PolicyHeader;
 
 fn percentile(xs: &mut [f64], p: f64) -> f64 {
     xs.sort_by(|a, b| a.partial_cmp(b).unwrap());

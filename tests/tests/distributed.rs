@@ -655,11 +655,11 @@ fn lockstep_with_one_actor_reproduces_the_in_process_metrics() {
 /// fragments of episodes that never started, and episodes that start and never end.
 fn garbage_publisher(
     prefix: String,
-    dims: fairgne_core::wire::Dims,
+    dims: fairgne_transport::wire::Dims,
     stop: fairgne_core::shutdown::Shutdown,
 ) -> std::thread::JoinHandle<u64> {
-    use fairgne_core::shm::{self, ShmConfig, TransitionPublisher, create_node};
-    use fairgne_core::wire::{Dims, Transition, flags};
+    use fairgne_transport::shm::{self, ShmConfig, TransitionPublisher, create_node};
+    use fairgne_transport::wire::{Dims, Transition, flags};
     std::thread::spawn(move || {
         let node = create_node("fairgne-test-garbage").unwrap();
         let cfg = ShmConfig {
@@ -758,7 +758,8 @@ fn a_garbage_publisher_does_not_disturb_a_lockstep_run() {
         &["--lockstep", "--seed", "11", "--episode-timeout-ms", "500"],
     );
     let scenario = fairgne_hospital::Scenario::default();
-    let dims = fairgne_core::wire::Dims::new(scenario.obs_dim(), scenario.state_dim()).unwrap();
+    let dims =
+        fairgne_transport::wire::Dims::new(scenario.obs_dim(), scenario.state_dim()).unwrap();
     let stop = fairgne_core::shutdown::Shutdown::new();
     let garbage = garbage_publisher(prefix.clone(), dims, stop.clone());
     std::thread::sleep(Duration::from_millis(300));

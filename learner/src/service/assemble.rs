@@ -10,9 +10,9 @@
 use std::collections::{HashMap, HashSet};
 use std::time::{Duration, Instant};
 
-use fairgne_core::wire::{N_ACTIONS, N_AGENTS, Transition};
 use fairgne_learner::replay::Episode;
 use fairgne_learner::trainer::Played;
+use fairgne_transport::wire::{N_ACTIONS, N_AGENTS, Transition};
 
 /// Why a partial episode was thrown away.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -313,7 +313,7 @@ fn orphan(key: (u32, u64), messages: u32) -> Discarded {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use fairgne_core::wire::{Dims, flags};
+    use fairgne_transport::wire::{Dims, flags};
 
     const DIMS: Dims = Dims {
         obs_dim: 2,

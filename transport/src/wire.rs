@@ -38,7 +38,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-use crate::qnet::{AgentDims, AgentLayout};
+use fairgne_core::qnet::{AgentDims, AgentLayout};
 
 pub use fairgne_hospital::{N_ACTIONS, N_AGENTS};
 
@@ -865,7 +865,7 @@ mod tests {
     #[test]
     fn fast_path_agrees_with_the_field_by_field_checks() {
         const SIZE: usize = std::mem::size_of::<Transition>();
-        let mut rng = crate::rng::Rng::seed_from_u64(11);
+        let mut rng = fairgne_core::rng::Rng::seed_from_u64(11);
         let (mut refused, mut accepted) = (0, 0);
         for case in 0..20_000 {
             let mut m = step();

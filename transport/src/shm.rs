@@ -51,7 +51,7 @@
 //! lost. [`claim_signals_first`] makes iceoryx2 install its handlers at a known moment; tokio
 //! (signal-hook) registered afterwards chains to them, so both see every signal. Nodes are
 //! then created with [`SignalHandlingMode::Disabled`]: the binary owns shutdown through a
-//! [`Shutdown`](crate::shutdown::Shutdown), which also ends a `send()` blocked on a full buffer.
+//! [`Shutdown`](fairgne_core::shutdown::Shutdown), which also ends a `send()` blocked on a full buffer.
 //!
 //! # Dead peers
 //!
@@ -76,12 +76,12 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use serde::{Deserialize, Serialize};
 
-use crate::qnet::AgentLayout;
-use crate::shutdown::{SecondSignal, Shutdown};
 use crate::wire::{
     Dims, HELLO_ACCEPTED, HELLO_DIMS_MISMATCH, HelloReply, HelloRequest, PolicyHeader, Transition,
     WireError, validate_policy,
 };
+use fairgne_core::qnet::AgentLayout;
+use fairgne_core::shutdown::{SecondSignal, Shutdown};
 
 /// The iceoryx2 service flavour: inter-process, ports not `Send` (each lives on the thread
 /// that created it).

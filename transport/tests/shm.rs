@@ -10,12 +10,12 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use fairgne_core::qnet::{AgentDims, AgentLayout};
-use fairgne_core::shm::{
+use fairgne_core::shutdown::Shutdown;
+use fairgne_transport::shm::{
     self, PolicyPublisher, PolicySubscriber, ShmConfig, ShmError, TransitionPublisher,
     TransitionSubscriber,
 };
-use fairgne_core::shutdown::Shutdown;
-use fairgne_core::wire::{Dims, PolicyHeader, Transition, WireError, flags};
+use fairgne_transport::wire::{Dims, PolicyHeader, Transition, WireError, flags};
 use iceoryx2::prelude::*;
 
 const DIMS: Dims = Dims {
