@@ -1,13 +1,14 @@
 //! What the actor needs of the run's config: the scenario, the seed and the γ the episode
 //! summaries are discounted with before the coordinator has said otherwise.
 //!
-//! The actor reads the same resolved `config.toml` every service of a run gets, but only
-//! its `[scenario]` table (checked strictly: unknown keys are refused), `run.seed` and
-//! `dual.gamma`; the other sections belong to the learner, which checks them.
+//! The actor reads the same resolved `config.toml` every service of a run gets, through the
+//! one schema (`fairgne_config::TrainConfig`: every key checked, every range named), and
+//! keeps its share: `[scenario]`, `run.seed`, `dual.gamma`.
 
 use std::path::Path;
 
 use anyhow::{Context, bail};
+use fairgne_config::TrainConfig;
 use fairgne_hospital::Scenario;
 
 /// The actor's share of the run config.
@@ -21,68 +22,40 @@ pub struct ActorConfig {
 
 impl Default for ActorConfig {
     fn default() -> Self {
+        Self::from(&TrainConfig::default())
+    }
+}
+
+impl From<&TrainConfig> for ActorConfig {
+    fn from(c: &TrainConfig) -> Self {
         Self {
-            scenario: Scenario::default(),
-            seed: 1,
-            gamma: 0.99,
+            scenario: c.scenario,
+            seed: c.run.seed,
+            gamma: c.dual.gamma,
         }
     }
 }
 
-fn read(path: &Path) -> anyhow::Result<toml::Table> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    text.parse::<toml::Table>()
-        .with_context(|| format!("{} is not valid TOML", path.display()))
-}
-
-fn scenario_from(value: toml::Value, path: &Path) -> anyhow::Result<Scenario> {
-    let scenario: Scenario = value
-        .try_into()
-        .with_context(|| format!("{}: [scenario]", path.display()))?;
-    scenario
-        .validate()
-        .with_context(|| format!("{}: [scenario]", path.display()))?;
-    Ok(scenario)
+fn read(path: &Path) -> anyhow::Result<String> {
+    std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))
 }
 
 impl ActorConfig {
-    /// `config`: a training config (its `[scenario]`, `run.seed`, `dual.gamma`);
-    /// `scenario`: a scenario file — a bare scenario table or one with a `[scenario]`
-    /// section — that replaces the config's scenario.
+    /// `config`: a training config; `scenario`: a scenario file — a bare scenario table or
+    /// one with a `[scenario]` section — that replaces the config's scenario.
     pub fn load(config: Option<&Path>, scenario: Option<&Path>) -> anyhow::Result<Self> {
-        let mut out = Self::default();
-        if let Some(path) = config {
-            let mut table = read(path)?;
-            if let Some(s) = table.remove("scenario") {
-                out.scenario = scenario_from(s, path)?;
+        let mut out = match config {
+            Some(path) => {
+                let cfg = TrainConfig::from_toml(&read(path)?)
+                    .with_context(|| format!("{}", path.display()))?;
+                Self::from(&cfg)
             }
-            if let Some(seed) = table.get("run").and_then(|r| r.get("seed")) {
-                let Some(seed) = seed.as_integer().filter(|s| *s >= 0) else {
-                    bail!(
-                        "{}: run.seed must be an integer in 0..={}, got {seed}",
-                        path.display(),
-                        i64::MAX
-                    );
-                };
-                out.seed = seed as u64;
-            }
-            if let Some(gamma) = table.get("dual").and_then(|d| d.get("gamma")) {
-                let Some(gamma) = gamma
-                    .as_float()
-                    .or_else(|| gamma.as_integer().map(|i| i as f64))
-                    .filter(|g| *g > 0.0 && *g <= 1.0)
-                else {
-                    bail!(
-                        "{}: dual.gamma must be in (0, 1], got {gamma}",
-                        path.display()
-                    );
-                };
-                out.gamma = gamma;
-            }
-        }
+            None => Self::default(),
+        };
         if let Some(path) = scenario {
-            let mut table = read(path)?;
+            let mut table = read(path)?
+                .parse::<toml::Table>()
+                .with_context(|| format!("{} is not valid TOML", path.display()))?;
             let value = match table.remove("scenario") {
                 Some(s) if table.is_empty() => s,
                 Some(_) => bail!(
@@ -92,7 +65,12 @@ impl ActorConfig {
                 ),
                 None => toml::Value::Table(table),
             };
-            out.scenario = scenario_from(value, path)?;
+            let sc: Scenario = value
+                .try_into()
+                .with_context(|| format!("{}: [scenario]", path.display()))?;
+            sc.validate()
+                .with_context(|| format!("{}: [scenario]", path.display()))?;
+            out.scenario = sc;
         }
         Ok(out)
     }
@@ -115,7 +93,7 @@ mod tests {
         let p = file(
             "train.toml",
             "[scenario]\nextras = false\nepisode_limit = 30\n[run]\nseed = 42\nt_max = 5\n\
-             [dual]\ngamma = 0.9\ntau = 0.5\n[qmix]\nanything = 1\n",
+             [dual]\ngamma = 0.9\ntau = 0.5\n[qmix]\nbatch_size = 8\n",
         );
         let c = ActorConfig::load(Some(&p), None).unwrap();
         assert_eq!(c.seed, 42);
@@ -164,6 +142,14 @@ mod tests {
             err.contains("dual.gamma must be in (0, 1], got 1.5"),
             "{err}"
         );
+        // The whole config is the one schema's: a learner key the actor does not use is
+        // still checked (it was passed over when the actor parsed its share by hand).
+        let learner_key = file("q.toml", "[qmix]\nanything = 1\n");
+        let err = format!(
+            "{:#}",
+            ActorConfig::load(Some(&learner_key), None).unwrap_err()
+        );
+        assert!(err.contains("anything"), "{err}");
         let missing = std::path::Path::new("/nonexistent/fairgne.toml");
         let err = format!("{:#}", ActorConfig::load(Some(missing), None).unwrap_err());
         assert!(err.contains("reading /nonexistent/fairgne.toml"), "{err}");

@@ -548,7 +548,7 @@ fn handshake(publisher: &TransitionPublisher, dims: Dims) -> anyhow::Result<bool
 #[cfg(test)]
 mod tests {
     use super::*;
-    use fairgne_learner::config::QmixConfig;
+    use fairgne_config::QmixConfig;
     use fairgne_learner::learner::Learner;
     use fairgne_learner::trainer::Actor as InProcessActor;
     use fairgne_transport::wire::{self, agent_layout_hash};

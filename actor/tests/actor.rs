@@ -7,11 +7,11 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use fairgne_config::QmixConfig;
 use fairgne_core::dual::ConstraintAccumulator;
 use fairgne_core::rng::Rng;
 use fairgne_core::shutdown::Shutdown;
 use fairgne_hospital::Scenario;
-use fairgne_learner::config::QmixConfig;
 use fairgne_learner::learner::Learner;
 use fairgne_proto::v1 as pb;
 use fairgne_transport::shm::{self, PolicyPublisher, ShmConfig, TransitionSubscriber};

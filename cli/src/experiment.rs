@@ -15,8 +15,8 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, bail};
+use fairgne_config::{TrainConfig, builtin};
 use fairgne_core::shutdown::{SecondSignal, Shutdown, signal_name};
-use fairgne_learner::config::{TrainConfig, builtin};
 use fairgne_learner::run::{CHECKPOINT, METRICS};
 use fairgne_learner::trainer::EvalMetrics;
 use serde::{Deserialize, Serialize};

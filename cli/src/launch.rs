@@ -16,8 +16,8 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, bail};
+use fairgne_config::TrainConfig;
 use fairgne_core::shutdown::{SecondSignal, Shutdown, signal_name};
-use fairgne_learner::config::TrainConfig;
 use fairgne_learner::run::{CHECKPOINT, METRICS};
 
 pub const COORDINATOR_BIN: &str = "fairgne-dual-coordinator";

@@ -9,8 +9,8 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, bail};
+use fairgne_config::{Shaping, TrainConfig};
 use fairgne_hospital::N_AGENTS;
-use fairgne_learner::config::{Shaping, TrainConfig};
 use fairgne_learner::run::METRICS;
 use fairgne_learner::trainer::EvalMetrics;
 

@@ -5,8 +5,8 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
+use fairgne_config::{TrainConfig, builtin};
 use fairgne_core::shutdown::{SecondSignal, Shutdown, signal_name};
-use fairgne_learner::config::{TrainConfig, builtin};
 use fairgne_learner::run::{RunOptions, read_run_config, run_in_process};
 
 #[derive(Debug, clap::Args)]

@@ -9,10 +9,10 @@
 
 use std::time::Instant;
 
+use fairgne_config::QmixConfig;
 use fairgne_core::qnet::{StepScratch, agent_step, epsilon_greedy};
 use fairgne_core::rng::Rng;
 use fairgne_hospital::{Hospital, N_ACTIONS, N_AGENTS, Scenario};
-use fairgne_learner::config::QmixConfig;
 use fairgne_learner::learner::Learner;
 use fairgne_learner::qmix::Batch;
 use fairgne_learner::replay::{Episode, EpisodeRecorder, Shaper, assemble};

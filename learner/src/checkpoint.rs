@@ -17,10 +17,10 @@ use fairgne_hospital::N_AGENTS;
 use serde::{Deserialize, Serialize};
 
 use crate::TrainError;
-use crate::config::TrainConfig;
 use crate::learner::Learner;
 use crate::replay::{Episode, ReplayBuffer};
 use crate::trainer::{Progress, Trainer, Window};
+use fairgne_config::TrainConfig;
 
 const MAGIC: &[u8; 8] = b"FGNECKPT";
 const FORMAT: u32 = 1;

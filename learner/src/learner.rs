@@ -5,8 +5,8 @@ use fairgne_core::rng::Rng;
 use fairgne_hospital::{N_ACTIONS, N_AGENTS, Scenario};
 
 use crate::adam::{Adam, clip_grad_norm};
-use crate::config::QmixConfig;
 use crate::qmix::{Batch, LossConfig, LossStats, QmixLayout, Workspace, loss_and_grad};
+use fairgne_config::QmixConfig;
 
 /// Whether the input layers (fc1, the fused hypernetwork layer) go through the
 /// sparse path. Measured on the 2-core machine with training paused: dense

@@ -4,7 +4,6 @@
 
 pub mod adam;
 pub mod checkpoint;
-pub mod config;
 pub mod learner;
 pub mod qmix;
 pub mod replay;
@@ -27,7 +26,7 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
     #[error(transparent)]
-    Config(#[from] config::ConfigError),
+    Config(#[from] fairgne_config::ConfigError),
     #[error("dual controller: {0}")]
     Dual(fairgne_core::dual::DualError),
     #[error("simulator: {0}")]

@@ -15,8 +15,8 @@ use std::time::Duration;
 
 use anyhow::{Context as _, bail};
 use clap::Parser;
+use fairgne_config::{TrainConfig, builtin};
 use fairgne_core::shutdown::{SecondSignal, Shutdown};
-use fairgne_learner::config::{TrainConfig, builtin};
 use fairgne_service::log::LogFormat;
 use fairgne_transport::shm::{self, ShmConfig};
 

@@ -10,9 +10,9 @@ use fairgne_core::shutdown::Shutdown;
 
 use crate::TrainError;
 use crate::checkpoint::{decode, encode, write_atomic};
-use crate::config::TrainConfig;
 use crate::tensorboard::{EventWriter, TB_DIR};
 use crate::trainer::{EvalMetrics, Trainer};
+use fairgne_config::TrainConfig;
 
 #[derive(Debug, Clone)]
 pub struct RunOptions {

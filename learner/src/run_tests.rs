@@ -6,12 +6,12 @@ use fairgne_hospital::Scenario;
 
 use crate::TrainError;
 use crate::checkpoint::{decode, encode};
-use crate::config::{QmixConfig, Shaping, TrainConfig};
 use crate::learner::Learner;
 use crate::qmix::Batch;
 use crate::replay::{Episode, EpisodeRecorder, Shaper, assemble};
 use crate::run::{RunOptions, run_in_process};
 use crate::trainer::{Actor, EvalMetrics, Trainer};
+use fairgne_config::{QmixConfig, Shaping, TrainConfig};
 
 fn tiny(t_max: u64) -> TrainConfig {
     let mut cfg = TrainConfig::default();

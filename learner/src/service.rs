@@ -20,10 +20,10 @@ use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, bail};
+use fairgne_config::TrainConfig;
 use fairgne_core::dual::{ConstraintAccumulator, DualController, DualState};
 use fairgne_core::shutdown::Shutdown;
 use fairgne_learner::checkpoint::{encode, write_atomic};
-use fairgne_learner::config::TrainConfig;
 use fairgne_learner::run::{
     CHECKPOINT, CONFIG, METRICS, check_run_dir, read_run_config, resume_trainer,
 };

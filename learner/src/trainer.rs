@@ -14,10 +14,10 @@ use fairgne_core::shutdown::Shutdown;
 use fairgne_hospital::{Hospital, N_ACTIONS, N_AGENTS};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Shaping, TrainConfig};
 use crate::learner::Learner;
 use crate::qmix::Batch;
 use crate::replay::{EpisodeRecorder, ReplayBuffer, Shaper, assemble};
+use fairgne_config::{Shaping, TrainConfig};
 
 /// The outcome of one played episode.
 #[derive(Debug, Clone, Copy, PartialEq)]

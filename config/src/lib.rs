@@ -11,8 +11,12 @@ use serde::{Deserialize, Serialize};
 /// would print it twice).
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("invalid TOML: {0}")]
-    Parse(toml::de::Error),
+    #[error("invalid TOML{}: {error}", at_location(.at))]
+    Parse {
+        /// Where: `section.key`, or `[section]`.
+        at: Option<String>,
+        error: toml::de::Error,
+    },
     #[error("`{key}` must be in {range}, got {value}")]
     OutOfRange {
         key: String,
@@ -21,15 +25,44 @@ pub enum ConfigError {
     },
     #[error("[scenario]: {0}")]
     Scenario(HospitalError),
-    #[error("[dual]: {0}")]
+    #[error("dual.{0}")]
     Dual(DualError),
     #[error("unknown built-in config `{name}`; built-in configs: {known}")]
     UnknownBuiltin { name: String, known: String },
 }
 
+fn at_location(at: &Option<String>) -> String {
+    at.as_deref().map_or(String::new(), |a| format!(" at {a}"))
+}
+
 impl From<toml::de::Error> for ConfigError {
-    fn from(e: toml::de::Error) -> Self {
-        ConfigError::Parse(e)
+    fn from(error: toml::de::Error) -> Self {
+        ConfigError::Parse { at: None, error }
+    }
+}
+
+/// Where byte `at` of `text` is, as `section.key` (the key of the `key = value` line it is
+/// on, under the last `[section]` header above it), or the section alone.
+fn location(text: &str, at: usize) -> Option<String> {
+    let at = at.min(text.len());
+    let line_start = text[..at].rfind('\n').map_or(0, |i| i + 1);
+    let line = text[line_start..].lines().next().unwrap_or_default();
+    let key = line
+        .split_once('=')
+        .map(|(k, _)| k.trim().trim_matches('"'))
+        .filter(|k| !k.is_empty() && !k.starts_with('['));
+    let section = text[..line_start]
+        .lines()
+        .filter_map(|l| {
+            let l = l.trim();
+            (l.starts_with('[') && !l.starts_with("[[")).then(|| l.trim_matches(['[', ']', ' ']))
+        })
+        .next_back();
+    match (section, key) {
+        (Some(s), Some(k)) => Some(format!("{s}.{k} (in [{s}])")),
+        (Some(s), None) => Some(format!("[{s}]")),
+        (None, Some(k)) => Some(k.to_string()),
+        (None, None) => None,
     }
 }
 
@@ -320,7 +353,10 @@ fn check(
 impl TrainConfig {
     /// Parses and validates a TOML document.
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
-        let cfg: TrainConfig = toml::from_str(text)?;
+        let cfg: TrainConfig = toml::from_str(text).map_err(|error| ConfigError::Parse {
+            at: error.span().and_then(|r| location(text, r.start)),
+            error,
+        })?;
         cfg.validate()?;
         Ok(cfg)
     }
