@@ -41,6 +41,19 @@ fn run_all(t: &mut Trainer) -> Vec<EvalMetrics> {
     out
 }
 
+/// A run folder's evaluations without their timing fields (equal across machines).
+fn read_metrics(dir: &std::path::Path) -> Vec<EvalMetrics> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<EvalMetrics>(l)
+                .unwrap()
+                .without_timing()
+        })
+        .collect()
+}
+
 fn temp_dir(name: &str) -> std::path::PathBuf {
     let d = std::env::temp_dir().join(format!("fairgne-learner-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -151,19 +164,8 @@ fn an_interrupted_run_resumed_from_its_folder_matches_an_uninterrupted_one() {
         "{e}"
     );
     run_in_process(cfg.clone(), &opts(&part_dir, true, None)).unwrap();
-    let read = |d: &std::path::Path| -> Vec<EvalMetrics> {
-        std::fs::read_to_string(d.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .map(|l| {
-                serde_json::from_str::<EvalMetrics>(l)
-                    .unwrap()
-                    .without_timing()
-            })
-            .collect()
-    };
-    let resumed = read(&part_dir);
-    assert_eq!(resumed, read(&full_dir));
+    let resumed = read_metrics(&part_dir);
+    assert_eq!(resumed, read_metrics(&full_dir));
     assert_eq!(resumed.len(), full.len());
     let _ = std::fs::remove_dir_all(&full_dir);
     let _ = std::fs::remove_dir_all(&part_dir);
@@ -181,17 +183,6 @@ fn a_run_stopped_between_evaluations_checkpoints_and_resumes_exactly() {
         progress: false,
         stop_after_evals: None,
         stop: stop.clone(),
-    };
-    let read = |d: &std::path::Path| -> Vec<EvalMetrics> {
-        std::fs::read_to_string(d.join("metrics.jsonl"))
-            .unwrap_or_default()
-            .lines()
-            .map(|l| {
-                serde_json::from_str::<EvalMetrics>(l)
-                    .unwrap()
-                    .without_timing()
-            })
-            .collect()
     };
     let mut cfg = tiny(2000);
     // No checkpoint at any evaluation before the end: only the stop's can resume it.
@@ -212,7 +203,7 @@ fn a_run_stopped_between_evaluations_checkpoints_and_resumes_exactly() {
     };
     run_in_process(cfg.clone(), &opts(&part_dir, false, &stop)).unwrap();
     watcher.join().unwrap();
-    let (first, full) = (read(&part_dir), read(&full_dir));
+    let (first, full) = (read_metrics(&part_dir), read_metrics(&full_dir));
     assert!(
         first.len() < full.len(),
         "stopped before the end: {} of {}",
@@ -224,7 +215,7 @@ fn a_run_stopped_between_evaluations_checkpoints_and_resumes_exactly() {
         "the stop wrote a checkpoint"
     );
     run_in_process(cfg, &opts(&part_dir, true, &Shutdown::new())).unwrap();
-    assert_eq!(read(&part_dir), full);
+    assert_eq!(read_metrics(&part_dir), full);
     let _ = std::fs::remove_dir_all(&full_dir);
     let _ = std::fs::remove_dir_all(&part_dir);
 }
