@@ -316,6 +316,10 @@ fn spawn(job: &Job, mode: Mode, threads: Option<usize>) -> anyhow::Result<Child>
     cmd.stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::from(log));
+    // A process group of its own: a Ctrl-C at the terminal reaches the grid only, which
+    // sends each run one SIGTERM (a run that got the Ctrl-C too would take the SIGTERM as a
+    // second signal and exit without its checkpoint).
+    std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
     crate::launch::die_with_parent(&mut cmd);
     cmd.spawn()
         .with_context(|| format!("starting the run {}", job.dir.display()))
