@@ -67,6 +67,30 @@ impl Policy {
         self.header.policy_version
     }
 
+    /// One round's joint action: the seam where an algorithm's acting plugs in (see
+    /// ARCHITECTURE.md, "Seams"). QMIX: the agent network's forward pass over the agents'
+    /// inputs `x` (its GRU state `h` carried from round to round), then ε-greedy over each
+    /// agent's available actions. A policy-gradient backbone would sample its categorical
+    /// policy here instead (and hand back the log-probabilities a transition must carry).
+    pub fn act(
+        &self,
+        x: &[f32],
+        h: &mut [f32],
+        q: &mut [f32],
+        scratch: &mut StepScratch<f32>,
+        avail: impl Fn(usize) -> [bool; N_ACTIONS],
+        epsilon: f64,
+        rng: &mut Rng,
+    ) -> [usize; N_AGENTS] {
+        agent_step(&self.layout, &self.params, x, h, q, scratch);
+        let mut actions = [0usize; N_AGENTS];
+        for (a, act) in actions.iter_mut().enumerate() {
+            let q = &q[a * N_ACTIONS..(a + 1) * N_ACTIONS];
+            *act = epsilon_greedy(q, &avail(a), epsilon, rng);
+        }
+        actions
+    }
+
     /// ε for an episode starting when this actor has taken `steps` env steps.
     pub fn epsilon(&self, steps: u64) -> f64 {
         let t_env = self.header.t_env + steps.saturating_sub(self.steps_at_arrival);
@@ -204,24 +228,16 @@ impl EnvRunner {
                 &mut self.x[a * inp..(a + 1) * inp],
             );
         }
-        agent_step(
-            &policy.layout,
-            &policy.params,
+        let env = &self.env;
+        let actions = policy.act(
             &self.x,
             &mut self.h,
             &mut self.q,
             &mut self.scratch,
+            |a| env.avail_actions(a),
+            ep.epsilon,
+            &mut self.rng,
         );
-        let mut actions = [0usize; N_AGENTS];
-        for (a, act) in actions.iter_mut().enumerate() {
-            let avail = self.env.avail_actions(a);
-            *act = epsilon_greedy(
-                &self.q[a * N_ACTIONS..(a + 1) * N_ACTIONS],
-                &avail,
-                ep.epsilon,
-                &mut self.rng,
-            );
-        }
         let out = self
             .env
             .step(actions)

@@ -430,6 +430,9 @@ impl Trainer {
 
     /// Stores the episode, then does the one update per collected episode once a batch
     /// can be drawn (shaping with the current λ at sample time). Returns whether it updated.
+    /// The seam where an algorithm's learning plugs in (ARCHITECTURE.md, "Seams"): QMIX's
+    /// replay → batch → `Learner::update`; an on-policy learner would take the episode as
+    /// it arrives instead.
     fn store_and_update(&mut self, ep: crate::replay::Episode) -> bool {
         self.buffer.push(ep);
         let bs = self.cfg.qmix.batch_size;
