@@ -361,41 +361,58 @@ impl System {
         stop: Option<&Shutdown>,
     ) -> Vec<(String, Option<ExitStatus>)> {
         let insisted = || stop.is_some_and(|s| s.signals() >= 2);
-        let mut forwarded_again = false;
         let order = |r: Role| match r {
             Role::Actor(_) => 0,
             Role::Learner => 1,
             Role::Coordinator => 2,
         };
         self.services.sort_by_key(|s| order(s.role));
+        // Signals sent to each service: a second one means "exit now".
+        let mut sent = vec![0u8; self.services.len()];
+        let mut exit_now = false;
         let mut out = Vec::new();
         for phase in 0..3 {
             let deadline = Instant::now() + grace;
-            for s in self.services.iter_mut().filter(|s| order(s.role) == phase) {
-                if let Ok(None) = s.child.try_wait() {
-                    send_signal(&s.child, sig);
+            let idx: Vec<usize> = (0..self.services.len())
+                .filter(|&i| order(self.services[i].role) == phase)
+                .collect();
+            // After a second signal a service gets two: the first at that moment, the second
+            // here (two sent back to back could merge into one pending signal).
+            let want = if exit_now { 2 } else { 1 };
+            for &i in &idx {
+                if sent[i] < want && matches!(self.services[i].child.try_wait(), Ok(None)) {
+                    send_signal(&self.services[i].child, sig);
+                    sent[i] += 1;
                 }
             }
-            for s in self.services.iter_mut().filter(|s| order(s.role) == phase) {
+            for &i in &idx {
                 let st = loop {
-                    match s.child.try_wait() {
+                    match self.services[i].child.try_wait() {
                         Ok(Some(st)) => break Some(st),
-                        Ok(None) if !forwarded_again && insisted() => {
-                            forwarded_again = true;
+                        Ok(None) if !exit_now && insisted() => {
+                            exit_now = true;
                             eprintln!("fairgne: second signal: the services exit now");
-                            send_signal(&s.child, sig);
+                            // One more each: the signalled ones exit now, the others
+                            // get their second when their phase comes.
+                            for (s, n) in self.services.iter_mut().zip(&mut sent) {
+                                if matches!(s.child.try_wait(), Ok(None)) {
+                                    send_signal(&s.child, sig);
+                                    *n += 1;
+                                }
+                            }
                         }
                         Ok(None) if Instant::now() < deadline => {
                             std::thread::sleep(Duration::from_millis(20))
                         }
                         Ok(None) => {
+                            let s = &mut self.services[i];
                             let _ = s.child.kill();
                             break s.child.wait().ok();
                         }
                         Err(_) => break None,
                     }
                 };
-                out.push((s.role.name(), st));
+                out.push((self.services[i].role.name(), st));
             }
         }
         out

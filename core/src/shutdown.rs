@@ -32,7 +32,9 @@ struct Inner {
     /// The first signal that asked (0: the program itself asked, or nobody yet).
     signal: AtomicI32,
     signals: AtomicU32,
-    wakers: Mutex<Vec<Waker>>,
+    /// The wakers of pending [`Requested`] futures, by the future's id (one entry per
+    /// future, removed when it is dropped: a finished task leaves nothing behind).
+    wakers: Mutex<Wakers>,
     sleepers: Condvar,
 }
 
@@ -58,9 +60,9 @@ impl Shutdown {
         }
         // Under the lock: a sleeper or poller that checked the flag before the swap is
         // already waiting (or registered) and is woken here.
-        let wakers = std::mem::take(&mut *self.lock());
+        let wakers = std::mem::take(&mut self.lock().pending);
         inner.sleepers.notify_all();
-        for w in wakers {
+        for (_, w) in wakers {
             w.wake();
         }
     }
@@ -110,7 +112,10 @@ impl Shutdown {
 
     /// A future that completes once shutdown is requested.
     pub fn requested(&self) -> Requested {
-        Requested(self.clone())
+        Requested {
+            shutdown: self.clone(),
+            id: None,
+        }
     }
 
     /// SIGINT and SIGTERM request shutdown (the first one) and then do what `second` says.
@@ -146,7 +151,7 @@ impl Shutdown {
         Ok(())
     }
 
-    fn lock(&self) -> MutexGuard<'_, Vec<Waker>> {
+    fn lock(&self) -> MutexGuard<'_, Wakers> {
         self.0.wakers.lock().unwrap_or_else(|e| e.into_inner())
     }
 }
@@ -160,26 +165,54 @@ pub fn signal_name(sig: i32) -> String {
     }
 }
 
+#[derive(Debug, Default)]
+struct Wakers {
+    next_id: u64,
+    pending: Vec<(u64, Waker)>,
+}
+
 /// See [`Shutdown::requested`].
 #[derive(Debug)]
-pub struct Requested(Shutdown);
+pub struct Requested {
+    shutdown: Shutdown,
+    /// Its slot in the waker list, once polled.
+    id: Option<u64>,
+}
 
 impl Future for Requested {
     type Output = ();
 
-    fn poll(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<()> {
-        if self.0.is_requested() {
+    fn poll(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<()> {
+        if self.shutdown.is_requested() {
             return Poll::Ready(());
         }
-        let mut wakers = self.0.lock();
+        let shutdown = self.shutdown.clone();
+        let mut w = shutdown.lock();
         // Checked again under the lock `request` takes before waking: no lost wake-up.
-        if self.0.is_requested() {
+        if shutdown.is_requested() {
             return Poll::Ready(());
         }
-        if !wakers.iter().any(|w| w.will_wake(cx.waker())) {
-            wakers.push(cx.waker().clone());
+        let slot = self
+            .id
+            .and_then(|id| w.pending.iter_mut().find(|(i, _)| *i == id));
+        match slot {
+            Some((_, waker)) => waker.clone_from(cx.waker()),
+            None => {
+                let id = w.next_id;
+                w.next_id += 1;
+                w.pending.push((id, cx.waker().clone()));
+                self.id = Some(id);
+            }
         }
         Poll::Pending
+    }
+}
+
+impl Drop for Requested {
+    fn drop(&mut self) {
+        if let Some(id) = self.id {
+            self.shutdown.lock().pending.retain(|(i, _)| *i != id);
+        }
     }
 }
 
@@ -218,9 +251,14 @@ mod tests {
         let s = Shutdown::new();
         let mut fut = s.requested();
         assert_eq!(Pin::new(&mut fut).poll(&mut cx), Poll::Pending);
-        // Polled again by the same task: registered once.
+        // Polled again: registered once; a dropped future leaves no waker behind.
         assert_eq!(Pin::new(&mut fut).poll(&mut cx), Poll::Pending);
-        assert_eq!(s.lock().len(), 1);
+        assert_eq!(s.lock().pending.len(), 1);
+        let mut other = s.requested();
+        assert_eq!(Pin::new(&mut other).poll(&mut cx), Poll::Pending);
+        assert_eq!(s.lock().pending.len(), 2);
+        drop(other);
+        assert_eq!(s.lock().pending.len(), 1);
         s.request();
         assert!(flag.0.load(Ordering::SeqCst), "the task was woken");
         assert_eq!(Pin::new(&mut fut).poll(&mut cx), Poll::Ready(()));

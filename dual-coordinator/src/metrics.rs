@@ -13,15 +13,10 @@ pub fn render(shared: &Shared) -> String {
     let g = shared.lock();
     let c = &g.coord;
     let k = &c.counters;
-    let mut page = Page::new("fairgne_dual_");
-    let mut metric = |name: &str, kind, help, samples: &[(&str, f64)]| {
-        page.metric(
-            name.trim_start_matches("fairgne_dual_"),
-            kind,
-            help,
-            samples,
-        )
-    };
+    // The names below are written out whole (grep finds them).
+    let mut page = Page::new("");
+    let mut metric =
+        |name: &str, kind, help, samples: &[(&str, f64)]| page.metric(name, kind, help, samples);
     metric(
         "fairgne_dual_lambda",
         "gauge",

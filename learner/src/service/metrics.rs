@@ -285,7 +285,11 @@ pub fn render(s: &Stats) -> String {
 /// Binds `addr` and serves `render(stats)` until `stop` (the shared endpoint, on a thread
 /// of its own); returns the bound address.
 pub fn serve(addr: SocketAddr, stats: Shared, stop: Shutdown) -> anyhow::Result<SocketAddr> {
-    let render: Render = Arc::new(move || render(&stats.lock().unwrap_or_else(|e| e.into_inner())));
+    // A copy, so the training thread never waits for a scrape's formatting.
+    let render: Render = Arc::new(move || {
+        let copy = stats.lock().unwrap_or_else(|e| e.into_inner()).clone();
+        render(&copy)
+    });
     fairgne_service::metrics::serve_on_thread(addr, render, stop)
         .with_context(|| format!("serving metrics on {addr}"))
 }
