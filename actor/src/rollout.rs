@@ -609,7 +609,7 @@ mod tests {
                 &mut theirs_env,
                 &p.layout,
                 &p.params,
-                eps,
+                fairgne_learner::trainer::ActionRule::EpsilonGreedy(eps),
                 &mut theirs_rng,
                 None,
                 |o| theirs.push(*o),

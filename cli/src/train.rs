@@ -11,12 +11,13 @@ use fairgne_learner::run::{RunOptions, read_run_config, run_in_process};
 
 #[derive(Debug, clap::Args)]
 pub struct TrainArgs {
-    /// Run acting, the QMIX learner and the dual update in this one process
+    /// Run acting, the learner (QMIX, MAPPO or IPPO) and the dual update in this one process
     /// (without it, the coordinator, the learner and the actors run as separate services).
     #[arg(long)]
     in_process: bool,
     /// A TOML config file, or the name of a built-in one (qmix, gini-10, gini-50,
-    /// fair-gne-tau-0.85, fair-gne-tau-0.75, fair-gne-tau-0.65, fair-gne-tau-0.55).
+    /// fair-gne-tau-0.85, fair-gne-tau-0.75, fair-gne-tau-0.65, fair-gne-tau-0.55, mappo,
+    /// mappo-fair-gne-tau-0.85, mappo-fair-gne-tau-0.85-episodic, ippo, ippo-fair-gne-tau-0.85).
     #[arg(long, default_value = "fair-gne-tau-0.85")]
     config: String,
     /// Override run.t_max (env steps); with --resume this may extend a run.

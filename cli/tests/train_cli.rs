@@ -149,3 +149,65 @@ fn ctrl_c_in_process_writes_a_checkpoint_exits_130_and_resumes() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Issue #15: MAPPO/IPPO train in-process from a built-in config (metrics carry the PPO
+/// figures, the resolved config only its `[ppo]` table, a run resumes); as services they
+/// are refused with a message saying why, before anything starts.
+#[test]
+fn mappo_trains_in_process_resumes_and_is_refused_as_services() {
+    let (ok, err, dir) = train(&["--config", "mappo", "--t-max", "1000"]);
+    assert!(
+        !ok && err.contains("trains in-process only so far"),
+        "{err}"
+    );
+    assert!(!dir.join("metrics.jsonl").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+
+    let args = [
+        "--in-process",
+        "--config",
+        "mappo-fair-gne-tau-0.85-episodic",
+        "--t-max",
+        "1200",
+        "--quiet",
+    ];
+    let (ok, err, dir) = train(&args);
+    assert!(ok, "{err}");
+    let last_eval = |dir: &std::path::Path| -> serde_json::Value {
+        let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+        serde_json::from_str(text.lines().last().unwrap()).unwrap()
+    };
+    let m = last_eval(&dir);
+    assert!(m["env_steps"].as_u64().unwrap() >= 1200, "{m}");
+    assert!(m["updates"].as_u64().unwrap() > 0, "{m}");
+    assert!(m["ppo"]["entropy"].as_f64().unwrap() > 0.0, "{m}");
+    let config = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+    assert!(
+        config.contains("[ppo]") && !config.contains("[qmix]"),
+        "{config}"
+    );
+    assert!(
+        config.contains("constraint_shaping = \"episodic\""),
+        "{config}"
+    );
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_fairgne"))
+        .args([
+            "train",
+            "--in-process",
+            "--resume",
+            "--quiet",
+            "--t-max",
+            "2000",
+        ])
+        .arg("--run-dir")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(last_eval(&dir)["env_steps"].as_u64().unwrap() >= 2000);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -27,6 +27,15 @@ pub enum ConfigError {
     Scenario(HospitalError),
     #[error("dual.{0}")]
     Dual(DualError),
+    #[error(
+        "[{table}] does not apply to algorithm.kind = \"{kind}\" (its keys live in [{wants}]); found {table}.{key}"
+    )]
+    WrongTable {
+        table: &'static str,
+        kind: &'static str,
+        wants: &'static str,
+        key: String,
+    },
     #[error("unknown built-in config `{name}`; built-in configs: {known}")]
     UnknownBuiltin { name: String, known: String },
 }
@@ -152,6 +161,131 @@ impl QmixConfig {
         }
         let frac = (t_env as f64 / self.epsilon_anneal_time as f64).min(1.0);
         self.epsilon_start + (self.epsilon_finish - self.epsilon_start) * frac
+    }
+}
+
+/// Which learner trains the agents (`[algorithm] kind`). QMIX reads `[qmix]`; MAPPO and
+/// IPPO read `[ppo]` (a table of the other kind is refused, naming it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum AlgorithmKind {
+    #[default]
+    Qmix,
+    /// MAPPO: a centralised critic V_i(s) from the global state.
+    Mappo,
+    /// IPPO: a per-agent critic V_i(o_i) from the agent's own observation.
+    Ippo,
+}
+
+impl AlgorithmKind {
+    pub fn name(&self) -> &'static str {
+        match self {
+            AlgorithmKind::Qmix => "qmix",
+            AlgorithmKind::Mappo => "mappo",
+            AlgorithmKind::Ippo => "ippo",
+        }
+    }
+    /// The config table this kind's hyperparameters live in.
+    pub fn table(&self) -> &'static str {
+        match self {
+            AlgorithmKind::Qmix => "qmix",
+            AlgorithmKind::Mappo | AlgorithmKind::Ippo => "ppo",
+        }
+    }
+    pub fn is_policy_gradient(&self) -> bool {
+        !matches!(self, AlgorithmKind::Qmix)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct AlgorithmConfig {
+    pub kind: AlgorithmKind,
+}
+
+/// Where the constraint term enters a policy-gradient learner's reward.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ConstraintShaping {
+    /// Every step: r̃_t = r_t − λ·c_t (the paper's eq. 12, as QMIX applies it).
+    #[default]
+    Stepwise,
+    /// Once per episode, at its last transition: r̃_{L−1} = r_{L−1} − λ·Σ_t γ_d^t c_t, with
+    /// γ_d the dual's discount, so the penalty is exactly the discounted cost the dual
+    /// step (eq. 13) sees.
+    Episodic,
+}
+
+/// How evaluation episodes choose actions under a policy-gradient learner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum EvalPolicy {
+    /// Sample from the policy (EPyMARL's `soft_policies` selector does, in test mode too).
+    #[default]
+    Sample,
+    /// The most probable available action.
+    Greedy,
+}
+
+/// MAPPO/IPPO hyperparameters (EPyMARL `mappo.yaml`/`ippo.yaml` and `default.yaml`;
+/// `shared/design/mappo.md` §1). Where a default differs from EPyMARL's, the doc says so.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Policy GRU width. 64: the paper's agent network (Table 2) and issue #15's shape;
+    /// EPyMARL's `mappo.yaml` sets 128.
+    pub hidden_dim: usize,
+    /// Critic MLP width (64; EPyMARL 128, with `hidden_dim`).
+    pub critic_hidden_dim: usize,
+    /// Actor and critic learning rate (Adam each, PyTorch defaults otherwise).
+    pub lr: f64,
+    pub adam_beta1: f64,
+    pub adam_beta2: f64,
+    pub adam_eps: f64,
+    /// Gradient-norm clip, actor and critic separately.
+    pub grad_norm_clip: f64,
+    pub gamma: f64,
+    /// Episodes per update (EPyMARL: `batch_size` = `buffer_size` = `batch_size_run` = 10).
+    pub batch_size: usize,
+    /// Passes over each batch (whole batch, no minibatches).
+    pub epochs: usize,
+    pub eps_clip: f64,
+    pub entropy_coef: f64,
+    /// n of the n-step returns (`q_nstep`; EPyMARL uses no GAE).
+    pub q_nstep: usize,
+    /// Soft target-critic update V̄ ← (1 − τ)V̄ + τV once per update.
+    pub target_tau: f64,
+    /// Standardise rewards with running statistics (EPyMARL `standardise_rewards`).
+    pub standardise_rewards: bool,
+    /// Stepwise or episodic constraint shaping (Fair-GNE and Gini modes).
+    pub constraint_shaping: ConstraintShaping,
+    pub eval_policy: EvalPolicy,
+    /// As `qmix.truncation_as_terminal`: the 50-round limit ends the return.
+    pub truncation_as_terminal: bool,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            hidden_dim: 64,
+            critic_hidden_dim: 64,
+            lr: 3e-4,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            adam_eps: 1e-8,
+            grad_norm_clip: 10.0,
+            gamma: 0.99,
+            batch_size: 10,
+            epochs: 4,
+            eps_clip: 0.2,
+            entropy_coef: 0.001,
+            q_nstep: 5,
+            target_tau: 0.01,
+            standardise_rewards: true,
+            constraint_shaping: ConstraintShaping::Stepwise,
+            eval_policy: EvalPolicy::Sample,
+            truncation_as_terminal: true,
+        }
     }
 }
 
@@ -285,7 +419,9 @@ impl Default for RunConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
     pub scenario: Scenario,
+    pub algorithm: AlgorithmConfig,
     pub qmix: QmixConfig,
+    pub ppo: PpoConfig,
     pub shaping: Shaping,
     pub dual: DualConfig,
     pub run: RunConfig,
@@ -311,6 +447,20 @@ pub const BUILTIN_CONFIGS: &[(&str, &str)] = &[
     (
         "fair-gne-tau-0.55",
         include_str!("../../deploy/configs/fair-gne-tau-0.55.toml"),
+    ),
+    ("mappo", include_str!("../../deploy/configs/mappo.toml")),
+    (
+        "mappo-fair-gne-tau-0.85",
+        include_str!("../../deploy/configs/mappo-fair-gne-tau-0.85.toml"),
+    ),
+    (
+        "mappo-fair-gne-tau-0.85-episodic",
+        include_str!("../../deploy/configs/mappo-fair-gne-tau-0.85-episodic.toml"),
+    ),
+    ("ippo", include_str!("../../deploy/configs/ippo.toml")),
+    (
+        "ippo-fair-gne-tau-0.85",
+        include_str!("../../deploy/configs/ippo-fair-gne-tau-0.85.toml"),
     ),
 ];
 
@@ -350,6 +500,94 @@ fn check(
     }
 }
 
+impl PpoConfig {
+    fn validate(&self) -> Result<(), ConfigError> {
+        let p = self;
+        let unit_open = |x: f64| x.is_finite() && x > 0.0 && x < 1.0;
+        let width = 1..=1024;
+        check(
+            width.contains(&p.hidden_dim),
+            "ppo.hidden_dim",
+            "1..=1024",
+            p.hidden_dim,
+        )?;
+        check(
+            width.contains(&p.critic_hidden_dim),
+            "ppo.critic_hidden_dim",
+            "1..=1024",
+            p.critic_hidden_dim,
+        )?;
+        check(
+            p.lr.is_finite() && p.lr > 0.0 && p.lr <= 1.0,
+            "ppo.lr",
+            "(0, 1]",
+            p.lr,
+        )?;
+        check(
+            unit_open(p.adam_beta1) || p.adam_beta1 == 0.0,
+            "ppo.adam_beta1",
+            "[0, 1)",
+            p.adam_beta1,
+        )?;
+        check(
+            unit_open(p.adam_beta2) || p.adam_beta2 == 0.0,
+            "ppo.adam_beta2",
+            "[0, 1)",
+            p.adam_beta2,
+        )?;
+        check(
+            p.adam_eps.is_finite() && p.adam_eps > 0.0,
+            "ppo.adam_eps",
+            "(0, inf)",
+            p.adam_eps,
+        )?;
+        check(
+            p.grad_norm_clip.is_finite() && p.grad_norm_clip > 0.0,
+            "ppo.grad_norm_clip",
+            "(0, inf)",
+            p.grad_norm_clip,
+        )?;
+        check(
+            p.gamma.is_finite() && (0.0..=1.0).contains(&p.gamma),
+            "ppo.gamma",
+            "[0, 1]",
+            p.gamma,
+        )?;
+        check(
+            (1..=10_000).contains(&p.batch_size),
+            "ppo.batch_size",
+            "1..=10000",
+            p.batch_size,
+        )?;
+        check(
+            (1..=1000).contains(&p.epochs),
+            "ppo.epochs",
+            "1..=1000",
+            p.epochs,
+        )?;
+        check(unit_open(p.eps_clip), "ppo.eps_clip", "(0, 1)", p.eps_clip)?;
+        check(
+            p.entropy_coef.is_finite() && p.entropy_coef >= 0.0,
+            "ppo.entropy_coef",
+            "[0, inf)",
+            p.entropy_coef,
+        )?;
+        check(
+            (1..=1000).contains(&p.q_nstep),
+            "ppo.q_nstep",
+            "1..=1000",
+            p.q_nstep,
+        )?;
+        check(
+            p.target_tau.is_finite() && p.target_tau > 0.0 && p.target_tau <= 1.0,
+            "ppo.target_tau",
+            "(0, 1]",
+            p.target_tau,
+        )?;
+        Ok(())
+    }
+}
+
 impl TrainConfig {
     /// Parses and validates a TOML document.
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
@@ -357,12 +595,43 @@ impl TrainConfig {
             at: error.span().and_then(|r| location(text, r.start)),
             error,
         })?;
+        cfg.check_tables(&toml::from_str(text)?)?;
         cfg.validate()?;
         Ok(cfg)
     }
 
+    /// A `[qmix]` table in a MAPPO/IPPO config (or `[ppo]` in a QMIX one) would be ignored:
+    /// refuse it, naming the table and a key.
+    fn check_tables(&self, doc: &toml::Table) -> Result<(), ConfigError> {
+        let kind = self.algorithm.kind;
+        for table in ["qmix", "ppo"] {
+            if table == kind.table() {
+                continue;
+            }
+            if let Some(t) = doc.get(table) {
+                return Err(ConfigError::WrongTable {
+                    table,
+                    kind: kind.name(),
+                    wants: kind.table(),
+                    key: t
+                        .as_table()
+                        .and_then(|t| t.keys().next().cloned())
+                        .unwrap_or_default(),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The resolved config; only the algorithm table its kind reads is written.
     pub fn to_toml(&self) -> String {
-        toml::to_string(self).expect("a TrainConfig always serialises")
+        let mut doc = toml::Table::try_from(self).expect("a TrainConfig always serialises");
+        for table in ["qmix", "ppo"] {
+            if table != self.algorithm.kind.table() {
+                doc.remove(table);
+            }
+        }
+        toml::to_string(&doc).expect("a TOML table always serialises")
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {
@@ -456,6 +725,9 @@ impl TrainConfig {
             "1..=2",
             q.threads,
         )?;
+        if self.algorithm.kind.is_policy_gradient() {
+            self.ppo.validate()?;
+        }
         if let Shaping::Gini { lambda } = self.shaping {
             check(
                 lambda.is_finite() && lambda >= 0.0,
@@ -498,8 +770,20 @@ mod tests {
         for (name, text) in BUILTIN_CONFIGS {
             let cfg = TrainConfig::from_toml(text).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert!(text.starts_with('#'), "{name} needs a comment header");
-            match *name {
-                "qmix" => assert_eq!(cfg.shaping, Shaping::None),
+            let kind = match name.split('-').next() {
+                Some("mappo") => AlgorithmKind::Mappo,
+                Some("ippo") => AlgorithmKind::Ippo,
+                _ => AlgorithmKind::Qmix,
+            };
+            assert_eq!(cfg.algorithm.kind, kind, "{name}");
+            let shaping = name
+                .trim_start_matches("mappo")
+                .trim_start_matches("ippo")
+                .trim_start_matches('-');
+            let episodic = shaping.ends_with("-episodic");
+            let shaping = shaping.trim_end_matches("-episodic");
+            match shaping {
+                "qmix" | "" => assert_eq!(cfg.shaping, Shaping::None),
                 "gini-10" => assert_eq!(cfg.shaping, Shaping::Gini { lambda: 10.0 }),
                 "gini-50" => assert_eq!(cfg.shaping, Shaping::Gini { lambda: 50.0 }),
                 n => {
@@ -508,7 +792,27 @@ mod tests {
                     assert_eq!(cfg.dual.tau, tau);
                 }
             }
-            assert_eq!(cfg.run.t_max, 700_000);
+            let want = if episodic {
+                ConstraintShaping::Episodic
+            } else {
+                ConstraintShaping::Stepwise
+            };
+            assert_eq!(cfg.ppo.constraint_shaping, want, "{name}");
+            let t_max = if kind == AlgorithmKind::Qmix {
+                700_000
+            } else {
+                2_000_000
+            };
+            assert_eq!(cfg.run.t_max, t_max, "{name}");
+            // The resolved config round-trips, with only its algorithm's table.
+            let text = cfg.to_toml();
+            assert_eq!(TrainConfig::from_toml(&text).unwrap(), cfg, "{name}");
+            let other = if kind == AlgorithmKind::Qmix {
+                "[ppo]"
+            } else {
+                "[qmix]"
+            };
+            assert!(!text.contains(other), "{name}: {text}");
         }
         assert!(matches!(
             builtin("nope"),
@@ -601,6 +905,40 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("shaping.lambda"), "{e}");
+    }
+
+    /// Issue #15: `[algorithm] kind` picks the table; a key of the other algorithm is an
+    /// error naming it, and so is a whole table of the other algorithm.
+    #[test]
+    fn algorithm_tables_refuse_the_other_algorithms_keys() {
+        let err = |t: &str| TrainConfig::from_toml(t).unwrap_err().to_string();
+        let e = err("[algorithm]\nkind = \"mappo\"\n[ppo]\nepsilon_start = 1.0\n");
+        assert!(
+            e.contains("unknown field `epsilon_start`") && e.contains("ppo"),
+            "{e}"
+        );
+        let e = err("[algorithm]\nkind = \"ippo\"\n[qmix]\nlr = 0.001\n");
+        assert_eq!(
+            e,
+            "[qmix] does not apply to algorithm.kind = \"ippo\" (its keys live in [ppo]); found qmix.lr"
+        );
+        let e = err("[ppo]\nepochs = 2\n");
+        assert!(
+            e.contains("[ppo] does not apply to algorithm.kind = \"qmix\""),
+            "{e}"
+        );
+        let e = err("[algorithm]\nkind = \"a2c\"\n");
+        assert!(e.contains("a2c") && e.contains("mappo"), "{e}");
+        let e = err("[algorithm]\nkind = \"mappo\"\n[ppo]\neps_clip = 1.5\n");
+        assert_eq!(e, "`ppo.eps_clip` must be in (0, 1), got 1.5");
+        let e = err("[algorithm]\nkind = \"mappo\"\nlr = 0.1\n");
+        assert!(e.contains("unknown field `lr`"), "{e}");
+        let cfg = TrainConfig::from_toml("[algorithm]\nkind = \"mappo\"\n").unwrap();
+        assert_eq!(cfg.ppo, PpoConfig::default());
+        assert_eq!(
+            (cfg.ppo.lr, cfg.ppo.epochs, cfg.ppo.batch_size),
+            (3e-4, 4, 10)
+        );
     }
 
     #[test]

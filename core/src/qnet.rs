@@ -841,9 +841,93 @@ pub fn epsilon_greedy<T: Real>(q: &[T], avail: &[bool], epsilon: f64, rng: &mut 
     }
 }
 
+/// The `1e-10` inside EPyMARL's `log(p + ·)` (log-probabilities and entropy).
+pub const LOG_EPS: f64 = 1e-10;
+
+/// A softmax over the available actions (the policy head of MAPPO/IPPO): unavailable
+/// actions get probability exactly 0, as with EPyMARL's logits of −1e10. With none
+/// available the distribution is uniform over all (EPyMARL's softmax of all −1e10).
+pub fn masked_softmax<T: Real>(logits: &[T], avail: &[bool], p: &mut [f64]) {
+    let max = logits
+        .iter()
+        .zip(avail)
+        .filter(|&(_, &ok)| ok)
+        .map(|(&z, _)| z.to_f64())
+        .fold(f64::NEG_INFINITY, f64::max);
+    if max == f64::NEG_INFINITY {
+        p.fill(1.0 / p.len() as f64);
+        return;
+    }
+    let mut sum = 0.0;
+    for ((pi, &z), &ok) in p.iter_mut().zip(logits).zip(avail) {
+        *pi = if ok { (z.to_f64() - max).exp() } else { 0.0 };
+        sum += *pi;
+    }
+    for pi in p.iter_mut() {
+        *pi /= sum;
+    }
+}
+
+/// One draw from the masked softmax of `logits` (one uniform, inverse CDF) and the drawn
+/// action's `ln(p + 1e-10)`: how MAPPO/IPPO actors act (EPyMARL's `soft_policies`, no ε).
+pub fn sample_policy<T: Real>(logits: &[T], avail: &[bool], rng: &mut Rng) -> (usize, f64) {
+    let mut p = [0.0f64; 32];
+    let p = &mut p[..logits.len()];
+    masked_softmax(logits, avail, p);
+    let u = rng.next_f64();
+    let mut acc = 0.0;
+    let mut pick = None;
+    for (a, &pa) in p.iter().enumerate() {
+        if pa > 0.0 {
+            acc += pa;
+            pick = Some(a);
+            if u < acc {
+                break;
+            }
+        }
+    }
+    let a = pick.unwrap_or(0);
+    (a, (p[a] + LOG_EPS).ln())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn masked_softmax_on_hand_made_logits() {
+        let mut p = [0.0; 4];
+        // ln 1, ln 3 available; the large logit is masked out.
+        masked_softmax(
+            &[0.0f64, 3f64.ln(), 50.0, 1.0],
+            &[true, true, false, false],
+            &mut p,
+        );
+        assert!(
+            (p[0] - 0.25).abs() < 1e-15 && (p[1] - 0.75).abs() < 1e-15,
+            "{p:?}"
+        );
+        assert_eq!((p[2], p[3]), (0.0, 0.0));
+        masked_softmax(&[1.0f64, 2.0, 3.0, 4.0], &[false; 4], &mut p);
+        assert_eq!(p, [0.25; 4]);
+    }
+
+    #[test]
+    fn sampling_draws_only_available_actions_at_their_probabilities() {
+        let logits = [0.0f32, 3f32.ln(), 9.0, 0.0];
+        let avail = [true, true, false, false];
+        let mut rng = Rng::derive(7, 0);
+        let mut counts = [0u32; 4];
+        for _ in 0..40_000 {
+            let (a, logp) = sample_policy(&logits, &avail, &mut rng);
+            counts[a] += 1;
+            let want = if a == 0 { 0.25f64 } else { 0.75 };
+            assert!((logp - (want + LOG_EPS).ln()).abs() < 1e-6, "{a} {logp}");
+        }
+        assert_eq!((counts[2], counts[3]), (0, 0));
+        let share = counts[1] as f64 / 40_000.0;
+        assert!((share - 0.75).abs() < 0.01, "{counts:?}");
+    }
 
     #[test]
     fn fast_exp_matches_std_to_a_few_ulp() {

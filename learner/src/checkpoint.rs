@@ -8,6 +8,10 @@
 //! replay buffer as each slot's recorded actions (a few bytes per round: the
 //! simulator is deterministic, so [`Episode::replay`] rebuilds observations,
 //! states, masks and rewards exactly), and an FNV-1a checksum of all before it.
+//! A MAPPO/IPPO checkpoint has the same frame: its header carries a `ppo` part, its
+//! arrays are the policy (and its Adam m, v), the critic, the target critic (and the
+//! critic's Adam m, v), and the episodes collected towards the next update follow as
+//! their actions and behaviour log-probabilities.
 
 use std::io::Write;
 use std::path::Path;
@@ -18,8 +22,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::TrainError;
 use crate::learner::Learner;
+use crate::ppo_learner::{PpoLearner, RunningStats};
 use crate::replay::{Episode, ReplayBuffer};
-use crate::trainer::{Progress, Trainer, Window};
+use crate::trainer::{Backbone, Progress, Trainer, Window};
 use fairgne_config::TrainConfig;
 
 const MAGIC: &[u8; 8] = b"FGNECKPT";
@@ -43,6 +48,18 @@ struct Header {
     /// were only written right after one).
     #[serde(default)]
     window: Option<Window>,
+    /// MAPPO/IPPO runs only (`n_params`, `updates` and `adam_step` are then the policy's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    ppo: Option<PpoHeader>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PpoHeader {
+    critic_len: usize,
+    adam_critic_step: u64,
+    reward_stats: RunningStats,
+    pending: usize,
 }
 
 fn fnv1a(bytes: &[u8]) -> u64 {
@@ -62,37 +79,88 @@ fn put_f32s(out: &mut Vec<u8>, xs: &[f32]) {
 
 /// Serialises a trainer.
 pub fn encode(t: &Trainer) -> Vec<u8> {
-    let l = &t.learner;
+    let (learner_len, updates, adam_step, replay, ppo) = match &t.backbone {
+        Backbone::Qmix { learner, buffer } => (
+            learner.params.len(),
+            learner.updates,
+            learner.adam.step,
+            (buffer.capacity(), buffer.next_slot(), buffer.len()),
+            None,
+        ),
+        Backbone::Ppo { learner, pending } => (
+            learner.policy.len(),
+            learner.updates,
+            learner.adam_policy.step,
+            (0, 0, 0),
+            Some(PpoHeader {
+                critic_len: learner.critic.len(),
+                adam_critic_step: learner.adam_critic.step,
+                reward_stats: learner.reward_stats.clone(),
+                pending: pending.len(),
+            }),
+        ),
+    };
     let header = Header {
         format: FORMAT,
         config_toml: t.cfg.to_toml(),
         progress: t.progress.clone(),
-        updates: l.updates,
-        adam_step: l.adam.step,
-        n_params: l.params.len(),
+        updates,
+        adam_step,
+        n_params: learner_len,
         dual: t.dual.state().clone(),
-        replay_capacity: t.buffer.capacity(),
-        replay_next: t.buffer.next_slot(),
-        replay_len: t.buffer.len(),
+        replay_capacity: replay.0,
+        replay_next: replay.1,
+        replay_len: replay.2,
         wall_s: t.wall_s(),
         window: Some(t.window().clone()),
+        ppo,
     };
     let json = serde_json::to_vec(&header).expect("checkpoint header serialises");
-    let mut out = Vec::with_capacity(64 + json.len() + 16 * l.params.len() + 160 * t.buffer.len());
+    let mut out = Vec::with_capacity(64 + json.len() + 16 * learner_len + 160 * replay.2);
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&(json.len() as u64).to_le_bytes());
     out.extend_from_slice(&json);
-    for xs in [&l.params, &l.target, &l.adam.m, &l.adam.v] {
-        put_f32s(&mut out, xs);
-    }
-    for i in 0..t.buffer.len() {
-        let ep = t.buffer.get(i);
-        out.extend_from_slice(&(ep.len as u32).to_le_bytes());
-        out.extend_from_slice(&ep.actions);
+    match &t.backbone {
+        Backbone::Qmix { learner: l, buffer } => {
+            for xs in [&l.params, &l.target, &l.adam.m, &l.adam.v] {
+                put_f32s(&mut out, xs);
+            }
+            for i in 0..buffer.len() {
+                put_episode(&mut out, buffer.get(i), false);
+            }
+        }
+        Backbone::Ppo {
+            learner: l,
+            pending,
+        } => {
+            for xs in [
+                &l.policy,
+                &l.adam_policy.m,
+                &l.adam_policy.v,
+                &l.critic,
+                &l.critic_target,
+                &l.adam_critic.m,
+                &l.adam_critic.v,
+            ] {
+                put_f32s(&mut out, xs);
+            }
+            for ep in pending {
+                put_episode(&mut out, ep, true);
+            }
+        }
     }
     let sum = fnv1a(&out);
     out.extend_from_slice(&sum.to_le_bytes());
     out
+}
+
+/// An episode as its length and actions (and, for MAPPO/IPPO, its behaviour log-probs).
+fn put_episode(out: &mut Vec<u8>, ep: &Episode, logp: bool) {
+    out.extend_from_slice(&(ep.len as u32).to_le_bytes());
+    out.extend_from_slice(&ep.actions);
+    if logp {
+        put_f32s(out, &ep.logp);
+    }
 }
 
 struct Reader<'a> {
@@ -178,6 +246,42 @@ pub fn decode(bytes: &[u8], cfg: TrainConfig) -> Result<Trainer, TrainError> {
             "the config differs from the one the checkpoint was written with (only run.t_max and qmix.threads may change)",
         ));
     }
+    let backbone = match &header.ppo {
+        None => read_qmix(&header, &mut r, &cfg)?,
+        Some(ph) => read_ppo(&header, ph, &mut r, &cfg)?,
+    };
+    if r.at != body.len() {
+        return Err(bad("trailing bytes"));
+    }
+    let dual = DualController::from_state(cfg.dual.clone(), header.dual)?;
+    let mut t = Trainer::assemble_parts(cfg, backbone, dual, header.progress)?;
+    t.wall_offset = header.wall_s;
+    t.reset_window_clock();
+    if let Some(w) = header.window {
+        t.restore_window(w);
+    }
+    Ok(t)
+}
+
+fn read_episode(r: &mut Reader<'_>, cfg: &TrainConfig, logp: bool) -> Result<Episode, TrainError> {
+    let len = r.u32()? as usize;
+    let rounds = len
+        .checked_mul(N_AGENTS)
+        .ok_or_else(|| bad("episode too long"))?;
+    let actions = r.take(rounds)?;
+    let mut ep =
+        Episode::replay(&cfg.scenario, actions).map_err(|e| bad(format!("replay episode: {e}")))?;
+    if logp {
+        ep.logp = r.f32s(rounds)?;
+    }
+    Ok(ep)
+}
+
+fn read_qmix(
+    header: &Header,
+    r: &mut Reader<'_>,
+    cfg: &TrainConfig,
+) -> Result<Backbone, TrainError> {
     let mut learner = Learner::new(
         &cfg.qmix,
         &cfg.scenario,
@@ -197,35 +301,62 @@ pub fn decode(bytes: &[u8], cfg: TrainConfig) -> Result<Trainer, TrainError> {
     learner.adam.v = r.f32s(n)?;
     learner.adam.step = header.adam_step;
     learner.updates = header.updates;
-    let mut slots = Vec::with_capacity(header.replay_len);
-    for _ in 0..header.replay_len {
-        let len = r.u32()? as usize;
-        let actions = r.take(
-            len.checked_mul(N_AGENTS)
-                .ok_or_else(|| bad("episode too long"))?,
-        )?;
-        slots.push(
-            Episode::replay(&cfg.scenario, actions)
-                .map_err(|e| bad(format!("replay episode: {e}")))?,
-        );
-    }
-    if r.at != body.len() {
-        return Err(bad("trailing bytes"));
-    }
     if header.replay_capacity != cfg.qmix.buffer_size
         || header.replay_next >= header.replay_capacity.max(1)
+        || header.replay_len > header.replay_capacity
     {
         return Err(bad("replay buffer shape does not match the config"));
     }
+    let slots = (0..header.replay_len)
+        .map(|_| read_episode(r, cfg, false))
+        .collect::<Result<Vec<_>, _>>()?;
     let buffer = ReplayBuffer::restore(header.replay_capacity, header.replay_next, slots);
-    let dual = DualController::from_state(cfg.dual.clone(), header.dual)?;
-    let mut t = Trainer::assemble_parts(cfg, learner, Some(buffer), dual, header.progress)?;
-    t.wall_offset = header.wall_s;
-    t.reset_window_clock();
-    if let Some(w) = header.window {
-        t.restore_window(w);
+    Ok(Backbone::Qmix { learner, buffer })
+}
+
+fn read_ppo(
+    header: &Header,
+    ph: &PpoHeader,
+    r: &mut Reader<'_>,
+    cfg: &TrainConfig,
+) -> Result<Backbone, TrainError> {
+    let mut l = PpoLearner::new(
+        cfg.algorithm.kind,
+        &cfg.ppo,
+        &cfg.scenario,
+        &mut fairgne_core::rng::Rng::seed_from_u64(0),
+    );
+    if header.n_params != l.policy.len() || ph.critic_len != l.critic.len() {
+        return Err(bad(format!(
+            "{} policy and {} critic parameters, the config needs {} and {}",
+            header.n_params,
+            ph.critic_len,
+            l.policy.len(),
+            l.critic.len()
+        )));
     }
-    Ok(t)
+    if ph.pending >= cfg.ppo.batch_size.max(1) {
+        return Err(bad("more pending episodes than a batch holds"));
+    }
+    let (n, c) = (header.n_params, ph.critic_len);
+    l.policy = r.f32s(n)?;
+    l.adam_policy.m = r.f32s(n)?;
+    l.adam_policy.v = r.f32s(n)?;
+    l.critic = r.f32s(c)?;
+    l.critic_target = r.f32s(c)?;
+    l.adam_critic.m = r.f32s(c)?;
+    l.adam_critic.v = r.f32s(c)?;
+    l.adam_policy.step = header.adam_step;
+    l.adam_critic.step = ph.adam_critic_step;
+    l.updates = header.updates;
+    l.reward_stats = ph.reward_stats.clone();
+    let pending = (0..ph.pending)
+        .map(|_| read_episode(r, cfg, true))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Backbone::Ppo {
+        learner: l,
+        pending,
+    })
 }
 
 /// Writes `bytes` to `path` atomically (temporary file in the same folder, fsync, rename).

@@ -5,12 +5,16 @@
 pub mod adam;
 pub mod checkpoint;
 pub mod learner;
+pub mod ppo;
+pub mod ppo_learner;
 pub mod qmix;
 pub mod replay;
 pub mod run;
 pub mod tensorboard;
 pub mod trainer;
 
+#[cfg(test)]
+mod ppo_tests;
 #[cfg(test)]
 mod qmix_tests;
 #[cfg(test)]

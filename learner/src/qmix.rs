@@ -180,7 +180,7 @@ pub struct LossConfig {
 
 /// A batch's agent inputs or states, dense or as a sparse copy.
 #[derive(Debug, Clone, Copy)]
-enum Inputs<'a, T> {
+pub(crate) enum Inputs<'a, T> {
     Dense { data: &'a [T], cols: usize },
     Sparse(&'a Csr<T>),
 }
@@ -258,34 +258,34 @@ fn inputs<'a, T: Real>(
 /// `k[t]·n` rows of step t−1, and nothing is computed for padding (a batch of
 /// short episodes with one long one costs its real length, not 32 × the longest).
 #[derive(Debug, Clone, Default)]
-struct Packed<T> {
+pub(crate) struct Packed<T> {
     /// Packed episode j is the batch's episode `order[j]`.
-    order: Vec<usize>,
+    pub(crate) order: Vec<usize>,
     /// Transitions of the longest episode.
-    steps: usize,
+    pub(crate) steps: usize,
     /// Live episodes at observation step t (`t` in `0..=steps`).
-    k: Vec<usize>,
+    pub(crate) k: Vec<usize>,
     /// First agent row of observation step t (`n·Σ_{t'<t} k[t']`), `steps + 2` entries.
-    off: Vec<usize>,
+    pub(crate) off: Vec<usize>,
     /// First transition of step t (`Σ_{t'<t} k[t'+1]`), `steps + 1` entries.
-    moff: Vec<usize>,
+    pub(crate) moff: Vec<usize>,
     /// Agent inputs and availability, packed agent rows.
-    inputs: Vec<T>,
-    avail: Vec<bool>,
+    pub(crate) inputs: Vec<T>,
+    pub(crate) avail: Vec<bool>,
     /// Per transition: s_t, s_{t+1}, actions (n each), r̃, terminated, and its
     /// index `t·B + b` in the padded batch.
-    states_cur: Vec<T>,
-    states_next: Vec<T>,
-    actions: Vec<u32>,
-    rewards: Vec<T>,
-    terminated: Vec<T>,
-    padded_index: Vec<usize>,
+    pub(crate) states_cur: Vec<T>,
+    pub(crate) states_next: Vec<T>,
+    pub(crate) actions: Vec<u32>,
+    pub(crate) rewards: Vec<T>,
+    pub(crate) terminated: Vec<T>,
+    pub(crate) padded_index: Vec<usize>,
 }
 
 impl<T: Real> Packed<T> {
     /// Packs `batch`; an episode's length is its number of unmasked transitions
     /// (the mask is a prefix of ones), or the batch's full length if `full`.
-    fn fill(
+    pub(crate) fn fill(
         &mut self,
         batch: &Batch<T>,
         n: usize,
@@ -393,18 +393,18 @@ impl<T: Real> Packed<T> {
 
 /// Forward activations of the agent network over a packed batch.
 #[derive(Debug, Clone, Default)]
-struct AgentCache<T> {
-    a1: Vec<T>,
-    gi: Vec<T>,
-    gh: Vec<T>,
+pub(crate) struct AgentCache<T> {
+    pub(crate) a1: Vec<T>,
+    pub(crate) gi: Vec<T>,
+    pub(crate) gh: Vec<T>,
     /// h_{t−1} for each packed row of step t (zeros at t = 0).
-    hp: Vec<T>,
+    pub(crate) hp: Vec<T>,
     /// h_t for each packed row.
-    hs: Vec<T>,
-    r: Vec<T>,
-    z: Vec<T>,
-    n: Vec<T>,
-    q: Vec<T>,
+    pub(crate) hs: Vec<T>,
+    pub(crate) r: Vec<T>,
+    pub(crate) z: Vec<T>,
+    pub(crate) n: Vec<T>,
+    pub(crate) q: Vec<T>,
 }
 
 /// Hypernetwork outputs for a set of states.
@@ -473,7 +473,7 @@ fn resize<T: Real>(v: &mut Vec<T>, n: usize) {
 }
 
 /// Agent network over all observation steps of a packed batch, from h₋₁ = 0.
-fn agent_forward<T: Real>(
+pub(crate) fn agent_forward<T: Real>(
     l: &AgentLayout,
     p: &[T],
     xs: &Inputs<'_, T>,
@@ -553,7 +553,7 @@ fn agent_forward<T: Real>(
 /// detached). `dq` is `off[steps] × A`. Accumulates fc2's gradient into `g`
 /// (the fc2 slice) and leaves the gate gradients `dgi`, `dgh` for
 /// [`agent_backward_rec`] and [`agent_backward_input`].
-fn agent_backward<T: Real>(
+pub(crate) fn agent_backward<T: Real>(
     l: &AgentLayout,
     p: &[T],
     pk: &Packed<T>,
@@ -630,7 +630,7 @@ fn agent_backward<T: Real>(
 /// After [`agent_backward`]: the recurrence's weight gradients (`W_ih`, `b_ih`,
 /// `W_hh`, `b_hh`) over all steps at once. `g` is the gradient slice that
 /// starts at `l.w_ih.offset` and ends before `fc2`.
-fn agent_backward_rec<T: Real>(
+pub(crate) fn agent_backward_rec<T: Real>(
     l: &AgentLayout,
     pk: &Packed<T>,
     c: &AgentCache<T>,
@@ -662,7 +662,7 @@ fn agent_backward_rec<T: Real>(
 
 /// After [`agent_backward`]: back through the input projection and fc1 (its
 /// ReLU and weights). `g` is the gradient slice `[0, l.w_ih.offset)`.
-fn agent_backward_input<T: Real>(
+pub(crate) fn agent_backward_input<T: Real>(
     l: &AgentLayout,
     p: &[T],
     xs: &Inputs<'_, T>,
@@ -744,13 +744,13 @@ fn gru_backward_step<T: Real>(
 
 /// Borrowed scratch of the agent backward (split off the workspace so it can
 /// run on one thread while the hypernetwork backward runs on another).
-struct AgentBack<'a, T> {
-    dq: &'a [T],
-    w_hh_t: &'a mut Vec<T>,
-    dh: &'a mut Vec<T>,
-    dgi: &'a mut Vec<T>,
-    dgh: &'a mut Vec<T>,
-    dh_carry: &'a mut Vec<T>,
+pub(crate) struct AgentBack<'a, T> {
+    pub(crate) dq: &'a [T],
+    pub(crate) w_hh_t: &'a mut Vec<T>,
+    pub(crate) dh: &'a mut Vec<T>,
+    pub(crate) dgi: &'a mut Vec<T>,
+    pub(crate) dgh: &'a mut Vec<T>,
+    pub(crate) dh_carry: &'a mut Vec<T>,
 }
 
 /// Hypernetworks for the `m` states starting at row `r0` of `states`.

@@ -24,12 +24,15 @@ fn tiny_layout() -> QmixLayout {
 /// A random batch of three episodes with lengths 4 (terminated), 2 (truncated), 3
 /// (truncated), padded to 4 transitions.
 fn random_batch(layout: &QmixLayout, rng: &mut Rng) -> Batch<f64> {
-    let d = layout.agent.dims;
+    random_batch_for(layout.agent.dims, layout.mixer.dims.state_dim, rng)
+}
+
+/// [`random_batch`] for any agent shapes and state width (the PPO tests use it too).
+pub(crate) fn random_batch_for(d: AgentDims, s: usize, rng: &mut Rng) -> Batch<f64> {
     let (obs, na) = (d.obs_dim, d.n_actions);
     let (b, tt) = (3, 4);
     let lens = [4, 2, 3];
     let inp = d.input_dim();
-    let s = layout.mixer.dims.state_dim;
     let mut batch = Batch {
         episodes: b,
         steps: tt,

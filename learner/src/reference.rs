@@ -2,10 +2,12 @@
 //! at a time, the way EPyMARL's `QLearner.train` reads. Tests check the fast
 //! path in `qmix.rs` against it (same weights, same batch → same loss).
 
+use fairgne_core::qnet::AgentLayout;
+
 use crate::qmix::{Batch, QmixLayout};
 
 /// `x·W + b` with `W` stored input-major (`rows = x.len()`, `cols = b.len()`).
-fn lin(w: &[f64], b: &[f64], x: &[f64]) -> Vec<f64> {
+pub fn lin(w: &[f64], b: &[f64], x: &[f64]) -> Vec<f64> {
     let cols = b.len();
     (0..cols)
         .map(|j| {
@@ -29,9 +31,9 @@ fn sigmoid(x: f64) -> f64 {
     1.0 / (1.0 + (-x).exp())
 }
 
-/// Q-values `[t][b][a][action]` for every observation step.
-fn agent_q(layout: &QmixLayout, p: &[f64], batch: &Batch<f64>) -> Vec<Vec<Vec<Vec<f64>>>> {
-    let l = &layout.agent;
+/// The agent network's outputs (Q-values, or MAPPO's logits) `[t][b][a][action]` for every
+/// observation step.
+pub fn agent_q(l: &AgentLayout, p: &[f64], batch: &Batch<f64>) -> Vec<Vec<Vec<Vec<f64>>>> {
     let d = l.dims;
     let (n, h, inp) = (d.n_agents, d.hidden, d.input_dim());
     let (b_n, t1) = (batch.episodes, batch.steps + 1);
@@ -119,8 +121,8 @@ pub fn loss(
     let d = layout.agent.dims;
     let (n, na, s) = (d.n_agents, d.n_actions, layout.mixer.dims.state_dim);
     let (b_n, tt) = (batch.episodes, batch.steps);
-    let q_on = agent_q(layout, p, batch);
-    let q_tg = agent_q(layout, tp, batch);
+    let q_on = agent_q(&layout.agent, p, batch);
+    let q_tg = agent_q(&layout.agent, tp, batch);
     let (mut sq, mut msum) = (0.0, 0.0);
     let mut ys = vec![0.0; tt * b_n];
     for t in 0..tt {

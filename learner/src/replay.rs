@@ -33,6 +33,9 @@ pub struct Episode {
     pub active: Vec<bool>,
     /// The last round reached the goal (otherwise the episode was truncated).
     pub terminated: bool,
+    /// `T × n` log-probabilities of the actions under the policy that chose them
+    /// (MAPPO/IPPO; empty for QMIX's ε-greedy episodes).
+    pub logp: Vec<f32>,
 }
 
 /// Builds an [`Episode`] while it is played.
@@ -68,6 +71,12 @@ impl EpisodeRecorder {
         let s = e.state.len();
         e.state.resize(s + self.state_dim, 0.0);
         env.write_state(&mut e.state[s..]);
+    }
+
+    /// Records the behaviour policy's log-probabilities of the round's actions (before
+    /// [`EpisodeRecorder::step`]).
+    pub fn behaviour_logp(&mut self, logp: [f32; N_AGENTS]) {
+        self.ep.logp.extend_from_slice(&logp);
     }
 
     /// Records one round's actions and outcome.
@@ -136,6 +145,51 @@ impl Shaper {
             Shaper::Gini { lambda } => r - lambda * gini * act,
             Shaper::FairGne { lambda, tau } => r - lambda * (tau - jfi) * act,
             Shaper::FairGnePenalty { lambda, tau } => r - lambda * (tau - jfi).max(0.0) * act,
+        }
+    }
+}
+
+/// Episodic constraint shaping (MAPPO/IPPO, `ppo.constraint_shaping = "episodic"`): the
+/// discounted sum of the stepwise charges, `Σ_t γ^t (r_t − shaper.shape(r_t))` = `Σ_t γ^t
+/// λ·c_t`, is subtracted once from each episode's last reward in `out` (assembled with
+/// `Shaper::None`). With γ the dual's discount this is λ times the episode's discounted
+/// constraint cost, the quantity the dual step (eq. 13) reads.
+pub fn charge_episodic(episodes: &[&Episode], shaper: Shaper, gamma: f64, out: &mut Batch<f32>) {
+    let b = out.episodes;
+    for (e, ep) in episodes.iter().enumerate() {
+        let Some(last) = ep.len.checked_sub(1) else {
+            continue;
+        };
+        let mut disc = 1.0;
+        let mut charge = 0.0;
+        for t in 0..ep.len {
+            let r = ep.reward[t];
+            charge += disc * (r - shaper.shape(r, ep.jfi[t], ep.gini[t], ep.active[t]));
+            disc *= gamma;
+        }
+        let m = last * b + e;
+        out.rewards[m] = (out.rewards[m] as f64 - charge) as f32;
+    }
+}
+
+/// The episodes' behaviour log-probabilities in a batch's padded layout `(t·B + b)·n + a`
+/// (0 on padding). Every episode must carry them (played with [`ActionRule::Sample`]).
+///
+/// [`ActionRule::Sample`]: crate::trainer::ActionRule::Sample
+pub fn behaviour_logp(episodes: &[&Episode], out: &mut Vec<f32>) {
+    let b = episodes.len();
+    let tt = episodes.iter().map(|e| e.len).max().unwrap_or(0);
+    out.clear();
+    out.resize(tt * b * N_AGENTS, 0.0);
+    for (e, ep) in episodes.iter().enumerate() {
+        assert_eq!(
+            ep.logp.len(),
+            ep.len * N_AGENTS,
+            "a policy-gradient episode carries one log-probability per agent and round"
+        );
+        for t in 0..ep.len {
+            let dst = (t * b + e) * N_AGENTS;
+            out[dst..dst + N_AGENTS].copy_from_slice(&ep.logp[t * N_AGENTS..(t + 1) * N_AGENTS]);
         }
     }
 }
@@ -292,6 +346,7 @@ mod tests {
             gini: vec![0.25; len],
             active: (0..len).map(|t| t > 0).collect(),
             terminated: true,
+            logp: Vec::new(),
         }
     }
 

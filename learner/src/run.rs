@@ -85,7 +85,7 @@ pub fn resume_trainer(dir: &Path, cfg: TrainConfig) -> Result<Trainer, TrainErro
         s.push('\n');
     }
     write_atomic(&metrics_path, s.as_bytes())?;
-    tracing::info!(dir = %dir.display(), t_env = t.progress.t_env, updates = t.learner.updates, "resumed");
+    tracing::info!(dir = %dir.display(), t_env = t.progress.t_env, updates = t.updates(), "resumed");
     Ok(t)
 }
 

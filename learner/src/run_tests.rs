@@ -10,8 +10,8 @@ use crate::learner::Learner;
 use crate::qmix::Batch;
 use crate::replay::{Episode, EpisodeRecorder, Shaper, assemble};
 use crate::run::{RunOptions, run_in_process};
-use crate::trainer::{Actor, EvalMetrics, Trainer};
-use fairgne_config::{QmixConfig, Shaping, TrainConfig};
+use crate::trainer::{ActionRule, Actor, Backbone, EvalMetrics, Trainer};
+use fairgne_config::{AlgorithmKind, ConstraintShaping, QmixConfig, Shaping, TrainConfig};
 
 fn tiny(t_max: u64) -> TrainConfig {
     let mut cfg = TrainConfig::default();
@@ -83,26 +83,27 @@ fn checkpoint_round_trip_is_bit_identical_and_resumes_the_same_run() {
     let bytes = encode(&t);
     let mut r = decode(&bytes, t.cfg.clone()).unwrap();
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    assert_eq!(bits(&r.learner.params), bits(&t.learner.params));
-    assert_eq!(bits(&r.learner.target), bits(&t.learner.target));
-    assert_eq!(bits(&r.learner.adam.m), bits(&t.learner.adam.m));
-    assert_eq!(bits(&r.learner.adam.v), bits(&t.learner.adam.v));
-    assert_eq!(r.learner.adam.step, t.learner.adam.step);
-    assert_eq!(r.learner.updates, t.learner.updates);
+    let ((rl, rb), (tl, tb)) = (r.qmix().unwrap(), t.qmix().unwrap());
+    assert_eq!(bits(&rl.params), bits(&tl.params));
+    assert_eq!(bits(&rl.target), bits(&tl.target));
+    assert_eq!(bits(&rl.adam.m), bits(&tl.adam.m));
+    assert_eq!(bits(&rl.adam.v), bits(&tl.adam.v));
+    assert_eq!(rl.adam.step, tl.adam.step);
+    assert_eq!(rl.updates, tl.updates);
     assert_eq!(r.progress, t.progress);
     assert_eq!(r.dual.state(), t.dual.state());
-    assert_eq!(r.buffer.len(), t.buffer.len());
-    for i in 0..t.buffer.len() {
+    assert_eq!(rb.len(), tb.len());
+    for i in 0..tb.len() {
         assert_eq!(
-            r.buffer.get(i),
-            t.buffer.get(i),
+            rb.get(i),
+            tb.get(i),
             "replay slot {i} rebuilt from its actions"
         );
     }
     // Same outputs: the loss on a batch and the greedy episode both match.
-    let eps: Vec<&Episode> = (0..4).map(|i| t.buffer.get(i)).collect();
+    let eps: Vec<&Episode> = (0..4).map(|i| tb.get(i)).collect();
     let mut batch = Batch::default();
-    let dims = t.learner.layout.agent.dims;
+    let dims = tl.layout.agent.dims;
     assemble(
         &dims,
         t.cfg.scenario.state_dim(),
@@ -112,8 +113,8 @@ fn checkpoint_round_trip_is_bit_identical_and_resumes_the_same_run() {
         &mut batch,
     );
     assert_eq!(
-        r.learner.loss(&batch).loss.to_bits(),
-        t.learner.loss(&batch).loss.to_bits()
+        r.qmix_mut().unwrap().loss(&batch).loss.to_bits(),
+        t.qmix_mut().unwrap().loss(&batch).loss.to_bits()
     );
     // Continuing both gives the same remaining evaluations.
     assert_eq!(run_all(&mut r), run_all(&mut t));
@@ -245,7 +246,7 @@ fn target_network_is_copied_every_interval_updates_only() {
             &mut env,
             &learner.layout.agent,
             &learner.params[..agent_len],
-            1.0,
+            ActionRule::EpsilonGreedy(1.0),
             &mut rng,
             Some(&mut rec),
             |_| {},
@@ -287,4 +288,93 @@ fn shaping_modes_change_only_the_reward_the_learner_sees() {
     cfg.shaping = Shaping::None;
     let m = run_all(&mut Trainer::new(cfg).unwrap());
     assert!(m.iter().all(|e| e.lambda == 0.0 && e.kkt_sat == 1.0));
+}
+
+/// A small MAPPO/IPPO run: 4 episodes per update, so evaluations fall between updates
+/// and checkpoints hold pending episodes.
+fn tiny_ppo(kind: AlgorithmKind, t_max: u64) -> TrainConfig {
+    let mut cfg = tiny(t_max);
+    cfg.qmix = QmixConfig::default();
+    cfg.algorithm.kind = kind;
+    cfg.ppo.hidden_dim = 8;
+    cfg.ppo.critic_hidden_dim = 8;
+    cfg.ppo.batch_size = 4;
+    cfg.ppo.epochs = 2;
+    cfg
+}
+
+#[test]
+fn ppo_runs_are_reproducible_train_and_shape_both_ways() {
+    for kind in [AlgorithmKind::Mappo, AlgorithmKind::Ippo] {
+        let a = run_all(&mut Trainer::new(tiny_ppo(kind, 1200)).unwrap());
+        let b = run_all(&mut Trainer::new(tiny_ppo(kind, 1200)).unwrap());
+        assert_eq!(a, b, "{kind:?}");
+        let last = a.last().unwrap();
+        assert!(last.updates > 0, "{kind:?} trained");
+        assert!(a.iter().any(|m| m.lambda_version > 0), "λ moved");
+        let ppo = last.ppo.expect("PPO metrics");
+        assert!(ppo.entropy > 0.0 && ppo.critic_loss > 0.0, "{ppo:?}");
+        assert_eq!(last.epsilon, 0.0);
+    }
+    // MAPPO and IPPO differ (their critics do), and so do stepwise and episodic shaping.
+    let mappo = run_all(&mut Trainer::new(tiny_ppo(AlgorithmKind::Mappo, 800)).unwrap());
+    let ippo = run_all(&mut Trainer::new(tiny_ppo(AlgorithmKind::Ippo, 800)).unwrap());
+    assert_ne!(mappo, ippo);
+    let mut episodic = tiny_ppo(AlgorithmKind::Mappo, 800);
+    episodic.ppo.constraint_shaping = ConstraintShaping::Episodic;
+    assert_ne!(run_all(&mut Trainer::new(episodic).unwrap()), mappo);
+}
+
+#[test]
+fn a_ppo_checkpoint_between_updates_resumes_the_same_run() {
+    let mut cfg = tiny_ppo(AlgorithmKind::Mappo, 1600);
+    cfg.ppo.batch_size = 7;
+    let mut t = Trainer::new(cfg).unwrap();
+    t.next_eval();
+    t.next_eval();
+    t.next_eval();
+    let Backbone::Ppo { pending, .. } = &t.backbone else {
+        panic!("a MAPPO run has a PPO backbone")
+    };
+    assert!(
+        !pending.is_empty(),
+        "the checkpoint holds episodes towards the next update"
+    );
+    let bytes = encode(&t);
+    let mut r = decode(&bytes, t.cfg.clone()).unwrap();
+    let (
+        Backbone::Ppo {
+            learner: rl,
+            pending: rp,
+        },
+        Backbone::Ppo {
+            learner: tl,
+            pending: tp,
+        },
+    ) = (&r.backbone, &t.backbone)
+    else {
+        panic!("PPO backbones")
+    };
+    assert_eq!(
+        (rl.policy.clone(), rl.critic.clone()),
+        (tl.policy.clone(), tl.critic.clone())
+    );
+    assert_eq!(rl.critic_target, tl.critic_target);
+    assert_eq!(
+        (&rl.adam_policy, &rl.adam_critic),
+        (&tl.adam_policy, &tl.adam_critic)
+    );
+    assert_eq!(rl.reward_stats, tl.reward_stats);
+    assert_eq!(
+        rp, tp,
+        "pending episodes rebuilt with their log-probabilities"
+    );
+    assert_eq!(run_all(&mut r), run_all(&mut t));
+    // A QMIX config cannot resume it.
+    let e = decode(&bytes, tiny(1600)).unwrap_err();
+    assert!(e.to_string().contains("the config differs"), "{e}");
+    let mut other = t.cfg.clone();
+    other.ppo.batch_size = 8;
+    let e = decode(&bytes, other).unwrap_err();
+    assert!(e.to_string().contains("the config differs"), "{e}");
 }

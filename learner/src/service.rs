@@ -190,13 +190,13 @@ impl Service {
         self.seq += 1;
         let q = &self.trainer.cfg.qmix;
         let header = PolicyHeader::for_agent(
-            &self.trainer.learner.layout.agent,
+            self.trainer.agent_layout(),
             self.policy_version(),
             self.trainer.progress.t_env,
             (q.epsilon_start, q.epsilon_finish, q.epsilon_anneal_time),
         );
         let reached = publisher
-            .publish(&header, self.trainer.learner.agent_params())
+            .publish(&header, self.trainer.agent_params())
             .context("publishing the policy")?;
         self.local.policy_subscribers = reached as u64;
         if self.published.len() >= USE_WINDOW {
@@ -287,7 +287,7 @@ impl Service {
         self.local.secs_checkpoint += t0.elapsed().as_secs_f64();
         tracing::info!(
             t_env = self.trainer.progress.t_env,
-            updates = self.trainer.learner.updates,
+            updates = self.trainer.updates(),
             "checkpoint written"
         );
         Ok(())
@@ -315,7 +315,7 @@ impl Service {
         l.t_env = t.progress.t_env;
         l.t_max = t.cfg.run.t_max;
         l.episodes = t.progress.episodes;
-        l.updates = t.learner.updates;
+        l.updates = t.updates();
         l.lambda = t.lambda();
         l.lambda_version = t.dual.version();
         l.tau = t.dual.tau();
@@ -423,7 +423,7 @@ impl Service {
         self.local.secs_update += t0.elapsed().as_secs_f64();
         self.log_episode(serde_json::json!({
             "outcome": "trained", "actor": actor, "episode": episode, "len": len,
-            "t_env": self.trainer.progress.t_env, "updates": self.trainer.learner.updates,
+            "t_env": self.trainer.progress.t_env, "updates": self.trainer.updates(),
             "policy_version": played_with,
         }));
         Ok(updated)
@@ -629,7 +629,7 @@ impl Service {
     fn say_stopped(&self, outcome: Outcome, sub: &TransitionSubscriber) {
         let p = &self.trainer.progress;
         tracing::info!(
-            t_env = p.t_env, updates = self.trainer.learner.updates,
+            t_env = p.t_env, updates = self.trainer.updates(),
             episodes = p.episodes, outcome = ?outcome, "learner stopped"
         );
         println!(
@@ -640,7 +640,7 @@ impl Service {
                 "stopped"
             },
             p.t_env,
-            self.trainer.learner.updates,
+            self.trainer.updates(),
             p.episodes,
             sub.stats().invalid,
             self.local.discarded.iter().sum::<u64>(),
@@ -701,6 +701,12 @@ fn serve(
 pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
     let trainer = load_trainer(&opts)?;
     let cfg = trainer.cfg.clone();
+    if cfg.algorithm.kind.is_policy_gradient() {
+        bail!(
+            "algorithm.kind = \"{}\" trains in-process only so far (`fairgne train --in-process`): the services' transitions do not yet carry the behaviour policy's log-probabilities",
+            cfg.algorithm.kind.name()
+        );
+    }
     let fair = cfg.shaping.uses_dual();
     if fair && opts.coordinator.is_none() {
         bail!(
@@ -714,7 +720,7 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
     let node = shm::create_node(NODE_NAME).context("iceoryx2 node")?;
     let mut sub =
         TransitionSubscriber::open(&node, &opts.shm, dims).context("transition service")?;
-    let publisher = PolicyPublisher::open(&node, &opts.shm, trainer.learner.agent_params().len())
+    let publisher = PolicyPublisher::open(&node, &opts.shm, trainer.agent_params().len())
         .context("policy service")?;
     let (dead_tx, dead_rx) = std::sync::mpsc::channel::<String>();
     let _cleaner = shm::spawn_cleaner(opts.shm.cleanup_interval(), stop.clone(), move |dead| {

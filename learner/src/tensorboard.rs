@@ -218,7 +218,7 @@ impl EventWriter {
 /// The TensorBoard tags of an evaluation (the `metrics.jsonl` fields; the per-episode
 /// columns of `eval` stay in the JSON).
 pub fn eval_scalars(m: &EvalMetrics) -> Vec<(&'static str, f64)> {
-    vec![
+    let mut v = vec![
         ("eval/success", m.success),
         ("eval/jfi", m.jfi),
         ("eval/constraint_sat", m.constraint_sat),
@@ -245,7 +245,16 @@ pub fn eval_scalars(m: &EvalMetrics) -> Vec<(&'static str, f64)> {
         ("perf/env_steps_per_s", m.env_steps_per_s),
         ("perf/updates_per_s", m.updates_per_s),
         ("perf/wall_s", m.wall_s),
-    ]
+    ];
+    if let Some(p) = &m.ppo {
+        v.extend([
+            ("ppo/critic_loss", p.critic_loss),
+            ("ppo/entropy", p.entropy),
+            ("ppo/clip_fraction", p.clip_fraction),
+            ("ppo/approx_kl", p.approx_kl),
+        ]);
+    }
+    v
 }
 
 #[cfg(test)]
@@ -356,6 +365,7 @@ mod tests {
             wall_s: 12.0,
             workloads: [1.0, 2.0, 3.0],
             eval: Default::default(),
+            ppo: None,
         };
         let s = eval_scalars(&m);
         let mut tags: Vec<&str> = s.iter().map(|t| t.0).collect();

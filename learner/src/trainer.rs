@@ -1,23 +1,30 @@
-//! The in-process Fair-GNE loop (Algorithm 1 with QMIX as the backbone):
-//! play a training episode with the current agent network and ε, store it,
-//! feed its constraint summary to the dual controller, and do one QMIX update
-//! on a batch shaped with the newest λ; evaluate every `eval_every` env steps.
+//! The in-process Fair-GNE loop (Algorithm 1): play a training episode with the current
+//! agent network, feed its constraint summary to the dual controller, and learn from it
+//! with the backbone: QMIX stores it and does one update on a replay batch shaped with the
+//! newest λ; MAPPO/IPPO collect `ppo.batch_size` episodes of the current policy, then do one
+//! PPO update on them (shaped stepwise or episodically with the newest λ). Evaluate every
+//! `eval_every` env steps.
 //!
 //! Everything random draws from seeded streams of `fairgne_core::rng::Rng`
 //! (initialisation, acting, replay sampling, evaluation), and the update is
 //! deterministic, so a seeded run is reproducible bit for bit.
 
 use fairgne_core::dual::{ConstraintAccumulator, DualController, DualState};
-use fairgne_core::qnet::{AgentLayout, StepScratch, agent_step, epsilon_greedy, write_input};
+use fairgne_core::qnet::{
+    AgentLayout, StepScratch, agent_step, epsilon_greedy, greedy, sample_policy, write_input,
+};
 use fairgne_core::rng::Rng;
 use fairgne_core::shutdown::Shutdown;
 use fairgne_hospital::{Hospital, N_ACTIONS, N_AGENTS};
 use serde::{Deserialize, Serialize};
 
 use crate::learner::Learner;
+use crate::ppo_learner::PpoLearner;
 use crate::qmix::Batch;
-use crate::replay::{EpisodeRecorder, ReplayBuffer, Shaper, assemble};
-use fairgne_config::{Shaping, TrainConfig};
+use crate::replay::{
+    Episode, EpisodeRecorder, ReplayBuffer, Shaper, assemble, behaviour_logp, charge_episodic,
+};
+use fairgne_config::{AlgorithmKind, ConstraintShaping, EvalPolicy, Shaping, TrainConfig};
 
 /// The outcome of one played episode.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -28,6 +35,18 @@ pub struct Played {
     pub final_jfi: f64,
     /// The per-agent workloads w_T at the end of the episode.
     pub workloads: [u32; N_AGENTS],
+}
+
+/// How an episode's actions are chosen from the agent network's outputs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ActionRule {
+    /// QMIX: ε-greedy over the available actions' Q-values.
+    EpsilonGreedy(f64),
+    /// MAPPO/IPPO: one draw from the masked softmax of the logits; the drawn action's
+    /// log-probability is recorded with the episode (the behaviour policy's).
+    Sample,
+    /// The highest available output (the most probable action of a policy).
+    Greedy,
 }
 
 /// Acting buffers: one agent network unroll for the three agents.
@@ -41,14 +60,15 @@ pub struct Actor {
 }
 
 impl Actor {
-    /// Plays one episode from reset with ε-greedy over the available actions;
+    /// Plays one episode from reset, choosing actions by `rule` among the available ones;
     /// `on_round` sees each round's outcome, `rec` records the episode.
+    #[allow(clippy::too_many_arguments)]
     pub fn play(
         &mut self,
         env: &mut Hospital,
         layout: &AgentLayout,
         params: &[f32],
-        epsilon: f64,
+        rule: ActionRule,
         rng: &mut Rng,
         mut rec: Option<&mut EpisodeRecorder>,
         mut on_round: impl FnMut(&fairgne_hospital::StepOutcome),
@@ -86,14 +106,19 @@ impl Actor {
                 &mut self.scratch,
             );
             let mut acts = [0usize; N_AGENTS];
+            let mut logp = [0.0f32; N_AGENTS];
             for (a, act) in acts.iter_mut().enumerate() {
                 let avail = env.avail_actions(a);
-                *act = epsilon_greedy(
-                    &self.q[a * N_ACTIONS..(a + 1) * N_ACTIONS],
-                    &avail,
-                    epsilon,
-                    rng,
-                );
+                let q = &self.q[a * N_ACTIONS..(a + 1) * N_ACTIONS];
+                *act = match rule {
+                    ActionRule::EpsilonGreedy(epsilon) => epsilon_greedy(q, &avail, epsilon, rng),
+                    ActionRule::Sample => {
+                        let (u, lp) = sample_policy(q, &avail, rng);
+                        logp[a] = lp as f32;
+                        u
+                    }
+                    ActionRule::Greedy => greedy(q, &avail),
+                };
             }
             let out = env
                 .step(acts)
@@ -102,6 +127,9 @@ impl Actor {
             len += 1;
             on_round(&out);
             if let Some(r) = rec.as_deref_mut() {
+                if rule == ActionRule::Sample {
+                    r.behaviour_logp(logp);
+                }
                 r.step(acts, &out);
                 r.observe(env);
             }
@@ -148,6 +176,21 @@ pub(crate) struct Window {
     grad_norm: f64,
     t_env_start: u64,
     wall_start: f64,
+    /// Sums over the PPO updates of the window (zero under QMIX).
+    #[serde(default)]
+    ppo: PpoMetrics,
+}
+
+/// What a MAPPO/IPPO update reports besides its policy loss and gradient norm (means over
+/// the updates since the previous evaluation).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct PpoMetrics {
+    pub critic_loss: f64,
+    pub entropy: f64,
+    /// Share of (step, agent) entries whose ratio was clipped.
+    pub clip_fraction: f64,
+    /// Mean log π_b − log π over the epochs (≈ KL(π_b ‖ π)).
+    pub approx_kl: f64,
 }
 
 /// One line of `metrics.jsonl`.
@@ -192,6 +235,9 @@ pub struct EvalMetrics {
     /// recomputed later; λ was `lambda_now` for all of them.
     #[serde(default)]
     pub eval: EvalEpisodes,
+    /// MAPPO/IPPO only (`loss` and `grad_norm` are then the policy's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ppo: Option<PpoMetrics>,
 }
 
 /// The evaluation episodes of one evaluation, column by column.
@@ -227,18 +273,67 @@ impl EvalMetrics {
     }
 }
 
+/// The learning algorithm and the data it keeps between updates.
+// One per trainer, never moved in a hot path: boxing a variant would buy nothing.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone)]
+pub enum Backbone {
+    /// Off-policy: an episode replay buffer, one update per collected episode.
+    Qmix {
+        learner: Learner,
+        buffer: ReplayBuffer,
+    },
+    /// On-policy: the episodes played with the current policy since the last update.
+    Ppo {
+        learner: PpoLearner,
+        pending: Vec<Episode>,
+    },
+}
+
+impl Backbone {
+    /// A fresh learner for the config's algorithm (weights from `init_rng`).
+    pub fn new(cfg: &TrainConfig, init_rng: &mut Rng) -> Self {
+        match cfg.algorithm.kind {
+            AlgorithmKind::Qmix => Backbone::Qmix {
+                learner: Learner::new(&cfg.qmix, &cfg.scenario, init_rng),
+                buffer: ReplayBuffer::new(cfg.qmix.buffer_size),
+            },
+            kind => Backbone::Ppo {
+                learner: PpoLearner::new(kind, &cfg.ppo, &cfg.scenario, init_rng),
+                pending: Vec::new(),
+            },
+        }
+    }
+
+    /// The agent network actors act with: its layout and parameters.
+    pub fn agent(&self) -> (&AgentLayout, &[f32]) {
+        match self {
+            Backbone::Qmix { learner, .. } => (&learner.layout.agent, learner.agent_params()),
+            Backbone::Ppo { learner, .. } => (&learner.layout.agent, learner.agent_params()),
+        }
+    }
+
+    pub fn updates(&self) -> u64 {
+        match self {
+            Backbone::Qmix { learner, .. } => learner.updates,
+            Backbone::Ppo { learner, .. } => learner.updates,
+        }
+    }
+}
+
 /// The whole in-process trainer.
 #[derive(Debug)]
 pub struct Trainer {
     pub cfg: TrainConfig,
-    pub learner: Learner,
-    pub buffer: ReplayBuffer,
+    pub backbone: Backbone,
     pub dual: DualController,
     pub progress: Progress,
     env: Hospital,
     eval_env: Hospital,
     actor: Actor,
     batch: Batch<f32>,
+    /// The PPO batch's behaviour log-probabilities.
+    logp: Vec<f32>,
     window: Window,
     clock: std::time::Instant,
     /// Wall time of earlier sessions of this run (resumed runs).
@@ -254,7 +349,7 @@ impl Trainer {
         cfg.validate()?;
         let seed = cfg.run.seed;
         let mut init_rng = Rng::derive(seed, 0);
-        let learner = Learner::new(&cfg.qmix, &cfg.scenario, &mut init_rng);
+        let backbone = Backbone::new(&cfg, &mut init_rng);
         let dual = DualController::new(cfg.dual.clone())?;
         let progress = Progress {
             t_env: 0,
@@ -266,33 +361,31 @@ impl Trainer {
             sample_rng: Rng::derive(seed, 2),
             eval_rng: Rng::derive(seed, 3),
         };
-        Self::assemble_parts(cfg, learner, None, dual, progress)
+        Self::assemble_parts(cfg, backbone, dual, progress)
     }
 
     pub(crate) fn assemble_parts(
         cfg: TrainConfig,
-        learner: Learner,
-        buffer: Option<ReplayBuffer>,
+        backbone: Backbone,
         dual: DualController,
         progress: Progress,
     ) -> Result<Self, crate::TrainError> {
         let env = Hospital::new(cfg.scenario)?;
         let eval_env = Hospital::new(cfg.scenario)?;
-        let buffer = buffer.unwrap_or_else(|| ReplayBuffer::new(cfg.qmix.buffer_size));
         Ok(Self {
             window: Window {
                 t_env_start: progress.t_env,
                 ..Window::default()
             },
             cfg,
-            learner,
-            buffer,
+            backbone,
             dual,
             progress,
             env,
             eval_env,
             actor: Actor::default(),
             batch: Batch::default(),
+            logp: Vec::new(),
             clock: std::time::Instant::now(),
             wall_offset: 0.0,
             dual_updates: Vec::new(),
@@ -319,6 +412,35 @@ impl Trainer {
             wall_start: self.wall_s(),
             ..Window::default()
         };
+    }
+
+    /// The QMIX learner and its replay buffer (`None` under MAPPO/IPPO).
+    pub fn qmix(&self) -> Option<(&Learner, &ReplayBuffer)> {
+        match &self.backbone {
+            Backbone::Qmix { learner, buffer } => Some((learner, buffer)),
+            Backbone::Ppo { .. } => None,
+        }
+    }
+
+    pub fn qmix_mut(&mut self) -> Option<&mut Learner> {
+        match &mut self.backbone {
+            Backbone::Qmix { learner, .. } => Some(learner),
+            Backbone::Ppo { .. } => None,
+        }
+    }
+
+    /// The agent network's layout and parameters (what actors act with).
+    pub fn agent_layout(&self) -> &AgentLayout {
+        self.backbone.agent().0
+    }
+
+    pub fn agent_params(&self) -> &[f32] {
+        self.backbone.agent().1
+    }
+
+    /// Learner updates done so far.
+    pub fn updates(&self) -> u64 {
+        self.backbone.updates()
     }
 
     pub fn wall_s(&self) -> f64 {
@@ -428,33 +550,110 @@ impl Trainer {
         w.lambda += lambda;
     }
 
-    /// Stores the episode, then does the one update per collected episode once a batch
-    /// can be drawn (shaping with the current λ at sample time). Returns whether it updated.
-    /// The seam where an algorithm's learning plugs in (ARCHITECTURE.md, "Seams"): QMIX's
-    /// replay → batch → `Learner::update`; an on-policy learner would take the episode as
-    /// it arrives instead.
-    fn store_and_update(&mut self, ep: crate::replay::Episode) -> bool {
-        self.buffer.push(ep);
+    /// Hands the episode to the backbone, which updates when it has a batch. Returns whether
+    /// it updated. The seam where an algorithm's learning plugs in (ARCHITECTURE.md, "Seams").
+    fn store_and_update(&mut self, ep: Episode) -> bool {
+        match self.backbone {
+            Backbone::Qmix { .. } => self.qmix_store_and_update(ep),
+            Backbone::Ppo { .. } => self.ppo_store_and_update(ep),
+        }
+    }
+
+    /// QMIX: stores the episode, then does the one update per collected episode once a
+    /// batch can be drawn (shaping with the current λ at sample time).
+    fn qmix_store_and_update(&mut self, ep: Episode) -> bool {
+        let shaper = self.shaper();
+        let Backbone::Qmix { learner, buffer } = &mut self.backbone else {
+            unreachable!("called for QMIX only")
+        };
+        buffer.push(ep);
         let bs = self.cfg.qmix.batch_size;
-        if self.buffer.len() < bs {
+        if buffer.len() < bs {
             return false;
         }
-        let idx = self.buffer.sample(&mut self.progress.sample_rng, bs);
-        let eps: Vec<_> = idx.iter().map(|&i| self.buffer.get(i)).collect();
+        let idx = buffer.sample(&mut self.progress.sample_rng, bs);
+        let eps: Vec<_> = idx.iter().map(|&i| buffer.get(i)).collect();
         assemble(
-            &self.learner.layout.agent.dims,
+            &learner.layout.agent.dims,
             self.cfg.scenario.state_dim(),
             &eps,
-            self.shaper(),
+            shaper,
             self.cfg.qmix.truncation_as_terminal,
             &mut self.batch,
         );
-        let stats = self.learner.update(&self.batch);
+        let stats = learner.update(&self.batch);
         let w = &mut self.window;
         w.updates += 1;
         w.loss += stats.loss.loss;
         w.grad_norm += stats.grad_norm;
         true
+    }
+
+    /// MAPPO/IPPO: keeps the episode until `ppo.batch_size` episodes of the current policy
+    /// are in, then does one PPO update on exactly those (EPyMARL's buffer of one batch) and
+    /// drops them. Stepwise shaping charges λ·c_t every step; episodic charges the
+    /// episode's discounted Σγ^t λ·c_t once, at its last transition.
+    fn ppo_store_and_update(&mut self, ep: Episode) -> bool {
+        let shaper = self.shaper();
+        let dual_gamma = self.dual.config().gamma;
+        let p = &self.cfg.ppo;
+        let Backbone::Ppo { learner, pending } = &mut self.backbone else {
+            unreachable!("called for MAPPO/IPPO only")
+        };
+        pending.push(ep);
+        if pending.len() < p.batch_size {
+            return false;
+        }
+        let eps: Vec<&Episode> = pending.iter().collect();
+        let step_shaper = match p.constraint_shaping {
+            ConstraintShaping::Stepwise => shaper,
+            ConstraintShaping::Episodic => Shaper::None,
+        };
+        let dims = learner.layout.agent.dims;
+        let state_dim = self.cfg.scenario.state_dim();
+        assemble(
+            &dims,
+            state_dim,
+            &eps,
+            step_shaper,
+            p.truncation_as_terminal,
+            &mut self.batch,
+        );
+        if p.constraint_shaping == ConstraintShaping::Episodic {
+            charge_episodic(&eps, shaper, dual_gamma, &mut self.batch);
+        }
+        behaviour_logp(&eps, &mut self.logp);
+        let stats = learner.update(&mut self.batch, &self.logp);
+        pending.clear();
+        let w = &mut self.window;
+        w.updates += 1;
+        w.loss += stats.policy.loss;
+        w.grad_norm += stats.policy_grad_norm;
+        w.ppo.critic_loss += stats.critic_loss;
+        w.ppo.entropy += stats.policy.entropy;
+        w.ppo.clip_fraction += stats.policy.clip_fraction;
+        w.ppo.approx_kl += stats.policy.approx_kl;
+        true
+    }
+
+    /// How training episodes act: ε-greedy at this step's ε (QMIX), or sampled.
+    fn train_rule(&self) -> ActionRule {
+        match self.backbone {
+            // EPyMARL fixes ε for a whole episode at the env step count it started at.
+            Backbone::Qmix { .. } => {
+                ActionRule::EpsilonGreedy(self.cfg.qmix.epsilon(self.progress.t_env))
+            }
+            Backbone::Ppo { .. } => ActionRule::Sample,
+        }
+    }
+
+    /// How evaluation episodes act: ε = `run.eval_epsilon` (QMIX), or `ppo.eval_policy`.
+    fn eval_rule(&self) -> ActionRule {
+        match (&self.backbone, self.cfg.ppo.eval_policy) {
+            (Backbone::Qmix { .. }, _) => ActionRule::EpsilonGreedy(self.cfg.run.eval_epsilon),
+            (Backbone::Ppo { .. }, EvalPolicy::Sample) => ActionRule::Sample,
+            (Backbone::Ppo { .. }, EvalPolicy::Greedy) => ActionRule::Greedy,
+        }
     }
 
     /// Evaluates now and advances the evaluation schedule (the learner service
@@ -464,18 +663,16 @@ impl Trainer {
     }
 
     fn train_episode(&mut self) {
-        let q = &self.cfg.qmix;
-        // EPyMARL fixes ε for a whole episode at the env step count it started at.
-        let epsilon = q.epsilon(self.progress.t_env);
+        let rule = self.train_rule();
         let lambda = self.lambda();
         let mut rec = EpisodeRecorder::new(&self.cfg.scenario);
         let mut acc = ConstraintAccumulator::new(self.dual.config().gamma);
-        let agent_len = self.learner.layout.agent.len();
+        let (layout, params) = self.backbone.agent();
         let played = self.actor.play(
             &mut self.env,
-            &self.learner.layout.agent,
-            &self.learner.params[..agent_len],
-            epsilon,
+            layout,
+            params,
+            rule,
             &mut self.progress.act_rng,
             Some(&mut rec),
             |out| acc.push(out.jfi, out.active()),
@@ -516,10 +713,11 @@ impl Trainer {
 
     fn evaluate(&mut self) -> EvalMetrics {
         let r = &self.cfg.run;
-        let (n, eps, kkt_eps) = (r.eval_episodes, r.eval_epsilon, r.kkt_epsilon);
+        let (n, kkt_eps) = (r.eval_episodes, r.kkt_epsilon);
+        let rule = self.eval_rule();
         let lambda_now = self.lambda();
         let tau = self.dual.tau();
-        let agent_len = self.learner.layout.agent.len();
+        let (layout, params) = self.backbone.agent();
         let (mut succ, mut jfi, mut ret, mut len, mut csat, mut kkt) =
             (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
         let mut episodes = EvalEpisodes::default();
@@ -527,9 +725,9 @@ impl Trainer {
         for _ in 0..n {
             let p = self.actor.play(
                 &mut self.eval_env,
-                &self.learner.layout.agent,
-                &self.learner.params[..agent_len],
-                eps,
+                layout,
+                params,
+                rule,
                 &mut self.progress.eval_rng,
                 None,
                 |_| {},
@@ -553,7 +751,7 @@ impl Trainer {
         let m = EvalMetrics {
             env_steps: self.progress.t_env,
             episodes: self.progress.episodes,
-            updates: self.learner.updates,
+            updates: self.backbone.updates(),
             success: succ / nf,
             jfi: jfi / nf,
             lambda: if w.episodes > 0 {
@@ -568,7 +766,10 @@ impl Trainer {
             kkt_sat: kkt / nf,
             ret: ret / nf,
             length: len / nf,
-            epsilon: self.cfg.qmix.epsilon(self.progress.t_env),
+            epsilon: match self.backbone {
+                Backbone::Qmix { .. } => self.cfg.qmix.epsilon(self.progress.t_env),
+                Backbone::Ppo { .. } => 0.0,
+            },
             train_episodes: w.episodes,
             train_success: w.success / we,
             train_jfi: w.jfi / we,
@@ -581,6 +782,15 @@ impl Trainer {
             wall_s: wall,
             workloads: workloads.map(|w| w / nf),
             eval: episodes,
+            ppo: matches!(self.backbone, Backbone::Ppo { .. }).then(|| {
+                let u = w.updates.max(1) as f64;
+                PpoMetrics {
+                    critic_loss: w.ppo.critic_loss / u,
+                    entropy: w.ppo.entropy / u,
+                    clip_fraction: w.ppo.clip_fraction / u,
+                    approx_kl: w.ppo.approx_kl / u,
+                }
+            }),
         };
         self.window = Window {
             t_env_start: self.progress.t_env,
