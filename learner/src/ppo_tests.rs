@@ -9,7 +9,7 @@ use crate::ppo::{
     critic_loss_and_grad, entropy, policy_loss_and_grad, prepare,
 };
 use crate::qmix::Batch;
-use crate::qmix_tests::random_batch_for;
+use crate::qmix_tests::{batch_f32, random_batch_for, to32};
 use crate::reference::{agent_q, lin};
 
 const N: usize = 3;
@@ -262,18 +262,7 @@ fn f32_losses_agree_with_f64() {
     let (policy, critic, target) = init(&l, &mut rng);
     let batch = batch(&l, &mut rng);
     let old = behaviour(&l, &policy, &batch, &mut rng);
-    let f = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
-    let batch32 = Batch {
-        episodes: batch.episodes,
-        steps: batch.steps,
-        inputs: f(&batch.inputs),
-        states: f(&batch.states),
-        avail: batch.avail.clone(),
-        actions: batch.actions.clone(),
-        rewards: f(&batch.rewards),
-        terminated: f(&batch.terminated),
-        mask: f(&batch.mask),
-    };
+    let (f, batch32) = (to32, batch_f32(&batch));
     let run64 = {
         let mut ws = PpoWorkspace::default();
         prepare(&l, &batch, &old, &mut ws);

@@ -121,11 +121,11 @@ fn fast_loss_equals_the_naive_reference() {
     }
 }
 
-fn to32(v: &[f64]) -> Vec<f32> {
+pub(crate) fn to32(v: &[f64]) -> Vec<f32> {
     v.iter().map(|&x| x as f32).collect()
 }
 
-fn batch_f32(batch: &Batch<f64>) -> Batch<f32> {
+pub(crate) fn batch_f32(batch: &Batch<f64>) -> Batch<f32> {
     Batch {
         episodes: batch.episodes,
         steps: batch.steps,
