@@ -453,4 +453,50 @@ mod tests {
         assert!((gini.shape(1.0, 0.5, 0.25, true) + 1.5).abs() < 1e-12);
         assert_eq!(gini.shape(1.0, 0.5, 0.25, false), 1.0);
     }
+
+    /// Episodic shaping by hand: episode of 3 rounds, F = 0.5, active from round 1 on
+    /// (`tiny_episode`), λ = 2, τ = 0.8, γ = 0.5: the charge is
+    /// λ(τ − F)·(γ¹ + γ²) = 2·0.3·0.75 = 0.45, taken once from the last reward.
+    #[test]
+    fn episodic_charge_is_the_discounted_stepwise_charge_on_the_last_reward() {
+        let dims = AgentDims {
+            obs_dim: 2,
+            n_agents: N_AGENTS,
+            n_actions: N_ACTIONS,
+            hidden: 4,
+            last_action: false,
+        };
+        let (a, b) = (tiny_episode(3, 0.5), tiny_episode(2, 0.25));
+        let eps = [&a, &b];
+        let mut batch = Batch::default();
+        assemble(&dims, 6, &eps, Shaper::None, true, &mut batch);
+        let raw = batch.rewards.clone();
+        let shaper = Shaper::FairGne {
+            lambda: 2.0,
+            tau: 0.8,
+        };
+        charge_episodic(&eps, shaper, 0.5, &mut batch);
+        // Batch is time-major (t·B + e): episode 0 ends at t = 2, episode 1 at t = 1.
+        let want = |t: usize, e: usize| match (t, e) {
+            (2, 0) => 1.0 - 0.45,
+            (1, 1) => 1.0 - 2.0 * 0.3 * 0.5,
+            _ => raw[t * 2 + e] as f64,
+        };
+        for t in 0..3 {
+            for e in 0..2 {
+                let got = batch.rewards[t * 2 + e] as f64;
+                assert!((got - want(t, e)).abs() < 1e-6, "t {t} e {e}: {got}");
+            }
+        }
+        // The behaviour log-probs land in the same padded layout, zeros on padding.
+        let mut a = a;
+        a.logp = (0..9).map(|i| i as f32).collect();
+        let mut b = b;
+        b.logp = (0..6).map(|i| 10.0 + i as f32).collect();
+        let mut logp = Vec::new();
+        behaviour_logp(&[&a, &b], &mut logp);
+        assert_eq!(logp.len(), 3 * 2 * N_AGENTS);
+        assert_eq!(&logp[..6], &[0.0, 1.0, 2.0, 10.0, 11.0, 12.0]);
+        assert_eq!(&logp[12..], &[6.0, 7.0, 8.0, 0.0, 0.0, 0.0]);
+    }
 }

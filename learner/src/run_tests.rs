@@ -323,6 +323,18 @@ fn ppo_runs_are_reproducible_train_and_shape_both_ways() {
     let mut episodic = tiny_ppo(AlgorithmKind::Mappo, 800);
     episodic.ppo.constraint_shaping = ConstraintShaping::Episodic;
     assert_ne!(run_all(&mut Trainer::new(episodic).unwrap()), mappo);
+    // Greedy evaluation: the same training, other evaluation episodes.
+    let mut greedy = tiny_ppo(AlgorithmKind::Mappo, 800);
+    greedy.ppo.eval_policy = fairgne_config::EvalPolicy::Greedy;
+    let g = run_all(&mut Trainer::new(greedy).unwrap());
+    assert_eq!(
+        g.last().unwrap().train_return,
+        mappo.last().unwrap().train_return
+    );
+    assert_ne!(
+        g.iter().map(|m| &m.eval).collect::<Vec<_>>(),
+        mappo.iter().map(|m| &m.eval).collect::<Vec<_>>()
+    );
 }
 
 #[test]
