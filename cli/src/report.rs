@@ -422,8 +422,9 @@ pub fn table_md(
         .unwrap_or(0.85);
     let _ = writeln!(
         s,
-        "\nsuccess and JFI: the evaluation's 50 episodes at ε = 0.1 (success rate, mean final \
-         F(w_T)); λ: mean over the training episodes since the previous evaluation; constraint \
+        "\nsuccess and JFI: the evaluation's episodes (success rate, mean final F(w_T)), played \
+         at ε = `run.eval_epsilon` (0.1, the paper's) by QMIX rows and sampled from the policy \
+         by MAPPO/IPPO rows (`ppo.eval_policy`); λ: mean over the training episodes since the previous evaluation; constraint \
          sat: share of episodes with F(w_T) ≥ τ (τ = the row's, {kkt0} for fixed-penalty rows); \
          KKT sat: share with λ·|τ − F(w_T)| ≤ the run's `kkt_epsilon` (0.1).\n"
     );
