@@ -22,20 +22,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-B, T, N, OBS, S, A, H, CH = 10, 50, 3, 73, 219, 10, 64, 64
+# The agent network is QMIX's, shapes and all (fc 64 -> GRUCell 64 -> fc 10).
+from qmix_torch import A, H, RNNAgent
+
+B, T, N, OBS, S, CH = 10, 50, 3, 73, 219, 64
 EPOCHS, NSTEP, GAMMA, CLIP, ENT, LR, TAU = 4, 5, 0.99, 0.2, 0.001, 3e-4, 0.01
-
-
-class RNNAgent(nn.Module):
-    def __init__(self, inp):
-        super().__init__()
-        self.fc1 = nn.Linear(inp, H)
-        self.rnn = nn.GRUCell(H, H)
-        self.fc2 = nn.Linear(H, A)
-
-    def forward(self, x, h):
-        h = self.rnn(F.relu(self.fc1(x)), h)
-        return self.fc2(h), h
 
 
 class Critic(nn.Module):

@@ -500,6 +500,54 @@ fn check(
     }
 }
 
+/// The Adam, clipping and discount settings both algorithm tables have.
+struct Optimiser {
+    lr: f64,
+    adam_beta1: f64,
+    adam_beta2: f64,
+    adam_eps: f64,
+    grad_norm_clip: f64,
+    gamma: f64,
+}
+
+/// Checks [`Optimiser`]'s ranges; errors name `table.key`.
+fn check_optimiser(table: &str, o: Optimiser) -> Result<(), ConfigError> {
+    let key = |k: &str| format!("{table}.{k}");
+    let beta = |x: f64| x.is_finite() && (0.0..1.0).contains(&x);
+    let positive = |x: f64| x.is_finite() && x > 0.0;
+    check(positive(o.lr) && o.lr <= 1.0, &key("lr"), "(0, 1]", o.lr)?;
+    check(
+        beta(o.adam_beta1),
+        &key("adam_beta1"),
+        "[0, 1)",
+        o.adam_beta1,
+    )?;
+    check(
+        beta(o.adam_beta2),
+        &key("adam_beta2"),
+        "[0, 1)",
+        o.adam_beta2,
+    )?;
+    check(
+        positive(o.adam_eps),
+        &key("adam_eps"),
+        "(0, inf)",
+        o.adam_eps,
+    )?;
+    check(
+        positive(o.grad_norm_clip),
+        &key("grad_norm_clip"),
+        "(0, inf)",
+        o.grad_norm_clip,
+    )?;
+    check(
+        o.gamma.is_finite() && (0.0..=1.0).contains(&o.gamma),
+        &key("gamma"),
+        "[0, 1]",
+        o.gamma,
+    )
+}
+
 impl PpoConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         let p = self;
@@ -517,41 +565,16 @@ impl PpoConfig {
             "1..=1024",
             p.critic_hidden_dim,
         )?;
-        check(
-            p.lr.is_finite() && p.lr > 0.0 && p.lr <= 1.0,
-            "ppo.lr",
-            "(0, 1]",
-            p.lr,
-        )?;
-        check(
-            unit_open(p.adam_beta1) || p.adam_beta1 == 0.0,
-            "ppo.adam_beta1",
-            "[0, 1)",
-            p.adam_beta1,
-        )?;
-        check(
-            unit_open(p.adam_beta2) || p.adam_beta2 == 0.0,
-            "ppo.adam_beta2",
-            "[0, 1)",
-            p.adam_beta2,
-        )?;
-        check(
-            p.adam_eps.is_finite() && p.adam_eps > 0.0,
-            "ppo.adam_eps",
-            "(0, inf)",
-            p.adam_eps,
-        )?;
-        check(
-            p.grad_norm_clip.is_finite() && p.grad_norm_clip > 0.0,
-            "ppo.grad_norm_clip",
-            "(0, inf)",
-            p.grad_norm_clip,
-        )?;
-        check(
-            p.gamma.is_finite() && (0.0..=1.0).contains(&p.gamma),
-            "ppo.gamma",
-            "[0, 1]",
-            p.gamma,
+        check_optimiser(
+            "ppo",
+            Optimiser {
+                lr: p.lr,
+                adam_beta1: p.adam_beta1,
+                adam_beta2: p.adam_beta2,
+                adam_eps: p.adam_eps,
+                grad_norm_clip: p.grad_norm_clip,
+                gamma: p.gamma,
+            },
         )?;
         check(
             (1..=10_000).contains(&p.batch_size),
@@ -638,7 +661,6 @@ impl TrainConfig {
         self.scenario.validate()?;
         self.dual.validate()?;
         let q = &self.qmix;
-        let unit_open = |x: f64| x.is_finite() && x > 0.0 && x < 1.0;
         check(
             (1..=1024).contains(&q.hidden_dim),
             "qmix.hidden_dim",
@@ -657,41 +679,16 @@ impl TrainConfig {
             "1..=1024",
             q.hypernet_embed,
         )?;
-        check(
-            q.lr.is_finite() && q.lr > 0.0 && q.lr <= 1.0,
-            "qmix.lr",
-            "(0, 1]",
-            q.lr,
-        )?;
-        check(
-            unit_open(q.adam_beta1) || q.adam_beta1 == 0.0,
-            "qmix.adam_beta1",
-            "[0, 1)",
-            q.adam_beta1,
-        )?;
-        check(
-            unit_open(q.adam_beta2) || q.adam_beta2 == 0.0,
-            "qmix.adam_beta2",
-            "[0, 1)",
-            q.adam_beta2,
-        )?;
-        check(
-            q.adam_eps.is_finite() && q.adam_eps > 0.0,
-            "qmix.adam_eps",
-            "(0, inf)",
-            q.adam_eps,
-        )?;
-        check(
-            q.grad_norm_clip.is_finite() && q.grad_norm_clip > 0.0,
-            "qmix.grad_norm_clip",
-            "(0, inf)",
-            q.grad_norm_clip,
-        )?;
-        check(
-            q.gamma.is_finite() && q.gamma >= 0.0 && q.gamma <= 1.0,
-            "qmix.gamma",
-            "[0, 1]",
-            q.gamma,
+        check_optimiser(
+            "qmix",
+            Optimiser {
+                lr: q.lr,
+                adam_beta1: q.adam_beta1,
+                adam_beta2: q.adam_beta2,
+                adam_eps: q.adam_eps,
+                grad_norm_clip: q.grad_norm_clip,
+                gamma: q.gamma,
+            },
         )?;
         check(
             q.target_update_interval >= 1,

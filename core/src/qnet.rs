@@ -872,6 +872,7 @@ pub fn masked_softmax<T: Real>(logits: &[T], avail: &[bool], p: &mut [f64]) {
 /// action's `ln(p + 1e-10)`: how MAPPO/IPPO actors act (EPyMARL's `soft_policies`, no ε).
 pub fn sample_policy<T: Real>(logits: &[T], avail: &[bool], rng: &mut Rng) -> (usize, f64) {
     let mut p = [0.0f64; 32];
+    assert!(logits.len() <= p.len(), "sample_policy: at most 32 actions");
     let p = &mut p[..logits.len()];
     masked_softmax(logits, avail, p);
     let u = rng.next_f64();

@@ -246,9 +246,14 @@ pub fn decode(bytes: &[u8], cfg: TrainConfig) -> Result<Trainer, TrainError> {
             "the config differs from the one the checkpoint was written with (only run.t_max and qmix.threads may change)",
         ));
     }
-    let backbone = match &header.ppo {
-        None => read_qmix(&header, &mut r, &cfg)?,
-        Some(ph) => read_ppo(&header, ph, &mut r, &cfg)?,
+    let backbone = match (cfg.algorithm.kind.is_policy_gradient(), &header.ppo) {
+        (false, None) => read_qmix(&header, &mut r, &cfg)?,
+        (true, Some(ph)) => read_ppo(&header, ph, &mut r, &cfg)?,
+        _ => {
+            return Err(bad(
+                "the header's learner does not match its config's algorithm.kind",
+            ));
+        }
     };
     if r.at != body.len() {
         return Err(bad("trailing bytes"));

@@ -195,11 +195,6 @@ impl<T: Real> PpoWorkspace<T> {
     fn row(&self, t: usize, j: usize, a: usize, n: usize) -> usize {
         self.pk.off[t] + j * n + a
     }
-
-    /// Transitions of the longest episode in the prepared batch.
-    pub fn steps(&self) -> usize {
-        self.pk.steps
-    }
 }
 
 /// Packs `batch` (rewards already shaped and standardised), builds the critic inputs
