@@ -5,14 +5,16 @@
 # coordinator has moved λ (their Prometheus endpoints, read from inside the project
 # network), kills one actor's process and sees the container restarted, the new process
 # acting and the learner's updates still rising, restarts the coordinator container and
-# sees λ, version and the accepted count resumed exactly, then `down -v`.
+# sees λ, version and the accepted count resumed exactly, then `down -v`. Then a second,
+# short phase on the same image with deploy/test/compose-test-mappo.toml: MAPPO trains (the
+# learner's updates rise, no transition is refused) and λ moves, then `down -v` again.
 #
 # Bounded: every step has a deadline inside one budget (FAIRGNE_COMPOSE_TEST_BUDGET, 900 s,
 # the cold release build included). Removes its containers, network, volumes and image on
 # every exit, failure and Ctrl-C included, and the imported base image if this run created
 # it; the root-filesystem tarball stays cached in target/docker-cache/. Skips (exit 0,
 # reason printed) when no Docker engine answers or no Compose is installed.
-#   FAIRGNE_COMPOSE_TEST_BREAK=STEP  fail on purpose at STEP (up|updates|actor|coordinator),
+#   FAIRGNE_COMPOSE_TEST_BREAK=STEP  fail on purpose at STEP (up|updates|actor|coordinator|mappo),
 #                                    to check the cleanup
 set -euo pipefail
 
@@ -165,10 +167,28 @@ updates=$(metric learner 9101 "$LEARNER_UPDATES_METRIC")
 wait_for "training continues after the coordinator restart" 120 \
   metric_above learner 9101 "$LEARNER_UPDATES_METRIC" "$updates"
 
-log "down -v"
-timeout 120 "${dc[@]}" down -v --timeout 30 >/dev/null
-leftover=$(docker ps -aq --filter "label=com.docker.compose.project=$project"
-  docker network ls -q --filter "label=com.docker.compose.project=$project"
-  docker volume ls -q --filter "label=com.docker.compose.project=$project")
-[[ -z $leftover ]] || fail "left behind after down -v: $leftover"
+down_clean() {
+  log "down -v"
+  timeout 120 "${dc[@]}" down -v --timeout 30 >/dev/null
+  local leftover
+  leftover=$(docker ps -aq --filter "label=com.docker.compose.project=$project"
+    docker network ls -q --filter "label=com.docker.compose.project=$project"
+    docker volume ls -q --filter "label=com.docker.compose.project=$project")
+  [[ -z $leftover ]] || fail "left behind after down -v: $leftover"
+}
+down_clean
+
+log "phase 2: MAPPO on the same image"
+cp deploy/test/compose-test-mappo.toml "$work/config.toml"
+chmod 0644 "$work/config.toml"
+timeout "$(left)" "${dc[@]}" up -d
+breaks mappo
+wait_for "learner healthy (MAPPO)" 90 healthy "$(container learner)"
+wait_for "MAPPO learner updates > 1" 180 metric_above learner 9101 "$LEARNER_UPDATES_METRIC" 1
+wait_for "coordinator moved lambda (MAPPO)" 180 \
+  metric_above dual-coordinator 9100 fairgne_dual_lambda 0
+invalid=$(metric learner 9101 'fairgne_learner_transitions_total{outcome="invalid"}')
+[[ $invalid == 0 ]] || fail "the learner refused $invalid transitions of the MAPPO actors"
+log "MAPPO learner updates $(metric learner 9101 "$LEARNER_UPDATES_METRIC"), stale episodes $(metric learner 9101 fairgne_learner_episodes_stale_total), lambda $(metric dual-coordinator 9100 fairgne_dual_lambda)"
+down_clean
 log "pass ($SECONDS s)"

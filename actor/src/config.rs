@@ -48,13 +48,6 @@ impl ActorConfig {
             Some(path) => {
                 let cfg = TrainConfig::from_toml(&read(path)?)
                     .with_context(|| format!("{}", path.display()))?;
-                if cfg.algorithm.kind.is_policy_gradient() {
-                    bail!(
-                        "{}: algorithm.kind = \"{}\" trains in-process only so far (the actor acts ε-greedily for QMIX)",
-                        path.display(),
-                        cfg.algorithm.kind.name()
-                    );
-                }
                 Self::from(&cfg)
             }
             None => Self::default(),

@@ -2,9 +2,10 @@
 //! published as a [`Transition`], every finished episode summarised for the coordinator.
 //!
 //! Acting is exactly the in-process trainer's (`fairgne_learner::trainer::Actor::play`):
-//! the GRU state starts at zero each episode, ε is fixed for a whole episode at the env step
-//! count it started at (EPyMARL), and each agent in turn draws once from the environment's
-//! own random stream. So one actor with one environment in lockstep mode (a new policy
+//! the GRU state starts at zero each episode, the action rule the weights' header names
+//! (ε-greedy, with ε fixed for a whole episode at the env step count it started at, as
+//! EPyMARL does; or sampling from the masked softmax, for MAPPO/IPPO), and each agent in
+//! turn draws from the environment's own random stream. So one actor with one environment in lockstep mode (a new policy
 //! after every episode, carrying the learner's t_env) draws the same actions as an
 //! in-process run with the same seed.
 //!
@@ -18,7 +19,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
 use fairgne_core::dual::{ConstraintAccumulator, EpisodeSummary};
-use fairgne_core::qnet::{AgentLayout, StepScratch, agent_step, epsilon_greedy, write_input};
+use fairgne_core::qnet::{ActionRule, AgentLayout, StepScratch, agent_step, write_input};
 use fairgne_core::rng::Rng;
 use fairgne_core::shutdown::Shutdown;
 use fairgne_hospital::{Hospital, Scenario, StepOutcome};
@@ -67,11 +68,13 @@ impl Policy {
         self.header.policy_version
     }
 
-    /// One round's joint action: the seam where an algorithm's acting plugs in (see
-    /// ARCHITECTURE.md, "Seams"). QMIX: the agent network's forward pass over the agents'
-    /// inputs `x` (its GRU state `h` carried from round to round), then ε-greedy over each
-    /// agent's available actions. A policy-gradient backbone would sample its categorical
-    /// policy here instead (and hand back the log-probabilities a transition must carry).
+    /// One round's joint action and its behaviour log-probabilities: the seam where an
+    /// algorithm's acting plugs in (see ARCHITECTURE.md, "Seams"). The agent network's
+    /// forward pass over the agents' inputs `x` (its GRU state `h` carried from round to
+    /// round), then `rule` over each agent's available actions — ε-greedy (QMIX) or one
+    /// draw from the masked softmax (MAPPO/IPPO, whose log-probabilities the transition
+    /// carries; 0 otherwise).
+    #[allow(clippy::too_many_arguments)]
     pub fn act(
         &self,
         x: &[f32],
@@ -79,22 +82,24 @@ impl Policy {
         q: &mut [f32],
         scratch: &mut StepScratch<f32>,
         avail: impl Fn(usize) -> [bool; N_ACTIONS],
-        epsilon: f64,
+        rule: ActionRule,
         rng: &mut Rng,
-    ) -> [usize; N_AGENTS] {
+    ) -> ([usize; N_AGENTS], [f32; N_AGENTS]) {
         agent_step(&self.layout, &self.params, x, h, q, scratch);
         let mut actions = [0usize; N_AGENTS];
-        for (a, act) in actions.iter_mut().enumerate() {
+        let mut logp = [0.0f32; N_AGENTS];
+        for a in 0..N_AGENTS {
             let q = &q[a * N_ACTIONS..(a + 1) * N_ACTIONS];
-            *act = epsilon_greedy(q, &avail(a), epsilon, rng);
+            (actions[a], logp[a]) = rule.choose(q, &avail(a), rng);
         }
-        actions
+        (actions, logp)
     }
 
-    /// ε for an episode starting when this actor has taken `steps` env steps.
-    pub fn epsilon(&self, steps: u64) -> f64 {
+    /// The action rule of an episode starting when this actor has taken `steps` env steps
+    /// (ε-greedy at ε of `t_env + (steps − steps at arrival)`, or sampling).
+    pub fn rule(&self, steps: u64) -> ActionRule {
         let t_env = self.header.t_env + steps.saturating_sub(self.steps_at_arrival);
-        self.header.epsilon(t_env)
+        self.header.rule(t_env)
     }
 }
 
@@ -109,7 +114,7 @@ pub struct Ended {
 struct Episode {
     id: u64,
     policy: Rc<Policy>,
-    epsilon: f64,
+    rule: ActionRule,
     lambda_version: u64,
     acc: ConstraintAccumulator,
     ret: f64,
@@ -162,12 +167,12 @@ impl EnvRunner {
         self.episode.take().is_some()
     }
 
-    /// Starts episode `id` from reset under `policy` with fixed `epsilon`.
+    /// Starts episode `id` from reset under `policy` acting by `rule` (fixed ε, or sampling).
     pub fn begin(
         &mut self,
         id: u64,
         policy: Rc<Policy>,
-        epsilon: f64,
+        rule: ActionRule,
         lambda_version: u64,
         gamma: f64,
     ) {
@@ -179,7 +184,7 @@ impl EnvRunner {
         self.episode = Some(Episode {
             id,
             policy,
-            epsilon,
+            rule,
             lambda_version,
             acc: ConstraintAccumulator::new(gamma),
             ret: 0.0,
@@ -229,13 +234,13 @@ impl EnvRunner {
             );
         }
         let env = &self.env;
-        let actions = policy.act(
+        let (actions, logp) = policy.act(
             &self.x,
             &mut self.h,
             &mut self.q,
             &mut self.scratch,
             |a| env.avail_actions(a),
-            ep.epsilon,
+            ep.rule,
             &mut self.rng,
         );
         let out = self
@@ -248,6 +253,7 @@ impl EnvRunner {
         for (dst, &a) in m.actions.iter_mut().zip(&actions) {
             *dst = a as u8;
         }
+        m.logp = logp;
         m.reward = out.reward;
         m.jfi = out.jfi;
         m.gini = out.gini;
@@ -466,8 +472,8 @@ pub fn run(
                     Some(l) => (l.version, l.gamma),
                     None => (0, opts.gamma),
                 };
-                let epsilon = policy.epsilon(r.steps);
-                env.begin(next_id, policy, epsilon, lambda_version, gamma);
+                let rule = policy.rule(r.steps);
+                env.begin(next_id, policy, rule, lambda_version, gamma);
                 next_id += 1;
                 open += 1;
             }
@@ -566,14 +572,19 @@ mod tests {
     use super::*;
     use fairgne_config::QmixConfig;
     use fairgne_learner::learner::Learner;
+    use fairgne_learner::replay::EpisodeRecorder;
     use fairgne_learner::trainer::Actor as InProcessActor;
     use fairgne_transport::wire::{self, agent_layout_hash};
 
     fn policy(scenario: &Scenario, t_env: u64) -> Policy {
+        policy_acting(scenario, t_env, wire::ACT_EPSILON_GREEDY)
+    }
+
+    fn policy_acting(scenario: &Scenario, t_env: u64, action_rule: u32) -> Policy {
         let learner = Learner::new(&QmixConfig::default(), scenario, &mut Rng::derive(5, 0));
         let layout = learner.layout.agent.clone();
         let params = learner.agent_params().to_vec();
-        let header = PolicyHeader::for_agent(&layout, 1, t_env, (1.0, 0.05, 50_000));
+        let header = PolicyHeader::for_agent(&layout, 1, t_env, (1.0, 0.05, 50_000), action_rule);
         assert_eq!(header.layout_hash, agent_layout_hash(&layout));
         Policy {
             header,
@@ -592,40 +603,65 @@ mod tests {
         }
     }
 
-    #[test]
-    fn acts_exactly_like_the_in_process_trainer() {
+    /// Plays three episodes with the actor's runner and with the in-process trainer's
+    /// `Actor::play` from the same stream, and checks they agree round by round — the
+    /// behaviour log-probabilities on the wire included.
+    fn agrees_with_the_in_process_trainer(p: Rc<Policy>, rule: ActionRule) {
         let scenario = Scenario::default();
-        let p = Rc::new(policy(&scenario, 20_000));
-        // ε(20k) = 1 − 0.95·0.4 = 0.62: both the random and the greedy branch are taken.
-        let eps = p.epsilon(0);
-        assert!((eps - 0.62).abs() < 1e-12);
         let mut theirs_env = Hospital::new(scenario).unwrap();
         let mut theirs_rng = Rng::derive(9, act_stream(0, 0));
         let mut runner = EnvRunner::new(scenario, 0, Rng::derive(9, act_stream(0, 0))).unwrap();
         let mut in_process = InProcessActor::default();
         for episode in 0..3 {
             let mut theirs = Vec::new();
+            let mut rec = EpisodeRecorder::new(&scenario);
             let played = in_process.play(
                 &mut theirs_env,
                 &p.layout,
                 &p.params,
-                fairgne_learner::trainer::ActionRule::EpsilonGreedy(eps),
+                rule,
                 &mut theirs_rng,
-                None,
+                Some(&mut rec),
                 |o| theirs.push(*o),
             );
-            runner.begin(episode, p.clone(), eps, 0, 0.99);
-            let (ended, _) = play(&mut runner, 0);
+            let recorded = rec.finish();
+            runner.begin(episode, p.clone(), rule, 0, 0.99);
+            let (ended, msgs) = play(&mut runner, 0);
             assert_eq!(ended.outcomes, theirs, "episode {episode}");
             let s = &ended.summary;
             assert_eq!(
                 (s.ret, s.length, s.success, s.final_jfi),
                 (played.ret, played.len, played.success, played.final_jfi)
             );
+            let sent: Vec<f32> = msgs[..msgs.len() - 1].iter().flat_map(|m| m.logp).collect();
+            if rule == ActionRule::Sample {
+                assert_eq!(sent, recorded.logp, "episode {episode}");
+                assert!(sent.iter().all(|&l| l <= 0.0));
+            } else {
+                assert!(recorded.logp.is_empty() && sent.iter().all(|&l| l == 0.0));
+            }
         }
+    }
+
+    #[test]
+    fn acts_exactly_like_the_in_process_trainer() {
+        let scenario = Scenario::default();
+        let p = Rc::new(policy(&scenario, 20_000));
+        // ε(20k) = 1 − 0.95·0.4 = 0.62: both the random and the greedy branch are taken.
+        let rule = p.rule(0);
+        assert_eq!(rule, ActionRule::EpsilonGreedy(1.0 - 0.95 * 0.4));
+        agrees_with_the_in_process_trainer(p, rule);
         // The streams of (actor 0, env 0) and the in-process acting stream are one.
         assert_eq!(act_stream(0, 0), 1);
         assert_ne!(act_stream(0, 1), act_stream(1, 0));
+    }
+
+    #[test]
+    fn samples_exactly_like_the_in_process_trainer() {
+        let scenario = Scenario::default();
+        let p = Rc::new(policy_acting(&scenario, 20_000, wire::ACT_SAMPLE));
+        assert_eq!(p.rule(0), ActionRule::Sample);
+        agrees_with_the_in_process_trainer(p, ActionRule::Sample);
     }
 
     #[test]
@@ -638,7 +674,7 @@ mod tests {
         let p = Rc::new(policy(&scenario, 0));
         let mut runner = EnvRunner::new(scenario, 2, Rng::seed_from_u64(3)).unwrap();
         let gamma = 0.9;
-        runner.begin(77, p.clone(), 1.0, 5, gamma);
+        runner.begin(77, p.clone(), ActionRule::EpsilonGreedy(1.0), 5, gamma);
         let (ended, msgs) = play(&mut runner, 4);
         let t_rounds = ended.outcomes.len();
         assert_eq!(msgs.len(), t_rounds + 1);
@@ -692,7 +728,13 @@ mod tests {
         let mut p = policy(&scenario, 10_000);
         p.steps_at_arrival = 500;
         // t_env 10000 + (3000 − 500) own steps = 12500: 1 − 0.95·0.25 = 0.7625
-        assert!((p.epsilon(3000) - 0.7625).abs() < 1e-12);
-        assert_eq!(p.epsilon(500), p.header.epsilon(10_000));
+        let ActionRule::EpsilonGreedy(eps) = p.rule(3000) else {
+            panic!("QMIX weights act ε-greedily")
+        };
+        assert!((eps - 0.7625).abs() < 1e-12);
+        assert_eq!(
+            p.rule(500),
+            ActionRule::EpsilonGreedy(p.header.epsilon(10_000))
+        );
     }
 }

@@ -15,7 +15,7 @@ use fairgne_hospital::Scenario;
 use fairgne_learner::learner::Learner;
 use fairgne_proto::v1 as pb;
 use fairgne_transport::shm::{self, PolicyPublisher, ShmConfig, TransitionSubscriber};
-use fairgne_transport::wire::{Dims, PolicyHeader, Transition};
+use fairgne_transport::wire::{self, Dims, PolicyHeader, Transition};
 use pb::dual_coordinator_server::{DualCoordinator, DualCoordinatorServer};
 use tonic::{Request, Response, Status};
 
@@ -117,8 +117,13 @@ impl FakeLearner {
                 let publisher = PolicyPublisher::open(&node, &cfg, layout.len()).unwrap();
                 while !stop.is_requested() {
                     while let Ok(version) = rx.try_recv() {
-                        let header =
-                            PolicyHeader::for_agent(&layout, version, 0, (1.0, 0.05, 50_000));
+                        let header = PolicyHeader::for_agent(
+                            &layout,
+                            version,
+                            0,
+                            (1.0, 0.05, 50_000),
+                            wire::ACT_EPSILON_GREEDY,
+                        );
                         publisher.publish(&header, learner.agent_params()).unwrap();
                     }
                     publisher.update_connections().unwrap();

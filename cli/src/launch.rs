@@ -735,12 +735,6 @@ fn finish(mut sys: System, ending: Ending, stop: &Shutdown) -> anyhow::Result<()
 
 pub fn run(l: Launch) -> anyhow::Result<()> {
     check_args(&l.args)?;
-    if l.cfg.algorithm.kind.is_policy_gradient() {
-        bail!(
-            "algorithm.kind = \"{}\" trains in-process only so far: run `fairgne train --in-process` (issue #15: the services' transitions do not yet carry the behaviour policy's log-probabilities)",
-            l.cfg.algorithm.kind.name()
-        );
-    }
     let bins = Binaries::find(&l.args)?;
     let dir = prepare_run_dir(&l)?;
     // The launcher forwards signals itself: a second one is forwarded again (exit now).

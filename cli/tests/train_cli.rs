@@ -154,15 +154,8 @@ fn ctrl_c_in_process_writes_a_checkpoint_exits_130_and_resumes() {
 /// figures, the resolved config only its `[ppo]` table, a run resumes); as services they
 /// are refused with a message saying why, before anything starts.
 #[test]
-fn mappo_trains_in_process_resumes_and_is_refused_as_services() {
-    let (ok, err, dir) = train(&["--config", "mappo", "--t-max", "1000"]);
-    assert!(
-        !ok && err.contains("trains in-process only so far"),
-        "{err}"
-    );
-    assert!(!dir.join("metrics.jsonl").exists());
-    let _ = std::fs::remove_dir_all(&dir);
-
+fn mappo_trains_in_process_and_resumes() {
+    // (As services: tests/tests/distributed.rs, which has the service binaries.)
     let args = [
         "--in-process",
         "--config",

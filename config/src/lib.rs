@@ -262,6 +262,13 @@ pub struct PpoConfig {
     pub eval_policy: EvalPolicy,
     /// As `qmix.truncation_as_terminal`: the 50-round limit ends the return.
     pub truncation_as_terminal: bool,
+    /// The learner services only: an episode played with weights more than this many PPO
+    /// updates old is dropped and counted (`episodes_stale_total`), never trained on; one
+    /// within it is trained on with its own behaviour log-probabilities in the clipped
+    /// ratio π_θ/μ. 1 (default) admits the episodes in flight when an update lands; 0 is
+    /// strictly on-policy, as EPyMARL's synchronous runner (and in-process runs, and
+    /// lockstep) always are.
+    pub max_policy_lag: u64,
 }
 
 impl Default for PpoConfig {
@@ -285,6 +292,7 @@ impl Default for PpoConfig {
             constraint_shaping: ConstraintShaping::Stepwise,
             eval_policy: EvalPolicy::Sample,
             truncation_as_terminal: true,
+            max_policy_lag: 1,
         }
     }
 }
@@ -606,6 +614,12 @@ impl PpoConfig {
             "ppo.target_tau",
             "(0, 1]",
             p.target_tau,
+        )?;
+        check(
+            p.max_policy_lag <= 1000,
+            "ppo.max_policy_lag",
+            "0..=1000",
+            p.max_policy_lag,
         )?;
         Ok(())
     }

@@ -891,6 +891,36 @@ pub fn sample_policy<T: Real>(logits: &[T], avail: &[bool], rng: &mut Rng) -> (u
     (a, (p[a] + LOG_EPS).ln())
 }
 
+/// How an episode's actions are chosen from the agent network's outputs: one rule for the
+/// in-process trainer and the actors, so the two draw the same actions from the same stream.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ActionRule {
+    /// QMIX: ε-greedy over the available actions' Q-values.
+    EpsilonGreedy(f64),
+    /// MAPPO/IPPO: one draw from the masked softmax of the logits; the drawn action's
+    /// log-probability is recorded with the episode (the behaviour policy's).
+    Sample,
+    /// The highest available output (the most probable action of a policy).
+    Greedy,
+}
+
+impl ActionRule {
+    /// One agent's action from its outputs `q` and availability `avail`, and the action's
+    /// behaviour log-probability (0 unless [`ActionRule::Sample`]). ε-greedy and sampling
+    /// draw exactly one uniform from `rng` (ε-greedy a second one when it explores);
+    /// greedy draws none.
+    pub fn choose<T: Real>(self, q: &[T], avail: &[bool], rng: &mut Rng) -> (usize, f32) {
+        match self {
+            ActionRule::EpsilonGreedy(epsilon) => (epsilon_greedy(q, avail, epsilon, rng), 0.0),
+            ActionRule::Sample => {
+                let (a, logp) = sample_policy(q, avail, rng);
+                (a, logp as f32)
+            }
+            ActionRule::Greedy => (greedy(q, avail), 0.0),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

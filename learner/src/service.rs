@@ -32,7 +32,7 @@ use fairgne_learner::trainer::{EvalMetrics, Trainer};
 use fairgne_transport::shm::{
     self, PolicyPublisher, ShmConfig, TransitionSubscriber, parse_actor_node_name,
 };
-use fairgne_transport::wire::{Dims, PolicyHeader, Transition};
+use fairgne_transport::wire::{ACT_EPSILON_GREEDY, ACT_SAMPLE, Dims, PolicyHeader, Transition};
 
 use assemble::{Assembler, Completed, Discarded};
 use coord::{Endpoint, LambdaView, Reporter, WatchShared};
@@ -169,8 +169,10 @@ struct Service {
     /// The evaluation at t_max is written: the run is complete. (`Trainer::done` alone is
     /// already true before it when t_max is not a multiple of `eval_every`.)
     final_evaluated: bool,
-    /// (version, when published), newest last: for the publish → first use latency.
-    published: VecDeque<(u64, Instant)>,
+    /// Recent publications, newest last: for the publish → first use latency, and for a
+    /// policy-gradient learner's staleness bound (how many updates old an episode's weights
+    /// are).
+    published: VecDeque<Publication>,
     /// Versions whose first use was measured already.
     used: HashSet<u64>,
     /// Recent publish → first-use latencies, seconds.
@@ -179,6 +181,14 @@ struct Service {
 
 /// How many publications and latencies the first-use measurement keeps.
 const USE_WINDOW: usize = 1024;
+
+#[derive(Debug, Clone, Copy)]
+struct Publication {
+    version: u64,
+    at: Instant,
+    /// The trainer's update count the weights are the result of.
+    updates: u64,
+}
 
 impl Service {
     fn policy_version(&self) -> u64 {
@@ -189,11 +199,17 @@ impl Service {
         let t0 = Instant::now();
         self.seq += 1;
         let q = &self.trainer.cfg.qmix;
+        let action_rule = if self.trainer.cfg.algorithm.kind.is_policy_gradient() {
+            ACT_SAMPLE
+        } else {
+            ACT_EPSILON_GREEDY
+        };
         let header = PolicyHeader::for_agent(
             self.trainer.agent_layout(),
             self.policy_version(),
             self.trainer.progress.t_env,
             (q.epsilon_start, q.epsilon_finish, q.epsilon_anneal_time),
+            action_rule,
         );
         let reached = publisher
             .publish(&header, self.trainer.agent_params())
@@ -202,8 +218,11 @@ impl Service {
         if self.published.len() >= USE_WINDOW {
             self.published.pop_front();
         }
-        self.published
-            .push_back((self.policy_version(), Instant::now()));
+        self.published.push_back(Publication {
+            version: self.policy_version(),
+            at: Instant::now(),
+            updates: self.trainer.updates(),
+        });
         self.local.policy_version = self.policy_version();
         self.local.policy_publications += 1;
         self.local.secs_publish += t0.elapsed().as_secs_f64();
@@ -358,18 +377,60 @@ impl Service {
             if !self.used.insert(v) {
                 continue;
             }
-            if let Some((_, t)) = self.published.iter().find(|(pv, _)| *pv == v) {
+            if let Some(p) = self.published.iter().find(|p| p.version == v) {
                 if self.use_latency.len() >= USE_WINDOW {
                     self.use_latency.pop_front();
                 }
                 self.use_latency
-                    .push_back(now.duration_since(*t).as_secs_f64());
+                    .push_back(now.duration_since(p.at).as_secs_f64());
             }
         }
     }
 
-    /// Trains on one complete episode.
+    /// How many updates old the weights published as `version` are; `None` for weights this
+    /// learner did not publish lately (an earlier learner's, before a restart, or older
+    /// than the publications kept).
+    fn update_lag(&self, version: u64) -> Option<u64> {
+        let p = self.published.iter().rev().find(|p| p.version == version)?;
+        Some(self.trainer.updates().saturating_sub(p.updates))
+    }
+
+    /// MAPPO/IPPO's staleness bound: `Err` (the episode is dropped and counted) when the
+    /// episode's weights are more than `ppo.max_policy_lag` updates old or unknown; the
+    /// lag otherwise. QMIX (off-policy, any age) passes with `None`.
+    fn admit(&mut self, c: &Completed) -> Result<Option<u64>, ()> {
+        if !self.trainer.cfg.algorithm.kind.is_policy_gradient() {
+            return Ok(None);
+        }
+        let lag = self.update_lag(c.policy_version);
+        match lag {
+            Some(lag) if lag <= self.trainer.cfg.ppo.max_policy_lag => {
+                self.local.update_lag[(lag as usize).min(metrics::UPDATE_LAG_BUCKETS - 1)] += 1;
+                Ok(Some(lag))
+            }
+            _ => {
+                self.local.episodes_stale += 1;
+                tracing::debug!(
+                    actor = c.actor_id,
+                    episode = c.episode_id,
+                    policy_version = c.policy_version,
+                    update_lag = lag,
+                    "stale episode dropped"
+                );
+                self.log_episode(serde_json::json!({
+                    "outcome": "stale", "actor": c.actor_id, "episode": c.episode_id,
+                    "policy_version": c.policy_version, "update_lag": lag,
+                }));
+                Err(())
+            }
+        }
+    }
+
+    /// Trains on one complete episode (unless a policy-gradient learner finds it stale).
     fn learn(&mut self, c: Completed) -> anyhow::Result<bool> {
+        let Ok(update_lag) = self.admit(&c) else {
+            return Ok(false);
+        };
         let fair = self.trainer.cfg.shaping.uses_dual();
         if self.opts.lockstep && fair {
             // Shape with exactly the λ after this episode's report, as the in-process loop
@@ -424,7 +485,7 @@ impl Service {
         self.log_episode(serde_json::json!({
             "outcome": "trained", "actor": actor, "episode": episode, "len": len,
             "t_env": self.trainer.progress.t_env, "updates": self.trainer.updates(),
-            "policy_version": played_with,
+            "policy_version": played_with, "update_lag": update_lag,
         }));
         Ok(updated)
     }
@@ -701,12 +762,6 @@ fn serve(
 pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
     let trainer = load_trainer(&opts)?;
     let cfg = trainer.cfg.clone();
-    if cfg.algorithm.kind.is_policy_gradient() {
-        bail!(
-            "algorithm.kind = \"{}\" trains in-process only so far (`fairgne train --in-process`): the services' transitions do not yet carry the behaviour policy's log-probabilities",
-            cfg.algorithm.kind.name()
-        );
-    }
     let fair = cfg.shaping.uses_dual();
     if fair && opts.coordinator.is_none() {
         bail!(
@@ -749,7 +804,8 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
     let trainer_done_at_start = trainer.progress.t_env >= cfg.run.t_max;
     let mut intake = Intake {
         prefix: opts.shm.prefix.clone(),
-        asm: Assembler::new(dims.obs_dim, dims.state_dim, cfg.scenario.episode_limit),
+        asm: Assembler::new(dims.obs_dim, dims.state_dim, cfg.scenario.episode_limit)
+            .keeping_logp(cfg.algorithm.kind.is_policy_gradient()),
         queue: VecDeque::new(),
         done_buf: Vec::new(),
         gone_buf: Vec::new(),

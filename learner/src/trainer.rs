@@ -10,9 +10,7 @@
 //! deterministic, so a seeded run is reproducible bit for bit.
 
 use fairgne_core::dual::{ConstraintAccumulator, DualController, DualState};
-use fairgne_core::qnet::{
-    AgentLayout, StepScratch, agent_step, epsilon_greedy, greedy, sample_policy, write_input,
-};
+use fairgne_core::qnet::{AgentLayout, StepScratch, agent_step, write_input};
 use fairgne_core::rng::Rng;
 use fairgne_core::shutdown::Shutdown;
 use fairgne_hospital::{Hospital, N_ACTIONS, N_AGENTS};
@@ -37,17 +35,7 @@ pub struct Played {
     pub workloads: [u32; N_AGENTS],
 }
 
-/// How an episode's actions are chosen from the agent network's outputs.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum ActionRule {
-    /// QMIX: ε-greedy over the available actions' Q-values.
-    EpsilonGreedy(f64),
-    /// MAPPO/IPPO: one draw from the masked softmax of the logits; the drawn action's
-    /// log-probability is recorded with the episode (the behaviour policy's).
-    Sample,
-    /// The highest available output (the most probable action of a policy).
-    Greedy,
-}
+pub use fairgne_core::qnet::ActionRule;
 
 /// Acting buffers: one agent network unroll for the three agents.
 #[derive(Debug, Clone, Default)]
@@ -110,15 +98,7 @@ impl Actor {
             for (a, act) in acts.iter_mut().enumerate() {
                 let avail = env.avail_actions(a);
                 let q = &self.q[a * N_ACTIONS..(a + 1) * N_ACTIONS];
-                *act = match rule {
-                    ActionRule::EpsilonGreedy(epsilon) => epsilon_greedy(q, &avail, epsilon, rng),
-                    ActionRule::Sample => {
-                        let (u, lp) = sample_policy(q, &avail, rng);
-                        logp[a] = lp as f32;
-                        u
-                    }
-                    ActionRule::Greedy => greedy(q, &avail),
-                };
+                (*act, logp[a]) = rule.choose(q, &avail, rng);
             }
             let out = env
                 .step(acts)

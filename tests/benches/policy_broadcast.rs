@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use fairgne_core::qnet::{AgentDims, AgentLayout};
 use fairgne_transport::shm::{PolicyPublisher, PolicySubscriber, ShmConfig, create_node};
-use fairgne_transport::wire::PolicyHeader;
+use fairgne_transport::wire::{ACT_EPSILON_GREEDY, PolicyHeader};
 
 fn percentile(xs: &mut [f64], p: f64) -> f64 {
     xs.sort_by(|a, b| a.partial_cmp(b).unwrap());
@@ -71,7 +71,8 @@ fn run(hidden: usize, n: u64, gap: Duration, poll: Duration) -> (Vec<f64>, u64) 
     let params: Vec<f32> = (0..layout.len()).map(|i| i as f32 * 1e-4).collect();
     for v in 1..=n {
         publisher.update_connections().unwrap();
-        let h = PolicyHeader::for_agent(&layout, v, v * 50, (1.0, 0.05, 50_000));
+        let h =
+            PolicyHeader::for_agent(&layout, v, v * 50, (1.0, 0.05, 50_000), ACT_EPSILON_GREEDY);
         sent.lock().unwrap().push(Instant::now());
         publisher.publish(&h, &params).unwrap();
         std::thread::sleep(gap);

@@ -316,6 +316,21 @@ pub fn tiny_config(tau: f64, t_max: u64, seed: u64) -> String {
     )
 }
 
+/// A tiny MAPPO/IPPO (`kind`) Fair-GNE config: a narrow policy and critic, 4 episodes per
+/// update, 2 epochs, and `max_policy_lag` for the services' staleness bound.
+pub fn tiny_ppo_config(kind: &str, tau: f64, t_max: u64, seed: u64, max_policy_lag: u64) -> String {
+    format!(
+        "[scenario]\nteam = \"specialists\"\ntask = \"rescue_breath\"\n\
+         [algorithm]\nkind = \"{kind}\"\n\
+         [ppo]\nhidden_dim = 16\ncritic_hidden_dim = 16\nbatch_size = 4\nepochs = 2\n\
+         max_policy_lag = {max_policy_lag}\n\
+         [run]\nt_max = {t_max}\nseed = {seed}\neval_every = 500\neval_episodes = 4\n\
+         checkpoint_every = 500\n\
+         [shaping]\nmode = \"fair_gne\"\n\
+         [dual]\ntau = {tau}\neta = 0.05\nupdate_every = 2\n"
+    )
+}
+
 /// An iceoryx2 service prefix no other test (or run) uses.
 pub fn unique_prefix(tag: &str) -> String {
     static N: AtomicU64 = AtomicU64::new(0);

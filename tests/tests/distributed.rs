@@ -11,7 +11,8 @@ use std::time::Duration;
 
 use fairgne_tests::{
     ACTOR_BIN, CoordinatorProcess, FAIRGNE_BIN, LEARNER_BIN, Spawned, TempDir, actor_args,
-    learner_args, read_jsonl, scrape, summary_field, tiny_config, unique_prefix, wait_until,
+    learner_args, read_jsonl, scrape, summary_field, tiny_config, tiny_ppo_config, unique_prefix,
+    wait_until,
 };
 use serde_json::Value;
 
@@ -63,9 +64,22 @@ impl System {
         n_actors: u32,
         learner_extra: &[&str],
     ) -> Self {
+        let config = tiny_config(tau, t_max, 3);
+        Self::start_with(tag, &config, tau, eta, n_actors, learner_extra)
+    }
+
+    /// The system on the config text `config` (its τ and η must be `tau` and `eta`).
+    fn start_with(
+        tag: &str,
+        config_text: &str,
+        tau: f64,
+        eta: f64,
+        n_actors: u32,
+        learner_extra: &[&str],
+    ) -> Self {
         let dir = TempDir::new(tag).unwrap();
         let config = dir.path().join("train.toml");
-        std::fs::write(&config, tiny_config(tau, t_max, 3)).unwrap();
+        std::fs::write(&config, config_text).unwrap();
         let prefix = unique_prefix(tag);
         let coord = start_coordinator(&coordinator_args(dir.path(), tau, eta));
         let (learner, metrics) =
@@ -587,6 +601,87 @@ fn a_killed_learner_resumes_from_its_checkpoint_without_going_backwards() {
 }
 
 /// Replaces the timing fields, which differ run to run, by 0.
+/// MAPPO with three asynchronous actors and a strict staleness bound (0 updates): an episode
+/// played with weights older than the newest update is dropped and counted, never trained
+/// on; a killed actor's partial episode is discarded; λ rises under an unreachable τ.
+#[test]
+fn mappo_services_drop_stale_episodes_survive_a_killed_actor_and_raise_lambda() {
+    let config = tiny_ppo_config("mappo", 0.99, 1_000_000, 3, 0);
+    let mut sys = System::start_with("mappo", &config, 0.99, 0.05, 3, &[]);
+    wait_until(MIN, "updates and stale episodes", || {
+        let m = sys.learner_stats();
+        get(&m, "updates_total") >= 3.0 && get(&m, "episodes_stale_total") >= 1.0
+    })
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    // Kill actor 1 until it dies mid-episode (as for QMIX).
+    let mut discarded = false;
+    for _ in 0..3 {
+        sys.actors[1].as_mut().unwrap().kill9().unwrap();
+        discarded = wait_until(Duration::from_secs(10), "a discard of actor 1", || {
+            sys.episodes()
+                .iter()
+                .any(|e| e["outcome"] == "discarded" && e["actor"] == sys.id(1))
+        })
+        .is_ok();
+        if discarded {
+            break;
+        }
+        sys.actors[1] = Some(sys.spawn_actor(1, &[]));
+        std::thread::sleep(Duration::from_secs(2));
+    }
+    assert!(discarded, "actor 1 was never killed mid-episode in 3 tries");
+    sys.actors[1] = None; // killed: no clean exit to check
+    let n = sys.trained().len();
+    wait_until(MIN, "training to go on", || sys.trained().len() >= n + 8)
+        .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    wait_until(MIN, "λ above 0", || {
+        get(&sys.coord_stats(), "fairgne_dual_lambda") > 0.0
+    })
+    .unwrap();
+
+    let episodes = sys.episodes();
+    let trained: Vec<&Value> = episodes
+        .iter()
+        .filter(|e| e["outcome"] == "trained")
+        .collect();
+    let stale: Vec<&Value> = episodes
+        .iter()
+        .filter(|e| e["outcome"] == "stale")
+        .collect();
+    // Trained on current weights only; the stale ones were older (or an earlier learner's).
+    assert!(trained.iter().all(|e| e["update_lag"] == 0), "{trained:?}");
+    assert!(!stale.is_empty());
+    assert!(
+        stale
+            .iter()
+            .all(|e| e["update_lag"].is_null() || e["update_lag"].as_u64().unwrap() >= 1),
+        "{stale:?}"
+    );
+    let key = |e: &Value| (e["actor"].clone(), e["episode"].clone());
+    let trained_keys: HashSet<_> = trained.iter().map(|e| key(e)).collect();
+    for e in episodes.iter().filter(|e| e["outcome"] != "trained") {
+        assert!(!trained_keys.contains(&key(e)), "{e} was also trained on");
+    }
+    // The endpoint agrees with the log (it is refreshed every 100 ms).
+    wait_until(Duration::from_secs(5), "the counters", || {
+        let m = sys.learner_stats();
+        get(&m, "episodes_stale_total") >= stale.len() as f64
+            && get(&m, "episodes_by_update_lag_total{lag=\"0\"}") >= trained.len() as f64
+    })
+    .unwrap();
+    let m = sys.learner_stats();
+    assert_eq!(get(&m, "episodes_by_update_lag_total{lag=\"1\"}"), 0.0);
+    assert_eq!(get(&m, "transitions_total{outcome=\"invalid\"}"), 0.0);
+    sys.stop_actors();
+    sys.learner.terminate().unwrap();
+    assert!(
+        sys.learner
+            .wait_exit(Duration::from_secs(20))
+            .unwrap()
+            .success()
+    );
+}
+
 fn without_timing(mut v: Value) -> Value {
     for k in ["updates_per_s", "env_steps_per_s", "wall_s"] {
         v[k] = Value::from(0.0);
@@ -615,9 +710,30 @@ fn train_args(config: &Path, run_dir: &Path, extra: &[&str]) -> Vec<String> {
 
 #[test]
 fn lockstep_with_one_actor_reproduces_the_in_process_metrics() {
-    let dir = TempDir::new("lockstep").unwrap();
+    lockstep_reproduces_in_process("lockstep", &tiny_config(0.99, 1500, 3));
+}
+
+/// MAPPO as services: the actor samples from the published policy and ships each action's
+/// log-probability, the learner assembles them into its batches — bit for bit the
+/// in-process run (with the same dual steps through the coordinator).
+#[test]
+fn mappo_lockstep_with_one_actor_reproduces_the_in_process_metrics() {
+    let dir = lockstep_reproduces_in_process(
+        "lockstep-mappo",
+        &tiny_ppo_config("mappo", 0.99, 1500, 3, 0),
+    );
+    let m = read_jsonl(&dir.path().join("lockstep").join("metrics.jsonl"));
+    let last = m.last().unwrap();
+    assert!(last["updates"].as_u64().unwrap() >= 5, "{last}");
+    assert!(last["ppo"]["entropy"].as_f64().unwrap() > 0.0, "{last}");
+}
+
+/// `fairgne train --in-process` and `fairgne train --lockstep --actors 1` on `config`
+/// write the same metrics (timings aside); returns the folder holding both runs.
+fn lockstep_reproduces_in_process(tag: &str, config_text: &str) -> TempDir {
+    let dir = TempDir::new(tag).unwrap();
     let config = dir.path().join("train.toml");
-    std::fs::write(&config, tiny_config(0.99, 1500, 3)).unwrap();
+    std::fs::write(&config, config_text).unwrap();
     let (a, b) = (dir.path().join("in-process"), dir.path().join("lockstep"));
     let mut p = run_fairgne(&train_args(&config, &a, &["--in-process"]));
     assert!(p.wait_exit(MIN).unwrap().success(), "{}", p.stderr());
@@ -648,6 +764,7 @@ fn lockstep_with_one_actor_reproduces_the_in_process_metrics() {
     ] {
         assert!(b.join(f).is_file(), "{f} missing");
     }
+    dir
 }
 
 /// Publishes malformed and orphan messages on the transition service until `stop`:

@@ -135,7 +135,7 @@ impl Default for ShmConfig {
 const MAX_PREFIX_LEN: usize = 100;
 
 /// The most transitions one sample carries. A publisher preallocates
-/// `max_subscribers × (buffer_size + 2) + 2` samples of `max_batch × 1880` bytes (0.75 MiB
+/// `max_subscribers × (buffer_size + 2) + 2` samples of `max_batch × 1896` bytes (0.75 MiB
 /// with the defaults and a batch of 2, 12 MiB with 32), so it is opened with the batch its
 /// actor needs (two messages per environment: a step and, at an episode's end, its last),
 /// up to this.

@@ -38,7 +38,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-use fairgne_core::qnet::{AgentDims, AgentLayout};
+use fairgne_core::qnet::{ActionRule, AgentDims, AgentLayout};
 
 pub use fairgne_hospital::{N_ACTIONS, N_AGENTS};
 
@@ -56,7 +56,20 @@ pub const HELLO_MAGIC: u32 = u32::from_le_bytes(*b"FGNH");
 /// Bumped on every change of a message's meaning or layout. iceoryx2 also refuses to connect
 /// ports whose payload type name, size or alignment differ, so a layout change without a
 /// bump is caught at `open` time; this number catches changes of meaning.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
+
+/// [`PolicyHeader::action_rule`]: ε-greedy over the outputs (QMIX), ε from the header's
+/// schedule.
+pub const ACT_EPSILON_GREEDY: u32 = 0;
+/// [`PolicyHeader::action_rule`]: one draw from the masked softmax of the outputs
+/// (MAPPO/IPPO), its log-probability sent in [`Transition::logp`].
+pub const ACT_SAMPLE: u32 = 1;
+
+/// The range a behaviour log-probability `ln(p + 1e-10)` can take (with rounding slack):
+/// [`Transition::logp`] outside it is refused, so a forged value cannot blow up an
+/// importance ratio.
+pub const LOGP_MIN: f64 = -23.1;
+pub const LOGP_MAX: f64 = 1e-6;
 
 /// Bits of [`Transition::flags`].
 pub mod flags {
@@ -78,12 +91,12 @@ pub mod flags {
     pub const ENDED: u32 = TERMINATED | TRUNCATED;
 }
 
-/// One message of the transition stream (1880 bytes). See the module docs for what a step
+/// One message of the transition stream (1896 bytes). See the module docs for what a step
 /// and a last message carry. Field order puts 8-byte fields first so there is no implicit
 /// padding; the explicit `_pad*` bytes are written as 0.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fairgne.wire.Transition.v1")]
+#[type_name("fairgne.wire.Transition.v2")]
 pub struct Transition {
     /// [`TRANSITION_MAGIC`].
     pub magic: u32,
@@ -116,6 +129,11 @@ pub struct Transition {
     pub env_index: u32,
     /// w_t after round `t`.
     pub workloads: [u32; N_AGENTS],
+    /// Each agent's `ln π(a_t | ·)` under the behaviour policy, when the policy header's
+    /// rule is [`ACT_SAMPLE`]; 0 otherwise and on a last message. In
+    /// [`LOGP_MIN`]`..=`[`LOGP_MAX`].
+    pub logp: [f32; N_AGENTS],
+    pub _pad2: u32,
     /// The action of each agent at round `t` (< [`N_ACTIONS`], available); 0 on a last
     /// message.
     pub actions: [u8; N_AGENTS],
@@ -136,7 +154,7 @@ pub struct Transition {
 /// sample's header with it.)
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fairgne.wire.PolicyHeader.v1")]
+#[type_name("fairgne.wire.PolicyHeader.v2")]
 pub struct PolicyHeader {
     /// [`POLICY_MAGIC`].
     pub magic: u32,
@@ -163,7 +181,9 @@ pub struct PolicyHeader {
     pub hidden: u32,
     /// 1 when the input includes the previous action's one-hot, else 0.
     pub last_action: u32,
-    pub _pad: u32,
+    /// How actors choose actions: [`ACT_EPSILON_GREEDY`] or [`ACT_SAMPLE`] (owned by the
+    /// learner, like ε, since it follows from its algorithm).
+    pub action_rule: u32,
 }
 
 /// Start-up handshake, actor → learner (iceoryx2 request–response). Sent after the actor has
@@ -171,7 +191,7 @@ pub struct PolicyHeader {
 /// to that publisher, so nothing sent afterwards can be silently lost.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fairgne.wire.HelloRequest.v1")]
+#[type_name("fairgne.wire.HelloRequest.v2")]
 pub struct HelloRequest {
     /// [`HELLO_MAGIC`].
     pub magic: u32,
@@ -196,7 +216,7 @@ pub const HELLO_BAD_REQUEST: u32 = 2;
 /// Start-up handshake, learner → actor.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("fairgne.wire.HelloReply.v1")]
+#[type_name("fairgne.wire.HelloReply.v2")]
 pub struct HelloReply {
     /// [`HELLO_MAGIC`].
     pub magic: u32,
@@ -304,6 +324,8 @@ pub enum WireError {
     LayoutMismatch { found: u64, expected: u64 },
     #[error("policy_version 0 is reserved for \"no policy\"")]
     ZeroPolicyVersion,
+    #[error("action_rule {found}: 0 (ε-greedy) or 1 (sample)")]
+    ActionRule { found: u32 },
 }
 
 /// Field names for [`WireError::NonFinite`] (one per agent; fails to compile if the team
@@ -386,6 +408,8 @@ impl Transition {
             state_dim: dims.state_dim as u32,
             env_index: 0,
             workloads: [0; N_AGENTS],
+            logp: [0.0; N_AGENTS],
+            _pad2: 0,
             actions: [0; N_AGENTS],
             _pad0: 0,
             avail: [[0; N_ACTIONS]; N_AGENTS],
@@ -521,8 +545,12 @@ impl Transition {
             let action = self.actions[agent] as usize;
             avail &= last || row.get(action) == Some(&1);
         }
+        let logp = self.logp.iter().fold(true, |ok, &l| {
+            ok & (LOGP_MIN..=LOGP_MAX).contains(&f64::from(l))
+        });
         header
             & avail
+            & logp
             & self.validate_flags().is_ok()
             & self.reward.is_finite()
             & check_unit("jfi", self.jfi).is_ok()
@@ -576,6 +604,17 @@ impl Transition {
         }
         check_unit("jfi", self.jfi)?;
         check_unit("gini", self.gini)?;
+        check_finite("logp", &self.logp)?;
+        for &l in &self.logp {
+            if !(LOGP_MIN..=LOGP_MAX).contains(&f64::from(l)) {
+                return Err(WireError::OutOfRange {
+                    field: "logp",
+                    value: f64::from(l),
+                    min: LOGP_MIN,
+                    max: LOGP_MAX,
+                });
+            }
+        }
         for agent in 0..N_AGENTS {
             check_finite(OBS_FIELDS[agent], self.obs(agent))?;
         }
@@ -645,12 +684,14 @@ pub const MAX_HIDDEN: usize = 4096;
 
 impl PolicyHeader {
     /// The header for the agent network `layout` (which must start at offset 0), with the ε
-    /// schedule `(start, finish, anneal_steps)`.
+    /// schedule `(start, finish, anneal_steps)` and the actors' `action_rule`
+    /// ([`ACT_EPSILON_GREEDY`] or [`ACT_SAMPLE`]).
     pub fn for_agent(
         layout: &AgentLayout,
         policy_version: u64,
         t_env: u64,
         epsilon: (f64, f64, u64),
+        action_rule: u32,
     ) -> Self {
         let d = &layout.dims;
         Self {
@@ -668,7 +709,7 @@ impl PolicyHeader {
             n_actions: d.n_actions as u32,
             hidden: d.hidden as u32,
             last_action: u32::from(d.last_action),
-            _pad: 0,
+            action_rule,
         }
     }
 
@@ -680,6 +721,16 @@ impl PolicyHeader {
             n_actions: self.n_actions as usize,
             hidden: self.hidden as usize,
             last_action: self.last_action == 1,
+        }
+    }
+
+    /// How an actor acts in an episode starting at global step `t_env`: sampling, or
+    /// ε-greedy at [`PolicyHeader::epsilon`]`(t_env)`.
+    pub fn rule(&self, t_env: u64) -> ActionRule {
+        if self.action_rule == ACT_SAMPLE {
+            ActionRule::Sample
+        } else {
+            ActionRule::EpsilonGreedy(self.epsilon(t_env))
         }
     }
 
@@ -708,6 +759,11 @@ pub fn validate_policy(
     }
     check_unit("eps_start", header.eps_start)?;
     check_unit("eps_finish", header.eps_finish)?;
+    if header.action_rule > ACT_SAMPLE {
+        return Err(WireError::ActionRule {
+            found: header.action_rule,
+        });
+    }
     let dims = header.agent_dims();
     if dims.obs_dim != obs_dim
         || dims.n_agents != N_AGENTS
@@ -828,10 +884,11 @@ mod tests {
 
     #[test]
     fn layout_is_fixed() {
-        assert_eq!(std::mem::size_of::<Transition>(), 1880);
+        assert_eq!(std::mem::size_of::<Transition>(), 1896);
         assert_eq!(std::mem::align_of::<Transition>(), 8);
-        assert_eq!(std::mem::offset_of!(Transition, obs), 128);
-        assert_eq!(std::mem::offset_of!(Transition, state), 128 + 3 * 73 * 4);
+        assert_eq!(std::mem::offset_of!(Transition, logp), 92);
+        assert_eq!(std::mem::offset_of!(Transition, obs), 144);
+        assert_eq!(std::mem::offset_of!(Transition, state), 144 + 3 * 73 * 4);
         assert_eq!(std::mem::size_of::<PolicyHeader>(), 88);
         assert_eq!(std::mem::size_of::<HelloRequest>(), 32);
         assert_eq!(std::mem::size_of::<HelloReply>(), 32);
@@ -936,12 +993,12 @@ mod tests {
             })
         );
         let mut m = step();
-        m.schema_version = 2;
+        m.schema_version = 1;
         assert_eq!(
             m.validate(DIMS),
             Err(WireError::SchemaVersion {
-                found: 2,
-                expected: 1
+                found: 1,
+                expected: SCHEMA_VERSION
             })
         );
         let m = step();
@@ -1113,6 +1170,32 @@ mod tests {
         let mut m = step();
         m.jfi = 1.0 + 1e-12;
         assert_eq!(m.validate(DIMS), Ok(()));
+        // Behaviour log-probabilities: ln(p + 1e-10) of a sampled action, or 0.
+        let mut m = step();
+        m.logp = [-0.1, (1e-10f64).ln() as f32, 0.0];
+        assert_eq!(m.validate(DIMS), Ok(()));
+        m.logp[1] = f32::NAN;
+        assert_eq!(
+            m.validate(DIMS),
+            Err(WireError::NonFinite {
+                field: "logp",
+                index: 1
+            })
+        );
+        // A forged ratio exp(ln π − ln μ) must not be possible: below ln 1e-10 or above 0.
+        for bad in [-1e30f32, -30.0, 0.5] {
+            m.logp[1] = bad;
+            assert_eq!(
+                m.validate(DIMS),
+                Err(WireError::OutOfRange {
+                    field: "logp",
+                    value: f64::from(bad),
+                    min: LOGP_MIN,
+                    max: LOGP_MAX
+                }),
+                "{bad}"
+            );
+        }
     }
 
     fn small_layout() -> AgentLayout {
@@ -1130,7 +1213,13 @@ mod tests {
 
     #[test]
     fn epsilon_schedule_is_linear_then_flat() {
-        let h = PolicyHeader::for_agent(&small_layout(), 1, 0, (1.0, 0.05, 50_000));
+        let h = PolicyHeader::for_agent(
+            &small_layout(),
+            1,
+            0,
+            (1.0, 0.05, 50_000),
+            ACT_EPSILON_GREEDY,
+        );
         assert_eq!(h.epsilon(0), 1.0);
         // 1 + (0.05 − 1)·0.5 = 0.525
         assert!((h.epsilon(25_000) - 0.525).abs() < 1e-12);
@@ -1164,7 +1253,7 @@ mod tests {
         // fc1 (58+3)·4+4, GRU 2·(4·12+12), fc2 4·10+10
         assert_eq!(layout.len(), 248 + 120 + 50);
         let params: Vec<f32> = (0..layout.len()).map(|i| i as f32 * 1e-3).collect();
-        let h = PolicyHeader::for_agent(&layout, 3, 1000, (1.0, 0.05, 50_000));
+        let h = PolicyHeader::for_agent(&layout, 3, 1000, (1.0, 0.05, 50_000), ACT_EPSILON_GREEDY);
         assert_eq!((h.param_count, h.hidden, h.obs_dim), (418, 4, 58));
         assert_eq!(validate_policy(&h, &params, 58), Ok(layout.clone()));
         let bytes: [u8; std::mem::size_of::<PolicyHeader>()] = unsafe { std::mem::transmute(h) };
@@ -1202,6 +1291,23 @@ mod tests {
             ),
             Err(WireError::ZeroPolicyVersion)
         );
+        assert_eq!(
+            check(
+                PolicyHeader {
+                    action_rule: 2,
+                    ..h
+                },
+                &params
+            ),
+            Err(WireError::ActionRule { found: 2 })
+        );
+        assert_eq!(h.rule(0), ActionRule::EpsilonGreedy(1.0));
+        let sample = PolicyHeader {
+            action_rule: ACT_SAMPLE,
+            ..h
+        };
+        assert_eq!(check(sample, &params), Ok(()));
+        assert_eq!(sample.rule(0), ActionRule::Sample);
         // Weights for the 73-feature scenario offered to a 58-feature actor.
         assert!(matches!(
             validate_policy(&h, &params, 73),

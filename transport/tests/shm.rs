@@ -15,7 +15,9 @@ use fairgne_transport::shm::{
     self, PolicyPublisher, PolicySubscriber, ShmConfig, ShmError, TransitionPublisher,
     TransitionSubscriber,
 };
-use fairgne_transport::wire::{Dims, PolicyHeader, Transition, WireError, flags};
+use fairgne_transport::wire::{
+    ACT_EPSILON_GREEDY, ACT_SAMPLE, Dims, PolicyHeader, Transition, WireError, flags,
+};
 use iceoryx2::prelude::*;
 
 const DIMS: Dims = Dims {
@@ -392,7 +394,8 @@ fn policy_history_reaches_a_late_subscriber_and_bad_weights_are_refused() {
     let node = shm::create_node("fairgne-test-policy").unwrap();
     let layout = agent_layout(4);
     let eps = (1.0, 0.05, 50_000);
-    let header = |version, t_env| PolicyHeader::for_agent(&layout, version, t_env, eps);
+    let header =
+        |version, t_env| PolicyHeader::for_agent(&layout, version, t_env, eps, ACT_EPSILON_GREEDY);
     let publisher = PolicyPublisher::open(&node, &cfg, layout.len()).unwrap();
     publisher
         .publish(&header(1, 100), &weights(&layout, 1.0))
@@ -444,7 +447,7 @@ fn policy_history_reaches_a_late_subscriber_and_bad_weights_are_refused() {
     let mut wide = PolicySubscriber::open(&node, &cfg, 58).unwrap();
     publisher
         .publish(
-            &PolicyHeader::for_agent(&big, 6, 600, eps),
+            &PolicyHeader::for_agent(&big, 6, 600, eps, ACT_SAMPLE),
             &weights(&big, 1e-3),
         )
         .unwrap();

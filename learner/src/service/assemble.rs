@@ -111,6 +111,8 @@ pub struct Assembler {
     orphans: HashSet<(u32, u64)>,
     /// Messages that belonged to no open episode.
     pub orphan_messages: u64,
+    /// Copy each step's behaviour log-probabilities into the episode (MAPPO/IPPO).
+    keep_logp: bool,
 }
 
 impl Assembler {
@@ -122,7 +124,15 @@ impl Assembler {
             open: HashMap::new(),
             orphans: HashSet::new(),
             orphan_messages: 0,
+            keep_logp: false,
         }
+    }
+
+    /// Also assembles `Episode::logp` from the messages' `logp` (for a policy-gradient
+    /// learner; QMIX's episodes leave it empty, as in-process).
+    pub fn keeping_logp(mut self, keep: bool) -> Self {
+        self.keep_logp = keep;
+        self
     }
 
     /// Episodes in progress.
@@ -223,6 +233,9 @@ impl Assembler {
         let e = &mut p.ep;
         e.len += 1;
         e.actions.extend_from_slice(&m.actions);
+        if self.keep_logp {
+            e.logp.extend_from_slice(&m.logp);
+        }
         e.reward.push(m.reward);
         e.jfi.push(m.jfi);
         e.gini.push(m.gini);
@@ -333,6 +346,7 @@ mod tests {
         m.state_mut().fill(t as f32);
         if t < len {
             m.actions = [1, 2, 0];
+            m.logp = [-0.5 * t as f32, -1.0, 0.0];
             m.reward = f64::from(t + 1);
             m.jfi = 0.1 * f64::from(t + 1);
             m.gini = 0.05;
@@ -395,6 +409,11 @@ mod tests {
         assert!(c.played.success);
         assert_eq!(c.played.final_jfi, 0.2);
         assert_eq!(a.open_episodes(), 0);
+        // QMIX's episodes carry no log-probabilities; a policy-gradient learner's do.
+        assert!(e.logp.is_empty());
+        let mut a = Assembler::new(2, 6, 20).keeping_logp(true);
+        let (done, _) = feed(&mut a, &episode(3, 7, 2));
+        assert_eq!(done[0].episode.logp, [0.0, -1.0, 0.0, -0.5, -1.0, 0.0]);
     }
 
     #[test]

@@ -50,6 +50,11 @@ pub struct Stats {
     pub secs_idle: f64,
     /// Sum over trained episodes of (current policy seq − the seq they were played with).
     pub policy_lag_sum: u64,
+    /// MAPPO/IPPO: trained episodes by how many updates old their weights were (0, 1, 2,
+    /// 3 or more).
+    pub update_lag: [u64; UPDATE_LAG_BUCKETS],
+    /// MAPPO/IPPO: episodes dropped as older than `ppo.max_policy_lag` updates.
+    pub episodes_stale: u64,
     /// Publish → first episode with those weights seen by the learner, seconds (recent).
     pub policy_use_p50: f64,
     pub policy_use_p99: f64,
@@ -62,6 +67,9 @@ pub struct Stats {
     pub wall_s: f64,
     pub done: bool,
 }
+
+/// Buckets of [`Stats::update_lag`]; the last holds every lag from its index up.
+pub const UPDATE_LAG_BUCKETS: usize = 4;
 
 pub type Shared = Arc<Mutex<Stats>>;
 
@@ -112,7 +120,7 @@ pub fn render(s: &Stats) -> String {
     metric(
         "updates_total",
         "counter",
-        "QMIX updates",
+        "learner updates (QMIX: one per episode once the buffer holds a batch; PPO: one per batch)",
         &one(s.updates as f64),
     );
     metric(
@@ -249,6 +257,31 @@ pub fn render(s: &Stats) -> String {
         "sum of policy lag (publications) of trained episodes",
         &one(s.policy_lag_sum as f64),
     );
+    let lags: Vec<(String, f64)> = s
+        .update_lag
+        .iter()
+        .enumerate()
+        .map(|(lag, &n)| {
+            let label = if lag + 1 == UPDATE_LAG_BUCKETS {
+                format!("{lag}+")
+            } else {
+                lag.to_string()
+            };
+            (format!("{{lag=\"{label}\"}}"), n as f64)
+        })
+        .collect();
+    metric(
+        "episodes_by_update_lag_total",
+        "counter",
+        "MAPPO/IPPO: trained episodes by the age of their weights in updates",
+        &lags,
+    );
+    metric(
+        "episodes_stale_total",
+        "counter",
+        "MAPPO/IPPO: episodes dropped as older than ppo.max_policy_lag updates",
+        &one(s.episodes_stale as f64),
+    );
     metric(
         "lambda_lag_sum",
         "counter",
@@ -315,5 +348,7 @@ mod tests {
         assert!(text.contains("fairgne_learner_episodes_discarded_total{reason=\"timeout\"} 0\n"));
         assert!(text.contains("# TYPE fairgne_learner_updates_total counter\n"));
         assert!(text.contains("fairgne_learner_episodes_assembled_total 0\n"));
+        assert!(text.contains("fairgne_learner_episodes_by_update_lag_total{lag=\"3+\"} 0\n"));
+        assert!(text.contains("fairgne_learner_episodes_stale_total 0\n"));
     }
 }
