@@ -1,6 +1,9 @@
 //! Env steps per second of the whole distributed system (coordinator, learner, N actors,
 //! the real binaries) with 1, 2 and 4 actors while the learner trains the default network
 //! (hidden 64, batch 32, one update per episode), and where the learner's time goes.
+//! `FAIRGNE_BENCH_ALGO=mappo` (or `ippo`) trains that backbone instead (EPyMARL's defaults:
+//! one update per 10 episodes, `ppo.max_policy_lag` 1) and also prints the stale episodes
+//! dropped and the lag, in updates, of those trained on.
 //!
 //! Build the binaries in release first and point the bench at them:
 //! `cargo build --release --workspace --bins && cargo bench -p fairgne-tests --bench system_throughput`
@@ -19,6 +22,33 @@ const CONFIG: &str = "[scenario]\nteam = \"specialists\"\ntask = \"rescue_breath
     [qmix]\nbatch_size = 32\nbuffer_size = 5000\nthreads = 1\n\
     [run]\nt_max = 100000000\neval_every = 100000000\neval_episodes = 5\ncheckpoint_every = 0\n\
     [shaping]\nmode = \"fair_gne\"\n[dual]\ntau = 0.85\n";
+
+const PPO_CONFIG: &str = "[scenario]\nteam = \"specialists\"\ntask = \"rescue_breath\"\n\
+    [algorithm]\nkind = \"ALGO\"\n[ppo]\nbatch_size = 10\n\
+    [run]\nt_max = 100000000\neval_every = 100000000\neval_episodes = 5\ncheckpoint_every = 0\n\
+    [shaping]\nmode = \"fair_gne\"\n[dual]\ntau = 0.85\n";
+
+/// "qmix" unless `FAIRGNE_BENCH_ALGO` names another backbone.
+fn algorithm() -> String {
+    std::env::var("FAIRGNE_BENCH_ALGO").unwrap_or_else(|_| "qmix".into())
+}
+
+fn config_text() -> String {
+    let algo = algorithm();
+    match (algo.as_str(), no_updates()) {
+        ("qmix", false) => CONFIG.to_string(),
+        // The batch is the whole (never filled) buffer: no update runs, which shows what
+        // the actors and the transport alone sustain.
+        ("qmix", true) => CONFIG.replace(
+            "batch_size = 32\nbuffer_size = 5000",
+            "batch_size = 1000000\nbuffer_size = 1000000",
+        ),
+        (_, false) => PPO_CONFIG.replace("ALGO", &algo),
+        (_, true) => PPO_CONFIG
+            .replace("ALGO", &algo)
+            .replace("batch_size = 10", "batch_size = 10000"),
+    }
+}
 
 fn no_updates() -> bool {
     std::env::var_os("FAIRGNE_BENCH_NO_UPDATES").is_some_and(|v| v == "1")
@@ -50,6 +80,10 @@ struct Window {
     lag: f64,
     /// Publish → first use, p50 and p99 over recent versions (ms).
     first_use: (f64, f64),
+    /// MAPPO/IPPO: share of assembled episodes dropped as stale, and the mean lag in
+    /// updates of those trained on.
+    stale_share: f64,
+    update_lag: f64,
 }
 
 /// A scrape, retried: the endpoint serves one connection at a time.
@@ -77,7 +111,20 @@ fn window(addr: SocketAddr, secs: f64) -> Window {
         .map(|x| d(&format!("busy_seconds_total{{activity=\"{x}\"}}")) / dt)
         .collect();
     let eps = d("episodes_total").max(1.0);
+    let by_lag: Vec<f64> = ["0", "1", "2", "3+"]
+        .iter()
+        .map(|l| d(&format!("episodes_by_update_lag_total{{lag=\"{l}\"}}")))
+        .collect();
+    let trained: f64 = by_lag.iter().sum();
+    let stale = d("episodes_stale_total");
     Window {
+        stale_share: stale / (stale + trained).max(1.0),
+        update_lag: by_lag
+            .iter()
+            .enumerate()
+            .map(|(l, n)| l as f64 * n)
+            .sum::<f64>()
+            / trained.max(1.0),
         steps_per_s: d("t_env") / dt,
         updates_per_s: d("updates_total") / dt,
         busy,
@@ -89,20 +136,22 @@ fn window(addr: SocketAddr, secs: f64) -> Window {
     }
 }
 
-fn run(n_actors: u32, windows: usize, secs: f64) -> (f64, f64, Vec<f64>, f64, (f64, f64)) {
+/// Medians over the windows.
+struct Figures {
+    steps_per_s: f64,
+    busy: Vec<f64>,
+    lag: f64,
+    first_use: (f64, f64),
+    stale_share: f64,
+    update_lag: f64,
+    updates_per_s: f64,
+}
+
+fn run(n_actors: u32, windows: usize, secs: f64) -> Figures {
     let dir = TempDir::new("bench-system").unwrap();
     let config = dir.path().join("train.toml");
-    // With FAIRGNE_BENCH_NO_UPDATES=1 the batch is the whole (never filled) buffer: no
-    // update runs, which shows what the actors and the transport alone sustain.
-    let text = if no_updates() {
-        CONFIG.replace(
-            "batch_size = 32\nbuffer_size = 5000",
-            "batch_size = 1000000\nbuffer_size = 1000000",
-        )
-    } else {
-        CONFIG.to_string()
-    };
-    std::fs::write(&config, text).unwrap();
+    // With FAIRGNE_BENCH_NO_UPDATES=1 no update runs (see `config_text`).
+    std::fs::write(&config, config_text()).unwrap();
     let prefix = unique_prefix("bench");
     let coord = CoordinatorProcess::start(&[]).unwrap();
     let run_dir = dir.path().join("run");
@@ -131,7 +180,7 @@ fn run(n_actors: u32, windows: usize, secs: f64) -> (f64, f64, Vec<f64>, f64, (f
         if no_updates() {
             get(m, "t_env") >= 5000.0
         } else {
-            get(m, "updates_total") >= 20.0
+            get(m, "updates_total") >= if algorithm() == "qmix" { 20.0 } else { 5.0 }
         }
     };
     while !warm(&scrape(addr).unwrap_or_default()) {
@@ -145,15 +194,16 @@ fn run(n_actors: u32, windows: usize, secs: f64) -> (f64, f64, Vec<f64>, f64, (f
     let ws: Vec<Window> = (0..windows).map(|_| window(addr, secs)).collect();
     drop(actors);
     drop(learner);
-    let mut steps: Vec<f64> = ws.iter().map(|w| w.steps_per_s).collect();
-    let mut ups: Vec<f64> = ws.iter().map(|w| w.updates_per_s).collect();
-    let busy = (0..ACTIVITIES.len())
-        .map(|i| median(&mut ws.iter().map(|w| w.busy[i]).collect::<Vec<_>>()))
-        .collect();
-    let _ = ups.len();
-    let lag = median(&mut ws.iter().map(|w| w.lag).collect::<Vec<_>>());
-    let first_use = ws.last().map(|w| w.first_use).unwrap_or_default();
-    (median(&mut steps), median(&mut ups), busy, lag, first_use)
+    let med = |f: &dyn Fn(&Window) -> f64| median(&mut ws.iter().map(f).collect::<Vec<_>>());
+    Figures {
+        steps_per_s: med(&|w| w.steps_per_s),
+        busy: (0..ACTIVITIES.len()).map(|i| med(&|w| w.busy[i])).collect(),
+        lag: med(&|w| w.lag),
+        first_use: ws.last().map(|w| w.first_use).unwrap_or_default(),
+        stale_share: med(&|w| w.stale_share),
+        update_lag: med(&|w| w.update_lag),
+        updates_per_s: med(&|w| w.updates_per_s),
+    }
 }
 
 fn main() {
@@ -162,19 +212,35 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(5.0);
     let mut base = None;
+    let algo = algorithm();
+    println!("{algo}:");
     for n in [1u32, 2, 4] {
-        let (steps, ups, busy, lag, (u50, u99)) = run(n, 3, secs);
-        let b = *base.get_or_insert(steps);
+        let f = run(n, 3, secs);
+        let b = *base.get_or_insert(f.steps_per_s);
         let share: Vec<String> = ACTIVITIES
             .iter()
-            .zip(&busy)
+            .zip(&f.busy)
             .map(|(a, s)| format!("{a} {:.0}%", s * 100.0))
             .collect();
+        let on_policy = if algo == "qmix" {
+            String::new()
+        } else {
+            format!(
+                ", stale {:.1}% of episodes, trained lag {:.2} updates",
+                f.stale_share * 100.0,
+                f.update_lag
+            )
+        };
         println!(
-            "{n} actor(s): median {steps:.0} env steps/s ({:.2}× 1 actor), {ups:.1} updates/s, \
-             policy lag {lag:.1} publications, publish → first use p50 {u50:.1} ms p99 {u99:.1} ms; \
-             learner thread: {}",
-            steps / b,
+            "{n} actor(s): median {:.0} env steps/s ({:.2}× 1 actor), {:.1} updates/s, \
+             policy lag {:.1} publications{on_policy}, publish → first use p50 {:.1} ms \
+             p99 {:.1} ms; learner thread: {}",
+            f.steps_per_s,
+            f.steps_per_s / b,
+            f.updates_per_s,
+            f.lag,
+            f.first_use.0,
+            f.first_use.1,
             share.join(", ")
         );
     }
