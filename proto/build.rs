@@ -4,7 +4,11 @@
 use protox::prost::Message as _;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protos = ["fairgne/v1/coordinator.proto", "fairgne/v1/bench.proto"];
+    let protos = [
+        "fairgne/v1/coordinator.proto",
+        "fairgne/v1/learner.proto",
+        "fairgne/v1/bench.proto",
+    ];
     for p in protos {
         println!("cargo:rerun-if-changed={p}");
     }

@@ -9,6 +9,7 @@
 
 mod config;
 mod coordinator;
+mod link;
 mod rollout;
 
 use std::path::PathBuf;
@@ -25,6 +26,7 @@ use fairgne_transport::shm::{self, ShmConfig};
 
 use crate::config::ActorConfig;
 use crate::coordinator::{Endpoint, ReportOptions, ReportQueue};
+use crate::link::Transport;
 use crate::rollout::{RolloutOptions, Stats};
 
 #[derive(Debug, Parser)]
@@ -60,6 +62,18 @@ struct Args {
     /// A file holding the coordinator's bearer token (for `ReportEpisodes`).
     #[arg(long, env = "FAIRGNE_ACTOR_AUTH_TOKEN_FILE")]
     auth_token_file: Option<PathBuf>,
+    /// How transitions reach the learner: `shm` (iceoryx2 shared memory, on the learner's
+    /// host) or `grpc` (the learner's `--grpc-addr`, from any host; needs `--learner`).
+    #[arg(
+        long,
+        value_enum,
+        default_value = "shm",
+        env = "FAIRGNE_ACTOR_TRANSPORT"
+    )]
+    transport: TransportKind,
+    /// The learner's gRPC address (`http://host:port` or `host:port`) for `--transport grpc`.
+    #[arg(long, env = "FAIRGNE_ACTOR_LEARNER")]
+    learner: Option<String>,
     /// iceoryx2 service-name prefix shared by the run's actors and learner.
     #[arg(
         long,
@@ -106,7 +120,20 @@ struct Args {
     log_format: LogFormat,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum TransportKind {
+    Shm,
+    Grpc,
+}
+
 fn check_args(a: &Args) -> anyhow::Result<()> {
+    match (a.transport, &a.learner) {
+        (TransportKind::Grpc, None) => bail!("--transport grpc needs --learner URL"),
+        (TransportKind::Shm, Some(_)) => {
+            bail!("--learner is the gRPC transport's address: pass --transport grpc too")
+        }
+        _ => {}
+    }
     if !(1..=64).contains(&a.envs) {
         bail!("--envs must be in 1..=64, got {}", a.envs);
     }
@@ -177,6 +204,12 @@ fn rollout_options(args: &Args, wait_for_lambda: bool) -> anyhow::Result<Rollout
         seed: args.seed.unwrap_or(cfg.seed),
         scenario: cfg.scenario,
         shm,
+        transport: match (&args.transport, &args.learner) {
+            (TransportKind::Grpc, Some(url)) => Transport::Grpc {
+                learner: url.clone(),
+            },
+            _ => Transport::Shm,
+        },
         lockstep: args.lockstep,
         max_episodes: args.max_episodes,
         episode_id_base,

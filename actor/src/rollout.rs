@@ -23,9 +23,12 @@ use fairgne_core::qnet::{ActionRule, AgentLayout, StepScratch, agent_step, write
 use fairgne_core::rng::Rng;
 use fairgne_core::shutdown::Shutdown;
 use fairgne_hospital::{Hospital, Scenario, StepOutcome};
+use fairgne_transport::grpc::{self, PolicyWatcher, TransitionSender};
 use fairgne_transport::shm::{
-    self, PolicySubscriber, ReceivedPolicy, ShmConfig, ShmError, TransitionPublisher,
+    self, PolicySubscriber, ReceivedPolicy, ShmConfig, ShmNode, TransitionPublisher,
 };
+
+use crate::link::{Policies, Sent, Transitions, Transport};
 use fairgne_transport::wire::{Dims, N_ACTIONS, N_AGENTS, PolicyHeader, Transition, flags};
 
 use crate::coordinator::{LambdaState, ReportQueue};
@@ -319,6 +322,8 @@ pub struct RolloutOptions {
     pub seed: u64,
     pub scenario: Scenario,
     pub shm: ShmConfig,
+    /// Shared memory, or gRPC to a learner on another host.
+    pub transport: Transport,
     pub lockstep: bool,
     /// Stop after this many finished episodes.
     pub max_episodes: Option<u64>,
@@ -339,7 +344,7 @@ const WAIT_LOG: Duration = Duration::from_secs(5);
 struct Rollout<'a> {
     stop: &'a Shutdown,
     stats: &'a Stats,
-    policy_sub: PolicySubscriber,
+    policy_sub: Policies,
     params_buf: Vec<f32>,
     latest: Option<Rc<Policy>>,
     steps: u64,
@@ -348,11 +353,7 @@ struct Rollout<'a> {
 impl Rollout<'_> {
     /// Takes the newest valid weights if any arrived; true if they did.
     fn poll_policy(&mut self) -> anyhow::Result<bool> {
-        let Some(received) = self
-            .policy_sub
-            .try_latest(&mut self.params_buf)
-            .context("receiving weights")?
-        else {
+        let Some(received) = self.policy_sub.try_latest(&mut self.params_buf)? else {
             let refused = self.policy_sub.invalid();
             if refused > self.stats.policy_refused.swap(refused, Ordering::Relaxed) {
                 tracing::warn!(
@@ -393,6 +394,50 @@ impl Rollout<'_> {
     }
 }
 
+/// The links to the learner over the configured transport (and the iceoryx2 node that
+/// holds a shared-memory actor's ports, and makes it visible to the learner as alive).
+fn open_links(
+    opts: &RolloutOptions,
+    envs: usize,
+    dims: Dims,
+    stop: &Shutdown,
+) -> anyhow::Result<(Transitions, Policies, Option<ShmNode>)> {
+    match &opts.transport {
+        Transport::Shm => {
+            let node = shm::create_node(&shm::actor_node_name(&opts.shm.prefix, opts.actor_id))
+                .context("iceoryx2 node")?;
+            // A round holds up to two messages per environment (a step and an episode's last).
+            let max_batch = (2 * envs).min(shm::MAX_BATCH);
+            let publisher =
+                TransitionPublisher::open(&node, &opts.shm, opts.actor_id, max_batch, stop.clone())
+                    .context("opening the transition service")?;
+            let policy = PolicySubscriber::open(&node, &opts.shm, dims.obs_dim)
+                .context("opening the policy service")?;
+            Ok((
+                Transitions::Shm(publisher),
+                Policies::Shm(policy),
+                Some(node),
+            ))
+        }
+        Transport::Grpc { learner } => {
+            let rt = grpc::client_runtime()?;
+            let sender = TransitionSender::new(rt.clone(), learner, opts.actor_id, stop.clone())?;
+            let watcher = PolicyWatcher::spawn(
+                &rt,
+                learner,
+                dims.obs_dim,
+                u64::from(opts.actor_id),
+                stop.clone(),
+            )?;
+            Ok((
+                Transitions::Grpc(Box::new(sender)),
+                Policies::Grpc(watcher),
+                None,
+            ))
+        }
+    }
+}
+
 /// Runs until `stop`, `max_episodes` or an error. Finished episodes go to `reports`.
 pub fn run(
     opts: RolloutOptions,
@@ -412,15 +457,7 @@ pub fn run(
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     let dims = envs[0].dims();
-    let node = shm::create_node(&shm::actor_node_name(&opts.shm.prefix, opts.actor_id))
-        .context("iceoryx2 node")?;
-    // A round holds up to two messages per environment (a step and an episode's last).
-    let max_batch = (2 * envs.len()).min(shm::MAX_BATCH);
-    let mut publisher =
-        TransitionPublisher::open(&node, &opts.shm, opts.actor_id, max_batch, stop.clone())
-            .context("opening the transition service")?;
-    let policy_sub = PolicySubscriber::open(&node, &opts.shm, dims.obs_dim)
-        .context("opening the policy service")?;
+    let (mut publisher, policy_sub, _node) = open_links(&opts, envs.len(), dims, &stop)?;
     let mut r = Rollout {
         stop: &stop,
         stats: &stats,
@@ -437,7 +474,7 @@ pub fn run(
     if opts.wait_for_lambda && !wait_lambda(&lambda, &stop) {
         return Ok(());
     }
-    if !handshake(&publisher, dims)? {
+    if !handshake(&mut publisher, dims)? {
         return Ok(());
     }
     tracing::info!(
@@ -483,10 +520,10 @@ pub fn run(
         }
         // … and they are published together before anything else (no message waits past its
         // round), as one sample or, with more than MAX_BATCH / 2 environments, several.
-        let delivered_nowhere = match publisher.send_batch(&round) {
-            Ok(n) => n == Some(0),
-            Err(ShmError::Stopped) => break 'outer,
-            Err(e) => return Err(e).context("publishing a round of transitions"),
+        let delivered_nowhere = match publisher.send_round(&round)? {
+            Sent::Delivered => false,
+            Sent::Nowhere => true,
+            Sent::Stopped => break 'outer,
         };
         if delivered_nowhere {
             // The learner is gone: what is being played now can never be trained on.
@@ -498,7 +535,7 @@ pub fn run(
                 .store(publisher.counts().1, Ordering::Relaxed);
             stats.abandoned.fetch_add(abandoned, Ordering::Relaxed);
             tracing::warn!(abandoned, "no learner connected; waiting for one");
-            if !handshake(&publisher, dims)? {
+            if !handshake(&mut publisher, dims)? {
                 break 'outer;
             }
             tracing::info!("learner connected again");
@@ -552,19 +589,15 @@ fn wait_lambda(
     true
 }
 
-/// The transition stream's start-up handshake; false on stop.
-fn handshake(publisher: &TransitionPublisher, dims: Dims) -> anyhow::Result<bool> {
+/// The transition link's handshake (a reconnection for gRPC); false on stop.
+fn handshake(link: &mut Transitions, dims: Dims) -> anyhow::Result<bool> {
     let mut said = Instant::now();
-    match publisher.handshake(dims, |_| {
+    link.handshake(dims, |why| {
         if said.elapsed() >= WAIT_LOG {
-            tracing::info!("waiting for the learner's handshake");
+            tracing::info!(why, "waiting for the learner's handshake");
             said = Instant::now();
         }
-    }) {
-        Ok(_) => Ok(true),
-        Err(ShmError::Stopped) => Ok(false),
-        Err(e) => Err(e).context("handshake with the learner"),
-    }
+    })
 }
 
 #[cfg(test)]

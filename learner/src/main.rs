@@ -89,6 +89,18 @@ struct Cli {
     /// Append one JSON line per trained or discarded episode to this file.
     #[arg(long)]
     episode_log: Option<PathBuf>,
+    /// Also serve the transition and policy streams over gRPC at ADDR for actors on other
+    /// hosts (`fairgne-actor --transport grpc`; port 0 picks one). Plaintext: an address
+    /// other than loopback needs `--insecure`.
+    #[arg(long, env = "FAIRGNE_LEARNER_GRPC_ADDR")]
+    grpc_addr: Option<SocketAddr>,
+    /// Also write the bound gRPC address to this file.
+    #[arg(long)]
+    grpc_addr_file: Option<PathBuf>,
+    /// Allow `--grpc-addr` on a non-loopback address without TLS (anyone who reaches it
+    /// can send transitions and read the weights).
+    #[arg(long)]
+    insecure: bool,
     /// Log format on stderr (RUST_LOG sets levels).
     #[arg(long, value_enum, default_value = "text")]
     log_format: LogFormat,
@@ -146,6 +158,17 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
         (None, Some(f)) => Some(Endpoint::AddrFile(f)),
         (None, None) => None,
     };
+    if let Some(addr) = cli.grpc_addr
+        && !addr.ip().is_loopback()
+        && !cli.insecure
+    {
+        bail!(
+            "--grpc-addr {addr} is not a loopback address and the stream is plaintext: pass              --insecure to serve it anyway (TLS is not built yet)"
+        );
+    }
+    if cli.grpc_addr_file.is_some() && cli.grpc_addr.is_none() {
+        bail!("--grpc-addr-file needs --grpc-addr");
+    }
     Ok(service::Options {
         config,
         run_dir: cli.run_dir,
@@ -158,6 +181,8 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
         episode_timeout: Duration::from_millis(cli.episode_timeout_ms),
         max_queue: cli.max_queue,
         episode_log: cli.episode_log,
+        grpc_addr: cli.grpc_addr,
+        grpc_addr_file: cli.grpc_addr_file,
     })
 }
 

@@ -11,7 +11,7 @@ pub mod assemble;
 pub mod coord;
 pub mod metrics;
 
-use std::collections::{HashSet, VecDeque};
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::io::Write as _;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -29,6 +29,7 @@ use fairgne_learner::run::{
 };
 use fairgne_learner::tensorboard::{EventWriter, TB_DIR};
 use fairgne_learner::trainer::{EvalMetrics, Trainer};
+use fairgne_transport::grpc::{self, RemoteEvent, RemoteIntake};
 use fairgne_transport::shm::{
     self, PolicyPublisher, ShmConfig, TransitionSubscriber, parse_actor_node_name,
 };
@@ -68,6 +69,9 @@ pub struct Options {
     pub max_queue: usize,
     /// One JSON line per episode outcome (trained / discarded), for audits and tests.
     pub episode_log: Option<PathBuf>,
+    /// Also serve the network transport (`transport::grpc`) here, for remote actors.
+    pub grpc_addr: Option<SocketAddr>,
+    pub grpc_addr_file: Option<PathBuf>,
 }
 
 /// How the service ended.
@@ -175,6 +179,8 @@ struct Service {
     published: VecDeque<Publication>,
     /// Versions whose first use was measured already.
     used: HashSet<u64>,
+    /// The network transport's end, when the learner serves remote actors.
+    remote: Option<RemoteIntake>,
     /// Recent publish → first-use latencies, seconds.
     use_latency: VecDeque<f64>,
 }
@@ -214,6 +220,9 @@ impl Service {
         let reached = publisher
             .publish(&header, self.trainer.agent_params())
             .context("publishing the policy")?;
+        if let Some(r) = &self.remote {
+            r.publish(&header, self.trainer.agent_params());
+        }
         self.local.policy_subscribers = reached as u64;
         if self.published.len() >= USE_WINDOW {
             self.published.pop_front();
@@ -346,6 +355,17 @@ impl Service {
         l.handshakes_accepted = s.handshakes_accepted;
         l.handshakes_refused = s.handshakes_refused;
         l.orphan_messages = asm.orphan_messages;
+        if let Some(r) = &self.remote {
+            let load = |x: &std::sync::atomic::AtomicU64| x.load(Ordering::Relaxed);
+            let g = &r.stats;
+            l.grpc_streams_open = load(&g.streams_open);
+            l.grpc_streams_total = load(&g.streams_total);
+            l.grpc_streams_refused = load(&g.streams_refused);
+            l.grpc_transitions_valid = load(&g.transitions_valid);
+            l.grpc_transitions_invalid = load(&g.transitions_invalid);
+            l.grpc_env_steps = load(&g.env_steps);
+            l.grpc_watchers = load(&g.watchers);
+        }
         l.open_episodes = asm.open_episodes() as u64;
         l.queued_episodes = queued as u64;
         l.wall_s = t.wall_s();
@@ -559,6 +579,13 @@ struct Intake {
     last_liveness: Instant,
     /// Actors absent from the last node listing (gone if absent from the next too).
     missing: HashSet<u32>,
+    /// Valid step messages (env steps) received over shared memory.
+    shm_env_steps: u64,
+    /// Open gRPC streams per remote actor id: these actors have no iceoryx2 node, so the
+    /// node listing must not take them for dead.
+    remote_streams: HashMap<u32, u32>,
+    /// Actor nodes of this run alive at the last listing.
+    shm_actors: u64,
 }
 
 impl Intake {
@@ -586,8 +613,9 @@ impl Intake {
             .filter(|n| n.alive)
             .filter_map(|n| parse_actor_node_name(&self.prefix, &n.name))
             .collect();
+        self.shm_actors = alive.len() as u64;
         for id in self.asm.open_actor_ids() {
-            if alive.contains(&id) {
+            if alive.contains(&id) || self.remote_streams.contains_key(&id) {
                 self.missing.remove(&id);
             } else if !self.missing.insert(id) {
                 self.missing.remove(&id);
@@ -619,11 +647,13 @@ impl Intake {
             let want = POLL_MAX.min(budget - received);
             let (asm, firsts) = (&mut self.asm, &mut self.firsts);
             let (done, gone) = (&mut self.done_buf, &mut self.gone_buf);
+            let steps = &mut self.shm_env_steps;
             let got = sub
                 .poll(want, |m: &Transition| {
                     if m.is_first() {
                         firsts.push(m.policy_version);
                     }
+                    *steps += u64::from(!m.is_last());
                     asm.push(m, now, lambda, done, gone)
                 })
                 .context("receiving transitions")?;
@@ -634,15 +664,74 @@ impl Intake {
                 break; // every connection is empty
             }
         }
+        let remote_drained = self.poll_remote(svc, budget, now, lambda);
         // Only when every connection was emptied: a message still waiting in shared memory
-        // must not count as silence.
-        if received < budget {
+        // (or in the network transport's queue) must not count as silence.
+        if received < budget && remote_drained {
             self.asm
                 .expire(now, svc.opts.episode_timeout, &mut self.gone_buf);
         }
         svc.local.episodes_assembled += self.done_buf.len() as u64;
         self.queue.extend(self.done_buf.drain(..));
         Ok(received)
+    }
+}
+
+impl Intake {
+    /// Takes up to `budget` of what remote actors sent (transition batches and stream
+    /// ends) into the assembler; true if their queue was emptied.
+    fn poll_remote(&mut self, svc: &mut Service, budget: usize, now: Instant, lambda: f64) -> bool {
+        let Some(remote) = svc.remote.as_mut() else {
+            return true;
+        };
+        for _ in 0..budget {
+            let Ok(event) = remote.events.try_recv() else {
+                svc.first_uses(&self.firsts, Instant::now());
+                self.firsts.clear();
+                return true;
+            };
+            match event {
+                RemoteEvent::Opened { actor_id } => {
+                    *self.remote_streams.entry(actor_id).or_default() += 1;
+                }
+                RemoteEvent::Transitions { msgs, .. } => {
+                    for m in &msgs {
+                        if m.is_first() {
+                            self.firsts.push(m.policy_version);
+                        }
+                        self.asm
+                            .push(m, now, lambda, &mut self.done_buf, &mut self.gone_buf);
+                    }
+                }
+                RemoteEvent::Ended {
+                    actor_id,
+                    open,
+                    why,
+                } => {
+                    tracing::info!(
+                        actor = actor_id,
+                        open = open.len(),
+                        why,
+                        "remote actor's stream ended"
+                    );
+                    if let Some(n) = self.remote_streams.get_mut(&actor_id) {
+                        *n -= 1;
+                        if *n == 0 {
+                            self.remote_streams.remove(&actor_id);
+                        }
+                    }
+                    if !open.is_empty() {
+                        self.dead_actors += 1;
+                    }
+                    for episode in open {
+                        self.asm.episode_gone(actor_id, episode, &mut self.gone_buf);
+                    }
+                }
+            }
+        }
+        svc.first_uses(&self.firsts, Instant::now());
+        self.firsts.clear();
+        false
     }
 }
 
@@ -742,6 +831,8 @@ fn serve(
             svc.discarded(&gone);
         }
         svc.local.dead_actors = intake.dead_actors;
+        svc.local.shm_env_steps = intake.shm_env_steps;
+        svc.local.shm_actors = intake.shm_actors;
         svc.follow_lambda()?;
         if let Some(c) = intake.queue.pop_front() {
             if svc.train_one(c, intake, publisher)?.is_none() {
@@ -785,6 +876,17 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
     })
     .context("spawning the dead-node cleaner")?;
 
+    let remote = match opts.grpc_addr {
+        Some(addr) => {
+            let r = grpc::serve(addr, dims, stop.clone()).context("the gRPC transport")?;
+            if let Some(f) = &opts.grpc_addr_file {
+                write_atomic(f, format!("{}\n", r.bound).as_bytes())?;
+            }
+            println!("grpc on {}", r.bound);
+            Some(r)
+        }
+        None => None,
+    };
     let stats: metrics::Shared = Default::default();
     if let Some(addr) = opts.metrics_addr {
         let bound = metrics::serve(addr, stats.clone(), stop.clone())?;
@@ -814,6 +916,9 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
         dead_actors: 0,
         last_liveness: Instant::now(),
         missing: HashSet::new(),
+        shm_env_steps: 0,
+        remote_streams: HashMap::new(),
+        shm_actors: 0,
     };
     let mut svc = Service {
         opts,
@@ -834,6 +939,7 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
         published: VecDeque::new(),
         used: HashSet::new(),
         use_latency: VecDeque::new(),
+        remote,
     };
     svc.publish(&publisher)?;
     svc.sync_stats(&sub, &Assembler::new(1, 1, 1), 0);

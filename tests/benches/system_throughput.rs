@@ -3,7 +3,9 @@
 //! (hidden 64, batch 32, one update per episode), and where the learner's time goes.
 //! `FAIRGNE_BENCH_ALGO=mappo` (or `ippo`) trains that backbone instead (EPyMARL's defaults:
 //! one update per 10 episodes, `ppo.max_policy_lag` 1) and also prints the stale episodes
-//! dropped and the lag, in updates, of those trained on.
+//! dropped and the lag, in updates, of those trained on. `FAIRGNE_BENCH_GRPC_ACTORS=K` makes
+//! K of the actors remote (`--transport grpc` to the learner's `--grpc-addr`, over
+//! loopback) and runs 4 actors only: K over gRPC against 4 over shared memory.
 //!
 //! Build the binaries in release first and point the bench at them:
 //! `cargo build --release --workspace --bins && cargo bench -p fairgne-tests --bench system_throughput`
@@ -48,6 +50,14 @@ fn config_text() -> String {
             .replace("ALGO", &algo)
             .replace("batch_size = 10", "batch_size = 10000"),
     }
+}
+
+/// How many of the actors stream over gRPC (`FAIRGNE_BENCH_GRPC_ACTORS`, default 0).
+fn grpc_actors() -> u32 {
+    std::env::var("FAIRGNE_BENCH_GRPC_ACTORS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0)
 }
 
 fn no_updates() -> bool {
@@ -147,7 +157,7 @@ struct Figures {
     updates_per_s: f64,
 }
 
-fn run(n_actors: u32, windows: usize, secs: f64) -> Figures {
+fn run(n_actors: u32, remote: u32, windows: usize, secs: f64) -> Figures {
     let dir = TempDir::new("bench-system").unwrap();
     let config = dir.path().join("train.toml");
     // With FAIRGNE_BENCH_NO_UPDATES=1 no update runs (see `config_text`).
@@ -155,7 +165,13 @@ fn run(n_actors: u32, windows: usize, secs: f64) -> Figures {
     let prefix = unique_prefix("bench");
     let coord = CoordinatorProcess::start(&[]).unwrap();
     let run_dir = dir.path().join("run");
-    let mut args = learner_args(&config, &run_dir, &coord.url(), &prefix, &[]);
+    let mut args = learner_args(
+        &config,
+        &run_dir,
+        &coord.url(),
+        &prefix,
+        &["--grpc-addr", "127.0.0.1:0"],
+    );
     // No per-episode audit log in a benchmark.
     let at = args.iter().position(|a| a == "--episode-log").unwrap();
     args.drain(at..at + 2);
@@ -165,11 +181,16 @@ fn run(n_actors: u32, windows: usize, secs: f64) -> Figures {
         .unwrap()
         .parse()
         .unwrap();
+    let grpc = learner
+        .wait_for_line("grpc on ", Duration::from_secs(30))
+        .unwrap();
+    let over_grpc = ["--transport", "grpc", "--learner", grpc.as_str()];
     let actors: Vec<Spawned> = (0..n_actors)
         .map(|i| {
+            let extra: &[&str] = if i < remote { &over_grpc } else { &[] };
             Spawned::spawn(
                 ACTOR_BIN,
-                &actor_args(&config, i, &coord.url(), &prefix, &[]),
+                &actor_args(&config, i, &coord.url(), &prefix, extra),
             )
             .unwrap()
         })
@@ -213,9 +234,16 @@ fn main() {
         .unwrap_or(5.0);
     let mut base = None;
     let algo = algorithm();
+    let remote = grpc_actors();
+    // With remote actors: 4 over shared memory (the baseline), then 4 with `remote` over gRPC.
+    let runs: Vec<(u32, u32)> = if remote > 0 {
+        vec![(4, 0), (4, remote.min(4))]
+    } else {
+        vec![(1, 0), (2, 0), (4, 0)]
+    };
     println!("{algo}:");
-    for n in [1u32, 2, 4] {
-        let f = run(n, 3, secs);
+    for (n, remote) in runs {
+        let f = run(n, remote, 3, secs);
         let b = *base.get_or_insert(f.steps_per_s);
         let share: Vec<String> = ACTIVITIES
             .iter()
@@ -232,7 +260,7 @@ fn main() {
             )
         };
         println!(
-            "{n} actor(s): median {:.0} env steps/s ({:.2}× 1 actor), {:.1} updates/s, \
+            "{n} actor(s), {remote} over gRPC: median {:.0} env steps/s ({:.2}× the first line), {:.1} updates/s, \
              policy lag {:.1} publications{on_policy}, publish → first use p50 {:.1} ms \
              p99 {:.1} ms; learner thread: {}",
             f.steps_per_s,

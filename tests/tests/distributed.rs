@@ -682,6 +682,137 @@ fn mappo_services_drop_stale_episodes_survive_a_killed_actor_and_raise_lambda() 
     );
 }
 
+/// The network transport: a remote actor streams over gRPC beside a shared-memory one; both
+/// are trained on. Killed with -9 mid-episode, the remote actor's open episode is discarded
+/// (never trained on in part); restarted, it finds the learner again; a client that sends
+/// what no fairgne actor would is refused with INVALID_ARGUMENT and changes nothing.
+#[test]
+fn a_remote_actor_over_grpc_trains_beside_a_local_one_and_its_death_loses_nothing() {
+    let mut sys = System::start(
+        "grpc",
+        0.99,
+        0.05,
+        1_000_000,
+        1,
+        &["--grpc-addr", "127.0.0.1:0"],
+    );
+    let addr = sys
+        .learner
+        .wait_for_line("grpc on ", Duration::from_secs(10))
+        .unwrap();
+    let remote = ["--transport", "grpc", "--learner", addr.as_str()];
+    sys.actors.push(Some(sys.spawn_actor(1, &remote)));
+    let by = |sys: &System, slot: u32| {
+        sys.trained()
+            .iter()
+            .filter(|e| e["actor"] == sys.id(slot))
+            .count()
+    };
+    wait_until(MIN, "episodes of both actors trained", || {
+        by(&sys, 0) >= 3 && by(&sys, 1) >= 3
+    })
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    let m = sys.learner_stats();
+    assert!(
+        get(&m, "env_steps_received_total{transport=\"grpc\"}") > 0.0,
+        "{m:?}"
+    );
+    assert!(
+        get(&m, "env_steps_received_total{transport=\"shm\"}") > 0.0,
+        "{m:?}"
+    );
+    assert_eq!(get(&m, "actors{transport=\"grpc\"}"), 1.0, "{m:?}");
+    assert_eq!(get(&m, "grpc_policy_watchers"), 1.0, "{m:?}");
+    assert_eq!(get(&m, "grpc_transitions_total{outcome=\"invalid\"}"), 0.0);
+
+    // A forged stream: bytes that are no whole transition.
+    forged_stream(&addr);
+    wait_until(Duration::from_secs(5), "the refusal counted", || {
+        get(
+            &sys.learner_stats(),
+            "grpc_streams_total{outcome=\"refused\"}",
+        ) >= 1.0
+    })
+    .unwrap();
+
+    // kill -9 the remote actor until it dies inside an episode.
+    let mut discarded = false;
+    for _ in 0..3 {
+        sys.actors[1].as_mut().unwrap().kill9().unwrap();
+        discarded = wait_until(
+            Duration::from_secs(10),
+            "a discard of the remote actor",
+            || {
+                sys.episodes()
+                    .iter()
+                    .any(|e| e["outcome"] == "discarded" && e["actor"] == sys.id(1))
+            },
+        )
+        .is_ok();
+        if discarded {
+            break;
+        }
+        sys.actors[1] = Some(sys.spawn_actor(1, &remote));
+        std::thread::sleep(Duration::from_secs(2));
+    }
+    assert!(
+        discarded,
+        "the remote actor was never killed mid-episode in 3 tries\n{}",
+        sys.diag()
+    );
+    let d = sys
+        .episodes()
+        .into_iter()
+        .find(|e| e["outcome"] == "discarded" && e["actor"] == sys.id(1))
+        .unwrap();
+    assert_eq!(d["reason"], "actor_gone", "{d}");
+    // Restarted, it connects again and is trained on; the local actor never stopped.
+    let before = by(&sys, 1);
+    sys.actors[1] = Some(sys.spawn_actor(1, &remote));
+    wait_until(MIN, "the restarted remote actor trained on", || {
+        by(&sys, 1) > before
+    })
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    let key = |e: &Value| (e["actor"].clone(), e["episode"].clone());
+    assert!(
+        !sys.trained().iter().any(|e| key(e) == key(&d)),
+        "the discarded episode {d} was trained on"
+    );
+    sys.stop_actors();
+    sys.learner.terminate().unwrap();
+    assert!(
+        sys.learner
+            .wait_exit(Duration::from_secs(20))
+            .unwrap()
+            .success()
+    );
+}
+
+/// Opens a transition stream to the learner at `addr` and sends 10 bytes: the learner must
+/// end it with INVALID_ARGUMENT.
+fn forged_stream(addr: &str) {
+    use fairgne_proto::v1::RawTransitions;
+    use fairgne_proto::v1::learner_stream_client::LearnerStreamClient;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let status = rt.block_on(async {
+        let mut c = LearnerStreamClient::connect(format!("http://{addr}"))
+            .await
+            .unwrap();
+        let msg = RawTransitions {
+            actor_id: 4242,
+            transitions: vec![0u8; 10],
+        };
+        c.stream_transitions(tokio_stream::iter([msg]))
+            .await
+            .unwrap_err()
+    });
+    assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status:?}");
+    assert!(status.message().contains("10 bytes"), "{status:?}");
+}
+
 fn without_timing(mut v: Value) -> Value {
     for k in ["updates_per_s", "env_steps_per_s", "wall_s"] {
         v[k] = Value::from(0.0);

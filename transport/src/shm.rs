@@ -271,6 +271,9 @@ pub fn install_shutdown(shutdown: &Shutdown, second: SecondSignal) -> Result<(),
 
 /// A node named `name` whose signal handling is left to the application (see the module
 /// docs).
+/// A process's iceoryx2 node (it holds the ports, and its liveness is the process's).
+pub type ShmNode = Node<Ipc>;
+
 pub fn create_node(name: &str) -> Result<Node<Ipc>, ShmError> {
     let node_name = NodeName::new(name).map_err(|e| iox(format!("node name {name:?}"), e))?;
     NodeBuilder::new()

@@ -290,6 +290,15 @@ impl Assembler {
         }
     }
 
+    /// Discards episode `episode_id` of `actor_id` if it is open (its remote stream ended
+    /// with it unfinished).
+    pub fn episode_gone(&mut self, actor_id: u32, episode_id: u64, discarded: &mut Vec<Discarded>) {
+        let key = (actor_id, episode_id);
+        if let Some(p) = self.open.remove(&key) {
+            discarded.push(self.discard(key, p, Discard::ActorGone));
+        }
+    }
+
     /// Discards open episodes with no message for `idle`. Call it only after the stream was
     /// drained, so a message waiting in shared memory is not mistaken for silence.
     pub fn expire(&mut self, now: Instant, idle: Duration, discarded: &mut Vec<Discarded>) {

@@ -55,6 +55,17 @@ pub struct Stats {
     pub update_lag: [u64; UPDATE_LAG_BUCKETS],
     /// MAPPO/IPPO: episodes dropped as older than `ppo.max_policy_lag` updates.
     pub episodes_stale: u64,
+    /// Valid step messages received over shared memory; actor nodes alive at the last look.
+    pub shm_env_steps: u64,
+    pub shm_actors: u64,
+    /// The network transport (`--grpc-addr`): streams, transitions, env steps, watchers.
+    pub grpc_streams_open: u64,
+    pub grpc_streams_total: u64,
+    pub grpc_streams_refused: u64,
+    pub grpc_transitions_valid: u64,
+    pub grpc_transitions_invalid: u64,
+    pub grpc_env_steps: u64,
+    pub grpc_watchers: u64,
     /// Publish → first episode with those weights seen by the learner, seconds (recent).
     pub policy_use_p50: f64,
     pub policy_use_p99: f64,
@@ -281,6 +292,57 @@ pub fn render(s: &Stats) -> String {
         "counter",
         "MAPPO/IPPO: episodes dropped as older than ppo.max_policy_lag updates",
         &one(s.episodes_stale as f64),
+    );
+    metric(
+        "env_steps_received_total",
+        "counter",
+        "valid step messages received, by transport",
+        &[
+            ("{transport=\"shm\"}".into(), s.shm_env_steps as f64),
+            ("{transport=\"grpc\"}".into(), s.grpc_env_steps as f64),
+        ],
+    );
+    metric(
+        "actors",
+        "gauge",
+        "actors connected, by transport (shm: live actor nodes; grpc: open streams)",
+        &[
+            ("{transport=\"shm\"}".into(), s.shm_actors as f64),
+            ("{transport=\"grpc\"}".into(), s.grpc_streams_open as f64),
+        ],
+    );
+    metric(
+        "grpc_streams_total",
+        "counter",
+        "remote actors' transition streams, by outcome (refused: INVALID_ARGUMENT)",
+        &[
+            ("{outcome=\"opened\"}".into(), s.grpc_streams_total as f64),
+            (
+                "{outcome=\"refused\"}".into(),
+                s.grpc_streams_refused as f64,
+            ),
+        ],
+    );
+    metric(
+        "grpc_transitions_total",
+        "counter",
+        "transitions received over gRPC, by validation outcome",
+        &[
+            (
+                "{outcome=\"valid\"}".into(),
+                s.grpc_transitions_valid as f64,
+            ),
+            (
+                "{outcome=\"invalid\"}".into(),
+                s.grpc_transitions_invalid as f64,
+            ),
+        ],
+    );
+    metric(
+        "grpc_policy_watchers",
+        "gauge",
+        "remote actors watching the weights",
+        &one(s.grpc_watchers as f64),
     );
     metric(
         "lambda_lag_sum",

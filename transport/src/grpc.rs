@@ -1,0 +1,737 @@
+//! The network transport, for actors on other hosts: the learner serves
+//! `fairgne.v1.LearnerStream` (`proto/fairgne/v1/learner.proto`) beside its shared memory,
+//! and a remote actor streams its transitions to it and watches its weights over gRPC.
+//!
+//! What travels is what travels over shared memory — whole [`Transition`] structs, and a
+//! [`PolicyHeader`] with the flat agent parameters, as little-endian bytes — and it is
+//! checked by the same code ([`Transition::validate`], [`validate_policy`]). A remote
+//! actor's episodes are assembled by the learner exactly as a local actor's; when its stream
+//! ends (the actor stopped, was killed, or the connection broke) the episodes it had open are
+//! discarded, never trained on in part.
+//!
+//! Threads: the learner's server runs on a runtime thread of its own and hands what it
+//! received to the training thread through a bounded channel (a full channel holds the
+//! stream back, and HTTP/2 flow control holds the actor: the same backpressure as a full
+//! shared-memory buffer). An actor's client owns a small runtime that the rollout thread
+//! blocks on.
+
+use std::collections::HashSet;
+use std::net::SocketAddr;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use fairgne_core::backoff::Backoff;
+use fairgne_core::shutdown::Shutdown;
+use fairgne_proto::v1::learner_stream_client::LearnerStreamClient;
+use fairgne_proto::v1::learner_stream_server::{LearnerStream, LearnerStreamServer};
+use fairgne_proto::v1::{RawPolicy, RawTransitions, StreamEnd, WatchPolicyRequest};
+use tokio::sync::{mpsc, watch};
+use tonic::transport::{Channel, Endpoint};
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::shm::{MAX_BATCH, ReceivedPolicy};
+use crate::wire::{Dims, PolicyHeader, Transition, WireError, validate_policy};
+
+// The bytes on the wire are the structs' in-memory bytes.
+const _: () = assert!(
+    cfg!(target_endian = "little"),
+    "the gRPC transport sends little-endian structs"
+);
+
+const TRANSITION_BYTES: usize = size_of::<Transition>();
+const HEADER_BYTES: usize = size_of::<PolicyHeader>();
+/// The largest weights message a client accepts (a 4096-wide network's parameters).
+const MAX_POLICY_MESSAGE: usize = 256 << 20;
+
+/// The bytes of `msgs`, back to back, as they lie in memory.
+pub fn encode_transitions(msgs: &[Transition]) -> Vec<u8> {
+    let mut out = vec![0u8; std::mem::size_of_val(msgs)];
+    // SAFETY: `Transition` is `#[repr(C)]` integers and floats with no implicit padding
+    // (`wire`'s `layout_is_fixed` test), so all its bytes are initialised.
+    unsafe {
+        std::ptr::copy_nonoverlapping(msgs.as_ptr().cast::<u8>(), out.as_mut_ptr(), out.len());
+    }
+    out
+}
+
+/// Transitions from bytes (any bit pattern is a valid `Transition`; whether it makes sense
+/// is [`Transition::validate`]'s to say). `None` unless the length is a whole number of
+/// transitions, at most [`MAX_BATCH`].
+pub fn decode_transitions(bytes: &[u8]) -> Option<Vec<Transition>> {
+    if !bytes.len().is_multiple_of(TRANSITION_BYTES) || bytes.len() / TRANSITION_BYTES > MAX_BATCH {
+        return None;
+    }
+    let n = bytes.len() / TRANSITION_BYTES;
+    let mut out: Vec<Transition> = Vec::with_capacity(n);
+    // SAFETY: the destination has room for `n` transitions, every bit pattern is a valid
+    // `Transition` (integers, floats and arrays of them), and all `n` are written before
+    // the length is set.
+    unsafe {
+        std::ptr::copy_nonoverlapping(bytes.as_ptr(), out.as_mut_ptr().cast::<u8>(), bytes.len());
+        out.set_len(n);
+    }
+    Some(out)
+}
+
+/// The weights message for `header` and `params`.
+pub fn policy_message(header: &PolicyHeader, params: &[f32]) -> RawPolicy {
+    let mut bytes = vec![0u8; HEADER_BYTES];
+    // SAFETY: `PolicyHeader` is `#[repr(C)]` integers and floats with no implicit padding.
+    unsafe {
+        std::ptr::copy_nonoverlapping(
+            std::ptr::from_ref(header).cast::<u8>(),
+            bytes.as_mut_ptr(),
+            HEADER_BYTES,
+        );
+    }
+    RawPolicy {
+        header: bytes,
+        params: params.to_vec(),
+    }
+}
+
+/// The header of a weights message; `None` unless it is exactly one header long.
+pub fn decode_header(bytes: &[u8]) -> Option<PolicyHeader> {
+    if bytes.len() != HEADER_BYTES {
+        return None;
+    }
+    let mut h = PolicyHeader::default();
+    // SAFETY: every bit pattern is a valid `PolicyHeader` (integers and floats).
+    unsafe {
+        std::ptr::copy_nonoverlapping(
+            bytes.as_ptr(),
+            std::ptr::from_mut(&mut h).cast::<u8>(),
+            HEADER_BYTES,
+        );
+    }
+    Some(h)
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum GrpcError {
+    #[error("gRPC transport: {0}")]
+    Setup(String),
+    #[error("stopped by a shutdown request")]
+    Stopped,
+    #[error("the learner refused this actor's stream: {0}")]
+    Refused(String),
+}
+
+// ---------------------------------------------------------------------------------------
+// The learner's side
+
+/// What the server hands the learner's training thread.
+#[derive(Debug)]
+pub enum RemoteEvent {
+    /// A stream of `actor_id` began (its first message arrived).
+    Opened { actor_id: u32 },
+    /// Valid transitions of one remote actor, in the order it sent them.
+    Transitions {
+        actor_id: u32,
+        msgs: Vec<Transition>,
+    },
+    /// The stream of `actor_id` ended; `open` are its episodes that had started and not
+    /// closed on that stream (discard them).
+    Ended {
+        actor_id: u32,
+        open: Vec<u64>,
+        why: String,
+    },
+}
+
+/// The server's counters (read by the learner's metrics).
+#[derive(Debug, Default)]
+pub struct RemoteStats {
+    /// Transition streams open now.
+    pub streams_open: AtomicU64,
+    pub streams_total: AtomicU64,
+    /// Streams ended with INVALID_ARGUMENT (not a fairgne actor's stream).
+    pub streams_refused: AtomicU64,
+    pub transitions_valid: AtomicU64,
+    pub transitions_invalid: AtomicU64,
+    /// Valid step messages (env steps) received.
+    pub env_steps: AtomicU64,
+    /// Policy watchers connected now.
+    pub watchers: AtomicU64,
+}
+
+/// The learner's end of the network transport, held by its training thread.
+pub struct RemoteIntake {
+    pub events: mpsc::Receiver<RemoteEvent>,
+    policy: watch::Sender<Option<Arc<RawPolicy>>>,
+    pub stats: Arc<RemoteStats>,
+    pub bound: SocketAddr,
+}
+
+impl RemoteIntake {
+    /// Offers new weights to every watcher (each gets the newest when it is ready).
+    pub fn publish(&self, header: &PolicyHeader, params: &[f32]) {
+        self.policy
+            .send_replace(Some(Arc::new(policy_message(header, params))));
+    }
+}
+
+#[derive(Clone)]
+struct Service {
+    dims: Dims,
+    events: mpsc::Sender<RemoteEvent>,
+    policy: watch::Receiver<Option<Arc<RawPolicy>>>,
+    stats: Arc<RemoteStats>,
+}
+
+/// What one transition stream saw.
+#[derive(Default)]
+struct StreamState {
+    actor_id: Option<u32>,
+    open: HashSet<u64>,
+    received: u64,
+    invalid: u64,
+}
+
+impl Service {
+    /// Checks and forwards one message of a stream; `Err` ends the stream.
+    async fn take(&self, m: RawTransitions, st: &mut StreamState) -> Result<(), Status> {
+        if st.actor_id.is_some_and(|a| a != m.actor_id) {
+            return Err(Status::invalid_argument(format!(
+                "a stream carries one actor's transitions: it began as actor {}, now {}",
+                st.actor_id.unwrap_or_default(),
+                m.actor_id
+            )));
+        }
+        if st.actor_id.is_none() {
+            self.events
+                .send(RemoteEvent::Opened {
+                    actor_id: m.actor_id,
+                })
+                .await
+                .map_err(|_| Status::unavailable("the learner is stopping"))?;
+        }
+        st.actor_id = Some(m.actor_id);
+        let Some(msgs) = decode_transitions(&m.transitions) else {
+            return Err(Status::invalid_argument(format!(
+                "{} bytes of transitions: not a whole number of {TRANSITION_BYTES}-byte \
+                 transitions, or more than {MAX_BATCH}",
+                m.transitions.len()
+            )));
+        };
+        let mut valid = Vec::with_capacity(msgs.len());
+        for t in msgs {
+            st.received += 1;
+            match t.validate(self.dims) {
+                Ok(()) if t.actor_id == m.actor_id => {
+                    if t.is_first() {
+                        st.open.insert(t.episode_id);
+                    }
+                    if t.is_last() {
+                        st.open.remove(&t.episode_id);
+                    } else {
+                        self.stats.env_steps.fetch_add(1, Ordering::Relaxed);
+                    }
+                    valid.push(t);
+                }
+                Err(e @ (WireError::DimsMismatch { .. } | WireError::SchemaVersion { .. })) => {
+                    return Err(Status::invalid_argument(e.to_string()));
+                }
+                Ok(()) => {
+                    return Err(Status::invalid_argument(format!(
+                        "a transition of actor {} on actor {}'s stream",
+                        t.actor_id, m.actor_id
+                    )));
+                }
+                Err(_) => {
+                    st.invalid += 1;
+                    self.stats
+                        .transitions_invalid
+                        .fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+        self.stats
+            .transitions_valid
+            .fetch_add(valid.len() as u64, Ordering::Relaxed);
+        if valid.is_empty() {
+            return Ok(());
+        }
+        self.events
+            .send(RemoteEvent::Transitions {
+                actor_id: m.actor_id,
+                msgs: valid,
+            })
+            .await
+            .map_err(|_| Status::unavailable("the learner is stopping"))
+    }
+}
+
+/// Counts a transition stream open while it lives, and when it goes (returned, failed, or
+/// dropped with its connection) hands the learner the stream's end with the episodes it
+/// left open, after everything the stream forwarded.
+struct StreamGuard {
+    events: mpsc::Sender<RemoteEvent>,
+    stats: Arc<RemoteStats>,
+    st: StreamState,
+    why: String,
+}
+
+impl StreamGuard {
+    fn new(events: mpsc::Sender<RemoteEvent>, stats: Arc<RemoteStats>) -> Self {
+        stats.streams_open.fetch_add(1, Ordering::Relaxed);
+        stats.streams_total.fetch_add(1, Ordering::Relaxed);
+        Self {
+            events,
+            stats,
+            st: StreamState::default(),
+            why: "connection lost".to_string(),
+        }
+    }
+}
+
+impl Drop for StreamGuard {
+    fn drop(&mut self) {
+        self.stats.streams_open.fetch_sub(1, Ordering::Relaxed);
+        let Some(actor_id) = self.st.actor_id else {
+            return;
+        };
+        let event = RemoteEvent::Ended {
+            actor_id,
+            open: self.st.open.drain().collect(),
+            why: std::mem::take(&mut self.why),
+        };
+        // Every send of this stream has completed (a cancelled one sent nothing), so the
+        // end queues behind all of them.
+        let events = self.events.clone();
+        if let Ok(rt) = tokio::runtime::Handle::try_current() {
+            rt.spawn(async move {
+                let _ = events.send(event).await;
+            });
+        }
+    }
+}
+
+type PolicyStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<RawPolicy, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl LearnerStream for Service {
+    async fn stream_transitions(
+        &self,
+        request: Request<Streaming<RawTransitions>>,
+    ) -> Result<Response<StreamEnd>, Status> {
+        let mut stream = request.into_inner();
+        // The server drops this future when the connection goes (a killed actor): the
+        // guard tells the learner then too.
+        let mut guard = StreamGuard::new(self.events.clone(), self.stats.clone());
+        let outcome = loop {
+            match stream.message().await {
+                Ok(Some(m)) => {
+                    if let Err(e) = self.take(m, &mut guard.st).await {
+                        if e.code() == tonic::Code::InvalidArgument {
+                            self.stats.streams_refused.fetch_add(1, Ordering::Relaxed);
+                        }
+                        break Err(e);
+                    }
+                }
+                Ok(None) => break Ok(()),
+                Err(e) => break Err(e),
+            }
+        };
+        guard.why = match &outcome {
+            Ok(()) => "stream closed".to_string(),
+            Err(e) => format!("stream ended: {}", e.message()),
+        };
+        let (received, invalid) = (guard.st.received, guard.st.invalid);
+        drop(guard);
+        outcome.map(|()| Response::new(StreamEnd { received, invalid }))
+    }
+
+    type WatchPolicyStream = PolicyStream;
+
+    async fn watch_policy(
+        &self,
+        _request: Request<WatchPolicyRequest>,
+    ) -> Result<Response<Self::WatchPolicyStream>, Status> {
+        let mut rx = self.policy.clone();
+        let stats = self.stats.clone();
+        // One message in flight: a watcher that is slower than the versions skips to the
+        // newest (the watch keeps only that one).
+        let (tx, out) = mpsc::channel(1);
+        tokio::spawn(async move {
+            stats.watchers.fetch_add(1, Ordering::Relaxed);
+            loop {
+                let newest = rx.borrow_and_update().clone();
+                if let Some(p) = newest
+                    && tx.send(Ok(RawPolicy::clone(&p))).await.is_err()
+                {
+                    break;
+                }
+                tokio::select! {
+                    changed = rx.changed() => if changed.is_err() { break },
+                    () = tx.closed() => break,
+                }
+            }
+            stats.watchers.fetch_sub(1, Ordering::Relaxed);
+        });
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(out),
+        )))
+    }
+}
+
+/// Episodes (as transition batches) the server holds for the training thread.
+const EVENT_QUEUE: usize = 256;
+
+/// Binds `addr` and serves the learner's stream on a thread of its own until `stop`;
+/// returns the training thread's end of it.
+pub fn serve(addr: SocketAddr, dims: Dims, stop: Shutdown) -> Result<RemoteIntake, GrpcError> {
+    let (events_tx, events) = mpsc::channel(EVENT_QUEUE);
+    let (policy, policy_rx) = watch::channel(None);
+    let stats = Arc::new(RemoteStats::default());
+    let service = Service {
+        dims,
+        events: events_tx,
+        policy: policy_rx,
+        stats: stats.clone(),
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .thread_name("fairgne-grpc")
+        .enable_all()
+        .build()
+        .map_err(|e| GrpcError::Setup(format!("runtime: {e}")))?;
+    let listener = rt
+        .block_on(tokio::net::TcpListener::bind(addr))
+        .map_err(|e| GrpcError::Setup(format!("binding {addr}: {e}")))?;
+    let bound = listener
+        .local_addr()
+        .map_err(|e| GrpcError::Setup(format!("{e}")))?;
+    std::thread::Builder::new()
+        .name("fairgne-grpc".into())
+        .spawn(move || {
+            rt.block_on(async move {
+                let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+                let result = tonic::transport::Server::builder()
+                    .tcp_nodelay(true)
+                    .add_service(LearnerStreamServer::new(service))
+                    .serve_with_incoming_shutdown(incoming, stop.requested())
+                    .await;
+                if let Err(e) = result {
+                    tracing::error!(error = %e, "the learner's gRPC server failed");
+                }
+            });
+        })
+        .map_err(|e| GrpcError::Setup(format!("spawning the server thread: {e}")))?;
+    Ok(RemoteIntake {
+        events,
+        policy,
+        stats,
+        bound,
+    })
+}
+
+// ---------------------------------------------------------------------------------------
+// The actor's side
+
+/// Reconnection delays of a remote actor.
+const RETRY_BASE: Duration = Duration::from_millis(100);
+const RETRY_MAX: Duration = Duration::from_secs(5);
+/// Transition messages queued towards one stream before a send blocks.
+const STREAM_QUEUE: usize = 16;
+
+fn endpoint(url: &str) -> Result<Endpoint, GrpcError> {
+    let url = if url.contains("://") {
+        url.to_string()
+    } else {
+        format!("http://{url}")
+    };
+    Ok(Endpoint::from_shared(url.clone())
+        .map_err(|e| GrpcError::Setup(format!("learner address {url}: {e}")))?
+        .tcp_nodelay(true)
+        .connect_timeout(Duration::from_secs(5)))
+}
+
+/// A remote actor's transition stream: [`TransitionSender::handshake`] (re)connects, with
+/// backoff; [`TransitionSender::send_batch`] sends a round.
+pub struct TransitionSender {
+    rt: Arc<tokio::runtime::Runtime>,
+    endpoint: Endpoint,
+    actor_id: u32,
+    stop: Shutdown,
+    backoff: Backoff,
+    tx: Option<mpsc::Sender<RawTransitions>>,
+    call: Option<tokio::task::JoinHandle<Result<StreamEnd, Status>>>,
+    sent: u64,
+    undelivered: u64,
+}
+
+/// The client runtime an actor's two gRPC links share.
+pub fn client_runtime() -> Result<Arc<tokio::runtime::Runtime>, GrpcError> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .thread_name("fairgne-grpc-client")
+        .enable_all()
+        .build()
+        .map(Arc::new)
+        .map_err(|e| GrpcError::Setup(format!("runtime: {e}")))
+}
+
+impl TransitionSender {
+    pub fn new(
+        rt: Arc<tokio::runtime::Runtime>,
+        url: &str,
+        actor_id: u32,
+        stop: Shutdown,
+    ) -> Result<Self, GrpcError> {
+        Ok(Self {
+            rt,
+            endpoint: endpoint(url)?,
+            actor_id,
+            stop,
+            backoff: Backoff::new(RETRY_BASE, RETRY_MAX, u64::from(actor_id)),
+            tx: None,
+            call: None,
+            sent: 0,
+            undelivered: 0,
+        })
+    }
+
+    /// Connects (again) until it succeeds or `stop`; `on_wait` is called after every
+    /// failed try.
+    pub fn handshake(&mut self, mut on_wait: impl FnMut(u32, &str)) -> Result<(), GrpcError> {
+        self.close();
+        let mut tries = 0u32;
+        loop {
+            if self.stop.is_requested() {
+                return Err(GrpcError::Stopped);
+            }
+            tries += 1;
+            match self.rt.block_on(self.endpoint.connect()) {
+                Ok(channel) => {
+                    self.open_stream(channel);
+                    self.backoff.reset();
+                    return Ok(());
+                }
+                Err(e) => {
+                    on_wait(tries, &e.to_string());
+                    if self.stop.sleep(self.backoff.next_delay()) {
+                        return Err(GrpcError::Stopped);
+                    }
+                }
+            }
+        }
+    }
+
+    fn open_stream(&mut self, channel: Channel) {
+        let (tx, rx) = mpsc::channel(STREAM_QUEUE);
+        let mut client = LearnerStreamClient::new(channel);
+        let call = self.rt.spawn(async move {
+            client
+                .stream_transitions(tokio_stream::wrappers::ReceiverStream::new(rx))
+                .await
+                .map(Response::into_inner)
+        });
+        self.tx = Some(tx);
+        self.call = Some(call);
+    }
+
+    /// Sends `msgs` as one message; `Some(1)` when it went out, `Some(0)` when no stream is
+    /// up (the connection broke: reconnect with [`handshake`](Self::handshake)), `None` for
+    /// an empty round. Blocks while the learner holds the stream back, until `stop`. A
+    /// stream the learner refused (INVALID_ARGUMENT) is an error naming its reason.
+    pub fn send_batch(&mut self, msgs: &[Transition]) -> Result<Option<usize>, GrpcError> {
+        if msgs.is_empty() {
+            return Ok(None);
+        }
+        let n = msgs.len() as u64;
+        let Some(tx) = self.tx.clone() else {
+            self.undelivered += n;
+            return Ok(Some(0));
+        };
+        let msg = RawTransitions {
+            actor_id: self.actor_id,
+            transitions: encode_transitions(msgs),
+        };
+        let stop = self.stop.clone();
+        let sent = self.rt.block_on(async move {
+            tokio::select! {
+                r = tx.send(msg) => Some(r.is_ok()),
+                () = stop.requested() => None,
+            }
+        });
+        match sent {
+            None => Err(GrpcError::Stopped),
+            Some(true) => {
+                self.sent += n;
+                Ok(Some(1))
+            }
+            Some(false) => {
+                self.undelivered += n;
+                self.broken()?;
+                Ok(Some(0))
+            }
+        }
+    }
+
+    /// The stream is gone: why (an error if the learner refused it).
+    fn broken(&mut self) -> Result<(), GrpcError> {
+        self.tx = None;
+        let Some(call) = self.call.take() else {
+            return Ok(());
+        };
+        match self.rt.block_on(call) {
+            Ok(Err(status)) if status.code() == tonic::Code::InvalidArgument => {
+                Err(GrpcError::Refused(status.message().to_string()))
+            }
+            Ok(Err(status)) => {
+                tracing::warn!(error = %status.message(), "transition stream lost");
+                Ok(())
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// Ends the stream cleanly (the learner discards what is still open).
+    pub fn close(&mut self) {
+        self.tx = None;
+        if let Some(call) = self.call.take() {
+            let _ = self.rt.block_on(call);
+        }
+    }
+
+    /// (transitions sent, transitions sent to nobody).
+    pub fn counts(&self) -> (u64, u64) {
+        (self.sent, self.undelivered)
+    }
+}
+
+impl Drop for TransitionSender {
+    fn drop(&mut self) {
+        self.close();
+    }
+}
+
+/// A remote actor's policy watch: a task keeps the newest weights the learner sent
+/// (reconnecting with backoff); [`PolicyWatcher::try_latest`] validates and takes them.
+pub struct PolicyWatcher {
+    latest: Arc<Mutex<Option<RawPolicy>>>,
+    obs_dim: usize,
+    invalid: u64,
+    last_invalid: Option<WireError>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl PolicyWatcher {
+    pub fn spawn(
+        rt: &tokio::runtime::Runtime,
+        url: &str,
+        obs_dim: usize,
+        seed: u64,
+        stop: Shutdown,
+    ) -> Result<Self, GrpcError> {
+        let endpoint = endpoint(url)?;
+        let latest = Arc::new(Mutex::new(None));
+        let slot = latest.clone();
+        let task = rt.spawn(async move {
+            let mut backoff = Backoff::new(RETRY_BASE, RETRY_MAX, seed);
+            loop {
+                if let Ok(channel) = endpoint.connect().await {
+                    let mut client = LearnerStreamClient::new(channel)
+                        .max_decoding_message_size(MAX_POLICY_MESSAGE);
+                    if let Ok(stream) = client.watch_policy(WatchPolicyRequest {}).await {
+                        let mut stream = stream.into_inner();
+                        while let Ok(Some(p)) = stream.message().await {
+                            backoff.reset();
+                            *slot.lock().unwrap_or_else(|e| e.into_inner()) = Some(p);
+                        }
+                    }
+                }
+                tokio::select! {
+                    () = tokio::time::sleep(backoff.next_delay()) => {}
+                    () = stop.requested() => return,
+                }
+            }
+        });
+        Ok(Self {
+            latest,
+            obs_dim,
+            invalid: 0,
+            last_invalid: None,
+            task,
+        })
+    }
+
+    /// The newest valid weights that arrived since the last call, moved into `params`
+    /// (left untouched when there are none). Refused ones are counted.
+    pub fn try_latest(&mut self, params: &mut Vec<f32>) -> Option<ReceivedPolicy> {
+        let p = self
+            .latest
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take()?;
+        let Some(header) = decode_header(&p.header) else {
+            self.invalid += 1;
+            self.last_invalid = Some(WireError::ParamCount {
+                header: p.header.len() as u64,
+                payload: HEADER_BYTES,
+            });
+            return None;
+        };
+        match validate_policy(&header, &p.params, self.obs_dim) {
+            Ok(layout) => {
+                *params = p.params;
+                Some(ReceivedPolicy { header, layout })
+            }
+            Err(e) => {
+                self.invalid += 1;
+                self.last_invalid = Some(e);
+                None
+            }
+        }
+    }
+
+    pub fn invalid(&self) -> u64 {
+        self.invalid
+    }
+
+    pub fn last_invalid(&self) -> Option<&WireError> {
+        self.last_invalid.as_ref()
+    }
+}
+
+impl Drop for PolicyWatcher {
+    fn drop(&mut self) {
+        self.task.abort();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn transitions_and_headers_round_trip_as_bytes() {
+        let dims = Dims::new(58, 174).unwrap();
+        let mut a = Transition::new(3, 9, 0, dims);
+        a.reward = -0.5;
+        a.logp = [-0.1, -0.2, -0.3];
+        let mut b = Transition::new(3, 9, 1, dims);
+        b.obs[2][57] = 4.25;
+        let bytes = encode_transitions(&[a, b]);
+        assert_eq!(bytes.len(), 2 * TRANSITION_BYTES);
+        assert_eq!(decode_transitions(&bytes), Some(vec![a, b]));
+        assert_eq!(decode_transitions(&bytes[1..]), None);
+        assert_eq!(decode_transitions(&[]), Some(vec![]));
+        let too_many = vec![0u8; (MAX_BATCH + 1) * TRANSITION_BYTES];
+        assert_eq!(decode_transitions(&too_many), None);
+
+        let h = PolicyHeader {
+            policy_version: 7,
+            t_env: 123,
+            eps_start: 0.5,
+            ..PolicyHeader::default()
+        };
+        let m = policy_message(&h, &[1.0, 2.0]);
+        assert_eq!(decode_header(&m.header), Some(h));
+        assert_eq!(decode_header(&m.header[..HEADER_BYTES - 1]), None);
+        assert_eq!(m.params, [1.0, 2.0]);
+    }
+}
