@@ -3,18 +3,16 @@
 //! the same messages, validated by the same code (`fairgne_transport`).
 
 use anyhow::Context as _;
-use fairgne_transport::grpc::{GrpcError, PolicyWatcher, TransitionSender};
+use fairgne_transport::grpc::{GrpcError, PolicyWatcher, Remote, TransitionSender};
 use fairgne_transport::shm::{PolicySubscriber, ReceivedPolicy, ShmError, TransitionPublisher};
 use fairgne_transport::wire::{Dims, Transition, WireError};
 
 /// Which transport an actor uses.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone)]
 pub enum Transport {
     Shm,
-    /// The learner's gRPC address (`http://host:port` or `host:port`).
-    Grpc {
-        learner: String,
-    },
+    /// The learner's gRPC stream: address, TLS, token (boxed: a tonic endpoint is large).
+    Grpc(Box<Remote>),
 }
 
 pub enum Transitions {

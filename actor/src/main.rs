@@ -28,6 +28,7 @@ use crate::config::ActorConfig;
 use crate::coordinator::{Endpoint, ReportOptions, ReportQueue};
 use crate::link::Transport;
 use crate::rollout::{RolloutOptions, Stats};
+use fairgne_transport::grpc::{ClientTls, Remote};
 
 #[derive(Debug, Parser)]
 #[command(name = "fairgne-actor", version, about)]
@@ -71,9 +72,21 @@ struct Args {
         env = "FAIRGNE_ACTOR_TRANSPORT"
     )]
     transport: TransportKind,
-    /// The learner's gRPC address (`http://host:port` or `host:port`) for `--transport grpc`.
+    /// The learner's gRPC address (`host:port`, `http://…`, `https://…`) for
+    /// `--transport grpc`. The bearer token of `--auth-token-file` goes with it too.
     #[arg(long, env = "FAIRGNE_ACTOR_LEARNER")]
     learner: Option<String>,
+    /// TLS to the learner: the CA certificate (PEM) that signed its certificate.
+    #[arg(long, env = "FAIRGNE_ACTOR_TLS_CA")]
+    tls_ca: Option<PathBuf>,
+    /// Mutual TLS: this actor's certificate and key (PEM), both or neither.
+    #[arg(long, env = "FAIRGNE_ACTOR_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    #[arg(long, env = "FAIRGNE_ACTOR_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// The name the learner's certificate must carry [default: the address's host].
+    #[arg(long)]
+    tls_domain: Option<String>,
     /// iceoryx2 service-name prefix shared by the run's actors and learner.
     #[arg(
         long,
@@ -134,6 +147,9 @@ fn check_args(a: &Args) -> anyhow::Result<()> {
         }
         _ => {}
     }
+    if a.tls_ca.is_none() && (a.tls_cert.is_some() || a.tls_domain.is_some()) {
+        bail!("--tls-cert / --tls-domain need --tls-ca (the CA of the learner's certificate)");
+    }
     if !(1..=64).contains(&a.envs) {
         bail!("--envs must be in 1..=64, got {}", a.envs);
     }
@@ -182,8 +198,34 @@ fn coordinator_of(args: &Args) -> anyhow::Result<(Option<Endpoint>, Option<Strin
     Ok((endpoint, token))
 }
 
+fn read_file(p: &std::path::Path, what: &str) -> anyhow::Result<Vec<u8>> {
+    std::fs::read(p).with_context(|| format!("reading {what} {}", p.display()))
+}
+
+/// The learner's gRPC stream as the flags give it.
+fn remote(args: &Args, url: &str, token: Option<&str>) -> anyhow::Result<Remote> {
+    let tls = match &args.tls_ca {
+        Some(ca) => Some(ClientTls {
+            ca_pem: read_file(ca, "--tls-ca")?,
+            identity: match (&args.tls_cert, &args.tls_key) {
+                (Some(c), Some(k)) => {
+                    Some((read_file(c, "--tls-cert")?, read_file(k, "--tls-key")?))
+                }
+                _ => None,
+            },
+            domain: args.tls_domain.clone(),
+        }),
+        None => None,
+    };
+    Remote::new(url, tls, token).context("--learner")
+}
+
 /// The rollout's settings from the flags and the run's config.
-fn rollout_options(args: &Args, wait_for_lambda: bool) -> anyhow::Result<RolloutOptions> {
+fn rollout_options(
+    args: &Args,
+    wait_for_lambda: bool,
+    token: Option<&str>,
+) -> anyhow::Result<RolloutOptions> {
     let cfg = ActorConfig::load(args.config.as_deref(), args.scenario.as_deref())?;
     let shm = ShmConfig {
         prefix: args.shm_prefix.clone(),
@@ -205,9 +247,9 @@ fn rollout_options(args: &Args, wait_for_lambda: bool) -> anyhow::Result<Rollout
         scenario: cfg.scenario,
         shm,
         transport: match (&args.transport, &args.learner) {
-            (TransportKind::Grpc, Some(url)) => Transport::Grpc {
-                learner: url.clone(),
-            },
+            (TransportKind::Grpc, Some(url)) => {
+                Transport::Grpc(Box::new(remote(args, url, token)?))
+            }
             _ => Transport::Shm,
         },
         lockstep: args.lockstep,
@@ -265,7 +307,7 @@ async fn join_rollout(rollout: std::thread::JoinHandle<anyhow::Result<()>>) -> a
 fn run(args: Args, stop: Shutdown) -> anyhow::Result<()> {
     check_args(&args)?;
     let (endpoint, token) = coordinator_of(&args)?;
-    let opts = rollout_options(&args, endpoint.is_some())?;
+    let opts = rollout_options(&args, endpoint.is_some(), token.as_deref())?;
     let (seed, episode_id_base, report) = (opts.seed, opts.episode_id_base, opts.report);
     let incarnation = fairgne_proto::client::new_incarnation();
     tracing::info!(

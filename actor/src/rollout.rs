@@ -419,16 +419,17 @@ fn open_links(
                 Some(node),
             ))
         }
-        Transport::Grpc { learner } => {
+        Transport::Grpc(remote) => {
             let rt = grpc::client_runtime()?;
-            let sender = TransitionSender::new(rt.clone(), learner, opts.actor_id, stop.clone())?;
+            let sender =
+                TransitionSender::new(rt.clone(), (**remote).clone(), opts.actor_id, stop.clone());
             let watcher = PolicyWatcher::spawn(
                 &rt,
-                learner,
+                (**remote).clone(),
                 dims.obs_dim,
                 u64::from(opts.actor_id),
                 stop.clone(),
-            )?;
+            );
             Ok((
                 Transitions::Grpc(Box::new(sender)),
                 Policies::Grpc(watcher),

@@ -15,6 +15,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::task::{Context, Poll};
 
 use fairgne_core::dual::{DualRule, EpisodeSummary};
+use fairgne_proto::auth::{Presented, check_bearer};
 use fairgne_proto::v1 as pb;
 use pb::dual_coordinator_server::DualCoordinator;
 use tokio::sync::{Notify, watch};
@@ -156,31 +157,18 @@ impl Shared {
         let Some(token) = &self.token else {
             return Ok(());
         };
-        let presented = req
-            .metadata()
-            .get("authorization")
-            .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "));
-        match presented {
-            Some(t) if constant_time_eq(t.as_bytes(), token.as_bytes()) => Ok(()),
-            _ => {
+        match check_bearer(req.metadata(), token) {
+            Presented::Valid => Ok(()),
+            presented => {
                 self.unauthenticated.fetch_add(1, Ordering::Relaxed);
                 tracing::warn!(
-                    has_header = presented.is_some(),
+                    has_header = presented == Presented::Wrong,
                     "write refused: missing or wrong bearer token"
                 );
                 Err(Status::unauthenticated("missing or wrong bearer token"))
             }
         }
     }
-}
-
-/// Compares without an early exit, so the time taken does not leak the token's prefix.
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    if a.len() != b.len() {
-        return false;
-    }
-    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 /// One round of the persister: the records to append, or the state to snapshot.
@@ -530,18 +518,5 @@ impl DualCoordinator for Service {
             "tau change requested, effective at the next update"
         );
         Ok(Response::new(resp))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::constant_time_eq;
-
-    #[test]
-    fn token_comparison() {
-        assert!(constant_time_eq(b"secret", b"secret"));
-        assert!(!constant_time_eq(b"secret", b"secreT"));
-        assert!(!constant_time_eq(b"secret", b"secret2"));
-        assert!(!constant_time_eq(b"", b"x"));
     }
 }

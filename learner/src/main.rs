@@ -18,6 +18,7 @@ use clap::Parser;
 use fairgne_config::{TrainConfig, builtin};
 use fairgne_core::shutdown::{SecondSignal, Shutdown};
 use fairgne_service::log::LogFormat;
+use fairgne_transport::grpc::{ServerSecurity, ServerTls};
 use fairgne_transport::shm::{self, ShmConfig};
 
 use service::coord::Endpoint;
@@ -97,6 +98,21 @@ struct Cli {
     /// Also write the bound gRPC address to this file.
     #[arg(long)]
     grpc_addr_file: Option<PathBuf>,
+    /// TLS for the gRPC stream: this learner's certificate chain and key (PEM).
+    #[arg(long, env = "FAIRGNE_LEARNER_GRPC_TLS_CERT", requires = "grpc_tls_key")]
+    grpc_tls_cert: Option<PathBuf>,
+    #[arg(long, env = "FAIRGNE_LEARNER_GRPC_TLS_KEY", requires = "grpc_tls_cert")]
+    grpc_tls_key: Option<PathBuf>,
+    /// Mutual TLS: remote actors must present a certificate signed by this CA (PEM).
+    #[arg(
+        long,
+        env = "FAIRGNE_LEARNER_GRPC_TLS_CLIENT_CA",
+        requires = "grpc_tls_cert"
+    )]
+    grpc_tls_client_ca: Option<PathBuf>,
+    /// A file holding the bearer token remote actors must present.
+    #[arg(long, env = "FAIRGNE_LEARNER_GRPC_AUTH_TOKEN_FILE")]
+    grpc_auth_token_file: Option<PathBuf>,
     /// Allow `--grpc-addr` on a non-loopback address without TLS (anyone who reaches it
     /// can send transitions and read the weights).
     #[arg(long)]
@@ -160,15 +176,27 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
     };
     if let Some(addr) = cli.grpc_addr
         && !addr.ip().is_loopback()
+        && cli.grpc_tls_cert.is_none()
         && !cli.insecure
     {
         bail!(
-            "--grpc-addr {addr} is not a loopback address and the stream is plaintext: pass              --insecure to serve it anyway (TLS is not built yet)"
+            "--grpc-addr {addr} is not a loopback address: give it TLS (--grpc-tls-cert, \
+             --grpc-tls-key) or pass --insecure to serve it in plaintext anyway"
         );
     }
-    if cli.grpc_addr_file.is_some() && cli.grpc_addr.is_none() {
-        bail!("--grpc-addr-file needs --grpc-addr");
+    if cli.grpc_addr.is_none()
+        && (cli.grpc_addr_file.is_some()
+            || cli.grpc_tls_cert.is_some()
+            || cli.grpc_auth_token_file.is_some())
+    {
+        bail!("--grpc-addr-file, --grpc-tls-* and --grpc-auth-token-file need --grpc-addr");
     }
+    let grpc_security = grpc_security(
+        cli.grpc_tls_cert.as_deref(),
+        cli.grpc_tls_key.as_deref(),
+        cli.grpc_tls_client_ca.as_deref(),
+        cli.grpc_auth_token_file.as_deref(),
+    )?;
     Ok(service::Options {
         config,
         run_dir: cli.run_dir,
@@ -183,7 +211,45 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
         episode_log: cli.episode_log,
         grpc_addr: cli.grpc_addr,
         grpc_addr_file: cli.grpc_addr_file,
+        grpc_security,
     })
+}
+
+fn read_file(p: &std::path::Path, what: &str) -> anyhow::Result<Vec<u8>> {
+    std::fs::read(p).with_context(|| format!("reading {what} {}", p.display()))
+}
+
+/// The gRPC stream's TLS and token, read from the files the flags name.
+fn grpc_security(
+    cert: Option<&std::path::Path>,
+    key: Option<&std::path::Path>,
+    client_ca: Option<&std::path::Path>,
+    token_file: Option<&std::path::Path>,
+) -> anyhow::Result<ServerSecurity> {
+    let tls = match (cert, key) {
+        (Some(c), Some(k)) => Some(ServerTls {
+            cert_pem: read_file(c, "--grpc-tls-cert")?,
+            key_pem: read_file(k, "--grpc-tls-key")?,
+            client_ca_pem: client_ca
+                .map(|p| read_file(p, "--grpc-tls-client-ca"))
+                .transpose()?,
+        }),
+        _ => None,
+    };
+    let token = match token_file {
+        Some(p) => {
+            let t = String::from_utf8(read_file(p, "--grpc-auth-token-file")?)
+                .context("the token file is not UTF-8")?
+                .trim()
+                .to_string();
+            if t.is_empty() {
+                bail!("{} holds no token", p.display());
+            }
+            Some(t)
+        }
+        None => None,
+    };
+    Ok(ServerSecurity { tls, token })
 }
 
 fn main() -> ExitCode {

@@ -72,6 +72,8 @@ pub struct Options {
     /// Also serve the network transport (`transport::grpc`) here, for remote actors.
     pub grpc_addr: Option<SocketAddr>,
     pub grpc_addr_file: Option<PathBuf>,
+    /// TLS and bearer token of the network transport.
+    pub grpc_security: grpc::ServerSecurity,
 }
 
 /// How the service ended.
@@ -878,7 +880,8 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
 
     let remote = match opts.grpc_addr {
         Some(addr) => {
-            let r = grpc::serve(addr, dims, stop.clone()).context("the gRPC transport")?;
+            let r = grpc::serve(addr, dims, opts.grpc_security.clone(), stop.clone())
+                .context("the gRPC transport")?;
             if let Some(f) = &opts.grpc_addr_file {
                 write_atomic(f, format!("{}\n", r.bound).as_bytes())?;
             }

@@ -11,4 +11,5 @@ pub mod v1 {
         include_bytes!(concat!(env!("OUT_DIR"), "/fairgne_v1_descriptor.bin"));
 }
 
+pub mod auth;
 pub mod client;

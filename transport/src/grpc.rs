@@ -24,11 +24,15 @@ use std::time::Duration;
 
 use fairgne_core::backoff::Backoff;
 use fairgne_core::shutdown::Shutdown;
+use fairgne_proto::auth::{Presented, check_bearer};
 use fairgne_proto::v1::learner_stream_client::LearnerStreamClient;
 use fairgne_proto::v1::learner_stream_server::{LearnerStream, LearnerStreamServer};
 use fairgne_proto::v1::{RawPolicy, RawTransitions, StreamEnd, WatchPolicyRequest};
 use tokio::sync::{mpsc, watch};
-use tonic::transport::{Channel, Endpoint};
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::transport::{
+    Certificate, Channel, ClientTlsConfig, Endpoint, Identity, ServerTlsConfig,
+};
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::shm::{MAX_BATCH, ReceivedPolicy};
@@ -119,6 +123,81 @@ pub enum GrpcError {
     Refused(String),
 }
 
+/// TLS of the learner's stream: its certificate chain and key (PEM), and, for mutual TLS,
+/// the CA whose certificates clients must present.
+#[derive(Debug, Clone)]
+pub struct ServerTls {
+    pub cert_pem: Vec<u8>,
+    pub key_pem: Vec<u8>,
+    pub client_ca_pem: Option<Vec<u8>>,
+}
+
+/// Who may use the learner's stream: TLS (else plaintext) and a bearer token (else anyone
+/// who reaches it).
+#[derive(Debug, Clone, Default)]
+pub struct ServerSecurity {
+    pub tls: Option<ServerTls>,
+    pub token: Option<String>,
+}
+
+/// TLS of a remote actor: the CA that signed the learner's certificate, this actor's
+/// certificate and key (PEM) for mutual TLS, and the name to check the learner's
+/// certificate against (default: the address's host).
+#[derive(Debug, Clone)]
+pub struct ClientTls {
+    pub ca_pem: Vec<u8>,
+    pub identity: Option<(Vec<u8>, Vec<u8>)>,
+    pub domain: Option<String>,
+}
+
+/// How a remote actor reaches the learner: address, TLS, bearer token.
+#[derive(Debug, Clone)]
+pub struct Remote {
+    endpoint: Endpoint,
+    token: Option<MetadataValue<Ascii>>,
+}
+
+impl Remote {
+    /// `url`: `host:port`, `http://…` or (with `tls`) `https://…`.
+    pub fn new(url: &str, tls: Option<ClientTls>, token: Option<&str>) -> Result<Self, GrpcError> {
+        let scheme = if tls.is_some() { "https" } else { "http" };
+        let url = if url.contains("://") {
+            url.to_string()
+        } else {
+            format!("{scheme}://{url}")
+        };
+        let mut endpoint = Endpoint::from_shared(url.clone())
+            .map_err(|e| GrpcError::Setup(format!("learner address {url}: {e}")))?
+            .tcp_nodelay(true)
+            .connect_timeout(Duration::from_secs(5));
+        if let Some(t) = tls {
+            let mut cfg = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(t.ca_pem));
+            if let Some((cert, key)) = t.identity {
+                cfg = cfg.identity(Identity::from_pem(cert, key));
+            }
+            if let Some(d) = t.domain {
+                cfg = cfg.domain_name(d);
+            }
+            endpoint = endpoint
+                .tls_config(cfg)
+                .map_err(|e| GrpcError::Setup(format!("TLS for {url}: {e}")))?;
+        }
+        let token = token
+            .map(|t| MetadataValue::try_from(format!("Bearer {t}")))
+            .transpose()
+            .map_err(|_| GrpcError::Setup("the bearer token is not ASCII text".into()))?;
+        Ok(Self { endpoint, token })
+    }
+
+    fn request<T>(&self, msg: T) -> Request<T> {
+        let mut req = Request::new(msg);
+        if let Some(t) = &self.token {
+            req.metadata_mut().insert("authorization", t.clone());
+        }
+        req
+    }
+}
+
 // ---------------------------------------------------------------------------------------
 // The learner's side
 
@@ -155,6 +234,8 @@ pub struct RemoteStats {
     pub env_steps: AtomicU64,
     /// Policy watchers connected now.
     pub watchers: AtomicU64,
+    /// Calls refused for a missing or wrong bearer token.
+    pub unauthenticated: AtomicU64,
 }
 
 /// The learner's end of the network transport, held by its training thread.
@@ -175,6 +256,7 @@ impl RemoteIntake {
 
 #[derive(Clone)]
 struct Service {
+    token: Option<Arc<str>>,
     dims: Dims,
     events: mpsc::Sender<RemoteEvent>,
     policy: watch::Receiver<Option<Arc<RawPolicy>>>,
@@ -191,6 +273,17 @@ struct StreamState {
 }
 
 impl Service {
+    fn authorize<T>(&self, req: &Request<T>) -> Result<(), Status> {
+        let Some(token) = &self.token else {
+            return Ok(());
+        };
+        if check_bearer(req.metadata(), token) == Presented::Valid {
+            return Ok(());
+        }
+        self.stats.unauthenticated.fetch_add(1, Ordering::Relaxed);
+        Err(Status::unauthenticated("missing or wrong bearer token"))
+    }
+
     /// Checks and forwards one message of a stream; `Err` ends the stream.
     async fn take(&self, m: RawTransitions, st: &mut StreamState) -> Result<(), Status> {
         if st.actor_id.is_some_and(|a| a != m.actor_id) {
@@ -317,6 +410,7 @@ impl LearnerStream for Service {
         &self,
         request: Request<Streaming<RawTransitions>>,
     ) -> Result<Response<StreamEnd>, Status> {
+        self.authorize(&request)?;
         let mut stream = request.into_inner();
         // The server drops this future when the connection goes (a killed actor): the
         // guard tells the learner then too.
@@ -348,8 +442,9 @@ impl LearnerStream for Service {
 
     async fn watch_policy(
         &self,
-        _request: Request<WatchPolicyRequest>,
+        request: Request<WatchPolicyRequest>,
     ) -> Result<Response<Self::WatchPolicyStream>, Status> {
+        self.authorize(&request)?;
         let mut rx = self.policy.clone();
         let stats = self.stats.clone();
         // One message in flight: a watcher that is slower than the versions skips to the
@@ -382,11 +477,17 @@ const EVENT_QUEUE: usize = 256;
 
 /// Binds `addr` and serves the learner's stream on a thread of its own until `stop`;
 /// returns the training thread's end of it.
-pub fn serve(addr: SocketAddr, dims: Dims, stop: Shutdown) -> Result<RemoteIntake, GrpcError> {
+pub fn serve(
+    addr: SocketAddr,
+    dims: Dims,
+    security: ServerSecurity,
+    stop: Shutdown,
+) -> Result<RemoteIntake, GrpcError> {
     let (events_tx, events) = mpsc::channel(EVENT_QUEUE);
     let (policy, policy_rx) = watch::channel(None);
     let stats = Arc::new(RemoteStats::default());
     let service = Service {
+        token: security.token.map(Arc::from),
         dims,
         events: events_tx,
         policy: policy_rx,
@@ -404,13 +505,22 @@ pub fn serve(addr: SocketAddr, dims: Dims, stop: Shutdown) -> Result<RemoteIntak
     let bound = listener
         .local_addr()
         .map_err(|e| GrpcError::Setup(format!("{e}")))?;
+    let mut server = tonic::transport::Server::builder().tcp_nodelay(true);
+    if let Some(t) = security.tls {
+        let mut cfg = ServerTlsConfig::new().identity(Identity::from_pem(t.cert_pem, t.key_pem));
+        if let Some(ca) = t.client_ca_pem {
+            cfg = cfg.client_ca_root(Certificate::from_pem(ca));
+        }
+        server = server
+            .tls_config(cfg)
+            .map_err(|e| GrpcError::Setup(format!("TLS: {e}")))?;
+    }
     std::thread::Builder::new()
         .name("fairgne-grpc".into())
         .spawn(move || {
             rt.block_on(async move {
                 let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
-                let result = tonic::transport::Server::builder()
-                    .tcp_nodelay(true)
+                let result = server
                     .add_service(LearnerStreamServer::new(service))
                     .serve_with_incoming_shutdown(incoming, stop.requested())
                     .await;
@@ -437,23 +547,11 @@ const RETRY_MAX: Duration = Duration::from_secs(5);
 /// Transition messages queued towards one stream before a send blocks.
 const STREAM_QUEUE: usize = 16;
 
-fn endpoint(url: &str) -> Result<Endpoint, GrpcError> {
-    let url = if url.contains("://") {
-        url.to_string()
-    } else {
-        format!("http://{url}")
-    };
-    Ok(Endpoint::from_shared(url.clone())
-        .map_err(|e| GrpcError::Setup(format!("learner address {url}: {e}")))?
-        .tcp_nodelay(true)
-        .connect_timeout(Duration::from_secs(5)))
-}
-
 /// A remote actor's transition stream: [`TransitionSender::handshake`] (re)connects, with
 /// backoff; [`TransitionSender::send_batch`] sends a round.
 pub struct TransitionSender {
     rt: Arc<tokio::runtime::Runtime>,
-    endpoint: Endpoint,
+    remote: Remote,
     actor_id: u32,
     stop: Shutdown,
     backoff: Backoff,
@@ -477,13 +575,13 @@ pub fn client_runtime() -> Result<Arc<tokio::runtime::Runtime>, GrpcError> {
 impl TransitionSender {
     pub fn new(
         rt: Arc<tokio::runtime::Runtime>,
-        url: &str,
+        remote: Remote,
         actor_id: u32,
         stop: Shutdown,
-    ) -> Result<Self, GrpcError> {
-        Ok(Self {
+    ) -> Self {
+        Self {
             rt,
-            endpoint: endpoint(url)?,
+            remote,
             actor_id,
             stop,
             backoff: Backoff::new(RETRY_BASE, RETRY_MAX, u64::from(actor_id)),
@@ -491,7 +589,7 @@ impl TransitionSender {
             call: None,
             sent: 0,
             undelivered: 0,
-        })
+        }
     }
 
     /// Connects (again) until it succeeds or `stop`; `on_wait` is called after every
@@ -504,7 +602,7 @@ impl TransitionSender {
                 return Err(GrpcError::Stopped);
             }
             tries += 1;
-            match self.rt.block_on(self.endpoint.connect()) {
+            match self.rt.block_on(self.remote.endpoint.connect()) {
                 Ok(channel) => {
                     self.open_stream(channel);
                     self.backoff.reset();
@@ -523,9 +621,12 @@ impl TransitionSender {
     fn open_stream(&mut self, channel: Channel) {
         let (tx, rx) = mpsc::channel(STREAM_QUEUE);
         let mut client = LearnerStreamClient::new(channel);
+        let req = self
+            .remote
+            .request(tokio_stream::wrappers::ReceiverStream::new(rx));
         let call = self.rt.spawn(async move {
             client
-                .stream_transitions(tokio_stream::wrappers::ReceiverStream::new(rx))
+                .stream_transitions(req)
                 .await
                 .map(Response::into_inner)
         });
@@ -578,7 +679,12 @@ impl TransitionSender {
             return Ok(());
         };
         match self.rt.block_on(call) {
-            Ok(Err(status)) if status.code() == tonic::Code::InvalidArgument => {
+            Ok(Err(status))
+                if matches!(
+                    status.code(),
+                    tonic::Code::InvalidArgument | tonic::Code::Unauthenticated
+                ) =>
+            {
                 Err(GrpcError::Refused(status.message().to_string()))
             }
             Ok(Err(status)) => {
@@ -622,25 +728,30 @@ pub struct PolicyWatcher {
 impl PolicyWatcher {
     pub fn spawn(
         rt: &tokio::runtime::Runtime,
-        url: &str,
+        remote: Remote,
         obs_dim: usize,
         seed: u64,
         stop: Shutdown,
-    ) -> Result<Self, GrpcError> {
-        let endpoint = endpoint(url)?;
+    ) -> Self {
         let latest = Arc::new(Mutex::new(None));
         let slot = latest.clone();
         let task = rt.spawn(async move {
             let mut backoff = Backoff::new(RETRY_BASE, RETRY_MAX, seed);
             loop {
-                if let Ok(channel) = endpoint.connect().await {
+                if let Ok(channel) = remote.endpoint.connect().await {
                     let mut client = LearnerStreamClient::new(channel)
                         .max_decoding_message_size(MAX_POLICY_MESSAGE);
-                    if let Ok(stream) = client.watch_policy(WatchPolicyRequest {}).await {
-                        let mut stream = stream.into_inner();
-                        while let Ok(Some(p)) = stream.message().await {
-                            backoff.reset();
-                            *slot.lock().unwrap_or_else(|e| e.into_inner()) = Some(p);
+                    match client.watch_policy(remote.request(WatchPolicyRequest {})).await {
+                        Err(e) if e.code() == tonic::Code::Unauthenticated => {
+                            tracing::error!(error = %e.message(), "the learner refused the policy watch");
+                        }
+                        Err(_) => {}
+                        Ok(stream) => {
+                            let mut stream = stream.into_inner();
+                            while let Ok(Some(p)) = stream.message().await {
+                                backoff.reset();
+                                *slot.lock().unwrap_or_else(|e| e.into_inner()) = Some(p);
+                            }
                         }
                     }
                 }
@@ -650,13 +761,13 @@ impl PolicyWatcher {
                 }
             }
         });
-        Ok(Self {
+        Self {
             latest,
             obs_dim,
             invalid: 0,
             last_invalid: None,
             task,
-        })
+        }
     }
 
     /// The newest valid weights that arrived since the last call, moved into `params`

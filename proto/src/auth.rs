@@ -1,0 +1,57 @@
+//! The bearer token a fairgne gRPC server may require (`authorization: Bearer <token>`):
+//! the coordinator of its writers, the learner of remote actors. One check for both.
+
+use tonic::metadata::MetadataMap;
+
+/// What a request's `authorization` header presented against `token`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Presented {
+    Valid,
+    /// A bearer token, not this one.
+    Wrong,
+    /// No (readable) bearer header at all.
+    Missing,
+}
+
+/// Checks the request's bearer token against `token`, in time independent of where they
+/// differ.
+pub fn check_bearer(metadata: &MetadataMap, token: &str) -> Presented {
+    let presented = metadata
+        .get("authorization")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "));
+    match presented {
+        Some(t) if constant_time_eq(t.as_bytes(), token.as_bytes()) => Presented::Valid,
+        Some(_) => Presented::Wrong,
+        None => Presented::Missing,
+    }
+}
+
+/// Compares without an early exit, so the time taken does not leak the token's prefix.
+pub fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tokens_compare_exactly() {
+        assert!(constant_time_eq(b"secret", b"secret"));
+        assert!(!constant_time_eq(b"secret", b"secreT"));
+        assert!(!constant_time_eq(b"secret", b"secret2"));
+        assert!(!constant_time_eq(b"", b"x"));
+        let mut m = MetadataMap::new();
+        assert_eq!(check_bearer(&m, "s3"), Presented::Missing);
+        m.insert("authorization", "Bearer s4".parse().unwrap());
+        assert_eq!(check_bearer(&m, "s3"), Presented::Wrong);
+        m.insert("authorization", "Bearer s3".parse().unwrap());
+        assert_eq!(check_bearer(&m, "s3"), Presented::Valid);
+        m.insert("authorization", "Basic s3".parse().unwrap());
+        assert_eq!(check_bearer(&m, "s3"), Presented::Missing);
+    }
+}
