@@ -449,6 +449,8 @@ struct ProgressLine {
     last: Option<(Instant, f64, f64)>,
     steps_rate: f64,
     eps_rate: f64,
+    /// Env steps received per transport (shm, grpc): last count and smoothed rate.
+    by_transport: [(f64, f64); 2],
     last_print: Option<Instant>,
     last_scrape: Option<Instant>,
 }
@@ -461,6 +463,7 @@ impl ProgressLine {
             last: None,
             steps_rate: 0.0,
             eps_rate: 0.0,
+            by_transport: [(0.0, 0.0); 2],
             last_print: None,
             last_scrape: None,
         }
@@ -496,14 +499,35 @@ impl ProgressLine {
         let g = |k: &str| m.get(k).copied().unwrap_or(0.0);
         let (t_env, t_max, eps) = (g("t_env"), g("t_max"), g("episodes_total"));
         let now = Instant::now();
+        let received =
+            ["shm", "grpc"].map(|t| g(&format!("env_steps_received_total{{transport=\"{t}\"}}")));
         if let Some((t0, s0, e0)) = self.last {
             let dt = now.duration_since(t0).as_secs_f64().max(1e-3);
             // Smoothed over ~5 scrapes so the line does not jitter.
             let a = 0.3;
             self.steps_rate = a * ((t_env - s0) / dt) + (1.0 - a) * self.steps_rate;
             self.eps_rate = a * ((eps - e0) / dt) + (1.0 - a) * self.eps_rate;
+            for (slot, &n) in self.by_transport.iter_mut().zip(&received) {
+                slot.1 = a * ((n - slot.0) / dt) + (1.0 - a) * slot.1;
+            }
+        }
+        for (slot, &n) in self.by_transport.iter_mut().zip(&received) {
+            slot.0 = n;
         }
         self.last = Some((now, t_env, eps));
+        // Remote actors (the learner's --grpc-addr): the actors and steps of each transport.
+        let remote = g("actors{transport=\"grpc\"}");
+        let transports = if remote > 0.0 {
+            format!(
+                " | actors shm {} ({:.0}/s) grpc {} ({:.0}/s)",
+                g("actors{transport=\"shm\"}") as u64,
+                self.by_transport[0].1,
+                remote as u64,
+                self.by_transport[1].1
+            )
+        } else {
+            String::new()
+        };
         let eta = if self.steps_rate > 1e-9 {
             let s = ((t_max - t_env).max(0.0) / self.steps_rate) as u64;
             format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
@@ -511,7 +535,7 @@ impl ProgressLine {
             "--:--:--".to_string()
         };
         format!(
-            "env steps {}/{} ({:.0}/s) | {:.1} episodes/s | success {:.2} | JFI {:.3} | λ {:.3} | ETA {eta}",
+            "env steps {}/{} ({:.0}/s) | {:.1} episodes/s | success {:.2} | JFI {:.3} | λ {:.3} | ETA {eta}{transports}",
             t_env as u64,
             t_max as u64,
             self.steps_rate,
@@ -760,4 +784,28 @@ pub fn run(l: Launch) -> anyhow::Result<()> {
     );
     let ending = supervise(&mut sys, &l, &stop, maddr)?;
     finish(sys, ending, &stop)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_progress_line_shows_each_transport_once_remote_actors_stream() {
+        let mut p = ProgressLine::new(true);
+        let mut m = std::collections::HashMap::from([
+            ("t_env".to_string(), 1000.0),
+            ("t_max".to_string(), 10_000.0),
+            ("lambda".to_string(), 0.5),
+        ]);
+        let line = p.line(&m);
+        assert!(line.starts_with("env steps 1000/10000"), "{line}");
+        assert!(!line.contains("grpc"), "{line}");
+        m.insert("actors{transport=\"shm\"}".into(), 2.0);
+        m.insert("actors{transport=\"grpc\"}".into(), 3.0);
+        m.insert("env_steps_received_total{transport=\"grpc\"}".into(), 600.0);
+        let line = p.line(&m);
+        assert!(line.contains("| actors shm 2 ("), "{line}");
+        assert!(line.contains(" grpc 3 ("), "{line}");
+    }
 }

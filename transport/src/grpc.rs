@@ -472,8 +472,14 @@ impl LearnerStream for Service {
     }
 }
 
-/// Episodes (as transition batches) the server holds for the training thread.
-const EVENT_QUEUE: usize = 256;
+/// HTTP/2 flow-control windows of the learner's server (see `serve`).
+const STREAM_WINDOW: u32 = 128 << 10;
+const CONNECTION_WINDOW: u32 = 4 << 20;
+
+/// Transition batches (rounds) the server holds for the training thread, all remote actors
+/// together: a small queue, like the 64-sample shared-memory buffer, keeps the episodes
+/// trained on close to the newest weights (256 gave 3× the policy lag of shared memory).
+const EVENT_QUEUE: usize = 32;
 
 /// Binds `addr` and serves the learner's stream on a thread of its own until `stop`;
 /// returns the training thread's end of it.
@@ -505,7 +511,14 @@ pub fn serve(
     let bound = listener
         .local_addr()
         .map_err(|e| GrpcError::Setup(format!("{e}")))?;
-    let mut server = tonic::transport::Server::builder().tcp_nodelay(true);
+    // Flow control is the backpressure: a stream may have STREAM_WINDOW bytes in flight
+    // (about 70 transitions, the 64 samples a shared-memory actor may have buffered), not
+    // hyper's default megabyte, which let remote actors run episodes ahead (twice the
+    // policy lag of shared memory).
+    let mut server = tonic::transport::Server::builder()
+        .tcp_nodelay(true)
+        .initial_stream_window_size(STREAM_WINDOW)
+        .initial_connection_window_size(CONNECTION_WINDOW);
     if let Some(t) = security.tls {
         let mut cfg = ServerTlsConfig::new().identity(Identity::from_pem(t.cert_pem, t.key_pem));
         if let Some(ca) = t.client_ca_pem {
@@ -545,7 +558,7 @@ pub fn serve(
 const RETRY_BASE: Duration = Duration::from_millis(100);
 const RETRY_MAX: Duration = Duration::from_secs(5);
 /// Transition messages queued towards one stream before a send blocks.
-const STREAM_QUEUE: usize = 16;
+const STREAM_QUEUE: usize = 4;
 
 /// A remote actor's transition stream: [`TransitionSender::handshake`] (re)connects, with
 /// backoff; [`TransitionSender::send_batch`] sends a round.
