@@ -3,8 +3,10 @@
 # image offline (deploy/offline-image.sh), brings deploy/docker-compose.yml up with the small
 # config deploy/test/compose-test.toml, waits until the learner has done updates and the
 # coordinator has moved λ (their Prometheus endpoints, read from inside the project
-# network), kills one actor's process and sees the container restarted, the new process
-# acting and the learner's updates still rising, restarts the coordinator container and
+# network), with two shared-memory actors and one remote actor (profile `remote`: its own IPC
+# namespace, gRPC to the learner by service name) and sees the remote one's env steps
+# arrive, kills the remote actor's and then a local actor's process and sees each container
+# restarted and the new process acting, the learner's updates still rising, restarts the coordinator container and
 # sees λ, version and the accepted count resumed exactly, then `down -v`. Then a second,
 # short phase on the same image with deploy/test/compose-test-mappo.toml: MAPPO trains (the
 # learner's updates rise, no transition is refused) and λ moves, then `down -v` again.
@@ -47,7 +49,8 @@ project=fairgne-ci-$$-$RANDOM
 image=fairgne-ci:$project
 work=$(mktemp -d)
 dc=("${compose[@]}" -p "$project" -f deploy/docker-compose.yml)
-export FAIRGNE_IMAGE=$image FAIRGNE_ACTORS=2 RUST_LOG=info
+# Both kinds of actor: 2 over shared memory, 1 over gRPC in its own IPC namespace.
+export FAIRGNE_IMAGE=$image FAIRGNE_ACTORS=2 FAIRGNE_REMOTE_ACTORS=1 COMPOSE_PROFILES=remote RUST_LOG=info
 
 cleanup() {
   local rc=$?
@@ -125,22 +128,38 @@ wait_for "coordinator moved lambda (tau 0.99 is unreachable)" 180 \
 log "learner updates $(metric learner 9101 "$LEARNER_UPDATES_METRIC"), lambda $(metric dual-coordinator 9100 fairgne_dual_lambda) (version $(metric dual-coordinator 9100 fairgne_dual_version))"
 breaks updates
 
-log "kill -9 one actor's process (docker kill would count as a manual stop: no restart)"
-actor=$(container actor)
-restarts0=$(docker inspect -f '{{.RestartCount}}' "$actor")
-# (bash's builtin kill: the image has no procps)
-# shellcheck disable=SC2016 # expanded by the bash inside the container
-timeout 20 docker exec "$actor" bash -c 'for p in /proc/[0-9]*; do
-  if [[ $(tr "\0" " " <"$p/cmdline") == fairgne-actor* ]]; then kill -KILL "${p#/proc/}"; fi
-done'
-restarted() { (($(docker inspect -f '{{.RestartCount}}' "$actor") > restarts0)) &&
-  [[ $(docker inspect -f '{{.State.Status}}' "$actor") == running ]]; }
-wait_for "killed actor restarted (restart: on-failure)" 60 restarted
-# The new process itself trains: a status line since its start with episodes delivered.
-started=$(docker inspect -f '{{.State.StartedAt}}' "$actor")
-# (grep without -q reads to the end: no SIGPIPE for pipefail to report)
-acting() { timeout 20 docker logs --since "$started" "$actor" 2>&1 | grep -E 'status steps=[0-9]+ .* reports_delivered=[1-9]' >/dev/null; }
-wait_for "restarted actor delivers episodes" 60 acting
+wait_for "the remote actor's env steps reach the learner (gRPC)" 120 \
+  metric_above learner 9101 'fairgne_learner_env_steps_received_total{transport="grpc"}' 0
+log "ok: env steps by transport: shm $(metric learner 9101 'fairgne_learner_env_steps_received_total{transport="shm"}'), grpc $(metric learner 9101 'fairgne_learner_env_steps_received_total{transport="grpc"}')"
+
+# kill_actor SERVICE: kill -9 the fairgne-actor process of SERVICE's first container, see the
+# container restarted and the new process deliver episodes.
+kill_actor() {
+  local actor restarts0 started
+  actor=$(container "$1")
+  restarts0=$(docker inspect -f '{{.RestartCount}}' "$actor")
+  # (bash's builtin kill: the image has no procps)
+  # shellcheck disable=SC2016 # expanded by the bash inside the container
+  timeout 20 docker exec "$actor" bash -c 'for p in /proc/[0-9]*; do
+    if [[ $(tr "\0" " " <"$p/cmdline") == fairgne-actor* ]]; then kill -KILL "${p#/proc/}"; fi
+  done'
+  restarted() { (($(docker inspect -f '{{.RestartCount}}' "$actor") > restarts0)) &&
+    [[ $(docker inspect -f '{{.State.Status}}' "$actor") == running ]]; }
+  wait_for "killed $1 restarted (restart: on-failure)" 60 restarted
+  started=$(docker inspect -f '{{.State.StartedAt}}' "$actor")
+  # (grep without -q reads to the end: no SIGPIPE for pipefail to report)
+  acting() { timeout 20 docker logs --since "$started" "$actor" 2>&1 | grep -E 'status steps=[0-9]+ .* reports_delivered=[1-9]' >/dev/null; }
+  wait_for "restarted $1 delivers episodes" 60 acting
+}
+
+log "kill -9 the remote actor's process"
+grpc_steps=$(metric learner 9101 'fairgne_learner_env_steps_received_total{transport="grpc"}')
+kill_actor remote-actor
+wait_for "the restarted remote actor streams again (grpc env steps > $grpc_steps)" 60 \
+  metric_above learner 9101 'fairgne_learner_env_steps_received_total{transport="grpc"}' "$grpc_steps"
+
+log "kill -9 one shared-memory actor's process (docker kill would count as a manual stop: no restart)"
+kill_actor actor
 breaks actor
 updates=$(metric learner 9101 "$LEARNER_UPDATES_METRIC")
 wait_for "training continues (learner updates > $updates)" 120 \

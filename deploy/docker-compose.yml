@@ -7,6 +7,8 @@
 # (`up --build` rebuilds it). Settings, from the environment or a .env file:
 #   FAIRGNE_ACTORS   number of actor containers                         [2]
 #                    (or `up --scale actor=N`, also on a running stack)
+#   FAIRGNE_REMOTE_ACTORS  with `--profile remote`: actors over gRPC, in   [2]
+#                    their own IPC namespace (as on another host)
 #   FAIRGNE_MAX_ACTORS most actors at once, sizes the iceoryx2 services   [16]
 #   FAIRGNE_SHM_PREFIX iceoryx2 service-name prefix of learner and actors [fairgne]
 #   FAIRGNE_CONFIG   training config: absolute, or ./-relative to deploy/ [./configs/fair-gne-tau-0.85.toml]
@@ -130,6 +132,11 @@ services:
       # A restart (restart: on-failure) runs this same command: continue from the last
       # checkpoint in the run folder, or start fresh when there is none.
       - --resume
+      # The network transport for the `remote` profile's actors. Plaintext (--insecure) on
+      # the project's private network, not published; across hosts give it TLS
+      # (--grpc-tls-cert/--grpc-tls-key, README "Actors on other hosts").
+      - --grpc-addr=0.0.0.0:9300
+      - --insecure
     volumes:
       - *config
       - runs:/var/lib/fairgne/runs
@@ -172,6 +179,33 @@ services:
     volumes:
       - *config
       - *iceoryx2
+
+  # `--profile remote` (or COMPOSE_PROFILES=remote): actors in their own IPC namespace, no
+  # shared /dev/shm, reaching the learner by service name over gRPC, as actors on another
+  # host would.
+  remote-actor:
+    <<: *service
+    profiles: ["remote"]
+    ipc: private
+    deploy:
+      replicas: ${FAIRGNE_REMOTE_ACTORS:-2}
+    depends_on:
+      dual-coordinator:
+        condition: service_healthy
+      learner:
+        condition: service_started
+    command:
+      - bash
+      - -c
+      - >-
+        exec fairgne-actor
+        --actor-id="$$((16#$${HOSTNAME:0:8}))"
+        --config=/etc/fairgne/config.toml
+        --coordinator=http://dual-coordinator:50051
+        --transport=grpc
+        --learner=http://learner:9300
+    volumes:
+      - *config
 
 volumes:
   runs:

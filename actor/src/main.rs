@@ -322,10 +322,15 @@ fn run(args: Args, stop: Shutdown) -> anyhow::Result<()> {
         .enable_all()
         .build()
         .context("starting the tokio runtime")?;
-    let _cleaner = shm::spawn_cleaner(opts.shm.cleanup_interval(), stop.clone(), |dead| {
-        tracing::info!(nodes = ?dead.names, cleaned = dead.cleaned, failed = dead.failed, "dead iceoryx2 nodes cleaned up");
-    })
-    .context("starting the cleanup thread")?;
+    // A remote actor (gRPC) has no iceoryx2 node and shares no host with others to clean.
+    let _cleaner = matches!(opts.transport, Transport::Shm)
+        .then(|| {
+            shm::spawn_cleaner(opts.shm.cleanup_interval(), stop.clone(), |dead| {
+                tracing::info!(nodes = ?dead.names, cleaned = dead.cleaned, failed = dead.failed, "dead iceoryx2 nodes cleaned up");
+            })
+        })
+        .transpose()
+        .context("starting the cleanup thread")?;
     let rollout = {
         let (stop, queue, stats) = (stop.clone(), queue.clone(), stats.clone());
         std::thread::Builder::new()
