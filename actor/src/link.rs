@@ -15,6 +15,15 @@ pub enum Transport {
     Grpc(Box<Remote>),
 }
 
+impl Transport {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Transport::Shm => "shm",
+            Transport::Grpc(_) => "grpc",
+        }
+    }
+}
+
 pub enum Transitions {
     Shm(TransitionPublisher),
     /// Boxed: it holds a tonic endpoint (720 bytes), once per actor.

@@ -482,6 +482,7 @@ pub fn run(
         policy_version = r.latest.as_ref().map(|p| p.version()),
         envs = opts.envs,
         obs_dim = dims.obs_dim,
+        transport = opts.transport.name(),
         "acting"
     );
 

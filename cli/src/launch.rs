@@ -30,6 +30,10 @@ pub struct LaunchArgs {
     /// Actor processes (distributed mode).
     #[arg(long, default_value_t = 2)]
     pub actors: usize,
+    /// Also this many actors over the learner's gRPC stream (loopback, plaintext), as
+    /// actors on other hosts would connect: both transports in one run.
+    #[arg(long, default_value_t = 0)]
+    pub remote_actors: usize,
     /// Environments per actor, stepped round by round; each round's transitions go to the
     /// learner as one shared-memory sample.
     #[arg(long, default_value_t = 1)]
@@ -211,6 +215,10 @@ struct System {
     prefix: String,
     lockstep: bool,
     n_actors: usize,
+    /// Actors `n_actors..n_actors + remote_actors` stream over gRPC to this loopback port
+    /// (fixed for the run, so a restarted learner is found again).
+    remote_actors: usize,
+    grpc_port: Option<u16>,
     envs_per_actor: u32,
     services: Vec<Service>,
 }
@@ -252,6 +260,9 @@ impl System {
                 if resume {
                     push(&["--resume"]);
                 }
+                if let Some(port) = self.grpc_port {
+                    push(&["--grpc-addr", &format!("127.0.0.1:{port}")]);
+                }
             }
             Role::Actor(i) => {
                 push(&[
@@ -270,6 +281,16 @@ impl System {
                 ]);
                 if self.lockstep {
                     push(&["--lockstep"]);
+                }
+                if let Some(port) = self.grpc_port
+                    && i >= self.n_actors
+                {
+                    push(&[
+                        "--transport",
+                        "grpc",
+                        "--learner",
+                        &format!("127.0.0.1:{port}"),
+                    ]);
                 }
             }
         }
@@ -580,6 +601,15 @@ fn check_args(args: &LaunchArgs) -> anyhow::Result<()> {
     if args.actors == 0 || args.actors > 1024 {
         bail!("--actors must be in 1..=1024, got {}", args.actors);
     }
+    if args.remote_actors > 1024 {
+        bail!(
+            "--remote-actors must be in 0..=1024, got {}",
+            args.remote_actors
+        );
+    }
+    if args.lockstep && args.remote_actors > 0 {
+        bail!("--lockstep runs exactly one actor: no --remote-actors");
+    }
     if args.lockstep && args.actors != 1 {
         bail!(
             "--lockstep runs exactly one actor (got --actors {})",
@@ -645,7 +675,7 @@ fn start_services(sys: &mut System, bins: &Binaries, resume: bool) -> anyhow::Re
             &mut sys.services[li],
         )?;
         let maddr: SocketAddr = maddr.parse().context("the learner's metrics address")?;
-        for i in 0..sys.n_actors {
+        for i in 0..sys.n_actors + sys.remote_actors {
             sys.start(Role::Actor(i), &bins.actor, false)?;
         }
         Ok(maddr)
@@ -757,6 +787,13 @@ fn finish(mut sys: System, ending: Ending, stop: &Shutdown) -> anyhow::Result<()
     }
 }
 
+/// A loopback port free now (the learner binds it a moment later).
+fn free_port() -> std::io::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
 pub fn run(l: Launch) -> anyhow::Result<()> {
     check_args(&l.args)?;
     let bins = Binaries::find(&l.args)?;
@@ -770,6 +807,12 @@ pub fn run(l: Launch) -> anyhow::Result<()> {
         prefix: fresh_prefix(),
         lockstep: l.args.lockstep,
         n_actors: l.args.actors,
+        remote_actors: l.args.remote_actors,
+        grpc_port: if l.args.remote_actors > 0 {
+            Some(free_port().context("picking the learner's gRPC port")?)
+        } else {
+            None
+        },
         envs_per_actor: l.args.envs_per_actor,
         services: Vec::new(),
     };

@@ -898,6 +898,38 @@ fn lockstep_reproduces_in_process(tag: &str, config_text: &str) -> TempDir {
     dir
 }
 
+/// `fairgne train --actors 1 --remote-actors 1`: one actor over shared memory and one over
+/// the learner's gRPC stream in one run, to t_max.
+#[test]
+fn fairgne_train_runs_a_shared_memory_and_a_remote_actor_together() {
+    let dir = TempDir::new("train-remote").unwrap();
+    let config = dir.path().join("train.toml");
+    std::fs::write(&config, tiny_config(0.85, 1500, 3)).unwrap();
+    let run = dir.path().join("run");
+    let mut p = run_fairgne(&train_args(
+        &config,
+        &run,
+        &["--actors", "1", "--remote-actors", "1"],
+    ));
+    let st = p.wait_exit(MIN).unwrap();
+    assert!(st.success(), "{st}: {}", p.stderr());
+    let m = read_jsonl(&run.join("metrics.jsonl"));
+    assert!(m.last().unwrap()["env_steps"].as_u64().unwrap() >= 1500);
+    let log = |f: &str| std::fs::read_to_string(run.join("logs").join(f)).unwrap();
+    assert!(log("learner.log").contains("grpc on 127.0.0.1:"));
+    // Actor 0 over shared memory, actor 1 over gRPC, and both sent transitions.
+    for (a, transport) in [("actor-0.log", "shm"), ("actor-1.log", "grpc")] {
+        let text = log(a);
+        assert!(
+            text.contains(&format!("transport=\"{transport}\""))
+                || text.contains(&format!("transport={transport}")),
+            "{a}: {text}"
+        );
+        let sent = log_field(&text, "rollout stopped", "sent").unwrap_or(0);
+        assert!(sent > 0, "{a}: {text}");
+    }
+}
+
 /// Publishes malformed and orphan messages on the transition service until `stop`:
 /// random bytes, a bad magic, a future schema, other dims, NaN, unavailable actions,
 /// fragments of episodes that never started, and episodes that start and never end.
