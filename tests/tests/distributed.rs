@@ -685,16 +685,25 @@ fn mappo_services_drop_stale_episodes_survive_a_killed_actor_and_raise_lambda() 
 /// The network transport: a remote actor streams over gRPC beside a shared-memory one; both
 /// are trained on. Killed with -9 mid-episode, the remote actor's open episode is discarded
 /// (never trained on in part); restarted, it finds the learner again; a client that sends
-/// what no fairgne actor would is refused with INVALID_ARGUMENT and changes nothing.
+/// what no fairgne actor would is refused with INVALID_ARGUMENT and changes nothing; a
+/// learner killed and restarted with `--resume` on its address is found again by the
+/// remote actor still running.
 #[test]
 fn a_remote_actor_over_grpc_trains_beside_a_local_one_and_its_death_loses_nothing() {
+    // A fixed port, so the restarted learner is where the remote actor looks.
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let grpc_addr = format!("127.0.0.1:{port}");
     let mut sys = System::start(
         "grpc",
         0.99,
         0.05,
         1_000_000,
         1,
-        &["--grpc-addr", "127.0.0.1:0"],
+        &["--grpc-addr", &grpc_addr],
     );
     let addr = sys
         .learner
@@ -778,6 +787,31 @@ fn a_remote_actor_over_grpc_trains_beside_a_local_one_and_its_death_loses_nothin
         !sys.trained().iter().any(|e| key(e) == key(&d)),
         "the discarded episode {d} was trained on"
     );
+
+    // kill -9 the learner and restart it with --resume on the same address: the remote
+    // actor, which kept running, reconnects and is trained on by the new learner.
+    sys.learner.kill9().unwrap();
+    let (learner, metrics) = start_learner(
+        sys.dir.path(),
+        &sys.config,
+        &sys.coord.url(),
+        &sys.prefix,
+        &["--resume", "--grpc-addr", &grpc_addr],
+    );
+    sys.learner = learner;
+    sys.metrics = metrics;
+    let log_len = sys.episodes().len();
+    wait_until(
+        MIN,
+        "the remote actor trained on by the restarted learner",
+        || {
+            sys.episodes()[log_len.min(sys.episodes().len())..]
+                .iter()
+                .any(|e| e["outcome"] == "trained" && e["actor"] == sys.id(1))
+        },
+    )
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    assert_eq!(get(&sys.learner_stats(), "actors{transport=\"grpc\"}"), 1.0);
     sys.stop_actors();
     sys.learner.terminate().unwrap();
     assert!(
