@@ -96,6 +96,9 @@ services:
       # actors are other containers and reach it as dual-coordinator:50051. The port is not
       # published, so only this project's network can reach it.
       - --listen=0.0.0.0:50051
+      # Plaintext on the project's private network (nothing is published); across hosts give
+      # it TLS (--tls-cert, --tls-key; README "Actors on other hosts").
+      - --insecure
       - --state-dir=/var/lib/fairgne/coordinator
       - --metrics-addr=0.0.0.0:9100
     volumes:

@@ -76,6 +76,19 @@ struct Args {
     /// `--transport grpc`. The bearer token of `--auth-token-file` goes with it too.
     #[arg(long, env = "FAIRGNE_ACTOR_LEARNER")]
     learner: Option<String>,
+    /// TLS to the coordinator: the CA certificate (PEM) that signed its certificate
+    /// (`--coordinator` then defaults to https).
+    #[arg(long, env = "FAIRGNE_COORDINATOR_TLS_CA")]
+    coordinator_tls_ca: Option<PathBuf>,
+    /// Mutual TLS to the coordinator: this process's certificate and key (PEM).
+    #[arg(long, env = "FAIRGNE_COORDINATOR_TLS_CERT", requires_all = ["coordinator_tls_key", "coordinator_tls_ca"])]
+    coordinator_tls_cert: Option<PathBuf>,
+    #[arg(
+        long,
+        env = "FAIRGNE_COORDINATOR_TLS_KEY",
+        requires = "coordinator_tls_cert"
+    )]
+    coordinator_tls_key: Option<PathBuf>,
     /// TLS to the learner: the CA certificate (PEM) that signed its certificate.
     #[arg(long, env = "FAIRGNE_ACTOR_TLS_CA")]
     tls_ca: Option<PathBuf>,
@@ -306,6 +319,18 @@ async fn join_rollout(rollout: std::thread::JoinHandle<anyhow::Result<()>>) -> a
 
 fn run(args: Args, stop: Shutdown) -> anyhow::Result<()> {
     check_args(&args)?;
+    if let Some(ca) = &args.coordinator_tls_ca {
+        let identity = match (&args.coordinator_tls_cert, &args.coordinator_tls_key) {
+            (Some(c), Some(k)) => Some((
+                read_file(c, "--coordinator-tls-cert")?,
+                read_file(k, "--coordinator-tls-key")?,
+            )),
+            _ => None,
+        };
+        let tls =
+            fairgne_proto::auth::client_tls(read_file(ca, "--coordinator-tls-ca")?, identity, None);
+        fairgne_proto::client::use_coordinator_tls(tls);
+    }
     let (endpoint, token) = coordinator_of(&args)?;
     let opts = rollout_options(&args, endpoint.is_some(), token.as_deref())?;
     let (seed, episode_id_base, report) = (opts.seed, opts.episode_id_base, opts.report);

@@ -40,6 +40,10 @@ spec:
             - --state-dir=/var/lib/fairgne/coordinator
             - --metrics-addr=0.0.0.0:9100
             - --auth-token-file=/etc/fairgne/token/token
+            # Plaintext inside the cluster, reachable by the learner and the actors only
+            # (network-policy.yaml); give it --tls-cert/--tls-key (and the clients
+            # --coordinator-tls-ca) to encrypt it too.
+            - --insecure
           ports:
             - name: grpc
               containerPort: 50051

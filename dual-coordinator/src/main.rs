@@ -24,6 +24,7 @@ use fairgne_core::dual::{DualConfig, DualRule, DualState};
 use fairgne_proto::v1::dual_coordinator_server::DualCoordinatorServer;
 use fairgne_service::log::LogFormat;
 use serde::{Deserialize, Serialize};
+use tonic::transport::{Certificate, Identity, ServerTlsConfig};
 
 use crate::service::{Service, Shared};
 use crate::state::{Coordinator, Limits};
@@ -55,6 +56,17 @@ struct Cli {
     /// File holding a bearer token required by ReportEpisodes and SetTau.
     #[arg(long, env = "FAIRGNE_COORD_AUTH_TOKEN_FILE")]
     auth_token_file: Option<PathBuf>,
+    /// TLS: this coordinator's certificate chain and key (PEM).
+    #[arg(long, env = "FAIRGNE_COORD_TLS_CERT")]
+    tls_cert: Option<PathBuf>,
+    #[arg(long, env = "FAIRGNE_COORD_TLS_KEY")]
+    tls_key: Option<PathBuf>,
+    /// Mutual TLS: clients must present a certificate signed by this CA (PEM).
+    #[arg(long, env = "FAIRGNE_COORD_TLS_CLIENT_CA")]
+    tls_client_ca: Option<PathBuf>,
+    /// Serve plaintext on an address other than loopback (a private network only).
+    #[arg(long, env = "FAIRGNE_COORD_INSECURE", num_args = 0..=1, default_missing_value = "true")]
+    insecure: Option<bool>,
     /// JSON of a run's multiplier state (written by `fairgne train --resume` from the
     /// checkpoint): the coordinator continues from it when the state dir holds no state, or
     /// one with a lower version, so a resumed run keeps its λ and never reuses a version.
@@ -157,6 +169,13 @@ struct Settings {
     #[serde(skip_serializing_if = "Option::is_none")]
     auth_token_file: Option<PathBuf>,
     #[serde(skip_serializing_if = "Option::is_none")]
+    tls_cert: Option<PathBuf>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    tls_key: Option<PathBuf>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    tls_client_ca: Option<PathBuf>,
+    insecure: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
     resume_dual: Option<PathBuf>,
     #[serde(skip_serializing_if = "Option::is_none")]
     metrics_addr: Option<SocketAddr>,
@@ -184,6 +203,10 @@ impl Default for Settings {
             addr_file: None,
             state_dir: None,
             auth_token_file: None,
+            tls_cert: None,
+            tls_key: None,
+            tls_client_ca: None,
+            insecure: false,
             resume_dual: None,
             metrics_addr: None,
             log_format: LogFormat::Text,
@@ -238,7 +261,8 @@ impl Settings {
             max_subscribers,
             max_request_bytes,
             stats_window,
-            kkt_epsilon
+            kkt_epsilon,
+            insecure
         );
         macro_rules! take_opt {
             ($($field:ident),*) => { $( if cli.$field.is_some() { s.$field = cli.$field; } )* };
@@ -247,6 +271,9 @@ impl Settings {
             addr_file,
             state_dir,
             auth_token_file,
+            tls_cert,
+            tls_key,
+            tls_client_ca,
             resume_dual,
             metrics_addr
         );
@@ -304,6 +331,19 @@ impl Settings {
         self.dual
             .validate()
             .map_err(|e| anyhow::anyhow!("dual.{e}"))?;
+        if self.tls_cert.is_some() != self.tls_key.is_some() {
+            bail!("tls_cert and tls_key go together");
+        }
+        if self.tls_client_ca.is_some() && self.tls_cert.is_none() {
+            bail!("tls_client_ca needs tls_cert and tls_key");
+        }
+        if !self.listen.ip().is_loopback() && self.tls_cert.is_none() && !self.insecure {
+            bail!(
+                "listen {} is not a loopback address: give it TLS (tls_cert, tls_key) or set \
+                 insecure (--insecure) to serve plaintext anyway",
+                self.listen
+            );
+        }
         if !(1..=1_000_000).contains(&self.max_batch) {
             return Err(range_err("max_batch", "[1, 1000000]", self.max_batch));
         }
@@ -594,7 +634,17 @@ async fn run(settings: Settings, stop: Shutdown) -> anyhow::Result<()> {
     };
     let service = DualCoordinatorServer::new(Service::new(shared.clone()))
         .max_decoding_message_size(settings.max_request_bytes);
-    tonic::transport::Server::builder()
+    let mut server = tonic::transport::Server::builder();
+    if let (Some(cert), Some(key)) = (&settings.tls_cert, &settings.tls_key) {
+        let read =
+            |p: &PathBuf| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
+        let mut tls = ServerTlsConfig::new().identity(Identity::from_pem(read(cert)?, read(key)?));
+        if let Some(ca) = &settings.tls_client_ca {
+            tls = tls.client_ca_root(Certificate::from_pem(read(ca)?));
+        }
+        server = server.tls_config(tls).context("TLS")?;
+    }
+    server
         // tonic's default is no limit (it overrides hyper's 200); each stream can hold a
         // request window of buffered bytes, so this bounds memory per connection.
         .max_concurrent_streams(Some(settings.max_streams))

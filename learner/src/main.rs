@@ -98,6 +98,19 @@ struct Cli {
     /// Also write the bound gRPC address to this file.
     #[arg(long)]
     grpc_addr_file: Option<PathBuf>,
+    /// TLS to the coordinator: the CA certificate (PEM) that signed its certificate
+    /// (`--coordinator` then defaults to https).
+    #[arg(long, env = "FAIRGNE_COORDINATOR_TLS_CA")]
+    coordinator_tls_ca: Option<PathBuf>,
+    /// Mutual TLS to the coordinator: this process's certificate and key (PEM).
+    #[arg(long, env = "FAIRGNE_COORDINATOR_TLS_CERT", requires_all = ["coordinator_tls_key", "coordinator_tls_ca"])]
+    coordinator_tls_cert: Option<PathBuf>,
+    #[arg(
+        long,
+        env = "FAIRGNE_COORDINATOR_TLS_KEY",
+        requires = "coordinator_tls_cert"
+    )]
+    coordinator_tls_key: Option<PathBuf>,
     /// TLS for the gRPC stream: this learner's certificate chain and key (PEM).
     #[arg(long, env = "FAIRGNE_LEARNER_GRPC_TLS_CERT", requires = "grpc_tls_key")]
     grpc_tls_cert: Option<PathBuf>,
@@ -190,6 +203,18 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
             || cli.grpc_auth_token_file.is_some())
     {
         bail!("--grpc-addr-file, --grpc-tls-* and --grpc-auth-token-file need --grpc-addr");
+    }
+    if let Some(ca) = &cli.coordinator_tls_ca {
+        let identity = match (&cli.coordinator_tls_cert, &cli.coordinator_tls_key) {
+            (Some(c), Some(k)) => Some((
+                read_file(c, "--coordinator-tls-cert")?,
+                read_file(k, "--coordinator-tls-key")?,
+            )),
+            _ => None,
+        };
+        let tls =
+            fairgne_proto::auth::client_tls(read_file(ca, "--coordinator-tls-ca")?, identity, None);
+        fairgne_proto::client::use_coordinator_tls(tls);
     }
     let grpc_security = grpc_security(
         cli.grpc_tls_cert.as_deref(),

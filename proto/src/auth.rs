@@ -2,6 +2,26 @@
 //! the coordinator of its writers, the learner of remote actors. One check for both.
 
 use tonic::metadata::MetadataMap;
+use tonic::transport::{Certificate, ClientTlsConfig, Identity};
+
+/// A client's TLS: trust `ca_pem` (the CA of the server's certificate), present
+/// `identity` (certificate and key, PEM) for mutual TLS, and check the server's certificate
+/// against `domain` (default: the address's host). The learner's remote actors and every
+/// coordinator client build theirs here.
+pub fn client_tls(
+    ca_pem: Vec<u8>,
+    identity: Option<(Vec<u8>, Vec<u8>)>,
+    domain: Option<String>,
+) -> ClientTlsConfig {
+    let mut cfg = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca_pem));
+    if let Some((cert, key)) = identity {
+        cfg = cfg.identity(Identity::from_pem(cert, key));
+    }
+    if let Some(d) = domain {
+        cfg = cfg.domain_name(d);
+    }
+    cfg
+}
 
 /// What a request's `authorization` header presented against `token`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

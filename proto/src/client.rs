@@ -10,7 +10,17 @@ use fairgne_core::backoff::Backoff;
 use fairgne_core::dual::EpisodeSummary;
 use fairgne_core::shutdown::Shutdown;
 use tonic::metadata::{Ascii, MetadataValue};
-use tonic::transport::{Channel, Endpoint as TonicEndpoint};
+use tonic::transport::{Channel, ClientTlsConfig, Endpoint as TonicEndpoint};
+
+/// The TLS every coordinator connection of this process uses, once set.
+static COORDINATOR_TLS: std::sync::OnceLock<ClientTlsConfig> = std::sync::OnceLock::new();
+
+/// Makes every coordinator connection of this process use `tls` (a process talks to one
+/// coordinator); an address without a scheme then means `https://`. Call it once, at start;
+/// false if it was set already.
+pub fn use_coordinator_tls(tls: ClientTlsConfig) -> bool {
+    COORDINATOR_TLS.set(tls).is_ok()
+}
 
 use crate::v1 as pb;
 use crate::v1::dual_coordinator_client::DualCoordinatorClient;
@@ -63,10 +73,15 @@ impl Endpoint {
         if raw.is_empty() {
             return Err(EndpointError::Empty);
         }
+        let scheme = if COORDINATOR_TLS.get().is_some() {
+            "https"
+        } else {
+            "http"
+        };
         Ok(if raw.contains("://") {
             raw
         } else {
-            format!("http://{raw}")
+            format!("{scheme}://{raw}")
         })
     }
 
@@ -85,6 +100,15 @@ impl Endpoint {
         endpoint = endpoint
             .connect_timeout(Duration::from_secs(2))
             .tcp_nodelay(true);
+        if let Some(tls) = COORDINATOR_TLS.get() {
+            endpoint =
+                endpoint
+                    .tls_config(tls.clone())
+                    .map_err(|source| EndpointError::Invalid {
+                        url: url.clone(),
+                        source,
+                    })?;
+        }
         if let Some(t) = request_timeout {
             endpoint = endpoint.timeout(t);
         }

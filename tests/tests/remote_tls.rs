@@ -6,11 +6,13 @@
 use std::path::Path;
 use std::time::Duration;
 
+use fairgne_proto::v1::GetStatsRequest;
 use fairgne_proto::v1::WatchPolicyRequest;
+use fairgne_proto::v1::dual_coordinator_client::DualCoordinatorClient;
 use fairgne_proto::v1::learner_stream_client::LearnerStreamClient;
 use fairgne_tests::{
-    ACTOR_BIN, LEARNER_BIN, Spawned, TempDir, actor_args, learner_args, read_jsonl, tiny_config,
-    unique_prefix, wait_until,
+    ACTOR_BIN, CoordinatorProcess, LEARNER_BIN, Spawned, TempDir, actor_args, learner_args,
+    read_jsonl, tiny_config, unique_prefix, wait_until,
 };
 use rcgen::{
     BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair,
@@ -202,6 +204,134 @@ fn mutual_tls_and_the_token_admit_the_right_actor_and_refuse_the_rest() {
             learner.stderr()
         )
     });
+    actor.terminate().unwrap();
+    assert!(actor.wait_exit(Duration::from_secs(20)).unwrap().success());
+    learner.terminate().unwrap();
+    assert!(
+        learner
+            .wait_exit(Duration::from_secs(20))
+            .unwrap()
+            .success()
+    );
+}
+
+/// `GetStats` from the coordinator at `addr` with `tls` (or plaintext): episodes accepted,
+/// or the code of the failure.
+fn coordinator_stats(addr: &str, tls: Option<ClientTlsConfig>) -> Result<u64, tonic::Code> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let scheme = if tls.is_some() { "https" } else { "http" };
+        let mut ep = Endpoint::from_shared(format!("{scheme}://{addr}"))
+            .unwrap()
+            .connect_timeout(Duration::from_secs(5))
+            .timeout(Duration::from_secs(5));
+        if let Some(t) = tls {
+            ep = ep.tls_config(t).unwrap();
+        }
+        let channel = ep.connect().await.map_err(|_| tonic::Code::Unavailable)?;
+        DualCoordinatorClient::new(channel)
+            .get_stats(GetStatsRequest::default())
+            .await
+            .map(|r| r.into_inner().episodes_accepted)
+            .map_err(|e| e.code())
+    })
+}
+
+/// The coordinator with mutual TLS: the right client is served, a client trusting another
+/// CA, without a certificate or in plaintext is not; a real actor with
+/// `--coordinator-tls-*` reports its episodes. And plaintext on a non-loopback address is
+/// refused without `--insecure`.
+#[test]
+fn the_coordinator_serves_mutual_tls_and_refuses_plaintext_beyond_loopback() {
+    let dir = TempDir::new("coord-tls").unwrap();
+    let d = dir.path();
+    let (good, other) = (ca("fairgne test CA"), ca("someone else's CA"));
+    let (server_cert, server_key) = leaf(&good, "coordinator", ExtendedKeyUsagePurpose::ServerAuth);
+    let (client_cert, client_key) = leaf(&good, "actor", ExtendedKeyUsagePurpose::ClientAuth);
+    let ca_file = write(d, "ca.pem", &good.pem);
+    let cert_file = write(d, "coord.pem", &server_cert);
+    let key_file = write(d, "coord.key", &server_key);
+    let client_cert_file = write(d, "actor.pem", &client_cert);
+    let client_key_file = write(d, "actor.key", &client_key);
+
+    // Plaintext beyond loopback needs --insecure.
+    let out = std::process::Command::new(
+        fairgne_tests::bin_path(fairgne_tests::COORDINATOR_BIN).unwrap(),
+    )
+    .args(["--listen", "0.0.0.0:0"])
+    .output()
+    .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("not a loopback address") && err.contains("--insecure"),
+        "{err}"
+    );
+
+    let coord = CoordinatorProcess::start(&[
+        "--tls-cert",
+        &cert_file,
+        "--tls-key",
+        &key_file,
+        "--tls-client-ca",
+        &ca_file,
+        "--update-every",
+        "1",
+    ])
+    .unwrap();
+    let addr = coord.addr.to_string();
+    let trusted = || ClientTlsConfig::new().ca_certificate(Certificate::from_pem(&good.pem));
+    let me = Identity::from_pem(&client_cert, &client_key);
+    assert_eq!(
+        coordinator_stats(&addr, Some(trusted().identity(me.clone()))),
+        Ok(0)
+    );
+    assert!(
+        coordinator_stats(&addr, Some(trusted())).is_err(),
+        "no client certificate"
+    );
+    let wrong = ClientTlsConfig::new()
+        .ca_certificate(Certificate::from_pem(&other.pem))
+        .identity(me.clone());
+    assert!(coordinator_stats(&addr, Some(wrong)).is_err(), "another CA");
+    assert!(coordinator_stats(&addr, None).is_err(), "plaintext");
+
+    // A real actor reports to it over mutual TLS (no learner: it waits for weights, so run
+    // a learner without shaping too).
+    let config = d.join("train.toml");
+    let text = tiny_config(0.85, 1_000_000, 3).replace("mode = \"fair_gne\"", "mode = \"none\"");
+    std::fs::write(&config, text).unwrap();
+    let prefix = unique_prefix("coord-tls");
+    let run = d.join("run");
+    let mut learner = Spawned::spawn(
+        LEARNER_BIN,
+        &learner_args(&config, &run, "http://127.0.0.1:9", &prefix, &[]),
+    )
+    .unwrap();
+    learner
+        .wait_for_line("ready", Duration::from_secs(30))
+        .unwrap();
+    let url = format!("https://{}", coord.addr);
+    let flags = [
+        "--coordinator-tls-ca",
+        &ca_file,
+        "--coordinator-tls-cert",
+        &client_cert_file,
+        "--coordinator-tls-key",
+        &client_key_file,
+    ];
+    let mut actor =
+        Spawned::spawn(ACTOR_BIN, &actor_args(&config, 41, &url, &prefix, &flags)).unwrap();
+    let me2 = me.clone();
+    wait_until(
+        Duration::from_secs(60),
+        "episodes reported over TLS",
+        || coordinator_stats(&addr, Some(trusted().identity(me2.clone()))).is_ok_and(|n| n >= 3),
+    )
+    .unwrap_or_else(|e| panic!("{e}\nactor:\n{}", actor.stderr()));
     actor.terminate().unwrap();
     assert!(actor.wait_exit(Duration::from_secs(20)).unwrap().success());
     learner.terminate().unwrap();

@@ -30,9 +30,7 @@ use fairgne_proto::v1::learner_stream_server::{LearnerStream, LearnerStreamServe
 use fairgne_proto::v1::{RawPolicy, RawTransitions, StreamEnd, WatchPolicyRequest};
 use tokio::sync::{mpsc, watch};
 use tonic::metadata::{Ascii, MetadataValue};
-use tonic::transport::{
-    Certificate, Channel, ClientTlsConfig, Endpoint, Identity, ServerTlsConfig,
-};
+use tonic::transport::{Certificate, Channel, Endpoint, Identity, ServerTlsConfig};
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::shm::{MAX_BATCH, ReceivedPolicy};
@@ -171,13 +169,7 @@ impl Remote {
             .tcp_nodelay(true)
             .connect_timeout(Duration::from_secs(5));
         if let Some(t) = tls {
-            let mut cfg = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(t.ca_pem));
-            if let Some((cert, key)) = t.identity {
-                cfg = cfg.identity(Identity::from_pem(cert, key));
-            }
-            if let Some(d) = t.domain {
-                cfg = cfg.domain_name(d);
-            }
+            let cfg = fairgne_proto::auth::client_tls(t.ca_pem, t.identity, t.domain);
             endpoint = endpoint
                 .tls_config(cfg)
                 .map_err(|e| GrpcError::Setup(format!("TLS for {url}: {e}")))?;
