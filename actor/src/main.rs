@@ -76,19 +76,8 @@ struct Args {
     /// `--transport grpc`. The bearer token of `--auth-token-file` goes with it too.
     #[arg(long, env = "FAIRGNE_ACTOR_LEARNER")]
     learner: Option<String>,
-    /// TLS to the coordinator: the CA certificate (PEM) that signed its certificate
-    /// (`--coordinator` then defaults to https).
-    #[arg(long, env = "FAIRGNE_COORDINATOR_TLS_CA")]
-    coordinator_tls_ca: Option<PathBuf>,
-    /// Mutual TLS to the coordinator: this process's certificate and key (PEM).
-    #[arg(long, env = "FAIRGNE_COORDINATOR_TLS_CERT", requires_all = ["coordinator_tls_key", "coordinator_tls_ca"])]
-    coordinator_tls_cert: Option<PathBuf>,
-    #[arg(
-        long,
-        env = "FAIRGNE_COORDINATOR_TLS_KEY",
-        requires = "coordinator_tls_cert"
-    )]
-    coordinator_tls_key: Option<PathBuf>,
+    #[command(flatten)]
+    coordinator_tls: fairgne_proto::auth::CoordinatorTlsArgs,
     /// TLS to the learner: the CA certificate (PEM) that signed its certificate.
     #[arg(long, env = "FAIRGNE_ACTOR_TLS_CA")]
     tls_ca: Option<PathBuf>,
@@ -212,7 +201,7 @@ fn coordinator_of(args: &Args) -> anyhow::Result<(Option<Endpoint>, Option<Strin
 }
 
 fn read_file(p: &std::path::Path, what: &str) -> anyhow::Result<Vec<u8>> {
-    std::fs::read(p).with_context(|| format!("reading {what} {}", p.display()))
+    fairgne_proto::auth::read_pem(p, what).map_err(anyhow::Error::msg)
 }
 
 /// The learner's gRPC stream as the flags give it.
@@ -319,18 +308,7 @@ async fn join_rollout(rollout: std::thread::JoinHandle<anyhow::Result<()>>) -> a
 
 fn run(args: Args, stop: Shutdown) -> anyhow::Result<()> {
     check_args(&args)?;
-    if let Some(ca) = &args.coordinator_tls_ca {
-        let identity = match (&args.coordinator_tls_cert, &args.coordinator_tls_key) {
-            (Some(c), Some(k)) => Some((
-                read_file(c, "--coordinator-tls-cert")?,
-                read_file(k, "--coordinator-tls-key")?,
-            )),
-            _ => None,
-        };
-        let tls =
-            fairgne_proto::auth::client_tls(read_file(ca, "--coordinator-tls-ca")?, identity, None);
-        fairgne_proto::client::use_coordinator_tls(tls);
-    }
+    args.coordinator_tls.apply().map_err(anyhow::Error::msg)?;
     let (endpoint, token) = coordinator_of(&args)?;
     let opts = rollout_options(&args, endpoint.is_some(), token.as_deref())?;
     let (seed, episode_id_base, report) = (opts.seed, opts.episode_id_base, opts.report);

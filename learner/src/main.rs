@@ -98,19 +98,8 @@ struct Cli {
     /// Also write the bound gRPC address to this file.
     #[arg(long)]
     grpc_addr_file: Option<PathBuf>,
-    /// TLS to the coordinator: the CA certificate (PEM) that signed its certificate
-    /// (`--coordinator` then defaults to https).
-    #[arg(long, env = "FAIRGNE_COORDINATOR_TLS_CA")]
-    coordinator_tls_ca: Option<PathBuf>,
-    /// Mutual TLS to the coordinator: this process's certificate and key (PEM).
-    #[arg(long, env = "FAIRGNE_COORDINATOR_TLS_CERT", requires_all = ["coordinator_tls_key", "coordinator_tls_ca"])]
-    coordinator_tls_cert: Option<PathBuf>,
-    #[arg(
-        long,
-        env = "FAIRGNE_COORDINATOR_TLS_KEY",
-        requires = "coordinator_tls_cert"
-    )]
-    coordinator_tls_key: Option<PathBuf>,
+    #[command(flatten)]
+    coordinator_tls: fairgne_proto::auth::CoordinatorTlsArgs,
     /// TLS for the gRPC stream: this learner's certificate chain and key (PEM).
     #[arg(long, env = "FAIRGNE_LEARNER_GRPC_TLS_CERT", requires = "grpc_tls_key")]
     grpc_tls_cert: Option<PathBuf>,
@@ -204,18 +193,7 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
     {
         bail!("--grpc-addr-file, --grpc-tls-* and --grpc-auth-token-file need --grpc-addr");
     }
-    if let Some(ca) = &cli.coordinator_tls_ca {
-        let identity = match (&cli.coordinator_tls_cert, &cli.coordinator_tls_key) {
-            (Some(c), Some(k)) => Some((
-                read_file(c, "--coordinator-tls-cert")?,
-                read_file(k, "--coordinator-tls-key")?,
-            )),
-            _ => None,
-        };
-        let tls =
-            fairgne_proto::auth::client_tls(read_file(ca, "--coordinator-tls-ca")?, identity, None);
-        fairgne_proto::client::use_coordinator_tls(tls);
-    }
+    cli.coordinator_tls.apply().map_err(anyhow::Error::msg)?;
     let grpc_security = grpc_security(
         cli.grpc_tls_cert.as_deref(),
         cli.grpc_tls_key.as_deref(),
@@ -241,7 +219,7 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
 }
 
 fn read_file(p: &std::path::Path, what: &str) -> anyhow::Result<Vec<u8>> {
-    std::fs::read(p).with_context(|| format!("reading {what} {}", p.display()))
+    fairgne_proto::auth::read_pem(p, what).map_err(anyhow::Error::msg)
 }
 
 /// The gRPC stream's TLS and token, read from the files the flags name.

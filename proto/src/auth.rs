@@ -1,8 +1,53 @@
 //! The bearer token a fairgne gRPC server may require (`authorization: Bearer <token>`):
 //! the coordinator of its writers, the learner of remote actors. One check for both.
 
+use std::path::{Path, PathBuf};
+
 use tonic::metadata::MetadataMap;
 use tonic::transport::{Certificate, ClientTlsConfig, Identity};
+
+/// A PEM file named by `flag`, read whole (the error names the flag and the path).
+pub fn read_pem(path: &Path, flag: &str) -> Result<Vec<u8>, String> {
+    std::fs::read(path).map_err(|e| format!("reading {flag} {}: {e}", path.display()))
+}
+
+/// The flags of a coordinator client (the learner, an actor) for TLS to the coordinator.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct CoordinatorTlsArgs {
+    /// TLS to the coordinator: the CA certificate (PEM) that signed its certificate
+    /// (`--coordinator` then defaults to https).
+    #[arg(long, env = "FAIRGNE_COORDINATOR_TLS_CA")]
+    pub coordinator_tls_ca: Option<PathBuf>,
+    /// Mutual TLS to the coordinator: this process's certificate and key (PEM).
+    #[arg(long, env = "FAIRGNE_COORDINATOR_TLS_CERT", requires_all = ["coordinator_tls_key", "coordinator_tls_ca"])]
+    pub coordinator_tls_cert: Option<PathBuf>,
+    #[arg(
+        long,
+        env = "FAIRGNE_COORDINATOR_TLS_KEY",
+        requires = "coordinator_tls_cert"
+    )]
+    pub coordinator_tls_key: Option<PathBuf>,
+}
+
+impl CoordinatorTlsArgs {
+    /// Makes this process's coordinator connections use the TLS the flags give (none: no
+    /// change).
+    pub fn apply(&self) -> Result<(), String> {
+        let Some(ca) = &self.coordinator_tls_ca else {
+            return Ok(());
+        };
+        let identity = match (&self.coordinator_tls_cert, &self.coordinator_tls_key) {
+            (Some(c), Some(k)) => Some((
+                read_pem(c, "--coordinator-tls-cert")?,
+                read_pem(k, "--coordinator-tls-key")?,
+            )),
+            _ => None,
+        };
+        let tls = client_tls(read_pem(ca, "--coordinator-tls-ca")?, identity, None);
+        crate::client::use_coordinator_tls(tls);
+        Ok(())
+    }
+}
 
 /// A client's TLS: trust `ca_pem` (the CA of the server's certificate), present
 /// `identity` (certificate and key, PEM) for mutual TLS, and check the server's certificate

@@ -157,6 +157,18 @@ impl System {
         out
     }
 
+    /// Stops the actors, then the learner; each must exit 0.
+    fn stop_cleanly(&mut self) {
+        self.stop_actors();
+        self.learner.terminate().unwrap();
+        let st = self.learner.wait_exit(Duration::from_secs(20)).unwrap();
+        assert!(
+            st.success(),
+            "learner: {st}; stderr:\n{}",
+            self.learner.stderr()
+        );
+    }
+
     fn stop_actors(&mut self) {
         for a in self.actors.iter_mut().flatten() {
             let _ = a.terminate();
@@ -432,14 +444,7 @@ fn a_killed_actor_s_partial_episode_is_discarded_never_trained_and_a_restart_rej
             .any(|e| (e["actor"].clone(), e["episode"].clone()) == bad),
         "the discarded episode {bad:?} was trained on"
     );
-    sys.stop_actors();
-    sys.learner.terminate().unwrap();
-    assert!(
-        sys.learner
-            .wait_exit(Duration::from_secs(20))
-            .unwrap()
-            .success()
-    );
+    sys.stop_cleanly();
 }
 
 #[test]
@@ -672,14 +677,7 @@ fn mappo_services_drop_stale_episodes_survive_a_killed_actor_and_raise_lambda() 
     let m = sys.learner_stats();
     assert_eq!(get(&m, "episodes_by_update_lag_total{lag=\"1\"}"), 0.0);
     assert_eq!(get(&m, "transitions_total{outcome=\"invalid\"}"), 0.0);
-    sys.stop_actors();
-    sys.learner.terminate().unwrap();
-    assert!(
-        sys.learner
-            .wait_exit(Duration::from_secs(20))
-            .unwrap()
-            .success()
-    );
+    sys.stop_cleanly();
 }
 
 /// The network transport: a remote actor streams over gRPC beside a shared-memory one; both
@@ -812,14 +810,7 @@ fn a_remote_actor_over_grpc_trains_beside_a_local_one_and_its_death_loses_nothin
     )
     .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
     assert_eq!(get(&sys.learner_stats(), "actors{transport=\"grpc\"}"), 1.0);
-    sys.stop_actors();
-    sys.learner.terminate().unwrap();
-    assert!(
-        sys.learner
-            .wait_exit(Duration::from_secs(20))
-            .unwrap()
-            .success()
-    );
+    sys.stop_cleanly();
 }
 
 /// Opens a transition stream to the learner at `addr` and sends 10 bytes: the learner must

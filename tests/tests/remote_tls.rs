@@ -57,6 +57,20 @@ fn write(dir: &Path, name: &str, text: &str) -> String {
     p.display().to_string()
 }
 
+/// A channel to `addr` with `tls` (or plaintext); `None` when the connection (the TLS
+/// handshake included) fails.
+async fn connect(addr: &str, tls: Option<ClientTlsConfig>) -> Option<tonic::transport::Channel> {
+    let scheme = if tls.is_some() { "https" } else { "http" };
+    let mut ep = Endpoint::from_shared(format!("{scheme}://{addr}"))
+        .unwrap()
+        .connect_timeout(Duration::from_secs(5))
+        .timeout(Duration::from_secs(5));
+    if let Some(t) = tls {
+        ep = ep.tls_config(t).unwrap();
+    }
+    ep.connect().await.ok()
+}
+
 /// `WatchPolicy` with `tls` (or plaintext) and `token`: the code of its status, or OK.
 fn try_watch(addr: &str, tls: Option<ClientTlsConfig>, token: Option<&str>) -> tonic::Code {
     let rt = tokio::runtime::Builder::new_current_thread()
@@ -64,17 +78,8 @@ fn try_watch(addr: &str, tls: Option<ClientTlsConfig>, token: Option<&str>) -> t
         .build()
         .unwrap();
     rt.block_on(async {
-        let scheme = if tls.is_some() { "https" } else { "http" };
-        let mut ep = Endpoint::from_shared(format!("{scheme}://{addr}"))
-            .unwrap()
-            .connect_timeout(Duration::from_secs(5))
-            .timeout(Duration::from_secs(5));
-        if let Some(t) = tls {
-            ep = ep.tls_config(t).unwrap();
-        }
-        let channel = match ep.connect().await {
-            Ok(c) => c,
-            Err(_) => return tonic::Code::Unavailable,
+        let Some(channel) = connect(addr, tls).await else {
+            return tonic::Code::Unavailable;
         };
         let mut req = tonic::Request::new(WatchPolicyRequest {});
         if let Some(t) = token {
@@ -223,15 +228,7 @@ fn coordinator_stats(addr: &str, tls: Option<ClientTlsConfig>) -> Result<u64, to
         .build()
         .unwrap();
     rt.block_on(async {
-        let scheme = if tls.is_some() { "https" } else { "http" };
-        let mut ep = Endpoint::from_shared(format!("{scheme}://{addr}"))
-            .unwrap()
-            .connect_timeout(Duration::from_secs(5))
-            .timeout(Duration::from_secs(5));
-        if let Some(t) = tls {
-            ep = ep.tls_config(t).unwrap();
-        }
-        let channel = ep.connect().await.map_err(|_| tonic::Code::Unavailable)?;
+        let channel = connect(addr, tls).await.ok_or(tonic::Code::Unavailable)?;
         DualCoordinatorClient::new(channel)
             .get_stats(GetStatsRequest::default())
             .await
