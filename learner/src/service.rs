@@ -363,6 +363,7 @@ impl Service {
             l.grpc_streams_open = load(&g.streams_open);
             l.grpc_streams_total = load(&g.streams_total);
             l.grpc_streams_refused = load(&g.streams_refused);
+            l.grpc_unauthenticated = load(&g.unauthenticated);
             l.grpc_transitions_valid = load(&g.transitions_valid);
             l.grpc_transitions_invalid = load(&g.transitions_invalid);
             l.grpc_env_steps = load(&g.env_steps);

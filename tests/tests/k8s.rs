@@ -104,6 +104,13 @@ fn the_rendered_deployment_is_consistent_with_itself_and_the_binaries() {
     let names = |kind: &str| -> HashSet<String> {
         by_kind(kind).iter().map(|o| name(o).to_string()).collect()
     };
+    // Every object names its type and itself; every container its name and image.
+    for o in &objects {
+        assert!(
+            o["apiVersion"].is_string() && o["kind"].is_string() && !name(o).is_empty(),
+            "an object without apiVersion, kind or name: {o}"
+        );
+    }
     let (secrets, configmaps, claims) = (
         names("Secret"),
         names("ConfigMap"),
@@ -162,6 +169,7 @@ fn the_rendered_deployment_is_consistent_with_itself_and_the_binaries() {
         }
         for c in spec["containers"].as_array().unwrap() {
             let cname = format!("{wname}/{}", c["name"].as_str().unwrap());
+            assert!(c["image"].is_string(), "{cname}: no image");
             let req = &c["resources"]["requests"];
             assert!(
                 req["cpu"].is_string() && req["memory"].is_string(),

@@ -785,9 +785,9 @@ impl PolicyWatcher {
             .take()?;
         let Some(header) = decode_header(&p.header) else {
             self.invalid += 1;
-            self.last_invalid = Some(WireError::ParamCount {
-                header: p.header.len() as u64,
-                payload: HEADER_BYTES,
+            self.last_invalid = Some(WireError::HeaderLength {
+                found: p.header.len(),
+                expected: HEADER_BYTES,
             });
             return None;
         };
@@ -822,6 +822,64 @@ impl Drop for PolicyWatcher {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A watcher that does not read while 199 versions are published gets the newest after
+    /// at most the few messages already in flight: never the backlog.
+    #[test]
+    fn a_slow_policy_watcher_skips_to_the_newest() {
+        let stop = Shutdown::new();
+        let dims = Dims::new(58, 174).unwrap();
+        let intake = serve(
+            "127.0.0.1:0".parse().unwrap(),
+            dims,
+            ServerSecurity::default(),
+            stop.clone(),
+        )
+        .unwrap();
+        // Weights the size of the default network's (more than a stream window).
+        let params = vec![0.5f32; 40_000];
+        let header = |v| PolicyHeader {
+            policy_version: v,
+            ..PolicyHeader::default()
+        };
+        intake.publish(&header(1), &params);
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let seen = rt.block_on(async {
+            let mut c = LearnerStreamClient::connect(format!("http://{}", intake.bound))
+                .await
+                .unwrap();
+            let mut s = c
+                .watch_policy(WatchPolicyRequest {})
+                .await
+                .unwrap()
+                .into_inner();
+            let first = s.message().await.unwrap().unwrap();
+            assert_eq!(decode_header(&first.header).unwrap().policy_version, 1);
+            for v in 2..=200 {
+                intake.publish(&header(v), &params);
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            let mut seen = Vec::new();
+            while seen.last() != Some(&200) {
+                let m = s.message().await.unwrap().unwrap();
+                seen.push(decode_header(&m.header).unwrap().policy_version);
+            }
+            seen
+        });
+        stop.request();
+        assert!(seen.windows(2).all(|w| w[0] < w[1]), "{seen:?}");
+        // What can be in flight is bounded by buffers, not by the 199 versions: the
+        // client's HTTP/2 receive window, tonic's encoder and the one-slot channel, each
+        // message the newest when it was taken.
+        assert!(
+            seen.len() < 20,
+            "a backlog of {} versions: {seen:?}",
+            seen.len()
+        );
+    }
 
     #[test]
     fn transitions_and_headers_round_trip_as_bytes() {

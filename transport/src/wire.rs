@@ -326,6 +326,8 @@ pub enum WireError {
     ZeroPolicyVersion,
     #[error("action_rule {found}: 0 (ε-greedy) or 1 (sample)")]
     ActionRule { found: u32 },
+    #[error("a policy header of {found} bytes, expected {expected}")]
+    HeaderLength { found: usize, expected: usize },
 }
 
 /// Field names for [`WireError::NonFinite`] (one per agent; fails to compile if the team

@@ -62,6 +62,7 @@ pub struct Stats {
     pub grpc_streams_open: u64,
     pub grpc_streams_total: u64,
     pub grpc_streams_refused: u64,
+    pub grpc_unauthenticated: u64,
     pub grpc_transitions_valid: u64,
     pub grpc_transitions_invalid: u64,
     pub grpc_env_steps: u64,
@@ -314,12 +315,16 @@ pub fn render(s: &Stats) -> String {
     metric(
         "grpc_streams_total",
         "counter",
-        "remote actors' transition streams, by outcome (refused: INVALID_ARGUMENT)",
+        "remote actors' streams, by outcome (refused: INVALID_ARGUMENT; unauthenticated: no or a wrong bearer token)",
         &[
             ("{outcome=\"opened\"}".into(), s.grpc_streams_total as f64),
             (
                 "{outcome=\"refused\"}".into(),
                 s.grpc_streams_refused as f64,
+            ),
+            (
+                "{outcome=\"unauthenticated\"}".into(),
+                s.grpc_unauthenticated as f64,
             ),
         ],
     );
