@@ -85,6 +85,9 @@ pub struct Row {
     pub t_max: Option<u64>,
     /// The row of the paper's Table 1 to set beside this one (`experiments/paper-table1.csv`).
     pub paper: Option<String>,
+    /// Another row of the grid this one is compared with in the report's ablation table
+    /// (Welch's t-test per metric): the row without the ingredient this one adds.
+    pub baseline: Option<String>,
 }
 
 impl Row {
@@ -158,6 +161,7 @@ fn resolve(grid: Grid, path: &Path) -> anyhow::Result<Resolved> {
     let grid_dir = path.parent().unwrap_or(Path::new("."));
     let mut seen = BTreeSet::new();
     let mut rows = Vec::new();
+    let names: BTreeSet<String> = grid.row.iter().map(|r| r.name.clone()).collect();
     for (i, mut row) in grid.row.into_iter().enumerate() {
         let key = format!("row[{i}]");
         check_name(&format!("{key}.name"), &row.name)?;
@@ -185,6 +189,11 @@ fn resolve(grid: Grid, path: &Path) -> anyhow::Result<Resolved> {
         }
         cfg.validate()
             .with_context(|| format!("`{key}` ({})", row.name))?;
+        if let Some(b) = &row.baseline
+            && (!names.contains(b) || b == &row.name)
+        {
+            bail!("`{key}.baseline`: `{b}` is not another row of the grid");
+        }
         if let Some(p) = &row.paper {
             crate::report::paper_row(p).with_context(|| format!("`{key}.paper`"))?;
         }
@@ -610,6 +619,13 @@ mod tests {
         assert!(e.contains("unknown field `bogus`"), "{e}");
         let e = err("seeds = [1]\n[[row]]\nname = \"a\"\nconfig = \"qmix\"\nsed = [1]\n");
         assert!(e.contains("unknown field `sed`"), "{e}");
+        let e = err("seeds = [1]\n[[row]]\nname = \"a\"\nconfig = \"qmix\"\nbaseline = \"b\"\n");
+        assert!(
+            e.contains("row[0].baseline") && e.contains("`b` is not another row"),
+            "{e}"
+        );
+        let e = err("seeds = [1]\n[[row]]\nname = \"a\"\nconfig = \"qmix\"\nbaseline = \"a\"\n");
+        assert!(e.contains("row[0].baseline"), "{e}");
         let e = err("seeds = [1]\n[[row]]\nname = \"a\"\nconfig = \"nope\"\n");
         assert!(
             e.contains("row[0].config") && e.contains("unknown built-in config `nope`"),

@@ -78,7 +78,7 @@ const CURVE_METRICS: [Metric; 4] = [
     ("success rate", |m| m.success),
     ("JFI F(w_T)", |m| m.jfi),
     ("λ", |m| m.lambda),
-    ("constraint satisfaction", |m| m.constraint_sat),
+    ("constraint satisfaction", crate::report::constraint_sat),
 ];
 
 /// Learning curves: success, JFI, λ and constraint satisfaction against env steps, the

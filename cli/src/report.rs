@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, bail};
 use fairgne_config::{Shaping, TrainConfig};
+use fairgne_core::constraint::meets;
 use fairgne_hospital::N_AGENTS;
 use fairgne_learner::run::METRICS;
 use fairgne_learner::trainer::EvalMetrics;
@@ -106,6 +107,8 @@ pub struct RowData {
     pub runs: Vec<RunData>,
     /// Unfinished runs left out because the row has finished ones.
     pub left_out: usize,
+    /// The row this one is compared with in the ablation table (`baseline` in the grid).
+    pub baseline: Option<String>,
 }
 
 /// The statistics of one run: the final evaluation and the mean of the last ones.
@@ -116,6 +119,7 @@ pub struct Summary {
     pub lambda: f64,
     pub constraint_sat: f64,
     pub kkt_sat: f64,
+    pub idle: f64,
 }
 
 impl Summary {
@@ -124,8 +128,9 @@ impl Summary {
             success: m.success,
             jfi: m.jfi,
             lambda: m.lambda,
-            constraint_sat: m.constraint_sat,
+            constraint_sat: constraint_sat(m),
             kkt_sat: m.kkt_sat,
+            idle: idle_share(m),
         }
     }
 
@@ -135,10 +140,43 @@ impl Summary {
             success: avg(|m| m.success),
             jfi: avg(|m| m.jfi),
             lambda: avg(|m| m.lambda),
-            constraint_sat: avg(|m| m.constraint_sat),
+            constraint_sat: avg(constraint_sat),
             kkt_sat: avg(|m| m.kkt_sat),
+            idle: avg(idle_share),
         }
     }
+}
+
+/// Constraint satisfaction of one evaluation, recomputed from its episodes: the share with
+/// F(w_T) ≥ τ *and* some work done (`constraint::meets`: an idle team is not fair, though
+/// F(0) = 1). Runs that kept no episodes fall back to their own figure.
+pub fn constraint_sat(m: &EvalMetrics) -> f64 {
+    let e = &m.eval;
+    if e.final_jfi.is_empty() || e.workloads.len() != e.final_jfi.len() {
+        return m.constraint_sat;
+    }
+    let ok = e
+        .final_jfi
+        .iter()
+        .zip(&e.workloads)
+        .filter(|&(&f, w)| meets(f, w.iter().any(|&x| x > 0), m.tau))
+        .count();
+    ok as f64 / e.final_jfi.len() as f64
+}
+
+/// Share of an evaluation's episodes that ended with no work at all (Σw_T = 0); NaN when
+/// the run kept no episodes.
+pub fn idle_share(m: &EvalMetrics) -> f64 {
+    let w = &m.eval.workloads;
+    if w.is_empty() {
+        return f64::NAN;
+    }
+    w.iter().filter(|w| w.iter().all(|&x| x == 0)).count() as f64 / w.len() as f64
+}
+
+/// A seed whose team stopped acting: at least half of its final evaluation's episodes idle.
+pub fn is_idle_run(r: &RunData) -> bool {
+    idle_share(r.last()) >= 0.5
 }
 
 /// KKT satisfaction of one evaluation recomputed at tolerance `eps`: the share of its
@@ -239,6 +277,7 @@ pub fn load(dir: &Path) -> anyhow::Result<(String, Vec<RowData>)> {
         };
         rows.push(RowData {
             left_out,
+            baseline: row.baseline.clone(),
             name: row.name.clone(),
             label: row.label().to_string(),
             kind,
@@ -273,9 +312,6 @@ pub struct Comparison {
 /// success and the final JFI of each seed; Bonferroni over the comparisons of one metric
 /// (α = 0.05 / their number; the paper uses 0.05 / 3 = 0.0167 for three).
 pub fn comparisons(rows: &[RowData]) -> Vec<Comparison> {
-    let finals = |r: &RowData, f: fn(&EvalMetrics) -> f64| -> Vec<f64> {
-        r.runs.iter().map(|run| f(run.last())).collect()
-    };
     let metrics: [Metric; 2] = [("success", |m| m.success), ("jfi", |m| m.jfi)];
     // Rows without a run yet (an unfinished grid) are left out, and not counted in α.
     let with_runs = |k: Kind| -> Vec<&RowData> {
@@ -290,26 +326,66 @@ pub fn comparisons(rows: &[RowData]) -> Vec<Comparison> {
     for (metric, f) in metrics {
         for a in &fair {
             for b in &fixed {
-                let (xa, xb) = (finals(a, f), finals(b, f));
-                let w = welch(&xa, &xb);
-                let (t, df, p) = w.map_or((f64::NAN, f64::NAN, f64::NAN), |w| (w.t, w.df, w.p));
-                out.push(Comparison {
-                    row: a.name.clone(),
-                    baseline: b.name.clone(),
-                    metric,
-                    mean_row: mean(&xa),
-                    mean_baseline: mean(&xb),
-                    t,
-                    df,
-                    p,
-                    alpha,
-                    significant: p < alpha,
-                    cohens_d: cohens_d(&xa, &xb),
-                });
+                out.push(compare(a, b, metric, f, alpha));
             }
         }
     }
     out
+}
+
+/// The ablation: every row that names a `baseline` against that row, by Welch's t-test on
+/// the final evaluation's success, JFI, constraint satisfaction and idle share of each seed;
+/// Bonferroni over the ablation's comparisons of one metric.
+pub fn ablation(rows: &[RowData]) -> Vec<Comparison> {
+    let metrics: [Metric; 4] = [
+        ("success", |m| m.success),
+        ("jfi", |m| m.jfi),
+        ("constraint_sat", constraint_sat),
+        ("idle", idle_share),
+    ];
+    let pairs: Vec<(&RowData, &RowData)> = rows
+        .iter()
+        .filter(|r| !r.runs.is_empty())
+        .filter_map(|r| {
+            let b = rows.iter().find(|b| Some(&b.name) == r.baseline.as_ref())?;
+            (!b.runs.is_empty()).then_some((r, b))
+        })
+        .collect();
+    let alpha = 0.05 / pairs.len().max(1) as f64;
+    let mut out = Vec::new();
+    for (metric, f) in metrics {
+        for &(a, b) in &pairs {
+            out.push(compare(a, b, metric, f, alpha));
+        }
+    }
+    out
+}
+
+/// Welch's t-test of `a`'s final-evaluation `metric` against `b`'s, one value per seed.
+fn compare(
+    a: &RowData,
+    b: &RowData,
+    metric: &'static str,
+    f: fn(&EvalMetrics) -> f64,
+    alpha: f64,
+) -> Comparison {
+    let finals = |r: &RowData| -> Vec<f64> { r.runs.iter().map(|run| f(run.last())).collect() };
+    let (xa, xb) = (finals(a), finals(b));
+    let w = welch(&xa, &xb);
+    let (t, df, p) = w.map_or((f64::NAN, f64::NAN, f64::NAN), |w| (w.t, w.df, w.p));
+    Comparison {
+        row: a.name.clone(),
+        baseline: b.name.clone(),
+        metric,
+        mean_row: mean(&xa),
+        mean_baseline: mean(&xb),
+        t,
+        df,
+        p,
+        alpha,
+        significant: p < alpha,
+        cohens_d: cohens_d(&xa, &xb),
+    }
 }
 
 fn pm(x: &[f64]) -> String {
@@ -373,6 +449,7 @@ pub fn table_md(
     name: &str,
     rows: &[RowData],
     cmp: &[Comparison],
+    abl: &[Comparison],
     kkt_eps: &[f64],
     last: u64,
 ) -> String {
@@ -391,15 +468,19 @@ pub fn table_md(
     let _ = writeln!(s, "## Final evaluation, ours beside the paper\n");
     let _ = writeln!(
         s,
-        "| row | seeds | success | paper | JFI | paper | λ | paper | constraint sat | paper | KKT sat | paper |"
+        "| row | seeds | success | paper | JFI | paper | λ | paper | constraint sat | paper | idle | idle seeds | KKT sat | paper |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(
+        s,
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    );
     for r in rows.iter().filter(|r| !r.runs.is_empty()) {
         let f = |g: fn(&Summary) -> f64| pm(&col(r, |x| g(&Summary::of(x.last()))));
         let p = r.paper.as_ref();
+        let idle_seeds = r.runs.iter().filter(|x| is_idle_run(x)).count();
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {idle_seeds} of {} | {} | {} |",
             r.label,
             seeds_cell(r),
             f(|m| m.success),
@@ -410,6 +491,8 @@ pub fn table_md(
             p.map_or("–".into(), |p| paper_pm(p.lambda)),
             f(|m| m.constraint_sat),
             p.map_or("–".into(), |p| opt(p.constraint_sat)),
+            f(|m| m.idle),
+            r.runs.len(),
             f(|m| m.kkt_sat),
             p.map_or("–".into(), |p| opt(p.kkt_sat)),
         );
@@ -425,28 +508,35 @@ pub fn table_md(
         "\nsuccess and JFI: the evaluation's episodes (success rate, mean final F(w_T)), played \
          at ε = `run.eval_epsilon` (0.1, the paper's) by QMIX rows and sampled from the policy \
          by MAPPO/IPPO rows (`ppo.eval_policy`); λ: mean over the training episodes since the previous evaluation; constraint \
-         sat: share of episodes with F(w_T) ≥ τ (τ = the row's, {kkt0} for fixed-penalty rows); \
-         KKT sat: share with λ·|τ − F(w_T)| ≤ the run's `kkt_epsilon` (0.1).\n"
+         sat: share of episodes with F(w_T) ≥ τ and some work done (Σw_T > 0: an idle team is \
+         not fair, though F(0) = 1; τ = the row's, {kkt0} for fixed-penalty rows); idle: share \
+         of episodes that ended with Σw_T = 0; idle seeds: seeds with at least half their final \
+         episodes idle; KKT sat: share with λ·|τ − F(w_T)| ≤ the run's `kkt_epsilon` (0.1).\n"
     );
     let _ = writeln!(s, "## Mean of the last {last} evaluations\n");
-    let _ = writeln!(s, "| row | success | JFI | λ | constraint sat | KKT sat |");
-    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    let _ = writeln!(
+        s,
+        "| row | success | JFI | λ | constraint sat | idle | KKT sat |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
     for r in rows.iter().filter(|r| !r.runs.is_empty()) {
         let f = |g: fn(&Summary) -> f64| pm(&col(r, |x| g(&Summary::mean_of(x.last_n(last)))));
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} |",
             r.label,
             f(|m| m.success),
             f(|m| m.jfi),
             f(|m| m.lambda),
             f(|m| m.constraint_sat),
+            f(|m| m.idle),
             f(|m| m.kkt_sat)
         );
     }
     write_workloads(&mut s, rows);
     write_kkt(&mut s, rows, kkt_eps, last);
     write_comparisons(&mut s, rows, cmp);
+    write_ablation(&mut s, rows, abl);
     s
 }
 
@@ -521,11 +611,6 @@ fn write_kkt(s: &mut String, rows: &[RowData], kkt_eps: &[f64], last: u64) {
 }
 
 fn write_comparisons(s: &mut String, rows: &[RowData], cmp: &[Comparison]) {
-    let label = |n: &str| {
-        rows.iter()
-            .find(|r| r.name == n)
-            .map_or(n.to_string(), |r| r.label.clone())
-    };
     let alpha = cmp.first().map_or(0.05, |c| c.alpha);
     let _ = writeln!(
         s,
@@ -538,6 +623,35 @@ fn write_comparisons(s: &mut String, rows: &[RowData], cmp: &[Comparison]) {
          **bold**: p < α. A test needs at least two seeds in each row (else nan).\n",
         (0.05 / alpha).round()
     );
+    write_tests(s, rows, cmp);
+}
+
+/// The ablation table: which ingredient moved which number (rows with a `baseline`).
+fn write_ablation(s: &mut String, rows: &[RowData], abl: &[Comparison]) {
+    if abl.is_empty() {
+        return;
+    }
+    let alpha = abl[0].alpha;
+    let _ = writeln!(
+        s,
+        "\n## Ablation: each row against its baseline (Welch's t-test on the final evaluation)\n"
+    );
+    let _ = writeln!(
+        s,
+        "Each row that names a `baseline` in the grid adds one ingredient to it. Bonferroni \
+         over the ablation's comparisons of a metric: α = 0.05 / {} = {alpha:.4}. **bold**: \
+         p < α.\n",
+        (0.05 / alpha).round()
+    );
+    write_tests(s, rows, abl);
+}
+
+fn write_tests(s: &mut String, rows: &[RowData], cmp: &[Comparison]) {
+    let label = |n: &str| {
+        rows.iter()
+            .find(|r| r.name == n)
+            .map_or(n.to_string(), |r| r.label.clone())
+    };
     let _ = writeln!(
         s,
         "| row | baseline | metric | mean | baseline mean | t | df | p | d |"
@@ -566,22 +680,23 @@ fn write_comparisons(s: &mut String, rows: &[RowData], cmp: &[Comparison]) {
 
 pub fn runs_csv(rows: &[RowData]) -> String {
     let mut s =
-        String::from("row,seed,env_steps,success,jfi,lambda,constraint_sat,kkt_sat,wall_s\n");
+        String::from("row,seed,env_steps,success,jfi,lambda,constraint_sat,kkt_sat,wall_s,idle\n");
     for r in rows {
         for run in &r.runs {
             let m = run.last();
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{},{},{},{:.1}",
+                "{},{},{},{},{},{},{},{},{:.1},{}",
                 r.name,
                 run.seed,
                 m.env_steps,
                 m.success,
                 m.jfi,
                 m.lambda,
-                m.constraint_sat,
+                constraint_sat(m),
                 m.kkt_sat,
-                m.wall_s
+                m.wall_s,
+                idle_share(m)
             );
         }
     }
@@ -624,16 +739,18 @@ pub fn run(args: ReportArgs) -> anyhow::Result<()> {
     let out = args.out.clone().unwrap_or_else(|| args.dir.clone());
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let cmp = comparisons(&rows);
+    let abl = ablation(&rows);
     let write = |file: &str, text: String| -> anyhow::Result<()> {
         let p = out.join(file);
         std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))
     };
     write(
         "table.md",
-        table_md(&name, &rows, &cmp, &args.kkt_eps, args.last),
+        table_md(&name, &rows, &cmp, &abl, &args.kkt_eps, args.last),
     )?;
     write("runs.csv", runs_csv(&rows))?;
-    write("comparisons.csv", comparisons_csv(&cmp))?;
+    let all: Vec<Comparison> = cmp.iter().chain(&abl).cloned().collect();
+    write("comparisons.csv", comparisons_csv(&all))?;
     crate::plots::curves(&rows, &out.join("curves.png"))?;
     crate::plots::tradeoff(&rows, &out.join("tradeoff.png"))?;
     println!(
@@ -677,5 +794,35 @@ mod tests {
         assert_eq!(kkt_at(&m, 0.1), 0.25);
         assert_eq!(kkt_at(&m, 0.5), 0.5);
         assert_eq!(kkt_at(&m, 2.0), 1.0);
+    }
+
+    #[test]
+    fn an_idle_episode_never_counts_as_meeting_tau() {
+        let mut m: EvalMetrics = serde_json::from_str(
+            r#"{"env_steps":1,"episodes":1,"updates":0,"success":0,"jfi":0,"lambda":2,"lambda_now":2,
+            "lambda_version":1,"tau":0.8,"constraint_sat":0.75,"kkt_sat":0,"return":0,"length":0,
+            "epsilon":0,"train_episodes":0,"train_success":0,"train_jfi":0,"train_return":0,
+            "train_length":0,"loss":0,"grad_norm":0,"updates_per_s":0,"env_steps_per_s":0,"wall_s":0}"#,
+        )
+        .unwrap();
+        // No episodes kept: the run's own figure, idle unknown.
+        assert_eq!(constraint_sat(&m), 0.75);
+        assert!(idle_share(&m).is_nan());
+        // F = 1 with no work (idle), F = 1 with work, F = 0.9 with work, F = 0.5.
+        m.eval.final_jfi = vec![1.0, 1.0, 0.9, 0.5];
+        m.eval.workloads = vec![[0, 0, 0], [2, 2, 2], [3, 2, 2], [4, 0, 0]];
+        assert_eq!(constraint_sat(&m), 0.5, "the idle end is a violation");
+        assert_eq!(idle_share(&m), 0.25);
+        let run = RunData {
+            seed: 1,
+            done: true,
+            evals: vec![m.clone()],
+        };
+        assert!(!is_idle_run(&run));
+        m.eval.workloads = vec![[0, 0, 0], [0, 0, 0], [3, 2, 2], [4, 0, 0]];
+        assert!(is_idle_run(&RunData {
+            evals: vec![m],
+            ..run
+        }));
     }
 }

@@ -142,7 +142,9 @@ fn a_grid_killed_midway_resumes_without_redoing_finished_runs_then_reports() {
     let runs = read(&out.join("runs.csv"));
     assert_eq!(runs.lines().count(), 5, "{runs}");
     assert!(
-        runs.starts_with("row,seed,env_steps,success,jfi,lambda,constraint_sat,kkt_sat,wall_s\n")
+        runs.starts_with(
+            "row,seed,env_steps,success,jfi,lambda,constraint_sat,kkt_sat,wall_s,idle\n"
+        )
     );
     let cmp = read(&out.join("comparisons.csv"));
     assert_eq!(cmp.lines().count(), 3, "{cmp}"); // success and JFI, one pair each

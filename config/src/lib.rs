@@ -36,6 +36,8 @@ pub enum ConfigError {
         wants: &'static str,
         key: String,
     },
+    #[error("`{key}` does not apply: {why}")]
+    NotApplicable { key: &'static str, why: String },
     #[error("unknown built-in config `{name}`; built-in configs: {known}")]
     UnknownBuiltin { name: String, known: String },
 }
@@ -214,6 +216,21 @@ pub enum ConstraintShaping {
     /// γ_d the dual's discount, so the penalty is exactly the discounted cost the dual
     /// step (eq. 13) sees.
     Episodic,
+    /// Out of the reward: a cost critic (the value critic's shape, the same n-step targets
+    /// on c_t) and the policy steps on `(Â_r − λ·Â_c)/(1 + λ)`; reward standardisation
+    /// sees r alone. OmniSafe's PPOLag and SafePO's MAPPO-Lagrangian
+    /// (`shared/design/constraint.md`).
+    Advantage,
+}
+
+impl ConstraintShaping {
+    pub fn name(self) -> &'static str {
+        match self {
+            ConstraintShaping::Stepwise => "stepwise",
+            ConstraintShaping::Episodic => "episodic",
+            ConstraintShaping::Advantage => "advantage",
+        }
+    }
 }
 
 /// How evaluation episodes choose actions under a policy-gradient learner.
@@ -470,6 +487,18 @@ pub const BUILTIN_CONFIGS: &[(&str, &str)] = &[
         "ippo-fair-gne-tau-0.85",
         include_str!("../../deploy/configs/ippo-fair-gne-tau-0.85.toml"),
     ),
+    (
+        "fair-gne-chance-tau-0.85",
+        include_str!("../../deploy/configs/fair-gne-chance-tau-0.85.toml"),
+    ),
+    (
+        "mappo-fair-gne-chance-tau-0.85",
+        include_str!("../../deploy/configs/mappo-fair-gne-chance-tau-0.85.toml"),
+    ),
+    (
+        "ippo-fair-gne-chance-tau-0.85",
+        include_str!("../../deploy/configs/ippo-fair-gne-chance-tau-0.85.toml"),
+    ),
 ];
 
 pub fn builtin(name: &str) -> Result<&'static str, ConfigError> {
@@ -626,6 +655,57 @@ impl PpoConfig {
 }
 
 impl TrainConfig {
+    /// The constraint's keys where they apply: `dual.cost`, `delta`, `idle` and
+    /// `warmup_steps` only with a Fair-GNE shaping (nothing else reads λ's cost);
+    /// `ppo.constraint_shaping` other than "stepwise" only with one either, "episodic" only
+    /// for the stepwise cost (a terminal cost is already charged once).
+    fn check_constraint_keys(&self) -> Result<(), ConfigError> {
+        let d = &self.dual;
+        let dual = self.shaping.uses_dual();
+        if !dual && !d.cost_is_papers() {
+            let key = if d.cost != fairgne_core::constraint::CostKind::Stepwise {
+                "dual.cost"
+            } else if d.delta.is_some() {
+                "dual.delta"
+            } else if d.idle != fairgne_core::constraint::IdleRule::Free {
+                "dual.idle"
+            } else {
+                "dual.warmup_steps"
+            };
+            return Err(ConfigError::NotApplicable {
+                key,
+                why: format!(
+                    "shaping.mode = \"{}\" has no dual multiplier (only \"fair_gne\" and \"fair_gne_penalty\" do)",
+                    self.shaping.name()
+                ),
+            });
+        }
+        if !self.algorithm.kind.is_policy_gradient() {
+            return Ok(());
+        }
+        let cs = self.ppo.constraint_shaping;
+        if !dual && cs == ConstraintShaping::Advantage {
+            return Err(ConfigError::NotApplicable {
+                key: "ppo.constraint_shaping",
+                why: format!(
+                    "\"{}\" needs a Fair-GNE shaping.mode, not \"{}\"",
+                    cs.name(),
+                    self.shaping.name()
+                ),
+            });
+        }
+        if cs == ConstraintShaping::Episodic && d.cost.is_terminal() {
+            return Err(ConfigError::NotApplicable {
+                key: "ppo.constraint_shaping",
+                why: format!(
+                    "\"episodic\" sums a stepwise cost; dual.cost = \"{}\" is already charged once, at the last transition (use \"stepwise\")",
+                    d.cost.name()
+                ),
+            });
+        }
+        Ok(())
+    }
+
     /// Parses and validates a TOML document.
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
         let cfg: TrainConfig = toml::from_str(text).map_err(|error| ConfigError::Parse {
@@ -739,6 +819,7 @@ impl TrainConfig {
         if self.algorithm.kind.is_policy_gradient() {
             self.ppo.validate()?;
         }
+        self.check_constraint_keys()?;
         if let Shaping::Gini { lambda } = self.shaping {
             check(
                 lambda.is_finite() && lambda >= 0.0,
@@ -793,7 +874,17 @@ mod tests {
                 .trim_start_matches('-');
             let episodic = shaping.ends_with("-episodic");
             let shaping = shaping.trim_end_matches("-episodic");
-            match shaping {
+            // "…-chance-…": the chance constraint with idle = violation (and a cost critic).
+            let chance = shaping.contains("-chance-");
+            let shaping = &shaping.replace("-chance-", "-");
+            let want_cost = if chance {
+                fairgne_core::constraint::CostKind::Chance
+            } else {
+                fairgne_core::constraint::CostKind::Stepwise
+            };
+            assert_eq!(cfg.dual.cost, want_cost, "{name}");
+            assert_eq!(cfg.dual.cost_is_papers(), !chance, "{name}");
+            match shaping.as_str() {
                 "qmix" | "" => assert_eq!(cfg.shaping, Shaping::None),
                 "gini-10" => assert_eq!(cfg.shaping, Shaping::Gini { lambda: 10.0 }),
                 "gini-50" => assert_eq!(cfg.shaping, Shaping::Gini { lambda: 50.0 }),
@@ -805,6 +896,8 @@ mod tests {
             }
             let want = if episodic {
                 ConstraintShaping::Episodic
+            } else if chance && kind != AlgorithmKind::Qmix {
+                ConstraintShaping::Advantage
             } else {
                 ConstraintShaping::Stepwise
             };
@@ -950,6 +1043,88 @@ mod tests {
             (cfg.ppo.lr, cfg.ppo.epochs, cfg.ppo.batch_size),
             (3e-4, 4, 10)
         );
+    }
+
+    #[test]
+    fn constraint_keys_are_refused_where_they_do_not_apply() {
+        let err = |t: &str| TrainConfig::from_toml(t).unwrap_err().to_string();
+        let ok = |t: &str| TrainConfig::from_toml(t).unwrap_or_else(|e| panic!("{t}: {e}"));
+        // Without a dual multiplier nothing reads the cost.
+        for (key, line) in [
+            ("dual.cost", "cost = \"terminal\""),
+            ("dual.idle", "idle = \"violation\""),
+            ("dual.warmup_steps", "warmup_steps = 1000"),
+        ] {
+            for mode in ["mode = \"none\"", "mode = \"gini\"\nlambda = 10"] {
+                let e = err(&format!("[shaping]\n{mode}\n[dual]\n{line}\n"));
+                assert!(
+                    e.starts_with(&format!("`{key}` does not apply")) && e.contains("fair_gne"),
+                    "{key}: {e}"
+                );
+            }
+        }
+        // δ is the chance cost's alone, normalize the stepwise cost's alone.
+        let e = err("[dual]\ncost = \"terminal\"\ndelta = 0.1\n");
+        assert!(
+            e.contains("dual.delta does not apply") && e.contains("terminal"),
+            "{e}"
+        );
+        let e = err("[dual]\ndelta = 0.1\n");
+        assert!(
+            e.contains("dual.delta does not apply") && e.contains("stepwise"),
+            "{e}"
+        );
+        let e = err("[dual]\ncost = \"chance\"\ndelta = 1.0\n");
+        assert_eq!(e, "dual.delta must be in [0, 1), got 1");
+        let e = err("[dual]\ncost = \"terminal\"\nnormalize = true\n");
+        assert!(e.contains("dual.normalize does not apply"), "{e}");
+        let e = err("[dual]\ncost = \"final\"\n");
+        assert!(
+            e.contains("unknown variant `final`") && e.contains("chance"),
+            "{e}"
+        );
+        let e = err("[dual]\nidle = \"cheap\"\n");
+        assert!(
+            e.contains("unknown variant `cheap`") && e.contains("violation"),
+            "{e}"
+        );
+        // The cost critic needs a dual; "episodic" sums a stepwise cost only.
+        let e = err(
+            "[algorithm]\nkind = \"mappo\"\n[shaping]\nmode = \"none\"\n[ppo]\nconstraint_shaping = \"advantage\"\n",
+        );
+        assert!(
+            e.starts_with("`ppo.constraint_shaping` does not apply"),
+            "{e}"
+        );
+        let e = err(
+            "[algorithm]\nkind = \"ippo\"\n[ppo]\nconstraint_shaping = \"episodic\"\n[dual]\ncost = \"chance\"\n",
+        );
+        assert!(
+            e.contains("`ppo.constraint_shaping` does not apply") && e.contains("chance"),
+            "{e}"
+        );
+        // QMIX has no [ppo] to put it in.
+        let e = err("[ppo]\nconstraint_shaping = \"advantage\"\n");
+        assert!(e.contains("[ppo] does not apply"), "{e}");
+        // Where they apply, they are taken.
+        let c =
+            ok("[dual]\ncost = \"chance\"\ndelta = 0.1\nidle = \"violation\"\nwarmup_steps = 5\n");
+        let cost = c.dual.cost_at(0.7);
+        assert_eq!((cost.delta, cost.tau, c.dual.warmup_steps), (0.1, 0.7, 5));
+        assert_eq!(
+            ok("[dual]\ncost = \"chance\"\n").dual.cost_at(0.7).delta,
+            0.05
+        );
+        ok(
+            "[algorithm]\nkind = \"mappo\"\n[ppo]\nconstraint_shaping = \"advantage\"\n[dual]\ncost = \"terminal\"\n",
+        );
+        ok(
+            "[shaping]\nmode = \"fair_gne_penalty\"\n[dual]\ncost = \"terminal\"\nidle = \"violation\"\n",
+        );
+        // The resolved config round-trips, and the paper's keys are not written out as new.
+        let text = c.to_toml();
+        assert_eq!(TrainConfig::from_toml(&text).unwrap(), c);
+        assert!(!TrainConfig::default().to_toml().contains("delta"));
     }
 
     #[test]

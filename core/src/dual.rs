@@ -30,6 +30,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::constraint::{Cost, CostKind, EpisodeCost, IdleRule};
+
 /// Why a config, an episode summary or a saved state was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DualError {
@@ -40,6 +42,9 @@ pub enum DualError {
         range: &'static str,
         value: String,
     },
+    /// A key was given where it does not apply.
+    #[error("{key} does not apply here: {why}")]
+    NotApplicable { key: &'static str, why: String },
     /// An episode summary field is invalid.
     #[error("{field}: {reason}")]
     Episode { field: &'static str, reason: String },
@@ -179,7 +184,23 @@ pub struct DualConfig {
     pub normalize: bool,
     /// The update rule.
     pub rule: DualRule,
+    /// What an episode is charged (`constraint::CostKind`): the paper's `stepwise`, or
+    /// `terminal` / `chance`, charged once at the last transition.
+    pub cost: CostKind,
+    /// δ of `cost = "chance"`: the share of episodes allowed to miss τ, in [0, 1). Only
+    /// that cost takes it (default 0.05 there).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub delta: Option<f64>,
+    /// How a round or episode with no work is charged (`constraint::IdleRule`).
+    pub idle: IdleRule,
+    /// λ stays at λ_0 until the accepted episodes hold this many env steps (a warm-up that
+    /// lets the task be learned first, as the authors' `adaptive_lambda_scheduler` does);
+    /// 0 (default) moves λ from the first update.
+    pub warmup_steps: u64,
 }
+
+/// δ of the chance cost when `dual.delta` is not given.
+pub const DEFAULT_CHANCE_DELTA: f64 = 0.05;
 
 impl Default for DualConfig {
     fn default() -> Self {
@@ -192,6 +213,10 @@ impl Default for DualConfig {
             update_every: 8,
             normalize: false,
             rule: DualRule::Projected,
+            cost: CostKind::Stepwise,
+            delta: None,
+            idle: IdleRule::Free,
+            warmup_steps: 0,
         }
     }
 }
@@ -224,6 +249,7 @@ impl DualConfig {
         if self.update_every == 0 {
             return Err(config_err("update_every", "[1, 2^32)", self.update_every));
         }
+        self.validate_cost()?;
         if let DualRule::Pid { kp, ki, kd, ema } = self.rule {
             for (key, v) in [("rule.kp", kp), ("rule.ki", ki), ("rule.kd", kd)] {
                 if !(v.is_finite() && v >= 0.0) {
@@ -235,6 +261,51 @@ impl DualConfig {
             }
         }
         Ok(())
+    }
+
+    /// The keys of the cost: δ only for the chance cost, `normalize` only for the stepwise.
+    fn validate_cost(&self) -> Result<(), DualError> {
+        match (self.cost, self.delta) {
+            (CostKind::Chance, Some(d)) if !(d.is_finite() && (0.0..1.0).contains(&d)) => {
+                return Err(config_err("delta", "[0, 1)", d));
+            }
+            (CostKind::Chance, _) | (_, None) => {}
+            (kind, Some(_)) => {
+                return Err(DualError::NotApplicable {
+                    key: "delta",
+                    why: format!("only cost = \"chance\" takes it, not \"{}\"", kind.name()),
+                });
+            }
+        }
+        if self.normalize && self.cost.is_terminal() {
+            return Err(DualError::NotApplicable {
+                key: "normalize",
+                why: format!(
+                    "only cost = \"stepwise\" is a discounted sum to normalise, not \"{}\"",
+                    self.cost.name()
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// The constraint's cost at `tau` (the effective τ).
+    pub fn cost_at(&self, tau: f64) -> Cost {
+        Cost {
+            kind: self.cost,
+            idle: self.idle,
+            tau,
+            delta: self.delta.unwrap_or(DEFAULT_CHANCE_DELTA),
+        }
+    }
+
+    /// Whether every constraint key is the paper's (the ones a run without the dual may
+    /// not set).
+    pub fn cost_is_papers(&self) -> bool {
+        self.cost == CostKind::Stepwise
+            && self.delta.is_none()
+            && self.idle == IdleRule::Free
+            && self.warmup_steps == 0
     }
 
     /// The rule's name as the protocol and the metrics spell it.
@@ -280,21 +351,26 @@ fn episode_err(field: &'static str, reason: impl Into<String>) -> DualError {
     }
 }
 
-/// ḡ of one episode from its two discounted sums.
-fn episode_g(disc_f_active: f64, disc_active: f64, tau: f64, normalize: bool) -> f64 {
-    let g = tau * disc_active - disc_f_active;
-    if normalize && disc_active > 0.0 {
-        g / disc_active
-    } else {
-        g
-    }
-}
-
 impl EpisodeSummary {
-    /// ḡ of this episode: `τ·Σγ^t·active_t − Σγ^t F(w_t)·active_t`, divided by
-    /// `Σγ^t·active_t` when `normalize` and that sum is positive.
+    /// What the episode's cost is computed from.
+    pub fn cost_inputs(&self) -> EpisodeCost {
+        EpisodeCost {
+            disc_f_active: self.disc_f_active,
+            disc_active: self.disc_active,
+            final_jfi: self.final_jfi,
+            length: self.length,
+        }
+    }
+
+    /// Whether the episode met τ (never when it ended with no work: `constraint::meets`).
+    pub fn meets(&self, tau: f64) -> bool {
+        crate::constraint::meets(self.final_jfi, self.disc_active > 0.0, tau)
+    }
+
+    /// ḡ of this episode under the paper's cost: `τ·Σγ^t·active_t − Σγ^t F(w_t)·active_t`,
+    /// divided by `Σγ^t·active_t` when `normalize` and that sum is positive.
     pub fn g(&self, tau: f64, normalize: bool) -> f64 {
-        episode_g(self.disc_f_active, self.disc_active, tau, normalize)
+        Cost::stepwise(tau).episode(&self.cost_inputs(), 1.0, normalize)
     }
 
     /// Refuses what no real episode can produce. Never panics.
@@ -483,6 +559,23 @@ impl ConstraintAccumulator {
 pub struct PendingEpisode {
     pub disc_f_active: f64,
     pub disc_active: f64,
+    /// F(w_T) and the length (for the terminal costs and the idle rule; absent in states
+    /// written before those existed, which were all stepwise with idle rounds free).
+    #[serde(default)]
+    pub final_jfi: f64,
+    #[serde(default)]
+    pub length: u32,
+}
+
+impl PendingEpisode {
+    fn cost_inputs(&self) -> EpisodeCost {
+        EpisodeCost {
+            disc_f_active: self.disc_f_active,
+            disc_active: self.disc_active,
+            final_jfi: self.final_jfi,
+            length: self.length,
+        }
+    }
 }
 
 /// Everything the controller needs to resume exactly where it was.
@@ -504,6 +597,10 @@ pub struct DualState {
     pub ema_error: Option<f64>,
     /// Number of updates applied (including those that left λ unchanged).
     pub updates: u64,
+    /// Env steps of the episodes accepted during the warm-up (`warmup_steps`); it stops
+    /// counting once the warm-up is over.
+    #[serde(default)]
+    pub warmup_seen: u64,
 }
 
 /// What one update did.
@@ -545,6 +642,7 @@ impl DualController {
             integral: cfg.lambda_0,
             ema_error: None,
             updates: 0,
+            warmup_seen: 0,
         };
         Ok(Self { cfg, state })
     }
@@ -584,7 +682,8 @@ impl DualController {
             if !(p.disc_active.is_finite()
                 && p.disc_f_active.is_finite()
                 && p.disc_active >= 0.0
-                && p.disc_f_active >= 0.0)
+                && p.disc_f_active >= 0.0
+                && (0.0..=1.0).contains(&p.final_jfi))
             {
                 return Err(state_err("pending", "holds a non-finite or negative sum"));
             }
@@ -622,10 +721,17 @@ impl DualController {
 
     /// Adds one accepted episode (validate it first); every `update_every` episodes applies
     /// the rule and returns what it did.
+    /// During the warm-up (`warmup_steps`) an episode only counts its steps.
     pub fn observe(&mut self, ep: &EpisodeSummary) -> Option<DualUpdate> {
+        if self.state.warmup_seen < self.cfg.warmup_steps {
+            self.state.warmup_seen = self.state.warmup_seen.saturating_add(ep.length.into());
+            return None;
+        }
         self.state.pending.push(PendingEpisode {
             disc_f_active: ep.disc_f_active,
             disc_active: ep.disc_active,
+            final_jfi: ep.final_jfi,
+            length: ep.length,
         });
         if self.state.pending.len() < self.cfg.update_every as usize {
             return None;
@@ -648,13 +754,14 @@ impl DualController {
             self.cfg.tau = t;
         }
         let tau = self.state.tau;
-        let normalize = self.cfg.normalize;
+        let (normalize, gamma) = (self.cfg.normalize, self.cfg.gamma);
+        let cost = self.cfg.cost_at(tau);
         let n = self.state.pending.len() as f64;
         let g_bar = self
             .state
             .pending
             .iter()
-            .map(|p| episode_g(p.disc_f_active, p.disc_active, tau, normalize))
+            .map(|p| cost.episode(&p.cost_inputs(), gamma, normalize))
             .sum::<f64>()
             / n;
         self.state.pending.clear();
@@ -769,6 +876,97 @@ mod tests {
         close(s.g(0.85, false), 0.1625);
         close(s.g(0.85, true), 0.13);
         s.validate().unwrap();
+    }
+
+    #[test]
+    fn terminal_and_chance_costs_average_the_final_fairness() {
+        let end = |id, f: f64, worked: bool| EpisodeSummary {
+            final_jfi: f,
+            ..ep("a", id, if worked { f } else { 0.0 }, worked as u8 as f64)
+        };
+        // Terminal, τ = 0.85: ḡ = mean(τ − F(w_T)) = (0.35 + (−0.15)) / 2 = 0.1.
+        let mut c = DualController::new(DualConfig {
+            cost: CostKind::Terminal,
+            ..cfg(2)
+        })
+        .unwrap();
+        c.observe(&end(1, 0.5, true));
+        let u = c.observe(&end(2, 1.0, true)).unwrap();
+        close(u.g_bar, 0.1);
+        close(u.lambda, 0.001);
+        // Chance δ = 0.25: one of two misses τ → ḡ = 0.5 − 0.25.
+        let mut c = DualController::new(DualConfig {
+            cost: CostKind::Chance,
+            delta: Some(0.25),
+            ..cfg(2)
+        })
+        .unwrap();
+        c.observe(&end(1, 0.5, true));
+        close(c.observe(&end(2, 0.9, true)).unwrap().g_bar, 0.25);
+        // An idle episode (F = 1 from the simulator, no active round) under the two rules.
+        for (idle, want) in [(IdleRule::Free, -0.15), (IdleRule::Violation, 0.85)] {
+            let mut c = DualController::new(DualConfig {
+                cost: CostKind::Terminal,
+                idle,
+                ..cfg(1)
+            })
+            .unwrap();
+            close(c.observe(&end(1, 1.0, false)).unwrap().g_bar, want);
+        }
+        // Stepwise with idle = violation: every one of the 10 rounds is charged,
+        // ḡ = τ·Σ_{t<10} γ^t − Σγ^t F·active.
+        let mut c = DualController::new(DualConfig {
+            idle: IdleRule::Violation,
+            ..cfg(1)
+        })
+        .unwrap();
+        let w = max_disc_weight(0.99, 10);
+        close(
+            c.observe(&ep("a", 1, 2.0, 3.0)).unwrap().g_bar,
+            0.85 * w - 2.0,
+        );
+    }
+
+    #[test]
+    fn lambda_waits_for_the_warm_up() {
+        let mut c = DualController::new(DualConfig {
+            warmup_steps: 25,
+            ..cfg(1)
+        })
+        .unwrap();
+        // Episodes of 10 steps: the first three (30 steps ≥ 25) only count.
+        for id in 1..=3 {
+            assert!(c.observe(&ep("a", id, 0.0, 10.0)).is_none());
+            assert_eq!(c.lambda(), 0.0);
+        }
+        assert_eq!(c.state().warmup_seen, 30);
+        let u = c.observe(&ep("a", 4, 0.0, 10.0)).unwrap();
+        close(u.lambda, 0.01 * 8.5);
+        // The warm-up survives a restart from the saved state, mid-way too.
+        let mut half = DualController::new(DualConfig {
+            warmup_steps: 25,
+            ..cfg(1)
+        })
+        .unwrap();
+        half.observe(&ep("a", 1, 0.0, 10.0));
+        let mut resumed =
+            DualController::from_state(half.config().clone(), half.state().clone()).unwrap();
+        assert!(resumed.observe(&ep("a", 2, 0.0, 10.0)).is_none());
+        assert!(resumed.observe(&ep("a", 3, 0.0, 10.0)).is_none());
+        assert!(resumed.observe(&ep("a", 4, 0.0, 10.0)).is_some());
+    }
+
+    #[test]
+    fn a_state_written_before_the_cost_keys_still_loads() {
+        let old = r#"{"lambda":0.5,"version":3,"tau":0.85,"pending_tau":null,
+            "pending":[{"disc_f_active":1.0,"disc_active":2.0}],"integral":0.5,
+            "ema_error":null,"updates":3}"#;
+        let st: DualState = serde_json::from_str(old).unwrap();
+        let mut c = DualController::from_state(cfg(2), st).unwrap();
+        close(
+            c.observe(&ep("a", 9, 1.0, 2.0)).unwrap().g_bar,
+            0.85 * 2.0 - 1.0,
+        );
     }
 
     #[test]
@@ -985,7 +1183,9 @@ mod tests {
         s.pending = vec![
             PendingEpisode {
                 disc_f_active: 1.0,
-                disc_active: 1.0
+                disc_active: 1.0,
+                final_jfi: 1.0,
+                length: 1,
             };
             3
         ];

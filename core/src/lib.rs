@@ -4,6 +4,7 @@
 //! `fairgne-transport`).
 
 pub mod backoff;
+pub mod constraint;
 pub mod dual;
 pub mod qnet;
 pub mod rng;

@@ -14,6 +14,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::task::{Context, Poll};
 
+use fairgne_core::constraint::CostKind;
 use fairgne_core::dual::{DualRule, EpisodeSummary};
 use fairgne_proto::auth::{Presented, check_bearer};
 use fairgne_proto::v1 as pb;
@@ -333,6 +334,11 @@ impl DualCoordinator for Service {
             version: c.version(),
             pending_tau: c.state().pending_tau,
             pending_episodes: c.state().pending.len() as u32,
+            cost: cfg.cost.name().into(),
+            idle: cfg.idle.name().into(),
+            delta: cfg.cost_at(c.tau()).delta * (cfg.cost == CostKind::Chance) as u8 as f64,
+            warmup_steps: cfg.warmup_steps,
+            warmup_seen: c.state().warmup_seen,
         }))
     }
 

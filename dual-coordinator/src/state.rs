@@ -454,7 +454,7 @@ impl Coordinator {
         self.window.push_back(RecentEpisode {
             final_jfi: ep.final_jfi,
             success: ep.success,
-            constraint_ok: ep.final_jfi >= tau,
+            constraint_ok: ep.meets(tau),
             kkt_ok: lambda * (tau - ep.final_jfi).abs() <= self.limits.kkt_epsilon,
             ret: ep.ret,
             length: ep.length,

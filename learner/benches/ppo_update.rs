@@ -44,7 +44,7 @@ fn rollout_batch(
     let mut batch = Batch::default();
     let shaper = Shaper::FairGne {
         lambda: 5.0,
-        tau: 0.85,
+        cost: fairgne_core::constraint::Cost::stepwise(0.85),
     };
     assemble(
         &learner.layout.agent.dims,
@@ -80,7 +80,7 @@ fn main() {
             // Each update standardises its own copy: every iteration sees the same batch.
             let mut b = batch.clone();
             let t0 = Instant::now();
-            let stats = learner.update(&mut b, &logp);
+            let stats = learner.update(&mut b, &logp, None);
             let dt = t0.elapsed().as_secs_f64() * 1e3;
             assert!(stats.critic_loss.is_finite() && stats.policy.loss.is_finite());
             if i >= 3 {

@@ -87,7 +87,7 @@ fn rollout_batch(scenario: &Scenario, learner: &Learner, rng: &mut Rng) -> Batch
     let mut batch = Batch::default();
     let shaper = Shaper::FairGne {
         lambda: 5.0,
-        tau: 0.85,
+        cost: fairgne_core::constraint::Cost::stepwise(0.85),
     };
     assemble(
         &learner.layout.agent.dims,

@@ -60,6 +60,10 @@ struct PpoHeader {
     adam_critic_step: u64,
     reward_stats: RunningStats,
     pending: usize,
+    /// The cost critic's Adam step (`constraint_shaping = "advantage"`); its parameters,
+    /// target and Adam m, v follow the value critic's arrays.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    cost_adam_step: Option<u64>,
 }
 
 fn fnv1a(bytes: &[u8]) -> u64 {
@@ -97,6 +101,7 @@ pub fn encode(t: &Trainer) -> Vec<u8> {
                 adam_critic_step: learner.adam_critic.step,
                 reward_stats: learner.reward_stats.clone(),
                 pending: pending.len(),
+                cost_adam_step: learner.cost.as_ref().map(|c| c.adam.step),
             }),
         ),
     };
@@ -143,6 +148,11 @@ pub fn encode(t: &Trainer) -> Vec<u8> {
                 &l.adam_critic.v,
             ] {
                 put_f32s(&mut out, xs);
+            }
+            if let Some(c) = &l.cost {
+                for xs in [&c.params, &c.target, &c.adam.m, &c.adam.v] {
+                    put_f32s(&mut out, xs);
+                }
             }
             for ep in pending {
                 put_episode(&mut out, ep, true);
@@ -355,6 +365,18 @@ fn read_ppo(
     l.adam_critic.step = ph.adam_critic_step;
     l.updates = header.updates;
     l.reward_stats = ph.reward_stats.clone();
+    match (&mut l.cost, ph.cost_adam_step) {
+        (Some(cc), Some(step)) => {
+            cc.params = r.f32s(c)?;
+            cc.target = r.f32s(c)?;
+            cc.adam.m = r.f32s(c)?;
+            cc.adam.v = r.f32s(c)?;
+            cc.adam.step = step;
+        }
+        (None, None) => {}
+        (Some(_), None) => return Err(bad("the config has a cost critic, the checkpoint none")),
+        (None, Some(_)) => return Err(bad("the checkpoint has a cost critic, the config none")),
+    }
     let pending = (0..ph.pending)
         .map(|_| read_episode(r, cfg, true))
         .collect::<Result<Vec<_>, _>>()?;

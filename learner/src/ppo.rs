@@ -565,6 +565,22 @@ pub fn advantages<T: Real>(ws: &mut PpoWorkspace<T>) {
         .extend((0..trows).map(|r| ws.tmask[r] * (ws.returns[r] - ws.online.v[r])));
 }
 
+/// The Lagrangian advantage of `ppo.constraint_shaping = "advantage"`:
+/// `A ← (A_r − λ·A_c)/(1 + λ)` row by row, `A_c` from a cost critic's workspace prepared on
+/// the same batch (OmniSafe PPOLag's `(adv_r − λ·adv_c)/(1 + λ)`: the 1/(1 + λ) keeps the
+/// step size from growing with λ).
+pub fn lagrangian_advantages<T: Real>(
+    ws: &mut PpoWorkspace<T>,
+    cost: &PpoWorkspace<T>,
+    lambda: f64,
+) {
+    assert_eq!(ws.adv.len(), cost.adv.len(), "ppo: cost advantages");
+    let scale = 1.0 / (1.0 + lambda);
+    for (a, &c) in ws.adv.iter_mut().zip(&cost.adv) {
+        *a = T::from_f64((a.to_f64() - lambda * c.to_f64()) * scale);
+    }
+}
+
 /// `H = −Σ p ln(p + 1e-10)` (EPyMARL's entropy term).
 pub fn entropy(p: &[f64]) -> f64 {
     -p.iter().map(|&q| q * (q + LOG_EPS).ln()).sum::<f64>()

@@ -12,10 +12,10 @@ use serde::{Deserialize, Serialize};
 use crate::adam::{Adam, clip_grad_norm};
 use crate::ppo::{
     CriticKind, CriticLayout, PolicyStats, PpoLayout, PpoLossConfig, PpoWorkspace, advantages,
-    compute_returns, critic_loss_and_grad, policy_loss_and_grad, prepare,
+    compute_returns, critic_loss_and_grad, lagrangian_advantages, policy_loss_and_grad, prepare,
 };
 use crate::qmix::Batch;
-use fairgne_config::{AlgorithmKind, PpoConfig};
+use fairgne_config::{AlgorithmKind, ConstraintShaping, PpoConfig};
 
 /// EPyMARL's `RunningMeanStd` (`standarize_stream.py`): parallel-moments update, initial
 /// mean 0, variance 1, count 1e-4.
@@ -62,6 +62,30 @@ pub struct PpoStats {
     /// Gradient norms before clipping.
     pub policy_grad_norm: f64,
     pub critic_grad_norm: f64,
+    /// The cost critic's loss (`constraint_shaping = "advantage"` only).
+    pub cost_critic_loss: Option<f64>,
+}
+
+/// The cost critic of `ppo.constraint_shaping = "advantage"`: the value critic's shape and
+/// targets, learning the constraint's cost c_t instead of the reward, with its own target
+/// copy, Adam and workspace.
+#[derive(Debug, Clone)]
+pub struct CostCritic {
+    pub params: Vec<f32>,
+    pub target: Vec<f32>,
+    pub adam: Adam,
+    grad: Vec<f32>,
+    ws: PpoWorkspace<f32>,
+    /// The batch with the costs in place of the rewards.
+    batch: Batch<f32>,
+}
+
+/// The cost of one update's episodes: c_t per (step, episode) in the batch's padded
+/// `t·B + b` layout (0 on padding), and λ.
+#[derive(Debug, Clone, Copy)]
+pub struct CostBatch<'a> {
+    pub costs: &'a [f32],
+    pub lambda: f64,
 }
 
 #[derive(Debug, Clone)]
@@ -75,6 +99,8 @@ pub struct PpoLearner {
     pub reward_stats: RunningStats,
     /// Updates done so far.
     pub updates: u64,
+    /// `constraint_shaping = "advantage"` only.
+    pub cost: Option<CostCritic>,
     cfg: PpoConfig,
     grad_policy: Vec<f32>,
     grad_critic: Vec<f32>,
@@ -121,6 +147,18 @@ impl PpoLearner {
         fairgne_core::qnet::init_uniform(&layout.agent.tensors(), &mut policy, init_rng);
         let critic: Vec<f32> = layout.critic.init(init_rng);
         let adam = |len| Adam::new(len, p.lr, p.adam_beta1, p.adam_beta2, p.adam_eps);
+        // Drawn after the others, so the policy and value critic are those of the other modes.
+        let cost = (p.constraint_shaping == ConstraintShaping::Advantage).then(|| {
+            let params: Vec<f32> = layout.critic.init(init_rng);
+            CostCritic {
+                adam: adam(params.len()),
+                grad: vec![0.0; params.len()],
+                target: params.clone(),
+                params,
+                ws: PpoWorkspace::default(),
+                batch: Batch::default(),
+            }
+        });
         Self {
             adam_policy: adam(policy.len()),
             adam_critic: adam(critic.len()),
@@ -132,6 +170,7 @@ impl PpoLearner {
             critic,
             reward_stats: RunningStats::default(),
             updates: 0,
+            cost,
             cfg: p.clone(),
             ws: PpoWorkspace::default(),
         }
@@ -168,53 +207,123 @@ impl PpoLearner {
 
     /// One update on a batch of whole episodes (rewards shaped, not yet standardised) and
     /// the behaviour policy's log-probabilities of the actions taken (padded layout
-    /// `(t·B + b)·n + a`).
-    pub fn update(&mut self, batch: &mut Batch<f32>, behaviour_logp: &[f32]) -> PpoStats {
-        self.standardise(batch);
+    /// `(t·B + b)·n + a`). With a cost critic, `cost` gives the episodes' costs and λ: the
+    /// cost critic steps beside the value critic and the policy on the Lagrangian advantage.
+    pub fn update(
+        &mut self,
+        batch: &mut Batch<f32>,
+        behaviour_logp: &[f32],
+        cost: Option<CostBatch<'_>>,
+    ) -> PpoStats {
+        assert_eq!(
+            cost.is_some(),
+            self.cost.is_some(),
+            "ppo: costs go with a cost critic"
+        );
+        let lambda = cost.map_or(0.0, |c| c.lambda);
         let cfg = self.loss_config();
+        if let (Some(cc), Some(c)) = (&mut self.cost, cost) {
+            cc.prepare(&self.layout, batch, c.costs, behaviour_logp, &cfg);
+        }
+        self.standardise(batch);
         prepare(&self.layout, batch, behaviour_logp, &mut self.ws);
         compute_returns(&self.layout, &self.critic_target, &cfg, &mut self.ws);
         let mut stats = PpoStats::default();
         for _ in 0..self.cfg.epochs {
-            stats.critic_loss += critic_loss_and_grad(
-                &self.layout,
-                &self.critic,
-                &mut self.ws,
-                Some(&mut self.grad_critic),
-            );
-            advantages(&mut self.ws);
-            stats.critic_grad_norm +=
-                clip_grad_norm(&mut self.grad_critic, self.cfg.grad_norm_clip);
-            self.adam_critic.step(&mut self.critic, &self.grad_critic);
-            let ps = policy_loss_and_grad(
-                &self.layout,
-                &self.policy,
-                &cfg,
-                &mut self.ws,
-                Some(&mut self.grad_policy),
-            );
-            stats.policy_grad_norm +=
-                clip_grad_norm(&mut self.grad_policy, self.cfg.grad_norm_clip);
-            self.adam_policy.step(&mut self.policy, &self.grad_policy);
-            stats.policy.loss += ps.loss;
-            stats.policy.entropy += ps.entropy;
-            stats.policy.clip_fraction += ps.clip_fraction;
-            stats.policy.approx_kl += ps.approx_kl;
-            stats.policy.entries = ps.entries;
+            self.epoch(&cfg, lambda, &mut stats);
         }
         let tau = self.cfg.target_tau as f32;
-        for (t, &c) in self.critic_target.iter_mut().zip(&self.critic) {
-            *t = (1.0 - tau) * *t + tau * c;
+        soft_update(&mut self.critic_target, &self.critic, tau);
+        if let Some(cc) = &mut self.cost {
+            soft_update(&mut cc.target, &cc.params, tau);
         }
         self.updates += 1;
-        let e = self.cfg.epochs.max(1) as f64;
-        stats.critic_loss /= e;
-        stats.critic_grad_norm /= e;
-        stats.policy_grad_norm /= e;
-        stats.policy.loss /= e;
-        stats.policy.entropy /= e;
-        stats.policy.clip_fraction /= e;
-        stats.policy.approx_kl /= e;
+        stats.mean_over(self.cfg.epochs.max(1) as f64);
         stats
+    }
+
+    /// One epoch: the critics' steps (the advantages from each critic as it was before its
+    /// step), then the policy's.
+    fn epoch(&mut self, cfg: &PpoLossConfig, lambda: f64, stats: &mut PpoStats) {
+        let clip = self.cfg.grad_norm_clip;
+        stats.critic_loss += critic_loss_and_grad(
+            &self.layout,
+            &self.critic,
+            &mut self.ws,
+            Some(&mut self.grad_critic),
+        );
+        advantages(&mut self.ws);
+        stats.critic_grad_norm += clip_grad_norm(&mut self.grad_critic, clip);
+        self.adam_critic.step(&mut self.critic, &self.grad_critic);
+        if let Some(cc) = &mut self.cost {
+            let loss = cc.step(&self.layout, clip);
+            *stats.cost_critic_loss.get_or_insert(0.0) += loss;
+            lagrangian_advantages(&mut self.ws, &cc.ws, lambda);
+        }
+        let ps = policy_loss_and_grad(
+            &self.layout,
+            &self.policy,
+            cfg,
+            &mut self.ws,
+            Some(&mut self.grad_policy),
+        );
+        stats.policy_grad_norm += clip_grad_norm(&mut self.grad_policy, clip);
+        self.adam_policy.step(&mut self.policy, &self.grad_policy);
+        stats.policy.loss += ps.loss;
+        stats.policy.entropy += ps.entropy;
+        stats.policy.clip_fraction += ps.clip_fraction;
+        stats.policy.approx_kl += ps.approx_kl;
+        stats.policy.entries = ps.entries;
+    }
+}
+
+impl CostCritic {
+    /// Packs the batch with the costs as its rewards (never standardised) and computes the
+    /// cost critic's n-step targets from its target copy.
+    fn prepare(
+        &mut self,
+        layout: &PpoLayout,
+        batch: &Batch<f32>,
+        costs: &[f32],
+        behaviour_logp: &[f32],
+        cfg: &PpoLossConfig,
+    ) {
+        assert_eq!(costs.len(), batch.rewards.len(), "ppo: one cost per reward");
+        self.batch.clone_from(batch);
+        self.batch.rewards.copy_from_slice(costs);
+        prepare(layout, &self.batch, behaviour_logp, &mut self.ws);
+        compute_returns(layout, &self.target, cfg, &mut self.ws);
+    }
+
+    /// One cost-critic step; leaves its advantages A_c (before the step) in its workspace.
+    fn step(&mut self, layout: &PpoLayout, clip: f64) -> f64 {
+        let loss = critic_loss_and_grad(layout, &self.params, &mut self.ws, Some(&mut self.grad));
+        advantages(&mut self.ws);
+        clip_grad_norm(&mut self.grad, clip);
+        self.adam.step(&mut self.params, &self.grad);
+        loss
+    }
+}
+
+/// `V̄ ← (1 − τ)V̄ + τV`.
+fn soft_update(target: &mut [f32], online: &[f32], tau: f32) {
+    for (t, &c) in target.iter_mut().zip(online) {
+        *t = (1.0 - tau) * *t + tau * c;
+    }
+}
+
+impl PpoStats {
+    /// Sums over epochs → means.
+    fn mean_over(&mut self, e: f64) {
+        self.critic_loss /= e;
+        self.critic_grad_norm /= e;
+        self.policy_grad_norm /= e;
+        self.policy.loss /= e;
+        self.policy.entropy /= e;
+        self.policy.clip_fraction /= e;
+        self.policy.approx_kl /= e;
+        if let Some(c) = &mut self.cost_critic_loss {
+            *c /= e;
+        }
     }
 }

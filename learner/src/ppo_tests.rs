@@ -6,7 +6,7 @@ use fairgne_core::rng::Rng;
 
 use crate::ppo::{
     CriticKind, CriticLayout, PpoLayout, PpoLossConfig, PpoWorkspace, advantages, compute_returns,
-    critic_loss_and_grad, entropy, policy_loss_and_grad, prepare,
+    critic_loss_and_grad, entropy, lagrangian_advantages, policy_loss_and_grad, prepare,
 };
 use crate::qmix::Batch;
 use crate::qmix_tests::{batch_f32, random_batch_for, to32};
@@ -75,6 +75,8 @@ fn critic_input(l: &PpoLayout, batch: &Batch<f64>, t: usize, e: usize, a: usize)
 /// advantages from the `critic` passed in.
 struct Naive {
     returns: Vec<f64>,
+    /// A = G − V per padded row `(t·B + e)·n + a` (0 without a transition).
+    adv: Vec<f64>,
     critic_loss: f64,
     policy_loss: f64,
 }
@@ -89,9 +91,9 @@ fn naive(
     c: &PpoLossConfig,
 ) -> Naive {
     let (b, tt) = (batch.episodes, batch.steps);
-    let logits = agent_q(&l.agent, policy, batch);
     let mut returns = vec![0.0; tt * b * N];
-    let (mut closs, mut ploss, mut count) = (0.0, 0.0, 0.0);
+    let mut advs = vec![0.0; tt * b * N];
+    let (mut closs, mut count) = (0.0, 0.0);
     for e in 0..b {
         let len = (0..tt).filter(|&t| batch.mask[t * b + e] != 0.0).count();
         let terminal = len > 0 && batch.terminated[(len - 1) * b + e] != 0.0;
@@ -113,23 +115,48 @@ fn naive(
                 returns[row] = g;
                 let v = critic_value(&l.critic, critic, &critic_input(l, batch, t, e, a));
                 closs += (v - g) * (v - g);
-                let adv = g - v;
+                advs[row] = g - v;
+                count += 1.0;
+            }
+        }
+    }
+    Naive {
+        policy_loss: naive_policy(l, policy, batch, old_logp, &advs, c),
+        returns,
+        adv: advs,
+        critic_loss: closs / count,
+    }
+}
+
+/// The PPO policy loss in plain loops with the advantages `adv` (padded rows).
+fn naive_policy(
+    l: &PpoLayout,
+    policy: &[f64],
+    batch: &Batch<f64>,
+    old_logp: &[f64],
+    adv: &[f64],
+    c: &PpoLossConfig,
+) -> f64 {
+    let (b, tt) = (batch.episodes, batch.steps);
+    let logits = agent_q(&l.agent, policy, batch);
+    let (mut ploss, mut count) = (0.0, 0.0);
+    for t in 0..tt {
+        for e in (0..b).filter(|&e| batch.mask[t * b + e] != 0.0) {
+            for a in 0..N {
+                let row = (t * b + e) * N + a;
                 let avail = &batch.avail[row * A..(row + 1) * A];
                 let mut p = [0.0; A];
                 masked_softmax(&logits[t][e][a], avail, &mut p);
                 let u = batch.actions[row] as usize;
                 let ratio = ((p[u] + LOG_EPS).ln() - old_logp[row]).exp();
+                let adv = adv[row];
                 let surr = (ratio * adv).min(ratio.clamp(1.0 - c.eps_clip, 1.0 + c.eps_clip) * adv);
                 ploss -= surr + c.entropy_coef * entropy(&p);
                 count += 1.0;
             }
         }
     }
-    Naive {
-        returns,
-        critic_loss: closs / count,
-        policy_loss: ploss / count,
-    }
+    ploss / count
 }
 
 /// Behaviour log-probabilities near the policy's own (ratios ≈ 0.6–1.6, some clipped).
@@ -309,4 +336,87 @@ fn entropy_and_clipping_on_hand_made_inputs() {
     // A deterministic policy has (almost) no entropy.
     masked_softmax(&[0.0f64, 1.0], &[false, true], &mut p[..2]);
     assert!(entropy(&p[..2]).abs() < 1e-9);
+}
+
+/// `ppo.constraint_shaping = "advantage"`: a cost critic (the value critic's code on the
+/// costs instead of the rewards) and the policy on `(A_r − λ·A_c)/(1 + λ)`. Its targets and
+/// loss against the plain loops, the Lagrangian policy loss against the plain loops on the
+/// combined advantages, and both gradients against central finite differences.
+#[test]
+fn cost_critic_and_lagrangian_advantage_agree_with_plain_loops_and_finite_differences() {
+    let lambda = 1.7;
+    let mut rng = Rng::seed_from_u64(21);
+    for kind in [CriticKind::Central, CriticKind::Local] {
+        let l = layout(kind);
+        let (mut policy, critic, target) = init(&l, &mut rng);
+        let (mut cost_critic, cost_target) = (l.critic.init(&mut rng), l.critic.init(&mut rng));
+        let batch = batch(&l, &mut rng);
+        let mut cost_batch = batch.clone();
+        for (c, &m) in cost_batch.rewards.iter_mut().zip(&batch.mask) {
+            *c = m * (rng.next_f64() - 0.3);
+        }
+        let old = behaviour(&l, &policy, &batch, &mut rng);
+        let want_r = naive(&l, &policy, &critic, &target, &batch, &old, &cfg());
+        let want_c = naive(
+            &l,
+            &policy,
+            &cost_critic,
+            &cost_target,
+            &cost_batch,
+            &old,
+            &cfg(),
+        );
+        let (mut ws, mut cws) = (PpoWorkspace::default(), PpoWorkspace::default());
+        prepare(&l, &batch, &old, &mut ws);
+        compute_returns(&l, &target, &cfg(), &mut ws);
+        prepare(&l, &cost_batch, &old, &mut cws);
+        compute_returns(&l, &cost_target, &cfg(), &mut cws);
+        critic_loss_and_grad(&l, &critic, &mut ws, None);
+        advantages(&mut ws);
+        let mut gc = vec![0.0; cost_critic.len()];
+        let closs = critic_loss_and_grad(&l, &cost_critic, &mut cws, Some(&mut gc));
+        advantages(&mut cws);
+        assert!(
+            (closs - want_c.critic_loss).abs() < 1e-12,
+            "{closs} vs {}",
+            want_c.critic_loss
+        );
+        lagrangian_advantages(&mut ws, &cws, lambda);
+        let mut gp = vec![0.0; policy.len()];
+        let ps = policy_loss_and_grad(&l, &policy, &cfg(), &mut ws, Some(&mut gp));
+        let adv: Vec<f64> = want_r
+            .adv
+            .iter()
+            .zip(&want_c.adv)
+            .map(|(r, c)| (r - lambda * c) / (1.0 + lambda))
+            .collect();
+        let want_p = naive_policy(&l, &policy, &batch, &old, &adv, &cfg());
+        assert!(
+            (ps.loss - want_p).abs() < 1e-12,
+            "{kind:?}: {} vs {want_p}",
+            ps.loss
+        );
+        // λ = 0 is the plain advantage.
+        assert!(
+            (want_p - want_r.policy_loss).abs() > 1e-6,
+            "the cost moves the loss"
+        );
+        let mut ws2 = ws.clone();
+        let worst = fd_check(&mut policy, &gp, |p| {
+            policy_loss_and_grad(&l, p, &cfg(), &mut ws2, None).loss
+        });
+        assert!(
+            worst < 1e-5,
+            "{kind:?} Lagrangian policy: worst relative error {worst}"
+        );
+        let mut cws2 = cws.clone();
+        let worst = fd_check(&mut cost_critic, &gc, |p| {
+            critic_loss_and_grad(&l, p, &mut cws2, None)
+        });
+        assert!(
+            worst < 1e-5,
+            "{kind:?} cost critic: worst relative error {worst}"
+        );
+        assert!(gc.iter().any(|&g| g != 0.0));
+    }
 }

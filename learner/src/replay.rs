@@ -7,6 +7,7 @@
 //! F(w_t), G(w_t) and active_t = Σw_t > 0, so the learner shapes with the
 //! newest λ whenever it samples.
 
+use fairgne_core::constraint::Cost;
 use fairgne_core::qnet::{AgentDims, write_input};
 use fairgne_core::rng::Rng;
 use fairgne_hospital::{Hospital, HospitalError, N_ACTIONS, N_AGENTS, Scenario, StepOutcome};
@@ -125,26 +126,41 @@ pub enum Shaper {
     Gini {
         lambda: f64,
     },
-    /// r − λ·(τ − F(w_t))·active_t
+    /// r − λ·c_t, c_t the constraint's cost of the round (`constraint::Cost::step`; the
+    /// paper's: (τ − F(w_t))·active_t)
     FairGne {
         lambda: f64,
-        tau: f64,
+        cost: Cost,
     },
-    /// r − λ·max(0, τ − F(w_t))·active_t (diagnostic)
+    /// r − λ·max(0, c_t) (diagnostic: only the violation is charged)
     FairGnePenalty {
         lambda: f64,
-        tau: f64,
+        cost: Cost,
     },
 }
 
 impl Shaper {
-    pub fn shape(&self, r: f64, jfi: f64, gini: f64, active: bool) -> f64 {
+    /// The shaped reward of one round (`last`: the episode's last transition, where a
+    /// terminal cost is charged).
+    pub fn shape(&self, r: f64, jfi: f64, gini: f64, active: bool, last: bool) -> f64 {
         let act = if active { 1.0 } else { 0.0 };
         match *self {
             Shaper::None => r,
             Shaper::Gini { lambda } => r - lambda * gini * act,
-            Shaper::FairGne { lambda, tau } => r - lambda * (tau - jfi) * act,
-            Shaper::FairGnePenalty { lambda, tau } => r - lambda * (tau - jfi).max(0.0) * act,
+            Shaper::FairGne { lambda, cost } => r - lambda * cost.step(jfi, active, last),
+            Shaper::FairGnePenalty { lambda, cost } => {
+                r - lambda * cost.step(jfi, active, last).max(0.0)
+            }
+        }
+    }
+
+    /// The constraint's cost of a round with λ = 1 (what a cost critic learns), 0 for
+    /// shapings without a dual.
+    pub fn cost(&self, jfi: f64, active: bool, last: bool) -> f64 {
+        match *self {
+            Shaper::FairGne { cost, .. } => cost.step(jfi, active, last),
+            Shaper::FairGnePenalty { cost, .. } => cost.step(jfi, active, last).max(0.0),
+            Shaper::None | Shaper::Gini { .. } => 0.0,
         }
     }
 }
@@ -164,11 +180,26 @@ pub fn charge_episodic(episodes: &[&Episode], shaper: Shaper, gamma: f64, out: &
         let mut charge = 0.0;
         for t in 0..ep.len {
             let r = ep.reward[t];
-            charge += disc * (r - shaper.shape(r, ep.jfi[t], ep.gini[t], ep.active[t]));
+            let shaped = shaper.shape(r, ep.jfi[t], ep.gini[t], ep.active[t], t == last);
+            charge += disc * (r - shaped);
             disc *= gamma;
         }
         let m = last * b + e;
         out.rewards[m] = (out.rewards[m] as f64 - charge) as f32;
+    }
+}
+
+/// The constraint's cost c_t of every transition (λ = 1, `Shaper::cost`) in a batch's padded
+/// layout `t·B + b` (0 on padding): what a cost critic learns.
+pub fn costs(episodes: &[&Episode], shaper: Shaper, out: &mut Vec<f32>) {
+    let b = episodes.len();
+    let tt = episodes.iter().map(|e| e.len).max().unwrap_or(0);
+    out.clear();
+    out.resize(tt * b, 0.0);
+    for (e, ep) in episodes.iter().enumerate() {
+        for t in 0..ep.len {
+            out[t * b + e] = shaper.cost(ep.jfi[t], ep.active[t], t + 1 == ep.len) as f32;
+        }
     }
 }
 
@@ -316,9 +347,9 @@ pub fn assemble(
                 for a in 0..n {
                     out.actions[row0 + a] = ep.actions[t * n + a] as u32;
                 }
-                out.rewards[m] =
-                    shaper.shape(ep.reward[t], ep.jfi[t], ep.gini[t], ep.active[t]) as f32;
                 let last = t + 1 == ep.len;
+                out.rewards[m] =
+                    shaper.shape(ep.reward[t], ep.jfi[t], ep.gini[t], ep.active[t], last) as f32;
                 out.terminated[m] = if last && (ep.terminated || truncation_as_terminal) {
                     1.0
                 } else {
@@ -406,7 +437,7 @@ mod tests {
         let mut b = Batch::default();
         let shaper = Shaper::FairGne {
             lambda: 2.0,
-            tau: 0.85,
+            cost: Cost::stepwise(0.85),
         };
         assemble(&dims, 6, &[&long, &short], shaper, false, &mut b);
         assert_eq!((b.episodes, b.steps), (2, 3));
@@ -435,23 +466,91 @@ mod tests {
         assert!(pad_avail[0] && pad_avail[1..].iter().all(|&x| !x));
         let pen = Shaper::FairGnePenalty {
             lambda: 2.0,
-            tau: 0.85,
+            cost: Cost::stepwise(0.85),
         };
-        assert!((pen.shape(1.0, 0.5, 0.0, true) - 0.3).abs() < 1e-12);
-        assert_eq!(pen.shape(1.0, 0.95, 0.0, true), 1.0, "no bonus above tau");
+        assert!((pen.shape(1.0, 0.5, 0.0, true, false) - 0.3).abs() < 1e-12);
+        assert_eq!(
+            pen.shape(1.0, 0.95, 0.0, true, false),
+            1.0,
+            "no bonus above tau"
+        );
         assert!(
             (Shaper::FairGne {
                 lambda: 2.0,
-                tau: 0.85
+                cost: Cost::stepwise(0.85),
             }
-            .shape(1.0, 0.95, 0.0, true)
+            .shape(1.0, 0.95, 0.0, true, false)
                 - 1.2)
                 .abs()
                 < 1e-12
         );
         let gini = Shaper::Gini { lambda: 10.0 };
-        assert!((gini.shape(1.0, 0.5, 0.25, true) + 1.5).abs() < 1e-12);
-        assert_eq!(gini.shape(1.0, 0.5, 0.25, false), 1.0);
+        assert!((gini.shape(1.0, 0.5, 0.25, true, false) + 1.5).abs() < 1e-12);
+        assert_eq!(gini.shape(1.0, 0.5, 0.25, false, false), 1.0);
+    }
+
+    /// The terminal costs and the idle rule by hand, through batch assembly: λ = 2, τ = 0.8,
+    /// episodes of 3 rounds (F = 0.5, active from round 1 on) and of 2 idle rounds.
+    #[test]
+    fn terminal_costs_and_idle_rounds_are_charged_as_configured() {
+        use fairgne_core::constraint::{CostKind, IdleRule};
+        let dims = AgentDims {
+            obs_dim: 2,
+            n_agents: N_AGENTS,
+            n_actions: N_ACTIONS,
+            hidden: 4,
+            last_action: false,
+        };
+        let worked = tiny_episode(3, 0.5);
+        let mut idle = tiny_episode(2, 0.25);
+        idle.active = vec![false; 2];
+        idle.jfi = vec![1.0; 2];
+        let eps = [&worked, &idle];
+        let shaped = |kind, idle_rule| {
+            let cost = Cost {
+                kind,
+                idle: idle_rule,
+                tau: 0.8,
+                delta: 0.1,
+            };
+            let mut b = Batch::default();
+            let shaper = Shaper::FairGne { lambda: 2.0, cost };
+            assemble(&dims, 6, &eps, shaper, true, &mut b);
+            let mut c = Vec::new();
+            costs(&eps, shaper, &mut c);
+            // Time-major t·B + e; episode 1 ends at t = 1, t = 2 is its padding.
+            (b.rewards.iter().map(|&r| r as f64).collect::<Vec<_>>(), c)
+        };
+        let close = |got: &[f64], want: [f64; 6]| {
+            for (g, w) in got.iter().zip(want) {
+                assert!((g - w).abs() < 1e-6, "{got:?} vs {want:?}");
+            }
+        };
+        // Terminal, idle free: τ − F at each last transition only; the idle end has F = 1.
+        let (r, c) = shaped(CostKind::Terminal, IdleRule::Free);
+        close(
+            &r,
+            [1.0, 1.0, 1.0, 1.0 - 2.0 * (0.8 - 1.0), 1.0 - 2.0 * 0.3, 0.0],
+        );
+        assert_eq!(c.len(), 6);
+        close(
+            &c.iter().map(|&x| x as f64).collect::<Vec<_>>(),
+            [0.0, 0.0, 0.0, -0.2, 0.3, 0.0],
+        );
+        // Terminal, idle violation: the idle end is charged τ − 0.
+        let (r, _) = shaped(CostKind::Terminal, IdleRule::Violation);
+        close(&r, [1.0, 1.0, 1.0, 1.0 - 1.6, 0.4, 0.0]);
+        // Chance δ = 0.1: 1[F < τ] − δ, and F(0) = 1 ≥ τ unless idle counts.
+        let (r, _) = shaped(CostKind::Chance, IdleRule::Free);
+        close(&r, [1.0, 1.0, 1.0, 1.0 + 0.2, 1.0 - 1.8, 0.0]);
+        let (r, _) = shaped(CostKind::Chance, IdleRule::Violation);
+        close(&r, [1.0, 1.0, 1.0, 1.0 - 1.8, 1.0 - 1.8, 0.0]);
+        // Stepwise with idle violation: every idle round costs λτ.
+        let (r, _) = shaped(CostKind::Stepwise, IdleRule::Violation);
+        close(&r, [1.0 - 1.6, 1.0 - 1.6, 0.4, 1.0 - 1.6, 0.4, 0.0]);
+        // The paper's: idle rounds free.
+        let (r, _) = shaped(CostKind::Stepwise, IdleRule::Free);
+        close(&r, [1.0, 1.0, 0.4, 1.0, 0.4, 0.0]);
     }
 
     /// Episodic shaping by hand: episode of 3 rounds, F = 0.5, active from round 1 on
@@ -473,7 +572,7 @@ mod tests {
         let raw = batch.rewards.clone();
         let shaper = Shaper::FairGne {
             lambda: 2.0,
-            tau: 0.8,
+            cost: Cost::stepwise(0.8),
         };
         charge_episodic(&eps, shaper, 0.5, &mut batch);
         // Batch is time-major (t·B + e): episode 0 ends at t = 2, episode 1 at t = 1.

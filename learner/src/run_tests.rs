@@ -390,3 +390,47 @@ fn a_ppo_checkpoint_between_updates_resumes_the_same_run() {
     let e = decode(&bytes, other).unwrap_err();
     assert!(e.to_string().contains("the config differs"), "{e}");
 }
+
+/// `constraint_shaping = "advantage"` with the chance cost: the cost critic trains (its loss
+/// is in the metrics), the run is reproducible, it differs from λ in the reward, and a
+/// checkpoint between updates carries the cost critic and resumes the same run.
+#[test]
+fn a_ppo_cost_critic_trains_and_resumes_from_its_checkpoint() {
+    use fairgne_core::constraint::{CostKind, IdleRule};
+    let mut cfg = tiny_ppo(AlgorithmKind::Ippo, 1600);
+    cfg.ppo.batch_size = 7;
+    cfg.dual.cost = CostKind::Chance;
+    cfg.dual.idle = IdleRule::Violation;
+    let mut reward = cfg.clone();
+    cfg.ppo.constraint_shaping = ConstraintShaping::Advantage;
+    let mut t = Trainer::new(cfg.clone()).unwrap();
+    for _ in 0..3 {
+        t.next_eval();
+    }
+    let bytes = encode(&t);
+    let mut r = decode(&bytes, t.cfg.clone()).unwrap();
+    let (Backbone::Ppo { learner: rl, .. }, Backbone::Ppo { learner: tl, .. }) =
+        (&r.backbone, &t.backbone)
+    else {
+        panic!("PPO backbones")
+    };
+    let (rc, tc) = (rl.cost.as_ref().unwrap(), tl.cost.as_ref().unwrap());
+    assert_eq!(
+        (&rc.params, &rc.target, &rc.adam),
+        (&tc.params, &tc.target, &tc.adam)
+    );
+    assert_ne!(tc.params, tl.critic, "the cost critic is its own network");
+    let rest = run_all(&mut t);
+    assert_eq!(run_all(&mut r), rest);
+    let full = run_all(&mut Trainer::new(cfg.clone()).unwrap());
+    assert_eq!(full.last(), rest.last(), "reproducible");
+    let ppo = full.last().unwrap().ppo.unwrap();
+    assert!(ppo.cost_critic_loss > 0.0, "{ppo:?}");
+    // λ·c in the reward instead: another run, and no cost critic in its checkpoint.
+    reward.ppo.constraint_shaping = ConstraintShaping::Stepwise;
+    let other = run_all(&mut Trainer::new(reward.clone()).unwrap());
+    assert_ne!(other.last(), full.last());
+    assert_eq!(other.last().unwrap().ppo.unwrap().cost_critic_loss, 0.0);
+    let e = decode(&bytes, reward).unwrap_err();
+    assert!(e.to_string().contains("the config differs"), "{e}");
+}

@@ -148,6 +148,8 @@ fn apply_lambda(t: &mut Trainer, v: LambdaView) {
         integral: v.lambda.min(t.cfg.dual.lambda_max),
         ema_error: None,
         updates: v.updates,
+        // The warm-up is counted by the coordinator too; the learner only shapes.
+        warmup_seen: cur.warmup_seen,
     };
     match DualController::from_state(t.cfg.dual.clone(), state) {
         Ok(d) => t.dual = d,

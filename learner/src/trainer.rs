@@ -17,10 +17,11 @@ use fairgne_hospital::{Hospital, N_ACTIONS, N_AGENTS};
 use serde::{Deserialize, Serialize};
 
 use crate::learner::Learner;
-use crate::ppo_learner::PpoLearner;
+use crate::ppo_learner::{CostBatch, PpoLearner};
 use crate::qmix::Batch;
 use crate::replay::{
     Episode, EpisodeRecorder, ReplayBuffer, Shaper, assemble, behaviour_logp, charge_episodic,
+    costs,
 };
 use fairgne_config::{AlgorithmKind, ConstraintShaping, EvalPolicy, Shaping, TrainConfig};
 
@@ -171,6 +172,13 @@ pub struct PpoMetrics {
     pub clip_fraction: f64,
     /// Mean log π_b − log π over the epochs (≈ KL(π_b ‖ π)).
     pub approx_kl: f64,
+    /// The cost critic's loss (`ppo.constraint_shaping = "advantage"`; absent otherwise).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub cost_critic_loss: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 /// One line of `metrics.jsonl`.
@@ -188,7 +196,9 @@ pub struct EvalMetrics {
     pub lambda_now: f64,
     pub lambda_version: u64,
     pub tau: f64,
-    /// Share of evaluation episodes with F(w_T) ≥ τ.
+    /// Share of evaluation episodes with F(w_T) ≥ τ, F(0) = 1 included: the field as the
+    /// committed runs wrote it, kept so they reproduce bit for bit. `fairgne report`
+    /// recomputes it from `eval` with an idle end as a violation (`constraint::meets`).
     pub constraint_sat: f64,
     /// Share of evaluation episodes with λ·|τ − F(w_T)| ≤ run.kkt_epsilon.
     pub kkt_sat: f64,
@@ -312,8 +322,9 @@ pub struct Trainer {
     eval_env: Hospital,
     actor: Actor,
     batch: Batch<f32>,
-    /// The PPO batch's behaviour log-probabilities.
+    /// The PPO batch's behaviour log-probabilities, and its costs (cost critic only).
     logp: Vec<f32>,
+    costs: Vec<f32>,
     window: Window,
     clock: std::time::Instant,
     /// Wall time of earlier sessions of this run (resumed runs).
@@ -366,6 +377,7 @@ impl Trainer {
             actor: Actor::default(),
             batch: Batch::default(),
             logp: Vec::new(),
+            costs: Vec::new(),
             clock: std::time::Instant::now(),
             wall_offset: 0.0,
             dual_updates: Vec::new(),
@@ -442,11 +454,11 @@ impl Trainer {
             Shaping::Gini { lambda } => Shaper::Gini { lambda },
             Shaping::FairGne => Shaper::FairGne {
                 lambda: self.dual.lambda(),
-                tau: self.dual.tau(),
+                cost: self.dual.config().cost_at(self.dual.tau()),
             },
             Shaping::FairGnePenalty => Shaper::FairGnePenalty {
                 lambda: self.dual.lambda(),
-                tau: self.dual.tau(),
+                cost: self.dual.config().cost_at(self.dual.tau()),
             },
         }
     }
@@ -575,6 +587,7 @@ impl Trainer {
     /// episode's discounted Σγ^t λ·c_t once, at its last transition.
     fn ppo_store_and_update(&mut self, ep: Episode) -> bool {
         let shaper = self.shaper();
+        let lambda = self.lambda();
         let dual_gamma = self.dual.config().gamma;
         let p = &self.cfg.ppo;
         let Backbone::Ppo { learner, pending } = &mut self.backbone else {
@@ -587,7 +600,7 @@ impl Trainer {
         let eps: Vec<&Episode> = pending.iter().collect();
         let step_shaper = match p.constraint_shaping {
             ConstraintShaping::Stepwise => shaper,
-            ConstraintShaping::Episodic => Shaper::None,
+            ConstraintShaping::Episodic | ConstraintShaping::Advantage => Shaper::None,
         };
         let dims = learner.layout.agent.dims;
         let state_dim = self.cfg.scenario.state_dim();
@@ -603,7 +616,14 @@ impl Trainer {
             charge_episodic(&eps, shaper, dual_gamma, &mut self.batch);
         }
         behaviour_logp(&eps, &mut self.logp);
-        let stats = learner.update(&mut self.batch, &self.logp);
+        let cost = (p.constraint_shaping == ConstraintShaping::Advantage).then(|| {
+            costs(&eps, shaper, &mut self.costs);
+            CostBatch {
+                costs: &self.costs,
+                lambda,
+            }
+        });
+        let stats = learner.update(&mut self.batch, &self.logp, cost);
         pending.clear();
         let w = &mut self.window;
         w.updates += 1;
@@ -613,6 +633,7 @@ impl Trainer {
         w.ppo.entropy += stats.policy.entropy;
         w.ppo.clip_fraction += stats.policy.clip_fraction;
         w.ppo.approx_kl += stats.policy.approx_kl;
+        w.ppo.cost_critic_loss += stats.cost_critic_loss.unwrap_or(0.0);
         true
     }
 
@@ -769,6 +790,7 @@ impl Trainer {
                     entropy: w.ppo.entropy / u,
                     clip_fraction: w.ppo.clip_fraction / u,
                     approx_kl: w.ppo.approx_kl / u,
+                    cost_critic_loss: w.ppo.cost_critic_loss / u,
                 }
             }),
         };

@@ -77,11 +77,25 @@ impl System {
         n_actors: u32,
         learner_extra: &[&str],
     ) -> Self {
+        Self::start_coordinated(tag, config_text, n_actors, learner_extra, |dir| {
+            coordinator_args(dir, tau, eta)
+        })
+    }
+
+    /// The system with the coordinator's command line made by `coord_args` from the test's
+    /// folder.
+    fn start_coordinated(
+        tag: &str,
+        config_text: &str,
+        n_actors: u32,
+        learner_extra: &[&str],
+        coord_args: impl FnOnce(&Path) -> Vec<String>,
+    ) -> Self {
         let dir = TempDir::new(tag).unwrap();
         let config = dir.path().join("train.toml");
         std::fs::write(&config, config_text).unwrap();
         let prefix = unique_prefix(tag);
-        let coord = start_coordinator(&coordinator_args(dir.path(), tau, eta));
+        let coord = start_coordinator(&coord_args(dir.path()));
         let (learner, metrics) =
             start_learner(dir.path(), &config, &coord.url(), &prefix, learner_extra);
         let mut sys = Self {
@@ -346,6 +360,47 @@ fn transitions_flow_weights_reach_actors_and_lambda_rises_under_an_unreachable_t
     ] {
         assert!(last.get(key).is_some(), "metrics.jsonl lacks {key}");
     }
+    sys.stop_actors();
+}
+
+/// The terminal cost as services: the coordinator reads `[dual] cost = "terminal"` and
+/// `idle = "violation"` from its config file (as `fairgne train` writes it), the learner
+/// charges the last transition, and λ rises under an unreachable τ from ḡ = mean(τ − F(w_T)).
+#[test]
+fn terminal_cost_services_raise_lambda_under_an_unreachable_tau() {
+    let t_max = 4000;
+    let dual = "cost = \"terminal\"\nidle = \"violation\"\n";
+    let config = format!("{}{dual}", tiny_config(0.99, t_max, 3));
+    let mut sys = System::start_coordinated("terminal", &config, 2, &[], |dir| {
+        let file = dir.join("coordinator.toml");
+        std::fs::write(&file, format!("[dual]\n{dual}")).unwrap();
+        let mut a = coordinator_args(dir, 0.99, 0.05);
+        a.extend(["--config".to_string(), file.display().to_string()]);
+        a
+    });
+    let run = sys.run_dir();
+    let metrics = wait_finished(&mut sys.learner, &run, t_max);
+    let resolved = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    assert!(resolved.contains("cost = \"terminal\""), "{resolved}");
+    let c = sys.coord_stats();
+    let (lambda, updates) = (
+        get(&c, "fairgne_dual_lambda"),
+        get(&c, "fairgne_dual_updates_total"),
+    );
+    assert!(lambda > 0.0, "{c:?}\n{}", sys.diag());
+    // One terminal charge is at most τ − 0 per episode, so each update moves λ by at most
+    // η·τ; the stepwise cost sums up to 50 rounds and would move it far more.
+    assert!(
+        lambda <= 0.05 * 0.99 * updates + 1e-9,
+        "λ {lambda} after {updates} updates"
+    );
+    let last = metrics.last().unwrap();
+    assert!(last["lambda_now"].as_f64().unwrap() > 0.0, "{last}");
+    assert_eq!(last["tau"].as_f64().unwrap(), 0.99);
+    assert!(
+        sys.episodes().iter().all(|e| e["outcome"] == "trained"),
+        "an episode was discarded"
+    );
     sys.stop_actors();
 }
 
