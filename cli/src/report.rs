@@ -465,6 +465,36 @@ pub fn table_md(
         "{runs} runs with evaluations, {done} finished. Mean ± sample std (n − 1) over seeds. \
          \"paper\" columns: the paper's Table 1 (`experiments/paper-table1.csv`).\n"
     );
+    write_final(&mut s, rows);
+    let _ = writeln!(s, "## Mean of the last {last} evaluations\n");
+    let _ = writeln!(
+        s,
+        "| row | success | JFI | λ | constraint sat | idle | KKT sat |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    for r in rows.iter().filter(|r| !r.runs.is_empty()) {
+        let f = |g: fn(&Summary) -> f64| pm(&col(r, |x| g(&Summary::mean_of(x.last_n(last)))));
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} |",
+            r.label,
+            f(|m| m.success),
+            f(|m| m.jfi),
+            f(|m| m.lambda),
+            f(|m| m.constraint_sat),
+            f(|m| m.idle),
+            f(|m| m.kkt_sat)
+        );
+    }
+    write_workloads(&mut s, rows);
+    write_kkt(&mut s, rows, kkt_eps, last);
+    write_comparisons(&mut s, rows, cmp);
+    write_ablation(&mut s, rows, abl);
+    s
+}
+
+/// The final evaluation of every row beside the paper's, and what the columns mean.
+fn write_final(s: &mut String, rows: &[RowData]) {
     let _ = writeln!(s, "## Final evaluation, ours beside the paper\n");
     let _ = writeln!(
         s,
@@ -513,31 +543,6 @@ pub fn table_md(
          of episodes that ended with Σw_T = 0; idle seeds: seeds with at least half their final \
          episodes idle; KKT sat: share with λ·|τ − F(w_T)| ≤ the run's `kkt_epsilon` (0.1).\n"
     );
-    let _ = writeln!(s, "## Mean of the last {last} evaluations\n");
-    let _ = writeln!(
-        s,
-        "| row | success | JFI | λ | constraint sat | idle | KKT sat |"
-    );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
-    for r in rows.iter().filter(|r| !r.runs.is_empty()) {
-        let f = |g: fn(&Summary) -> f64| pm(&col(r, |x| g(&Summary::mean_of(x.last_n(last)))));
-        let _ = writeln!(
-            s,
-            "| {} | {} | {} | {} | {} | {} | {} |",
-            r.label,
-            f(|m| m.success),
-            f(|m| m.jfi),
-            f(|m| m.lambda),
-            f(|m| m.constraint_sat),
-            f(|m| m.idle),
-            f(|m| m.kkt_sat)
-        );
-    }
-    write_workloads(&mut s, rows);
-    write_kkt(&mut s, rows, kkt_eps, last);
-    write_comparisons(&mut s, rows, cmp);
-    write_ablation(&mut s, rows, abl);
-    s
 }
 
 fn write_workloads(s: &mut String, rows: &[RowData]) {
@@ -764,6 +769,16 @@ pub fn run(args: ReportArgs) -> anyhow::Result<()> {
 mod tests {
     use super::*;
 
+    /// One evaluation with no episodes kept, λ = 2, τ = 0.8 and the given constraint_sat.
+    fn eval_fixture(constraint_sat: f64) -> EvalMetrics {
+        let text = r#"{"env_steps":1,"episodes":1,"updates":0,"success":0,"jfi":0,"lambda":2,
+            "lambda_now":2,"lambda_version":1,"tau":0.8,"constraint_sat":CSAT,"kkt_sat":0,
+            "return":0,"length":0,"epsilon":0,"train_episodes":0,"train_success":0,"train_jfi":0,
+            "train_return":0,"train_length":0,"loss":0,"grad_norm":0,"updates_per_s":0,
+            "env_steps_per_s":0,"wall_s":0}"#;
+        serde_json::from_str(&text.replace("CSAT", &constraint_sat.to_string())).unwrap()
+    }
+
     #[test]
     fn the_papers_table_is_complete() {
         let rows = paper_rows();
@@ -781,13 +796,7 @@ mod tests {
 
     #[test]
     fn kkt_is_recomputed_from_the_episodes() {
-        let mut m: EvalMetrics = serde_json::from_str(
-            r#"{"env_steps":1,"episodes":1,"updates":0,"success":0,"jfi":0,"lambda":2,"lambda_now":2,
-            "lambda_version":1,"tau":0.8,"constraint_sat":0,"kkt_sat":0,"return":0,"length":0,
-            "epsilon":0,"train_episodes":0,"train_success":0,"train_jfi":0,"train_return":0,
-            "train_length":0,"loss":0,"grad_norm":0,"updates_per_s":0,"env_steps_per_s":0,"wall_s":0}"#,
-        )
-        .unwrap();
+        let mut m = eval_fixture(0.0);
         assert!(kkt_at(&m, 0.1).is_nan(), "no episodes kept: unknown, not 0");
         // λ·|τ − F| = 2·{0.0, 0.1, 0.3, 0.8} = {0, 0.2, 0.6, 1.6}.
         m.eval.final_jfi = vec![0.8, 0.7, 0.5, 0.0];
@@ -798,13 +807,7 @@ mod tests {
 
     #[test]
     fn an_idle_episode_never_counts_as_meeting_tau() {
-        let mut m: EvalMetrics = serde_json::from_str(
-            r#"{"env_steps":1,"episodes":1,"updates":0,"success":0,"jfi":0,"lambda":2,"lambda_now":2,
-            "lambda_version":1,"tau":0.8,"constraint_sat":0.75,"kkt_sat":0,"return":0,"length":0,
-            "epsilon":0,"train_episodes":0,"train_success":0,"train_jfi":0,"train_return":0,
-            "train_length":0,"loss":0,"grad_norm":0,"updates_per_s":0,"env_steps_per_s":0,"wall_s":0}"#,
-        )
-        .unwrap();
+        let mut m = eval_fixture(0.75);
         // No episodes kept: the run's own figure, idle unknown.
         assert_eq!(constraint_sat(&m), 0.75);
         assert!(idle_share(&m).is_nan());

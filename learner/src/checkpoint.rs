@@ -137,31 +137,35 @@ pub fn encode(t: &Trainer) -> Vec<u8> {
         Backbone::Ppo {
             learner: l,
             pending,
-        } => {
-            for xs in [
-                &l.policy,
-                &l.adam_policy.m,
-                &l.adam_policy.v,
-                &l.critic,
-                &l.critic_target,
-                &l.adam_critic.m,
-                &l.adam_critic.v,
-            ] {
-                put_f32s(&mut out, xs);
-            }
-            if let Some(c) = &l.cost {
-                for xs in [&c.params, &c.target, &c.adam.m, &c.adam.v] {
-                    put_f32s(&mut out, xs);
-                }
-            }
-            for ep in pending {
-                put_episode(&mut out, ep, true);
-            }
-        }
+        } => put_ppo(&mut out, l, pending),
     }
     let sum = fnv1a(&out);
     out.extend_from_slice(&sum.to_le_bytes());
     out
+}
+
+/// A PPO learner's arrays (policy and its Adam, critic, target, the critic's Adam, then the
+/// cost critic's when there is one) and the episodes pending towards the next update.
+fn put_ppo(out: &mut Vec<u8>, l: &PpoLearner, pending: &[Episode]) {
+    for xs in [
+        &l.policy,
+        &l.adam_policy.m,
+        &l.adam_policy.v,
+        &l.critic,
+        &l.critic_target,
+        &l.adam_critic.m,
+        &l.adam_critic.v,
+    ] {
+        put_f32s(out, xs);
+    }
+    if let Some(c) = &l.cost {
+        for xs in [&c.params, &c.target, &c.adam.m, &c.adam.v] {
+            put_f32s(out, xs);
+        }
+    }
+    for ep in pending {
+        put_episode(out, ep, true);
+    }
 }
 
 /// An episode as its length and actions (and, for MAPPO/IPPO, its behaviour log-probs).

@@ -21,6 +21,8 @@ pub struct UpdateStats {
     pub grad_norm: f64,
     /// This update ended with a hard target copy.
     pub target_updated: bool,
+    /// The loss or the gradient was not finite: nothing was changed (`updates` too).
+    pub skipped: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -98,6 +100,16 @@ impl Learner {
             Some(&mut self.grad),
         );
         let grad_norm = clip_grad_norm(&mut self.grad, self.grad_norm_clip);
+        // A non-finite loss or gradient (a poisoned batch) would spread to every weight
+        // through Adam: skip the step, and the weights stay what they were.
+        if !(loss.loss.is_finite() && grad_norm.is_finite()) {
+            return UpdateStats {
+                loss,
+                grad_norm,
+                target_updated: false,
+                skipped: true,
+            };
+        }
         self.adam.step(&mut self.params, &self.grad);
         self.updates += 1;
         let target_updated = self.updates.is_multiple_of(self.target_update_interval);
@@ -108,6 +120,7 @@ impl Learner {
             loss,
             grad_norm,
             target_updated,
+            skipped: false,
         }
     }
 

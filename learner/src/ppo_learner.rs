@@ -64,6 +64,9 @@ pub struct PpoStats {
     pub critic_grad_norm: f64,
     /// The cost critic's loss (`constraint_shaping = "advantage"` only).
     pub cost_critic_loss: Option<f64>,
+    /// Steps (critic, cost critic or policy, per epoch) left out because their loss or
+    /// gradient was not finite.
+    pub skipped_steps: u64,
 }
 
 /// The cost critic of `ppo.constraint_shaping = "advantage"`: the value critic's shape and
@@ -246,17 +249,21 @@ impl PpoLearner {
     /// step), then the policy's.
     fn epoch(&mut self, cfg: &PpoLossConfig, lambda: f64, stats: &mut PpoStats) {
         let clip = self.cfg.grad_norm_clip;
-        stats.critic_loss += critic_loss_and_grad(
+        let loss = critic_loss_and_grad(
             &self.layout,
             &self.critic,
             &mut self.ws,
             Some(&mut self.grad_critic),
         );
+        stats.critic_loss += loss;
         advantages(&mut self.ws);
-        stats.critic_grad_norm += clip_grad_norm(&mut self.grad_critic, clip);
-        self.adam_critic.step(&mut self.critic, &self.grad_critic);
+        let norm = clip_grad_norm(&mut self.grad_critic, clip);
+        stats.critic_grad_norm += norm;
+        if finite_step(loss, norm, &mut stats.skipped_steps) {
+            self.adam_critic.step(&mut self.critic, &self.grad_critic);
+        }
         if let Some(cc) = &mut self.cost {
-            let loss = cc.step(&self.layout, clip);
+            let loss = cc.step(&self.layout, clip, &mut stats.skipped_steps);
             *stats.cost_critic_loss.get_or_insert(0.0) += loss;
             lagrangian_advantages(&mut self.ws, &cc.ws, lambda);
         }
@@ -267,8 +274,11 @@ impl PpoLearner {
             &mut self.ws,
             Some(&mut self.grad_policy),
         );
-        stats.policy_grad_norm += clip_grad_norm(&mut self.grad_policy, clip);
-        self.adam_policy.step(&mut self.policy, &self.grad_policy);
+        let norm = clip_grad_norm(&mut self.grad_policy, clip);
+        stats.policy_grad_norm += norm;
+        if finite_step(ps.loss, norm, &mut stats.skipped_steps) {
+            self.adam_policy.step(&mut self.policy, &self.grad_policy);
+        }
         stats.policy.loss += ps.loss;
         stats.policy.entropy += ps.entropy;
         stats.policy.clip_fraction += ps.clip_fraction;
@@ -296,13 +306,25 @@ impl CostCritic {
     }
 
     /// One cost-critic step; leaves its advantages A_c (before the step) in its workspace.
-    fn step(&mut self, layout: &PpoLayout, clip: f64) -> f64 {
+    fn step(&mut self, layout: &PpoLayout, clip: f64, skipped: &mut u64) -> f64 {
         let loss = critic_loss_and_grad(layout, &self.params, &mut self.ws, Some(&mut self.grad));
         advantages(&mut self.ws);
-        clip_grad_norm(&mut self.grad, clip);
-        self.adam.step(&mut self.params, &self.grad);
+        let norm = clip_grad_norm(&mut self.grad, clip);
+        if finite_step(loss, norm, skipped) {
+            self.adam.step(&mut self.params, &self.grad);
+        }
         loss
     }
+}
+
+/// Whether a step's loss and gradient norm are finite; counts it in `skipped` when not (a
+/// poisoned batch would otherwise spread through Adam to every weight).
+fn finite_step(loss: f64, grad_norm: f64, skipped: &mut u64) -> bool {
+    let ok = loss.is_finite() && grad_norm.is_finite();
+    if !ok {
+        *skipped += 1;
+    }
+    ok
 }
 
 /// `V̄ ← (1 − τ)V̄ + τV`.

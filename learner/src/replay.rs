@@ -365,6 +365,16 @@ pub fn assemble(
 mod tests {
     use super::*;
 
+    fn tiny_dims() -> AgentDims {
+        AgentDims {
+            obs_dim: 2,
+            n_agents: N_AGENTS,
+            n_actions: N_ACTIONS,
+            hidden: 4,
+            last_action: false,
+        }
+    }
+
     fn tiny_episode(len: usize, tag: f32) -> Episode {
         Episode {
             len,
@@ -424,13 +434,7 @@ mod tests {
 
     #[test]
     fn assembly_pads_shapes_and_marks_terminals() {
-        let dims = AgentDims {
-            obs_dim: 2,
-            n_agents: N_AGENTS,
-            n_actions: N_ACTIONS,
-            hidden: 4,
-            last_action: false,
-        };
+        let dims = tiny_dims();
         let long = tiny_episode(3, 1.0);
         let mut short = tiny_episode(1, 2.0);
         short.terminated = false; // truncated
@@ -494,13 +498,7 @@ mod tests {
     #[test]
     fn terminal_costs_and_idle_rounds_are_charged_as_configured() {
         use fairgne_core::constraint::{CostKind, IdleRule};
-        let dims = AgentDims {
-            obs_dim: 2,
-            n_agents: N_AGENTS,
-            n_actions: N_ACTIONS,
-            hidden: 4,
-            last_action: false,
-        };
+        let dims = tiny_dims();
         let worked = tiny_episode(3, 0.5);
         let mut idle = tiny_episode(2, 0.25);
         idle.active = vec![false; 2];
@@ -558,13 +556,7 @@ mod tests {
     /// λ(τ − F)·(γ¹ + γ²) = 2·0.3·0.75 = 0.45, taken once from the last reward.
     #[test]
     fn episodic_charge_is_the_discounted_stepwise_charge_on_the_last_reward() {
-        let dims = AgentDims {
-            obs_dim: 2,
-            n_agents: N_AGENTS,
-            n_actions: N_ACTIONS,
-            hidden: 4,
-            last_action: false,
-        };
+        let dims = tiny_dims();
         let (a, b) = (tiny_episode(3, 0.5), tiny_episode(2, 0.25));
         let eps = [&a, &b];
         let mut batch = Batch::default();

@@ -434,3 +434,31 @@ fn a_ppo_cost_critic_trains_and_resumes_from_its_checkpoint() {
     let e = decode(&bytes, reward).unwrap_err();
     assert!(e.to_string().contains("the config differs"), "{e}");
 }
+
+/// A finite poison (reward 1e300: a finite f64 on the wire, infinite once the batch holds it
+/// as f32) makes the update's loss non-finite: the update is skipped, the weights and the
+/// update count stay as they were, and the next clean batch trains as usual.
+#[test]
+fn a_non_finite_loss_skips_the_update_and_leaves_the_weights_alone() {
+    use crate::learner::Learner;
+    use crate::qmix_tests::{batch_f32, random_batch_for};
+    let cfg = tiny(1000);
+    let mut rng = fairgne_core::rng::Rng::seed_from_u64(4);
+    let mut l = Learner::new(&cfg.qmix, &cfg.scenario, &mut rng);
+    let clean = batch_f32(&random_batch_for(
+        l.layout.agent.dims,
+        cfg.scenario.state_dim(),
+        &mut rng,
+    ));
+    let mut poisoned = clean.clone();
+    poisoned.rewards[0] = 1e300f64 as f32;
+    let (params, updates) = (l.params.clone(), l.updates);
+    let s = l.update(&poisoned);
+    assert!(s.skipped && !s.loss.loss.is_finite(), "{s:?}");
+    assert_eq!((&l.params, l.updates), (&params, updates));
+    assert_eq!(l.adam.step, 0, "Adam saw nothing");
+    let s = l.update(&clean);
+    assert!(!s.skipped && s.loss.loss.is_finite());
+    assert_ne!(l.params, params);
+    assert!(l.params.iter().all(|x| x.is_finite()));
+}

@@ -206,6 +206,13 @@ impl Service {
     }
 
     fn publish(&mut self, publisher: &PolicyPublisher) -> anyhow::Result<()> {
+        // Never weights an actor would refuse (the update guard keeps them finite; this is
+        // the last line): the actors keep the last good ones.
+        if !self.trainer.agent_params().iter().all(|x| x.is_finite()) {
+            self.local.publications_refused += 1;
+            tracing::error!("non-finite policy weights: not published");
+            return Ok(());
+        }
         let t0 = Instant::now();
         self.seq += 1;
         let q = &self.trainer.cfg.qmix;
@@ -348,6 +355,7 @@ impl Service {
         l.t_max = t.cfg.run.t_max;
         l.episodes = t.progress.episodes;
         l.updates = t.updates();
+        l.updates_skipped = t.progress.updates_skipped;
         l.lambda = t.lambda();
         l.lambda_version = t.dual.version();
         l.tau = t.dual.tau();

@@ -363,6 +363,7 @@ mod tests {
             updates_per_s: 10.0,
             env_steps_per_s: 1000.0,
             wall_s: 12.0,
+            updates_skipped: 0,
             workloads: [1.0, 2.0, 3.0],
             eval: Default::default(),
             ppo: None,

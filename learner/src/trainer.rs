@@ -133,6 +133,9 @@ impl Actor {
 pub struct Progress {
     pub t_env: u64,
     pub episodes: u64,
+    /// Updates (QMIX) or PPO steps left out because their loss or gradient was not finite.
+    #[serde(default, skip_serializing_if = "is_zero_u64")]
+    pub updates_skipped: u64,
     pub evals: u64,
     pub next_eval: u64,
     pub next_checkpoint: u64,
@@ -181,6 +184,10 @@ fn is_zero(x: &f64) -> bool {
     *x == 0.0
 }
 
+fn is_zero_u64(x: &u64) -> bool {
+    *x == 0
+}
+
 /// One line of `metrics.jsonl`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalMetrics {
@@ -217,6 +224,10 @@ pub struct EvalMetrics {
     pub updates_per_s: f64,
     pub env_steps_per_s: f64,
     pub wall_s: f64,
+    /// Updates (QMIX) or PPO steps skipped so far for a non-finite loss or gradient (absent
+    /// when none was).
+    #[serde(default, skip_serializing_if = "is_zero_u64")]
+    pub updates_skipped: u64,
     /// Mean final workload w_T of each agent over the evaluation episodes
     /// (who does the work).
     #[serde(default)]
@@ -345,6 +356,7 @@ impl Trainer {
         let progress = Progress {
             t_env: 0,
             episodes: 0,
+            updates_skipped: 0,
             evals: 0,
             next_eval: 0,
             next_checkpoint: cfg.run.checkpoint_every.max(1),
@@ -574,6 +586,15 @@ impl Trainer {
             &mut self.batch,
         );
         let stats = learner.update(&self.batch);
+        if stats.skipped {
+            self.progress.updates_skipped += 1;
+            tracing::warn!(
+                loss = stats.loss.loss,
+                grad_norm = stats.grad_norm,
+                "non-finite loss or gradient: update skipped"
+            );
+            return false;
+        }
         let w = &mut self.window;
         w.updates += 1;
         w.loss += stats.loss.loss;
@@ -625,6 +646,13 @@ impl Trainer {
         });
         let stats = learner.update(&mut self.batch, &self.logp, cost);
         pending.clear();
+        if stats.skipped_steps > 0 {
+            self.progress.updates_skipped += stats.skipped_steps;
+            tracing::warn!(
+                steps = stats.skipped_steps,
+                "non-finite loss or gradient: PPO steps skipped"
+            );
+        }
         let w = &mut self.window;
         w.updates += 1;
         w.loss += stats.policy.loss;
@@ -781,6 +809,7 @@ impl Trainer {
             updates_per_s: w.updates as f64 / dt,
             env_steps_per_s: (self.progress.t_env - w.t_env_start) as f64 / dt,
             wall_s: wall,
+            updates_skipped: self.progress.updates_skipped,
             workloads: workloads.map(|w| w / nf),
             eval: episodes,
             ppo: matches!(self.backbone, Backbone::Ppo { .. }).then(|| {

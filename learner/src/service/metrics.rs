@@ -19,6 +19,10 @@ pub struct Stats {
     /// Complete episodes assembled from the stream (trained, queued, or dropped at t_max).
     pub episodes_assembled: u64,
     pub updates: u64,
+    /// Updates (QMIX) or PPO steps skipped for a non-finite loss or gradient.
+    pub updates_skipped: u64,
+    /// Publications refused because the weights were not finite.
+    pub publications_refused: u64,
     pub evals: u64,
     pub policy_version: u64,
     pub policy_publications: u64,
@@ -134,6 +138,18 @@ pub fn render(s: &Stats) -> String {
         "counter",
         "learner updates (QMIX: one per episode once the buffer holds a batch; PPO: one per batch)",
         &one(s.updates as f64),
+    );
+    metric(
+        "updates_skipped_total",
+        "counter",
+        "updates (QMIX) or PPO steps skipped because their loss or gradient was not finite",
+        &one(s.updates_skipped as f64),
+    );
+    metric(
+        "policy_publications_refused_total",
+        "counter",
+        "publications refused because the weights were not finite (actors keep the last good ones)",
+        &one(s.publications_refused as f64),
     );
     metric(
         "evals_total",
