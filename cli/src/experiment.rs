@@ -43,6 +43,18 @@ pub struct ExperimentArgs {
     /// Only the progress summary at the end, no progress line.
     #[arg(long)]
     quiet: bool,
+    /// Show each cell's state (done, running with its env steps, failed with the last log
+    /// line, pending) from the run folders, and from `squeue` where it answers; runs nothing.
+    #[arg(long, conflicts_with_all = ["slurm", "cell"])]
+    status: bool,
+    /// Run only this cell (`ROW/sSEED`) in the foreground, as a Slurm array task does. It
+    /// forwards no signal: the one that stops it reaches the run itself (a Ctrl-C at the
+    /// terminal; Slurm signals every process of a job).
+    #[arg(long, value_name = "ROW/sSEED", conflicts_with = "slurm")]
+    cell: Option<String>,
+    /// `--slurm` and its sbatch options: submit the grid as one Slurm array job.
+    #[command(flatten)]
+    slurm: crate::slurm::GridSlurmArgs,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -197,24 +209,31 @@ fn resolve(grid: Grid, path: &Path) -> anyhow::Result<Resolved> {
     })
 }
 
-/// One run of the grid.
+/// One run of the grid (a cell: a row at one seed).
 #[derive(Debug, Clone)]
-struct Job {
-    row: String,
-    seed: u64,
-    dir: PathBuf,
-    config: PathBuf,
-    t_max: u64,
+pub(crate) struct Job {
+    pub(crate) row: String,
+    pub(crate) seed: u64,
+    pub(crate) dir: PathBuf,
+    pub(crate) config: PathBuf,
+    pub(crate) t_max: u64,
+}
+
+impl Job {
+    /// The cell's name, `ROW/sSEED` (its folder under the grid's).
+    pub(crate) fn cell(&self) -> String {
+        format!("{}/s{}", self.row, self.seed)
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum RunState {
+pub(crate) enum RunState {
     Done,
     Resumable,
     Fresh,
 }
 
-fn run_state(dir: &Path) -> RunState {
+pub(crate) fn run_state(dir: &Path) -> RunState {
     if dir.join(DONE).exists() {
         RunState::Done
     } else if dir.join(CHECKPOINT).exists() {
@@ -233,12 +252,11 @@ pub fn last_eval(dir: &Path) -> Option<EvalMetrics> {
 
 /// Writes `grid.toml` and the rows' resolved configs; refuses an output folder whose runs
 /// were made with other configs.
-fn prepare(grid: &Resolved, grid_path: &Path, out: &Path) -> anyhow::Result<Vec<Job>> {
+pub(crate) fn prepare(grid: &Resolved, grid_path: &Path, out: &Path) -> anyhow::Result<Vec<Job>> {
     let configs = out.join("configs");
     std::fs::create_dir_all(&configs).with_context(|| format!("creating {}", configs.display()))?;
     std::fs::copy(grid_path, out.join("grid.toml"))
         .with_context(|| format!("copying the grid into {}", out.display()))?;
-    let mut jobs = Vec::new();
     for (row, cfg) in &grid.rows {
         let config = configs.join(format!("{}.toml", row.name));
         let text = cfg.to_toml();
@@ -255,7 +273,14 @@ fn prepare(grid: &Resolved, grid_path: &Path, out: &Path) -> anyhow::Result<Vec<
         }
         std::fs::write(&config, text).with_context(|| format!("writing {}", config.display()))?;
     }
-    // Seed-major order: an interrupted grid has every row at its first seeds.
+    Ok(plan(grid, out))
+}
+
+/// The grid's cells in the order they run, writing nothing. Seed-major: an interrupted grid
+/// has every row at its first seeds.
+pub(crate) fn plan(grid: &Resolved, out: &Path) -> Vec<Job> {
+    let configs = out.join("configs");
+    let mut jobs = Vec::new();
     let most = grid
         .rows
         .iter()
@@ -275,10 +300,13 @@ fn prepare(grid: &Resolved, grid_path: &Path, out: &Path) -> anyhow::Result<Vec<
             });
         }
     }
-    Ok(jobs)
+    jobs
 }
 
-fn spawn(job: &Job, mode: Mode, threads: Option<usize>) -> anyhow::Result<Child> {
+/// Starts the cell's `fairgne train` (resuming from its checkpoint, if any), its stderr into
+/// `experiment.log`. `own_group`: in a process group of its own, so that a Ctrl-C at the
+/// terminal reaches only the grid, which forwards it once.
+fn spawn(job: &Job, mode: Mode, threads: Option<usize>, own_group: bool) -> anyhow::Result<Child> {
     let exe = std::env::current_exe().context("locating the fairgne executable")?;
     let state = run_state(&job.dir);
     if state == RunState::Fresh && job.dir.exists() {
@@ -319,7 +347,9 @@ fn spawn(job: &Job, mode: Mode, threads: Option<usize>) -> anyhow::Result<Child>
     // A process group of its own: a Ctrl-C at the terminal reaches the grid only, which
     // sends each run one SIGTERM (a run that got the Ctrl-C too would take the SIGTERM as a
     // second signal and exit without its checkpoint).
-    std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
+    if own_group {
+        std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
+    }
     crate::launch::die_with_parent(&mut cmd);
     cmd.spawn()
         .with_context(|| format!("starting the run {}", job.dir.display()))
@@ -433,10 +463,17 @@ fn finished_line(job: &Job, started: Instant) -> String {
     }
 }
 
-pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
-    let grid = load(&args.grid)?;
+/// A grid as the command line gives it: resolved, with `--t-max` applied, its mode and its
+/// output folder.
+pub(crate) struct GridRun {
+    pub(crate) grid: Resolved,
+    pub(crate) mode: Mode,
+    pub(crate) out: PathBuf,
+}
+
+fn grid_run(args: &ExperimentArgs) -> anyhow::Result<GridRun> {
+    let mut grid = load(&args.grid)?;
     let mode = args.mode.unwrap_or(grid.mode);
-    let mut grid = grid;
     if let Some(t) = args.t_max {
         for (_, cfg) in &mut grid.rows {
             cfg.run.t_max = t;
@@ -446,6 +483,27 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
         .out
         .clone()
         .unwrap_or_else(|| PathBuf::from("runs/experiments").join(&grid.name));
+    Ok(GridRun { grid, mode, out })
+}
+
+pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
+    let g = grid_run(&args)?;
+    if args.status {
+        return crate::grid_status::show(&g);
+    }
+    if let Some(cell) = &args.cell {
+        return run_cell(&g, cell);
+    }
+    if args.slurm.slurm {
+        let submit = crate::slurm::GridSubmit {
+            grid_path: &args.grid,
+            jobs: args.jobs,
+            t_max: args.t_max,
+            mode: args.mode,
+        };
+        return crate::slurm::submit_grid(&g, &submit, &args.slurm);
+    }
+    let GridRun { grid, mode, out } = g;
     let jobs = prepare(&grid, &args.grid, &out)?;
     let threads = (args.jobs >= 2).then_some(1);
     // On SIGINT/SIGTERM the runs get SIGTERM (they checkpoint) and resume next time.
@@ -491,7 +549,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
         while !stopping && running.len() < args.jobs as usize {
             let Some(job) = todo.pop() else { break };
             let steps_at_start = last_eval(&job.dir).map_or(0, |m| m.env_steps);
-            let child = spawn(&job, mode, threads)?;
+            let child = spawn(&job, mode, threads, true)?;
             running.push(Running {
                 job,
                 child,
@@ -536,6 +594,81 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `--cell ROW/sSEED`: that one cell in the foreground, through the same `spawn` and `DONE`
+/// rule as the grid. Its config is the one written when the grid was prepared (submitted):
+/// array tasks running side by side only read.
+fn run_cell(g: &GridRun, cell: &str) -> anyhow::Result<()> {
+    let jobs = plan(&g.grid, &g.out);
+    let Some(job) = jobs.iter().find(|j| j.cell() == cell) else {
+        let names: Vec<String> = jobs.iter().map(Job::cell).collect();
+        bail!(
+            "--cell {cell}: the grid has no such cell (its cells: {})",
+            names.join(", ")
+        );
+    };
+    let (row, cfg) = g
+        .grid
+        .rows
+        .iter()
+        .find(|(r, _)| r.name == job.row)
+        .context("the cell's row")?;
+    let written = std::fs::read_to_string(&job.config).ok();
+    if written
+        .and_then(|t| TrainConfig::from_toml(&t).ok())
+        .as_ref()
+        != Some(cfg)
+    {
+        bail!(
+            "--cell {cell}: {} is missing or is not row `{}` of the grid as it is now; \
+             prepare the grid again (`fairgne experiment … --slurm` or without --cell)",
+            job.config.display(),
+            row.name
+        );
+    }
+    if run_state(&job.dir) == RunState::Done {
+        eprintln!(
+            "fairgne: cell {cell} is done already ({})",
+            job.dir.display()
+        );
+        return Ok(());
+    }
+    // Observed, not forwarded: the signal that stops the cell reaches its run as well.
+    let stop = Shutdown::new();
+    stop.install_signal_handlers(SecondSignal::Count)
+        .context("installing the signal handlers")?;
+    let threads = match std::env::var("SLURM_CPUS_PER_TASK")
+        .ok()
+        .and_then(|v| v.parse::<u32>().ok())
+    {
+        Some(n) if n >= 2 => None,
+        _ => Some(1),
+    };
+    let started = Instant::now();
+    let mut child = spawn(job, g.mode, threads, false)?;
+    let marker = crate::grid_status::mark_running(&job.dir)?;
+    let status = child.wait().context("waiting for the cell's run")?;
+    drop(marker);
+    if mark_done(job, status)? {
+        eprintln!("fairgne: {}", finished_line(job, started));
+        return Ok(());
+    }
+    bail!(
+        "cell {cell} ended ({status}) before t_max; see {}",
+        job.dir.join("experiment.log").display()
+    )
+}
+
+/// Writes `DONE` into the cell's folder if its run exited 0 at t_max; whether it did.
+fn mark_done(job: &Job, status: std::process::ExitStatus) -> anyhow::Result<bool> {
+    let steps = last_eval(&job.dir).map_or(0, |m| m.env_steps);
+    if !(status.success() && steps >= job.t_max) {
+        return Ok(false);
+    }
+    std::fs::write(job.dir.join(DONE), format!("{steps}\n"))
+        .with_context(|| format!("marking {} done", job.dir.display()))?;
+    Ok(true)
+}
+
 /// Collects the runs that ended; forwards a stop request to the rest.
 fn reap(running: &mut Vec<Running>, progress: &mut Progress, stopping: bool) -> anyhow::Result<()> {
     let mut i = 0;
@@ -555,9 +688,7 @@ fn reap(running: &mut Vec<Running>, progress: &mut Progress, stopping: bool) -> 
         let gained = steps.saturating_sub(r.steps_at_start);
         progress.steps_this_session += gained;
         progress.left_steps = progress.left_steps.saturating_sub(gained);
-        if status.success() && steps >= r.job.t_max {
-            std::fs::write(r.job.dir.join(DONE), format!("{steps}\n"))
-                .with_context(|| format!("marking {} done", r.job.dir.display()))?;
+        if mark_done(&r.job, status)? {
             progress.done += 1;
             progress.say(&finished_line(&r.job, r.started));
         } else if !stopping {

@@ -48,6 +48,16 @@ pub struct LaunchArgs {
     /// Where the service binaries are (default: next to this executable).
     #[arg(long, env = "FAIRGNE_BIN_DIR")]
     pub bin_dir: Option<PathBuf>,
+    /// Serve the coordinator and the learner's gRPC stream on HOST (default: this host's
+    /// name), an address other hosts reach, with mutual TLS and a bearer token made afresh in
+    /// RUN/tls/; the learner's address goes to RUN/remote.json for the actors started
+    /// elsewhere (`fairgne train --slurm` runs this on its first node).
+    #[arg(long, value_name = "HOST", num_args = 0..=1, default_missing_value = "")]
+    pub serve_remote: Option<String>,
+    /// Started as a Slurm job step: Slurm signals every process of the step itself, so the
+    /// launcher forwards no SIGINT/SIGTERM (it would be each service's second) and waits.
+    #[arg(long, hide = true)]
+    pub slurm_step: bool,
 }
 
 /// The launcher's view of one run.
@@ -147,10 +157,67 @@ fn fresh_prefix() -> String {
 struct CoordinatorFile<'a> {
     listen: &'a str,
     state_dir: &'a Path,
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    tls: Option<CoordinatorTls<'a>>,
     kkt_epsilon: f64,
     #[serde(skip_serializing_if = "Option::is_none")]
     resume_dual: Option<PathBuf>,
     dual: &'a fairgne_core::dual::DualConfig,
+}
+
+/// The coordinator's mutual TLS and token when it serves other hosts (`--serve-remote`).
+#[derive(serde::Serialize)]
+struct CoordinatorTls<'a> {
+    tls_cert: &'a Path,
+    tls_key: &'a Path,
+    tls_client_ca: &'a Path,
+    auth_token_file: &'a Path,
+}
+
+/// Where a launcher with `--serve-remote` serves: the host's name (in the certificate) and
+/// the address it binds.
+#[derive(Debug, Clone)]
+pub struct Serve {
+    pub host: String,
+    pub ip: std::net::IpAddr,
+}
+
+impl Serve {
+    /// `host` (empty: this host's name) and the address it resolves to, an address other
+    /// than loopback where it has one.
+    pub fn resolve(host: &str) -> anyhow::Result<Self> {
+        use std::net::ToSocketAddrs as _;
+        let host = if host.is_empty() {
+            let name = std::fs::read_to_string("/proc/sys/kernel/hostname")
+                .context("reading this host's name")?;
+            name.trim().to_string()
+        } else {
+            host.to_string()
+        };
+        let addrs: Vec<std::net::IpAddr> = (host.as_str(), 0)
+            .to_socket_addrs()
+            .with_context(|| format!("--serve-remote: resolving {host:?}"))?
+            .map(|a| a.ip())
+            .collect();
+        let ip = addrs
+            .iter()
+            .find(|ip| ip.is_ipv4() && !ip.is_loopback())
+            .or_else(|| addrs.first())
+            .copied()
+            .with_context(|| format!("--serve-remote: {host:?} has no address"))?;
+        Ok(Self { host, ip })
+    }
+}
+
+/// What actors on other hosts read from the run folder (`--serve-remote`): the Slurm job
+/// that wrote it (so a resumed run's actors never dial the last job's learner) and the
+/// learner's gRPC address.
+pub const REMOTE_FILE: &str = "remote.json";
+
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+pub struct RemoteFile {
+    pub job: Option<String>,
+    pub learner: String,
 }
 
 /// The file the coordinator continues the multiplier from on `--resume`: the checkpoint's
@@ -221,6 +288,10 @@ struct System {
     grpc_port: Option<u16>,
     envs_per_actor: u32,
     services: Vec<Service>,
+    /// `--serve-remote`: where the coordinator and the gRPC stream serve, with TLS.
+    serve: Option<Serve>,
+    /// `--slurm-step`: a stop signal reached every service already.
+    slurm_step: bool,
 }
 
 impl System {
@@ -260,8 +331,8 @@ impl System {
                 if resume {
                     push(&["--resume"]);
                 }
-                if let Some(port) = self.grpc_port {
-                    push(&["--grpc-addr", &format!("127.0.0.1:{port}")]);
+                if let Some(addr) = self.grpc_addr() {
+                    push(&["--grpc-addr", &addr]);
                 }
             }
             Role::Actor(i) => {
@@ -282,15 +353,61 @@ impl System {
                 if self.lockstep {
                     push(&["--lockstep"]);
                 }
-                if let Some(port) = self.grpc_port
+                if let Some(addr) = self.grpc_addr()
                     && i >= self.n_actors
                 {
-                    push(&[
-                        "--transport",
-                        "grpc",
-                        "--learner",
-                        &format!("127.0.0.1:{port}"),
-                    ]);
+                    push(&["--transport", "grpc", "--learner", &addr]);
+                }
+            }
+        }
+        a.extend(self.tls_args(role));
+        a
+    }
+
+    /// The learner's gRPC address: loopback, or the `--serve-remote` address.
+    fn grpc_addr(&self) -> Option<String> {
+        let ip = self.serve.as_ref().map_or([127, 0, 0, 1].into(), |s| s.ip);
+        self.grpc_port
+            .map(|port| SocketAddr::new(ip, port).to_string())
+    }
+
+    /// With `--serve-remote`: every service's TLS flags and the token (the coordinator's are
+    /// in its config file).
+    fn tls_args(&self, role: Role) -> Vec<String> {
+        if self.serve.is_none() {
+            return Vec::new();
+        }
+        let t = crate::certs::RunTls::of(&self.dir);
+        let p = |p: &Path| p.display().to_string();
+        let coordinator_client = [
+            "--coordinator-tls-ca".to_string(),
+            p(&t.ca),
+            "--coordinator-tls-cert".into(),
+            p(&t.client_cert),
+            "--coordinator-tls-key".into(),
+            p(&t.client_key),
+        ];
+        let mut a = Vec::new();
+        match role {
+            Role::Coordinator => {}
+            Role::Learner => {
+                a.extend(coordinator_client);
+                for (flag, path) in [
+                    ("--grpc-tls-cert", &t.server_cert),
+                    ("--grpc-tls-key", &t.server_key),
+                    ("--grpc-tls-client-ca", &t.ca),
+                    ("--grpc-auth-token-file", &t.token),
+                ] {
+                    a.extend([flag.to_string(), p(path)]);
+                }
+            }
+            Role::Actor(i) => {
+                a.extend(coordinator_client);
+                a.extend(["--auth-token-file".to_string(), p(&t.token)]);
+                if i >= self.n_actors {
+                    a.extend(["--tls-ca".to_string(), p(&t.ca)]);
+                    a.extend(["--tls-cert".to_string(), p(&t.client_cert)]);
+                    a.extend(["--tls-key".to_string(), p(&t.client_key)]);
                 }
             }
         }
@@ -388,8 +505,10 @@ impl System {
             Role::Coordinator => 2,
         };
         self.services.sort_by_key(|s| order(s.role));
-        // Signals sent to each service: a second one means "exit now".
-        let mut sent = vec![0u8; self.services.len()];
+        // Signals sent to each service: a second one means "exit now". In a Slurm step the
+        // stop signal reached every service from Slurm already.
+        let already = self.slurm_step && stop.is_some_and(|s| s.signal().is_some());
+        let mut sent = vec![u8::from(already); self.services.len()];
         let mut exit_now = false;
         let mut out = Vec::new();
         for phase in 0..3 {
@@ -607,6 +726,9 @@ fn check_args(args: &LaunchArgs) -> anyhow::Result<()> {
             args.remote_actors
         );
     }
+    if args.lockstep && args.serve_remote.is_some() {
+        bail!("--lockstep runs exactly one actor: no --serve-remote");
+    }
     if args.lockstep && args.remote_actors > 0 {
         bail!("--lockstep runs exactly one actor: no --remote-actors");
     }
@@ -634,23 +756,33 @@ fn check_args(args: &LaunchArgs) -> anyhow::Result<()> {
 /// Checks the folder against `--resume`, then writes what the services read: the resolved
 /// `config.toml`, `coordinator.toml` (with the checkpoint's multiplier on resume), `logs/`.
 /// Returns the folder's absolute path (children get it on their command lines).
-fn prepare_run_dir(l: &Launch) -> anyhow::Result<PathBuf> {
+fn prepare_run_dir(l: &Launch, serve: Option<&Serve>) -> anyhow::Result<PathBuf> {
     let dir = &l.dir;
     fairgne_learner::run::check_run_dir(dir, l.resume)?;
     std::fs::create_dir_all(dir.join("logs"))
         .with_context(|| format!("creating {}", dir.display()))?;
     let dir = std::fs::canonicalize(dir).with_context(|| format!("resolving {}", dir.display()))?;
     std::fs::write(dir.join("config.toml"), l.cfg.to_toml()).context("writing config.toml")?;
+    let tls = crate::certs::RunTls::of(&dir);
+    let listen = serve.map_or("127.0.0.1:0".to_string(), |s| {
+        SocketAddr::new(s.ip, 0).to_string()
+    });
     let coord_toml = toml::to_string(&CoordinatorFile {
-        listen: "127.0.0.1:0",
+        listen: &listen,
         state_dir: &dir.join("coordinator"),
+        tls: serve.map(|_| CoordinatorTls {
+            tls_cert: &tls.server_cert,
+            tls_key: &tls.server_key,
+            tls_client_ca: &tls.ca,
+            auth_token_file: &tls.token,
+        }),
         kkt_epsilon: l.cfg.run.kkt_epsilon,
         resume_dual: l.resume.then(|| write_resume_dual(&dir)).transpose()?,
         dual: &l.cfg.dual,
     })
     .context("coordinator config")?;
     std::fs::write(dir.join("coordinator.toml"), coord_toml).context("writing coordinator.toml")?;
-    for stale in ["coordinator.addr", "learner.metrics-addr"] {
+    for stale in ["coordinator.addr", "learner.metrics-addr", REMOTE_FILE] {
         let _ = std::fs::remove_file(dir.join(stale));
     }
     Ok(dir)
@@ -787,17 +919,42 @@ fn finish(mut sys: System, ending: Ending, stop: &Shutdown) -> anyhow::Result<()
     }
 }
 
-/// A loopback port free now (the learner binds it a moment later).
-fn free_port() -> std::io::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
+/// A port of `ip` free now (the learner binds it a moment later).
+fn free_port(ip: std::net::IpAddr) -> std::io::Result<u16> {
+    Ok(std::net::TcpListener::bind((ip, 0))?.local_addr()?.port())
+}
+
+/// With `--serve-remote`: the run's TLS material, made afresh for this start.
+fn make_tls(dir: &Path, serve: Option<&Serve>) -> anyhow::Result<()> {
+    if let Some(s) = serve {
+        crate::certs::make_run_tls(dir, &s.host, s.ip).context("the run's TLS material")?;
+    }
+    Ok(())
+}
+
+/// Tells actors on other hosts where the learner is (written once every service is up).
+fn write_remote_file(sys: &System) -> anyhow::Result<()> {
+    let Some(learner) = sys.grpc_addr().filter(|_| sys.serve.is_some()) else {
+        return Ok(());
+    };
+    let job = std::env::var("SLURM_JOB_ID").ok();
+    let text = serde_json::to_string(&RemoteFile { job, learner })?;
+    let (tmp, path) = (sys.dir.join("remote.json.tmp"), sys.dir.join(REMOTE_FILE));
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("writing {}", path.display()))
 }
 
 pub fn run(l: Launch) -> anyhow::Result<()> {
     check_args(&l.args)?;
     let bins = Binaries::find(&l.args)?;
-    let dir = prepare_run_dir(&l)?;
+    let serve = l
+        .args
+        .serve_remote
+        .as_deref()
+        .map(Serve::resolve)
+        .transpose()?;
+    let dir = prepare_run_dir(&l, serve.as_ref())?;
+    make_tls(&dir, serve.as_ref())?;
     // The launcher forwards signals itself: a second one is forwarded again (exit now).
     let stop = Shutdown::new();
     stop.install_signal_handlers(SecondSignal::Count)
@@ -808,16 +965,20 @@ pub fn run(l: Launch) -> anyhow::Result<()> {
         lockstep: l.args.lockstep,
         n_actors: l.args.actors,
         remote_actors: l.args.remote_actors,
-        grpc_port: if l.args.remote_actors > 0 {
-            Some(free_port().context("picking the learner's gRPC port")?)
+        grpc_port: if l.args.remote_actors > 0 || serve.is_some() {
+            let ip = serve.as_ref().map_or([127, 0, 0, 1].into(), |s| s.ip);
+            Some(free_port(ip).context("picking the learner's gRPC port")?)
         } else {
             None
         },
         envs_per_actor: l.args.envs_per_actor,
         services: Vec::new(),
+        serve,
+        slurm_step: l.args.slurm_step,
     };
     tracing::info!(dir = %dir.display(), actors = l.args.actors, prefix = %sys.prefix, lockstep = l.args.lockstep, "starting the services");
     let maddr = start_services(&mut sys, &bins, l.resume)?;
+    write_remote_file(&sys)?;
     eprintln!(
         "fairgne: training {} with {} actor(s){}; run folder {} (logs in logs/)",
         l.cfg.shaping.name(),

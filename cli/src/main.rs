@@ -4,11 +4,15 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod certs;
 mod env_cmd;
 mod experiment;
+mod grid_status;
 mod launch;
 mod plots;
 mod report;
+mod slurm;
+mod slurm_train;
 mod stats;
 mod train;
 

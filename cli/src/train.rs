@@ -41,6 +41,9 @@ pub struct TrainArgs {
     /// Distributed-mode flags (--actors, --lockstep, …).
     #[command(flatten)]
     launch: crate::launch::LaunchArgs,
+    /// `--slurm --nodes N`: the run as one Slurm job across nodes.
+    #[command(flatten)]
+    slurm: crate::slurm_train::TrainSlurmArgs,
 }
 
 fn load_config(spec: &str) -> anyhow::Result<(TrainConfig, String)> {
@@ -100,6 +103,25 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         cfg.qmix.threads = th;
     }
     cfg.validate().context("config")?;
+    if args.slurm.slurm_actors {
+        if args.run_dir.is_none() {
+            bail!("--slurm-actors needs --run-dir (the folder of the run whose actors these are)");
+        }
+        return crate::slurm_train::remote_actors(&dir, args.slurm.actors_per_node, &args.launch);
+    }
+    if args.slurm.slurm {
+        if args.in_process {
+            bail!("--slurm runs the services across nodes: not with --in-process");
+        }
+        return crate::slurm_train::submit(&crate::slurm_train::TrainSubmit {
+            cfg: &cfg,
+            dir: &dir,
+            label: &label,
+            resume: args.resume,
+            launch: &args.launch,
+            args: &args.slurm,
+        });
+    }
     if !args.in_process {
         let (resume, quiet) = (args.resume, args.quiet);
         return crate::launch::run(crate::launch::Launch {
