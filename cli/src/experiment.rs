@@ -341,6 +341,10 @@ fn spawn(job: &Job, mode: Mode, threads: Option<usize>, own_group: bool) -> anyh
     if let Some(t) = threads {
         cmd.arg("--threads").arg(t.to_string());
     }
+    if !own_group && mode == Mode::Distributed && std::env::var_os("SLURM_JOB_ID").is_some() {
+        // A cell of an array job: Slurm signals the launcher's services too.
+        cmd.arg("--slurm-step");
+    }
     cmd.stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::from(log));

@@ -900,7 +900,8 @@ fn finish(mut sys: System, ending: Ending, stop: &Shutdown) -> anyhow::Result<()
                 );
             }
             eprintln!(
-                "fairgne: stopped; continue with `fairgne train --resume --run-dir {}`",
+                "fairgne: stopped; continue with `fairgne train {}--resume --run-dir {}`",
+                if sys.slurm_step { "--slurm " } else { "" },
                 sys.dir.display()
             );
             std::process::exit(128 + sig);
