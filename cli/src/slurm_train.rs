@@ -65,6 +65,9 @@ pub fn submit(s: &TrainSubmit) -> anyhow::Result<()> {
     if s.launch.lockstep {
         bail!("--lockstep runs one actor on one host: not with --slurm");
     }
+    if let Ok(d) = std::fs::canonicalize(s.dir) {
+        refuse_if_queued(&d.join("slurm").join("train.sbatch"), s.args.dry_run)?;
+    }
     fairgne_learner::run::check_run_dir(s.dir, s.resume)?;
     let slurm = s.dir.join("slurm");
     std::fs::create_dir_all(&slurm).with_context(|| format!("creating {}", slurm.display()))?;
@@ -96,6 +99,25 @@ pub fn submit(s: &TrainSubmit) -> anyhow::Result<()> {
         dir.display()
     );
     println!("{id}");
+    Ok(())
+}
+
+/// A run folder whose job is still queued or running is not submitted twice.
+fn refuse_if_queued(script: &Path, dry_run: bool) -> anyhow::Result<()> {
+    let queue = match crate::slurm::squeue() {
+        Some(q) => q,
+        None if dry_run => return Ok(()),
+        None => bail!("`squeue` did not answer: is the Slurm controller up?"),
+    };
+    if let Some(q) = queue.iter().find(|q| Path::new(&q.command) == script) {
+        bail!(
+            "this run is already queued or running as Slurm job {} ({}); `scancel {}` it \
+             first, then submit with --resume",
+            q.job,
+            q.state.to_lowercase(),
+            q.job
+        );
+    }
     Ok(())
 }
 

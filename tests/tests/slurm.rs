@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use fairgne_proto::v1::WatchPolicyRequest;
 use fairgne_proto::v1::learner_stream_client::LearnerStreamClient;
-use fairgne_tests::{FAIRGNE_BIN, TempDir, bin_path, scrape, tiny_config};
+use fairgne_tests::{ACTOR_BIN, FAIRGNE_BIN, Spawned, TempDir, bin_path, scrape, tiny_config};
 use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity};
 
 /// One cluster at a time: each test starts its own on the same host's CPUs.
@@ -229,6 +229,29 @@ fn running_with_checkpoint(
     })
 }
 
+/// Waits for a cell of array job `job` that runs with a checkpoint behind it, cancels its
+/// task, and checks `--status` calls it failed with the run's last log line; the cell.
+fn cancel_a_running_cell(c: &Cluster, grid: &Path, out: &Path, job: &str) -> String {
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let (cell, task) = loop {
+        let st = status(c, grid, out);
+        assert!(!states(&st).contains(&"failed"), "{st:?}");
+        if let Some(found) = running_with_checkpoint(&st, out) {
+            break found;
+        }
+        assert!(Instant::now() < deadline, "no cell ran: {st:?}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(task.starts_with(&format!("{job}_")), "{task}");
+    c.scancel(&task);
+    c.wait_job_gone(&task, Duration::from_secs(60));
+    let st = status(c, grid, out);
+    let mine = st.iter().find(|(n, _, _)| *n == cell).unwrap();
+    assert_eq!(mine.1, "failed", "{st:?}");
+    assert!(mine.2.contains("SIGTERM"), "the last log line: {st:?}");
+    cell
+}
+
 #[test]
 fn a_grid_on_slurm_survives_a_cancelled_task_and_equals_the_local_grid() {
     let _one = CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
@@ -255,24 +278,7 @@ fn a_grid_on_slurm_survives_a_cancelled_task_and_equals_the_local_grid() {
     assert!(!o.status.success(), "{}", text(&o));
     assert!(text(&o).contains(&format!("already queued or running as Slurm job {job}")));
 
-    // One cell running with a checkpoint: its task is cancelled.
-    let deadline = Instant::now() + Duration::from_secs(300);
-    let (cell, task) = loop {
-        let st = status(&c, &grid, &out);
-        assert!(!states(&st).contains(&"failed"), "{st:?}");
-        if let Some(found) = running_with_checkpoint(&st, &out) {
-            break found;
-        }
-        assert!(Instant::now() < deadline, "no cell ran: {st:?}");
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    assert!(task.starts_with(&format!("{job}_")), "{task}");
-    c.scancel(&task);
-    c.wait_job_gone(&task, Duration::from_secs(60));
-    let st = status(&c, &grid, &out);
-    let mine = st.iter().find(|(n, _, _)| *n == cell).unwrap();
-    assert_eq!(mine.1, "failed", "{st:?}");
-    assert!(mine.2.contains("SIGTERM"), "the last log line: {st:?}");
+    let cell = cancel_a_running_cell(&c, &grid, &out, &job);
 
     // The rest of the array finishes; submitted again, only the cancelled cell runs.
     c.wait_job_gone(&job, Duration::from_secs(600));
@@ -395,6 +401,50 @@ fn stranger() -> (String, String) {
     (cert.pem(), key.serialize_pem())
 }
 
+/// The real actor binary, in plaintext and with a stranger's certificate, streams nothing:
+/// the learner still counts the one remote actor of the job.
+fn refuse_real_actors(run: &Path, learner: &str, maddr: std::net::SocketAddr) {
+    let (cert, key) = stranger();
+    let (cert_file, key_file) = (run.join("stranger.pem"), run.join("stranger.key"));
+    std::fs::write(&cert_file, cert).unwrap();
+    std::fs::write(&key_file, key).unwrap();
+    let s = |p: &Path| p.display().to_string();
+    let base = |id: u32, extra: &[String]| {
+        let mut a = vec![
+            "--config".to_string(),
+            s(&run.join("config.toml")),
+            "--actor-id".into(),
+            id.to_string(),
+            "--transport".into(),
+            "grpc".into(),
+            "--learner".into(),
+            learner.to_string(),
+            "--auth-token-file".into(),
+            s(&run.join("tls/token")),
+        ];
+        a.extend_from_slice(extra);
+        a
+    };
+    let rogue = [
+        "--tls-ca".to_string(),
+        s(&run.join("tls/ca.pem")),
+        "--tls-cert".into(),
+        s(&cert_file),
+        "--tls-key".into(),
+        s(&key_file),
+    ];
+    let mut bad = [
+        Spawned::spawn(ACTOR_BIN, &base(7001, &[])).unwrap(),
+        Spawned::spawn(ACTOR_BIN, &base(7002, &rogue)).unwrap(),
+    ];
+    std::thread::sleep(Duration::from_secs(3));
+    let m = scrape(maddr).unwrap();
+    assert_eq!(m.get("actors{transport=\"grpc\"}"), Some(&1.0), "{m:?}");
+    for a in &mut bad {
+        a.kill9().unwrap();
+    }
+}
+
 fn train_slurm(c: &Cluster, run: &Path, config: &Path, resume: bool) -> String {
     let mut args = vec![
         "train",
@@ -457,6 +507,15 @@ fn one_run_on_two_nodes_trains_over_mutual_tls_stops_on_scancel_and_resumes() {
         serde_json::from_str(&t).ok()
     });
     assert_eq!(remote["job"], job.as_str());
+    let o = c.fairgne(&[
+        "train",
+        "--slurm",
+        "--resume",
+        "--run-dir",
+        run.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains(&format!("already queued or running as Slurm job {job}")));
     let learner = remote["learner"].as_str().unwrap().to_string();
     let steps = c
         .cmd("squeue")
@@ -499,6 +558,7 @@ fn one_run_on_two_nodes_trains_over_mutual_tls_stops_on_scancel_and_resumes() {
             .copied()?;
         (grpc > 0.0 && last_env_steps(&run) >= 1000).then_some(())
     });
+    refuse_real_actors(&run, &learner, maddr);
     c.scancel(&job);
     c.wait_job_gone(&job, Duration::from_secs(90));
     let out = std::fs::read_to_string(run.join(format!("slurm/{job}.out"))).unwrap();
