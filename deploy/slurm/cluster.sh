@@ -22,7 +22,7 @@ install() {
     return 0
   fi
   if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
-    echo "slurm-cluster: slurm-wlm and munge are not installed and apt-get cannot run here (needs root)" >&2
+    echo "slurm-cluster: slurm-wlm and munge are not installed, and apt-get cannot install them here (no apt-get, or not root)" >&2
     exit 3
   fi
   echo "slurm-cluster: installing slurm-wlm and munge (apt-get)" >&2

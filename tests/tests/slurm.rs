@@ -8,6 +8,7 @@
 //! - `fairgne train --slurm --nodes 2`: two job steps (both on the one node), remote actors
 //!   over mutual TLS, plaintext and wrong certificates refused, scancel and `--resume`.
 
+use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::Mutex;
@@ -36,7 +37,9 @@ impl Cluster {
         let dir = std::env::temp_dir().join(format!("fairgne-slurm-{tag}-{}", std::process::id()));
         let out = Command::new(script()).arg("up").arg(&dir).output().unwrap();
         if out.status.code() == Some(3) {
-            eprintln!(
+            // Straight to the terminal: the harness would swallow eprintln! of a passing test.
+            let _ = writeln!(
+                std::io::stderr(),
                 "SKIPPED: Slurm is not installed and apt cannot install it here: {}",
                 String::from_utf8_lossy(&out.stderr).trim()
             );
@@ -255,9 +258,10 @@ fn cancel_a_running_cell(c: &Cluster, grid: &Path, out: &Path, job: &str) -> Str
 #[test]
 fn a_grid_on_slurm_survives_a_cancelled_task_and_equals_the_local_grid() {
     let _one = CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
+    // Declared first, dropped last: the cluster (and its jobs) go before their folders.
+    let tmp = TempDir::new("slurm-grid").unwrap();
     let Some(c) = Cluster::up("grid") else { return };
     let cluster_dir = c.dir.clone();
-    let tmp = TempDir::new("slurm-grid").unwrap();
     let grid = write_grid(tmp.path());
     let out = tmp.path().join("on-slurm");
 
@@ -492,11 +496,11 @@ fn last_env_steps(run: &Path) -> u64 {
 #[test]
 fn one_run_on_two_nodes_trains_over_mutual_tls_stops_on_scancel_and_resumes() {
     let _one = CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = TempDir::new("slurm-train").unwrap();
     let Some(c) = Cluster::up("train") else {
         return;
     };
     let cluster_dir = c.dir.clone();
-    let tmp = TempDir::new("slurm-train").unwrap();
     let config = tmp.path().join("tiny.toml");
     std::fs::write(&config, tiny_config(0.85, 12_000, 1)).unwrap();
     let run = tmp.path().join("run");
