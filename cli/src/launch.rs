@@ -899,11 +899,19 @@ fn finish(mut sys: System, ending: Ending, stop: &Shutdown) -> anyhow::Result<()
                     unclean.join(", ")
                 );
             }
-            eprintln!(
-                "fairgne: stopped; continue with `fairgne train {}--resume --run-dir {}`",
-                if sys.slurm_step { "--slurm " } else { "" },
-                sys.dir.display()
-            );
+            if sys.slurm_step {
+                eprintln!(
+                    "fairgne: stopped; submit it again to continue from the checkpoint \
+                     (`fairgne train --slurm --resume --run-dir {}`, or the grid's \
+                     `fairgne experiment … --slurm`)",
+                    sys.dir.display()
+                );
+            } else {
+                eprintln!(
+                    "fairgne: stopped; continue with `fairgne train --resume --run-dir {}`",
+                    sys.dir.display()
+                );
+            }
             std::process::exit(128 + sig);
         }
         Ending::Finished => {

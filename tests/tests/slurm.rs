@@ -566,7 +566,7 @@ fn one_run_on_two_nodes_trains_over_mutual_tls_stops_on_scancel_and_resumes() {
     c.scancel(&job);
     c.wait_job_gone(&job, Duration::from_secs(90));
     let out = std::fs::read_to_string(run.join(format!("slurm/{job}.out"))).unwrap();
-    assert!(out.contains("stopped; continue with"), "{out}");
+    assert!(out.contains("fairgne: stopped; submit it again"), "{out}");
     assert!(run.join("checkpoint.bin").exists());
     let stopped_at = last_env_steps(&run);
     assert!(stopped_at < 12_000, "{stopped_at}");
