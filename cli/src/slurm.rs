@@ -23,23 +23,28 @@ pub const SIGNAL_BEFORE_END_S: u32 = 120;
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct SbatchArgs {
     /// With --slurm: the partition (`#SBATCH --partition`) [default: the site's].
-    #[arg(long)]
+    #[arg(long, requires = "slurm")]
     pub partition: Option<String>,
     /// With --slurm: the time limit per job or array task (`#SBATCH --time`, e.g. 04:00:00).
-    #[arg(long)]
+    #[arg(long, requires = "slurm")]
     pub time: Option<String>,
     /// With --slurm: CPUs per task (`#SBATCH --cpus-per-task`) [default: 1 for a grid cell].
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
+    #[arg(long, requires = "slurm", value_parser = clap::value_parser!(u32).range(1..=4096))]
     pub cpus_per_task: Option<u32>,
     /// With --slurm: memory per node (`#SBATCH --mem`, e.g. 4G).
-    #[arg(long)]
+    #[arg(long, requires = "slurm")]
     pub mem: Option<String>,
     /// With --slurm: the account to charge (`#SBATCH --account`).
-    #[arg(long)]
+    #[arg(long, requires = "slurm")]
     pub account: Option<String>,
     /// With --slurm: one more `#SBATCH` option, as sbatch takes it (`--sbatch-arg=--qos=long`);
     /// repeatable, written after the others (so it overrides them).
-    #[arg(long = "sbatch-arg", value_name = "ARG", allow_hyphen_values = true)]
+    #[arg(
+        long = "sbatch-arg",
+        value_name = "ARG",
+        allow_hyphen_values = true,
+        requires = "slurm"
+    )]
     pub sbatch_arg: Vec<String>,
 }
 
