@@ -877,6 +877,10 @@ fn finish(mut sys: System, ending: Ending, stop: &Shutdown) -> anyhow::Result<()
         }
         _ => libc::SIGTERM,
     };
+    if sys.serve.is_some() {
+        // The actors on other hosts take the file's going as the end of the run.
+        let _ = std::fs::remove_file(sys.dir.join(REMOTE_FILE));
+    }
     let ends = sys.stop_all(sig, Duration::from_secs(30), Some(stop));
     let unclean: Vec<String> = ends
         .iter()

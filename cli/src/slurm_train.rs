@@ -186,8 +186,10 @@ fn script_text(s: &TrainSubmit, dir: &Path, site: &[String]) -> anyhow::Result<S
     }
     t += "wait \"$head\"\nstatus=$?\n";
     if n > 1 {
-        t += "# The run is over (or stopped): so are its remote actors.\n";
-        t += "kill -TERM \"$actors\" 2>/dev/null\nwait \"$actors\"\n";
+        t += "# The run is over (or stopped): its remote actors stop on their own (step 0\n\
+              # removed RUN/remote.json); whatever still runs after a minute is ended.\n\
+              for _ in $(seq 60); do kill -0 \"$actors\" 2>/dev/null || break; sleep 1; done\n\
+              kill -TERM \"$actors\" 2>/dev/null\nwait \"$actors\"\n";
     }
     t += "exit \"$status\"\n";
     Ok(t)
@@ -199,10 +201,7 @@ fn wait_for_head(dir: &Path, stop: &Shutdown) -> anyhow::Result<Option<RemoteFil
     let job = std::env::var("SLURM_JOB_ID").ok();
     let deadline = Instant::now() + Duration::from_secs(600);
     while !stop.is_requested() {
-        let found = std::fs::read_to_string(&path)
-            .ok()
-            .and_then(|t| serde_json::from_str::<RemoteFile>(&t).ok())
-            .filter(|r| job.is_none() || r.job == job);
+        let found = head_file(dir).filter(|r| job.is_none() || r.job == job);
         if found.is_some() {
             return Ok(found);
         }
@@ -275,7 +274,13 @@ pub fn remote_actors(dir: &Path, per_node: u32, launch: &LaunchArgs) -> anyhow::
         )?);
     }
     tracing::info!(learner = %head.learner, actors = per_node, "remote actors started");
-    wait_all(children, &stop)
+    let still_on = || head_file(dir).is_some_and(|r| r.job == head.job);
+    wait_all(children, &stop, still_on)
+}
+
+fn head_file(dir: &Path) -> Option<RemoteFile> {
+    let text = std::fs::read_to_string(dir.join(REMOTE_FILE)).ok()?;
+    serde_json::from_str(&text).ok()
 }
 
 fn actor_bin(launch: &LaunchArgs) -> anyhow::Result<PathBuf> {
@@ -306,12 +311,29 @@ fn spawn_actor(mut cmd: Command, log: &Path) -> anyhow::Result<Child> {
     cmd.spawn().context("starting a remote actor")
 }
 
-/// Waits for every actor; once a signal came, gives them 30 s to flush, then kills.
-fn wait_all(mut children: Vec<Child>, stop: &Shutdown) -> anyhow::Result<()> {
+/// Waits for every actor. Once a signal came (it reached them too) or the run ended
+/// (`still_on` is false: the first node removed `RUN/remote.json`; then they get SIGTERM
+/// from here), gives them 30 s to flush, then kills.
+fn wait_all(
+    mut children: Vec<Child>,
+    stop: &Shutdown,
+    still_on: impl Fn() -> bool,
+) -> anyhow::Result<()> {
     let mut stopped_at: Option<Instant> = None;
+    let mut last_look = Instant::now();
     while !children.is_empty() {
         if stopped_at.is_none() && stop.is_requested() {
             stopped_at = Some(Instant::now());
+        }
+        if stopped_at.is_none() && last_look.elapsed() >= Duration::from_secs(1) {
+            last_look = Instant::now();
+            if !still_on() {
+                tracing::info!("the run ended: stopping the remote actors");
+                children
+                    .iter()
+                    .for_each(|c| crate::launch::send_signal(c, libc::SIGTERM));
+                stopped_at = Some(Instant::now());
+            }
         }
         let late = stopped_at.is_some_and(|t| t.elapsed() > Duration::from_secs(30));
         let signalled = stopped_at.is_some();

@@ -576,6 +576,12 @@ fn one_run_on_two_nodes_trains_over_mutual_tls_stops_on_scancel_and_resumes() {
     c.wait_job_gone(&job2, Duration::from_secs(600));
     let out = std::fs::read_to_string(run.join(format!("slurm/{job2}.out"))).unwrap();
     assert!(out.contains("fairgne: finished"), "{out}");
+    // At t_max the remote actors stop on their own, not killed by the script.
+    assert!(
+        out.contains("the run ended: stopping the remote actors"),
+        "{out}"
+    );
+    assert!(!out.contains("Killed"), "{out}");
     assert!(last_env_steps(&run) >= 12_000, "{}", last_env_steps(&run));
     drop(c);
     assert_torn_down(&cluster_dir);
