@@ -362,6 +362,8 @@ fn grid_script_text(
     t += "#SBATCH --ntasks=1\n";
     t += &format!("#SBATCH --cpus-per-task={}\n", cpus.unwrap_or(1));
     t += &format!("#SBATCH --output={}/%A_%a.out\n", logs.display());
+    // A requeued task (preemption) adds to its output instead of replacing it.
+    t += "#SBATCH --open-mode=append\n";
     t += &format!(
         "# SIGTERM to the cell's processes {SIGNAL_BEFORE_END_S} s before the time limit: it \
          checkpoints.\n#SBATCH --signal=TERM@{SIGNAL_BEFORE_END_S}\n"

@@ -170,6 +170,7 @@ fn script_text(s: &TrainSubmit, dir: &Path, site: &[String]) -> anyhow::Result<S
         t += &format!("#SBATCH --cpus-per-task={c}\n");
     }
     t += &format!("#SBATCH --output={}/slurm/%j.out\n", dir.display());
+    t += "#SBATCH --open-mode=append\n";
     t += &format!(
         "# SIGTERM to every step {SIGNAL_BEFORE_END_S} s before the time limit: the run \
          checkpoints.\n#SBATCH --signal=TERM@{SIGNAL_BEFORE_END_S}\n"
@@ -180,7 +181,17 @@ fn script_text(s: &TrainSubmit, dir: &Path, site: &[String]) -> anyhow::Result<S
     t += "\nset -uo pipefail\n";
     t += "# Site set-up (modules, environment) goes here, e.g. `module load gcc`.\n\n";
     t += "cpus=${SLURM_CPUS_PER_TASK:+--cpus-per-task=$SLURM_CPUS_PER_TASK}\n";
-    t += &format!("srun --ntasks=1 --nodes=1 --exact $cpus {head} &\nhead=$!\n");
+    let mut again = "";
+    if !s.resume {
+        t += &format!(
+            "# A job Slurm requeued (preemption, `scontrol requeue`) continues from its \
+             checkpoint.\nresume=\nif [ \"${{SLURM_RESTART_COUNT:-0}}\" -gt 0 ] && [ -f {} ]; \
+             then resume=--resume; fi\n",
+            shell_word(&dir.join("checkpoint.bin").display().to_string())
+        );
+        again = " $resume";
+    }
+    t += &format!("srun --ntasks=1 --nodes=1 --exact $cpus {head}{again} &\nhead=$!\n");
     if n > 1 {
         t += &format!("srun --ntasks=$((SLURM_NTASKS - 1)) --exact $cpus {actors} &\nactors=$!\n");
     }
