@@ -746,4 +746,23 @@ mod tests {
             assert!(e.contains("/x/state.json"), "the error names the file: {e}");
         }
     }
+
+    /// Issue #25: λ = 1.4250000000000003 came back from the state file as
+    /// 1.4250000000000005, so one version named two λ. serde_json's `float_roundtrip` reads
+    /// back every float its writer wrote, bit for bit.
+    #[test]
+    fn floats_read_back_bit_for_bit() {
+        let c = Coordinator::new(cfg(), limits()).unwrap();
+        let mut p = c.to_persisted();
+        let path = Path::new("/x/state.json");
+        let mut x = 1.4250000000000003f64;
+        for _ in 0..2000 {
+            p.dual.lambda = x;
+            p.dual.integral = x / 3.0;
+            let back = decode(&encode(&p).unwrap(), path).unwrap();
+            assert_eq!(back.dual.lambda.to_bits(), x.to_bits(), "{x}");
+            assert_eq!(back.dual.integral.to_bits(), (x / 3.0).to_bits(), "{x}");
+            x = x * 1.000_000_7 + 1e-9;
+        }
+    }
 }

@@ -70,6 +70,10 @@ impl Task {
         }
     }
 
+    /// The largest goal potential of any task: since 0 ≤ H ≤ the goal's, a round's reward
+    /// H(end) − H(start) always lies in [−MAX_POTENTIAL, MAX_POTENTIAL].
+    pub const MAX_POTENTIAL: f64 = 150.0;
+
     /// H once the goal holds (§6).
     pub const fn goal_potential(self) -> f64 {
         match self {

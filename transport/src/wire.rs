@@ -40,6 +40,7 @@ use iceoryx2::prelude::ZeroCopySend;
 
 use fairgne_core::qnet::{ActionRule, AgentDims, AgentLayout};
 
+use fairgne_hospital::Task;
 pub use fairgne_hospital::{N_ACTIONS, N_AGENTS};
 
 /// The longest per-agent observation (58 base features + 15 extras).
@@ -554,7 +555,7 @@ impl Transition {
             & avail
             & logp
             & self.validate_flags().is_ok()
-            & self.reward.is_finite()
+            & (self.reward.abs() <= Task::MAX_POTENTIAL)
             & check_unit("jfi", self.jfi).is_ok()
             & check_unit("gini", self.gini).is_ok()
     }
@@ -602,6 +603,16 @@ impl Transition {
             return Err(WireError::NonFinite {
                 field: "reward",
                 index: 0,
+            });
+        }
+        // A finite poison (1e300) is refused too: no round of any task pays more than the
+        // goal's potential, or takes more back (hospital.md §6).
+        if self.reward.abs() > Task::MAX_POTENTIAL {
+            return Err(WireError::OutOfRange {
+                field: "reward",
+                value: self.reward,
+                min: -Task::MAX_POTENTIAL,
+                max: Task::MAX_POTENTIAL,
             });
         }
         check_unit("jfi", self.jfi)?;
@@ -1113,6 +1124,34 @@ mod tests {
             m.validate(DIMS),
             Err(WireError::NoActionAvailable { agent: 1 })
         );
+    }
+
+    #[test]
+    fn refuses_a_reward_no_round_can_pay() {
+        // Issue #25: twelve episodes of reward 1e300 (finite) poisoned a run.
+        for r in [1e300, -1e300, 150.5, -151.0] {
+            let mut m = step();
+            m.reward = r;
+            assert_eq!(
+                m.validate(DIMS),
+                Err(WireError::OutOfRange {
+                    field: "reward",
+                    value: r,
+                    min: -150.0,
+                    max: 150.0
+                }),
+                "{r}"
+            );
+        }
+        for r in [150.0, -150.0, 76.0, 0.0] {
+            let mut m = step();
+            m.reward = r;
+            assert_eq!(m.validate(DIMS), Ok(()), "{r}");
+        }
+        // Every task's goal lies within the bound.
+        for task in [Task::RescueBreath, Task::Cpr] {
+            assert!(task.goal_potential() <= Task::MAX_POTENTIAL);
+        }
     }
 
     #[test]
