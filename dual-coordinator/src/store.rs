@@ -12,9 +12,10 @@
 //!
 //! Recovery: the snapshot, then every record with a sequence number past it (a crash
 //! between a snapshot's rename and the log's truncation leaves records it already holds;
-//! they are skipped). A torn last record — a write the crash cut short, so never
-//! acknowledged — is cut off; a bad record with more after it is corruption, an error
-//! naming the file.
+//! they are skipped). Whatever follows the last whole record — a write the crash cut
+//! short, so never acknowledged, or the zeros or garbage a filesystem can leave — is a torn
+//! tail and is cut off, however long; a bad record with a whole record anywhere after it is
+//! corruption of acknowledged data, an error naming the file and the bytes.
 
 use std::fs::{File, OpenOptions};
 use std::io::Write as _;
@@ -49,35 +50,51 @@ pub fn frame(delta: &Delta, out: &mut Vec<u8>) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The whole records of `bytes` and the length they span; `Err` for corruption before the
-/// end. A short or bad last record is left out (torn).
+/// The whole records of `bytes` and the length they span. What follows the last whole
+/// record is a torn tail — a write the crash cut short, or the zeros or garbage a
+/// filesystem can leave after it — and is left out, whatever its length; a bad record with
+/// a whole record anywhere after it is corruption of acknowledged data, an error naming the
+/// file and the byte.
 fn parse_log(bytes: &[u8], path: &Path) -> anyhow::Result<(Vec<Delta>, usize)> {
     let mut out = Vec::new();
     let mut at = 0;
-    while bytes.len() - at >= RECORD_HEADER {
-        let len = u32::from_le_bytes(bytes[at..at + 4].try_into()?) as usize;
-        let sum = u64::from_le_bytes(bytes[at + 4..at + 12].try_into()?);
-        let end = at + RECORD_HEADER + len;
-        if end > bytes.len() {
-            break;
+    while at < bytes.len() {
+        if let Some((d, end)) = record_at(bytes, at, path)? {
+            out.push(d);
+            at = end;
+            continue;
         }
-        let body = &bytes[at + RECORD_HEADER..end];
-        if fnv1a64(body) != sum {
-            if end == bytes.len() {
-                break;
-            }
+        if let Some(next) = (at + 1..bytes.len()).find(|&k| frame_at(bytes, k).is_some()) {
             bail!(
-                "corrupt state log {}: checksum mismatch at byte {at}",
+                "corrupt state log {}: bad record at byte {at}, with a whole record after it at byte {next}",
                 path.display()
             );
         }
-        let d: Delta = serde_json::from_slice(body).with_context(|| {
-            format!("corrupt state log {}: record at byte {at}", path.display())
-        })?;
-        out.push(d);
-        at = end;
+        break;
     }
     Ok((out, at))
+}
+
+/// The body of a whole record (its length inside `bytes`, its checksum right) at `at`, and
+/// where the record ends.
+fn frame_at(bytes: &[u8], at: usize) -> Option<(&[u8], usize)> {
+    let head = bytes.get(at..at.checked_add(RECORD_HEADER)?)?;
+    let len = u32::from_le_bytes(head[..4].try_into().ok()?) as usize;
+    let sum = u64::from_le_bytes(head[4..].try_into().ok()?);
+    let end = (at + RECORD_HEADER).checked_add(len)?;
+    let body = bytes.get(at + RECORD_HEADER..end)?;
+    (fnv1a64(body) == sum).then_some((body, end))
+}
+
+/// The record at `at`: `None` when there is no whole frame there; an error when the frame is
+/// whole (checksum right) but its body is not a state change.
+fn record_at(bytes: &[u8], at: usize, path: &Path) -> anyhow::Result<Option<(Delta, usize)>> {
+    let Some((body, end)) = frame_at(bytes, at) else {
+        return Ok(None);
+    };
+    let d: Delta = serde_json::from_slice(body)
+        .with_context(|| format!("corrupt state log {}: record at byte {at}", path.display()))?;
+    Ok(Some((d, end)))
 }
 
 fn io<T>(r: std::io::Result<T>, what: &str, path: &Path) -> anyhow::Result<T> {
@@ -254,6 +271,39 @@ mod tests {
         assert!(
             format!("{e:#}").contains("corrupt state log /x/log"),
             "{e:#}"
+        );
+    }
+
+    /// Issue #25: 13 or more zero bytes after the last record made the coordinator refuse
+    /// to start, and a bad length in a middle record cut the whole records after it.
+    #[test]
+    fn any_tail_after_the_last_record_is_torn_and_a_bad_middle_record_is_refused() {
+        let mut bytes = Vec::new();
+        let mut starts = Vec::new();
+        for seq in 1..=4 {
+            starts.push(bytes.len());
+            frame(&delta(seq), &mut bytes).unwrap();
+        }
+        let p = Path::new("/x/log");
+        for tail in [vec![0u8; 1], vec![0; 12], vec![0; 13], vec![0; 4096], vec![0xa5; 77]] {
+            let mut b = bytes.clone();
+            b.extend_from_slice(&tail);
+            let (all, n) = parse_log(&b, p).unwrap();
+            assert_eq!((all.len(), n), (4, bytes.len()), "tail of {} bytes", tail.len());
+        }
+        // A torn last record followed by zeros is a tail too.
+        let mut b = bytes[..bytes.len() - 5].to_vec();
+        b.extend_from_slice(&[0; 64]);
+        assert_eq!(parse_log(&b, p).unwrap(), (parse_log(&bytes[..starts[3]], p).unwrap()));
+        // A bad length in the second record: the two whole records after it are not a tail.
+        let mut b = bytes.clone();
+        b[starts[1]..starts[1] + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+        let e = format!("{:#}", parse_log(&b, p).unwrap_err());
+        assert!(
+            e.contains("/x/log")
+                && e.contains(&format!("byte {}", starts[1]))
+                && e.contains(&format!("byte {}", starts[2])),
+            "{e}"
         );
     }
 }
