@@ -285,16 +285,30 @@ mod tests {
             frame(&delta(seq), &mut bytes).unwrap();
         }
         let p = Path::new("/x/log");
-        for tail in [vec![0u8; 1], vec![0; 12], vec![0; 13], vec![0; 4096], vec![0xa5; 77]] {
+        for tail in [
+            vec![0u8; 1],
+            vec![0; 12],
+            vec![0; 13],
+            vec![0; 4096],
+            vec![0xa5; 77],
+        ] {
             let mut b = bytes.clone();
             b.extend_from_slice(&tail);
             let (all, n) = parse_log(&b, p).unwrap();
-            assert_eq!((all.len(), n), (4, bytes.len()), "tail of {} bytes", tail.len());
+            assert_eq!(
+                (all.len(), n),
+                (4, bytes.len()),
+                "tail of {} bytes",
+                tail.len()
+            );
         }
         // A torn last record followed by zeros is a tail too.
         let mut b = bytes[..bytes.len() - 5].to_vec();
         b.extend_from_slice(&[0; 64]);
-        assert_eq!(parse_log(&b, p).unwrap(), (parse_log(&bytes[..starts[3]], p).unwrap()));
+        assert_eq!(
+            parse_log(&b, p).unwrap(),
+            (parse_log(&bytes[..starts[3]], p).unwrap())
+        );
         // A bad length in the second record: the two whole records after it are not a tail.
         let mut b = bytes.clone();
         b[starts[1]..starts[1] + 4].copy_from_slice(&u32::MAX.to_le_bytes());
