@@ -32,10 +32,13 @@ pub enum Discard {
     /// Messages of an episode whose start this learner never saw (it started, or the
     /// stream was lost, before this learner connected).
     MissedStart,
+    /// A new start of an episode this learner already handed on whole: a replay (the same
+    /// episode sent twice, or forged), never trained twice.
+    Replayed,
 }
 
 impl Discard {
-    pub const ALL: [Discard; 7] = [
+    pub const ALL: [Discard; 8] = [
         Discard::Gap,
         Discard::Restarted,
         Discard::AfterEnd,
@@ -43,6 +46,7 @@ impl Discard {
         Discard::Timeout,
         Discard::ActorGone,
         Discard::MissedStart,
+        Discard::Replayed,
     ];
 
     pub fn name(self) -> &'static str {
@@ -54,6 +58,7 @@ impl Discard {
             Discard::Timeout => "timeout",
             Discard::ActorGone => "actor_gone",
             Discard::MissedStart => "missed_start",
+            Discard::Replayed => "replayed",
         }
     }
 }
@@ -101,6 +106,33 @@ struct Partial {
 /// once); cleared when full — the worst case is counting one fragment twice.
 const MAX_ORPHAN_KEYS: usize = 4096;
 
+/// Episode ids remembered per actor as handed on; older ones fold into [`Done::floor`].
+const DONE_WINDOW: usize = 4096;
+
+/// One actor's episodes already handed on: every id below `floor`, and those in `ids`.
+/// An honest actor's ids only grow (a start time in µs plus a counter), so folding the
+/// oldest into the floor never refuses one of its new episodes.
+#[derive(Debug, Default)]
+struct Done {
+    floor: u64,
+    ids: std::collections::BTreeSet<u64>,
+}
+
+impl Done {
+    fn contains(&self, id: u64) -> bool {
+        id < self.floor || self.ids.contains(&id)
+    }
+
+    fn insert(&mut self, id: u64) {
+        self.ids.insert(id);
+        while self.ids.len() > DONE_WINDOW {
+            if let Some(oldest) = self.ids.pop_first() {
+                self.floor = self.floor.max(oldest.saturating_add(1));
+            }
+        }
+    }
+}
+
 #[derive(Debug)]
 pub struct Assembler {
     obs_dim: usize,
@@ -111,6 +143,8 @@ pub struct Assembler {
     orphans: HashSet<(u32, u64)>,
     /// Messages that belonged to no open episode.
     pub orphan_messages: u64,
+    /// Per actor id, the episodes already handed on (exactly once).
+    done: HashMap<u32, Done>,
     /// Copy each step's behaviour log-probabilities into the episode (MAPPO/IPPO).
     keep_logp: bool,
 }
@@ -124,6 +158,7 @@ impl Assembler {
             open: HashMap::new(),
             orphans: HashSet::new(),
             orphan_messages: 0,
+            done: HashMap::new(),
             keep_logp: false,
         }
     }
@@ -151,6 +186,20 @@ impl Assembler {
         discarded: &mut Vec<Discarded>,
     ) {
         let key = (m.actor_id, m.episode_id);
+        if m.is_first() && self.done.get(&key.0).is_some_and(|d| d.contains(key.1)) {
+            // Refused at its start; the rest of it is a fragment counted with it.
+            discarded.push(Discarded {
+                actor_id: key.0,
+                episode_id: key.1,
+                reason: Discard::Replayed,
+                messages: 1,
+            });
+            if let Some(old) = self.open.remove(&key) {
+                discarded.push(self.discard(key, old, Discard::Restarted));
+            }
+            self.orphans.insert(key);
+            return;
+        }
         if m.is_first() {
             if let Some(old) = self.open.remove(&key) {
                 discarded.push(self.discard(key, old, Discard::Restarted));
@@ -210,6 +259,7 @@ impl Assembler {
         p.last_seen = now;
         self.observe(&mut p.ep, m);
         if m.is_last() {
+            self.done.entry(key.0).or_default().insert(key.1);
             let ep = p.ep;
             let played = Played {
                 ret: p.ret,
@@ -509,5 +559,39 @@ mod tests {
         let (done, gone) = feed(&mut a, &episode(5, 1, 9)[1..]);
         assert!(done.is_empty());
         assert_eq!(gone.len(), 1);
+    }
+
+    /// Issue #25: the same complete episode sent twice was trained twice and advanced t_env
+    /// twice. Now the second start is refused as a replay, its rest counted with it.
+    #[test]
+    fn an_episode_is_handed_on_exactly_once() {
+        let mut a = Assembler::new(2, 6, 20);
+        let e = episode(3, 7, 2);
+        let (done, gone) = feed(&mut a, &e);
+        assert_eq!((done.len(), gone.len()), (1, 0));
+        let (done, gone) = feed(&mut a, &e);
+        assert!(done.is_empty(), "a replay is never handed on");
+        assert_eq!(
+            gone.iter()
+                .map(|d| (d.reason, d.messages))
+                .collect::<Vec<_>>(),
+            [(Discard::Replayed, 1)],
+            "counted once, the fragment with it"
+        );
+        // Another actor may use the same episode id; the next episode of actor 3 trains.
+        let (done, _) = feed(&mut a, &episode(4, 7, 2));
+        assert_eq!(done.len(), 1);
+        let (done, _) = feed(&mut a, &episode(3, 8, 2));
+        assert_eq!(done.len(), 1);
+        // Past the window the oldest ids fold into the floor and stay refused.
+        let mut a = Assembler::new(2, 6, 20);
+        for id in 0..(DONE_WINDOW as u64 + 10) {
+            let (done, _) = feed(&mut a, &episode(1, 100 + id, 1));
+            assert_eq!(done.len(), 1);
+        }
+        let (done, gone) = feed(&mut a, &episode(1, 100, 1));
+        assert!(done.is_empty());
+        assert_eq!(gone[0].reason, Discard::Replayed);
+        assert_eq!(a.done[&1].ids.len(), DONE_WINDOW);
     }
 }
