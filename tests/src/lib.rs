@@ -512,3 +512,20 @@ pub fn closed_by_peer(conns: &mut [std::net::TcpStream], wait: Duration) -> usiz
     }
     closed.iter().filter(|c| **c).count()
 }
+
+/// A gRPC channel to `addr` with `tls` (or plaintext), 5 s connect and request timeouts;
+/// `None` when the connection (the TLS handshake included) fails.
+pub async fn grpc_channel(
+    addr: &str,
+    tls: Option<tonic::transport::ClientTlsConfig>,
+) -> Option<tonic::transport::Channel> {
+    let scheme = if tls.is_some() { "https" } else { "http" };
+    let mut ep = tonic::transport::Endpoint::from_shared(format!("{scheme}://{addr}"))
+        .ok()?
+        .connect_timeout(Duration::from_secs(5))
+        .timeout(Duration::from_secs(5));
+    if let Some(t) = tls {
+        ep = ep.tls_config(t).ok()?;
+    }
+    ep.connect().await.ok()
+}

@@ -18,7 +18,7 @@ use rcgen::{
     BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair,
     SanType,
 };
-use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity};
+use tonic::transport::{Certificate, ClientTlsConfig, Identity};
 
 struct Ca {
     pem: String,
@@ -60,15 +60,7 @@ fn write(dir: &Path, name: &str, text: &str) -> String {
 /// A channel to `addr` with `tls` (or plaintext); `None` when the connection (the TLS
 /// handshake included) fails.
 async fn connect(addr: &str, tls: Option<ClientTlsConfig>) -> Option<tonic::transport::Channel> {
-    let scheme = if tls.is_some() { "https" } else { "http" };
-    let mut ep = Endpoint::from_shared(format!("{scheme}://{addr}"))
-        .unwrap()
-        .connect_timeout(Duration::from_secs(5))
-        .timeout(Duration::from_secs(5));
-    if let Some(t) = tls {
-        ep = ep.tls_config(t).unwrap();
-    }
-    ep.connect().await.ok()
+    fairgne_tests::grpc_channel(addr, tls).await
 }
 
 /// `WatchPolicy` with `tls` (or plaintext) and `token`: the code of its status, or OK.

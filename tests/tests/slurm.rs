@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use fairgne_proto::v1::WatchPolicyRequest;
 use fairgne_proto::v1::learner_stream_client::LearnerStreamClient;
 use fairgne_tests::{ACTOR_BIN, FAIRGNE_BIN, Spawned, TempDir, bin_path, scrape, tiny_config};
-use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity};
+use tonic::transport::{Certificate, ClientTlsConfig, Identity};
 
 /// One cluster at a time: each test starts its own on the same host's CPUs.
 static CLUSTER: Mutex<()> = Mutex::new(());
@@ -371,15 +371,7 @@ fn watch_ok(addr: &str, tls: Option<ClientTlsConfig>, token: &str) -> bool {
         .build()
         .unwrap();
     rt.block_on(async {
-        let scheme = if tls.is_some() { "https" } else { "http" };
-        let mut ep = Endpoint::from_shared(format!("{scheme}://{addr}"))
-            .unwrap()
-            .connect_timeout(Duration::from_secs(5))
-            .timeout(Duration::from_secs(5));
-        if let Some(t) = tls {
-            ep = ep.tls_config(t).unwrap();
-        }
-        let Ok(ch) = ep.connect().await else {
+        let Some(ch) = fairgne_tests::grpc_channel(addr, tls).await else {
             return false;
         };
         let mut req = tonic::Request::new(WatchPolicyRequest {});

@@ -186,18 +186,7 @@ impl Assembler {
         discarded: &mut Vec<Discarded>,
     ) {
         let key = (m.actor_id, m.episode_id);
-        if m.is_first() && self.done.get(&key.0).is_some_and(|d| d.contains(key.1)) {
-            // Refused at its start; the rest of it is a fragment counted with it.
-            discarded.push(Discarded {
-                actor_id: key.0,
-                episode_id: key.1,
-                reason: Discard::Replayed,
-                messages: 1,
-            });
-            if let Some(old) = self.open.remove(&key) {
-                discarded.push(self.discard(key, old, Discard::Restarted));
-            }
-            self.orphans.insert(key);
+        if m.is_first() && self.refused_replay(key, discarded) {
             return;
         }
         if m.is_first() {
@@ -299,6 +288,22 @@ impl Assembler {
         }
         p.next_t += 1;
         self.open.insert(key, p);
+    }
+
+    /// Whether `key` was already handed on; if so its new start is discarded as a replay and
+    /// the rest of it becomes a fragment counted with it.
+    fn refused_replay(&mut self, key: (u32, u64), discarded: &mut Vec<Discarded>) -> bool {
+        if !self.done.get(&key.0).is_some_and(|d| d.contains(key.1)) {
+            return false;
+        }
+        discarded.push(Discarded {
+            actor_id: key.0,
+            episode_id: key.1,
+            reason: Discard::Replayed,
+            messages: 1,
+        });
+        self.orphans.insert(key);
+        true
     }
 
     /// Appends the observation step a message carries (before round `t`, or after the last).
