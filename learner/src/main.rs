@@ -82,6 +82,13 @@ struct Cli {
     /// Discard a partial episode after this long without a message, in ms.
     #[arg(long, default_value_t = 30_000)]
     episode_timeout_ms: u64,
+    /// Most episodes open at once for one actor id, 1..=65536; a new one beyond it is
+    /// refused and counted (`episodes_discarded_total{reason="over_limit"}`).
+    #[arg(long, default_value_t = service::DEFAULT_MAX_OPEN_PER_ACTOR)]
+    max_open_per_actor: usize,
+    /// Most episodes open at once in total, 1..=1000000; beyond it as above.
+    #[arg(long, default_value_t = service::DEFAULT_MAX_OPEN)]
+    max_open_episodes: usize,
     /// Complete episodes buffered ahead of training, 1..=100000. Beyond it the learner stops
     /// reading the stream and actors wait on backpressure: a small queue keeps the episodes
     /// trained on close to the newest weights.
@@ -164,6 +171,18 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
     if !(1..=100_000).contains(&cli.max_queue) {
         bail!("--max-queue must be in 1..=100000, got {}", cli.max_queue);
     }
+    if !(1..=65_536).contains(&cli.max_open_per_actor) {
+        bail!(
+            "--max-open-per-actor must be in 1..=65536, got {}",
+            cli.max_open_per_actor
+        );
+    }
+    if !(1..=1_000_000).contains(&cli.max_open_episodes) {
+        bail!(
+            "--max-open-episodes must be in 1..=1000000, got {}",
+            cli.max_open_episodes
+        );
+    }
     let shm = ShmConfig {
         prefix: cli.shm_prefix,
         max_actors: cli.max_actors,
@@ -211,6 +230,7 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
         metrics_addr_file: cli.metrics_addr_file,
         episode_timeout: Duration::from_millis(cli.episode_timeout_ms),
         max_queue: cli.max_queue,
+        max_open: (cli.max_open_per_actor, cli.max_open_episodes),
         episode_log: cli.episode_log,
         grpc_addr: cli.grpc_addr,
         grpc_addr_file: cli.grpc_addr_file,

@@ -36,6 +36,7 @@ use fairgne_transport::shm::{
 use fairgne_transport::wire::{ACT_EPSILON_GREEDY, ACT_SAMPLE, Dims, PolicyHeader, Transition};
 
 use assemble::{Assembler, Completed, Discarded};
+pub use assemble::{DEFAULT_MAX_OPEN, DEFAULT_MAX_OPEN_PER_ACTOR};
 use coord::{Endpoint, LambdaView, Reporter, WatchShared};
 use metrics::Stats;
 
@@ -67,6 +68,8 @@ pub struct Options {
     /// Complete episodes buffered ahead of training before the learner stops reading the
     /// stream (and actors block on backpressure).
     pub max_queue: usize,
+    /// Open-episode limits: per actor id, in total.
+    pub max_open: (usize, usize),
     /// One JSON line per episode outcome (trained / discarded), for audits and tests.
     pub episode_log: Option<PathBuf>,
     /// Also serve the network transport (`transport::grpc`) here, for remote actors.
@@ -921,7 +924,8 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
     let mut intake = Intake {
         prefix: opts.shm.prefix.clone(),
         asm: Assembler::new(dims.obs_dim, dims.state_dim, cfg.scenario.episode_limit)
-            .keeping_logp(cfg.algorithm.kind.is_policy_gradient()),
+            .keeping_logp(cfg.algorithm.kind.is_policy_gradient())
+            .open_limits(opts.max_open.0, opts.max_open.1),
         queue: VecDeque::new(),
         done_buf: Vec::new(),
         gone_buf: Vec::new(),

@@ -35,10 +35,13 @@ pub enum Discard {
     /// A new start of an episode this learner already handed on whole: a replay (the same
     /// episode sent twice, or forged), never trained twice.
     Replayed,
+    /// A new start beyond the open-episode limits (per actor, or in total): refused, so a
+    /// flood of opened episodes cannot grow the learner without bound.
+    OverLimit,
 }
 
 impl Discard {
-    pub const ALL: [Discard; 8] = [
+    pub const ALL: [Discard; 9] = [
         Discard::Gap,
         Discard::Restarted,
         Discard::AfterEnd,
@@ -47,6 +50,7 @@ impl Discard {
         Discard::ActorGone,
         Discard::MissedStart,
         Discard::Replayed,
+        Discard::OverLimit,
     ];
 
     pub fn name(self) -> &'static str {
@@ -59,6 +63,7 @@ impl Discard {
             Discard::ActorGone => "actor_gone",
             Discard::MissedStart => "missed_start",
             Discard::Replayed => "replayed",
+            Discard::OverLimit => "over_limit",
         }
     }
 }
@@ -106,6 +111,11 @@ struct Partial {
 /// once); cleared when full — the worst case is counting one fragment twice.
 const MAX_ORPHAN_KEYS: usize = 4096;
 
+/// Default open-episode limits: per actor (an actor runs one episode per environment) and
+/// in total (`--max-open-per-actor`, `--max-open-episodes`).
+pub const DEFAULT_MAX_OPEN_PER_ACTOR: usize = 256;
+pub const DEFAULT_MAX_OPEN: usize = 4096;
+
 /// Episode ids remembered per actor as handed on; older ones fold into [`Done::floor`].
 const DONE_WINDOW: usize = 4096;
 
@@ -145,6 +155,9 @@ pub struct Assembler {
     pub orphan_messages: u64,
     /// Per actor id, the episodes already handed on (exactly once).
     done: HashMap<u32, Done>,
+    /// Most episodes open at once for one actor id, and in total.
+    max_open_per_actor: usize,
+    max_open: usize,
     /// Copy each step's behaviour log-probabilities into the episode (MAPPO/IPPO).
     keep_logp: bool,
 }
@@ -159,6 +172,8 @@ impl Assembler {
             orphans: HashSet::new(),
             orphan_messages: 0,
             done: HashMap::new(),
+            max_open_per_actor: DEFAULT_MAX_OPEN_PER_ACTOR,
+            max_open: DEFAULT_MAX_OPEN,
             keep_logp: false,
         }
     }
@@ -167,6 +182,13 @@ impl Assembler {
     /// learner; QMIX's episodes leave it empty, as in-process).
     pub fn keeping_logp(mut self, keep: bool) -> Self {
         self.keep_logp = keep;
+        self
+    }
+
+    /// The open-episode limits: per actor id and in total (each at least 1).
+    pub fn open_limits(mut self, per_actor: usize, total: usize) -> Self {
+        self.max_open_per_actor = per_actor.max(1);
+        self.max_open = total.max(1);
         self
     }
 
@@ -186,7 +208,9 @@ impl Assembler {
         discarded: &mut Vec<Discarded>,
     ) {
         let key = (m.actor_id, m.episode_id);
-        if m.is_first() && self.refused_replay(key, discarded) {
+        if m.is_first()
+            && (self.refused_replay(key, discarded) || self.refused_over_limit(key, discarded))
+        {
             return;
         }
         if m.is_first() {
@@ -300,6 +324,26 @@ impl Assembler {
             actor_id: key.0,
             episode_id: key.1,
             reason: Discard::Replayed,
+            messages: 1,
+        });
+        self.orphans.insert(key);
+        true
+    }
+
+    /// Whether a new start of `key` would pass the open-episode limits (a restart of an
+    /// open key replaces it, so it always passes); if not it is discarded with its rest.
+    fn refused_over_limit(&mut self, key: (u32, u64), discarded: &mut Vec<Discarded>) -> bool {
+        if self.open.contains_key(&key) {
+            return false;
+        }
+        let of_actor = self.open.keys().filter(|k| k.0 == key.0).count();
+        if self.open.len() < self.max_open && of_actor < self.max_open_per_actor {
+            return false;
+        }
+        discarded.push(Discarded {
+            actor_id: key.0,
+            episode_id: key.1,
+            reason: Discard::OverLimit,
             messages: 1,
         });
         self.orphans.insert(key);
@@ -598,5 +642,39 @@ mod tests {
         assert!(done.is_empty());
         assert_eq!(gone[0].reason, Discard::Replayed);
         assert_eq!(a.done[&1].ids.len(), DONE_WINDOW);
+    }
+
+    /// Issue #25: 64,000 episodes opened on one stream were all accepted (RSS 26 → 205 MB).
+    #[test]
+    fn episodes_beyond_the_open_limits_are_refused_and_counted() {
+        let mut a = Assembler::new(2, 6, 20).open_limits(2, 3);
+        let starts = |a: &mut Assembler, actor, ids: std::ops::Range<u64>| {
+            let ms: Vec<_> = ids.map(|id| msg(actor, id, 0, 5)).collect();
+            feed(a, &ms).1
+        };
+        // Actor 1: two open, the third refused (its rest counted with it).
+        let gone = starts(&mut a, 1, 0..3);
+        assert_eq!(
+            gone.iter()
+                .map(|d| (d.episode_id, d.reason))
+                .collect::<Vec<_>>(),
+            [(2, Discard::OverLimit)]
+        );
+        let (_, gone) = feed(&mut a, &episode(1, 2, 5)[1..]);
+        assert!(
+            gone.is_empty(),
+            "the refused episode's rest is not counted again"
+        );
+        // Actor 2 takes the last of the total; actor 3 is refused by the total.
+        assert!(starts(&mut a, 2, 0..1).is_empty());
+        assert_eq!(starts(&mut a, 3, 0..1)[0].reason, Discard::OverLimit);
+        assert_eq!(a.open_episodes(), 3);
+        // A restart of an open key is not a new episode: it passes.
+        let gone = starts(&mut a, 1, 0..1);
+        assert_eq!(gone[0].reason, Discard::Restarted);
+        // Finishing one frees room.
+        let (done, _) = feed(&mut a, &episode(2, 0, 5)[1..]);
+        assert_eq!(done.len(), 1);
+        assert!(starts(&mut a, 3, 1..2).is_empty());
     }
 }
