@@ -466,6 +466,10 @@ impl LearnerStream for Service {
 
 /// HTTP/2 flow-control windows of the learner's server (see `serve`).
 const STREAM_WINDOW: u32 = 128 << 10;
+/// Most concurrent HTTP/2 streams one connection may open (an actor uses two: its
+/// transitions and its policy watch). tonic's default is no limit: 2000 streams on one
+/// connection were accepted (issue #25). The coordinator's `--max-streams` default.
+pub const MAX_STREAMS_PER_CONNECTION: u32 = 64;
 const CONNECTION_WINDOW: u32 = 4 << 20;
 
 /// Transition batches (rounds) the server holds for the training thread, all remote actors
@@ -509,6 +513,7 @@ pub fn serve(
     // policy lag of shared memory).
     let mut server = tonic::transport::Server::builder()
         .tcp_nodelay(true)
+        .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
         .initial_stream_window_size(STREAM_WINDOW)
         .initial_connection_window_size(CONNECTION_WINDOW);
     if let Some(t) = security.tls {
