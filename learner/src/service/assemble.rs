@@ -272,24 +272,7 @@ impl Assembler {
         p.last_seen = now;
         self.observe(&mut p.ep, m);
         if m.is_last() {
-            self.done.entry(key.0).or_default().insert(key.1);
-            let ep = p.ep;
-            let played = Played {
-                ret: p.ret,
-                len: ep.len as u32,
-                success: p.success,
-                final_jfi: *ep.jfi.last().expect("an ended episode has a round"),
-                workloads: m.workloads,
-            };
-            done.push(Completed {
-                actor_id: key.0,
-                episode_id: key.1,
-                episode: ep,
-                played,
-                lambda_at_start: p.lambda_at_start,
-                policy_version: p.policy_version,
-                lambda_version: p.lambda_version,
-            });
+            done.push(self.complete(key, p, m));
             return;
         }
         // A step message: round t's actions and outcome.
@@ -312,6 +295,28 @@ impl Assembler {
         }
         p.next_t += 1;
         self.open.insert(key, p);
+    }
+
+    /// Hands on the episode `p` that message `m` closed, and remembers it as handed on.
+    fn complete(&mut self, key: (u32, u64), p: Partial, m: &Transition) -> Completed {
+        self.done.entry(key.0).or_default().insert(key.1);
+        let ep = p.ep;
+        let played = Played {
+            ret: p.ret,
+            len: ep.len as u32,
+            success: p.success,
+            final_jfi: *ep.jfi.last().expect("an ended episode has a round"),
+            workloads: m.workloads,
+        };
+        Completed {
+            actor_id: key.0,
+            episode_id: key.1,
+            episode: ep,
+            played,
+            lambda_at_start: p.lambda_at_start,
+            policy_version: p.policy_version,
+            lambda_version: p.lambda_version,
+        }
     }
 
     /// Whether `key` was already handed on; if so its new start is discarded as a replay and
