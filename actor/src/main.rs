@@ -257,6 +257,7 @@ fn rollout_options(
         lockstep: args.lockstep,
         max_episodes: args.max_episodes,
         episode_id_base,
+        incarnation: fairgne_proto::client::new_incarnation(),
         gamma: cfg.gamma,
         wait_for_lambda,
         // The learner reports lockstep episodes itself.
@@ -312,7 +313,7 @@ fn run(args: Args, stop: Shutdown) -> anyhow::Result<()> {
     let (endpoint, token) = coordinator_of(&args)?;
     let opts = rollout_options(&args, endpoint.is_some(), token.as_deref())?;
     let (seed, episode_id_base, report) = (opts.seed, opts.episode_id_base, opts.report);
-    let incarnation = fairgne_proto::client::new_incarnation();
+    let incarnation = opts.incarnation;
     tracing::info!(
         actor_id = args.actor_id, envs = args.envs, seed, prefix = %opts.shm.prefix,
         lockstep = args.lockstep, episode_id_base, incarnation, "fairgne-actor starting"

@@ -329,6 +329,9 @@ pub struct RolloutOptions {
     pub max_episodes: Option<u64>,
     /// The first episode id; later ones count up from it.
     pub episode_id_base: u64,
+    /// This process's run id (`fairgne_proto::client::new_incarnation`): the coordinator
+    /// counts episodes per (id, incarnation), the learner's stream holds the id for it.
+    pub incarnation: u64,
     /// γ until the coordinator sends one (also when there is no coordinator).
     pub gamma: f64,
     /// Wait for a first λ from the coordinator before the first transition.
@@ -421,8 +424,13 @@ fn open_links(
         }
         Transport::Grpc(remote) => {
             let rt = grpc::client_runtime()?;
-            let sender =
-                TransitionSender::new(rt.clone(), (**remote).clone(), opts.actor_id, stop.clone());
+            let sender = TransitionSender::new(
+                rt.clone(),
+                (**remote).clone(),
+                opts.actor_id,
+                opts.incarnation,
+                stop.clone(),
+            );
             let watcher = PolicyWatcher::spawn(
                 &rt,
                 (**remote).clone(),

@@ -6,7 +6,6 @@
 //! asked for port 0 can find the port; `--addr-file` writes the same address to a file.
 
 mod dedup;
-mod listener;
 mod metrics;
 mod service;
 mod state;
@@ -21,6 +20,7 @@ use std::time::Duration;
 use anyhow::{Context as _, bail};
 use clap::{Parser, ValueEnum};
 use fairgne_core::dual::{DualConfig, DualRule, DualState};
+use fairgne_proto::listener::ConnLimits;
 use fairgne_proto::v1::dual_coordinator_server::DualCoordinatorServer;
 use fairgne_service::log::LogFormat;
 use serde::{Deserialize, Serialize};
@@ -97,6 +97,14 @@ struct Cli {
     /// Most open connections; more are closed at once [default: 512].
     #[arg(long, env = "FAIRGNE_COORD_MAX_CONNECTIONS")]
     max_connections: Option<usize>,
+    /// Most open connections from one peer address; at a limit a new connection evicts the
+    /// oldest one still in its handshake [default: 128].
+    #[arg(long, env = "FAIRGNE_COORD_MAX_CONNECTIONS_PER_PEER")]
+    max_connections_per_peer: Option<usize>,
+    /// Seconds a new connection has to send its first 24 bytes (HTTP/2 preface or TLS
+    /// ClientHello) [default: 10].
+    #[arg(long, env = "FAIRGNE_COORD_HANDSHAKE_TIMEOUT_S")]
+    handshake_timeout_s: Option<u64>,
     /// Seconds a connection may read nothing before it is closed [default: 30].
     #[arg(long, env = "FAIRGNE_COORD_IDLE_TIMEOUT_S")]
     idle_timeout_s: Option<u64>,
@@ -186,6 +194,8 @@ struct Settings {
     dedup_window: u64,
     max_incarnations: usize,
     max_connections: usize,
+    max_connections_per_peer: usize,
+    handshake_timeout_s: u64,
     idle_timeout_s: u64,
     keepalive_s: u64,
     max_streams: u32,
@@ -215,9 +225,11 @@ impl Default for Settings {
             episode_limit: 1000,
             dedup_window: 4096,
             max_incarnations: 4,
-            max_connections: 512,
-            idle_timeout_s: 30,
-            keepalive_s: 10,
+            max_connections: ConnLimits::DEFAULT.max_connections,
+            max_connections_per_peer: ConnLimits::DEFAULT.max_per_peer,
+            handshake_timeout_s: ConnLimits::DEFAULT.handshake.as_secs(),
+            idle_timeout_s: ConnLimits::DEFAULT.idle.as_secs(),
+            keepalive_s: ConnLimits::DEFAULT.tcp_keepalive.as_secs(),
             max_streams: 64,
             max_subscribers: 1024,
             max_request_bytes: 1 << 20,
@@ -255,6 +267,8 @@ impl Settings {
             dedup_window,
             max_incarnations,
             max_connections,
+            max_connections_per_peer,
+            handshake_timeout_s,
             idle_timeout_s,
             keepalive_s,
             max_streams,
@@ -376,6 +390,20 @@ impl Settings {
                 "max_connections",
                 "[1, 1000000]",
                 self.max_connections,
+            ));
+        }
+        if !(1..=self.max_connections).contains(&self.max_connections_per_peer) {
+            return Err(range_err(
+                "max_connections_per_peer",
+                "[1, max_connections]",
+                self.max_connections_per_peer,
+            ));
+        }
+        if !(1..=600).contains(&self.handshake_timeout_s) {
+            return Err(range_err(
+                "handshake_timeout_s",
+                "[1, 600]",
+                self.handshake_timeout_s,
             ));
         }
         if !(1..=86_400).contains(&self.idle_timeout_s) {
@@ -594,10 +622,12 @@ async fn run(settings: Settings, stop: Shutdown) -> anyhow::Result<()> {
     let (reflection_v1, reflection_v1alpha) = reflection_services()?;
 
     let keepalive = Duration::from_secs(settings.keepalive_s);
-    let incoming = listener::incoming(
+    let incoming = fairgne_proto::listener::incoming(
         listener,
-        listener::ConnLimits {
+        ConnLimits {
             max_connections: settings.max_connections,
+            max_per_peer: settings.max_connections_per_peer,
+            handshake: Duration::from_secs(settings.handshake_timeout_s),
             idle: Duration::from_secs(settings.idle_timeout_s),
             tcp_keepalive: keepalive,
         },

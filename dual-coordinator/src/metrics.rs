@@ -10,6 +10,8 @@ use crate::service::Shared;
 pub fn render(shared: &Shared) -> String {
     let subscribers = shared.subscribers.load(Ordering::Relaxed);
     let unauthenticated = shared.unauthenticated.load(Ordering::Relaxed);
+    let connections = shared.connections.outcomes();
+    let open = shared.connections.open.load(Ordering::Relaxed);
     let g = shared.lock();
     let c = &g.coord;
     let k = &c.counters;
@@ -74,6 +76,18 @@ pub fn render(shared: &Shared) -> String {
         "counter",
         "write calls refused for a missing or wrong token (since start)",
         &[("", unauthenticated as f64)],
+    );
+    metric(
+        "fairgne_dual_connections_total",
+        "counter",
+        "TCP connections by outcome (accepted, or closed: refused at a limit, evicted in the handshake, timed out)",
+        &connections,
+    );
+    metric(
+        "fairgne_dual_connections_open",
+        "gauge",
+        "TCP connections open now",
+        &[("", open as f64)],
     );
     page.finish()
 }

@@ -55,7 +55,7 @@ pub struct Shared {
     lambda_tx: watch::Sender<pb::LambdaUpdate>,
     pub subscribers: AtomicU64,
     max_subscribers: u64,
-    pub connections: Arc<crate::listener::ConnStats>,
+    pub connections: Arc<fairgne_proto::listener::ConnStats>,
     pub unauthenticated: AtomicU64,
     store: Option<Arc<Mutex<Store>>>,
     token: Option<String>,

@@ -15,10 +15,12 @@ use std::time::Duration;
 
 use anyhow::{Context as _, bail};
 use clap::Parser;
+use clap::builder::TypedValueParser as _;
 use fairgne_config::{TrainConfig, builtin};
 use fairgne_core::shutdown::{SecondSignal, Shutdown};
+use fairgne_proto::listener::ConnLimits;
 use fairgne_service::log::LogFormat;
-use fairgne_transport::grpc::{ServerSecurity, ServerTls};
+use fairgne_transport::grpc::{self, ServerSecurity, ServerTls};
 use fairgne_transport::shm::{self, ShmConfig};
 
 use service::coord::Endpoint;
@@ -122,6 +124,8 @@ struct Cli {
     /// A file holding the bearer token remote actors must present.
     #[arg(long, env = "FAIRGNE_LEARNER_GRPC_AUTH_TOKEN_FILE")]
     grpc_auth_token_file: Option<PathBuf>,
+    #[command(flatten)]
+    grpc_limits: GrpcLimitArgs,
     /// Allow `--grpc-addr` on a non-loopback address without TLS (anyone who reaches it
     /// can send transitions and read the weights).
     #[arg(long)]
@@ -129,6 +133,68 @@ struct Cli {
     /// Log format on stderr (RUST_LOG sets levels).
     #[arg(long, value_enum, default_value = "text")]
     log_format: LogFormat,
+}
+
+/// The gRPC stream's connection limits (`fairgne_proto::listener`, the coordinator's
+/// `--max-connections` and friends under the same defaults).
+#[derive(Debug, clap::Args)]
+struct GrpcLimitArgs {
+    /// Most open connections to the gRPC stream; at the limit a new one evicts the oldest
+    /// still in its handshake, or is closed.
+    #[arg(long, default_value_t = ConnLimits::DEFAULT.max_connections,
+          value_parser = clap::value_parser!(u32).range(1..=1_000_000).map(|v| v as usize))]
+    grpc_max_connections: usize,
+    /// Most open connections from one peer address (same eviction rule).
+    #[arg(long, default_value_t = ConnLimits::DEFAULT.max_per_peer,
+          value_parser = clap::value_parser!(u32).range(1..=1_000_000).map(|v| v as usize))]
+    grpc_max_connections_per_peer: usize,
+    /// Seconds a new connection has to send its first 24 bytes (HTTP/2 preface or TLS
+    /// ClientHello).
+    #[arg(long, default_value_t = ConnLimits::DEFAULT.handshake.as_secs(),
+          value_parser = clap::value_parser!(u64).range(1..=600))]
+    grpc_handshake_timeout_s: u64,
+    /// Seconds a connection may read nothing (not even a ping reply) before it is closed.
+    #[arg(long, default_value_t = ConnLimits::DEFAULT.idle.as_secs(),
+          value_parser = clap::value_parser!(u64).range(2..=86_400))]
+    grpc_idle_timeout_s: u64,
+    /// HTTP/2 ping and TCP keepalive interval in seconds, below --grpc-idle-timeout-s.
+    #[arg(long, default_value_t = ConnLimits::DEFAULT.tcp_keepalive.as_secs(),
+          value_parser = clap::value_parser!(u64).range(1..=86_400))]
+    grpc_keepalive_s: u64,
+    /// Most concurrent HTTP/2 streams per connection (an actor uses two).
+    #[arg(long, default_value_t = grpc::MAX_STREAMS_PER_CONNECTION,
+          value_parser = clap::value_parser!(u32).range(2..=10_000))]
+    grpc_max_streams: u32,
+}
+
+impl GrpcLimitArgs {
+    fn limits(&self) -> anyhow::Result<grpc::ServerLimits> {
+        if self.grpc_max_connections_per_peer > self.grpc_max_connections {
+            bail!(
+                "--grpc-max-connections-per-peer must be in [1, --grpc-max-connections = {}], got {}",
+                self.grpc_max_connections,
+                self.grpc_max_connections_per_peer
+            );
+        }
+        if self.grpc_keepalive_s >= self.grpc_idle_timeout_s {
+            bail!(
+                "--grpc-keepalive-s must be in [1, --grpc-idle-timeout-s = {}), got {}: a quiet \
+                 policy watcher answers pings, and pings must come before the idle timeout",
+                self.grpc_idle_timeout_s,
+                self.grpc_keepalive_s
+            );
+        }
+        Ok(grpc::ServerLimits {
+            conn: ConnLimits {
+                max_connections: self.grpc_max_connections,
+                max_per_peer: self.grpc_max_connections_per_peer,
+                handshake: Duration::from_secs(self.grpc_handshake_timeout_s),
+                idle: Duration::from_secs(self.grpc_idle_timeout_s),
+                tcp_keepalive: Duration::from_secs(self.grpc_keepalive_s),
+            },
+            max_streams: self.grpc_max_streams,
+        })
+    }
 }
 
 fn load_config(spec: &str) -> anyhow::Result<TrainConfig> {
@@ -219,6 +285,7 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
         cli.grpc_tls_client_ca.as_deref(),
         cli.grpc_auth_token_file.as_deref(),
     )?;
+    let grpc_limits = cli.grpc_limits.limits()?;
     Ok(service::Options {
         config,
         run_dir: cli.run_dir,
@@ -235,6 +302,7 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
         grpc_addr: cli.grpc_addr,
         grpc_addr_file: cli.grpc_addr_file,
         grpc_security,
+        grpc_limits,
     })
 }
 

@@ -29,6 +29,7 @@ use fairgne_learner::run::{
 };
 use fairgne_learner::tensorboard::{EventWriter, TB_DIR};
 use fairgne_learner::trainer::{EvalMetrics, Trainer};
+use fairgne_transport::claims::Claims;
 use fairgne_transport::grpc::{self, RemoteEvent, RemoteIntake};
 use fairgne_transport::shm::{
     self, PolicyPublisher, ShmConfig, TransitionSubscriber, parse_actor_node_name,
@@ -77,6 +78,8 @@ pub struct Options {
     pub grpc_addr_file: Option<PathBuf>,
     /// TLS and bearer token of the network transport.
     pub grpc_security: grpc::ServerSecurity,
+    /// Its connection and stream limits.
+    pub grpc_limits: grpc::ServerLimits,
 }
 
 /// How the service ended.
@@ -381,6 +384,12 @@ impl Service {
             l.grpc_transitions_invalid = load(&g.transitions_invalid);
             l.grpc_env_steps = load(&g.env_steps);
             l.grpc_watchers = load(&g.watchers);
+            l.grpc_streams_claim_refused = load(&g.streams_claim_refused);
+            l.grpc_streams_superseded = load(&g.streams_superseded);
+            l.grpc_transitions_lost_in_flight = load(&g.transitions_lost_in_flight);
+            l.grpc_messages_oversized = load(&g.messages_oversized);
+            l.grpc_connections = g.connections.outcomes();
+            l.grpc_connections_open = load(&g.connections.open);
         }
         l.open_episodes = asm.open_episodes() as u64;
         l.queued_episodes = queued as u64;
@@ -602,6 +611,11 @@ struct Intake {
     remote_streams: HashMap<u32, u32>,
     /// Actor nodes of this run alive at the last listing.
     shm_actors: u64,
+    /// Who holds each actor id (with a network transport): the ids this thread holds for
+    /// shared-memory actors, and their messages dropped because a stream holds the id.
+    claims: Option<Arc<Claims>>,
+    shm_held: HashSet<u32>,
+    shm_spoken_for: u64,
 }
 
 impl Intake {
@@ -620,7 +634,9 @@ impl Intake {
     /// so [`Intake::reap_dead`] can miss a death: also look for actors whose node is gone.
     /// Absent twice in a row, 250 ms apart, so one unreadable listing is no death.
     fn check_liveness(&mut self) {
-        if self.last_liveness.elapsed() < LIVENESS_EVERY || self.asm.open_episodes() == 0 {
+        if self.last_liveness.elapsed() < LIVENESS_EVERY
+            || (self.asm.open_episodes() == 0 && self.shm_held.is_empty())
+        {
             return;
         }
         self.last_liveness = Instant::now();
@@ -630,6 +646,7 @@ impl Intake {
             .filter_map(|n| parse_actor_node_name(&self.prefix, &n.name))
             .collect();
         self.shm_actors = alive.len() as u64;
+        self.release_gone_shm(&alive);
         for id in self.asm.open_actor_ids() {
             if alive.contains(&id) || self.remote_streams.contains_key(&id) {
                 self.missing.remove(&id);
@@ -640,6 +657,22 @@ impl Intake {
                 self.asm.actor_gone(id, &mut self.gone_buf);
             }
         }
+    }
+
+    /// Frees the ids of shared-memory actors whose node is gone and that have no episode
+    /// open, for a network stream to claim.
+    fn release_gone_shm(&mut self, alive: &HashSet<u32>) {
+        let Some(claims) = &self.claims else {
+            return;
+        };
+        let open = self.asm.open_actor_ids();
+        self.shm_held.retain(|id| {
+            let keep = alive.contains(id) || open.contains(id);
+            if !keep {
+                claims.release_shm(*id);
+            }
+            keep
+        });
     }
 
     /// Reads what the actors sent (unless enough episodes wait already); returns the
@@ -664,8 +697,19 @@ impl Intake {
             let (asm, firsts) = (&mut self.asm, &mut self.firsts);
             let (done, gone) = (&mut self.done_buf, &mut self.gone_buf);
             let steps = &mut self.shm_env_steps;
+            let (claims, held) = (self.claims.as_deref(), &mut self.shm_held);
+            let spoken_for = &mut self.shm_spoken_for;
             let got = sub
                 .poll(want, |m: &Transition| {
+                    if let Some(c) = claims
+                        && !held.contains(&m.actor_id)
+                    {
+                        if !c.hold_shm(m.actor_id) {
+                            *spoken_for += 1;
+                            return;
+                        }
+                        held.insert(m.actor_id);
+                    }
                     if m.is_first() {
                         firsts.push(m.policy_version);
                     }
@@ -688,6 +732,7 @@ impl Intake {
                 .expire(now, svc.opts.episode_timeout, &mut self.gone_buf);
         }
         svc.local.episodes_assembled += self.done_buf.len() as u64;
+        svc.local.shm_transitions_spoken_for = self.shm_spoken_for;
         self.queue.extend(self.done_buf.drain(..));
         Ok(received)
     }
@@ -894,7 +939,8 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
 
     let remote = match opts.grpc_addr {
         Some(addr) => {
-            let r = grpc::serve(addr, dims, opts.grpc_security.clone(), stop.clone())
+            let security = opts.grpc_security.clone();
+            let r = grpc::serve(addr, dims, security, opts.grpc_limits, stop.clone())
                 .context("the gRPC transport")?;
             if let Some(f) = &opts.grpc_addr_file {
                 write_atomic(f, format!("{}\n", r.bound).as_bytes())?;
@@ -937,6 +983,9 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
         shm_env_steps: 0,
         remote_streams: HashMap::new(),
         shm_actors: 0,
+        claims: remote.as_ref().map(|r| r.claims.clone()),
+        shm_held: HashSet::new(),
+        shm_spoken_for: 0,
     };
     let mut svc = Service {
         opts,

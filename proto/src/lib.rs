@@ -13,3 +13,4 @@ pub mod v1 {
 
 pub mod auth;
 pub mod client;
+pub mod listener;

@@ -97,8 +97,14 @@ fn grpc_rate(msgs: &[Transition], k: usize, tls: Option<&Certs>) -> f64 {
         tls: tls.map(|c| c.server.clone()),
         token: None,
     };
-    let mut intake =
-        grpc::serve("127.0.0.1:0".parse().unwrap(), DIMS, security, stop.clone()).unwrap();
+    let mut intake = grpc::serve(
+        "127.0.0.1:0".parse().unwrap(),
+        DIMS,
+        security,
+        Default::default(),
+        stop.clone(),
+    )
+    .unwrap();
     let url = intake.bound.to_string();
     let n = msgs.len();
     let warm = n / 10;
@@ -121,7 +127,7 @@ fn grpc_rate(msgs: &[Transition], k: usize, tls: Option<&Certs>) -> f64 {
     });
     let rt = grpc::client_runtime().unwrap();
     let remote = Remote::new(&url, tls.map(|c| c.client.clone()), None).unwrap();
-    let mut sender = TransitionSender::new(rt, remote, 7, stop.clone());
+    let mut sender = TransitionSender::new(rt, remote, 7, 1, stop.clone());
     sender.handshake(|_, _| {}).unwrap();
     for chunk in msgs.chunks(k) {
         assert_eq!(sender.send_batch(chunk).unwrap(), Some(1));

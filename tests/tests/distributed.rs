@@ -884,6 +884,7 @@ fn forged_stream(addr: &str) {
         let msg = RawTransitions {
             actor_id: 4242,
             transitions: vec![0u8; 10],
+            incarnation: 1,
         };
         c.stream_transitions(tokio_stream::iter([msg]))
             .await
@@ -1379,4 +1380,156 @@ fn a_services_resume_of_an_in_process_run_continues_its_multiplier() {
         let first = *named.entry(v).or_insert(l);
         assert_eq!(first, l, "version {v} names λ = {first} and λ = {l}");
     }
+}
+
+/// Issue #25: an actor id is held by one live process. A second process started with a live
+/// remote actor's id, or with a shared-memory actor's id, is refused over gRPC
+/// (ALREADY_EXISTS, counted) and keeps retrying without disturbing the holders; idle TCP
+/// connections held open do not lock a new actor out either.
+#[test]
+fn an_actor_id_is_spoken_for_by_one_process_across_both_transports() {
+    let mut sys = System::start(
+        "claims",
+        0.99,
+        0.05,
+        1_000_000,
+        1,
+        &["--grpc-addr", "127.0.0.1:0"],
+    );
+    let addr = sys
+        .learner
+        .wait_for_line("grpc on ", Duration::from_secs(10))
+        .unwrap();
+    // A peer holding 300 connections that never send a byte, before the remote actor
+    // connects: it still gets in (it evicts one of them) and is trained on.
+    let mut idle = fairgne_tests::idle_connections(addr.parse().unwrap(), 300);
+    let remote = ["--transport", "grpc", "--learner", addr.as_str()];
+    sys.actors.push(Some(sys.spawn_actor(1, &remote)));
+    let by = |sys: &System, slot: u32| {
+        sys.trained()
+            .iter()
+            .filter(|e| e["actor"] == sys.id(slot))
+            .count()
+    };
+    wait_until(MIN, "episodes of both actors trained", || {
+        by(&sys, 0) >= 2 && by(&sys, 1) >= 2
+    })
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    let m = sys.learner_stats();
+    assert!(
+        get(&m, "grpc_connections_total{outcome=\"evicted\"}") >= 1.0,
+        "{m:?}"
+    );
+    drop(idle.drain(..));
+
+    // Impostors over gRPC: the remote actor's id, and the shared-memory actor's.
+    let mut impostors = [sys.spawn_actor(1, &remote), sys.spawn_actor(0, &remote)];
+    wait_until(Duration::from_secs(20), "both impostors refused", || {
+        get(
+            &sys.learner_stats(),
+            "grpc_streams_total{outcome=\"claimed\"}",
+        ) >= 2.0
+    })
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    let before = (by(&sys, 0), by(&sys, 1));
+    wait_until(MIN, "both holders trained on beside the impostors", || {
+        by(&sys, 0) >= before.0 + 2 && by(&sys, 1) >= before.1 + 2
+    })
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    let ids = [sys.id(0), sys.id(1)];
+    let disturbed: Vec<Value> = sys
+        .episodes()
+        .into_iter()
+        .filter(|e| e["outcome"] == "discarded" && ids.iter().any(|&i| e["actor"] == i))
+        .collect();
+    assert!(
+        disturbed.is_empty(),
+        "the holders' episodes were disturbed: {disturbed:?}"
+    );
+    for p in &mut impostors {
+        assert!(
+            p.stderr().contains("the learner refused this actor id"),
+            "{}",
+            p.stderr()
+        );
+        p.kill9().unwrap();
+    }
+    sys.stop_cleanly();
+}
+
+/// Issue #25: every valid transition of a remote actor ends trained or discarded with a
+/// reason, through many kill -9s at random points: the env steps the learner received over
+/// gRPC are exactly the trained episodes' rounds plus the discarded ones' messages, and
+/// t_env counts only the trained.
+#[test]
+fn the_books_balance_through_many_kill9s_of_remote_actors() {
+    let mut sys = System::start(
+        "books",
+        0.99,
+        0.05,
+        1_000_000,
+        0,
+        &["--grpc-addr", "127.0.0.1:0"],
+    );
+    let addr = sys
+        .learner
+        .wait_for_line("grpc on ", Duration::from_secs(10))
+        .unwrap();
+    let remote = ["--transport", "grpc", "--learner", addr.as_str()];
+    for slot in 0..2 {
+        let a = sys.spawn_actor(slot, &remote);
+        sys.actors.push(Some(a));
+    }
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    for k in 0..12 {
+        std::thread::sleep(Duration::from_millis(300 + next() % 1200));
+        let slot = k % 2;
+        sys.actors[slot].as_mut().unwrap().kill9().unwrap();
+        sys.actors[slot] = Some(sys.spawn_actor(slot as u32, &remote));
+    }
+    std::thread::sleep(Duration::from_secs(2));
+    for a in sys.actors.iter_mut().flatten() {
+        a.kill9().unwrap();
+    }
+    wait_until(
+        Duration::from_secs(30),
+        "every stream ended and settled",
+        || {
+            let m = sys.learner_stats();
+            get(&m, "actors{transport=\"grpc\"}") == 0.0
+                && get(&m, "open_episodes") == 0.0
+                && get(&m, "queued_episodes") == 0.0
+        },
+    )
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    let m = sys.learner_stats();
+    let (mut trained, mut discarded, mut n_discarded) = (0u64, 0u64, 0);
+    for e in sys.episodes() {
+        match e["outcome"].as_str() {
+            Some("trained") => trained += e["len"].as_u64().unwrap(),
+            Some("discarded") => {
+                assert_eq!(e["reason"], "actor_gone", "{e}");
+                discarded += e["messages"].as_u64().unwrap();
+                n_discarded += 1;
+            }
+            other => panic!("unexpected outcome {other:?}: {e}"),
+        }
+    }
+    let received = get(&m, "env_steps_received_total{transport=\"grpc\"}") as u64;
+    assert!(trained > 0 && n_discarded > 0, "{trained} {n_discarded}");
+    assert_eq!(
+        received,
+        trained + discarded,
+        "received {received} = trained {trained} + discarded {discarded} ({n_discarded} episodes)\n{m:?}"
+    );
+    assert_eq!(get(&m, "t_env") as u64, trained);
+    sys.learner.terminate().unwrap();
+    let st = sys.learner.wait_exit(Duration::from_secs(20)).unwrap();
+    assert!(st.success(), "{}", sys.learner.stderr());
 }

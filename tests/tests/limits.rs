@@ -46,6 +46,40 @@ fn idle_connections_are_closed_and_the_count_is_bounded() {
     });
 }
 
+/// Issue #25: 1000 TCP connections that never send a byte, held open by one peer, made the
+/// health check fail for a new client (488 of 1000 closed after 12 s). Now a new client
+/// takes the place of one still in its handshake, and the silent ones are closed at the
+/// handshake timeout.
+#[test]
+fn silent_connections_held_open_do_not_lock_a_new_client_out() {
+    let coord = CoordinatorProcess::start(&[
+        "--handshake-timeout-s",
+        "3",
+        "--metrics-addr",
+        "127.0.0.1:0",
+    ])
+    .unwrap();
+    let mut idle = idle_connections(coord.addr, 1000);
+    assert_eq!(idle.len(), 1000);
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async {
+        let served = tokio::time::timeout(Duration::from_secs(5), async {
+            let mut c = DualCoordinatorClient::connect(coord.url()).await?;
+            c.get_constraint(pb::GetConstraintRequest {}).await?;
+            anyhow::Ok(())
+        })
+        .await;
+        assert!(matches!(served, Ok(Ok(()))), "{served:?}");
+    });
+    assert_eq!(closed_by_peer(&mut idle, Duration::from_secs(8)), 1000);
+    let m = fairgne_tests::scrape(coord.metrics_addr.unwrap()).unwrap();
+    let n = |k: &str| m.get(k).copied().unwrap_or(0.0);
+    let evicted = n("fairgne_dual_connections_total{outcome=\"evicted\"}");
+    assert!(evicted >= 800.0, "{m:?}");
+    let timed_out = n("fairgne_dual_connections_total{outcome=\"handshake_timeout\"}");
+    assert!(timed_out >= 1.0, "{m:?}");
+}
+
 /// Item 5: with the descriptor limit reached the accept loop spun (2.93 CPU-s in 3 s).
 #[test]
 fn out_of_descriptors_backs_off_instead_of_spinning() {

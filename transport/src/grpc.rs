@@ -25,6 +25,7 @@ use std::time::Duration;
 use fairgne_core::backoff::Backoff;
 use fairgne_core::shutdown::Shutdown;
 use fairgne_proto::auth::{Presented, check_bearer};
+use fairgne_proto::listener::{self, ConnLimits, ConnStats};
 use fairgne_proto::v1::learner_stream_client::LearnerStreamClient;
 use fairgne_proto::v1::learner_stream_server::{LearnerStream, LearnerStreamServer};
 use fairgne_proto::v1::{RawPolicy, RawTransitions, StreamEnd, WatchPolicyRequest};
@@ -33,6 +34,7 @@ use tonic::metadata::{Ascii, MetadataValue};
 use tonic::transport::{Certificate, Channel, Endpoint, Identity, ServerTlsConfig};
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::claims::{Claims, StreamClaim};
 use crate::shm::{MAX_BATCH, ReceivedPolicy};
 use crate::wire::{Dims, PolicyHeader, Transition, WireError, validate_policy};
 
@@ -228,6 +230,17 @@ pub struct RemoteStats {
     pub watchers: AtomicU64,
     /// Calls refused for a missing or wrong bearer token.
     pub unauthenticated: AtomicU64,
+    /// Streams refused because another live holder has their actor id (ALREADY_EXISTS).
+    pub streams_claim_refused: AtomicU64,
+    /// Streams ended because a newer stream of the same actor incarnation took over.
+    pub streams_superseded: AtomicU64,
+    /// Valid transitions whose connection died before they reached the training thread
+    /// (received, never forwarded: their episodes end discarded as the stream's open ones).
+    pub transitions_lost_in_flight: AtomicU64,
+    /// Messages refused for being larger than the server decodes.
+    pub messages_oversized: AtomicU64,
+    /// The accept loop's connection counts.
+    pub connections: Arc<ConnStats>,
 }
 
 /// The learner's end of the network transport, held by its training thread.
@@ -235,6 +248,8 @@ pub struct RemoteIntake {
     pub events: mpsc::Receiver<RemoteEvent>,
     policy: watch::Sender<Option<Arc<RawPolicy>>>,
     pub stats: Arc<RemoteStats>,
+    /// Who holds each actor id; the training thread holds its shared-memory actors' here.
+    pub claims: Arc<Claims>,
     pub bound: SocketAddr,
 }
 
@@ -253,15 +268,21 @@ struct Service {
     events: mpsc::Sender<RemoteEvent>,
     policy: watch::Receiver<Option<Arc<RawPolicy>>>,
     stats: Arc<RemoteStats>,
+    claims: Arc<Claims>,
 }
 
 /// What one transition stream saw.
 #[derive(Default)]
 struct StreamState {
-    actor_id: Option<u32>,
+    /// The actor id and incarnation the stream holds (from its first message).
+    claim: Option<(StreamClaim, u64)>,
+    /// Episodes whose start reached the training thread and whose end did not.
     open: HashSet<u64>,
     received: u64,
     invalid: u64,
+    /// Valid transitions being handed to the training thread right now (an await the
+    /// connection's death can cancel).
+    in_flight: u64,
 }
 
 impl Service {
@@ -278,22 +299,7 @@ impl Service {
 
     /// Checks and forwards one message of a stream; `Err` ends the stream.
     async fn take(&self, m: RawTransitions, st: &mut StreamState) -> Result<(), Status> {
-        if st.actor_id.is_some_and(|a| a != m.actor_id) {
-            return Err(Status::invalid_argument(format!(
-                "a stream carries one actor's transitions: it began as actor {}, now {}",
-                st.actor_id.unwrap_or_default(),
-                m.actor_id
-            )));
-        }
-        if st.actor_id.is_none() {
-            self.events
-                .send(RemoteEvent::Opened {
-                    actor_id: m.actor_id,
-                })
-                .await
-                .map_err(|_| Status::unavailable("the learner is stopping"))?;
-        }
-        st.actor_id = Some(m.actor_id);
+        self.check_claim(&m, st).await?;
         let Some(msgs) = decode_transitions(&m.transitions) else {
             return Err(Status::invalid_argument(format!(
                 "{} bytes of transitions: not a whole number of {TRANSITION_BYTES}-byte \
@@ -301,28 +307,97 @@ impl Service {
                 m.transitions.len()
             )));
         };
+        let valid = self.validate(msgs, m.actor_id, st)?;
+        if valid.is_empty() {
+            return Ok(());
+        }
+        // Counted, and its episodes' starts and ends recorded, only once the training
+        // thread has them: a send the dropped connection cancels sent nothing, and the
+        // guard counts it as lost with the stream.
+        st.in_flight = valid.len() as u64;
+        let forwarded: Vec<(bool, bool, u64)> = valid
+            .iter()
+            .map(|t| (t.is_first(), t.is_last(), t.episode_id))
+            .collect();
+        self.events
+            .send(RemoteEvent::Transitions {
+                actor_id: m.actor_id,
+                msgs: valid,
+            })
+            .await
+            .map_err(|_| Status::unavailable("the learner is stopping"))?;
+        st.in_flight = 0;
+        for (first, last, episode) in forwarded {
+            if first {
+                st.open.insert(episode);
+            }
+            if last {
+                st.open.remove(&episode);
+            } else {
+                self.stats.env_steps.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        Ok(())
+    }
+
+    /// The first message claims the actor id for the stream's incarnation; later ones must
+    /// carry the same id and incarnation.
+    async fn check_claim(&self, m: &RawTransitions, st: &mut StreamState) -> Result<(), Status> {
+        if let Some((c, incarnation)) = &st.claim {
+            if c.actor_id != m.actor_id || *incarnation != m.incarnation {
+                return Err(Status::invalid_argument(format!(
+                    "a stream carries one actor incarnation's transitions: it began as actor {} \
+                     (incarnation {incarnation}), now actor {} (incarnation {})",
+                    c.actor_id, m.actor_id, m.incarnation
+                )));
+            }
+            return Ok(());
+        }
+        let claim = self
+            .claims
+            .claim_stream(m.actor_id, m.incarnation)
+            .map_err(|e| {
+                self.stats
+                    .streams_claim_refused
+                    .fetch_add(1, Ordering::Relaxed);
+                Status::already_exists(e.to_string())
+            })?;
+        if claim.took_over {
+            tracing::info!(
+                actor = m.actor_id,
+                incarnation = m.incarnation,
+                "a new stream of the same actor incarnation took over its id"
+            );
+        }
+        st.claim = Some((claim, m.incarnation));
+        self.events
+            .send(RemoteEvent::Opened {
+                actor_id: m.actor_id,
+            })
+            .await
+            .map_err(|_| Status::unavailable("the learner is stopping"))
+    }
+
+    /// The valid transitions of a message (invalid ones are dropped and counted); `Err`
+    /// for what cannot be this actor's stream.
+    fn validate(
+        &self,
+        msgs: Vec<Transition>,
+        actor_id: u32,
+        st: &mut StreamState,
+    ) -> Result<Vec<Transition>, Status> {
         let mut valid = Vec::with_capacity(msgs.len());
         for t in msgs {
             st.received += 1;
             match t.validate(self.dims) {
-                Ok(()) if t.actor_id == m.actor_id => {
-                    if t.is_first() {
-                        st.open.insert(t.episode_id);
-                    }
-                    if t.is_last() {
-                        st.open.remove(&t.episode_id);
-                    } else {
-                        self.stats.env_steps.fetch_add(1, Ordering::Relaxed);
-                    }
-                    valid.push(t);
-                }
+                Ok(()) if t.actor_id == actor_id => valid.push(t),
                 Err(e @ (WireError::DimsMismatch { .. } | WireError::SchemaVersion { .. })) => {
                     return Err(Status::invalid_argument(e.to_string()));
                 }
                 Ok(()) => {
                     return Err(Status::invalid_argument(format!(
-                        "a transition of actor {} on actor {}'s stream",
-                        t.actor_id, m.actor_id
+                        "a transition of actor {} on actor {actor_id}'s stream",
+                        t.actor_id
                     )));
                 }
                 Err(_) => {
@@ -336,38 +411,40 @@ impl Service {
         self.stats
             .transitions_valid
             .fetch_add(valid.len() as u64, Ordering::Relaxed);
-        if valid.is_empty() {
-            return Ok(());
-        }
-        self.events
-            .send(RemoteEvent::Transitions {
-                actor_id: m.actor_id,
-                msgs: valid,
-            })
-            .await
-            .map_err(|_| Status::unavailable("the learner is stopping"))
+        Ok(valid)
     }
 }
 
 /// Counts a transition stream open while it lives, and when it goes (returned, failed, or
 /// dropped with its connection) hands the learner the stream's end with the episodes it
-/// left open, after everything the stream forwarded.
+/// left open, after everything the stream forwarded; only then is the actor id free again,
+/// so a new holder's episodes never queue before the old one's end.
 struct StreamGuard {
     events: mpsc::Sender<RemoteEvent>,
     stats: Arc<RemoteStats>,
+    claims: Arc<Claims>,
     st: StreamState,
     why: String,
 }
 
 impl StreamGuard {
-    fn new(events: mpsc::Sender<RemoteEvent>, stats: Arc<RemoteStats>) -> Self {
-        stats.streams_open.fetch_add(1, Ordering::Relaxed);
-        stats.streams_total.fetch_add(1, Ordering::Relaxed);
+    fn new(svc: &Service) -> Self {
+        svc.stats.streams_open.fetch_add(1, Ordering::Relaxed);
+        svc.stats.streams_total.fetch_add(1, Ordering::Relaxed);
         Self {
-            events,
-            stats,
+            events: svc.events.clone(),
+            stats: svc.stats.clone(),
+            claims: svc.claims.clone(),
             st: StreamState::default(),
             why: "connection lost".to_string(),
+        }
+    }
+
+    /// Completes when a newer stream of the same incarnation took the actor id over.
+    async fn superseded(&self) {
+        match &self.st.claim {
+            Some((c, _)) => c.superseded.notified().await,
+            None => std::future::pending().await,
         }
     }
 }
@@ -375,21 +452,28 @@ impl StreamGuard {
 impl Drop for StreamGuard {
     fn drop(&mut self) {
         self.stats.streams_open.fetch_sub(1, Ordering::Relaxed);
-        let Some(actor_id) = self.st.actor_id else {
+        self.stats
+            .transitions_lost_in_flight
+            .fetch_add(self.st.in_flight, Ordering::Relaxed);
+        let Some((claim, _)) = self.st.claim.take() else {
             return;
         };
         let event = RemoteEvent::Ended {
-            actor_id,
+            actor_id: claim.actor_id,
             open: self.st.open.drain().collect(),
             why: std::mem::take(&mut self.why),
         };
         // Every send of this stream has completed (a cancelled one sent nothing), so the
         // end queues behind all of them.
-        let events = self.events.clone();
-        if let Ok(rt) = tokio::runtime::Handle::try_current() {
-            rt.spawn(async move {
-                let _ = events.send(event).await;
-            });
+        let (events, claims) = (self.events.clone(), self.claims.clone());
+        match tokio::runtime::Handle::try_current() {
+            Ok(rt) => {
+                rt.spawn(async move {
+                    let _ = events.send(event).await;
+                    claims.release_stream(&claim);
+                });
+            }
+            Err(_) => claims.release_stream(&claim),
         }
     }
 }
@@ -406,9 +490,18 @@ impl LearnerStream for Service {
         let mut stream = request.into_inner();
         // The server drops this future when the connection goes (a killed actor): the
         // guard tells the learner then too.
-        let mut guard = StreamGuard::new(self.events.clone(), self.stats.clone());
+        let mut guard = StreamGuard::new(self);
         let outcome = loop {
-            match stream.message().await {
+            let next = tokio::select! {
+                m = stream.message() => m,
+                () = guard.superseded() => {
+                    self.stats.streams_superseded.fetch_add(1, Ordering::Relaxed);
+                    break Err(Status::aborted(
+                        "a newer stream of this actor incarnation took its id over",
+                    ));
+                }
+            };
+            match next {
                 Ok(Some(m)) => {
                     if let Err(e) = self.take(m, &mut guard.st).await {
                         if e.code() == tonic::Code::InvalidArgument {
@@ -418,7 +511,15 @@ impl LearnerStream for Service {
                     }
                 }
                 Ok(None) => break Ok(()),
-                Err(e) => break Err(e),
+                Err(e) => {
+                    // tonic's decoder refuses a message over the size limit with OUT_OF_RANGE.
+                    if e.code() == tonic::Code::OutOfRange {
+                        self.stats
+                            .messages_oversized
+                            .fetch_add(1, Ordering::Relaxed);
+                    }
+                    break Err(e);
+                }
             }
         };
         guard.why = match &outcome {
@@ -477,23 +578,43 @@ const CONNECTION_WINDOW: u32 = 4 << 20;
 /// trained on close to the newest weights (256 gave 3× the policy lag of shared memory).
 const EVENT_QUEUE: usize = 32;
 
+/// The learner's server limits: the accept loop's (connections, handshake and idle
+/// timeouts, keepalive) and HTTP/2 streams per connection; each a `fairgne-learner` flag.
+#[derive(Debug, Clone, Copy)]
+pub struct ServerLimits {
+    pub conn: ConnLimits,
+    pub max_streams: u32,
+}
+
+impl Default for ServerLimits {
+    fn default() -> Self {
+        Self {
+            conn: ConnLimits::DEFAULT,
+            max_streams: MAX_STREAMS_PER_CONNECTION,
+        }
+    }
+}
+
 /// Binds `addr` and serves the learner's stream on a thread of its own until `stop`;
 /// returns the training thread's end of it.
 pub fn serve(
     addr: SocketAddr,
     dims: Dims,
     security: ServerSecurity,
+    limits: ServerLimits,
     stop: Shutdown,
 ) -> Result<RemoteIntake, GrpcError> {
     let (events_tx, events) = mpsc::channel(EVENT_QUEUE);
     let (policy, policy_rx) = watch::channel(None);
     let stats = Arc::new(RemoteStats::default());
+    let claims = Arc::new(Claims::default());
     let service = Service {
         token: security.token.map(Arc::from),
         dims,
         events: events_tx,
         policy: policy_rx,
         stats: stats.clone(),
+        claims: claims.clone(),
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
@@ -510,12 +631,16 @@ pub fn serve(
     // Flow control is the backpressure: a stream may have STREAM_WINDOW bytes in flight
     // (about 70 transitions, the 64 samples a shared-memory actor may have buffered), not
     // hyper's default megabyte, which let remote actors run episodes ahead (twice the
-    // policy lag of shared memory).
+    // policy lag of shared memory). The pings keep a quiet policy watcher's connection
+    // reading (it answers them), so the idle timeout cuts only silent or dead peers.
+    let keepalive = limits.conn.tcp_keepalive;
     let mut server = tonic::transport::Server::builder()
-        .tcp_nodelay(true)
-        .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
+        .max_concurrent_streams(Some(limits.max_streams))
         .initial_stream_window_size(STREAM_WINDOW)
-        .initial_connection_window_size(CONNECTION_WINDOW);
+        .initial_connection_window_size(CONNECTION_WINDOW)
+        .http2_max_pending_accept_reset_streams(Some(64))
+        .http2_keepalive_interval(Some(keepalive))
+        .http2_keepalive_timeout(Some(keepalive));
     if let Some(t) = security.tls {
         let mut cfg = ServerTlsConfig::new().identity(Identity::from_pem(t.cert_pem, t.key_pem));
         if let Some(ca) = t.client_ca_pem {
@@ -525,11 +650,12 @@ pub fn serve(
             .tls_config(cfg)
             .map_err(|e| GrpcError::Setup(format!("TLS: {e}")))?;
     }
+    let conns = stats.connections.clone();
     std::thread::Builder::new()
         .name("fairgne-grpc".into())
         .spawn(move || {
             rt.block_on(async move {
-                let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+                let incoming = listener::incoming(listener, limits.conn, conns, stop.clone());
                 let result = server
                     .add_service(LearnerStreamServer::new(service))
                     .serve_with_incoming_shutdown(incoming, stop.requested())
@@ -544,6 +670,7 @@ pub fn serve(
         events,
         policy,
         stats,
+        claims,
         bound,
     })
 }
@@ -563,8 +690,12 @@ pub struct TransitionSender {
     rt: Arc<tokio::runtime::Runtime>,
     remote: Remote,
     actor_id: u32,
+    incarnation: u64,
     stop: Shutdown,
     backoff: Backoff,
+    /// Waits between streams refused because another holder has this actor id.
+    claim_backoff: Backoff,
+    claims_refused: u64,
     tx: Option<mpsc::Sender<RawTransitions>>,
     call: Option<tokio::task::JoinHandle<Result<StreamEnd, Status>>>,
     sent: u64,
@@ -583,18 +714,25 @@ pub fn client_runtime() -> Result<Arc<tokio::runtime::Runtime>, GrpcError> {
 }
 
 impl TransitionSender {
+    /// `incarnation`: this actor process's (`fairgne_proto::client::new_incarnation`), the
+    /// same on every stream it opens, so a reconnect takes its id over from a stream the
+    /// learner has not seen die yet.
     pub fn new(
         rt: Arc<tokio::runtime::Runtime>,
         remote: Remote,
         actor_id: u32,
+        incarnation: u64,
         stop: Shutdown,
     ) -> Self {
         Self {
             rt,
             remote,
             actor_id,
+            incarnation,
             stop,
             backoff: Backoff::new(RETRY_BASE, RETRY_MAX, u64::from(actor_id)),
+            claim_backoff: Backoff::new(RETRY_BASE * 5, RETRY_MAX, incarnation),
+            claims_refused: 0,
             tx: None,
             call: None,
             sent: 0,
@@ -660,6 +798,7 @@ impl TransitionSender {
         let msg = RawTransitions {
             actor_id: self.actor_id,
             transitions: encode_transitions(msgs),
+            incarnation: self.incarnation,
         };
         let stop = self.stop.clone();
         let sent = self.rt.block_on(async move {
@@ -697,7 +836,22 @@ impl TransitionSender {
             {
                 Err(GrpcError::Refused(status.message().to_string()))
             }
+            Ok(Err(status)) if status.code() == tonic::Code::AlreadyExists => {
+                // Another process holds this id (or our old connection is not closed yet):
+                // wait longer each time, never give up (the other may stop).
+                self.claims_refused += 1;
+                let wait = self.claim_backoff.next_delay();
+                tracing::warn!(
+                    error = %status.message(), refused = self.claims_refused,
+                    retry_in_ms = wait.as_millis() as u64, "the learner refused this actor id"
+                );
+                if self.stop.sleep(wait) {
+                    return Err(GrpcError::Stopped);
+                }
+                Ok(())
+            }
             Ok(Err(status)) => {
+                self.claim_backoff.reset();
                 tracing::warn!(error = %status.message(), "transition stream lost");
                 Ok(())
             }
@@ -838,6 +992,7 @@ mod tests {
             "127.0.0.1:0".parse().unwrap(),
             dims,
             ServerSecurity::default(),
+            ServerLimits::default(),
             stop.clone(),
         )
         .unwrap();
@@ -912,5 +1067,217 @@ mod tests {
         assert_eq!(decode_header(&m.header), Some(h));
         assert_eq!(decode_header(&m.header[..HEADER_BYTES - 1]), None);
         assert_eq!(m.params, [1.0, 2.0]);
+    }
+
+    const SMALL: Dims = Dims {
+        obs_dim: 2,
+        state_dim: 6,
+    };
+
+    /// A valid first message of episode `ep` of `actor`.
+    fn first(actor: u32, ep: u64) -> Transition {
+        let mut m = Transition::new(actor, ep, 0, SMALL);
+        for a in 0..crate::wire::N_AGENTS {
+            let mut avail = [false; crate::wire::N_ACTIONS];
+            avail[0] = true;
+            m.set_avail(a, &avail);
+        }
+        m.validate(SMALL).unwrap();
+        m
+    }
+
+    fn raw(actor: u32, incarnation: u64, msgs: &[Transition]) -> RawTransitions {
+        RawTransitions {
+            actor_id: actor,
+            transitions: encode_transitions(msgs),
+            incarnation,
+        }
+    }
+
+    fn small_server(stop: &Shutdown) -> RemoteIntake {
+        let addr = "127.0.0.1:0".parse().unwrap();
+        let limits = ServerLimits::default();
+        serve(addr, SMALL, ServerSecurity::default(), limits, stop.clone()).unwrap()
+    }
+
+    /// A stream that stays open: its sender, and the call's result when it ends.
+    type OpenStream = (
+        mpsc::Sender<RawTransitions>,
+        tokio::task::JoinHandle<Result<Response<StreamEnd>, Status>>,
+    );
+
+    async fn open_stream(url: &str) -> OpenStream {
+        let mut c = LearnerStreamClient::connect(url.to_string()).await.unwrap();
+        let (tx, rx) = mpsc::channel(64);
+        let call = tokio::spawn(async move {
+            c.stream_transitions(tokio_stream::wrappers::ReceiverStream::new(rx))
+                .await
+        });
+        (tx, call)
+    }
+
+    async fn next_event(intake: &mut RemoteIntake) -> RemoteEvent {
+        tokio::time::timeout(Duration::from_secs(5), intake.events.recv())
+            .await
+            .expect("an event within 5 s")
+            .expect("the server is up")
+    }
+
+    #[test]
+    fn an_actor_id_is_held_by_one_live_stream_and_its_own_incarnation_takes_over() {
+        let stop = Shutdown::new();
+        let mut intake = small_server(&stop);
+        let url = format!("http://{}", intake.bound);
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        rt.block_on(async {
+            let (tx_a, call_a) = open_stream(&url).await;
+            tx_a.send(raw(5, 1, &[first(5, 100)])).await.unwrap();
+            assert!(matches!(
+                next_event(&mut intake).await,
+                RemoteEvent::Opened { actor_id: 5 }
+            ));
+            assert!(matches!(
+                next_event(&mut intake).await,
+                RemoteEvent::Transitions { .. }
+            ));
+
+            // Another incarnation (a second process with the same id, or a forger).
+            let mut c = LearnerStreamClient::connect(url.clone()).await.unwrap();
+            let refused = c
+                .stream_transitions(tokio_stream::iter([raw(5, 2, &[first(5, 200)])]))
+                .await
+                .unwrap_err();
+            assert_eq!(refused.code(), tonic::Code::AlreadyExists, "{refused:?}");
+            // A shared-memory actor's id cannot be spoken for over the network.
+            assert!(intake.claims.hold_shm(6));
+            let refused = c
+                .stream_transitions(tokio_stream::iter([raw(6, 2, &[first(6, 1)])]))
+                .await
+                .unwrap_err();
+            assert_eq!(refused.code(), tonic::Code::AlreadyExists, "{refused:?}");
+            assert!(refused.message().contains("shared-memory"), "{refused:?}");
+            assert_eq!(
+                intake.stats.streams_claim_refused.load(Ordering::Relaxed),
+                2
+            );
+
+            // The same incarnation reconnecting takes the id over; the old stream ends
+            // with ABORTED and its open episode is handed back to be discarded.
+            let (tx_c, _call_c) = open_stream(&url).await;
+            tx_c.send(raw(5, 1, &[first(5, 300)])).await.unwrap();
+            let old = call_a.await.unwrap().unwrap_err();
+            assert_eq!(old.code(), tonic::Code::Aborted, "{old:?}");
+            let mut ended = None;
+            let mut opened = 0;
+            while ended.is_none() || opened == 0 {
+                match next_event(&mut intake).await {
+                    RemoteEvent::Ended { actor_id, open, .. } => ended = Some((actor_id, open)),
+                    RemoteEvent::Opened { actor_id: 5 } => opened += 1,
+                    RemoteEvent::Transitions { msgs, .. } => assert_eq!(msgs[0].episode_id, 300),
+                    other => panic!("{other:?}"),
+                }
+            }
+            assert_eq!(ended, Some((5, vec![100])));
+            assert_eq!(intake.stats.streams_superseded.load(Ordering::Relaxed), 1);
+            drop(tx_a);
+        });
+        stop.request();
+    }
+
+    /// A connection that dies while its batch waits for the training thread: the batch is
+    /// counted lost in flight, and the stream's end names exactly the episodes whose start
+    /// reached the learner (the books balance).
+    #[test]
+    fn a_connection_dying_mid_send_keeps_the_books_exact() {
+        let stop = Shutdown::new();
+        let mut intake = small_server(&stop);
+        let url = format!("http://{}", intake.bound);
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        let stats = intake.stats.clone();
+        rt.block_on(async {
+            let (tx, call) = open_stream(&url).await;
+            for ep in 0..(EVENT_QUEUE as u64 + 8) {
+                tx.send(raw(9, 4, &[first(9, ep)])).await.unwrap();
+            }
+            // Nobody reads the events: the server fills the queue and blocks on one send.
+            let valid = || stats.transitions_valid.load(Ordering::Relaxed);
+            let mut last = 0;
+            loop {
+                tokio::time::sleep(Duration::from_millis(200)).await;
+                if valid() == last && last > 0 {
+                    break;
+                }
+                last = valid();
+            }
+            call.abort(); // the connection goes, as under kill -9
+            drop(tx);
+            let mut forwarded = Vec::new();
+            let open = loop {
+                match next_event(&mut intake).await {
+                    RemoteEvent::Opened { .. } => {}
+                    RemoteEvent::Transitions { msgs, .. } => {
+                        forwarded.extend(msgs.iter().map(|m| m.episode_id));
+                    }
+                    RemoteEvent::Ended { mut open, .. } => {
+                        open.sort_unstable();
+                        break open;
+                    }
+                }
+            };
+            assert_eq!(open, forwarded);
+            // The blocked send either completed once the queue drained or was cancelled
+            // with the handler; either way every valid transition is accounted for.
+            let lost = stats.transitions_lost_in_flight.load(Ordering::Relaxed);
+            assert!(lost <= 1, "{lost}");
+            assert_eq!(valid(), forwarded.len() as u64 + lost);
+        });
+        stop.request();
+    }
+
+    /// The cancellation itself, at the handler's await: nothing of the cancelled batch is
+    /// recorded as open, and the stream's guard counts it lost.
+    #[test]
+    fn a_cancelled_send_records_nothing_and_is_counted_lost() {
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        rt.block_on(async {
+            let (events, mut rx) = mpsc::channel(1);
+            let (_policy, policy_rx) = watch::channel(None);
+            let svc = Service {
+                token: None,
+                dims: SMALL,
+                events,
+                policy: policy_rx,
+                stats: Arc::default(),
+                claims: Arc::default(),
+            };
+            let mut guard = StreamGuard::new(&svc);
+            // The claim's Opened fills the one-slot queue; the batch's send then blocks.
+            let take = svc.take(raw(3, 8, &[first(3, 41)]), &mut guard.st);
+            assert!(
+                tokio::time::timeout(Duration::from_millis(100), take)
+                    .await
+                    .is_err()
+            );
+            assert!(guard.st.open.is_empty());
+            assert_eq!(guard.st.in_flight, 1);
+            drop(guard);
+            assert_eq!(
+                svc.stats.transitions_lost_in_flight.load(Ordering::Relaxed),
+                1
+            );
+            assert!(matches!(
+                rx.recv().await,
+                Some(RemoteEvent::Opened { actor_id: 3 })
+            ));
+            match rx.recv().await {
+                Some(RemoteEvent::Ended {
+                    actor_id: 3, open, ..
+                }) => assert!(open.is_empty()),
+                other => panic!("{other:?}"),
+            }
+            // Only after its end is queued is the id free for another process.
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            svc.claims.claim_stream(3, 99).unwrap();
+        });
     }
 }

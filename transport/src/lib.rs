@@ -9,8 +9,10 @@
 //! [`shm::PolicySubscriber`] or [`grpc::TransitionSender`] / [`grpc::PolicyWatcher`] on the
 //! actor's, [`shm::TransitionSubscriber`] / [`shm::PolicyPublisher`] and
 //! [`grpc::RemoteIntake`] on the learner's; what travels is [`wire::Transition`] and a
-//! [`wire::PolicyHeader`] plus the flat agent parameters, validated here.
+//! [`wire::PolicyHeader`] plus the flat agent parameters, validated here. [`claims`] says
+//! which transport and stream speaks for each actor id.
 
+pub mod claims;
 pub mod grpc;
 pub mod shm;
 pub mod wire;

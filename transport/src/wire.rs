@@ -364,6 +364,35 @@ fn all_finite(values: &[f32]) -> bool {
     carries & 0x8000_0000 == 0
 }
 
+/// Whether every value lies in [0, 1] (−0 included), branch-free: the range every
+/// observation and state feature of the simulator has (`hospital.md` §8: binary groups, and
+/// extras normalised to [0, 1]). NaN, ±inf and negatives fail it by their bits.
+fn all_unit(values: &[f32]) -> bool {
+    const ONE: u32 = 0x3f80_0000;
+    const NEG_ZERO: u32 = 0x8000_0000;
+    values.iter().fold(true, |ok, v| {
+        let b = v.to_bits();
+        ok & ((b <= ONE) | (b == NEG_ZERO))
+    })
+}
+
+/// Observation and state features: finite and in [0, 1], the first offender named.
+fn check_features(field: &'static str, values: &[f32]) -> Result<(), WireError> {
+    if all_unit(values) {
+        return Ok(());
+    }
+    check_finite(field, values)?;
+    match values.iter().find(|v| !(0.0..=1.0).contains(*v)) {
+        Some(&v) => Err(WireError::OutOfRange {
+            field,
+            value: f64::from(v),
+            min: 0.0,
+            max: 1.0,
+        }),
+        None => Ok(()),
+    }
+}
+
 fn check_finite(field: &'static str, values: &[f32]) -> Result<(), WireError> {
     if all_finite(values) {
         return Ok(());
@@ -515,7 +544,8 @@ impl Transition {
     }
 
     /// Checks everything a receiver relies on: header, dims (`expect`), flags, action
-    /// indices and masks, finiteness and ranges. Entries past `obs_dim`/`state_dim` are not
+    /// indices and masks, finiteness and ranges (reward, jfi, gini, log-probabilities, and
+    /// every observation and state feature in [0, 1]). Entries past `obs_dim`/`state_dim` are not
     /// read by receivers and not checked.
     pub fn validate(&self, expect: Dims) -> Result<(), WireError> {
         // Every received message goes through here, so the common case — a valid message —
@@ -523,10 +553,7 @@ impl Transition {
         // `diagnose`, to say what is wrong. The pass checks every float of `obs` and
         // `state`, padding included: a NaN in the padding, which `diagnose` ignores, only
         // costs the second walk.
-        if all_finite(self.obs.as_flattened())
-            & all_finite(&self.state)
-            & self.plainly_valid(expect)
-        {
+        if all_unit(self.obs.as_flattened()) & all_unit(&self.state) & self.plainly_valid(expect) {
             return Ok(());
         }
         self.diagnose(expect)
@@ -629,9 +656,9 @@ impl Transition {
             }
         }
         for agent in 0..N_AGENTS {
-            check_finite(OBS_FIELDS[agent], self.obs(agent))?;
+            check_features(OBS_FIELDS[agent], self.obs(agent))?;
         }
-        check_finite("state", self.state())
+        check_features("state", self.state())
     }
 
     fn validate_flags(&self) -> Result<(), WireError> {
@@ -885,12 +912,13 @@ mod tests {
             avail[4] = agent == 0;
             avail[9] = agent == 2;
             m.set_avail(agent, &avail);
+            // Features lie in [0, 1] (hospital.md §8); distinct values tell them apart.
             for (i, v) in m.obs_mut(agent).iter_mut().enumerate() {
-                *v = (agent * 100 + i) as f32;
+                *v = (agent * 100 + i) as f32 / 1000.0;
             }
         }
         for (i, v) in m.state_mut().iter_mut().enumerate() {
-            *v = i as f32 * 0.5;
+            *v = i as f32 / 256.0;
         }
         m
     }
@@ -918,9 +946,9 @@ mod tests {
         assert_eq!(back, m);
         assert_eq!(back.validate(DIMS), Ok(()));
         assert_eq!(back.obs(1).len(), 58);
-        assert_eq!(back.obs(1)[5], 105.0);
+        assert_eq!(back.obs(1)[5], 0.105);
         assert_eq!(back.state().len(), 174);
-        assert_eq!(back.state()[173], 86.5);
+        assert_eq!(back.state()[173], 173.0 / 256.0);
         assert!(back.is_available(2, 9) && !back.is_available(1, 9));
         assert!(back.active() && !back.is_first() && !back.is_last());
         assert_eq!((back.actor_id, back.episode_id, back.t), (7, 42, 3));

@@ -49,9 +49,10 @@ fn message(actor_id: u32, k: u64) -> Transition {
     let mut m = Transition::new(actor_id, k / per, t, DIMS);
     for agent in 0..3 {
         m.avail[agent][0] = 1;
-        m.obs_mut(agent)[0] = k as f32;
+        // A tag in [0, 1], the range of every feature (hospital.md §8).
+        m.obs_mut(agent)[0] = (k % 1024) as f32 / 1024.0;
     }
-    m.state_mut()[0] = t as f32;
+    m.state_mut()[0] = t as f32 / 1024.0;
     m.jfi = 1.0;
     if t == ROUNDS {
         m.flags |= flags::LAST | flags::TRUNCATED;

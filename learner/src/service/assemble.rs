@@ -454,9 +454,9 @@ mod tests {
             avail[0] = true;
             avail[a + 1] = true;
             m.set_avail(a, &avail);
-            m.obs_mut(a).fill((t * 10 + a as u32) as f32);
+            m.obs_mut(a).fill((t * 10 + a as u32) as f32 / 1024.0);
         }
-        m.state_mut().fill(t as f32);
+        m.state_mut().fill(t as f32 / 1024.0);
         if t < len {
             m.actions = [1, 2, 0];
             m.logp = [-0.5 * t as f32, -1.0, 0.0];
@@ -499,15 +499,15 @@ mod tests {
         assert_eq!((c.actor_id, c.episode_id, c.lambda_at_start), (3, 7, 0.5));
         let e = &c.episode;
         assert_eq!(e.len, 2);
-        // 3 observation steps × 3 agents × 2 features; t=2, agent 1 → 21.
+        // 3 observation steps × 3 agents × 2 features; t=2, agent 1 → 21 / 1024.
         assert_eq!(e.obs.len(), 18);
-        assert_eq!(e.obs[2 * 6 + 2], 21.0);
+        assert_eq!(e.obs[2 * 6 + 2], 21.0 / 1024.0);
         assert_eq!(
             e.state,
             [0.0; 6]
                 .iter()
-                .chain(&[1.0; 6])
-                .chain(&[2.0; 6])
+                .chain(&[1.0 / 1024.0; 6])
+                .chain(&[2.0 / 1024.0; 6])
                 .copied()
                 .collect::<Vec<_>>()
         );

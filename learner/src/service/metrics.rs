@@ -71,6 +71,15 @@ pub struct Stats {
     pub grpc_transitions_invalid: u64,
     pub grpc_env_steps: u64,
     pub grpc_watchers: u64,
+    pub grpc_streams_claim_refused: u64,
+    pub grpc_streams_superseded: u64,
+    pub grpc_transitions_lost_in_flight: u64,
+    pub grpc_messages_oversized: u64,
+    /// The accept loop's connections by outcome (`ConnStats::outcomes`), and open now.
+    pub grpc_connections: [(&'static str, f64); 5],
+    pub grpc_connections_open: u64,
+    /// Shared-memory messages dropped because a network stream holds their actor id.
+    pub shm_transitions_spoken_for: u64,
     /// Publish → first episode with those weights seen by the learner, seconds (recent).
     pub policy_use_p50: f64,
     pub policy_use_p99: f64,
@@ -329,43 +338,6 @@ pub fn render(s: &Stats) -> String {
         ],
     );
     metric(
-        "grpc_streams_total",
-        "counter",
-        "remote actors' streams, by outcome (refused: INVALID_ARGUMENT; unauthenticated: no or a wrong bearer token)",
-        &[
-            ("{outcome=\"opened\"}".into(), s.grpc_streams_total as f64),
-            (
-                "{outcome=\"refused\"}".into(),
-                s.grpc_streams_refused as f64,
-            ),
-            (
-                "{outcome=\"unauthenticated\"}".into(),
-                s.grpc_unauthenticated as f64,
-            ),
-        ],
-    );
-    metric(
-        "grpc_transitions_total",
-        "counter",
-        "transitions received over gRPC, by validation outcome",
-        &[
-            (
-                "{outcome=\"valid\"}".into(),
-                s.grpc_transitions_valid as f64,
-            ),
-            (
-                "{outcome=\"invalid\"}".into(),
-                s.grpc_transitions_invalid as f64,
-            ),
-        ],
-    );
-    metric(
-        "grpc_policy_watchers",
-        "gauge",
-        "remote actors watching the weights",
-        &one(s.grpc_watchers as f64),
-    );
-    metric(
         "lambda_lag_sum",
         "counter",
         "sum of lambda-version lag of trained episodes",
@@ -395,7 +367,95 @@ pub fn render(s: &Stats) -> String {
         "1 once the run reached t_max",
         &one(if s.done { 1.0 } else { 0.0 }),
     );
+    grpc(&mut page, s);
     page.finish()
+}
+
+/// The network transport's part of the page (`--grpc-addr`): streams, transitions,
+/// watchers, connections; and what the one-holder-per-actor-id rule refused.
+fn grpc(page: &mut Page, s: &Stats) {
+    let mut metric =
+        |name: &str, kind, help, samples: &[(String, f64)]| page.metric(name, kind, help, samples);
+    let one = |v: f64| [(String::new(), v)];
+    metric(
+        "grpc_streams_total",
+        "counter",
+        "remote actors' streams, by outcome (refused: INVALID_ARGUMENT; unauthenticated: no or a wrong bearer token; \
+         claimed: ALREADY_EXISTS, another holder has the actor id; superseded: ended by a newer stream of the same incarnation)",
+        &[
+            ("{outcome=\"opened\"}".into(), s.grpc_streams_total as f64),
+            (
+                "{outcome=\"refused\"}".into(),
+                s.grpc_streams_refused as f64,
+            ),
+            (
+                "{outcome=\"unauthenticated\"}".into(),
+                s.grpc_unauthenticated as f64,
+            ),
+            (
+                "{outcome=\"claimed\"}".into(),
+                s.grpc_streams_claim_refused as f64,
+            ),
+            (
+                "{outcome=\"superseded\"}".into(),
+                s.grpc_streams_superseded as f64,
+            ),
+        ],
+    );
+    metric(
+        "grpc_transitions_total",
+        "counter",
+        "transitions received over gRPC, by outcome (valid, invalid; lost_in_flight: valid, but the connection died before they reached training)",
+        &[
+            (
+                "{outcome=\"valid\"}".into(),
+                s.grpc_transitions_valid as f64,
+            ),
+            (
+                "{outcome=\"invalid\"}".into(),
+                s.grpc_transitions_invalid as f64,
+            ),
+            (
+                "{outcome=\"lost_in_flight\"}".into(),
+                s.grpc_transitions_lost_in_flight as f64,
+            ),
+        ],
+    );
+    metric(
+        "grpc_messages_oversized_total",
+        "counter",
+        "stream messages refused as larger than the server decodes",
+        &one(s.grpc_messages_oversized as f64),
+    );
+    metric(
+        "grpc_policy_watchers",
+        "gauge",
+        "remote actors watching the weights",
+        &one(s.grpc_watchers as f64),
+    );
+    let conns: Vec<(String, f64)> = s
+        .grpc_connections
+        .iter()
+        .map(|(l, v)| ((*l).into(), *v))
+        .collect();
+    metric(
+        "grpc_connections_total",
+        "counter",
+        "TCP connections by outcome (accepted, or closed: refused at a limit, evicted in the handshake, timed out)",
+        &conns,
+    );
+    metric(
+        "grpc_connections_open",
+        "gauge",
+        "TCP connections open now",
+        &one(s.grpc_connections_open as f64),
+    );
+    metric(
+        "shm_transitions_spoken_for_total",
+        "counter",
+        "shared-memory messages dropped because a network stream holds their actor id",
+        &one(s.shm_transitions_spoken_for as f64),
+    );
 }
 
 /// Binds `addr` and serves `render(stats)` until `stop` (the shared endpoint, on a thread
