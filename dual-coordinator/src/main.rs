@@ -6,6 +6,7 @@
 //! asked for port 0 can find the port; `--addr-file` writes the same address to a file.
 
 mod dedup;
+mod invariants;
 mod metrics;
 mod service;
 mod state;

@@ -23,6 +23,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, bail};
 
+use crate::invariants;
 use crate::state::{Delta, Persisted, decode, fnv1a64};
 
 pub const STATE_FILE: &str = "coordinator-state.json";
@@ -55,12 +56,13 @@ pub fn frame(delta: &Delta, out: &mut Vec<u8>) -> anyhow::Result<()> {
 /// filesystem can leave after it — and is left out, whatever its length; a bad record with
 /// a whole record anywhere after it is corruption of acknowledged data, an error naming the
 /// file and the byte.
-fn parse_log(bytes: &[u8], path: &Path) -> anyhow::Result<(Vec<Delta>, usize)> {
+/// Each record comes with the byte it starts at.
+fn parse_log(bytes: &[u8], path: &Path) -> anyhow::Result<(Vec<(Delta, usize)>, usize)> {
     let mut out = Vec::new();
     let mut at = 0;
     while at < bytes.len() {
         if let Some((d, end)) = record_at(bytes, at, path)? {
-            out.push(d);
+            out.push((d, at));
             at = end;
             continue;
         }
@@ -147,6 +149,10 @@ impl Store {
         };
         let bytes = io(std::fs::read(&log_path), "reading state log", &log_path)?;
         let (records, whole) = parse_log(&bytes, &log_path)?;
+        if let Some(p) = &snapshot {
+            invariants::check_state(p)
+                .map_err(|e| anyhow::anyhow!("state file {}: {e}", path.display()))?;
+        }
         let Some(mut p) = snapshot else {
             if !records.is_empty() {
                 bail!(
@@ -157,20 +163,35 @@ impl Store {
             }
             return Ok(None);
         };
-        for d in records {
+        let mut prev_seq = None;
+        for (d, at) in records {
+            let bad = |what: String| {
+                anyhow::anyhow!(
+                    "corrupt state log {}: record at byte {at} (seq {}): {what}",
+                    log_path.display(),
+                    d.seq
+                )
+            };
+            // Records are numbered one by one; those the snapshot already holds come first.
+            if prev_seq.is_some_and(|s| d.seq <= s) {
+                return Err(bad(format!(
+                    "it repeats or goes back from seq {}",
+                    prev_seq.unwrap_or_default()
+                )));
+            }
+            prev_seq = Some(d.seq);
             if d.seq <= p.seq {
                 continue;
             }
             if d.seq != p.seq + 1 {
-                bail!(
-                    "corrupt state log {}: record {} follows state {}",
-                    log_path.display(),
-                    d.seq,
-                    p.seq
-                );
+                return Err(bad(format!("it follows state {}", p.seq)));
             }
+            invariants::check_step(&p, &d).map_err(bad)?;
             p.replay(d);
         }
+        invariants::check_state(&p).map_err(|e| {
+            anyhow::anyhow!("the state that {} replays to: {e}", log_path.display())
+        })?;
         if whole < bytes.len() {
             tracing::warn!(path = %log_path.display(), bytes = bytes.len() - whole, "cut off a torn last record");
             io(

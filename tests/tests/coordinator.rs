@@ -661,6 +661,93 @@ async fn kill_9_and_restart_resume_exactly() {
     close(k.lambda, 0.02 * (total / 4) as f64);
 }
 
+/// Issue #25: killed at random points eight times while a reporter sends, the coordinator
+/// comes back each time with every acknowledged episode counted exactly once, and every
+/// version it ever showed names one λ.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn killed_at_random_points_every_ack_counts_once_and_every_version_names_one_lambda() {
+    let dir = TempDir::new("crash").unwrap();
+    let state = dir.path().to_str().unwrap().to_string();
+    // η small enough that λ never reaches λ_max here: every update is a new version.
+    let args = [
+        "--state-dir",
+        &state,
+        "--update-every",
+        "2",
+        "--eta",
+        "0.001",
+    ];
+    let mut versions: std::collections::HashMap<u64, u64> = Default::default();
+    let mut seen = |k: &pb::Constraint| {
+        let bits = *versions.entry(k.version).or_insert(k.lambda.to_bits());
+        assert_eq!(
+            bits,
+            k.lambda.to_bits(),
+            "version {} names two λ",
+            k.version
+        );
+    };
+    let mut rng = 0x2545_f491_4f6c_dd1du64;
+    let (mut acked, mut sent) = (0u64, 0u64);
+    for _ in 0..8 {
+        let mut coord = CoordinatorProcess::start(&args).unwrap();
+        let mut c = client(&coord).await;
+        seen(&constraint(&mut c).await);
+        // Everything acknowledged before the last kill is counted; the batch in flight then
+        // may or may not be: it is sent again (new or duplicate, never counted twice).
+        assert!(stats(&mut c).await.episodes_accepted >= acked);
+        let (tx, rx) = tokio::sync::watch::channel((acked, acked));
+        let url = coord.url();
+        let from = acked;
+        let reporter = tokio::spawn(async move {
+            let mut c = DualCoordinatorClient::connect(url).await.unwrap();
+            let mut next = from;
+            loop {
+                let eps: Vec<_> = (next..next + 3).map(|i| ep("c", i, 0.5, 2.0)).collect();
+                // (acknowledged, sent): the batch below is in flight.
+                tx.send_replace((next, next + 3));
+                if c.report_episodes(batch(eps)).await.is_err() {
+                    return;
+                }
+                next += 3;
+                tx.send_replace((next, next));
+            }
+        });
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        tokio::time::sleep(Duration::from_millis(50 + rng % 400)).await;
+        seen(&constraint(&mut c).await);
+        coord.process.kill9().unwrap();
+        let _ = reporter.await;
+        (acked, sent) = *rx.borrow();
+    }
+    // Once more, and everything sent again: each id counted exactly once.
+    let coord = CoordinatorProcess::start(&args).unwrap();
+    let mut c = client(&coord).await;
+    seen(&constraint(&mut c).await);
+    let before = stats(&mut c).await.episodes_accepted;
+    assert!(
+        before >= acked && before <= sent,
+        "{before} of {acked}..{sent}"
+    );
+    let all: Vec<_> = (0..sent).map(|i| ep("c", i, 0.5, 2.0)).collect();
+    let mut dups = 0u64;
+    for chunk in all.chunks(9) {
+        let r = c.report_episodes(batch(chunk.to_vec())).await.unwrap();
+        dups += u64::from(r.into_inner().duplicates);
+    }
+    assert_eq!(dups, before);
+    assert_eq!(stats(&mut c).await.episodes_accepted, sent);
+    let k = constraint(&mut c).await;
+    seen(&k);
+    assert_eq!(k.version, sent / 2);
+    assert!(
+        acked >= 24,
+        "too few acknowledged batches to mean much: {acked}"
+    );
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_serving_reflection_and_graceful_stop() {
     use tonic_health::pb::health_check_response::ServingStatus;

@@ -1533,3 +1533,185 @@ fn the_books_balance_through_many_kill9s_of_remote_actors() {
     let st = sys.learner.wait_exit(Duration::from_secs(20)).unwrap();
     assert!(st.success(), "{}", sys.learner.stderr());
 }
+
+/// Forged transitions for the learner-stream load test: valid messages of `dims`, built
+/// field by field as a client of `wire` would.
+mod forge {
+    use fairgne_proto::v1::RawTransitions;
+    use fairgne_proto::v1::learner_stream_client::LearnerStreamClient;
+    use fairgne_transport::grpc::encode_transitions;
+    use fairgne_transport::wire::{Dims, N_ACTIONS, N_AGENTS, Transition, flags};
+    use tonic::Status;
+
+    fn message(actor: u32, ep: u64, t: u32, dims: Dims) -> Transition {
+        let mut m = Transition::new(actor, ep, t, dims);
+        for a in 0..N_AGENTS {
+            let mut avail = [false; N_ACTIONS];
+            avail[0] = true;
+            m.set_avail(a, &avail);
+        }
+        m.jfi = 1.0;
+        m
+    }
+
+    /// A whole episode of `rounds` no-op rounds, truncated, then its LAST message.
+    pub fn episode(actor: u32, ep: u64, rounds: u32, dims: Dims) -> Vec<Transition> {
+        let mut out: Vec<Transition> = (0..rounds).map(|t| message(actor, ep, t, dims)).collect();
+        out.last_mut().unwrap().set_flag(flags::TRUNCATED, true);
+        let mut last = message(actor, ep, rounds, dims);
+        last.flags |= flags::LAST | flags::TRUNCATED;
+        out.push(last);
+        for m in &out {
+            m.validate(dims).unwrap();
+        }
+        out
+    }
+
+    /// Only the first messages of `n` episodes (a flood of opened episodes).
+    pub fn starts(actor: u32, n: u64, dims: Dims) -> Vec<Transition> {
+        (0..n)
+            .map(|ep| message(actor, 1_000 + ep, 0, dims))
+            .collect()
+    }
+
+    pub fn raw(actor: u32, incarnation: u64, msgs: &[Transition]) -> RawTransitions {
+        RawTransitions {
+            actor_id: actor,
+            transitions: encode_transitions(msgs),
+            incarnation,
+        }
+    }
+
+    /// Sends `batches` on one stream and returns how it ended.
+    pub async fn stream(url: &str, batches: Vec<RawTransitions>) -> Result<(), Status> {
+        let mut c = LearnerStreamClient::connect(url.to_string())
+            .await
+            .map_err(|e| Status::unavailable(e.to_string()))?;
+        c.stream_transitions(tokio_stream::iter(batches))
+            .await
+            .map(|_| ())
+    }
+}
+
+/// Issue #25's load test for the learner stream: honest actors (one over shared memory,
+/// one over gRPC) train while hostile clients hijack an id, replay an episode, poison
+/// rewards, flood opened episodes, hold silent connections, send an oversized message, and
+/// the honest remote actor is killed -9 and restarted. The honest actors' episodes are all
+/// trained exactly once (only the killed one's partial episode discarded); every hostile
+/// act is refused and counted by outcome; the learner never skips an update for non-finite
+/// numbers and stops cleanly.
+#[test]
+fn honest_actors_train_exactly_once_beside_hostile_clients() {
+    use fairgne_transport::wire::Dims;
+    let mut sys = System::start(
+        "hostile",
+        0.99,
+        0.05,
+        1_000_000,
+        1,
+        &["--grpc-addr", "127.0.0.1:0"],
+    );
+    let addr = sys
+        .learner
+        .wait_for_line("grpc on ", Duration::from_secs(10))
+        .unwrap();
+    let url = format!("http://{addr}");
+    let cfg =
+        fairgne_config::TrainConfig::from_toml(&std::fs::read_to_string(&sys.config).unwrap())
+            .unwrap();
+    let dims = Dims::new(cfg.scenario.obs_dim(), cfg.scenario.state_dim()).unwrap();
+    let remote = ["--transport", "grpc", "--learner", addr.as_str()];
+    sys.actors.push(Some(sys.spawn_actor(1, &remote)));
+    let honest = [sys.id(0), sys.id(1)];
+    let by = |sys: &System, id: u32| sys.trained().iter().filter(|e| e["actor"] == id).count();
+    wait_until(MIN, "both honest actors trained", || {
+        by(&sys, honest[0]) >= 2 && by(&sys, honest[1]) >= 2
+    })
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+
+    let mut slow = fairgne_tests::idle_connections(addr.parse().unwrap(), 200);
+    let (forger, flooder) = (sys.id(7), sys.id(8));
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let results = rt.block_on(async {
+        let ep = forge::episode(forger, 42, 5, dims);
+        let mut poisoned = forge::episode(forger + 100, 43, 5, dims);
+        poisoned[2].reward = 1e300;
+        let hijack = forge::raw(honest[1], 12345, &forge::episode(honest[1], 1, 3, dims));
+        let oversized = fairgne_proto::v1::RawTransitions {
+            actor_id: forger,
+            transitions: vec![0u8; 5 << 20],
+            incarnation: 2,
+        };
+        let flood: Vec<_> = forge::starts(flooder, 300, dims)
+            .chunks(30)
+            .map(|c| forge::raw(flooder, 3, c))
+            .collect();
+        tokio::join!(
+            forge::stream(&url, vec![hijack]),
+            forge::stream(
+                &url,
+                vec![forge::raw(forger, 1, &ep), forge::raw(forger, 1, &ep)]
+            ),
+            forge::stream(&url, vec![forge::raw(forger + 100, 1, &poisoned)]),
+            forge::stream(&url, flood),
+            forge::stream(&url, vec![oversized]),
+        )
+    });
+    let (hijack, replay, poison, flood, oversized) = results;
+    assert_eq!(hijack.unwrap_err().code(), tonic::Code::AlreadyExists);
+    replay.unwrap();
+    poison.unwrap();
+    flood.unwrap();
+    assert_eq!(oversized.unwrap_err().code(), tonic::Code::OutOfRange);
+
+    // kill -9 of the honest remote actor, and a restart with the same id.
+    sys.actors[1].as_mut().unwrap().kill9().unwrap();
+    sys.actors[1] = Some(sys.spawn_actor(1, &remote));
+    let before = (by(&sys, honest[0]), by(&sys, honest[1]));
+    wait_until(
+        MIN,
+        "both honest actors trained on after the attacks",
+        || by(&sys, honest[0]) >= before.0 + 3 && by(&sys, honest[1]) >= before.1 + 3,
+    )
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    drop(slow.drain(..));
+
+    let m = sys.learner_stats();
+    let n = |k: &str| get(&m, k);
+    assert!(n("grpc_streams_total{outcome=\"claimed\"}") >= 1.0, "{m:?}");
+    assert!(
+        n("episodes_discarded_total{reason=\"replayed\"}") >= 1.0,
+        "{m:?}"
+    );
+    assert!(
+        n("grpc_transitions_total{outcome=\"invalid\"}") >= 1.0,
+        "{m:?}"
+    );
+    assert!(
+        n("episodes_discarded_total{reason=\"over_limit\"}") >= 44.0,
+        "{m:?}"
+    );
+    assert!(n("grpc_messages_oversized_total") >= 1.0, "{m:?}");
+    assert_eq!(n("updates_skipped_total"), 0.0, "{m:?}");
+    let episodes = sys.episodes();
+    let mut trained = HashSet::new();
+    for e in &episodes {
+        let key = (e["actor"].as_u64().unwrap(), e["episode"].as_u64().unwrap());
+        if e["outcome"] == "trained" {
+            assert!(trained.insert(key), "trained twice: {e}");
+        }
+        if e["outcome"] == "discarded" && honest.iter().any(|&h| e["actor"] == h) {
+            assert_eq!(e["actor"], honest[1], "the shared-memory actor lost {e}");
+            assert_eq!(e["reason"], "actor_gone", "{e}");
+        }
+    }
+    let honest_discards = episodes
+        .iter()
+        .filter(|e| e["outcome"] == "discarded" && e["actor"] == honest[1])
+        .count();
+    assert!(
+        honest_discards <= 1,
+        "the killed actor lost {honest_discards} episodes"
+    );
+    sys.stop_cleanly();
+}
