@@ -106,6 +106,10 @@ pub fn check_step(before: &Persisted, d: &Delta) -> Result<(), String> {
             return Err(format!("counter {name} goes back from {old} to {new}"));
         }
     }
+    let (lambda, lambda_max) = (d.dual.lambda, before.config.lambda_max);
+    if !(lambda.is_finite() && (0.0..=lambda_max).contains(&lambda)) {
+        return Err(format!("λ = {lambda} is outside [0, λ_max = {lambda_max}]"));
+    }
     let (v0, v1) = (before.dual.version, d.dual.version);
     if v1 < v0 {
         return Err(format!("the version goes back from {v0} to {v1}"));
@@ -261,7 +265,10 @@ mod tests {
     #[test]
     fn each_broken_invariant_of_a_step_is_named() {
         let p = state();
-        let cases: [Case<Delta>; 5] = [
+        let cases: [Case<Delta>; 6] = [
+            ("λ = NaN is outside [0, λ_max = 20]", |d| {
+                d.dual.lambda = f64::NAN
+            }),
             ("counter accepted goes back from 3 to 2", |d| {
                 d.counters.accepted = 2
             }),

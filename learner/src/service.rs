@@ -122,6 +122,22 @@ fn load_trainer(opts: &Options) -> anyhow::Result<Trainer> {
     }
 }
 
+/// The episodes handed on whole, per actor id (`Assembler::handed_on`), saved with each
+/// checkpoint so that exactly-once holds across a restart.
+const HANDED_ON: &str = "episodes-handed-on.json";
+
+/// What [`HANDED_ON`] holds in `dir`, if it is there.
+fn read_handed_on(dir: &Path) -> anyhow::Result<Option<HashMap<u32, assemble::Done>>> {
+    let path = dir.join(HANDED_ON);
+    match std::fs::read(&path) {
+        Ok(bytes) => serde_json::from_slice(&bytes)
+            .map(Some)
+            .with_context(|| format!("reading {}", path.display())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+    }
+}
+
 /// Bumps and returns this run folder's learner epoch.
 fn next_epoch(dir: &Path) -> anyhow::Result<u64> {
     let path = dir.join(EPOCH_FILE);
@@ -325,8 +341,15 @@ impl Service {
         Ok(())
     }
 
-    fn checkpoint(&mut self) -> anyhow::Result<()> {
+    /// The checkpoint, and first the episodes handed on (`HANDED_ON`): written before, so
+    /// after a crash between the two every episode the checkpoint trained on is refused as
+    /// a replay (at most once; an episode handed on after the checkpoint is lost, as the
+    /// model that trained on it is).
+    fn checkpoint(&mut self, asm: &Assembler) -> anyhow::Result<()> {
         let t0 = Instant::now();
+        let done =
+            serde_json::to_vec(asm.handed_on()).context("serialising the episodes handed on")?;
+        write_atomic(&self.opts.run_dir.join(HANDED_ON), &done)?;
         let path = self.opts.run_dir.join(CHECKPOINT);
         write_atomic(&path, &encode(&self.trainer))?;
         self.local.secs_checkpoint += t0.elapsed().as_secs_f64();
@@ -339,7 +362,7 @@ impl Service {
     }
 
     /// Evaluates (and checkpoints when due) if an evaluation is due.
-    fn maybe_evaluate(&mut self) -> anyhow::Result<bool> {
+    fn maybe_evaluate(&mut self, asm: &Assembler) -> anyhow::Result<bool> {
         if self.final_evaluated || !self.trainer.eval_due() {
             return Ok(false);
         }
@@ -349,7 +372,7 @@ impl Service {
         self.write_metrics(&m)?;
         self.final_evaluated = self.trainer.progress.t_env >= self.trainer.cfg.run.t_max;
         if self.trainer.checkpoint_due() {
-            self.checkpoint()?;
+            self.checkpoint(asm)?;
         }
         Ok(true)
     }
@@ -825,7 +848,7 @@ impl Service {
         if self.stop.is_requested() {
             return Ok(None);
         }
-        let evaluated = self.maybe_evaluate()?;
+        let evaluated = self.maybe_evaluate(&intake.asm)?;
         // Lockstep: the actor waits for a new version after every episode.
         if updated || self.opts.lockstep || self.final_evaluated {
             self.publish(publisher)?;
@@ -869,7 +892,7 @@ fn serve(
     publisher: &PolicyPublisher,
 ) -> anyhow::Result<Outcome> {
     let mut last_sync = Instant::now();
-    if svc.maybe_evaluate()? {
+    if svc.maybe_evaluate(&intake.asm)? {
         intake.asm.touch_all(Instant::now());
     }
     loop {
@@ -987,6 +1010,15 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
         shm_held: HashSet::new(),
         shm_spoken_for: 0,
     };
+    if opts.resume
+        && let Some(done) = read_handed_on(&opts.run_dir)?
+    {
+        tracing::info!(
+            actors = done.len(),
+            "episodes handed on before the restart: replays of them are refused"
+        );
+        intake.asm.restore_handed_on(done);
+    }
     let mut svc = Service {
         opts,
         trainer,
@@ -1016,7 +1048,7 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
     let outcome = serve(&mut svc, &mut intake, &mut sub, &publisher)?;
     if outcome == Outcome::Interrupted {
         // progress.evals matches the metrics lines written, so this resumes cleanly.
-        svc.checkpoint()?;
+        svc.checkpoint(&intake.asm)?;
     }
     svc.local.done = outcome == Outcome::Finished;
     svc.sync_stats(&sub, &intake.asm, intake.queue.len());

@@ -1715,3 +1715,71 @@ fn honest_actors_train_exactly_once_beside_hostile_clients() {
     );
     sys.stop_cleanly();
 }
+
+/// Issue #25: exactly once across a restart. An episode trained before the learner stopped
+/// (its checkpoint saves the episodes handed on) is refused as a replay by the resumed one.
+#[test]
+fn a_replay_after_a_learner_restart_is_refused() {
+    use fairgne_transport::wire::Dims;
+    let mut sys = System::start(
+        "replay-restart",
+        0.99,
+        0.05,
+        1_000_000,
+        0,
+        &["--grpc-addr", "127.0.0.1:0"],
+    );
+    let cfg =
+        fairgne_config::TrainConfig::from_toml(&std::fs::read_to_string(&sys.config).unwrap())
+            .unwrap();
+    let dims = Dims::new(cfg.scenario.obs_dim(), cfg.scenario.state_dim()).unwrap();
+    let forger = sys.id(3);
+    let ep = forge::episode(forger, 77, 4, dims);
+    let send = |addr: &str| {
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        let url = format!("http://{addr}");
+        rt.block_on(forge::stream(&url, vec![forge::raw(forger, 5, &ep)]))
+            .unwrap();
+    };
+    let addr = sys
+        .learner
+        .wait_for_line("grpc on ", Duration::from_secs(10))
+        .unwrap();
+    send(&addr);
+    wait_until(Duration::from_secs(20), "the episode trained", || {
+        sys.trained().iter().any(|e| e["episode"] == 77)
+    })
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    sys.learner.terminate().unwrap();
+    assert!(
+        sys.learner
+            .wait_exit(Duration::from_secs(20))
+            .unwrap()
+            .success()
+    );
+    let (learner, metrics) = start_learner(
+        sys.dir.path(),
+        &sys.config,
+        &sys.coord.url(),
+        &sys.prefix,
+        &["--resume", "--grpc-addr", "127.0.0.1:0"],
+    );
+    sys.learner = learner;
+    sys.metrics = metrics;
+    let addr = sys
+        .learner
+        .wait_for_line("grpc on ", Duration::from_secs(10))
+        .unwrap();
+    send(&addr);
+    wait_until(Duration::from_secs(20), "the replay refused", || {
+        sys.episodes()
+            .iter()
+            .any(|e| e["episode"] == 77 && e["reason"] == "replayed")
+    })
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    assert_eq!(
+        sys.trained().iter().filter(|e| e["episode"] == 77).count(),
+        1
+    );
+    sys.stop_cleanly();
+}

@@ -122,8 +122,9 @@ const DONE_WINDOW: usize = 4096;
 /// One actor's episodes already handed on: every id below `floor`, and those in `ids`.
 /// An honest actor's ids only grow (a start time in µs plus a counter), so folding the
 /// oldest into the floor never refuses one of its new episodes.
-#[derive(Debug, Default)]
-struct Done {
+#[derive(Debug, Default, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Done {
     floor: u64,
     ids: std::collections::BTreeSet<u64>,
 }
@@ -190,6 +191,17 @@ impl Assembler {
         self.max_open_per_actor = per_actor.max(1);
         self.max_open = total.max(1);
         self
+    }
+
+    /// The episodes handed on, per actor id (saved beside a checkpoint, so a replay after
+    /// a restart is refused too).
+    pub fn handed_on(&self) -> &HashMap<u32, Done> {
+        &self.done
+    }
+
+    /// Takes back what [`handed_on`](Self::handed_on) saved.
+    pub fn restore_handed_on(&mut self, done: HashMap<u32, Done>) {
+        self.done = done;
     }
 
     /// Episodes in progress.
