@@ -185,15 +185,12 @@ fn coordinator_of(args: &Args) -> anyhow::Result<(Option<Endpoint>, Option<Strin
         (None, Some(p)) => Some(Endpoint::AddrFile(p.clone())),
         (None, None) => None,
     };
-    let token = match &args.auth_token_file {
-        Some(p) => Some(
-            std::fs::read_to_string(p)
-                .with_context(|| format!("reading the auth token from {}", p.display()))?
-                .trim()
-                .to_string(),
-        ),
-        None => None,
-    };
+    let token = args
+        .auth_token_file
+        .as_deref()
+        .map(|p| fairgne_proto::auth::read_token(p, "--auth-token-file"))
+        .transpose()
+        .map_err(anyhow::Error::msg)?;
     if endpoint.is_none() {
         tracing::warn!("no coordinator given: λ version 0, no episode reports");
     }

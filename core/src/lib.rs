@@ -1,11 +1,13 @@
 //! What several fairgne roles share.
 //!
-//! Each module has one owner concern; nothing here performs I/O (the transport is
-//! `fairgne-transport`).
+//! Each module has one owner concern; nothing here performs I/O but `durable`'s atomic
+//! file writes (the transport is `fairgne-transport`).
 
 pub mod backoff;
 pub mod constraint;
 pub mod dual;
+pub mod durable;
+pub mod hash;
 pub mod qnet;
 pub mod rng;
 pub mod sgemm;

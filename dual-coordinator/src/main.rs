@@ -463,26 +463,8 @@ impl Settings {
     }
 }
 
-fn read_token(path: &Path) -> anyhow::Result<String> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("reading auth token file {}", path.display()))?;
-    let token = text.trim();
-    if token.is_empty() {
-        bail!("auth token file {} is empty", path.display());
-    }
-    if token.chars().any(|c| c.is_control() || c == ' ') {
-        bail!(
-            "auth token file {} holds whitespace or control characters inside the token",
-            path.display()
-        );
-    }
-    Ok(token.to_string())
-}
-
 fn write_atomically(path: &Path, text: &str) -> anyhow::Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, text)
-        .and_then(|()| std::fs::rename(&tmp, path))
+    fairgne_core::durable::write_atomic(path, text.as_bytes())
         .with_context(|| format!("writing {}", path.display()))
 }
 
@@ -581,8 +563,9 @@ async fn run(settings: Settings, stop: Shutdown) -> anyhow::Result<()> {
     let token = settings
         .auth_token_file
         .as_deref()
-        .map(read_token)
-        .transpose()?;
+        .map(|p| fairgne_proto::auth::read_token(p, "--auth-token-file"))
+        .transpose()
+        .map_err(anyhow::Error::msg)?;
 
     let mut store = settings.state_dir.as_deref().map(Store::open).transpose()?;
     let coord = restore_or_new(&settings, &mut store)?;

@@ -16,6 +16,7 @@ use anyhow::{Context as _, bail};
 use fairgne_core::dual::{
     DualConfig, DualController, DualError, DualState, EpisodeBounds, EpisodeSummary,
 };
+use fairgne_core::hash::fnv1a64;
 use serde::{Deserialize, Serialize};
 
 /// How many λ updates the history keeps individually.
@@ -474,16 +475,6 @@ impl Coordinator {
             self.history.sum / n as f64
         }
     }
-}
-
-/// 64-bit FNV-1a: enough to catch a torn or hand-edited file (not an adversary).
-pub fn fnv1a64(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for &b in bytes {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0000_0100_0000_01b3);
-    }
-    h
 }
 
 pub fn encode(p: &Persisted) -> anyhow::Result<Vec<u8>> {

@@ -24,7 +24,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context as _, bail};
 
 use crate::invariants;
-use crate::state::{Delta, Persisted, decode, fnv1a64};
+use crate::state::{Delta, Persisted, decode};
+use fairgne_core::hash::fnv1a64;
 
 pub const STATE_FILE: &str = "coordinator-state.json";
 pub const LOG_FILE: &str = "coordinator-log.bin";
@@ -228,15 +229,8 @@ impl Store {
     /// Replaces the snapshot atomically, then empties the log it covers.
     pub fn snapshot(&mut self, bytes: &[u8]) -> anyhow::Result<()> {
         let path = self.path();
-        let tmp = self.dir.join(format!("{STATE_FILE}.tmp"));
-        let write = || -> std::io::Result<()> {
-            let mut f = File::create(&tmp)?;
-            f.write_all(bytes)?;
-            f.sync_all()?;
-            std::fs::rename(&tmp, &path)?;
-            File::open(&self.dir)?.sync_all()
-        };
-        write().with_context(|| format!("writing state file {}", path.display()))?;
+        fairgne_core::durable::write_atomic(&path, bytes)
+            .with_context(|| format!("writing state file {}", path.display()))?;
         self.snapshot_len = bytes.len() as u64;
         // A crash before this leaves records the snapshot holds: recovery skips them.
         let log_path = self.log_path();

@@ -13,10 +13,10 @@
 //! critic's Adam m, v), and the episodes collected towards the next update follow as
 //! their actions and behaviour log-probabilities.
 
-use std::io::Write;
 use std::path::Path;
 
 use fairgne_core::dual::{DualController, DualState};
+use fairgne_core::hash::fnv1a64;
 use fairgne_hospital::N_AGENTS;
 use serde::{Deserialize, Serialize};
 
@@ -64,15 +64,6 @@ struct PpoHeader {
     /// target and Adam m, v follow the value critic's arrays.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     cost_adam_step: Option<u64>,
-}
-
-fn fnv1a(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for &b in bytes {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x0000_0100_0000_01b3);
-    }
-    h
 }
 
 fn put_f32s(out: &mut Vec<u8>, xs: &[f32]) {
@@ -139,7 +130,7 @@ pub fn encode(t: &Trainer) -> Vec<u8> {
             pending,
         } => put_ppo(&mut out, l, pending),
     }
-    let sum = fnv1a(&out);
+    let sum = fnv1a64(&out);
     out.extend_from_slice(&sum.to_le_bytes());
     out
 }
@@ -222,7 +213,7 @@ fn read_header(bytes: &[u8]) -> Result<(Header, Reader<'_>), TrainError> {
         return Err(bad("not a fairgne checkpoint (bad magic)"));
     }
     let (body, sum) = bytes.split_at(bytes.len() - 8);
-    if fnv1a(body) != u64::from_le_bytes(sum.try_into().expect("8 bytes")) {
+    if fnv1a64(body) != u64::from_le_bytes(sum.try_into().expect("8 bytes")) {
         return Err(bad("checksum mismatch (corrupt or truncated file)"));
     }
     let mut r = Reader { b: body, at: 8 };
@@ -392,16 +383,7 @@ fn read_ppo(
 
 /// Writes `bytes` to `path` atomically (temporary file in the same folder, fsync, rename).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
-    let tmp = path.with_extension("tmp");
-    let io = |e| TrainError::Io {
-        path: tmp.clone(),
-        error: e,
-    };
-    let mut f = std::fs::File::create(&tmp).map_err(io)?;
-    f.write_all(bytes).map_err(io)?;
-    f.sync_all().map_err(io)?;
-    drop(f);
-    std::fs::rename(&tmp, path).map_err(|e| TrainError::Io {
+    fairgne_core::durable::write_atomic(path, bytes).map_err(|e| TrainError::Io {
         path: path.to_path_buf(),
         error: e,
     })

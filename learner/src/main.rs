@@ -327,19 +327,10 @@ fn grpc_security(
         }),
         _ => None,
     };
-    let token = match token_file {
-        Some(p) => {
-            let t = String::from_utf8(read_file(p, "--grpc-auth-token-file")?)
-                .context("the token file is not UTF-8")?
-                .trim()
-                .to_string();
-            if t.is_empty() {
-                bail!("{} holds no token", p.display());
-            }
-            Some(t)
-        }
-        None => None,
-    };
+    let token = token_file
+        .map(|p| fairgne_proto::auth::read_token(p, "--grpc-auth-token-file"))
+        .transpose()
+        .map_err(anyhow::Error::msg)?;
     Ok(ServerSecurity { tls, token })
 }
 

@@ -1,5 +1,6 @@
 //! The bearer token a fairgne gRPC server may require (`authorization: Bearer <token>`):
-//! the coordinator of its writers, the learner of remote actors. One check for both.
+//! the coordinator of its writers, the learner of remote actors. One check for both, and one
+//! way to read the token file for all three binaries.
 
 use std::path::{Path, PathBuf};
 
@@ -9,6 +10,27 @@ use tonic::transport::{Certificate, ClientTlsConfig, Identity};
 /// A PEM file named by `flag`, read whole (the error names the flag and the path).
 pub fn read_pem(path: &Path, flag: &str) -> Result<Vec<u8>, String> {
     std::fs::read(path).map_err(|e| format!("reading {flag} {}: {e}", path.display()))
+}
+
+/// The bearer token in the file `flag` names: surrounding whitespace (a trailing newline)
+/// dropped; what is left must be one run of visible ASCII characters, the only ones an
+/// `authorization` header carries. The same rule on the coordinator, the learner and the
+/// actor, so a token one of them accepts works on the others.
+pub fn read_token(path: &Path, flag: &str) -> Result<String, String> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("reading {flag} {}: {e}", path.display()))?;
+    let token = text.trim();
+    if token.is_empty() {
+        return Err(format!("{flag} {} holds no token", path.display()));
+    }
+    if !token.chars().all(|c| c.is_ascii_graphic()) {
+        return Err(format!(
+            "{flag} {}: the token must be one run of visible ASCII characters (no spaces, \
+             control or non-ASCII characters inside it)",
+            path.display()
+        ));
+    }
+    Ok(token.to_string())
 }
 
 /// The flags of a coordinator client (the learner, an actor) for TLS to the coordinator.

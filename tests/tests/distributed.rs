@@ -1597,38 +1597,88 @@ mod forge {
 /// one over gRPC) train while hostile clients hijack an id, replay an episode, poison
 /// rewards, flood opened episodes, hold silent connections, send an oversized message, and
 /// the honest remote actor is killed -9 and restarted. The honest actors' episodes are all
-/// trained exactly once (only the killed one's partial episode discarded); every hostile
-/// act is refused and counted by outcome; the learner never skips an update for non-finite
-/// numbers and stops cleanly.
+/// trained exactly once (only the killed one's open episode discarded); every hostile act
+/// is refused and counted by outcome; no update is skipped; and the run's loss curve stays
+/// within an order of magnitude of a clean run's on the same config (a poison that got
+/// through moves it by hundreds of orders: 1e300 rewards).
 #[test]
 fn honest_actors_train_exactly_once_beside_hostile_clients() {
-    use fairgne_transport::wire::Dims;
-    let mut sys = System::start(
-        "hostile",
-        0.99,
-        0.05,
-        1_000_000,
-        1,
-        &["--grpc-addr", "127.0.0.1:0"],
+    let clean = stream_run("clean", false);
+    let hostile = stream_run("hostile", true);
+    let losses = |m: &[Value]| -> Vec<f64> {
+        m.iter()
+            .filter_map(|e| e["loss"].as_f64())
+            .filter(|l| *l > 0.0)
+            .collect()
+    };
+    let (lc, lh) = (losses(&clean), losses(&hostile));
+    assert!(!lc.is_empty() && !lh.is_empty(), "{clean:?}\n{hostile:?}");
+    let max = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
+    assert!(lh.iter().all(|l| l.is_finite()), "{lh:?}");
+    assert!(
+        max(&lh) <= 10.0 * max(&lc),
+        "hostile losses {lh:?} against clean {lc:?}"
     );
+}
+
+/// A run of the stream load test to its t_max, with the hostile clients or without;
+/// returns its metrics.jsonl.
+fn stream_run(tag: &str, hostile: bool) -> Vec<Value> {
+    const T_MAX: u64 = 8000;
+    let mut sys = System::start(tag, 0.99, 0.05, T_MAX, 1, &["--grpc-addr", "127.0.0.1:0"]);
     let addr = sys
         .learner
         .wait_for_line("grpc on ", Duration::from_secs(10))
         .unwrap();
+    let remote = ["--transport", "grpc", "--learner", addr.as_str()];
+    sys.actors.push(Some(sys.spawn_actor(1, &remote)));
+    let honest = [sys.id(0), sys.id(1)];
+    if hostile {
+        attack(&mut sys, &addr, honest);
+    }
+    let run_dir = sys.run_dir();
+    let metrics = wait_finished(&mut sys.learner, &run_dir, T_MAX);
+    let last = metrics.last().unwrap();
+    assert_eq!(last["updates_skipped"].as_u64().unwrap_or(0), 0, "{last}");
+    let episodes = sys.episodes();
+    let mut trained = HashSet::new();
+    for e in &episodes {
+        let key = (e["actor"].as_u64().unwrap(), e["episode"].as_u64().unwrap());
+        if e["outcome"] == "trained" {
+            assert!(trained.insert(key), "trained twice: {e}");
+        }
+        if e["outcome"] == "discarded" && honest.iter().any(|&h| e["actor"] == h) {
+            assert_eq!(e["actor"], honest[1], "the shared-memory actor lost {e}");
+            assert_eq!(e["reason"], "actor_gone", "{e}");
+        }
+    }
+    let honest_discards = episodes
+        .iter()
+        .filter(|e| e["outcome"] == "discarded" && e["actor"] == honest[1])
+        .count();
+    assert!(
+        honest_discards <= 1 + usize::from(!hostile),
+        "{honest_discards}"
+    );
+    for a in sys.actors.iter_mut().flatten() {
+        let _ = a.kill9();
+    }
+    metrics
+}
+
+/// The hostile clients of [`stream_run`], once both honest actors were trained on.
+fn attack(sys: &mut System, addr: &str, honest: [u32; 2]) {
+    use fairgne_transport::wire::Dims;
+    let by = |sys: &System, id: u32| sys.trained().iter().filter(|e| e["actor"] == id).count();
+    wait_until(MIN, "both honest actors trained", || {
+        by(sys, honest[0]) >= 2 && by(sys, honest[1]) >= 2
+    })
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
     let url = format!("http://{addr}");
     let cfg =
         fairgne_config::TrainConfig::from_toml(&std::fs::read_to_string(&sys.config).unwrap())
             .unwrap();
     let dims = Dims::new(cfg.scenario.obs_dim(), cfg.scenario.state_dim()).unwrap();
-    let remote = ["--transport", "grpc", "--learner", addr.as_str()];
-    sys.actors.push(Some(sys.spawn_actor(1, &remote)));
-    let honest = [sys.id(0), sys.id(1)];
-    let by = |sys: &System, id: u32| sys.trained().iter().filter(|e| e["actor"] == id).count();
-    wait_until(MIN, "both honest actors trained", || {
-        by(&sys, honest[0]) >= 2 && by(&sys, honest[1]) >= 2
-    })
-    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
-
     let mut slow = fairgne_tests::idle_connections(addr.parse().unwrap(), 200);
     let (forger, flooder) = (sys.id(7), sys.id(8));
     let rt = tokio::runtime::Runtime::new().unwrap();
@@ -1663,57 +1713,24 @@ fn honest_actors_train_exactly_once_beside_hostile_clients() {
     poison.unwrap();
     flood.unwrap();
     assert_eq!(oversized.unwrap_err().code(), tonic::Code::OutOfRange);
-
     // kill -9 of the honest remote actor, and a restart with the same id.
     sys.actors[1].as_mut().unwrap().kill9().unwrap();
+    let remote = ["--transport", "grpc", "--learner", addr];
     sys.actors[1] = Some(sys.spawn_actor(1, &remote));
-    let before = (by(&sys, honest[0]), by(&sys, honest[1]));
-    wait_until(
-        MIN,
-        "both honest actors trained on after the attacks",
-        || by(&sys, honest[0]) >= before.0 + 3 && by(&sys, honest[1]) >= before.1 + 3,
-    )
-    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
+    // Every hostile act refused and counted, while the run goes on.
+    let counted = |m: &std::collections::HashMap<String, f64>| {
+        let n = |k: &str| get(m, k);
+        n("grpc_streams_total{outcome=\"claimed\"}") >= 1.0
+            && n("episodes_discarded_total{reason=\"replayed\"}") >= 1.0
+            && n("grpc_transitions_total{outcome=\"invalid\"}") >= 1.0
+            && n("episodes_discarded_total{reason=\"over_limit\"}") >= 44.0
+            && n("grpc_messages_oversized_total") >= 1.0
+    };
+    wait_until(Duration::from_secs(10), "the attacks counted", || {
+        counted(&sys.learner_stats())
+    })
+    .unwrap_or_else(|e| panic!("{e}: {:?}", sys.learner_stats()));
     drop(slow.drain(..));
-
-    let m = sys.learner_stats();
-    let n = |k: &str| get(&m, k);
-    assert!(n("grpc_streams_total{outcome=\"claimed\"}") >= 1.0, "{m:?}");
-    assert!(
-        n("episodes_discarded_total{reason=\"replayed\"}") >= 1.0,
-        "{m:?}"
-    );
-    assert!(
-        n("grpc_transitions_total{outcome=\"invalid\"}") >= 1.0,
-        "{m:?}"
-    );
-    assert!(
-        n("episodes_discarded_total{reason=\"over_limit\"}") >= 44.0,
-        "{m:?}"
-    );
-    assert!(n("grpc_messages_oversized_total") >= 1.0, "{m:?}");
-    assert_eq!(n("updates_skipped_total"), 0.0, "{m:?}");
-    let episodes = sys.episodes();
-    let mut trained = HashSet::new();
-    for e in &episodes {
-        let key = (e["actor"].as_u64().unwrap(), e["episode"].as_u64().unwrap());
-        if e["outcome"] == "trained" {
-            assert!(trained.insert(key), "trained twice: {e}");
-        }
-        if e["outcome"] == "discarded" && honest.iter().any(|&h| e["actor"] == h) {
-            assert_eq!(e["actor"], honest[1], "the shared-memory actor lost {e}");
-            assert_eq!(e["reason"], "actor_gone", "{e}");
-        }
-    }
-    let honest_discards = episodes
-        .iter()
-        .filter(|e| e["outcome"] == "discarded" && e["actor"] == honest[1])
-        .count();
-    assert!(
-        honest_discards <= 1,
-        "the killed actor lost {honest_discards} episodes"
-    );
-    sys.stop_cleanly();
 }
 
 /// Issue #25: exactly once across a restart. An episode trained before the learner stopped

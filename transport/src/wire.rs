@@ -693,13 +693,8 @@ impl Transition {
 /// options: two processes agree on it exactly when they read a parameter vector the same
 /// way.
 pub fn agent_layout_hash(layout: &AgentLayout) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    let mut eat = |bytes: &[u8]| {
-        for &b in bytes {
-            h ^= u64::from(b);
-            h = h.wrapping_mul(0x0000_0100_0000_01b3);
-        }
-    };
+    let mut h = fairgne_core::hash::Fnv1a::default();
+    let mut eat = |bytes: &[u8]| h.update(bytes);
     let d = &layout.dims;
     for v in [
         d.obs_dim,
@@ -716,7 +711,7 @@ pub fn agent_layout_hash(layout: &AgentLayout) -> u64 {
             eat(&(v as u64).to_le_bytes());
         }
     }
-    h
+    h.finish()
 }
 
 /// The most hidden units a received header may ask for (bounds the actor's allocation).
