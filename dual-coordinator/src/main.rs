@@ -25,7 +25,6 @@ use fairgne_proto::listener::ConnLimits;
 use fairgne_proto::v1::dual_coordinator_server::DualCoordinatorServer;
 use fairgne_service::log::LogFormat;
 use serde::{Deserialize, Serialize};
-use tonic::transport::{Certificate, Identity, ServerTlsConfig};
 
 use crate::service::{Service, Shared};
 use crate::state::{Coordinator, Limits};
@@ -352,13 +351,15 @@ impl Settings {
         if self.tls_client_ca.is_some() && self.tls_cert.is_none() {
             bail!("tls_client_ca needs tls_cert and tls_key");
         }
-        if !self.listen.ip().is_loopback() && self.tls_cert.is_none() && !self.insecure {
-            bail!(
-                "listen {} is not a loopback address: give it TLS (tls_cert, tls_key) or set \
-                 insecure (--insecure) to serve plaintext anyway",
-                self.listen
-            );
-        }
+        let tls = self.tls_cert.is_some();
+        fairgne_proto::auth::check_plaintext(
+            self.listen,
+            tls,
+            self.insecure,
+            "tls_cert, tls_key",
+            "insecure (--insecure)",
+        )
+        .map_err(|e| anyhow::anyhow!("listen {e}"))?;
         if !(1..=1_000_000).contains(&self.max_batch) {
             return Err(range_err("max_batch", "[1, 1000000]", self.max_batch));
         }
@@ -652,10 +653,8 @@ async fn run(settings: Settings, stop: Shutdown) -> anyhow::Result<()> {
     if let (Some(cert), Some(key)) = (&settings.tls_cert, &settings.tls_key) {
         let read =
             |p: &PathBuf| std::fs::read(p).with_context(|| format!("reading {}", p.display()));
-        let mut tls = ServerTlsConfig::new().identity(Identity::from_pem(read(cert)?, read(key)?));
-        if let Some(ca) = &settings.tls_client_ca {
-            tls = tls.client_ca_root(Certificate::from_pem(read(ca)?));
-        }
+        let ca = settings.tls_client_ca.as_ref().map(read).transpose()?;
+        let tls = fairgne_proto::auth::server_tls(read(cert)?, read(key)?, ca);
         server = server.tls_config(tls).context("TLS")?;
     }
     server

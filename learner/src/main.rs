@@ -261,15 +261,16 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
         (None, Some(f)) => Some(Endpoint::AddrFile(f)),
         (None, None) => None,
     };
-    if let Some(addr) = cli.grpc_addr
-        && !addr.ip().is_loopback()
-        && cli.grpc_tls_cert.is_none()
-        && !cli.insecure
-    {
-        bail!(
-            "--grpc-addr {addr} is not a loopback address: give it TLS (--grpc-tls-cert, \
-             --grpc-tls-key) or pass --insecure to serve it in plaintext anyway"
-        );
+    if let Some(addr) = cli.grpc_addr {
+        let tls = cli.grpc_tls_cert.is_some();
+        fairgne_proto::auth::check_plaintext(
+            addr,
+            tls,
+            cli.insecure,
+            "--grpc-tls-cert, --grpc-tls-key",
+            "--insecure",
+        )
+        .map_err(|e| anyhow::anyhow!("--grpc-addr {e}"))?;
     }
     if cli.grpc_addr.is_none()
         && (cli.grpc_addr_file.is_some()

@@ -12,6 +12,40 @@ pub fn read_pem(path: &Path, flag: &str) -> Result<Vec<u8>, String> {
     std::fs::read(path).map_err(|e| format!("reading {flag} {}: {e}", path.display()))
 }
 
+/// The rule both servers keep: plaintext only on a loopback address, unless `insecure` (a
+/// private network) says otherwise. `tls_flags` and `insecure_flag` name the serving
+/// binary's own flags in the error.
+pub fn check_plaintext(
+    addr: std::net::SocketAddr,
+    tls: bool,
+    insecure: bool,
+    tls_flags: &str,
+    insecure_flag: &str,
+) -> Result<(), String> {
+    if addr.ip().is_loopback() || tls || insecure {
+        return Ok(());
+    }
+    Err(format!(
+        "{addr} is not a loopback address: give it TLS ({tls_flags}) or pass {insecure_flag} \
+         to serve plaintext anyway"
+    ))
+}
+
+/// A server's TLS: its certificate chain and key, and for mutual TLS the CA whose
+/// certificates clients must present (both servers build it here).
+pub fn server_tls(
+    cert_pem: Vec<u8>,
+    key_pem: Vec<u8>,
+    client_ca_pem: Option<Vec<u8>>,
+) -> tonic::transport::ServerTlsConfig {
+    let cfg =
+        tonic::transport::ServerTlsConfig::new().identity(Identity::from_pem(cert_pem, key_pem));
+    match client_ca_pem {
+        Some(ca) => cfg.client_ca_root(Certificate::from_pem(ca)),
+        None => cfg,
+    }
+}
+
 /// The bearer token in the file `flag` names: surrounding whitespace (a trailing newline)
 /// dropped; what is left must be one run of visible ASCII characters, the only ones an
 /// `authorization` header carries. The same rule on the coordinator, the learner and the

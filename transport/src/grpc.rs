@@ -31,7 +31,7 @@ use fairgne_proto::v1::learner_stream_server::{LearnerStream, LearnerStreamServe
 use fairgne_proto::v1::{RawPolicy, RawTransitions, StreamEnd, WatchPolicyRequest};
 use tokio::sync::{mpsc, watch};
 use tonic::metadata::{Ascii, MetadataValue};
-use tonic::transport::{Certificate, Channel, Endpoint, Identity, ServerTlsConfig};
+use tonic::transport::{Channel, Endpoint};
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::claims::{Claims, StreamClaim};
@@ -642,10 +642,7 @@ pub fn serve(
         .http2_keepalive_interval(Some(keepalive))
         .http2_keepalive_timeout(Some(keepalive));
     if let Some(t) = security.tls {
-        let mut cfg = ServerTlsConfig::new().identity(Identity::from_pem(t.cert_pem, t.key_pem));
-        if let Some(ca) = t.client_ca_pem {
-            cfg = cfg.client_ca_root(Certificate::from_pem(ca));
-        }
+        let cfg = fairgne_proto::auth::server_tls(t.cert_pem, t.key_pem, t.client_ca_pem);
         server = server
             .tls_config(cfg)
             .map_err(|e| GrpcError::Setup(format!("TLS: {e}")))?;
