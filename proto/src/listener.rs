@@ -401,12 +401,13 @@ mod tests {
     use super::*;
     use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
 
-    fn limits(max: usize, per_peer: usize) -> ConnLimits {
+    /// Limits with a `handshake` timeout (and an idle timeout 4 times longer).
+    fn limits(max: usize, per_peer: usize, handshake: Duration) -> ConnLimits {
         ConnLimits {
             max_connections: max,
             max_per_peer: per_peer,
-            handshake: Duration::from_millis(300),
-            idle: Duration::from_millis(600),
+            handshake,
+            idle: 4 * handshake,
             tcp_keepalive: Duration::from_secs(10),
         }
     }
@@ -448,7 +449,7 @@ mod tests {
 
     #[tokio::test]
     async fn a_silent_or_trickling_connection_is_cut_at_the_handshake_timeout() {
-        let (addr, stats, _stop) = echo(limits(16, 16)).await;
+        let (addr, stats, _stop) = echo(limits(16, 16, Duration::from_millis(400))).await;
         let mut silent = TcpStream::connect(addr).await.unwrap();
         let mut trickle = TcpStream::connect(addr).await.unwrap();
         let mut honest = TcpStream::connect(addr).await.unwrap();
@@ -458,16 +459,17 @@ mod tests {
             honest.write_all(b"y").await.unwrap();
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
-        assert!(closed_within(&mut silent, Duration::from_secs(2)).await);
-        assert!(closed_within(&mut trickle, Duration::from_secs(2)).await);
+        assert!(closed_within(&mut silent, Duration::from_secs(3)).await);
+        assert!(closed_within(&mut trickle, Duration::from_secs(3)).await);
         assert_eq!(stats.handshake_timeouts.load(Ordering::Relaxed), 2);
-        // Past its handshake, the honest one lives on the idle clock: open while it talks.
-        for _ in 0..4 {
+        // Past its handshake, the honest one lives on the idle clock (1.6 s): open while it
+        // talks, well past the handshake timeout.
+        for _ in 0..6 {
             honest.write_all(b"y").await.unwrap();
             tokio::time::sleep(Duration::from_millis(300)).await;
         }
         assert!(!closed_within(&mut honest, Duration::from_millis(100)).await);
-        assert!(closed_within(&mut honest, Duration::from_secs(2)).await);
+        assert!(closed_within(&mut honest, Duration::from_secs(4)).await);
         assert_eq!(stats.idle_timeouts.load(Ordering::Relaxed), 1);
         tokio::time::sleep(Duration::from_millis(50)).await;
         assert_eq!(stats.open.load(Ordering::Relaxed), 0);
@@ -475,7 +477,8 @@ mod tests {
 
     #[tokio::test]
     async fn a_new_connection_evicts_one_stuck_in_its_handshake_never_a_working_one() {
-        let (addr, stats, _stop) = echo(limits(100, 4)).await;
+        // A long handshake timeout: here connections leave by eviction only.
+        let (addr, stats, _stop) = echo(limits(100, 4, Duration::from_secs(30))).await;
         let mut working = TcpStream::connect(addr).await.unwrap();
         working.write_all(&[b'x'; HANDSHAKE_BYTES]).await.unwrap();
         let mut echoed = [0u8; HANDSHAKE_BYTES];

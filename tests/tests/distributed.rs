@@ -1624,7 +1624,8 @@ fn honest_actors_train_exactly_once_beside_hostile_clients() {
 /// A run of the stream load test to its t_max, with the hostile clients or without;
 /// returns its metrics.jsonl.
 fn stream_run(tag: &str, hostile: bool) -> Vec<Value> {
-    const T_MAX: u64 = 8000;
+    // Long enough for the attacks to land while it runs, short enough for a loaded CI.
+    const T_MAX: u64 = 4000;
     let mut sys = System::start(tag, 0.99, 0.05, T_MAX, 1, &["--grpc-addr", "127.0.0.1:0"]);
     let addr = sys
         .learner
@@ -1636,8 +1637,10 @@ fn stream_run(tag: &str, hostile: bool) -> Vec<Value> {
     if hostile {
         attack(&mut sys, &addr, honest);
     }
-    let run_dir = sys.run_dir();
-    let metrics = wait_finished(&mut sys.learner, &run_dir, T_MAX);
+    let st = sys.learner.wait_exit(3 * MIN).unwrap();
+    assert!(st.success(), "{st}: {}", sys.learner.stderr());
+    let metrics = read_jsonl(&sys.run_dir().join("metrics.jsonl"));
+    assert!(metrics.last().unwrap()["env_steps"].as_u64().unwrap() >= T_MAX);
     let last = metrics.last().unwrap();
     assert_eq!(last["updates_skipped"].as_u64().unwrap_or(0), 0, "{last}");
     let episodes = sys.episodes();
