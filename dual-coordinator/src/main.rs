@@ -341,6 +341,50 @@ impl Settings {
         Ok(s)
     }
 
+    /// The accept loop's and HTTP/2 limits.
+    fn validate_connections(&self) -> anyhow::Result<()> {
+        if !(1..=1_000_000).contains(&self.max_connections) {
+            return Err(range_err(
+                "max_connections",
+                "[1, 1000000]",
+                self.max_connections,
+            ));
+        }
+        if !(1..=self.max_connections).contains(&self.max_connections_per_peer) {
+            return Err(range_err(
+                "max_connections_per_peer",
+                "[1, max_connections]",
+                self.max_connections_per_peer,
+            ));
+        }
+        if !(1..=600).contains(&self.handshake_timeout_s) {
+            return Err(range_err(
+                "handshake_timeout_s",
+                "[1, 600]",
+                self.handshake_timeout_s,
+            ));
+        }
+        if !(1..=86_400).contains(&self.idle_timeout_s) {
+            return Err(range_err(
+                "idle_timeout_s",
+                "[1, 86400]",
+                self.idle_timeout_s,
+            ));
+        }
+        // Pings must come more often than the idle timeout, or quiet subscribers are cut.
+        if !(1..self.idle_timeout_s.max(2)).contains(&self.keepalive_s) {
+            return Err(range_err(
+                "keepalive_s",
+                "[1, idle_timeout_s)",
+                self.keepalive_s,
+            ));
+        }
+        if !(1..=10_000).contains(&self.max_streams) {
+            return Err(range_err("max_streams", "[1, 10000]", self.max_streams));
+        }
+        Ok(())
+    }
+
     fn validate(&self) -> anyhow::Result<()> {
         self.dual
             .validate()
@@ -387,45 +431,7 @@ impl Settings {
                 self.max_incarnations,
             ));
         }
-        if !(1..=1_000_000).contains(&self.max_connections) {
-            return Err(range_err(
-                "max_connections",
-                "[1, 1000000]",
-                self.max_connections,
-            ));
-        }
-        if !(1..=self.max_connections).contains(&self.max_connections_per_peer) {
-            return Err(range_err(
-                "max_connections_per_peer",
-                "[1, max_connections]",
-                self.max_connections_per_peer,
-            ));
-        }
-        if !(1..=600).contains(&self.handshake_timeout_s) {
-            return Err(range_err(
-                "handshake_timeout_s",
-                "[1, 600]",
-                self.handshake_timeout_s,
-            ));
-        }
-        if !(1..=86_400).contains(&self.idle_timeout_s) {
-            return Err(range_err(
-                "idle_timeout_s",
-                "[1, 86400]",
-                self.idle_timeout_s,
-            ));
-        }
-        // Pings must come more often than the idle timeout, or quiet subscribers are cut.
-        if !(1..self.idle_timeout_s.max(2)).contains(&self.keepalive_s) {
-            return Err(range_err(
-                "keepalive_s",
-                "[1, idle_timeout_s)",
-                self.keepalive_s,
-            ));
-        }
-        if !(1..=10_000).contains(&self.max_streams) {
-            return Err(range_err("max_streams", "[1, 10000]", self.max_streams));
-        }
+        self.validate_connections()?;
         if !(1..=1_000_000).contains(&self.max_subscribers) {
             return Err(range_err(
                 "max_subscribers",

@@ -10,8 +10,6 @@ use crate::service::Shared;
 pub fn render(shared: &Shared) -> String {
     let subscribers = shared.subscribers.load(Ordering::Relaxed);
     let unauthenticated = shared.unauthenticated.load(Ordering::Relaxed);
-    let connections = shared.connections.outcomes();
-    let open = shared.connections.open.load(Ordering::Relaxed);
     let g = shared.lock();
     let c = &g.coord;
     let k = &c.counters;
@@ -77,19 +75,25 @@ pub fn render(shared: &Shared) -> String {
         "write calls refused for a missing or wrong token (since start)",
         &[("", unauthenticated as f64)],
     );
-    metric(
+    connections(&mut page, shared);
+    page.finish()
+}
+
+/// The accept loop's counts (`fairgne_proto::listener`).
+fn connections(page: &mut Page, shared: &Shared) {
+    let c = &shared.connections;
+    page.metric(
         "fairgne_dual_connections_total",
         "counter",
         "TCP connections by outcome (accepted, or closed: refused at a limit, evicted in the handshake, timed out)",
-        &connections,
+        &c.outcomes(),
     );
-    metric(
+    page.one(
         "fairgne_dual_connections_open",
         "gauge",
         "TCP connections open now",
-        &[("", open as f64)],
+        c.open.load(Ordering::Relaxed) as f64,
     );
-    page.finish()
 }
 
 /// What the endpoint renders at each scrape.

@@ -642,6 +642,47 @@ struct Intake {
 }
 
 impl Intake {
+    /// The intake of a run: an empty assembler, or on `--resume` one that remembers the
+    /// episodes handed on before the restart (so their replays are refused).
+    fn new(
+        opts: &Options,
+        cfg: &TrainConfig,
+        dims: Dims,
+        dead_rx: std::sync::mpsc::Receiver<String>,
+        claims: Option<Arc<Claims>>,
+    ) -> anyhow::Result<Self> {
+        let mut asm = Assembler::new(dims.obs_dim, dims.state_dim, cfg.scenario.episode_limit)
+            .keeping_logp(cfg.algorithm.kind.is_policy_gradient())
+            .open_limits(opts.max_open.0, opts.max_open.1);
+        if opts.resume
+            && let Some(done) = read_handed_on(&opts.run_dir)?
+        {
+            tracing::info!(
+                actors = done.len(),
+                "episodes handed on before the restart: replays of them are refused"
+            );
+            asm.restore_handed_on(done);
+        }
+        Ok(Self {
+            prefix: opts.shm.prefix.clone(),
+            asm,
+            queue: VecDeque::new(),
+            done_buf: Vec::new(),
+            gone_buf: Vec::new(),
+            firsts: Vec::new(),
+            dead_rx,
+            dead_actors: 0,
+            last_liveness: Instant::now(),
+            missing: HashSet::new(),
+            shm_env_steps: 0,
+            remote_streams: HashMap::new(),
+            shm_actors: 0,
+            claims,
+            shm_held: HashSet::new(),
+            shm_spoken_for: 0,
+        })
+    }
+
     /// Discards the open episodes of actors whose node died.
     fn reap_dead(&mut self) {
         while let Ok(name) = self.dead_rx.try_recv() {
@@ -990,35 +1031,8 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
         prefix = %opts.shm.prefix, "learner up"
     );
     let trainer_done_at_start = trainer.progress.t_env >= cfg.run.t_max;
-    let mut intake = Intake {
-        prefix: opts.shm.prefix.clone(),
-        asm: Assembler::new(dims.obs_dim, dims.state_dim, cfg.scenario.episode_limit)
-            .keeping_logp(cfg.algorithm.kind.is_policy_gradient())
-            .open_limits(opts.max_open.0, opts.max_open.1),
-        queue: VecDeque::new(),
-        done_buf: Vec::new(),
-        gone_buf: Vec::new(),
-        firsts: Vec::new(),
-        dead_rx,
-        dead_actors: 0,
-        last_liveness: Instant::now(),
-        missing: HashSet::new(),
-        shm_env_steps: 0,
-        remote_streams: HashMap::new(),
-        shm_actors: 0,
-        claims: remote.as_ref().map(|r| r.claims.clone()),
-        shm_held: HashSet::new(),
-        shm_spoken_for: 0,
-    };
-    if opts.resume
-        && let Some(done) = read_handed_on(&opts.run_dir)?
-    {
-        tracing::info!(
-            actors = done.len(),
-            "episodes handed on before the restart: replays of them are refused"
-        );
-        intake.asm.restore_handed_on(done);
-    }
+    let claims = remote.as_ref().map(|r| r.claims.clone());
+    let mut intake = Intake::new(&opts, &cfg, dims, dead_rx, claims)?;
     let mut svc = Service {
         opts,
         trainer,

@@ -371,6 +371,14 @@ pub fn render(s: &Stats) -> String {
     page.finish()
 }
 
+/// `{outcome="…"}` samples from (outcome, count) pairs.
+fn by_outcome(pairs: &[(&str, u64)]) -> Vec<(String, f64)> {
+    pairs
+        .iter()
+        .map(|(o, v)| (format!("{{outcome=\"{o}\"}}"), *v as f64))
+        .collect()
+}
+
 /// The network transport's part of the page (`--grpc-addr`): streams, transitions,
 /// watchers, connections; and what the one-holder-per-actor-id rule refused.
 fn grpc(page: &mut Page, s: &Stats) {
@@ -382,44 +390,23 @@ fn grpc(page: &mut Page, s: &Stats) {
         "counter",
         "remote actors' streams, by outcome (refused: INVALID_ARGUMENT; unauthenticated: no or a wrong bearer token; \
          claimed: ALREADY_EXISTS, another holder has the actor id; superseded: ended by a newer stream of the same incarnation)",
-        &[
-            ("{outcome=\"opened\"}".into(), s.grpc_streams_total as f64),
-            (
-                "{outcome=\"refused\"}".into(),
-                s.grpc_streams_refused as f64,
-            ),
-            (
-                "{outcome=\"unauthenticated\"}".into(),
-                s.grpc_unauthenticated as f64,
-            ),
-            (
-                "{outcome=\"claimed\"}".into(),
-                s.grpc_streams_claim_refused as f64,
-            ),
-            (
-                "{outcome=\"superseded\"}".into(),
-                s.grpc_streams_superseded as f64,
-            ),
-        ],
+        &by_outcome(&[
+            ("opened", s.grpc_streams_total),
+            ("refused", s.grpc_streams_refused),
+            ("unauthenticated", s.grpc_unauthenticated),
+            ("claimed", s.grpc_streams_claim_refused),
+            ("superseded", s.grpc_streams_superseded),
+        ]),
     );
     metric(
         "grpc_transitions_total",
         "counter",
         "transitions received over gRPC, by outcome (valid, invalid; lost_in_flight: valid, but the connection died before they reached training)",
-        &[
-            (
-                "{outcome=\"valid\"}".into(),
-                s.grpc_transitions_valid as f64,
-            ),
-            (
-                "{outcome=\"invalid\"}".into(),
-                s.grpc_transitions_invalid as f64,
-            ),
-            (
-                "{outcome=\"lost_in_flight\"}".into(),
-                s.grpc_transitions_lost_in_flight as f64,
-            ),
-        ],
+        &by_outcome(&[
+            ("valid", s.grpc_transitions_valid),
+            ("invalid", s.grpc_transitions_invalid),
+            ("lost_in_flight", s.grpc_transitions_lost_in_flight),
+        ]),
     );
     metric(
         "grpc_messages_oversized_total",
