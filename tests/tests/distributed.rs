@@ -152,6 +152,11 @@ impl System {
             .collect()
     }
 
+    /// Episodes of actor `id` trained on so far.
+    fn trained_of(&self, id: u32) -> usize {
+        self.trained().iter().filter(|e| e["actor"] == id).count()
+    }
+
     fn coord_stats(&self) -> std::collections::HashMap<String, f64> {
         retry_scrape(self.coord.metrics_addr.unwrap())
     }
@@ -764,12 +769,7 @@ fn a_remote_actor_over_grpc_trains_beside_a_local_one_and_its_death_loses_nothin
         .unwrap();
     let remote = ["--transport", "grpc", "--learner", addr.as_str()];
     sys.actors.push(Some(sys.spawn_actor(1, &remote)));
-    let by = |sys: &System, slot: u32| {
-        sys.trained()
-            .iter()
-            .filter(|e| e["actor"] == sys.id(slot))
-            .count()
-    };
+    let by = |sys: &System, slot: u32| sys.trained_of(sys.id(slot));
     wait_until(MIN, "episodes of both actors trained", || {
         by(&sys, 0) >= 3 && by(&sys, 1) >= 3
     })
@@ -1405,12 +1405,7 @@ fn an_actor_id_is_spoken_for_by_one_process_across_both_transports() {
     let mut idle = fairgne_tests::idle_connections(addr.parse().unwrap(), 300);
     let remote = ["--transport", "grpc", "--learner", addr.as_str()];
     sys.actors.push(Some(sys.spawn_actor(1, &remote)));
-    let by = |sys: &System, slot: u32| {
-        sys.trained()
-            .iter()
-            .filter(|e| e["actor"] == sys.id(slot))
-            .count()
-    };
+    let by = |sys: &System, slot: u32| sys.trained_of(sys.id(slot));
     wait_until(MIN, "episodes of both actors trained", || {
         by(&sys, 0) >= 2 && by(&sys, 1) >= 2
     })
@@ -1672,7 +1667,7 @@ fn stream_run(tag: &str, hostile: bool) -> Vec<Value> {
 /// The hostile clients of [`stream_run`], once both honest actors were trained on.
 fn attack(sys: &mut System, addr: &str, honest: [u32; 2]) {
     use fairgne_transport::wire::Dims;
-    let by = |sys: &System, id: u32| sys.trained().iter().filter(|e| e["actor"] == id).count();
+    let by = |sys: &System, id: u32| sys.trained_of(id);
     wait_until(MIN, "both honest actors trained", || {
         by(sys, honest[0]) >= 2 && by(sys, honest[1]) >= 2
     })
