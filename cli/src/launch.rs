@@ -560,24 +560,9 @@ impl System {
 }
 
 fn scrape(addr: SocketAddr) -> Option<std::collections::HashMap<String, f64>> {
-    let mut s = std::net::TcpStream::connect_timeout(&addr, Duration::from_millis(300)).ok()?;
-    s.set_read_timeout(Some(Duration::from_millis(500))).ok()?;
-    write!(
-        s,
-        "GET /metrics HTTP/1.1\r\nhost: {addr}\r\nconnection: close\r\n\r\n"
-    )
-    .ok()?;
-    let mut body = String::new();
-    s.read_to_string(&mut body).ok()?;
-    let mut m = std::collections::HashMap::new();
-    for line in body.lines().filter(|l| l.starts_with("fairgne_learner_")) {
-        if let Some((k, v)) = line.rsplit_once(' ')
-            && let Ok(v) = v.parse::<f64>()
-        {
-            m.insert(k.trim_start_matches("fairgne_learner_").to_string(), v);
-        }
-    }
-    Some(m)
+    use fairgne_service::scrape;
+    let page = scrape::http_get(addr, "/metrics", Duration::from_millis(500)).ok()?;
+    Some(scrape::parse(&page, "fairgne_learner_"))
 }
 
 /// The progress line: env steps, episodes/s, success, JFI, λ, ETA — scraped from the

@@ -284,16 +284,8 @@ impl CoordinatorProcess {
 
 /// A plain HTTP/1.1 GET, enough for a metrics endpoint.
 pub fn http_get(addr: SocketAddr, path: &str) -> anyhow::Result<String> {
-    use std::io::Write as _;
-    let mut s = std::net::TcpStream::connect(addr).with_context(|| format!("connecting {addr}"))?;
-    s.set_read_timeout(Some(Duration::from_secs(10)))?;
-    write!(
-        s,
-        "GET {path} HTTP/1.1\r\nhost: {addr}\r\nconnection: close\r\n\r\n"
-    )?;
-    let mut body = String::new();
-    s.read_to_string(&mut body)?;
-    Ok(body)
+    fairgne_service::scrape::http_get(addr, path, Duration::from_secs(10))
+        .with_context(|| format!("GET {path} from {addr}"))
 }
 
 // ---- The distributed system (learner, actors, `fairgne train`) -------------------------
@@ -403,16 +395,7 @@ pub fn actor_args(
 /// dropped).
 pub fn scrape(addr: SocketAddr) -> anyhow::Result<std::collections::HashMap<String, f64>> {
     let body = http_get(addr, "/metrics")?;
-    let mut m = std::collections::HashMap::new();
-    for line in body.lines().filter(|l| !l.starts_with('#')) {
-        if let Some((k, v)) = line.rsplit_once(' ')
-            && let Ok(v) = v.parse::<f64>()
-        {
-            let k = k.strip_prefix("fairgne_learner_").unwrap_or(k);
-            m.insert(k.to_string(), v);
-        }
-    }
-    Ok(m)
+    Ok(fairgne_service::scrape::parse(&body, "fairgne_learner_"))
 }
 
 /// The number after the word `name` in a service's summary line (`… invalid 3 …`).
