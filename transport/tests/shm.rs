@@ -535,6 +535,17 @@ fn a_killed_learner_is_cleaned_up_and_the_blocked_actor_resumes() {
     assert_eq!(publisher.send(&message(6, 8)).unwrap(), 0);
     assert_eq!(publisher.send(&message(6, 9)).unwrap(), 0);
     killer.join().unwrap();
+    // The send gives up once the dead learner's port is gone; removing its node from the
+    // listing can lag that by a cleanup interval on a loaded machine: give the cleaner a
+    // few seconds before looking (it runs every 50 ms).
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    while std::time::Instant::now() < deadline
+        && shm::list_nodes()
+            .iter()
+            .any(|n| n.name == "fairgne-test-stalled-learner")
+    {
+        std::thread::sleep(Duration::from_millis(50));
+    }
     stop.request();
     cleaner.join().unwrap();
     assert_eq!(publisher.counts(), (10, 2));
