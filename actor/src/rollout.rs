@@ -18,8 +18,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
+use fairgne_core::action::{ActionRule, act_team};
 use fairgne_core::dual::{ConstraintAccumulator, EpisodeSummary};
-use fairgne_core::qnet::{ActionRule, AgentLayout, StepScratch, agent_step, write_input};
+use fairgne_core::qnet::{AgentLayout, StepScratch, write_input};
 use fairgne_core::rng::Rng;
 use fairgne_core::shutdown::Shutdown;
 use fairgne_hospital::{Hospital, Scenario, StepOutcome};
@@ -72,11 +73,12 @@ impl Policy {
     }
 
     /// One round's joint action and its behaviour log-probabilities: the seam where an
-    /// algorithm's acting plugs in (see ARCHITECTURE.md, "Seams"). The agent network's
-    /// forward pass over the agents' inputs `x` (its GRU state `h` carried from round to
-    /// round), then `rule` over each agent's available actions — ε-greedy (QMIX) or one
-    /// draw from the masked softmax (MAPPO/IPPO, whose log-probabilities the transition
-    /// carries; 0 otherwise).
+    /// algorithm's acting plugs in (see ARCHITECTURE.md, "Seams"). This policy's weights
+    /// through [`act_team`], the step the in-process trainer takes too: the agent network's
+    /// forward over the agents' inputs `x` (its GRU state `h` carried from round to round),
+    /// then `rule` over each agent's available actions — ε-greedy (QMIX) or one draw from
+    /// the masked softmax (MAPPO/IPPO, whose log-probabilities the transition carries; 0
+    /// otherwise).
     #[allow(clippy::too_many_arguments)]
     pub fn act(
         &self,
@@ -88,14 +90,17 @@ impl Policy {
         rule: ActionRule,
         rng: &mut Rng,
     ) -> ([usize; N_AGENTS], [f32; N_AGENTS]) {
-        agent_step(&self.layout, &self.params, x, h, q, scratch);
-        let mut actions = [0usize; N_AGENTS];
-        let mut logp = [0.0f32; N_AGENTS];
-        for a in 0..N_AGENTS {
-            let q = &q[a * N_ACTIONS..(a + 1) * N_ACTIONS];
-            (actions[a], logp[a]) = rule.choose(q, &avail(a), rng);
-        }
-        (actions, logp)
+        act_team(
+            &self.layout,
+            &self.params,
+            x,
+            h,
+            q,
+            scratch,
+            avail,
+            rule,
+            rng,
+        )
     }
 
     /// The action rule of an episode starting when this actor has taken `steps` env steps

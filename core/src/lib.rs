@@ -3,12 +3,15 @@
 //! Each module has one owner concern; nothing here performs I/O but `durable`'s atomic
 //! file writes (the transport is `fairgne-transport`).
 
+pub mod action;
 pub mod backoff;
 pub mod constraint;
 pub mod dual;
 pub mod durable;
 pub mod hash;
+pub mod matrix;
 pub mod qnet;
+pub mod real;
 pub mod rng;
 pub mod sgemm;
 pub mod shutdown;

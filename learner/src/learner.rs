@@ -8,11 +8,6 @@ use crate::adam::{Adam, clip_grad_norm};
 use crate::qmix::{Batch, LossConfig, LossStats, QmixLayout, Workspace, loss_and_grad};
 use fairgne_config::QmixConfig;
 
-/// Whether the input layers (fc1, the fused hypernetwork layer) go through the
-/// sparse path. Measured on the 2-core machine with training paused: dense
-/// gemm 29.0 ms/update vs sparse 33.2 ms (1 thread, full batch), so dense.
-pub const SPARSE_INPUTS: bool = false;
-
 /// What one update did.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct UpdateStats {
@@ -74,7 +69,6 @@ impl Learner {
                 gamma: q.gamma,
                 double_q: q.double_q,
                 threads: q.threads,
-                sparse_inputs: SPARSE_INPUTS,
             },
             grad_norm_clip: q.grad_norm_clip,
             target_update_interval: q.target_update_interval,
@@ -122,11 +116,6 @@ impl Learner {
             target_updated,
             skipped: false,
         }
-    }
-
-    /// Chooses the dense or sparse input layers (benchmarks compare them).
-    pub fn set_sparse_inputs(&mut self, sparse: bool) {
-        self.loss_cfg.sparse_inputs = sparse;
     }
 
     /// The loss on a batch without changing anything (diagnostics, tests).

@@ -23,10 +23,10 @@
 //! Everything is generic over [`Real`]: `f32` for training, `f64` for the finite-difference
 //! and plain-loops checks (`ppo_tests.rs`). The softmax head is computed in `f64` in both.
 
-use fairgne_core::qnet::{
-    AgentLayout, LOG_EPS, LayoutBuilder, Real, Tensor, View, ViewMut, add_col_sums, gemm,
-    init_uniform, linear, masked_softmax,
-};
+use fairgne_core::action::{LOG_EPS, masked_softmax};
+use fairgne_core::matrix::{View, ViewMut, add_col_sums, gemm, linear};
+use fairgne_core::qnet::{AgentLayout, LayoutBuilder, Tensor, init_uniform};
+use fairgne_core::real::Real;
 use fairgne_core::rng::Rng;
 
 use crate::qmix::{
@@ -661,7 +661,7 @@ pub fn policy_loss_and_grad<T: Real>(
     let al = &layout.agent;
     let d = al.dims;
     let (n, na, inp) = (d.n_agents, d.n_actions, d.input_dim());
-    let xs = Inputs::Dense {
+    let xs = Inputs {
         data: &ws.pk.inputs,
         cols: inp,
     };
@@ -737,7 +737,7 @@ pub fn policy_loss_and_grad<T: Real>(
     agent_backward(al, params, pk, policy, &mut back, g_fc2);
     let (dgi, dgh) = (&back.dgi[..], &back.dgh[..]);
     agent_backward_rec(al, pk, policy, dgi, dgh, g_rec);
-    let xs = Inputs::Dense {
+    let xs = Inputs {
         data: &pk.inputs,
         cols: inp,
     };

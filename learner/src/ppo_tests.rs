@@ -1,7 +1,8 @@
 //! The MAPPO/IPPO losses against plain f64 loops (one episode and agent at a time, the way
 //! `ppo_learner.py` reads) and their gradients against central finite differences.
 
-use fairgne_core::qnet::{AgentDims, AgentLayout, LOG_EPS, masked_softmax};
+use fairgne_core::action::{LOG_EPS, masked_softmax};
+use fairgne_core::qnet::{AgentDims, AgentLayout};
 use fairgne_core::rng::Rng;
 
 use crate::ppo::{

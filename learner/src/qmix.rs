@@ -12,10 +12,11 @@
 //! `t·B + b`; `T` is the number of transitions (the batch is padded to its
 //! longest episode), so observations have `T + 1` steps.
 
+use fairgne_core::matrix::{View, ViewMut, add_col_sums, gemm, linear};
 use fairgne_core::qnet::{
-    AgentDims, AgentLayout, Csr, LayoutBuilder, Real, Tensor, View, ViewMut, add_col_sums, gemm,
-    gru_combine, init_uniform, linear,
+    AgentDims, AgentLayout, LayoutBuilder, Tensor, gru_combine, init_uniform,
 };
+use fairgne_core::real::Real;
 use fairgne_core::rng::Rng;
 
 /// Shapes of the mixer (EPyMARL `QMixer` with `hypernet_layers = 2`).
@@ -172,83 +173,36 @@ pub struct LossConfig {
     pub double_q: bool,
     /// Run the online and target passes on two threads (same results).
     pub threads: usize,
-    /// Multiply the input layers (fc1, the fused hypernetwork layer) through a
-    /// sparse copy of the 0/1 inputs instead of a dense gemm (same results up
-    /// to summation order).
-    pub sparse_inputs: bool,
 }
 
-/// A batch's agent inputs or states, dense or as a sparse copy.
+/// A batch's agent inputs or states: row-major, `cols` wide.
 #[derive(Debug, Clone, Copy)]
-pub(crate) enum Inputs<'a, T> {
-    Dense { data: &'a [T], cols: usize },
-    Sparse(&'a Csr<T>),
+pub(crate) struct Inputs<'a, T> {
+    pub(crate) data: &'a [T],
+    pub(crate) cols: usize,
 }
 
 impl<T: Real> Inputs<'_, T> {
     /// `out[r, :] = b + x[r0 + r, :]·W` for `rows` rows.
     fn linear_rows(&self, r0: usize, rows: usize, w: &[T], b: &[T], out: &mut [T]) {
-        match *self {
-            Inputs::Dense { data, cols } => {
-                let n = b.len();
-                linear(
-                    View::new(&data[r0 * cols..], rows, cols),
-                    w,
-                    b,
-                    ViewMut::new(out, rows, n),
-                );
-            }
-            Inputs::Sparse(c) => c.linear_rows(r0, rows, w, b, out),
-        }
+        let (cols, n) = (self.cols, b.len());
+        linear(
+            View::new(&self.data[r0 * cols..], rows, cols),
+            w,
+            b,
+            ViewMut::new(out, rows, n),
+        );
     }
     /// `dW += x[r0.., :]ᵀ·dy` over `rows` rows.
     fn accumulate_xt_dy(&self, r0: usize, rows: usize, dy: &[T], dw: &mut [T]) {
-        match *self {
-            Inputs::Dense { data, cols } => {
-                let n = dy.len() / rows.max(1);
-                gemm(
-                    T::ONE,
-                    View::new(&data[r0 * cols..], rows, cols).t(),
-                    View::new(dy, rows, n),
-                    T::ONE,
-                    ViewMut::new(dw, cols, n),
-                );
-            }
-            Inputs::Sparse(c) => c.accumulate_xt_dy(r0, rows, dy, dw),
-        }
-    }
-}
-
-fn inputs<'a, T: Real>(
-    cfg: &LossConfig,
-    pk: &'a Packed<T>,
-    xs: &'a Csr<T>,
-    ss: &'a Csr<T>,
-    ss_next: &'a Csr<T>,
-    inp: usize,
-    s: usize,
-) -> (Inputs<'a, T>, Inputs<'a, T>, Inputs<'a, T>) {
-    if cfg.sparse_inputs {
-        (
-            Inputs::Sparse(xs),
-            Inputs::Sparse(ss),
-            Inputs::Sparse(ss_next),
-        )
-    } else {
-        (
-            Inputs::Dense {
-                data: &pk.inputs,
-                cols: inp,
-            },
-            Inputs::Dense {
-                data: &pk.states_cur,
-                cols: s,
-            },
-            Inputs::Dense {
-                data: &pk.states_next,
-                cols: s,
-            },
-        )
+        let (cols, n) = (self.cols, dy.len() / rows.max(1));
+        gemm(
+            T::ONE,
+            View::new(&self.data[r0 * cols..], rows, cols).t(),
+            View::new(dy, rows, n),
+            T::ONE,
+            ViewMut::new(dw, cols, n),
+        );
     }
 }
 
@@ -283,6 +237,21 @@ pub(crate) struct Packed<T> {
 }
 
 impl<T: Real> Packed<T> {
+    /// The agent inputs (`input_dim` wide), and the states `s_t` and `s_{t+1}` of every
+    /// transition (`state_dim` wide).
+    pub(crate) fn inputs(
+        &self,
+        input_dim: usize,
+        state_dim: usize,
+    ) -> (Inputs<'_, T>, Inputs<'_, T>, Inputs<'_, T>) {
+        let rows = |data, cols| Inputs { data, cols };
+        (
+            rows(&self.inputs[..], input_dim),
+            rows(&self.states_cur[..], state_dim),
+            rows(&self.states_next[..], state_dim),
+        )
+    }
+
     /// Packs `batch`; an episode's length is its number of unmasked transitions
     /// (the mask is a prefix of ones), or the batch's full length if `full`.
     pub(crate) fn fill(
@@ -423,12 +392,8 @@ struct HyperCache<T> {
 /// Reusable buffers for one loss/gradient evaluation.
 #[derive(Debug, Clone, Default)]
 pub struct Workspace<T> {
-    /// The batch's agent inputs and states as sparse matrices (built once per
-    /// evaluation, shared by the online and target passes and by backward).
+    /// The batch without its padding (shared by the online and target passes and by backward).
     pk: Packed<T>,
-    xs: Csr<T>,
-    ss: Csr<T>,
-    ss_next: Csr<T>,
     online: AgentCache<T>,
     target: AgentCache<T>,
     hyper_on: HyperCache<T>,
@@ -951,8 +916,7 @@ fn hyper_backward<T: Real>(
 
 /// After [`hyper_backward`]: the fused hypernetwork input layer's weight gradient
 /// `dW[r0..r1, :] += S[:, r0..r1]ᵀ·dhin` for the state rows `rows` of W (`g_rows` is that
-/// block of the gradient, contiguous), so two threads can take one half each. The sparse
-/// path does all rows at once (`rows` must then be all or nothing).
+/// block of the gradient, contiguous), so two threads can take one half each.
 fn hyper_input_grad<T: Real>(
     states: &Inputs<'_, T>,
     m: usize,
@@ -964,19 +928,13 @@ fn hyper_input_grad<T: Real>(
     if rows.is_empty() {
         return;
     }
-    match *states {
-        Inputs::Dense { data, cols } => gemm(
-            T::ONE,
-            View::strided(&data[rows.start..], m, rows.len(), cols).t(),
-            View::new(dhin, m, win),
-            T::ONE,
-            ViewMut::new(g_rows, rows.len(), win),
-        ),
-        Inputs::Sparse(c) => {
-            assert_eq!(rows.start, 0, "the sparse path takes every row at once");
-            c.accumulate_xt_dy(0, m, dhin, g_rows);
-        }
-    }
+    gemm(
+        T::ONE,
+        View::strided(&states.data[rows.start..], m, rows.len(), states.cols).t(),
+        View::new(dhin, m, win),
+        T::ONE,
+        ViewMut::new(g_rows, rows.len(), win),
+    );
 }
 
 /// Runs two closures, on two threads if `threads > 1`.
@@ -1018,36 +976,19 @@ pub fn loss_and_grad<T: Real>(
     ws.pk.fill(batch, n, na, inp, s, false, cfg.threads);
     let pk = &ws.pk;
     let tt = pk.steps;
-    let rows = pk.off[tt + 1];
     let mrows = pk.moff[tt]; // mixer rows: one per transition
-    if cfg.sparse_inputs {
-        let Workspace {
-            xs, ss, ss_next, ..
-        } = ws;
-        join(
-            cfg.threads,
-            || xs.fill_from_dense(&pk.inputs, rows, inp),
-            || {
-                ss.fill_from_dense(&pk.states_cur, mrows, s);
-                ss_next.fill_from_dense(&pk.states_next, mrows, s);
-            },
-        );
-    }
 
     // 1. Agent networks over the whole episode from h = 0, and the hypernetworks
     //    (which depend only on the state): online on s_t, target on s_{t+1}.
     {
         let Workspace {
-            xs,
-            ss,
-            ss_next,
             online,
             target: tgc,
             hyper_on,
             hyper_tg,
             ..
         } = ws;
-        let (xs, ss, ss_next) = inputs(cfg, pk, xs, ss, ss_next, inp, s);
+        let (xs, ss, ss_next) = pk.inputs(inp, s);
         let (xs, ss, ss_next) = (&xs, &ss, &ss_next);
         join(
             cfg.threads,
@@ -1079,7 +1020,7 @@ pub fn loss_and_grad<T: Real>(
                 } else {
                     &ws.target.q
                 };
-                let u_star = fairgne_core::qnet::greedy(&q_sel[nr * na..(nr + 1) * na], avail);
+                let u_star = fairgne_core::action::greedy(&q_sel[nr * na..(nr + 1) * na], avail);
                 ws.q_next[m * n + a] = ws.target.q[nr * na + u_star];
             }
         }
@@ -1186,13 +1127,10 @@ pub fn loss_and_grad<T: Real>(
         dh_carry,
         da1,
         w_hh_t,
-        xs,
-        ss,
-        ss_next,
         ..
     } = ws;
     let pk = &*pk;
-    let (xs, ss, _) = inputs(cfg, pk, xs, ss, ss_next, inp, s);
+    let (xs, ss, _) = pk.inputs(inp, s);
     let (xs, ss) = (&xs, &ss);
     let mut back = AgentBack {
         dq: &dq[..],
@@ -1224,10 +1162,7 @@ pub fn loss_and_grad<T: Real>(
     // backward) is split by state rows over the two sides of phase 2.
     let (g_hyper_w, g_rest) = g_mixer.split_at_mut(shifted.hyper_in_w.len());
     let g_hyper_b = &mut g_rest[..shifted.hyper_in_b.len()];
-    let split = match ss {
-        Inputs::Dense { .. } => s / 2,
-        Inputs::Sparse(_) => s,
-    };
+    let split = s / 2;
     let (g_hw_a, g_hw_b) = g_hyper_w.split_at_mut(split * win);
     let dhin = &dhin[..];
     join(
@@ -1262,7 +1197,7 @@ pub fn mixer_dq<T: Real>(
     let md = ml.dims;
     let m = q.len() / md.n_agents;
     let mut c = HyperCache::default();
-    let ss = Inputs::Dense {
+    let ss = Inputs {
         data: states,
         cols: md.state_dim,
     };
@@ -1289,7 +1224,7 @@ pub fn agent_q_all<T: Real>(layout: &AgentLayout, params: &[T], batch: &Batch<T>
     // Every episode at full length: the packed layout is then the padded one.
     pk.fill(batch, d.n_agents, d.n_actions, d.input_dim(), 0, true, 1);
     let mut c = AgentCache::default();
-    let xs = Inputs::Dense {
+    let xs = Inputs {
         data: &pk.inputs,
         cols: d.input_dim(),
     };

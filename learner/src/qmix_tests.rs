@@ -85,7 +85,6 @@ fn cfg() -> LossConfig {
         gamma: 0.99,
         double_q: true,
         threads: 1,
-        sparse_inputs: false,
     }
 }
 
@@ -101,7 +100,6 @@ fn fast_loss_equals_the_naive_reference() {
             let c = LossConfig {
                 double_q,
                 threads: 1 + trial % 2,
-                sparse_inputs: trial != 1,
                 ..cfg()
             };
             let mut ws = Workspace::default();
@@ -190,12 +188,8 @@ fn f32_gradient_at_full_size_agrees_with_f64() {
     let b32 = batch_f32(&batch);
     let scale = g64.iter().fold(0.0f64, |m, g| m.max(g.abs()));
     assert!(scale > 0.0);
-    for (threads, sparse_inputs) in [(1, false), (2, false), (2, true)] {
-        let c = LossConfig {
-            threads,
-            sparse_inputs,
-            ..cfg()
-        };
+    for threads in [1, 2] {
+        let c = LossConfig { threads, ..cfg() };
         let mut g32 = vec![0.0f32; layout.len()];
         let fast = loss_and_grad(
             &layout,
@@ -210,7 +204,7 @@ fn f32_gradient_at_full_size_agrees_with_f64() {
         for (i, (&a, &b)) in g32.iter().zip(&g64).enumerate() {
             assert!(
                 (f64::from(a) - b).abs() <= 1e-4 * scale + 1e-3 * b.abs(),
-                "threads {threads} sparse {sparse_inputs}: parameter {i}: {a} vs {b} (scale {scale})"
+                "threads {threads}: parameter {i}: {a} vs {b} (scale {scale})"
             );
         }
     }
@@ -226,23 +220,14 @@ fn gradient_matches_central_finite_differences_for_agent_and_mixer() {
     let mut ws = Workspace::default();
     let mut grad = vec![0.0; layout.len()];
     loss_and_grad(&layout, &p, &tp, &batch, &cfg(), &mut ws, Some(&mut grad));
-    // The sparse input path and two threads give the same gradient.
-    let mut grad_sparse = vec![0.0; layout.len()];
-    let sparse = LossConfig {
-        sparse_inputs: true,
+    // Two threads give the same gradient.
+    let mut grad_two = vec![0.0; layout.len()];
+    let two = LossConfig {
         threads: 2,
         ..cfg()
     };
-    loss_and_grad(
-        &layout,
-        &p,
-        &tp,
-        &batch,
-        &sparse,
-        &mut ws,
-        Some(&mut grad_sparse),
-    );
-    for (a, b) in grad.iter().zip(&grad_sparse) {
+    loss_and_grad(&layout, &p, &tp, &batch, &two, &mut ws, Some(&mut grad_two));
+    for (a, b) in grad.iter().zip(&grad_two) {
         assert!((a - b).abs() <= 1e-12 * a.abs().max(1.0), "{a} vs {b}");
     }
     let h = 1e-6;

@@ -9,8 +9,9 @@
 //! (initialisation, acting, replay sampling, evaluation), and the update is
 //! deterministic, so a seeded run is reproducible bit for bit.
 
+use fairgne_core::action::act_team;
 use fairgne_core::dual::{ConstraintAccumulator, DualController, DualState};
-use fairgne_core::qnet::{AgentLayout, StepScratch, agent_step, write_input};
+use fairgne_core::qnet::{AgentLayout, StepScratch, write_input};
 use fairgne_core::rng::Rng;
 use fairgne_core::shutdown::Shutdown;
 use fairgne_hospital::{Hospital, N_ACTIONS, N_AGENTS};
@@ -36,7 +37,7 @@ pub struct Played {
     pub workloads: [u32; N_AGENTS],
 }
 
-pub use fairgne_core::qnet::ActionRule;
+pub use fairgne_core::action::ActionRule;
 
 /// Acting buffers: one agent network unroll for the three agents.
 #[derive(Debug, Clone, Default)]
@@ -86,21 +87,17 @@ impl Actor {
                     &mut self.x[a * inp..(a + 1) * inp],
                 );
             }
-            agent_step(
+            let (acts, logp) = act_team(
                 layout,
                 params,
                 &self.x,
                 &mut self.h,
                 &mut self.q,
                 &mut self.scratch,
+                |a| env.avail_actions(a),
+                rule,
+                rng,
             );
-            let mut acts = [0usize; N_AGENTS];
-            let mut logp = [0.0f32; N_AGENTS];
-            for (a, act) in acts.iter_mut().enumerate() {
-                let avail = env.avail_actions(a);
-                let q = &self.q[a * N_ACTIONS..(a + 1) * N_ACTIONS];
-                (*act, logp[a]) = rule.choose(q, &avail, rng);
-            }
             let out = env
                 .step(acts)
                 .expect("actions are in range and the episode is running");

@@ -38,7 +38,8 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-use fairgne_core::qnet::{ActionRule, AgentDims, AgentLayout};
+use fairgne_core::action::ActionRule;
+use fairgne_core::qnet::{AgentDims, AgentLayout};
 
 use fairgne_hospital::Task;
 pub use fairgne_hospital::{N_ACTIONS, N_AGENTS};
