@@ -5,16 +5,20 @@
 //!
 //! `cargo bench -p fairgne-learner --bench qmix_update [-- ITERS]`; `DIRECT_GEMM=0` runs it
 //! with `matrixmultiply` for every product (without `fairgne_core::sgemm`), for comparison;
-//! `bench/qmix_vs_torch.sh` interleaves it with PyTorch.
+//! `bench/qmix_vs_torch.sh` interleaves it with PyTorch. The roofline at the end (one
+//! thread) counts each update's FLOPs from the shapes, measures the core's FMA peak with a
+//! small kernel, and compares a full batch with one of mean length 17 (`ROOFLINE=only`
+//! runs just that part).
 
 use std::time::Instant;
 
 use fairgne_config::QmixConfig;
-use fairgne_core::qnet::{StepScratch, agent_step, epsilon_greedy};
+use fairgne_core::action::epsilon_greedy;
+use fairgne_core::qnet::{StepScratch, agent_step};
 use fairgne_core::rng::Rng;
 use fairgne_hospital::{Hospital, N_ACTIONS, N_AGENTS, Scenario};
 use fairgne_learner::learner::Learner;
-use fairgne_learner::qmix::Batch;
+use fairgne_learner::qmix::{Batch, QmixLayout};
 use fairgne_learner::replay::{Episode, EpisodeRecorder, Shaper, assemble};
 
 fn random_batch(
@@ -124,6 +128,10 @@ fn main() {
     if std::env::var("DIRECT_GEMM").is_ok_and(|v| v == "0") {
         fairgne_core::sgemm::set_enabled(false);
     }
+    if std::env::var("ROOFLINE").is_ok_and(|v| v == "only") {
+        roofline(&scenario, &rng, iters);
+        return;
+    }
     println!(
         "qmix update: batch 32 episodes x 50 transitions x {N_AGENTS} agents, obs {}+{N_AGENTS}, state {}, hidden 64, mixer 32/64",
         scenario.obs_dim(),
@@ -132,68 +140,60 @@ fn main() {
     let mut medians = Vec::new();
     let mut batch_rng = rng.clone();
     for threads in [1, 2] {
-        for sparse in [true, false] {
-            let q = QmixConfig {
-                threads,
-                ..QmixConfig::default()
-            };
-            let mut learner = Learner::new(&q, &scenario, &mut Rng::seed_from_u64(7));
-            learner.set_sparse_inputs(sparse);
-            let input = learner.layout.agent.dims.input_dim();
-            // Same batch for every variant.
-            let mut brng = batch_rng.clone();
-            let batch = if std::env::var("SYNTHETIC").is_ok() {
-                random_batch(
-                    scenario.obs_dim(),
-                    scenario.state_dim(),
-                    input,
-                    32,
-                    50,
-                    &mut brng,
-                )
-            } else {
-                rollout_batch(&scenario, &learner, &mut brng)
-            };
-            if threads == 1 && sparse {
-                let nz = batch.states.iter().filter(|&&v| v != 0.0).count();
-                println!(
-                    "batch: {} episodes x {} transitions; state density {:.3}",
-                    batch.episodes,
-                    batch.steps,
-                    nz as f64 / batch.states.len() as f64
-                );
-            }
-            for _ in 0..3 {
-                learner.update(&batch);
-            }
-            let cpu0 = thread_cpu_ns();
-            let mut ms: Vec<f64> = (0..iters)
-                .map(|_| {
-                    let t = Instant::now();
-                    std::hint::black_box(learner.update(&batch));
-                    t.elapsed().as_secs_f64() * 1e3
-                })
-                .collect();
-            let cpu = match (cpu0, thread_cpu_ns()) {
-                (Some(a), Some(b)) if threads == 1 => format!(
-                    ", on-CPU {:.2} ms/update",
-                    (b - a) as f64 / 1e6 / iters as f64
-                ),
-                _ => String::new(),
-            };
-            ms.sort_by(|a, b| a.total_cmp(b));
-            let (med, p90) = (percentile(&ms, 0.5), percentile(&ms, 0.9));
+        let q = QmixConfig {
+            threads,
+            ..QmixConfig::default()
+        };
+        let mut learner = Learner::new(&q, &scenario, &mut Rng::seed_from_u64(7));
+        let input = learner.layout.agent.dims.input_dim();
+        // Same batch for every variant.
+        let mut brng = batch_rng.clone();
+        let batch = if std::env::var("SYNTHETIC").is_ok() {
+            random_batch(
+                scenario.obs_dim(),
+                scenario.state_dim(),
+                input,
+                32,
+                50,
+                &mut brng,
+            )
+        } else {
+            rollout_batch(&scenario, &learner, &mut brng)
+        };
+        if threads == 1 {
+            let nz = batch.states.iter().filter(|&&v| v != 0.0).count();
             println!(
-                "threads {threads} {}: median {med:.2} ms/update, p90 {p90:.2} ms{cpu} ({iters} updates, {} params)",
-                if sparse {
-                    "sparse inputs"
-                } else {
-                    "dense inputs "
-                },
-                learner.layout.len()
+                "batch: {} episodes x {} transitions; state density {:.3}",
+                batch.episodes,
+                batch.steps,
+                nz as f64 / batch.states.len() as f64
             );
-            medians.push(med);
         }
+        for _ in 0..3 {
+            learner.update(&batch);
+        }
+        let cpu0 = thread_cpu_ns();
+        let mut ms: Vec<f64> = (0..iters)
+            .map(|_| {
+                let t = Instant::now();
+                std::hint::black_box(learner.update(&batch));
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        let cpu = match (cpu0, thread_cpu_ns()) {
+            (Some(a), Some(b)) if threads == 1 => format!(
+                ", on-CPU {:.2} ms/update",
+                (b - a) as f64 / 1e6 / iters as f64
+            ),
+            _ => String::new(),
+        };
+        ms.sort_by(|a, b| a.total_cmp(b));
+        let (med, p90) = (percentile(&ms, 0.5), percentile(&ms, 0.9));
+        println!(
+            "threads {threads}: median {med:.2} ms/update, p90 {p90:.2} ms{cpu} ({iters} updates, {} params)",
+            learner.layout.len()
+        );
+        medians.push(med);
     }
     // Later in training most episodes are short: 31 of 10 transitions and one of
     // 50 cost their real length (the batch is packed), not 32 × 50.
@@ -228,6 +228,7 @@ fn main() {
             percentile(&ms, 0.9)
         );
     }
+    roofline(&scenario, &batch_rng, iters);
     batch_rng = Rng::seed_from_u64(0);
     let _ = batch_rng.next_u64();
     // PyTorch 2.x CPU on this machine (stack.md, bench/qmix_torch.py): 43 ms (1 thread), 47 ms (2).
@@ -279,5 +280,193 @@ fn main() {
     println!(
         "acting: {:.2} us per env step (3 agents)",
         t.elapsed().as_secs_f64() * 1e6 / steps as f64
+    );
+}
+
+/// Multiply-adds of one update over a batch whose episodes have `lens` transitions, counted
+/// from the shapes of every matrix product `loss_and_grad` makes (2 FLOP each; the
+/// element-wise gates, ELUs and Adam are left out: they are not FMA work). Agent rows are the
+/// packed (episode, observation step) pairs, n per pair; the backward and the mixer run over
+/// transitions only.
+fn update_flops(l: &QmixLayout, lens: &[usize]) -> f64 {
+    let d = l.agent.dims;
+    let md = l.mixer.dims;
+    let (n, h, a, inp) = (d.n_agents, d.hidden, d.n_actions, d.input_dim());
+    let (s, e, hy, win) = (md.state_dim, md.embed, md.hypernet, md.hyper_in_width());
+    let transitions: usize = lens.iter().sum();
+    let obs_rows = (n * (transitions + lens.len())) as f64; // T + 1 observations each
+    let grad_rows = (n * transitions) as f64;
+    let m = transitions as f64;
+    // Forward, online and target: fc1, W_ih, W_hh, fc2; hypernetworks and the mix.
+    let agent_fwd = obs_rows * (inp * h + 2 * h * 3 * h + h * a) as f64;
+    let hyper_fwd = m * (s * win + hy * n * e + hy * e + e) as f64;
+    let mix = m * (n * e + e) as f64;
+    let forward = 2.0 * (agent_fwd + hyper_fwd + mix);
+    // Backward, online only: fc2 (dW and dh), the carry through W_hh, the gates' dW (W_hh,
+    // W_ih), dx through W_ih, fc1's dW; the hypernetworks' second layers (dW and dhin), the
+    // fused input layer's dW and the mix.
+    let agent_bwd =
+        grad_rows * (2 * h * a + 3 * h * h + 2 * h * 3 * h + 3 * h * h + inp * h) as f64;
+    let hyper_bwd = m * (2 * (hy * n * e + hy * e + e) + s * win) as f64;
+    let mix_bwd = m * (2 * n * e + e) as f64;
+    2.0 * (forward + agent_bwd + hyper_bwd + mix_bwd)
+}
+
+/// Single-core f32 FMA peak in GFLOP/s: independent chains of 8-wide FMAs (enough of them
+/// to cover the FMA latency on both ports), the widest the update's gemm uses here.
+fn fma_peak_gflops() -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the features are checked just above.
+        return unsafe { fma_peak_avx2() };
+    }
+    fma_peak_scalar()
+}
+
+#[cfg(target_arch = "x86_64")]
+unsafe fn fma_peak_avx2() -> f64 {
+    const CHAINS: usize = 12;
+    let rounds: u64 = 20_000_000;
+    let mut best = 0.0f64;
+    for _ in 0..5 {
+        // SAFETY: the caller checked avx2 and fma.
+        let secs = on_cpu_ms(|| unsafe { fma_chains_avx2::<CHAINS>(rounds) }) / 1e3;
+        best = best.max((rounds * CHAINS as u64 * 8 * 2) as f64 / secs / 1e9);
+    }
+    best
+}
+
+/// `rounds` dependent FMAs on each of `C` independent 8-wide accumulators, all in registers
+/// (a function of its own: a closure's captured array would live in memory).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fma_chains_avx2<const C: usize>(rounds: u64) -> f32 {
+    use std::arch::x86_64::*;
+    let (x, y) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+    let mut acc = [_mm256_set1_ps(1.0); C];
+    for _ in 0..rounds {
+        for v in &mut acc {
+            *v = _mm256_fmadd_ps(*v, x, y);
+        }
+    }
+    let mut sum = _mm256_setzero_ps();
+    for v in acc {
+        sum = _mm256_add_ps(sum, v);
+    }
+    let mut out = [0.0f32; 8];
+    // SAFETY: `out` holds the 8 floats the store writes.
+    unsafe { _mm256_storeu_ps(out.as_mut_ptr(), sum) };
+    out.iter().sum()
+}
+
+fn fma_peak_scalar() -> f64 {
+    const CHAINS: usize = 8;
+    let rounds: u64 = 50_000_000;
+    let mut acc = [1.0f32; CHAINS];
+    let secs = on_cpu_ms(|| {
+        for _ in 0..rounds {
+            for v in &mut acc {
+                *v = v.mul_add(0.999_999, 1e-7);
+            }
+        }
+    }) / 1e3;
+    std::hint::black_box(&acc);
+    (rounds * CHAINS as u64 * 2) as f64 / secs / 1e9
+}
+
+/// Milliseconds this thread spent on a CPU running `f` (wall time where schedstat is not
+/// readable): the roofline's figures do not count time the thread waited for the core.
+fn on_cpu_ms<R>(f: impl FnOnce() -> R) -> f64 {
+    let (c0, t) = (thread_cpu_ns(), Instant::now());
+    std::hint::black_box(f());
+    match (c0, thread_cpu_ns()) {
+        (Some(a), Some(b)) => (b - a) as f64 / 1e6,
+        _ => t.elapsed().as_secs_f64() * 1e3,
+    }
+}
+
+/// Each episode's number of transitions (its unmasked prefix).
+fn lens_of(batch: &Batch<f32>) -> Vec<usize> {
+    let b = batch.episodes;
+    (0..b)
+        .map(|e| {
+            (0..batch.steps)
+                .filter(|&t| batch.mask[t * b + e] != 0.0)
+                .count()
+        })
+        .collect()
+}
+
+/// Ends episode `e` of `batch` after `len` transitions (terminal there, padding after), if
+/// it is longer.
+fn truncate_episode(batch: &mut Batch<f32>, e: usize, len: usize) {
+    let b = batch.episodes;
+    if lens_of(batch)[e] <= len {
+        return;
+    }
+    for t in len..batch.steps {
+        batch.mask[t * b + e] = 0.0;
+        batch.terminated[t * b + e] = 0.0;
+    }
+    batch.terminated[(len - 1) * b + e] = 1.0;
+}
+
+/// The roofline, on one thread: FLOPs per update from the shapes, GFLOP/s achieved and the
+/// share of the core's measured FMA peak, for a full batch (32 × 50) and for a batch of mean
+/// length 17 with one episode of 50 (packed: it should cost about its valid steps).
+fn roofline(scenario: &Scenario, batch_rng: &Rng, iters: usize) {
+    let peak = fma_peak_gflops();
+    let mut learner = Learner::new(
+        &QmixConfig {
+            threads: 1,
+            ..QmixConfig::default()
+        },
+        scenario,
+        &mut Rng::seed_from_u64(7),
+    );
+    let full = rollout_batch(scenario, &learner, &mut batch_rng.clone());
+    let mut short = full.clone();
+    // 50, then 6 × (8, 12, 16, 20, 24), then 14: 544 transitions, mean 17.
+    let mut lens = vec![50];
+    for _ in 0..6 {
+        lens.extend([8, 12, 16, 20, 24]);
+    }
+    lens.push(14);
+    assert_eq!(lens.len(), short.episodes);
+    for (e, &len) in lens.iter().enumerate() {
+        truncate_episode(&mut short, e, len);
+    }
+    println!("roofline, 1 thread, on-CPU time: measured f32 FMA peak {peak:.1} GFLOP/s");
+    let mut costs = Vec::new();
+    for (name, batch) in [
+        ("full batch (32 x 50)", &full),
+        ("mean-17 batch (1 x 50 + 31 short)", &short),
+    ] {
+        let lens = lens_of(batch);
+        for _ in 0..3 {
+            learner.update(batch);
+        }
+        let mut ms: Vec<f64> = (0..iters)
+            .map(|_| on_cpu_ms(|| std::hint::black_box(learner.update(batch))))
+            .collect();
+        ms.sort_by(|a, b| a.total_cmp(b));
+        let med = percentile(&ms, 0.5);
+        let flops = update_flops(&learner.layout, &lens);
+        let gflops = flops / (med * 1e-3) / 1e9;
+        println!(
+            "  {name}: {:.3} GFLOP per update (from the shapes), median {med:.2} ms on CPU, {gflops:.1} GFLOP/s = {:.0} % of peak",
+            flops / 1e9,
+            100.0 * gflops / peak
+        );
+        costs.push((med, flops));
+    }
+    let (full_ms, full_flops) = costs[0];
+    let (short_ms, short_flops) = costs[1];
+    let steps = |b: &Batch<f32>| lens_of(b).iter().sum::<usize>() as f64;
+    println!(
+        "  mean-17 / full: time {:.2} (goal <= 0.45), FLOPs {:.2}, valid transitions {:.2}",
+        short_ms / full_ms,
+        short_flops / full_flops,
+        steps(&short) / steps(&full)
     );
 }
