@@ -4,16 +4,12 @@
 use protox::prost::Message as _;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protos = [
-        "fairgne/v1/coordinator.proto",
-        "fairgne/v1/learner.proto",
-        "fairgne/v1/bench.proto",
-    ];
+    let protos = ["fairgne/v1/coordinator.proto", "fairgne/v1/learner.proto"];
     for p in protos {
         println!("cargo:rerun-if-changed={p}");
     }
     let fds = protox::compile(protos, ["."])?;
-    // Reflection describes the served API, not the transport benchmark's service.
+    // Reflection describes the coordinator's API (the learner's stream is not reflected).
     let served = protox::compile(["fairgne/v1/coordinator.proto"], ["."])?;
     let out_dir = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
     std::fs::write(

@@ -1,7 +1,7 @@
 //! Actor → learner transport: transitions per second and one-way latency of the real
 //! `wire::Transition` over iceoryx2 (`core::shm`, lossless settings, with the learner's copy
 //! and validation) against the same content over a tonic gRPC client stream on loopback
-//! (`proto/fairgne/v1/bench.proto`, with encoding, decoding and the same validation), in one
+//! (`bench-proto/fairgne/bench/v1/bench.proto`, crate `fairgne-bench-proto`, with encoding, decoding and the same validation), in one
 //! run. The receiver ("learner") is a second process: this binary re-executed.
 //!
 //! ```text
@@ -37,11 +37,11 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result, bail};
+use fairgne_bench_proto::v1::transition_bench_client::TransitionBenchClient;
+use fairgne_bench_proto::v1::transition_bench_server::{TransitionBench, TransitionBenchServer};
+use fairgne_bench_proto::v1::{StreamSummary, TransitionBatch, TransitionMsg};
 use fairgne_core::shutdown::Shutdown;
 use fairgne_hospital::{Hospital, Scenario};
-use fairgne_proto::v1::transition_bench_client::TransitionBenchClient;
-use fairgne_proto::v1::transition_bench_server::{TransitionBench, TransitionBenchServer};
-use fairgne_proto::v1::{StreamSummary, TransitionBatch, TransitionMsg};
 use fairgne_transport::shm::{self, ShmConfig, TransitionPublisher, TransitionSubscriber};
 use fairgne_transport::wire::{Dims, MAX_OBS, N_ACTIONS, N_AGENTS, Transition};
 
