@@ -3,7 +3,10 @@
 - :class:`HospitalParallelEnv`: PettingZoo ``ParallelEnv`` (one environment).
 - :class:`VecHospital`: N environments stepped in Rust per call, into preallocated numpy
   arrays.
-- :class:`fairgne.epymarl.HospitalEnv`: EPyMARL's ``MultiAgentEnv``.
+- :class:`fairgne.epymarl.HospitalEnv`: EPyMARL's ``MultiAgentEnv``; importing this package
+  registers the Gymnasium ids ``Hospital-v0`` and ``Hospital-{team}-{task}-{workload}...-v0``
+  (:class:`fairgne.epymarl.HospitalGymEnv`), for EPyMARL's ``gymma`` env config with
+  ``env_args.key="fairgne:Hospital-v0"``.
 
 The rules are ``shared/design/hospital.md`` (specification v1), exactly as
 ``fairgne env replay`` plays them: same actions, same observations, masks, rewards and
@@ -20,6 +23,11 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from fairgne._core import ACTION_NAMES, N_ACTIONS, N_AGENTS, Env, VecHospital
+from fairgne._gymma import register as _register_gym_ids
+
+# EPyMARL's gymma: gymnasium.make("fairgne:Hospital-v0") imports this package, which
+# registers Hospital-v0 and the scenario ids (fairgne/_gymma.py).
+_register_gym_ids()
 
 __all__ = [
     "ACTION_NAMES",

@@ -95,8 +95,8 @@ def test_vec_bad_actions_change_nothing():
 
 
 def test_epymarl_bad_arguments():
-    with pytest.raises(ValueError, match="unknown arguments"):
-        HospitalEnv(map_name="x")
+    with pytest.raises(ValueError, match=r"unknown argument\(s\): colour"):
+        HospitalEnv(colour="x")
     env = HospitalEnv()
     env.reset()
     with pytest.raises(ValueError, match="expected 3 actions"):

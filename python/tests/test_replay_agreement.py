@@ -102,7 +102,7 @@ def test_some_episodes_end_by_the_goal(fairgne_bin):
 def test_epymarl_env_equals_replay(fairgne_bin):
     actions, _ = episodes_of_random_masked_actions(dict(), 6, seed=11)
     ref = replay(fairgne_bin, actions, [])
-    env = HospitalEnv()
+    env = HospitalEnv(truncation_as_terminal=False, full_info=True)
     for ep_actions, ep_ref in zip(actions, ref):
         obs, _ = env.reset()
         np.testing.assert_array_equal(np.stack(obs), np.asarray(ep_ref[0]["obs"], dtype=np.float32))
@@ -112,6 +112,8 @@ def test_epymarl_env_equals_replay(fairgne_bin):
             assert (terminated, truncated) == (r["terminated"], r["truncated"])
             assert info["episode_limit"] == r["truncated"]
             assert info["workloads"] == r["workloads"]
+            assert (info["jfi"], info["gini"], info["success"]) == (r["jfi"], r["gini"], float(r["success"]))
+            assert info["invalid"] == [bool(x) for x in r["invalid"]]
             np.testing.assert_array_equal(np.stack(obs), np.asarray(r["obs"], dtype=np.float32))
             np.testing.assert_array_equal(np.asarray(env.get_avail_actions()), np.asarray(r["avail"]))
             np.testing.assert_array_equal(env.get_state(), np.asarray(r["obs"], dtype=np.float32).reshape(-1))
