@@ -1,6 +1,6 @@
-//! fairgne learner: EPyMARL's QMIX (hand-written forward/backward), the
-//! episode replay buffer with reward shaping at sample time, and the
-//! in-process Fair-GNE training loop (evaluation, metrics, checkpoints).
+//! fairgne learner: EPyMARL's QMIX and MAPPO/IPPO (hand-written forward/backward on one
+//! packed recurrent agent network), the episode replay buffer with reward shaping at sample
+//! time, and the in-process Fair-GNE training loop (evaluation, metrics, checkpoints).
 
 pub mod adam;
 pub mod checkpoint;

@@ -1,10 +1,12 @@
 //! `fairgne-learner`: the learner service of the distributed system.
 //!
-//! Subscribes to the actors' transitions over iceoryx2, trains QMIX on every completed
-//! episode (shaping with the coordinator's newest λ), publishes the agent weights, and writes
-//! the run folder (`config.toml`, `metrics.jsonl`, `checkpoint.bin`) exactly as
-//! `fairgne train --in-process` does. Prints `ready` on stdout once its iceoryx2 services are
-//! open (and `metrics on ADDR` first with `--metrics-addr`); logs go to stderr.
+//! Receives the actors' transitions (over iceoryx2 from this host, and with
+//! `--grpc-addr` over a gRPC stream from others), trains the config's algorithm (QMIX,
+//! MAPPO or IPPO) on every completed episode (shaping with the coordinator's newest λ),
+//! publishes the agent weights on both transports, and writes the run folder
+//! (`config.toml`, `metrics.jsonl`, `checkpoint.bin`) exactly as `fairgne train
+//! --in-process` does. Prints `ready` on stdout once its services are open (and
+//! `metrics on ADDR` first with `--metrics-addr`); logs go to stderr.
 
 mod service;
 
