@@ -992,6 +992,58 @@ pub fn run(l: Launch) -> anyhow::Result<()> {
 mod tests {
     use super::*;
 
+    /// Every flag the launcher gives a child is one that child's `--help` lists, so a
+    /// renamed flag fails here rather than when a run starts (as `tests/tests/k8s.rs` checks
+    /// the manifests). Every option is on: lockstep, `--resume`, a local and a remote actor,
+    /// `--serve-remote`'s TLS and token. Needs the workspace's binaries (`scripts/test`
+    /// builds them before the tests).
+    #[test]
+    fn every_flag_the_launcher_passes_is_one_its_child_takes() {
+        let sys = System {
+            dir: std::env::temp_dir().join("fairgne-launch-flags"),
+            prefix: "p".into(),
+            lockstep: true,
+            n_actors: 1,
+            remote_actors: 1,
+            grpc_port: Some(1),
+            envs_per_actor: 2,
+            services: Vec::new(),
+            serve: Some(Serve {
+                host: "h".into(),
+                ip: [127, 0, 0, 1].into(),
+            }),
+            slurm_step: false,
+        };
+        // target/debug/deps/<this test> → target/debug, where the binaries are.
+        let exe = std::env::current_exe().unwrap();
+        let bins = exe.parent().and_then(Path::parent).unwrap();
+        for (role, bin) in [
+            (Role::Coordinator, COORDINATOR_BIN),
+            (Role::Learner, LEARNER_BIN),
+            (Role::Actor(0), ACTOR_BIN),
+            (Role::Actor(1), ACTOR_BIN),
+        ] {
+            let out = std::process::Command::new(bins.join(bin))
+                .arg("--help")
+                .output()
+                .unwrap_or_else(|e| panic!("{bin} --help: {e} (build the workspace's binaries)"));
+            let help = String::from_utf8_lossy(&out.stdout);
+            let listed: std::collections::HashSet<&str> = help
+                .split(|c: char| !(c.is_ascii_alphanumeric() || c == '-'))
+                .filter(|w| w.starts_with("--"))
+                .collect();
+            let flags: Vec<String> = sys
+                .args(role, true)
+                .into_iter()
+                .filter(|a| a.starts_with("--"))
+                .collect();
+            assert!(flags.len() >= 4, "{role:?}: {flags:?}");
+            for f in &flags {
+                assert!(listed.contains(f.as_str()), "{bin} --help lists no {f}");
+            }
+        }
+    }
+
     #[test]
     fn the_progress_line_shows_each_transport_once_remote_actors_stream() {
         let mut p = ProgressLine::new(true);

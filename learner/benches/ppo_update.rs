@@ -14,7 +14,7 @@ use fairgne_config::{AlgorithmKind, PpoConfig};
 use fairgne_core::rng::Rng;
 use fairgne_hospital::{Hospital, Scenario};
 use fairgne_learner::ppo_learner::PpoLearner;
-use fairgne_learner::qmix::Batch;
+use fairgne_learner::recurrent::Batch;
 use fairgne_learner::replay::{Episode, EpisodeRecorder, Shaper, assemble, behaviour_logp};
 use fairgne_learner::trainer::{ActionRule, Actor};
 

@@ -18,7 +18,8 @@ use fairgne_core::qnet::{StepScratch, agent_step};
 use fairgne_core::rng::Rng;
 use fairgne_hospital::{Hospital, N_ACTIONS, N_AGENTS, Scenario};
 use fairgne_learner::learner::Learner;
-use fairgne_learner::qmix::{Batch, QmixLayout};
+use fairgne_learner::qmix::QmixLayout;
+use fairgne_learner::recurrent::Batch;
 use fairgne_learner::replay::{Episode, EpisodeRecorder, Shaper, assemble};
 
 fn random_batch(

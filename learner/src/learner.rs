@@ -5,7 +5,8 @@ use fairgne_core::rng::Rng;
 use fairgne_hospital::{N_ACTIONS, N_AGENTS, Scenario};
 
 use crate::adam::{Adam, clip_grad_norm};
-use crate::qmix::{Batch, LossConfig, LossStats, QmixLayout, Workspace, loss_and_grad};
+use crate::qmix::{LossConfig, LossStats, QmixLayout, Workspace, loss_and_grad};
+use crate::recurrent::Batch;
 use fairgne_config::QmixConfig;
 
 /// What one update did.

@@ -5,9 +5,11 @@
 pub mod adam;
 pub mod checkpoint;
 pub mod learner;
+pub mod mixer;
 pub mod ppo;
 pub mod ppo_learner;
 pub mod qmix;
+pub mod recurrent;
 pub mod replay;
 pub mod run;
 pub mod tensorboard;
@@ -46,6 +48,8 @@ pub enum TrainError {
     RunDirInUse(PathBuf),
     #[error("{} holds no checkpoint to resume", .0.display())]
     NoCheckpoint(PathBuf),
+    #[error("a fresh run in {} needs a config", .0.display())]
+    NoConfig(PathBuf),
 }
 
 impl From<fairgne_core::dual::DualError> for TrainError {

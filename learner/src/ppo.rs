@@ -4,7 +4,7 @@
 //! - **Policy**: QMIX's agent network (`obs ‖ one_hot(i)` → fc → ReLU → GRUCell → fc),
 //!   shared by the agents, read as logits; actions outside the availability mask get
 //!   probability exactly 0 (EPyMARL sets their logits to −1e10 before the softmax). The
-//!   batched forward and backward through time are QMIX's own (`qmix::agent_forward`,
+//!   batched forward and backward through time are QMIX's own (`recurrent::agent_forward`,
 //!   `agent_backward*`, on the same packed, time-major batch).
 //! - **Critic**: a feed-forward in → H → ReLU → H → ReLU → 1 network evaluated at every
 //!   observation step of every agent. MAPPO's (`cv_critic`) reads `state ‖ one_hot(i)`,
@@ -29,7 +29,7 @@ use fairgne_core::qnet::{AgentLayout, LayoutBuilder, Tensor, init_uniform};
 use fairgne_core::real::Real;
 use fairgne_core::rng::Rng;
 
-use crate::qmix::{
+use crate::recurrent::{
     AgentBack, AgentCache, Batch, Inputs, Packed, agent_backward, agent_backward_input,
     agent_backward_rec, agent_forward,
 };

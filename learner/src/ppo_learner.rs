@@ -14,7 +14,7 @@ use crate::ppo::{
     CriticKind, CriticLayout, PolicyStats, PpoLayout, PpoLossConfig, PpoWorkspace, advantages,
     compute_returns, critic_loss_and_grad, lagrangian_advantages, policy_loss_and_grad, prepare,
 };
-use crate::qmix::Batch;
+use crate::recurrent::Batch;
 use fairgne_config::{AlgorithmKind, ConstraintShaping, PpoConfig};
 
 /// EPyMARL's `RunningMeanStd` (`standarize_stream.py`): parallel-moments update, initial

@@ -9,7 +9,7 @@ use crate::ppo::{
     CriticKind, CriticLayout, PpoLayout, PpoLossConfig, PpoWorkspace, advantages, compute_returns,
     critic_loss_and_grad, entropy, lagrangian_advantages, policy_loss_and_grad, prepare,
 };
-use crate::qmix::Batch;
+use crate::recurrent::Batch;
 use crate::qmix_tests::{batch_f32, random_batch_for, to32};
 use crate::reference::{agent_q, lin};
 

@@ -3,7 +3,9 @@
 use fairgne_core::qnet::{AgentDims, StepScratch, agent_step};
 use fairgne_core::rng::Rng;
 
-use crate::qmix::{Batch, LossConfig, QmixLayout, Workspace, agent_q_all, loss_and_grad, mixer_dq};
+use crate::mixer::mixer_dq;
+use crate::qmix::{LossConfig, QmixLayout, Workspace, loss_and_grad};
+use crate::recurrent::{Batch, agent_q_all};
 use crate::reference;
 
 const N: usize = 3;

@@ -4,7 +4,8 @@
 
 use fairgne_core::qnet::AgentLayout;
 
-use crate::qmix::{Batch, QmixLayout};
+use crate::qmix::QmixLayout;
+use crate::recurrent::Batch;
 
 /// `x·W + b` with `W` stored input-major (`rows = x.len()`, `cols = b.len()`).
 pub fn lin(w: &[f64], b: &[f64], x: &[f64]) -> Vec<f64> {

@@ -12,7 +12,7 @@ use fairgne_core::qnet::{AgentDims, write_input};
 use fairgne_core::rng::Rng;
 use fairgne_hospital::{Hospital, HospitalError, N_ACTIONS, N_AGENTS, Scenario, StepOutcome};
 
-use crate::qmix::Batch;
+use crate::recurrent::Batch;
 
 /// One complete episode.
 #[derive(Debug, Clone, PartialEq, Default)]

@@ -1,7 +1,9 @@
-//! The run folder of an in-process training run:
-//! `config.toml` (resolved), `metrics.jsonl` (one object per evaluation),
+//! The run folder, one for both modes (`fairgne train --in-process` and the learner
+//! service): `config.toml` (resolved), `metrics.jsonl` (one object per evaluation),
 //! `checkpoint.bin` (atomic), `tb/events.out.tfevents.*` (the same numbers and λ per dual
-//! update, for TensorBoard), and a progress line per evaluation on stderr.
+//! update, for TensorBoard). [`open_trainer`] is the one rule for starting a trainer on a
+//! folder, [`RunFolder`] the one writer of its files; [`run_in_process`] is the in-process
+//! loop, with a progress line per evaluation on stderr.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -62,6 +64,109 @@ pub fn check_run_dir(dir: &Path, resume: bool) -> Result<(), TrainError> {
     Ok(())
 }
 
+/// What `resume` does where the folder has no checkpoint yet.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MissingCheckpoint {
+    /// An error: the user asked to continue a run that is not there
+    /// (`fairgne train --in-process --resume`).
+    Refuse,
+    /// Start the run over, with a warning: a service restarted with its first command
+    /// (compose's restart policy, the launcher) before its first checkpoint.
+    StartOver,
+}
+
+/// The one rule for starting a trainer on a run folder: fresh with `cfg` (the folder must
+/// not hold a run yet), or with `resume` from its checkpoint, continued with `cfg` or else
+/// the folder's own `config.toml` (only `run.t_max` and the thread count may change).
+/// Returns the trainer and whether it was resumed (TensorBoard continues its step axis
+/// then).
+pub fn open_trainer(
+    dir: &Path,
+    resume: bool,
+    cfg: Option<TrainConfig>,
+    missing: MissingCheckpoint,
+) -> Result<(Trainer, bool), TrainError> {
+    let config = |cfg: Option<TrainConfig>| match cfg {
+        Some(c) => Ok(c),
+        None => read_run_config(dir),
+    };
+    if resume && missing == MissingCheckpoint::StartOver && !dir.join(CHECKPOINT).exists() {
+        let cfg = config(cfg)?;
+        tracing::warn!(dir = %dir.display(), "no checkpoint to resume; starting the run fresh");
+        let metrics = dir.join(METRICS);
+        match std::fs::remove_file(&metrics) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(io(&metrics)(e)),
+            _ => {}
+        }
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        return Ok((Trainer::new(cfg)?, false));
+    }
+    check_run_dir(dir, resume)?;
+    if resume {
+        Ok((resume_trainer(dir, config(cfg)?)?, true))
+    } else {
+        let cfg = cfg.ok_or_else(|| TrainError::NoConfig(dir.to_path_buf()))?;
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        Ok((Trainer::new(cfg)?, false))
+    }
+}
+
+/// The files of a run folder, open for writing: the one writer of `config.toml`,
+/// `metrics.jsonl`, the TensorBoard events and `checkpoint.bin`, for both modes.
+#[derive(Debug)]
+pub struct RunFolder {
+    dir: PathBuf,
+    metrics: std::fs::File,
+    tb: EventWriter,
+}
+
+impl RunFolder {
+    /// Writes `trainer`'s resolved config and opens `metrics.jsonl` (appending) and the
+    /// TensorBoard events, which continue at the trainer's `t_env` when it was `resumed`.
+    pub fn open(dir: &Path, trainer: &Trainer, resumed: bool) -> Result<Self, TrainError> {
+        write_atomic(&dir.join(CONFIG), trainer.cfg.to_toml().as_bytes())?;
+        let metrics_path = dir.join(METRICS);
+        let metrics = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&metrics_path)
+            .map_err(io(&metrics_path))?;
+        let tb = EventWriter::create(dir, resumed.then_some(trainer.progress.t_env))
+            .map_err(io(&dir.join(TB_DIR)))?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            metrics,
+            tb,
+        })
+    }
+
+    /// One evaluation: its line in `metrics.jsonl` (flushed) and its TensorBoard scalars.
+    pub fn write_eval(&mut self, m: &EvalMetrics) -> Result<(), TrainError> {
+        let path = self.dir.join(METRICS);
+        let line = serde_json::to_string(m).expect("metrics serialise");
+        writeln!(self.metrics, "{line}").map_err(io(&path))?;
+        self.metrics.flush().map_err(io(&path))?;
+        self.tb.eval(m).map_err(io(&self.dir.join(TB_DIR)))
+    }
+
+    /// λ after the dual update of `version`, on TensorBoard's λ axis.
+    pub fn lambda_update(&mut self, version: u64, lambda: f64) -> Result<(), TrainError> {
+        self.tb
+            .lambda_update(version, lambda)
+            .map_err(io(&self.dir.join(TB_DIR)))
+    }
+
+    /// Flushes the TensorBoard events (after λ updates written between evaluations).
+    pub fn flush_tensorboard(&mut self) -> Result<(), TrainError> {
+        self.tb.flush().map_err(io(&self.dir.join(TB_DIR)))
+    }
+
+    /// `trainer`'s checkpoint, written atomically.
+    pub fn checkpoint(&self, trainer: &Trainer) -> Result<(), TrainError> {
+        write_atomic(&self.dir.join(CHECKPOINT), &encode(trainer))
+    }
+}
+
 /// The trainer of `dir`'s checkpoint, continued with `cfg` (which may only change
 /// `run.t_max` and the thread count); `metrics.jsonl` is cut back to the evaluations the
 /// checkpoint has seen, since those after it are done again.
@@ -93,38 +198,20 @@ pub fn resume_trainer(dir: &Path, cfg: TrainConfig) -> Result<Trainer, TrainErro
 /// evaluation of this session.
 pub fn run_in_process(cfg: TrainConfig, opts: &RunOptions) -> Result<Vec<EvalMetrics>, TrainError> {
     let dir = &opts.dir;
-    let ckpt = dir.join(CHECKPOINT);
-    let metrics_path = dir.join(METRICS);
-    check_run_dir(dir, opts.resume)?;
-    let mut trainer = if opts.resume {
-        resume_trainer(dir, cfg.clone())?
-    } else {
-        std::fs::create_dir_all(dir).map_err(io(dir))?;
-        Trainer::new(cfg.clone())?
-    };
-    write_atomic(&dir.join(CONFIG), trainer.cfg.to_toml().as_bytes())?;
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&metrics_path)
-        .map_err(io(&metrics_path))?;
-    let tb_dir = dir.join(TB_DIR);
-    let mut tb = EventWriter::create(dir, opts.resume.then_some(trainer.progress.t_env))
-        .map_err(io(&tb_dir))?;
+    let (mut trainer, resumed) =
+        open_trainer(dir, opts.resume, Some(cfg), MissingCheckpoint::Refuse)?;
+    let mut folder = RunFolder::open(dir, &trainer, resumed)?;
     let mut out = Vec::new();
     while let Some(m) = trainer.next_eval_unless(&opts.stop) {
-        let line = serde_json::to_string(&m).expect("metrics serialise");
-        writeln!(metrics, "{line}").map_err(io(&metrics_path))?;
-        metrics.flush().map_err(io(&metrics_path))?;
         for (version, lambda) in trainer.take_dual_updates() {
-            tb.lambda_update(version, lambda).map_err(io(&tb_dir))?;
+            folder.lambda_update(version, lambda)?;
         }
-        tb.eval(&m).map_err(io(&tb_dir))?;
+        folder.write_eval(&m)?;
         if opts.progress {
             eprintln!("{}", progress_line(&opts.label, &trainer, &m));
         }
         if trainer.checkpoint_due() {
-            write_atomic(&ckpt, &encode(&trainer))?;
+            folder.checkpoint(&trainer)?;
         }
         out.push(m);
         if opts.stop_after_evals.is_some_and(|n| out.len() as u64 >= n) {
@@ -132,7 +219,7 @@ pub fn run_in_process(cfg: TrainConfig, opts: &RunOptions) -> Result<Vec<EvalMet
         }
     }
     if opts.stop.is_requested() && !trainer.done() {
-        write_atomic(&ckpt, &encode(&trainer))?;
+        folder.checkpoint(&trainer)?;
         tracing::info!(
             t_env = trainer.progress.t_env,
             "stopped; checkpoint written"

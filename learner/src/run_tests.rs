@@ -7,7 +7,7 @@ use fairgne_hospital::Scenario;
 use crate::TrainError;
 use crate::checkpoint::{decode, encode};
 use crate::learner::Learner;
-use crate::qmix::Batch;
+use crate::recurrent::Batch;
 use crate::replay::{Episode, EpisodeRecorder, Shaper, assemble};
 use crate::run::{RunOptions, run_in_process};
 use crate::trainer::{ActionRule, Actor, Backbone, EvalMetrics, Trainer};
@@ -461,4 +461,47 @@ fn a_non_finite_loss_skips_the_update_and_leaves_the_weights_alone() {
     assert!(!s.skipped && s.loss.loss.is_finite());
     assert_ne!(l.params, params);
     assert!(l.params.iter().all(|x| x.is_finite()));
+}
+
+#[test]
+fn one_rule_opens_a_run_folder_for_both_modes() {
+    use crate::run::{MissingCheckpoint, open_trainer};
+    let dir = temp_dir("open-rule");
+    // --resume on a folder with no checkpoint: the in-process rule refuses it; the
+    // service's starts over, dropping the metrics of the session that died before it.
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("metrics.jsonl"), "{}\n").unwrap();
+    let refused = open_trainer(&dir, true, Some(tiny(800)), MissingCheckpoint::Refuse);
+    assert!(
+        matches!(refused, Err(TrainError::NoCheckpoint(_))),
+        "{refused:?}"
+    );
+    let (t, resumed) =
+        open_trainer(&dir, true, Some(tiny(800)), MissingCheckpoint::StartOver).unwrap();
+    assert!(!resumed && t.progress.t_env == 0);
+    assert!(!dir.join("metrics.jsonl").exists());
+    // A fresh run needs a config and a folder without a run in it.
+    assert!(matches!(
+        open_trainer(&dir, false, None, MissingCheckpoint::Refuse),
+        Err(TrainError::NoConfig(_))
+    ));
+    let opts = RunOptions {
+        dir: dir.clone(),
+        resume: false,
+        label: "t".into(),
+        progress: false,
+        stop_after_evals: Some(1),
+        stop: Shutdown::new(),
+    };
+    run_in_process(tiny(800), &opts).unwrap();
+    assert!(matches!(
+        open_trainer(&dir, false, Some(tiny(800)), MissingCheckpoint::StartOver),
+        Err(TrainError::RunDirInUse(_))
+    ));
+    // With a checkpoint both modes resume it, from the folder's own config if none is given.
+    for missing in [MissingCheckpoint::Refuse, MissingCheckpoint::StartOver] {
+        let (t, resumed) = open_trainer(&dir, true, None, missing).unwrap();
+        assert!(resumed && t.progress.t_env > 0 && t.progress.evals == 1);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -23,11 +23,8 @@ use anyhow::{Context as _, bail};
 use fairgne_config::TrainConfig;
 use fairgne_core::dual::{ConstraintAccumulator, DualController, DualState};
 use fairgne_core::shutdown::Shutdown;
-use fairgne_learner::checkpoint::{encode, write_atomic};
-use fairgne_learner::run::{
-    CHECKPOINT, CONFIG, METRICS, check_run_dir, read_run_config, resume_trainer,
-};
-use fairgne_learner::tensorboard::{EventWriter, TB_DIR};
+use fairgne_learner::checkpoint::write_atomic;
+use fairgne_learner::run::{MissingCheckpoint, RunFolder, open_trainer};
 use fairgne_learner::trainer::{EvalMetrics, Trainer};
 use fairgne_transport::claims::Claims;
 use fairgne_transport::grpc::{self, RemoteEvent, RemoteIntake};
@@ -91,35 +88,17 @@ pub enum Outcome {
     Interrupted,
 }
 
-fn load_trainer(opts: &Options) -> anyhow::Result<Trainer> {
-    let dir = &opts.run_dir;
-    let ckpt = dir.join(CHECKPOINT);
-    let metrics_path = dir.join(METRICS);
-    if opts.resume && !ckpt.exists() {
-        // A restart that reruns the first command (compose, the launcher) before the first
-        // checkpoint: start the run over.
-        let cfg = match &opts.config {
-            Some(c) => c.clone(),
-            None => read_run_config(dir).with_context(|| format!("resuming {}", dir.display()))?,
-        };
-        tracing::warn!(dir = %dir.display(), "no checkpoint to resume; starting the run fresh");
-        let _ = std::fs::remove_file(&metrics_path);
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        return Ok(Trainer::new(cfg)?);
-    }
-    check_run_dir(dir, opts.resume)?;
-    if opts.resume {
-        let cfg = read_run_config(dir).with_context(|| format!("resuming {}", dir.display()))?;
-        // A longer run may be asked for (the checkpoint allows a new t_max only).
-        let cfg = opts.config.clone().unwrap_or(cfg);
-        Ok(resume_trainer(dir, cfg).with_context(|| format!("checkpoint {}", ckpt.display()))?)
-    } else {
-        let Some(cfg) = opts.config.clone() else {
-            bail!("a fresh run needs --config");
-        };
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        Ok(Trainer::new(cfg)?)
-    }
+/// The trainer of the run folder (`run::open_trainer`, the rule both modes share): a
+/// service restarted with `--resume` before its first checkpoint starts the run over.
+fn load_trainer(opts: &Options) -> anyhow::Result<(Trainer, bool)> {
+    let (trainer, resumed) = open_trainer(
+        &opts.run_dir,
+        opts.resume,
+        opts.config.clone(),
+        MissingCheckpoint::StartOver,
+    )
+    .with_context(|| format!("run folder {}", opts.run_dir.display()))?;
+    Ok((trainer, resumed))
 }
 
 /// The episodes handed on whole, per actor id (`Assembler::handed_on`), saved with each
@@ -188,8 +167,7 @@ struct Service {
     stop: Shutdown,
     epoch: u64,
     seq: u64,
-    metrics_file: std::fs::File,
-    tb: EventWriter,
+    folder: RunFolder,
     /// The newest coordinator version written to TensorBoard.
     tb_lambda_version: Option<u64>,
     episode_log: Option<std::fs::File>,
@@ -297,10 +275,7 @@ impl Service {
     }
 
     fn write_metrics(&mut self, m: &EvalMetrics) -> anyhow::Result<()> {
-        let line = serde_json::to_string(m).expect("metrics serialise");
-        writeln!(self.metrics_file, "{line}").context("writing metrics.jsonl")?;
-        self.metrics_file.flush().context("writing metrics.jsonl")?;
-        self.tb.eval(m).context("writing the TensorBoard events")?;
+        self.folder.write_eval(m)?;
         let l = &mut self.local;
         l.evals += 1;
         l.eval_success = m.success;
@@ -330,13 +305,11 @@ impl Service {
                 continue;
             }
             self.tb_lambda_version = Some(v.version);
-            self.tb
-                .lambda_update(v.version, v.lambda)
-                .context("writing the TensorBoard events")?;
+            self.folder.lambda_update(v.version, v.lambda)?;
             wrote = true;
         }
         if wrote {
-            self.tb.flush().context("writing the TensorBoard events")?;
+            self.folder.flush_tensorboard()?;
         }
         Ok(())
     }
@@ -350,8 +323,7 @@ impl Service {
         let done =
             serde_json::to_vec(asm.handed_on()).context("serialising the episodes handed on")?;
         write_atomic(&self.opts.run_dir.join(HANDED_ON), &done)?;
-        let path = self.opts.run_dir.join(CHECKPOINT);
-        write_atomic(&path, &encode(&self.trainer))?;
+        self.folder.checkpoint(&self.trainer)?;
         self.local.secs_checkpoint += t0.elapsed().as_secs_f64();
         tracing::info!(
             t_env = self.trainer.progress.t_env,
@@ -567,14 +539,13 @@ const LIVENESS_EVERY: Duration = Duration::from_millis(250);
 /// The run folder's files the service appends to.
 struct RunFiles {
     epoch: u64,
-    metrics: std::fs::File,
-    tb: EventWriter,
+    folder: RunFolder,
     episode_log: Option<std::fs::File>,
 }
 
-fn open_run_files(opts: &Options, trainer: &Trainer) -> anyhow::Result<RunFiles> {
+fn open_run_files(opts: &Options, trainer: &Trainer, resumed: bool) -> anyhow::Result<RunFiles> {
     let dir = &opts.run_dir;
-    write_atomic(&dir.join(CONFIG), trainer.cfg.to_toml().as_bytes())?;
+    let folder = RunFolder::open(dir, trainer, resumed)?;
     let epoch = next_epoch(dir)?;
     let append = |p: &Path| {
         std::fs::OpenOptions::new()
@@ -583,13 +554,9 @@ fn open_run_files(opts: &Options, trainer: &Trainer) -> anyhow::Result<RunFiles>
             .open(p)
             .with_context(|| format!("opening {}", p.display()))
     };
-    let t_env = trainer.progress.t_env;
-    let tb = EventWriter::create(dir, (t_env > 0).then_some(t_env))
-        .with_context(|| format!("creating {}", dir.join(TB_DIR).display()))?;
     Ok(RunFiles {
         epoch,
-        metrics: append(&dir.join(METRICS))?,
-        tb,
+        folder,
         episode_log: opts.episode_log.as_deref().map(append).transpose()?,
     })
 }
@@ -976,7 +943,7 @@ fn serve(
 }
 
 pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
-    let trainer = load_trainer(&opts)?;
+    let (trainer, resumed) = load_trainer(&opts)?;
     let cfg = trainer.cfg.clone();
     let fair = cfg.shaping.uses_dual();
     if fair && opts.coordinator.is_none() {
@@ -984,7 +951,7 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
             "shaping mode fair_gne takes λ from the dual coordinator: pass --coordinator or --coordinator-addr-file"
         );
     }
-    let files = open_run_files(&opts, &trainer)?;
+    let files = open_run_files(&opts, &trainer, resumed)?;
 
     let dims = Dims::new(cfg.scenario.obs_dim(), cfg.scenario.state_dim())
         .context("the scenario's dims do not fit the wire format")?;
@@ -1040,8 +1007,7 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
         stop: stop.clone(),
         epoch: files.epoch,
         seq: 0,
-        metrics_file: files.metrics,
-        tb: files.tb,
+        folder: files.folder,
         tb_lambda_version: None,
         episode_log: files.episode_log,
         watch,

@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::learner::Learner;
 use crate::ppo_learner::{CostBatch, PpoLearner};
-use crate::qmix::Batch;
+use crate::recurrent::Batch;
 use crate::replay::{
     Episode, EpisodeRecorder, ReplayBuffer, Shaper, assemble, behaviour_logp, charge_episodic,
     costs,
@@ -738,17 +738,20 @@ impl Trainer {
     }
 
     fn evaluate(&mut self) -> EvalMetrics {
-        let r = &self.cfg.run;
-        let (n, kkt_eps) = (r.eval_episodes, r.kkt_epsilon);
-        let rule = self.eval_rule();
         let lambda_now = self.lambda();
-        let tau = self.dual.tau();
+        let episodes = self.play_evaluation();
+        let m = self.eval_metrics(episodes, lambda_now);
+        self.advance_eval_schedule();
+        m
+    }
+
+    /// The evaluation's `run.eval_episodes` episodes, played one after another from the
+    /// evaluation stream by the evaluation rule.
+    fn play_evaluation(&mut self) -> EvalEpisodes {
+        let rule = self.eval_rule();
         let (layout, params) = self.backbone.agent();
-        let (mut succ, mut jfi, mut ret, mut len, mut csat, mut kkt) =
-            (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
         let mut episodes = EvalEpisodes::default();
-        let mut workloads = [0.0; N_AGENTS];
-        for _ in 0..n {
+        for _ in 0..self.cfg.run.eval_episodes {
             let p = self.actor.play(
                 &mut self.eval_env,
                 layout,
@@ -758,16 +761,30 @@ impl Trainer {
                 None,
                 |_| {},
             );
-            succ += p.success as u8 as f64;
-            jfi += p.final_jfi;
-            ret += p.ret;
-            len += p.len as f64;
-            csat += (p.final_jfi >= tau) as u8 as f64;
-            kkt += (lambda_now * (tau - p.final_jfi).abs() <= kkt_eps) as u8 as f64;
-            for (sum, &w) in workloads.iter_mut().zip(&p.workloads) {
+            episodes.push(&p);
+        }
+        episodes
+    }
+
+    /// An evaluation's metrics: its episodes' means (summed in episode order) beside the
+    /// training window since the last evaluation, which it closes.
+    fn eval_metrics(&mut self, episodes: EvalEpisodes, lambda_now: f64) -> EvalMetrics {
+        let (n, kkt_eps) = (self.cfg.run.eval_episodes, self.cfg.run.kkt_epsilon);
+        let tau = self.dual.tau();
+        let (mut succ, mut jfi, mut ret, mut len, mut csat, mut kkt) =
+            (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut workloads = [0.0; N_AGENTS];
+        for i in 0..episodes.final_jfi.len() {
+            let f = episodes.final_jfi[i];
+            succ += episodes.success[i] as u8 as f64;
+            jfi += f;
+            ret += episodes.ret[i];
+            len += episodes.length[i] as f64;
+            csat += (f >= tau) as u8 as f64;
+            kkt += (lambda_now * (tau - f).abs() <= kkt_eps) as u8 as f64;
+            for (sum, &w) in workloads.iter_mut().zip(&episodes.workloads[i]) {
                 *sum += w as f64;
             }
-            episodes.push(&p);
         }
         let nf = n as f64;
         let wall = self.wall_s();
@@ -825,11 +842,15 @@ impl Trainer {
             wall_start: wall,
             ..Window::default()
         };
+        m
+    }
+
+    /// Counts the evaluation and moves the next one past this env step.
+    fn advance_eval_schedule(&mut self) {
         self.progress.evals += 1;
         let every = self.cfg.run.eval_every;
         while self.progress.next_eval <= self.progress.t_env {
             self.progress.next_eval += every;
         }
-        m
     }
 }

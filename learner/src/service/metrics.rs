@@ -100,6 +100,18 @@ pub type Shared = Arc<Mutex<Stats>>;
 
 pub fn render(s: &Stats) -> String {
     let mut page = Page::new("fairgne_learner_");
+    progress(&mut page, s);
+    shaping(&mut page, s);
+    intake(&mut page, s);
+    link_and_time(&mut page, s);
+    lags_and_state(&mut page, s);
+    run_state(&mut page, s);
+    grpc(&mut page, s);
+    page.finish()
+}
+
+/// Training and publication progress: env steps, episodes, updates, evaluations, weights.
+fn progress(page: &mut Page, s: &Stats) {
     let mut metric =
         |name: &str, kind, help, samples: &[(String, f64)]| page.metric(name, kind, help, samples);
     let one = |v: f64| [(String::new(), v)];
@@ -178,6 +190,13 @@ pub fn render(s: &Stats) -> String {
         "weights published",
         &one(s.policy_publications as f64),
     );
+}
+
+/// λ and τ as the shaping uses them.
+fn shaping(page: &mut Page, s: &Stats) {
+    let mut metric =
+        |name: &str, kind, help, samples: &[(String, f64)]| page.metric(name, kind, help, samples);
+    let one = |v: f64| [(String::new(), v)];
     metric(
         "lambda",
         "gauge",
@@ -196,6 +215,13 @@ pub fn render(s: &Stats) -> String {
         "fairness threshold the shaping uses",
         &one(s.tau),
     );
+}
+
+/// What the shared-memory intake received, assembled and threw away.
+fn intake(page: &mut Page, s: &Stats) {
+    let mut metric =
+        |name: &str, kind, help, samples: &[(String, f64)]| page.metric(name, kind, help, samples);
+    let one = |v: f64| [(String::new(), v)];
     metric(
         "transitions_total",
         "counter",
@@ -262,6 +288,13 @@ pub fn render(s: &Stats) -> String {
         "actor nodes seen dead",
         &one(s.dead_actors as f64),
     );
+}
+
+/// The coordinator link and where the training thread's time goes.
+fn link_and_time(page: &mut Page, s: &Stats) {
+    let mut metric =
+        |name: &str, kind, help, samples: &[(String, f64)]| page.metric(name, kind, help, samples);
+    let one = |v: f64| [(String::new(), v)];
     metric(
         "coordinator_connected",
         "gauge",
@@ -288,6 +321,13 @@ pub fn render(s: &Stats) -> String {
             ("{activity=\"idle\"}".into(), s.secs_idle),
         ],
     );
+}
+
+/// Policy and λ lags and actors by transport.
+fn lags_and_state(page: &mut Page, s: &Stats) {
+    let mut metric =
+        |name: &str, kind, help, samples: &[(String, f64)]| page.metric(name, kind, help, samples);
+    let one = |v: f64| [(String::new(), v)];
     metric(
         "policy_lag_sum",
         "counter",
@@ -343,6 +383,13 @@ pub fn render(s: &Stats) -> String {
         "sum of lambda-version lag of trained episodes",
         &one(s.lambda_lag_sum as f64),
     );
+}
+
+/// The last evaluation and the run's state.
+fn run_state(page: &mut Page, s: &Stats) {
+    let mut metric =
+        |name: &str, kind, help, samples: &[(String, f64)]| page.metric(name, kind, help, samples);
+    let one = |v: f64| [(String::new(), v)];
     metric(
         "eval",
         "gauge",
@@ -367,8 +414,6 @@ pub fn render(s: &Stats) -> String {
         "1 once the run reached t_max",
         &one(if s.done { 1.0 } else { 0.0 }),
     );
-    grpc(&mut page, s);
-    page.finish()
 }
 
 /// `{outcome="…"}` samples from (outcome, count) pairs.
