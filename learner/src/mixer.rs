@@ -6,6 +6,7 @@ use fairgne_core::matrix::{View, ViewMut, add_col_sums, gemm, linear};
 use fairgne_core::qnet::{LayoutBuilder, Tensor};
 use fairgne_core::real::Real;
 
+use crate::qmix::QmixLayout;
 use crate::recurrent::{Inputs, resize};
 
 /// Shapes of the mixer (EPyMARL `QMixer` with `hypernet_layers = 2`).

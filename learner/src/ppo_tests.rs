@@ -9,8 +9,8 @@ use crate::ppo::{
     CriticKind, CriticLayout, PpoLayout, PpoLossConfig, PpoWorkspace, advantages, compute_returns,
     critic_loss_and_grad, entropy, lagrangian_advantages, policy_loss_and_grad, prepare,
 };
-use crate::recurrent::Batch;
 use crate::qmix_tests::{batch_f32, random_batch_for, to32};
+use crate::recurrent::Batch;
 use crate::reference::{agent_q, lin};
 
 const N: usize = 3;

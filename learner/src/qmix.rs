@@ -17,7 +17,7 @@
 //! longest episode), so observations have `T + 1` steps.
 
 use fairgne_core::matrix::{View, add_col_sums};
-use fairgne_core::qnet::{AgentDims, AgentLayout, init_uniform};
+use fairgne_core::qnet::{AgentDims, AgentLayout, Tensor, init_uniform};
 use fairgne_core::real::Real;
 use fairgne_core::rng::Rng;
 
@@ -26,8 +26,8 @@ use crate::mixer::{
     mix_backward, shift_mixer,
 };
 use crate::recurrent::{
-    AgentBack, AgentCache, Batch, Packed, agent_backward, agent_backward_input,
-    agent_backward_rec, agent_forward, join, resize,
+    AgentBack, AgentCache, Batch, Packed, agent_backward, agent_backward_input, agent_backward_rec,
+    agent_forward, join, resize,
 };
 
 /// The whole QMIX parameter vector: agent network first (so actors can take
@@ -148,7 +148,8 @@ pub fn loss_and_grad<T: Real>(
 ) -> LossStats {
     let ad = layout.agent.dims;
     let (n, na, s) = (ad.n_agents, ad.n_actions, layout.mixer.dims.state_dim);
-    ws.pk.fill(batch, n, na, ad.input_dim(), s, false, cfg.threads);
+    ws.pk
+        .fill(batch, n, na, ad.input_dim(), s, false, cfg.threads);
     forward(layout, params, target, cfg, ws);
     gather_q(&ad, cfg.double_q, ws);
     let stats = td_loss(layout, cfg, batch, ws);
@@ -210,11 +211,7 @@ fn gather_q<T: Real>(ad: &AgentDims, double_q: bool, ws: &mut Workspace<T>) {
                 ws.q_taken[m * n + a] = ws.online.q[r * na + u];
                 let nr = pk.off[t + 1] + j * n + a;
                 let avail = &pk.avail[nr * na..(nr + 1) * na];
-                let q_sel = if double_q {
-                    &ws.online.q
-                } else {
-                    &ws.target.q
-                };
+                let q_sel = if double_q { &ws.online.q } else { &ws.target.q };
                 let u_star = fairgne_core::action::greedy(&q_sel[nr * na..(nr + 1) * na], avail);
                 ws.q_next[m * n + a] = ws.target.q[nr * na + u_star];
             }

@@ -8,7 +8,7 @@
 //! differences in `qmix_tests.rs` and `ppo_tests.rs`.
 
 use fairgne_core::matrix::{View, ViewMut, add_col_sums, gemm, linear};
-use fairgne_core::qnet::{AgentLayout, gru_combine};
+use fairgne_core::qnet::{AgentLayout, Tensor, gru_combine};
 use fairgne_core::real::Real;
 
 /// A training batch, time-major, padded to its longest episode.
@@ -43,7 +43,7 @@ pub(crate) struct Inputs<'a, T> {
 
 impl<T: Real> Inputs<'_, T> {
     /// `out[r, :] = b + x[r0 + r, :]·W` for `rows` rows.
-    fn linear_rows(&self, r0: usize, rows: usize, w: &[T], b: &[T], out: &mut [T]) {
+    pub(crate) fn linear_rows(&self, r0: usize, rows: usize, w: &[T], b: &[T], out: &mut [T]) {
         let (cols, n) = (self.cols, b.len());
         linear(
             View::new(&self.data[r0 * cols..], rows, cols),
@@ -53,7 +53,7 @@ impl<T: Real> Inputs<'_, T> {
         );
     }
     /// `dW += x[r0.., :]ᵀ·dy` over `rows` rows.
-    fn accumulate_xt_dy(&self, r0: usize, rows: usize, dy: &[T], dw: &mut [T]) {
+    pub(crate) fn accumulate_xt_dy(&self, r0: usize, rows: usize, dy: &[T], dw: &mut [T]) {
         let (cols, n) = (self.cols, dy.len() / rows.max(1));
         gemm(
             T::ONE,
