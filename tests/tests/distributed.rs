@@ -864,7 +864,14 @@ fn a_remote_actor_over_grpc_trains_beside_a_local_one_and_its_death_loses_nothin
         },
     )
     .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
-    assert_eq!(get(&sys.learner_stats(), "actors{transport=\"grpc\"}"), 1.0);
+    // The page is refreshed by the training thread: on a loaded machine it may still show
+    // the moment between the actor's reconnect attempts, so wait for it (briefly).
+    wait_until(
+        Duration::from_secs(10),
+        "the remote actor's stream on the page",
+        || get(&sys.learner_stats(), "actors{transport=\"grpc\"}") == 1.0,
+    )
+    .unwrap_or_else(|e| panic!("{e}\n{}", sys.diag()));
     sys.stop_cleanly();
 }
 
