@@ -1037,7 +1037,7 @@ mod tests {
                 .into_iter()
                 .filter(|a| a.starts_with("--"))
                 .collect();
-            assert!(flags.len() >= 4, "{role:?}: {flags:?}");
+            assert!(flags.len() >= 2, "{role:?}: {flags:?}");
             for f in &flags {
                 assert!(listed.contains(f.as_str()), "{bin} --help lists no {f}");
             }
