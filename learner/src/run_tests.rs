@@ -490,7 +490,8 @@ fn one_rule_opens_a_run_folder_for_both_modes() {
         resume: false,
         label: "t".into(),
         progress: false,
-        stop_after_evals: Some(1),
+        // The first evaluation is at t_env 0, the second at 400 with the first checkpoint.
+        stop_after_evals: Some(2),
         stop: Shutdown::new(),
     };
     run_in_process(tiny(800), &opts).unwrap();
@@ -501,7 +502,7 @@ fn one_rule_opens_a_run_folder_for_both_modes() {
     // With a checkpoint both modes resume it, from the folder's own config if none is given.
     for missing in [MissingCheckpoint::Refuse, MissingCheckpoint::StartOver] {
         let (t, resumed) = open_trainer(&dir, true, None, missing).unwrap();
-        assert!(resumed && t.progress.t_env > 0 && t.progress.evals == 1);
+        assert!(resumed && t.progress.t_env > 0 && t.progress.evals == 2);
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
