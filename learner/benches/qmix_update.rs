@@ -447,15 +447,17 @@ fn roofline(scenario: &Scenario, batch_rng: &Rng, iters: usize) {
         for _ in 0..3 {
             learner.update(batch);
         }
-        let mut ms: Vec<f64> = (0..iters)
-            .map(|_| on_cpu_ms(|| std::hint::black_box(learner.update(batch))))
-            .collect();
-        ms.sort_by(|a, b| a.total_cmp(b));
-        let med = percentile(&ms, 0.5);
+        // The thread's CPU time over all the updates (the clock it reads advances in
+        // scheduler ticks, too coarse to time one update by).
+        let med = on_cpu_ms(|| {
+            for _ in 0..iters {
+                std::hint::black_box(learner.update(batch));
+            }
+        }) / iters as f64;
         let flops = update_flops(&learner.layout, &lens);
         let gflops = flops / (med * 1e-3) / 1e9;
         println!(
-            "  {name}: {:.3} GFLOP per update (from the shapes), median {med:.2} ms on CPU, {gflops:.1} GFLOP/s = {:.0} % of peak",
+            "  {name}: {:.3} GFLOP per update (from the shapes), {med:.2} ms on CPU per update (mean of {iters}), {gflops:.1} GFLOP/s = {:.0} % of peak",
             flops / 1e9,
             100.0 * gflops / peak
         );
