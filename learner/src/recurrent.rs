@@ -148,19 +148,8 @@ impl<T: Real> Packed<T> {
         full: bool,
         threads: usize,
     ) {
-        let (b, tp) = (batch.episodes, batch.steps);
-        let lens: Vec<usize> = (0..b)
-            .map(|e| {
-                if full {
-                    tp
-                } else {
-                    (0..tp)
-                        .filter(|&t| batch.mask[t * b + e] != T::ZERO)
-                        .count()
-                }
-            })
-            .collect();
-        self.set_shape(&lens, n);
+        let b = batch.episodes;
+        self.set_shape(&episode_lengths(batch, full), n);
         let tt = self.steps;
         let (rows, m) = (self.off[tt + 1], self.moff[tt]);
         let Self {
@@ -224,6 +213,23 @@ impl<T: Real> Packed<T> {
             },
         );
     }
+}
+
+/// Each episode's number of transitions: its unmasked ones (the mask is a prefix of ones),
+/// or the batch's full length if `full`.
+fn episode_lengths<T: Real>(batch: &Batch<T>, full: bool) -> Vec<usize> {
+    let (b, tp) = (batch.episodes, batch.steps);
+    (0..b)
+        .map(|e| {
+            if full {
+                tp
+            } else {
+                (0..tp)
+                    .filter(|&t| batch.mask[t * b + e] != T::ZERO)
+                    .count()
+            }
+        })
+        .collect()
 }
 
 /// Forward activations of the agent network over a packed batch.
