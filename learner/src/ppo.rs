@@ -413,7 +413,22 @@ fn critic_backward<T: Real>(
         }
     }
     add_col_sums(View::new(dh1, rows, h), &mut g[cl.fc1_b.range()]);
-    let gw = &mut g[cl.fc1_w.range()];
+    critic_fc1_grad(cl, x, rows, n, dh1, dsp, &mut g[cl.fc1_w.range()]);
+}
+
+/// fc1's weight gradient `gw` from its output gradient `dh1`: IPPO's local input times
+/// `dh1`; MAPPO's state rows once per (step, episode) (the agents' rows summed) and each id
+/// row from its agent's rows.
+fn critic_fc1_grad<T: Real>(
+    cl: &CriticLayout,
+    x: &[T],
+    rows: usize,
+    n: usize,
+    dh1: &[T],
+    dsp: &mut Vec<T>,
+    gw: &mut [T],
+) {
+    let h = cl.hidden;
     match cl.kind {
         CriticKind::Local => {
             let i = cl.input;
@@ -709,7 +724,23 @@ pub fn policy_loss_and_grad<T: Real>(
     stats.entropy /= denom;
     stats.clip_fraction /= denom;
     stats.approx_kl /= denom;
-    let Some(grad) = grad else { return stats };
+    if let Some(grad) = grad {
+        policy_backward(layout, params, ws, grad);
+    }
+    stats
+}
+
+/// The policy's gradient from the logits' `dq` [`policy_loss_and_grad`] left in `ws`: back
+/// through fc2 and time, then the recurrence's and the input layers' weights (`grad` is
+/// overwritten).
+fn policy_backward<T: Real>(
+    layout: &PpoLayout,
+    params: &[T],
+    ws: &mut PpoWorkspace<T>,
+    grad: &mut [T],
+) {
+    let al = &layout.agent;
+    let inp = al.dims.input_dim();
     grad.fill(T::ZERO);
     let PpoWorkspace {
         pk,
@@ -742,5 +773,4 @@ pub fn policy_loss_and_grad<T: Real>(
         cols: inp,
     };
     agent_backward_input(al, params, &xs, pk, policy, dgi, da1, g_input);
-    stats
 }
