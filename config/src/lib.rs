@@ -164,6 +164,73 @@ impl QmixConfig {
         let frac = (t_env as f64 / self.epsilon_anneal_time as f64).min(1.0);
         self.epsilon_start + (self.epsilon_finish - self.epsilon_start) * frac
     }
+
+    /// Every `[qmix]` key in its range (the error names the key and the range).
+    fn validate(&self) -> Result<(), ConfigError> {
+        let q = self;
+        check(
+            (1..=1024).contains(&q.hidden_dim),
+            "qmix.hidden_dim",
+            "1..=1024",
+            q.hidden_dim,
+        )?;
+        check(
+            (1..=1024).contains(&q.mixing_embed_dim),
+            "qmix.mixing_embed_dim",
+            "1..=1024",
+            q.mixing_embed_dim,
+        )?;
+        check(
+            (1..=1024).contains(&q.hypernet_embed),
+            "qmix.hypernet_embed",
+            "1..=1024",
+            q.hypernet_embed,
+        )?;
+        check_optimiser(
+            "qmix",
+            Optimiser {
+                lr: q.lr,
+                adam_beta1: q.adam_beta1,
+                adam_beta2: q.adam_beta2,
+                adam_eps: q.adam_eps,
+                grad_norm_clip: q.grad_norm_clip,
+                gamma: q.gamma,
+            },
+        )?;
+        check(
+            q.target_update_interval >= 1,
+            "qmix.target_update_interval",
+            ">= 1",
+            q.target_update_interval,
+        )?;
+        check(q.batch_size >= 1, "qmix.batch_size", ">= 1", q.batch_size)?;
+        check(
+            q.buffer_size >= q.batch_size,
+            "qmix.buffer_size",
+            ">= qmix.batch_size",
+            q.buffer_size,
+        )?;
+        let prob = |x: f64| x.is_finite() && (0.0..=1.0).contains(&x);
+        check(
+            prob(q.epsilon_start),
+            "qmix.epsilon_start",
+            "[0, 1]",
+            q.epsilon_start,
+        )?;
+        check(
+            prob(q.epsilon_finish),
+            "qmix.epsilon_finish",
+            "[0, 1]",
+            q.epsilon_finish,
+        )?;
+        check(
+            (1..=2).contains(&q.threads),
+            "qmix.threads",
+            "1..=2",
+            q.threads,
+        )?;
+        Ok(())
+    }
 }
 
 /// Which learner trains the agents (`[algorithm] kind`). QMIX reads `[qmix]`; MAPPO and
@@ -436,6 +503,35 @@ impl Default for RunConfig {
             checkpoint_every: 50_000,
             kkt_epsilon: 0.1,
         }
+    }
+}
+
+impl RunConfig {
+    /// Every `[run]` key in its range.
+    fn validate(&self) -> Result<(), ConfigError> {
+        let prob = |x: f64| x.is_finite() && (0.0..=1.0).contains(&x);
+        let r = self;
+        check(r.t_max >= 1, "run.t_max", ">= 1", r.t_max)?;
+        check(r.eval_every >= 1, "run.eval_every", ">= 1", r.eval_every)?;
+        check(
+            r.eval_episodes >= 1,
+            "run.eval_episodes",
+            ">= 1",
+            r.eval_episodes,
+        )?;
+        check(
+            prob(r.eval_epsilon),
+            "run.eval_epsilon",
+            "[0, 1]",
+            r.eval_epsilon,
+        )?;
+        check(
+            r.kkt_epsilon.is_finite() && r.kkt_epsilon >= 0.0,
+            "run.kkt_epsilon",
+            "[0, inf)",
+            r.kkt_epsilon,
+        )?;
+        Ok(())
     }
 }
 
@@ -754,68 +850,7 @@ impl TrainConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.scenario.validate()?;
         self.dual.validate()?;
-        let q = &self.qmix;
-        check(
-            (1..=1024).contains(&q.hidden_dim),
-            "qmix.hidden_dim",
-            "1..=1024",
-            q.hidden_dim,
-        )?;
-        check(
-            (1..=1024).contains(&q.mixing_embed_dim),
-            "qmix.mixing_embed_dim",
-            "1..=1024",
-            q.mixing_embed_dim,
-        )?;
-        check(
-            (1..=1024).contains(&q.hypernet_embed),
-            "qmix.hypernet_embed",
-            "1..=1024",
-            q.hypernet_embed,
-        )?;
-        check_optimiser(
-            "qmix",
-            Optimiser {
-                lr: q.lr,
-                adam_beta1: q.adam_beta1,
-                adam_beta2: q.adam_beta2,
-                adam_eps: q.adam_eps,
-                grad_norm_clip: q.grad_norm_clip,
-                gamma: q.gamma,
-            },
-        )?;
-        check(
-            q.target_update_interval >= 1,
-            "qmix.target_update_interval",
-            ">= 1",
-            q.target_update_interval,
-        )?;
-        check(q.batch_size >= 1, "qmix.batch_size", ">= 1", q.batch_size)?;
-        check(
-            q.buffer_size >= q.batch_size,
-            "qmix.buffer_size",
-            ">= qmix.batch_size",
-            q.buffer_size,
-        )?;
-        let prob = |x: f64| x.is_finite() && (0.0..=1.0).contains(&x);
-        check(
-            prob(q.epsilon_start),
-            "qmix.epsilon_start",
-            "[0, 1]",
-            q.epsilon_start,
-        )?;
-        check(
-            prob(q.epsilon_finish),
-            "qmix.epsilon_finish",
-            "[0, 1]",
-            q.epsilon_finish,
-        )?;
-        check(
-            (1..=2).contains(&q.threads),
-            "qmix.threads",
-            "1..=2",
-            q.threads,
-        )?;
+        self.qmix.validate()?;
         if self.algorithm.kind.is_policy_gradient() {
             self.ppo.validate()?;
         }
@@ -828,27 +863,7 @@ impl TrainConfig {
                 lambda,
             )?;
         }
-        let r = &self.run;
-        check(r.t_max >= 1, "run.t_max", ">= 1", r.t_max)?;
-        check(r.eval_every >= 1, "run.eval_every", ">= 1", r.eval_every)?;
-        check(
-            r.eval_episodes >= 1,
-            "run.eval_episodes",
-            ">= 1",
-            r.eval_episodes,
-        )?;
-        check(
-            prob(r.eval_epsilon),
-            "run.eval_epsilon",
-            "[0, 1]",
-            r.eval_epsilon,
-        )?;
-        check(
-            r.kkt_epsilon.is_finite() && r.kkt_epsilon >= 0.0,
-            "run.kkt_epsilon",
-            "[0, inf)",
-            r.kkt_epsilon,
-        )?;
+        self.run.validate()?;
         Ok(())
     }
 }
