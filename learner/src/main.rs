@@ -209,7 +209,9 @@ fn load_config(spec: &str) -> anyhow::Result<TrainConfig> {
     TrainConfig::from_toml(builtin(spec)?).with_context(|| format!("built-in config {spec}"))
 }
 
-fn options(cli: Cli) -> anyhow::Result<service::Options> {
+/// The config a fresh run starts with (`--config`, with `--t-max`/`--seed`), or on
+/// `--resume` none (the run folder's is used) unless `--t-max` lengthens it.
+fn resolve_config(cli: &Cli) -> anyhow::Result<Option<TrainConfig>> {
     let mut config = match &cli.config {
         Some(spec) => Some(load_config(spec)?),
         None if cli.resume => None,
@@ -230,6 +232,11 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
         }
         c.validate().context("config")?;
     }
+    Ok(config)
+}
+
+/// The intake's bounds, each in its range.
+fn check_intake_limits(cli: &Cli) -> anyhow::Result<()> {
     if cli.episode_timeout_ms == 0 || cli.episode_timeout_ms > 3_600_000 {
         bail!(
             "--episode-timeout-ms must be in 1..=3600000, got {}",
@@ -251,6 +258,12 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
             cli.max_open_episodes
         );
     }
+    Ok(())
+}
+
+fn options(cli: Cli) -> anyhow::Result<service::Options> {
+    let config = resolve_config(&cli)?;
+    check_intake_limits(&cli)?;
     let shm = ShmConfig {
         prefix: cli.shm_prefix,
         max_actors: cli.max_actors,
