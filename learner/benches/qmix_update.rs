@@ -313,52 +313,99 @@ fn update_flops(l: &QmixLayout, lens: &[usize]) -> f64 {
     2.0 * (forward + agent_bwd + hyper_bwd + mix_bwd)
 }
 
-/// Single-core f32 FMA peak in GFLOP/s: independent chains of 8-wide FMAs (enough of them
-/// to cover the FMA latency on both ports), the widest the update's gemm uses here.
-fn fma_peak_gflops() -> f64 {
+/// Single-core f32 FMA peak in GFLOP/s: independent chains of FMAs (enough of them to cover
+/// the FMA latency on both ports) at the widest vector the update's gemm dispatches to on
+/// this core (`fairgne_core::sgemm`: AVX-512 where the core has it, else AVX2), and the
+/// name of that width.
+fn fma_peak_gflops() -> (f64, &'static str) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        // SAFETY: the features are checked just above.
-        return unsafe { fma_peak_avx2() };
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx512f") && has!("avx512vl") && has!("fma") {
+            // SAFETY: the features are checked just above.
+            return (
+                unsafe { fma_peak(fma_chains_avx512::<CHAINS>, 16) },
+                "AVX-512",
+            );
+        }
+        if has!("avx2") && has!("fma") {
+            // SAFETY: the features are checked just above.
+            return (unsafe { fma_peak(fma_chains_avx2::<CHAINS>, 8) }, "AVX2");
+        }
     }
-    fma_peak_scalar()
+    (fma_peak_scalar(), "scalar")
 }
 
+/// Independent accumulators per kernel: 2 FMA ports × 4–6 cycles of latency, with headroom.
 #[cfg(target_arch = "x86_64")]
-unsafe fn fma_peak_avx2() -> f64 {
-    const CHAINS: usize = 12;
-    let rounds: u64 = 20_000_000;
+const CHAINS: usize = 12;
+
+/// The best of 3 timings of `kernel` (`CHAINS` chains of `lanes`-wide FMAs, 0.1–0.2 s in
+/// all), in GFLOP/s.
+///
+/// # Safety
+/// The core must have the features `kernel` is compiled for.
+#[cfg(target_arch = "x86_64")]
+unsafe fn fma_peak(kernel: unsafe fn(u64) -> f32, lanes: u64) -> f64 {
+    let rounds: u64 = 8_000_000 * 16 / lanes;
     let mut best = 0.0f64;
-    for _ in 0..5 {
-        // SAFETY: the caller checked avx2 and fma.
-        let secs = on_cpu_ms(|| unsafe { fma_chains_avx2::<CHAINS>(rounds) }) / 1e3;
-        best = best.max((rounds * CHAINS as u64 * 8 * 2) as f64 / secs / 1e9);
+    for _ in 0..3 {
+        // SAFETY: the caller vouches for the kernel's features.
+        let secs = on_cpu_ms(|| unsafe { kernel(rounds) }) / 1e3;
+        best = best.max((rounds * CHAINS as u64 * lanes * 2) as f64 / secs / 1e9);
     }
     best
 }
 
-/// `rounds` dependent FMAs on each of `C` independent 8-wide accumulators, all in registers
-/// (a function of its own: a closure's captured array would live in memory).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn fma_chains_avx2<const C: usize>(rounds: u64) -> f32 {
-    use std::arch::x86_64::*;
-    let (x, y) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
-    let mut acc = [_mm256_set1_ps(1.0); C];
-    for _ in 0..rounds {
-        for v in &mut acc {
-            *v = _mm256_fmadd_ps(*v, x, y);
+/// `rounds` dependent FMAs on each of `C` independent accumulators, all in registers (a
+/// function of its own: a closure's captured array would live in memory). One per width.
+macro_rules! fma_chains {
+    ($name:ident, $features:literal, $vec:ty, $lanes:literal, $set1:ident, $fmadd:ident,
+     $add:ident, $zero:ident, $store:ident) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        unsafe fn $name<const C: usize>(rounds: u64) -> f32 {
+            use std::arch::x86_64::*;
+            let (x, y) = ($set1(0.999_999), $set1(1e-7));
+            let mut acc: [$vec; C] = [$set1(1.0); C];
+            for _ in 0..rounds {
+                for v in &mut acc {
+                    *v = $fmadd(*v, x, y);
+                }
+            }
+            let mut sum = $zero();
+            for v in acc {
+                sum = $add(sum, v);
+            }
+            let mut out = [0.0f32; $lanes];
+            // SAFETY: `out` holds the floats the store writes.
+            unsafe { $store(out.as_mut_ptr(), sum) };
+            out.iter().sum()
         }
-    }
-    let mut sum = _mm256_setzero_ps();
-    for v in acc {
-        sum = _mm256_add_ps(sum, v);
-    }
-    let mut out = [0.0f32; 8];
-    // SAFETY: `out` holds the 8 floats the store writes.
-    unsafe { _mm256_storeu_ps(out.as_mut_ptr(), sum) };
-    out.iter().sum()
+    };
 }
+fma_chains!(
+    fma_chains_avx2,
+    "avx2,fma",
+    __m256,
+    8,
+    _mm256_set1_ps,
+    _mm256_fmadd_ps,
+    _mm256_add_ps,
+    _mm256_setzero_ps,
+    _mm256_storeu_ps
+);
+fma_chains!(
+    fma_chains_avx512,
+    "avx512f,avx512vl,avx2,fma",
+    __m512,
+    16,
+    _mm512_set1_ps,
+    _mm512_fmadd_ps,
+    _mm512_add_ps,
+    _mm512_setzero_ps,
+    _mm512_storeu_ps
+);
 
 fn fma_peak_scalar() -> f64 {
     const CHAINS: usize = 8;
@@ -414,9 +461,12 @@ fn truncate_episode(batch: &mut Batch<f32>, e: usize, len: usize) {
 
 /// The roofline, on one thread: FLOPs per update from the shapes, GFLOP/s achieved and the
 /// share of the core's measured FMA peak, for a full batch (32 × 50) and for a batch of mean
-/// length 17 with one episode of 50 (packed: it should cost about its valid steps).
+/// length 17 (one episode of 50, 31 short ones). The core's speed drifts on a shared host
+/// (the peak read 47–113 GFLOP/s within one minute here), so each of `ROUNDS` rounds times
+/// the peak kernel, both batches and the peak again back to back, and every figure printed
+/// is a median over the rounds of that round's own ratio.
 fn roofline(scenario: &Scenario, batch_rng: &Rng, iters: usize) {
-    let peak = fma_peak_gflops();
+    const ROUNDS: usize = 7;
     let mut learner = Learner::new(
         &QmixConfig {
             threads: 1,
@@ -426,8 +476,70 @@ fn roofline(scenario: &Scenario, batch_rng: &Rng, iters: usize) {
         &mut Rng::seed_from_u64(7),
     );
     let full = rollout_batch(scenario, &learner, &mut batch_rng.clone());
+    let short = mean_17_batch(&full);
+    let batches = [
+        ("full batch (32 x 50)", &full),
+        ("mean-17 batch (1 x 50 + 31 short)", &short),
+    ];
+    let flops = batches.map(|(_, b)| update_flops(&learner.layout, &lens_of(b)));
+    for (_, batch) in batches {
+        for _ in 0..3 {
+            learner.update(batch);
+        }
+    }
+    let per_round = iters.div_ceil(ROUNDS).max(4);
+    let (mut peaks, mut ms, mut shares) = (vec![], [vec![], vec![]], [vec![], vec![]]);
+    let mut width = "";
+    for _ in 0..ROUNDS {
+        let (before, w) = fma_peak_gflops();
+        // The thread's CPU time over `per_round` updates (the clock it reads advances in
+        // scheduler ticks, too coarse to time one update by).
+        let t = batches.map(|(_, batch)| {
+            on_cpu_ms(|| {
+                for _ in 0..per_round {
+                    std::hint::black_box(learner.update(batch));
+                }
+            }) / per_round as f64
+        });
+        let peak = 0.5 * (before + fma_peak_gflops().0);
+        for i in 0..2 {
+            ms[i].push(t[i]);
+            shares[i].push(flops[i] / (t[i] * 1e-3) / 1e9 / peak);
+        }
+        peaks.push(peak);
+        width = w;
+    }
+    let ratio: Vec<f64> = ms[1].iter().zip(&ms[0]).map(|(s, f)| s / f).collect();
+    println!(
+        "roofline, 1 thread, on-CPU time, medians of {ROUNDS} rounds of {per_round} updates: measured f32 FMA peak {:.1} GFLOP/s ({width}, range {:.0}-{:.0})",
+        median(&peaks),
+        peaks.iter().cloned().fold(f64::INFINITY, f64::min),
+        peaks.iter().cloned().fold(0.0, f64::max),
+    );
+    for (i, (name, _)) in batches.iter().enumerate() {
+        let m = median(&ms[i]);
+        println!(
+            "  {name}: {:.3} GFLOP per update (from the shapes), {m:.2} ms on CPU per update, {:.1} GFLOP/s; {:.0} % of the same round's peak (range {:.0}-{:.0} %)",
+            flops[i] / 1e9,
+            flops[i] / (m * 1e-3) / 1e9,
+            100.0 * median(&shares[i]),
+            100.0 * shares[i].iter().cloned().fold(f64::INFINITY, f64::min),
+            100.0 * shares[i].iter().cloned().fold(0.0, f64::max),
+        );
+    }
+    let steps = |b: &Batch<f32>| lens_of(b).iter().sum::<usize>() as f64;
+    println!(
+        "  mean-17 / full: time {:.2} (goal <= 0.45), FLOPs {:.2}, valid transitions {:.2}",
+        median(&ratio),
+        flops[1] / flops[0],
+        steps(&short) / steps(&full)
+    );
+}
+
+/// `full` cut to episodes of 50, then 6 × (8, 12, 16, 20, 24), then 14: 544 transitions,
+/// mean 17.
+fn mean_17_batch(full: &Batch<f32>) -> Batch<f32> {
     let mut short = full.clone();
-    // 50, then 6 × (8, 12, 16, 20, 24), then 14: 544 transitions, mean 17.
     let mut lens = vec![50];
     for _ in 0..6 {
         lens.extend([8, 12, 16, 20, 24]);
@@ -437,39 +549,17 @@ fn roofline(scenario: &Scenario, batch_rng: &Rng, iters: usize) {
     for (e, &len) in lens.iter().enumerate() {
         truncate_episode(&mut short, e, len);
     }
-    println!("roofline, 1 thread, on-CPU time: measured f32 FMA peak {peak:.1} GFLOP/s");
-    let mut costs = Vec::new();
-    for (name, batch) in [
-        ("full batch (32 x 50)", &full),
-        ("mean-17 batch (1 x 50 + 31 short)", &short),
-    ] {
-        let lens = lens_of(batch);
-        for _ in 0..3 {
-            learner.update(batch);
-        }
-        // The thread's CPU time over all the updates (the clock it reads advances in
-        // scheduler ticks, too coarse to time one update by).
-        let med = on_cpu_ms(|| {
-            for _ in 0..iters {
-                std::hint::black_box(learner.update(batch));
-            }
-        }) / iters as f64;
-        let flops = update_flops(&learner.layout, &lens);
-        let gflops = flops / (med * 1e-3) / 1e9;
-        println!(
-            "  {name}: {:.3} GFLOP per update (from the shapes), {med:.2} ms on CPU per update (mean of {iters}), {gflops:.1} GFLOP/s = {:.0} % of peak",
-            flops / 1e9,
-            100.0 * gflops / peak
-        );
-        costs.push((med, flops));
+    short
+}
+
+/// The middle value (the mean of the two middle ones for an even count).
+fn median(xs: &[f64]) -> f64 {
+    let mut v = xs.to_vec();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
     }
-    let (full_ms, full_flops) = costs[0];
-    let (short_ms, short_flops) = costs[1];
-    let steps = |b: &Batch<f32>| lens_of(b).iter().sum::<usize>() as f64;
-    println!(
-        "  mean-17 / full: time {:.2} (goal <= 0.45), FLOPs {:.2}, valid transitions {:.2}",
-        short_ms / full_ms,
-        short_flops / full_flops,
-        steps(&short) / steps(&full)
-    );
 }
