@@ -263,13 +263,8 @@ impl EnvRunner {
         }
         m.logp = logp;
         m.reward = out.reward;
-        m.jfi = out.jfi;
-        m.gini = out.gini;
-        m.workloads = out.workloads;
         m.set_flag(flags::ACTIVE, out.active());
-        m.set_flag(flags::TERMINATED, out.terminated);
-        m.set_flag(flags::TRUNCATED, out.truncated);
-        m.set_flag(flags::SUCCESS, out.success);
+        write_outcome(m, &out);
         ep.acc.push(out.jfi, out.active());
         ep.ret += out.reward;
         ep.outcomes.push(out);
@@ -277,20 +272,20 @@ impl EnvRunner {
         if !out.done() {
             return None;
         }
-        // The closing message: the observation after the final round, for bootstrapping.
-        let (policy_version, lambda_version) = (policy.version(), ep.lambda_version);
-        let at = self.observe(actor_id, ep_id, msgs);
-        let m = &mut msgs[at];
-        m.policy_version = policy_version;
-        m.lambda_version = lambda_version;
-        m.jfi = out.jfi;
-        m.gini = out.gini;
-        m.workloads = out.workloads;
-        m.flags = flags::LAST;
-        m.set_flag(flags::TERMINATED, out.terminated);
-        m.set_flag(flags::TRUNCATED, out.truncated);
-        m.set_flag(flags::SUCCESS, out.success);
+        Some(self.close(actor_id, msgs, &out))
+    }
+
+    /// Ends the episode whose last round was `out`: appends the closing message (the
+    /// observation after the final round, for bootstrapping) to `msgs` and returns the
+    /// episode's summary and outcomes.
+    fn close(&mut self, actor_id: u32, msgs: &mut Vec<Transition>, out: &StepOutcome) -> Ended {
         let ep = self.episode.take().expect("an episode in progress");
+        let at = self.observe(actor_id, ep.id, msgs);
+        let m = &mut msgs[at];
+        m.policy_version = ep.policy.version();
+        m.lambda_version = ep.lambda_version;
+        m.flags = flags::LAST;
+        write_outcome(m, out);
         let length = ep.outcomes.len() as u32;
         let summary = ep.acc.finish(
             coordinator_actor_id(actor_id),
@@ -301,11 +296,21 @@ impl EnvRunner {
             length,
             ep.lambda_version,
         );
-        Some(Ended {
+        Ended {
             summary,
             outcomes: ep.outcomes,
-        })
+        }
     }
+}
+
+/// The round's outcome fields a message carries, on both a step's message and the closing one.
+fn write_outcome(m: &mut Transition, out: &StepOutcome) {
+    m.jfi = out.jfi;
+    m.gini = out.gini;
+    m.workloads = out.workloads;
+    m.set_flag(flags::TERMINATED, out.terminated);
+    m.set_flag(flags::TRUNCATED, out.truncated);
+    m.set_flag(flags::SUCCESS, out.success);
 }
 
 /// Counters shared with the async side for the log line.
@@ -460,106 +465,181 @@ pub fn run(
     reports: Arc<ReportQueue>,
     stats: Arc<Stats>,
 ) -> anyhow::Result<()> {
-    let scenario = opts.scenario;
-    let mut envs = (0..opts.envs)
+    let envs = (0..opts.envs)
         .map(|e| {
             EnvRunner::new(
-                scenario,
+                opts.scenario,
                 e,
                 Rng::derive(opts.seed, act_stream(opts.actor_id, e)),
             )
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     let dims = envs[0].dims();
-    let (mut publisher, policy_sub, _node) = open_links(&opts, envs.len(), dims, &stop)?;
-    let mut r = Rollout {
-        stop: &stop,
-        stats: &stats,
-        policy_sub,
-        params_buf: Vec::new(),
-        latest: None,
-        steps: 0,
+    let (publisher, policy_sub, _node) = open_links(&opts, envs.len(), dims, &stop)?;
+    let mut acting = Acting {
+        opts: &opts,
+        lambda: &lambda,
+        reports: &reports,
+        r: Rollout {
+            stop: &stop,
+            stats: &stats,
+            policy_sub,
+            params_buf: Vec::new(),
+            latest: None,
+            steps: 0,
+        },
+        ended_now: Vec::with_capacity(envs.len()),
+        round: Vec::with_capacity(2 * envs.len()),
+        envs,
+        publisher,
+        dims,
+        next_id: opts.episode_id_base,
+        finished: 0,
+        open: 0,
     };
+    if !acting.start()? {
+        return Ok(());
+    }
+    acting.play()?;
+    acting.stopped();
+    Ok(())
+}
 
-    // A (re)started actor acts only with the current weights and λ, after the handshake.
-    if !r.wait_policy(None)? {
-        return Ok(());
-    }
-    if opts.wait_for_lambda && !wait_lambda(&lambda, &stop) {
-        return Ok(());
-    }
-    if !handshake(&mut publisher, dims)? {
-        return Ok(());
-    }
-    tracing::info!(
-        policy_version = r.latest.as_ref().map(|p| p.version()),
-        envs = opts.envs,
-        obs_dim = dims.obs_dim,
-        transport = opts.transport.name(),
-        "acting"
-    );
+/// An actor's rounds: its environments, its links and the episodes' books.
+struct Acting<'a> {
+    opts: &'a RolloutOptions,
+    lambda: &'a tokio::sync::watch::Receiver<Option<LambdaState>>,
+    reports: &'a ReportQueue,
+    r: Rollout<'a>,
+    envs: Vec<EnvRunner>,
+    publisher: Transitions,
+    dims: Dims,
+    /// The id the next episode begun takes.
+    next_id: u64,
+    /// Episodes whose last message was published, and episodes begun but not yet ended.
+    finished: u64,
+    open: u64,
+    /// Episodes whose last message is in this round: finished once the round is published.
+    ended_now: Vec<Ended>,
+    /// The round's messages, written in place by the environments (two each at most).
+    round: Vec<Transition>,
+}
 
-    let mut next_id = opts.episode_id_base;
-    let (mut finished, mut open) = (0u64, 0u64);
-    let quota_left =
-        |finished: u64, open: u64| opts.max_episodes.is_none_or(|n| finished + open < n);
-    // Episodes whose last message is in this round: finished once the round is published.
-    let mut ended_now: Vec<Ended> = Vec::with_capacity(envs.len());
-    // The round's messages, written in place by the environments (two each at most).
-    let mut round: Vec<Transition> = Vec::with_capacity(2 * envs.len());
-    'outer: while !stop.is_requested() {
-        if !quota_left(finished, 0) {
-            break;
+impl Acting<'_> {
+    /// Whether `max_episodes` leaves room for another episode beside `open` running ones.
+    fn quota_left(&self, open: u64) -> bool {
+        self.opts
+            .max_episodes
+            .is_none_or(|n| self.finished + open < n)
+    }
+
+    /// A (re)started actor acts only with the current weights and λ, after the handshake;
+    /// false if stopped first.
+    fn start(&mut self) -> anyhow::Result<bool> {
+        if !self.r.wait_policy(None)? {
+            return Ok(false);
         }
-        r.poll_policy()?;
-        // One round: every environment plays one step and writes its messages …
-        round.clear();
-        for env in envs.iter_mut() {
-            if !env.in_episode() {
-                if !quota_left(finished, open) {
+        if self.opts.wait_for_lambda && !wait_lambda(self.lambda, self.r.stop) {
+            return Ok(false);
+        }
+        if !handshake(&mut self.publisher, self.dims)? {
+            return Ok(false);
+        }
+        tracing::info!(
+            policy_version = self.r.latest.as_ref().map(|p| p.version()),
+            envs = self.opts.envs,
+            obs_dim = self.dims.obs_dim,
+            transport = self.opts.transport.name(),
+            "acting"
+        );
+        Ok(true)
+    }
+
+    /// Rounds until `stop`, the episode quota or an error.
+    fn play(&mut self) -> anyhow::Result<()> {
+        while !self.r.stop.is_requested() && self.quota_left(0) {
+            self.r.poll_policy()?;
+            self.play_round();
+            // The round's messages are published together before anything else (no message
+            // waits past its round), as one sample or, with more than MAX_BATCH / 2
+            // environments, several.
+            match self.publisher.send_round(&self.round)? {
+                Sent::Delivered => {}
+                Sent::Nowhere => {
+                    if self.learner_gone()? {
+                        continue;
+                    }
+                    return Ok(());
+                }
+                Sent::Stopped => return Ok(()),
+            }
+            if !self.close_episodes()? {
+                return Ok(());
+            }
+        }
+        Ok(())
+    }
+
+    /// One round: every environment plays one step (beginning an episode first where it has
+    /// none and the quota allows) and writes its messages into `round`.
+    fn play_round(&mut self) {
+        self.round.clear();
+        for e in 0..self.envs.len() {
+            if !self.envs[e].in_episode() {
+                if !self.quota_left(self.open) {
                     continue; // the other environments finish theirs
                 }
-                let policy = r.latest.clone().expect("weights before the first episode");
-                let (lambda_version, gamma) = match *lambda.borrow() {
+                let policy = self
+                    .r
+                    .latest
+                    .clone()
+                    .expect("weights before the first episode");
+                let (lambda_version, gamma) = match *self.lambda.borrow() {
                     Some(l) => (l.version, l.gamma),
-                    None => (0, opts.gamma),
+                    None => (0, self.opts.gamma),
                 };
-                let rule = policy.rule(r.steps);
-                env.begin(next_id, policy, rule, lambda_version, gamma);
-                next_id += 1;
-                open += 1;
+                let rule = policy.rule(self.r.steps);
+                self.envs[e].begin(self.next_id, policy, rule, lambda_version, gamma);
+                self.next_id += 1;
+                self.open += 1;
             }
-            ended_now.extend(env.step(opts.actor_id, &mut round));
-            r.steps += 1;
-            stats.steps.store(r.steps, Ordering::Relaxed);
+            let ended = self.envs[e].step(self.opts.actor_id, &mut self.round);
+            self.ended_now.extend(ended);
+            self.r.steps += 1;
+            self.r.stats.steps.store(self.r.steps, Ordering::Relaxed);
         }
-        // … and they are published together before anything else (no message waits past its
-        // round), as one sample or, with more than MAX_BATCH / 2 environments, several.
-        let delivered_nowhere = match publisher.send_round(&round)? {
-            Sent::Delivered => false,
-            Sent::Nowhere => true,
-            Sent::Stopped => break 'outer,
-        };
-        if delivered_nowhere {
-            // The learner is gone: what is being played now can never be trained on.
-            ended_now.clear();
-            let abandoned: u64 = envs.iter_mut().map(|e| u64::from(e.abandon())).sum();
-            open = 0;
-            stats
-                .undelivered
-                .store(publisher.counts().1, Ordering::Relaxed);
-            stats.abandoned.fetch_add(abandoned, Ordering::Relaxed);
-            tracing::warn!(abandoned, "no learner connected; waiting for one");
-            if !handshake(&mut publisher, dims)? {
-                break 'outer;
-            }
-            tracing::info!("learner connected again");
-            continue 'outer;
+    }
+
+    /// The learner is gone: what is being played now can never be trained on. Abandons it
+    /// and waits for a learner's handshake; false if stopped meanwhile.
+    fn learner_gone(&mut self) -> anyhow::Result<bool> {
+        self.ended_now.clear();
+        let abandoned: u64 = self.envs.iter_mut().map(|e| u64::from(e.abandon())).sum();
+        self.open = 0;
+        let stats = self.r.stats;
+        stats
+            .undelivered
+            .store(self.publisher.counts().1, Ordering::Relaxed);
+        stats.abandoned.fetch_add(abandoned, Ordering::Relaxed);
+        tracing::warn!(abandoned, "no learner connected; waiting for one");
+        if !handshake(&mut self.publisher, self.dims)? {
+            return Ok(false);
         }
-        for end in ended_now.drain(..) {
-            finished += 1;
-            open -= 1;
-            stats.episodes.store(finished, Ordering::Relaxed);
+        tracing::info!("learner connected again");
+        Ok(true)
+    }
+
+    /// The episodes the published round ended: counted, reported and, in lockstep, waited on
+    /// until the policy trained on them arrives; false if stopped meanwhile.
+    fn close_episodes(&mut self) -> anyhow::Result<bool> {
+        let mut ended = std::mem::take(&mut self.ended_now);
+        for end in ended.drain(..) {
+            self.finished += 1;
+            self.open -= 1;
+            self.r
+                .stats
+                .episodes
+                .store(self.finished, Ordering::Relaxed);
             tracing::debug!(
                 episode = end.summary.episode_id,
                 len = end.summary.length,
@@ -568,22 +648,34 @@ pub fn run(
                 final_jfi = end.summary.final_jfi,
                 "episode finished"
             );
-            if opts.report {
-                reports.push(end.summary);
+            if self.opts.report {
+                self.reports.push(end.summary);
             }
             // Lockstep has one environment: wait for the policy trained on this episode.
-            if opts.lockstep && quota_left(finished, open) {
-                let used = r.latest.as_ref().map(|p| p.version());
-                if !r.wait_policy(used)? {
-                    break 'outer;
+            if self.opts.lockstep && self.quota_left(self.open) {
+                let used = self.r.latest.as_ref().map(|p| p.version());
+                if !self.r.wait_policy(used)? {
+                    return Ok(false);
                 }
             }
         }
+        self.ended_now = ended;
+        Ok(true)
     }
-    let (sent, undelivered) = publisher.counts();
-    stats.undelivered.store(undelivered, Ordering::Relaxed);
-    tracing::info!(sent, undelivered, episodes = finished, "rollout stopped");
-    Ok(())
+
+    fn stopped(&self) {
+        let (sent, undelivered) = self.publisher.counts();
+        self.r
+            .stats
+            .undelivered
+            .store(undelivered, Ordering::Relaxed);
+        tracing::info!(
+            sent,
+            undelivered,
+            episodes = self.finished,
+            "rollout stopped"
+        );
+    }
 }
 
 fn wait_lambda(
