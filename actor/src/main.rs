@@ -332,13 +332,7 @@ fn run(args: Args, stop: Shutdown) -> anyhow::Result<()> {
         })
         .transpose()
         .context("starting the cleanup thread")?;
-    let rollout = {
-        let (stop, queue, stats) = (stop.clone(), queue.clone(), stats.clone());
-        std::thread::Builder::new()
-            .name("rollout".into())
-            .spawn(move || rollout::run(opts, stop, lambda_rx, queue, stats))
-            .context("starting the rollout thread")?
-    };
+    let rollout = spawn_rollout(opts, &stop, lambda_rx, &queue, &stats)?;
     // The rollout thread is per-process seeded; the network tasks' jitter need not be.
     let jitter_seed = seed ^ (u64::from(args.actor_id) << 32) ^ episode_id_base;
     rt.block_on(async {
@@ -357,22 +351,7 @@ fn run(args: Args, stop: Shutdown) -> anyhow::Result<()> {
                 token,
                 incarnation,
             };
-            let reporting = coordinator::report(
-                ep,
-                queue.clone(),
-                opts,
-                stop.clone(),
-                jitter_seed.wrapping_add(1),
-            );
-            let stop = stop.clone();
-            tokio::spawn(async move {
-                let r = reporting.await;
-                // A refused credential ends the actor: its episodes could never count.
-                if r.is_err() {
-                    stop.request();
-                }
-                r
-            })
+            spawn_reporter(ep, &queue, opts, &stop, jitter_seed.wrapping_add(1))
         });
         if args.status_every_s > 0 {
             let every = Duration::from_secs(args.status_every_s);
@@ -392,19 +371,58 @@ fn run(args: Args, stop: Shutdown) -> anyhow::Result<()> {
                 .unwrap_or_else(|e| Err(anyhow::anyhow!("reporter task: {e}"))),
             None => Ok(()),
         };
-        let (delivered, dropped, refused) = queue.counts();
-        tracing::info!(
-            steps = stats.steps.load(Ordering::Relaxed),
-            episodes = stats.episodes.load(Ordering::Relaxed),
-            reports_delivered = delivered,
-            reports_dropped = dropped,
-            reports_refused = refused,
-            reports_renewed = queue.renewed(),
-            reports_undelivered = queue.len(),
-            "fairgne-actor stopped"
-        );
+        log_stopped(&stats, &queue);
         rollout_result.and(report_result)
     })
+}
+
+/// The task reporting finished episodes to the coordinator; a refused credential ends the
+/// actor (its episodes could never count).
+fn spawn_reporter(
+    ep: Endpoint,
+    queue: &Arc<ReportQueue>,
+    opts: ReportOptions,
+    stop: &Shutdown,
+    jitter_seed: u64,
+) -> tokio::task::JoinHandle<anyhow::Result<()>> {
+    let reporting = coordinator::report(ep, queue.clone(), opts, stop.clone(), jitter_seed);
+    let stop = stop.clone();
+    tokio::spawn(async move {
+        let r = reporting.await;
+        if r.is_err() {
+            stop.request();
+        }
+        r
+    })
+}
+
+/// The actor's rollout thread, on the episodes' seed.
+fn spawn_rollout(
+    opts: RolloutOptions,
+    stop: &Shutdown,
+    lambda: tokio::sync::watch::Receiver<Option<coordinator::LambdaState>>,
+    queue: &Arc<ReportQueue>,
+    stats: &Arc<Stats>,
+) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<()>>> {
+    let (stop, queue, stats) = (stop.clone(), queue.clone(), stats.clone());
+    std::thread::Builder::new()
+        .name("rollout".into())
+        .spawn(move || rollout::run(opts, stop, lambda, queue, stats))
+        .context("starting the rollout thread")
+}
+
+fn log_stopped(stats: &Stats, queue: &ReportQueue) {
+    let (delivered, dropped, refused) = queue.counts();
+    tracing::info!(
+        steps = stats.steps.load(Ordering::Relaxed),
+        episodes = stats.episodes.load(Ordering::Relaxed),
+        reports_delivered = delivered,
+        reports_dropped = dropped,
+        reports_refused = refused,
+        reports_renewed = queue.renewed(),
+        reports_undelivered = queue.len(),
+        "fairgne-actor stopped"
+    );
 }
 
 fn main() -> ExitCode {
