@@ -390,6 +390,28 @@ struct Progress {
 }
 
 impl Progress {
+    /// A grid's progress with `todo` to run (some perhaps part-way) and `done` finished.
+    fn new(todo: &[Job], done: usize, quiet: bool) -> Self {
+        let left_steps = todo
+            .iter()
+            .map(|j| {
+                j.t_max
+                    .saturating_sub(last_eval(&j.dir).map_or(0, |m| m.env_steps))
+            })
+            .sum();
+        Progress {
+            total: todo.len() + done,
+            done,
+            failed: Vec::new(),
+            left_steps,
+            steps_this_session: 0,
+            started: Instant::now(),
+            last_print: Instant::now() - Duration::from_secs(3600),
+            tty: std::io::stderr().is_terminal(),
+            quiet,
+        }
+    }
+
     fn line(&self, running: &[Running]) -> String {
         let live: u64 = running
             .iter()
@@ -516,6 +538,12 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
         };
         return crate::slurm::submit_grid(&g, &submit, &args.slurm);
     }
+    run_local(g, &args)
+}
+
+/// The grid on this machine, `--jobs` runs at a time, until every run is done, one fails
+/// or a signal stops it (the runs checkpoint and resume next time).
+fn run_local(g: GridRun, args: &ExperimentArgs) -> anyhow::Result<()> {
     let GridRun { grid, mode, out } = g;
     let jobs = prepare(&grid, &args.grid, &out)?;
     let threads = (args.jobs >= 2).then_some(1);
@@ -523,29 +551,11 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
     let stop = Shutdown::new();
     stop.install_signal_handlers(SecondSignal::Count)
         .context("installing the signal handlers")?;
-
     let (mut todo, done): (Vec<Job>, Vec<Job>) = jobs
         .into_iter()
         .partition(|j| run_state(&j.dir) != RunState::Done);
     todo.reverse(); // pop() takes them in grid order
-    let left_steps = todo
-        .iter()
-        .map(|j| {
-            j.t_max
-                .saturating_sub(last_eval(&j.dir).map_or(0, |m| m.env_steps))
-        })
-        .sum();
-    let mut progress = Progress {
-        total: todo.len() + done.len(),
-        done: done.len(),
-        failed: Vec::new(),
-        left_steps,
-        steps_this_session: 0,
-        started: Instant::now(),
-        last_print: Instant::now() - Duration::from_secs(3600),
-        tty: std::io::stderr().is_terminal(),
-        quiet: args.quiet,
-    };
+    let mut progress = Progress::new(&todo, done.len(), args.quiet);
     progress.say(&format!(
         "grid {} ({:?}): {} runs, {} already done, {} to run, {} at a time, in {}",
         grid.name,
@@ -582,6 +592,16 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
     if !progress.quiet && progress.tty {
         eprintln!();
     }
+    grid_outcome(&grid.name, &out, &progress, &stop)
+}
+
+/// The grid's last word: stopped by a signal, runs failed, or all done.
+fn grid_outcome(
+    name: &str,
+    out: &Path,
+    progress: &Progress,
+    stop: &Shutdown,
+) -> anyhow::Result<()> {
     if let Some(sig) = stop.signal() {
         bail!(
             "stopped by {}: {} of {} runs done; rerun the same command to continue",
@@ -598,8 +618,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
         );
     }
     progress.say(&format!(
-        "grid {}: all {} runs done in {}; `fairgne report {}` writes the tables and figures",
-        grid.name,
+        "grid {name}: all {} runs done in {}; `fairgne report {}` writes the tables and figures",
         progress.total,
         out.display(),
         out.display()

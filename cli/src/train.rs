@@ -69,34 +69,9 @@ fn load_config(spec: &str) -> anyhow::Result<(TrainConfig, String)> {
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     fairgne_service::log::init(fairgne_service::log::LogFormat::Text);
     let (mut cfg, label, dir) = if args.resume {
-        let Some(dir) = args.run_dir.clone() else {
-            bail!("--resume needs --run-dir (the folder of the run to continue)");
-        };
-        let cfg = read_run_config(&dir).with_context(|| format!("resuming {}", dir.display()))?;
-        if args.seed.is_some_and(|s| s != cfg.run.seed) {
-            bail!(
-                "--seed differs from the seed of the run in {}",
-                dir.display()
-            );
-        }
-        let label = dir
-            .file_name()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        (cfg, label, dir)
+        resumed_run(&args)?
     } else {
-        let (mut cfg, label) = load_config(&args.config)?;
-        if let Some(seed) = args.seed {
-            cfg.run.seed = seed;
-        }
-        let dir = args.run_dir.clone().unwrap_or_else(|| {
-            let secs = std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_secs())
-                .unwrap_or(0);
-            PathBuf::from("runs").join(format!("{label}-s{}-{secs}", cfg.run.seed))
-        });
-        (cfg, label, dir)
+        new_run(&args)?
     };
     if let Some(t) = args.t_max {
         cfg.run.t_max = t;
@@ -134,6 +109,52 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             args: args.launch,
         });
     }
+    train_in_process(cfg, dir, label, &args)
+}
+
+/// `--resume`: the run in `--run-dir`, with its own config (a different `--seed` refused).
+fn resumed_run(args: &TrainArgs) -> anyhow::Result<(TrainConfig, String, PathBuf)> {
+    let Some(dir) = args.run_dir.clone() else {
+        bail!("--resume needs --run-dir (the folder of the run to continue)");
+    };
+    let cfg = read_run_config(&dir).with_context(|| format!("resuming {}", dir.display()))?;
+    if args.seed.is_some_and(|s| s != cfg.run.seed) {
+        bail!(
+            "--seed differs from the seed of the run in {}",
+            dir.display()
+        );
+    }
+    let label = dir
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    Ok((cfg, label, dir))
+}
+
+/// A new run of `--config` with `--seed`, in `--run-dir` or `runs/LABEL-sSEED-SECS`.
+fn new_run(args: &TrainArgs) -> anyhow::Result<(TrainConfig, String, PathBuf)> {
+    let (mut cfg, label) = load_config(&args.config)?;
+    if let Some(seed) = args.seed {
+        cfg.run.seed = seed;
+    }
+    let dir = args.run_dir.clone().unwrap_or_else(|| {
+        let secs = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        PathBuf::from("runs").join(format!("{label}-s{}-{secs}", cfg.run.seed))
+    });
+    Ok((cfg, label, dir))
+}
+
+/// `--in-process`: the trainer in this process; a signal stops it with a checkpoint and
+/// exits 128 + signal, a normal end prints the last evaluation as JSON.
+fn train_in_process(
+    cfg: TrainConfig,
+    dir: PathBuf,
+    label: String,
+    args: &TrainArgs,
+) -> anyhow::Result<()> {
     // Ctrl-C (or SIGTERM): stop between two episodes, write a checkpoint, exit 128 + signal;
     // a second one exits at once.
     let stop = Shutdown::new();

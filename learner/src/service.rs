@@ -942,6 +942,48 @@ fn serve(
     }
 }
 
+/// The gRPC transport on `addr`, announced on stdout (and in `--grpc-addr-file`).
+fn serve_grpc(
+    opts: &Options,
+    addr: SocketAddr,
+    dims: Dims,
+    stop: &Shutdown,
+) -> anyhow::Result<RemoteIntake> {
+    let security = opts.grpc_security.clone();
+    let r = grpc::serve(addr, dims, security, opts.grpc_limits, stop.clone())
+        .context("the gRPC transport")?;
+    announce(opts.grpc_addr_file.as_deref(), "grpc", r.bound)?;
+    Ok(r)
+}
+
+/// A bound address: written to `file` (atomically) first, then printed as `WHAT on ADDR`.
+fn announce(file: Option<&Path>, what: &str, addr: SocketAddr) -> anyhow::Result<()> {
+    if let Some(f) = file {
+        write_atomic(f, format!("{addr}\n").as_bytes())?;
+    }
+    println!("{what} on {addr}");
+    Ok(())
+}
+
+/// The iceoryx2 cleaner: the names of dead actor nodes it cleans up arrive on the receiver
+/// (their episodes in progress are then discarded).
+fn watch_dead_nodes(
+    opts: &Options,
+    stop: &Shutdown,
+) -> anyhow::Result<(
+    std::sync::mpsc::Receiver<String>,
+    std::thread::JoinHandle<()>,
+)> {
+    let (dead_tx, dead_rx) = std::sync::mpsc::channel::<String>();
+    let cleaner = shm::spawn_cleaner(opts.shm.cleanup_interval(), stop.clone(), move |dead| {
+        for name in dead.names {
+            let _ = dead_tx.send(name);
+        }
+    })
+    .context("spawning the dead-node cleaner")?;
+    Ok((dead_rx, cleaner))
+}
+
 pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
     let (trainer, resumed) = load_trainer(&opts)?;
     let cfg = trainer.cfg.clone();
@@ -960,34 +1002,16 @@ pub fn run(opts: Options, stop: Shutdown) -> anyhow::Result<Outcome> {
         TransitionSubscriber::open(&node, &opts.shm, dims).context("transition service")?;
     let publisher = PolicyPublisher::open(&node, &opts.shm, trainer.agent_params().len())
         .context("policy service")?;
-    let (dead_tx, dead_rx) = std::sync::mpsc::channel::<String>();
-    let _cleaner = shm::spawn_cleaner(opts.shm.cleanup_interval(), stop.clone(), move |dead| {
-        for name in dead.names {
-            let _ = dead_tx.send(name);
-        }
-    })
-    .context("spawning the dead-node cleaner")?;
+    let (dead_rx, _cleaner) = watch_dead_nodes(&opts, &stop)?;
 
-    let remote = match opts.grpc_addr {
-        Some(addr) => {
-            let security = opts.grpc_security.clone();
-            let r = grpc::serve(addr, dims, security, opts.grpc_limits, stop.clone())
-                .context("the gRPC transport")?;
-            if let Some(f) = &opts.grpc_addr_file {
-                write_atomic(f, format!("{}\n", r.bound).as_bytes())?;
-            }
-            println!("grpc on {}", r.bound);
-            Some(r)
-        }
-        None => None,
-    };
+    let remote = opts
+        .grpc_addr
+        .map(|addr| serve_grpc(&opts, addr, dims, &stop))
+        .transpose()?;
     let stats: metrics::Shared = Default::default();
     if let Some(addr) = opts.metrics_addr {
         let bound = metrics::serve(addr, stats.clone(), stop.clone())?;
-        if let Some(f) = &opts.metrics_addr_file {
-            write_atomic(f, format!("{bound}\n").as_bytes())?;
-        }
-        println!("metrics on {bound}");
+        announce(opts.metrics_addr_file.as_deref(), "metrics", bound)?;
     }
 
     let seed = cfg.run.seed ^ (files.epoch << 32) ^ 0x6c65_6172;

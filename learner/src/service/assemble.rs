@@ -220,65 +220,19 @@ impl Assembler {
         discarded: &mut Vec<Discarded>,
     ) {
         let key = (m.actor_id, m.episode_id);
-        if m.is_first()
-            && (self.refused_replay(key, discarded) || self.refused_over_limit(key, discarded))
-        {
+        if m.is_first() && !self.begin(key, m, now, lambda, discarded) {
             return;
-        }
-        if m.is_first() {
-            if let Some(old) = self.open.remove(&key) {
-                discarded.push(self.discard(key, old, Discard::Restarted));
-            }
-            self.orphans.remove(&key);
-            let p = Partial {
-                ep: Episode::default(),
-                next_t: 0,
-                ended: false,
-                success: false,
-                ret: 0.0,
-                last_seen: now,
-                lambda_at_start: lambda,
-                policy_version: m.policy_version,
-                lambda_version: m.lambda_version,
-            };
-            self.open.insert(key, p);
         }
         let Some(mut p) = self.open.remove(&key) else {
-            self.orphan_messages += 1;
-            if self.orphans.len() >= MAX_ORPHAN_KEYS {
-                self.orphans.clear();
-            }
-            if m.is_last() {
-                // The fragment is over: count it once, at its end or at its first message.
-                if !self.orphans.remove(&key) {
-                    discarded.push(orphan(key, 1));
-                }
-            } else if self.orphans.insert(key) {
-                discarded.push(orphan(key, 1));
-            }
+            self.orphan_message(key, m, discarded);
             return;
         };
-        if m.t != p.next_t {
-            discarded.push(self.discard(key, p, Discard::Gap));
-            // The rest of this episode is an orphan fragment; don't count it again.
-            if !m.is_last() {
+        if let Some((why, rest_is_orphan)) = self.out_of_order(&p, m) {
+            discarded.push(self.discard(key, p, why));
+            if rest_is_orphan {
+                // The rest of this episode is an orphan fragment; don't count it again.
                 self.orphans.insert(key);
             }
-            return;
-        }
-        if p.ended && !m.is_last() {
-            discarded.push(self.discard(key, p, Discard::AfterEnd));
-            self.orphans.insert(key);
-            return;
-        }
-        if !p.ended && m.is_last() {
-            // validate() guarantees LAST carries an end flag, but the previous step did not.
-            discarded.push(self.discard(key, p, Discard::Gap));
-            return;
-        }
-        if !m.is_last() && p.next_t >= self.episode_limit {
-            discarded.push(self.discard(key, p, Discard::TooLong));
-            self.orphans.insert(key);
             return;
         }
         p.last_seen = now;
@@ -287,7 +241,79 @@ impl Assembler {
             done.push(self.complete(key, p, m));
             return;
         }
-        // A step message: round t's actions and outcome.
+        self.append_step(&mut p, m);
+        self.open.insert(key, p);
+    }
+
+    /// An episode's first message: refused as a replay or over the open-episode limit
+    /// (false), else opened, discarding an episode open under the same key as restarted.
+    fn begin(
+        &mut self,
+        key: (u32, u64),
+        m: &Transition,
+        now: Instant,
+        lambda: f64,
+        discarded: &mut Vec<Discarded>,
+    ) -> bool {
+        if self.refused_replay(key, discarded) || self.refused_over_limit(key, discarded) {
+            return false;
+        }
+        if let Some(old) = self.open.remove(&key) {
+            discarded.push(self.discard(key, old, Discard::Restarted));
+        }
+        self.orphans.remove(&key);
+        let p = Partial {
+            ep: Episode::default(),
+            next_t: 0,
+            ended: false,
+            success: false,
+            ret: 0.0,
+            last_seen: now,
+            lambda_at_start: lambda,
+            policy_version: m.policy_version,
+            lambda_version: m.lambda_version,
+        };
+        self.open.insert(key, p);
+        true
+    }
+
+    /// A message of no open episode: counted once per fragment, at its end or at its first
+    /// message.
+    fn orphan_message(&mut self, key: (u32, u64), m: &Transition, discarded: &mut Vec<Discarded>) {
+        self.orphan_messages += 1;
+        if self.orphans.len() >= MAX_ORPHAN_KEYS {
+            self.orphans.clear();
+        }
+        if m.is_last() {
+            if !self.orphans.remove(&key) {
+                discarded.push(orphan(key, 1));
+            }
+        } else if self.orphans.insert(key) {
+            discarded.push(orphan(key, 1));
+        }
+    }
+
+    /// Why `m` cannot continue the open episode `p`, if it cannot, and whether the
+    /// episode's later messages are then an orphan fragment.
+    fn out_of_order(&self, p: &Partial, m: &Transition) -> Option<(Discard, bool)> {
+        if m.t != p.next_t {
+            return Some((Discard::Gap, !m.is_last()));
+        }
+        if p.ended && !m.is_last() {
+            return Some((Discard::AfterEnd, true));
+        }
+        if !p.ended && m.is_last() {
+            // validate() guarantees LAST carries an end flag, but the previous step did not.
+            return Some((Discard::Gap, false));
+        }
+        if !m.is_last() && p.next_t >= self.episode_limit {
+            return Some((Discard::TooLong, true));
+        }
+        None
+    }
+
+    /// A step message: round t's actions and outcome, appended to the open episode.
+    fn append_step(&self, p: &mut Partial, m: &Transition) {
         let e = &mut p.ep;
         e.len += 1;
         e.actions.extend_from_slice(&m.actions);
@@ -306,7 +332,6 @@ impl Assembler {
             e.terminated = m.terminated();
         }
         p.next_t += 1;
-        self.open.insert(key, p);
     }
 
     /// Hands on the episode `p` that message `m` closed, and remembers it as handed on.
