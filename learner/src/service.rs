@@ -9,7 +9,12 @@
 
 pub mod assemble;
 pub mod coord;
+mod files;
+mod intake;
 pub mod metrics;
+
+use files::*;
+use intake::*;
 
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::io::Write as _;
@@ -21,7 +26,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, bail};
 use fairgne_config::TrainConfig;
-use fairgne_core::dual::{ConstraintAccumulator, DualController, DualState};
+use fairgne_core::dual::ConstraintAccumulator;
 use fairgne_core::shutdown::Shutdown;
 use fairgne_learner::checkpoint::write_atomic;
 use fairgne_learner::run::{MissingCheckpoint, RunFolder, open_trainer};
@@ -35,7 +40,7 @@ use fairgne_transport::wire::{ACT_EPSILON_GREEDY, ACT_SAMPLE, Dims, PolicyHeader
 
 use assemble::{Assembler, Completed, Discarded};
 pub use assemble::{DEFAULT_MAX_OPEN, DEFAULT_MAX_OPEN_PER_ACTOR};
-use coord::{Endpoint, LambdaView, Reporter, WatchShared};
+use coord::{Endpoint, LambdaView, Reporter, WatchShared, apply_lambda, coordinator_client};
 use metrics::Stats;
 
 /// The node name of the learner.
@@ -86,78 +91,6 @@ pub enum Outcome {
     Finished,
     /// A shutdown request; a checkpoint was written.
     Interrupted,
-}
-
-/// The trainer of the run folder (`run::open_trainer`, the rule both modes share): a
-/// service restarted with `--resume` before its first checkpoint starts the run over.
-fn load_trainer(opts: &Options) -> anyhow::Result<(Trainer, bool)> {
-    let (trainer, resumed) = open_trainer(
-        &opts.run_dir,
-        opts.resume,
-        opts.config.clone(),
-        MissingCheckpoint::StartOver,
-    )
-    .with_context(|| format!("run folder {}", opts.run_dir.display()))?;
-    Ok((trainer, resumed))
-}
-
-/// The episodes handed on whole, per actor id (`Assembler::handed_on`), saved with each
-/// checkpoint so that exactly-once holds across a restart.
-const HANDED_ON: &str = "episodes-handed-on.json";
-
-/// What [`HANDED_ON`] holds in `dir`, if it is there.
-fn read_handed_on(dir: &Path) -> anyhow::Result<Option<HashMap<u32, assemble::Done>>> {
-    let path = dir.join(HANDED_ON);
-    match std::fs::read(&path) {
-        Ok(bytes) => serde_json::from_slice(&bytes)
-            .map(Some)
-            .with_context(|| format!("reading {}", path.display())),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
-    }
-}
-
-/// Bumps and returns this run folder's learner epoch.
-fn next_epoch(dir: &Path) -> anyhow::Result<u64> {
-    let path = dir.join(EPOCH_FILE);
-    let prev = match std::fs::read_to_string(&path) {
-        Ok(s) => s
-            .trim()
-            .parse::<u64>()
-            .with_context(|| format!("{} does not hold a number", path.display()))?,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
-        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
-    };
-    let epoch = prev + 1;
-    write_atomic(&path, format!("{epoch}\n").as_bytes())?;
-    Ok(epoch)
-}
-
-/// Sets the trainer's multiplier to the coordinator's (the shaping and the metrics read it).
-fn apply_lambda(t: &mut Trainer, v: LambdaView) {
-    let cur = t.dual.state();
-    if cur.version == v.version && cur.lambda == v.lambda && cur.tau == v.tau {
-        return;
-    }
-    let state = DualState {
-        lambda: v.lambda,
-        version: v.version,
-        tau: v.tau,
-        pending_tau: None,
-        pending: Vec::new(),
-        // The controller's integrator lives in the coordinator; keep the field in range.
-        integral: v.lambda.min(t.cfg.dual.lambda_max),
-        ema_error: None,
-        updates: v.updates,
-        // The warm-up is counted by the coordinator too; the learner only shapes.
-        warmup_seen: cur.warmup_seen,
-    };
-    match DualController::from_state(t.cfg.dual.clone(), state) {
-        Ok(d) => t.dual = d,
-        Err(e) => {
-            tracing::warn!(error = %e, lambda = v.lambda, "coordinator lambda does not fit this run's dual config; kept the old one")
-        }
-    }
 }
 
 struct Service {
@@ -528,302 +461,6 @@ impl Service {
             "policy_version": played_with, "update_lag": update_lag,
         }));
         Ok(updated)
-    }
-}
-
-/// Samples per `poll` call.
-const POLL_MAX: usize = 1024;
-const LIVENESS_EVERY: Duration = Duration::from_millis(250);
-
-/// Runs the service until t_max or `stop`.
-/// The run folder's files the service appends to.
-struct RunFiles {
-    epoch: u64,
-    folder: RunFolder,
-    episode_log: Option<std::fs::File>,
-}
-
-fn open_run_files(opts: &Options, trainer: &Trainer, resumed: bool) -> anyhow::Result<RunFiles> {
-    let dir = &opts.run_dir;
-    let folder = RunFolder::open(dir, trainer, resumed)?;
-    let epoch = next_epoch(dir)?;
-    let append = |p: &Path| {
-        std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(p)
-            .with_context(|| format!("opening {}", p.display()))
-    };
-    Ok(RunFiles {
-        epoch,
-        folder,
-        episode_log: opts.episode_log.as_deref().map(append).transpose()?,
-    })
-}
-
-/// The coordinator side: a λ watcher (asynchronous) or, in lockstep, a reporter that
-/// returns λ after each episode; neither without λ shaping.
-fn coordinator_client(
-    opts: &Options,
-    fair: bool,
-    stop: &Shutdown,
-    seed: u64,
-) -> anyhow::Result<(Option<Arc<WatchShared>>, Option<Reporter>)> {
-    Ok(match (&opts.coordinator, fair, opts.lockstep) {
-        (Some(ep), true, false) => {
-            let shared = Arc::new(WatchShared::default());
-            coord::spawn_watcher(ep.clone(), stop.clone(), shared.clone(), seed)?;
-            (Some(shared), None)
-        }
-        (Some(ep), true, true) => (None, Some(Reporter::new(ep.clone(), seed)?)),
-        _ => (None, None),
-    })
-}
-
-/// Transitions in, episodes out: the assembler, the episodes waiting to be trained on, and
-/// what tells a dead actor (the cleaner's reports, and the node listing).
-struct Intake {
-    prefix: String,
-    asm: Assembler,
-    queue: VecDeque<Completed>,
-    done_buf: Vec<Completed>,
-    gone_buf: Vec<Discarded>,
-    firsts: Vec<u64>,
-    dead_rx: std::sync::mpsc::Receiver<String>,
-    dead_actors: u64,
-    last_liveness: Instant,
-    /// Actors absent from the last node listing (gone if absent from the next too).
-    missing: HashSet<u32>,
-    /// Valid step messages (env steps) received over shared memory.
-    shm_env_steps: u64,
-    /// Open gRPC streams per remote actor id: these actors have no iceoryx2 node, so the
-    /// node listing must not take them for dead.
-    remote_streams: HashMap<u32, u32>,
-    /// Actor nodes of this run alive at the last listing.
-    shm_actors: u64,
-    /// Who holds each actor id (with a network transport): the ids this thread holds for
-    /// shared-memory actors, and their messages dropped because a stream holds the id.
-    claims: Option<Arc<Claims>>,
-    shm_held: HashSet<u32>,
-    shm_spoken_for: u64,
-}
-
-impl Intake {
-    /// The intake of a run: an empty assembler, or on `--resume` one that remembers the
-    /// episodes handed on before the restart (so their replays are refused).
-    fn new(
-        opts: &Options,
-        cfg: &TrainConfig,
-        dims: Dims,
-        dead_rx: std::sync::mpsc::Receiver<String>,
-        claims: Option<Arc<Claims>>,
-    ) -> anyhow::Result<Self> {
-        let mut asm = Assembler::new(dims.obs_dim, dims.state_dim, cfg.scenario.episode_limit)
-            .keeping_logp(cfg.algorithm.kind.is_policy_gradient())
-            .open_limits(opts.max_open.0, opts.max_open.1);
-        if opts.resume
-            && let Some(done) = read_handed_on(&opts.run_dir)?
-        {
-            tracing::info!(
-                actors = done.len(),
-                "episodes handed on before the restart: replays of them are refused"
-            );
-            asm.restore_handed_on(done);
-        }
-        Ok(Self {
-            prefix: opts.shm.prefix.clone(),
-            asm,
-            queue: VecDeque::new(),
-            done_buf: Vec::new(),
-            gone_buf: Vec::new(),
-            firsts: Vec::new(),
-            dead_rx,
-            dead_actors: 0,
-            last_liveness: Instant::now(),
-            missing: HashSet::new(),
-            shm_env_steps: 0,
-            remote_streams: HashMap::new(),
-            shm_actors: 0,
-            claims,
-            shm_held: HashSet::new(),
-            shm_spoken_for: 0,
-        })
-    }
-
-    /// Discards the open episodes of actors whose node died.
-    fn reap_dead(&mut self) {
-        while let Ok(name) = self.dead_rx.try_recv() {
-            if let Some(id) = parse_actor_node_name(&self.prefix, &name) {
-                self.dead_actors += 1;
-                tracing::warn!(actor = id, node = %name, "actor node died");
-                self.asm.actor_gone(id, &mut self.gone_buf);
-            }
-        }
-    }
-
-    /// Any process may be the one that cleans a dead node up (actors run the cleanup too),
-    /// so [`Intake::reap_dead`] can miss a death: also look for actors whose node is gone.
-    /// Absent twice in a row, 250 ms apart, so one unreadable listing is no death.
-    fn check_liveness(&mut self) {
-        if self.last_liveness.elapsed() < LIVENESS_EVERY
-            || (self.asm.open_episodes() == 0 && self.shm_held.is_empty())
-        {
-            return;
-        }
-        self.last_liveness = Instant::now();
-        let alive: HashSet<u32> = shm::list_nodes()
-            .into_iter()
-            .filter(|n| n.alive)
-            .filter_map(|n| parse_actor_node_name(&self.prefix, &n.name))
-            .collect();
-        self.shm_actors = alive.len() as u64;
-        self.release_gone_shm(&alive);
-        for id in self.asm.open_actor_ids() {
-            if alive.contains(&id) || self.remote_streams.contains_key(&id) {
-                self.missing.remove(&id);
-            } else if !self.missing.insert(id) {
-                self.missing.remove(&id);
-                self.dead_actors += 1;
-                tracing::warn!(actor = id, "actor node gone");
-                self.asm.actor_gone(id, &mut self.gone_buf);
-            }
-        }
-    }
-
-    /// Frees the ids of shared-memory actors whose node is gone and that have no episode
-    /// open, for a network stream to claim.
-    fn release_gone_shm(&mut self, alive: &HashSet<u32>) {
-        let Some(claims) = &self.claims else {
-            return;
-        };
-        let open = self.asm.open_actor_ids();
-        self.shm_held.retain(|id| {
-            let keep = alive.contains(id) || open.contains(id);
-            if !keep {
-                claims.release_shm(*id);
-            }
-            keep
-        });
-    }
-
-    /// Reads what the actors sent (unless enough episodes wait already); returns the
-    /// samples read.
-    ///
-    /// iceoryx2's receive() serves publishers in a fixed order (the first connection with
-    /// data wins), so reading only a little per turn would starve an actor whose connection
-    /// comes after others that never run dry. So it reads up to what all connections can
-    /// hold (one buffer of samples per actor); a learner that reads faster than actors write
-    /// (any release build) then empties every connection each turn. The budget keeps actors
-    /// that write faster than that from burying training.
-    fn poll(&mut self, sub: &mut TransitionSubscriber, svc: &mut Service) -> anyhow::Result<usize> {
-        if self.queue.len() >= svc.opts.max_queue {
-            return Ok(0);
-        }
-        let lambda = svc.trainer.lambda();
-        let now = Instant::now();
-        let budget = svc.opts.shm.buffer_size * (self.asm.open_actor_ids().len() + 1);
-        let mut received = 0;
-        while received < budget {
-            let want = POLL_MAX.min(budget - received);
-            let (asm, firsts) = (&mut self.asm, &mut self.firsts);
-            let (done, gone) = (&mut self.done_buf, &mut self.gone_buf);
-            let steps = &mut self.shm_env_steps;
-            let (claims, held) = (self.claims.as_deref(), &mut self.shm_held);
-            let spoken_for = &mut self.shm_spoken_for;
-            let got = sub
-                .poll(want, |m: &Transition| {
-                    if let Some(c) = claims
-                        && !held.contains(&m.actor_id)
-                    {
-                        if !c.hold_shm(m.actor_id) {
-                            *spoken_for += 1;
-                            return;
-                        }
-                        held.insert(m.actor_id);
-                    }
-                    if m.is_first() {
-                        firsts.push(m.policy_version);
-                    }
-                    *steps += u64::from(!m.is_last());
-                    asm.push(m, now, lambda, done, gone)
-                })
-                .context("receiving transitions")?;
-            received += got.samples;
-            svc.first_uses(&self.firsts, Instant::now());
-            self.firsts.clear();
-            if got.samples < want {
-                break; // every connection is empty
-            }
-        }
-        let remote_drained = self.poll_remote(svc, budget, now, lambda);
-        // Only when every connection was emptied: a message still waiting in shared memory
-        // (or in the network transport's queue) must not count as silence.
-        if received < budget && remote_drained {
-            self.asm
-                .expire(now, svc.opts.episode_timeout, &mut self.gone_buf);
-        }
-        svc.local.episodes_assembled += self.done_buf.len() as u64;
-        svc.local.shm_transitions_spoken_for = self.shm_spoken_for;
-        self.queue.extend(self.done_buf.drain(..));
-        Ok(received)
-    }
-}
-
-impl Intake {
-    /// Takes up to `budget` of what remote actors sent (transition batches and stream
-    /// ends) into the assembler; true if their queue was emptied.
-    fn poll_remote(&mut self, svc: &mut Service, budget: usize, now: Instant, lambda: f64) -> bool {
-        let Some(remote) = svc.remote.as_mut() else {
-            return true;
-        };
-        for _ in 0..budget {
-            let Ok(event) = remote.events.try_recv() else {
-                svc.first_uses(&self.firsts, Instant::now());
-                self.firsts.clear();
-                return true;
-            };
-            match event {
-                RemoteEvent::Opened { actor_id } => {
-                    *self.remote_streams.entry(actor_id).or_default() += 1;
-                }
-                RemoteEvent::Transitions { msgs, .. } => {
-                    for m in &msgs {
-                        if m.is_first() {
-                            self.firsts.push(m.policy_version);
-                        }
-                        self.asm
-                            .push(m, now, lambda, &mut self.done_buf, &mut self.gone_buf);
-                    }
-                }
-                RemoteEvent::Ended {
-                    actor_id,
-                    open,
-                    why,
-                } => {
-                    tracing::info!(
-                        actor = actor_id,
-                        open = open.len(),
-                        why,
-                        "remote actor's stream ended"
-                    );
-                    if let Some(n) = self.remote_streams.get_mut(&actor_id) {
-                        *n -= 1;
-                        if *n == 0 {
-                            self.remote_streams.remove(&actor_id);
-                        }
-                    }
-                    if !open.is_empty() {
-                        self.dead_actors += 1;
-                    }
-                    for episode in open {
-                        self.asm.episode_gone(actor_id, episode, &mut self.gone_buf);
-                    }
-                }
-            }
-        }
-        svc.first_uses(&self.firsts, Instant::now());
-        self.firsts.clear();
-        false
     }
 }
 

@@ -151,3 +151,49 @@ impl Reporter {
         Ok(None)
     }
 }
+
+/// Sets the trainer's multiplier to the coordinator's (the shaping and the metrics read it).
+pub(super) fn apply_lambda(t: &mut fairgne_learner::trainer::Trainer, v: LambdaView) {
+    let cur = t.dual.state();
+    if cur.version == v.version && cur.lambda == v.lambda && cur.tau == v.tau {
+        return;
+    }
+    let state = fairgne_core::dual::DualState {
+        lambda: v.lambda,
+        version: v.version,
+        tau: v.tau,
+        pending_tau: None,
+        pending: Vec::new(),
+        // The controller's integrator lives in the coordinator; keep the field in range.
+        integral: v.lambda.min(t.cfg.dual.lambda_max),
+        ema_error: None,
+        updates: v.updates,
+        // The warm-up is counted by the coordinator too; the learner only shapes.
+        warmup_seen: cur.warmup_seen,
+    };
+    match fairgne_core::dual::DualController::from_state(t.cfg.dual.clone(), state) {
+        Ok(d) => t.dual = d,
+        Err(e) => {
+            tracing::warn!(error = %e, lambda = v.lambda, "coordinator lambda does not fit this run's dual config; kept the old one")
+        }
+    }
+}
+
+/// The coordinator side: a λ watcher (asynchronous) or, in lockstep, a reporter that
+/// returns λ after each episode; neither without λ shaping.
+pub(super) fn coordinator_client(
+    opts: &super::Options,
+    fair: bool,
+    stop: &Shutdown,
+    seed: u64,
+) -> anyhow::Result<(Option<Arc<WatchShared>>, Option<Reporter>)> {
+    Ok(match (&opts.coordinator, fair, opts.lockstep) {
+        (Some(ep), true, false) => {
+            let shared = Arc::new(WatchShared::default());
+            spawn_watcher(ep.clone(), stop.clone(), shared.clone(), seed)?;
+            (Some(shared), None)
+        }
+        (Some(ep), true, true) => (None, Some(Reporter::new(ep.clone(), seed)?)),
+        _ => (None, None),
+    })
+}
