@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
 
-use crate::experiment::{DONE, GridRun, Job, last_eval, plan};
+use crate::grid::{DONE, GridRun, Job, last_eval, plan};
 use crate::slurm::{Queued, grid_script, grid_tasks, script_cells, squeue};
 
 /// Written into a cell's folder while `fairgne experiment --cell` runs it:

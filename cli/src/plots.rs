@@ -8,7 +8,7 @@ use std::sync::Once;
 use anyhow::{Context as _, anyhow};
 use plotters::prelude::*;
 
-use crate::report::{Metric, RowData, RunData};
+use crate::rundata::{Metric, RowData, RunData};
 use crate::stats::{mean, std};
 use fairgne_learner::trainer::EvalMetrics;
 
@@ -78,7 +78,7 @@ const CURVE_METRICS: [Metric; 4] = [
     ("success rate", |m| m.success),
     ("JFI F(w_T)", |m| m.jfi),
     ("λ", |m| m.lambda),
-    ("constraint satisfaction", crate::report::constraint_sat),
+    ("constraint satisfaction", crate::rundata::constraint_sat),
 ];
 
 /// Learning curves: success, JFI, λ and constraint satisfaction against env steps, the

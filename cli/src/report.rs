@@ -6,20 +6,16 @@
 //! runs wrote, per evaluation episode where it matters (KKT satisfaction at other ε).
 
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context as _, bail};
-use fairgne_config::{Shaping, TrainConfig};
-use fairgne_core::constraint::meets;
 use fairgne_hospital::N_AGENTS;
-use fairgne_learner::run::METRICS;
 use fairgne_learner::trainer::EvalMetrics;
 
-use crate::experiment::{DONE, Grid};
+use crate::rundata::{
+    Kind, Metric, RowData, RunData, Summary, constraint_sat, idle_share, is_idle_run, kkt_at, load,
+};
 use crate::stats::{cohens_d, mean, std, welch};
-
-/// The paper's Table 1, transcribed (`experiments/paper-table1.csv`).
-pub const PAPER_TABLE1: &str = include_str!("../../experiments/paper-table1.csv");
 
 #[derive(Debug, clap::Args)]
 pub struct ReportArgs {
@@ -35,262 +31,6 @@ pub struct ReportArgs {
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..))]
     last: u64,
 }
-
-/// One row of the paper's Table 1 (None where the paper has "-").
-#[derive(Debug, Clone, PartialEq)]
-pub struct PaperRow {
-    pub row: String,
-    pub success: (f64, Option<f64>),
-    pub lambda: (f64, Option<f64>),
-    pub jfi: (f64, Option<f64>),
-    pub constraint_sat: Option<f64>,
-    pub kkt_sat: Option<f64>,
-}
-
-pub fn paper_rows() -> Vec<PaperRow> {
-    let num = |s: &str| s.trim().parse::<f64>().ok();
-    PAPER_TABLE1
-        .lines()
-        .filter(|l| !l.starts_with('#') && !l.starts_with("row,") && !l.trim().is_empty())
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            let get = |i: usize| f.get(i).copied().unwrap_or("");
-            PaperRow {
-                row: get(0).to_string(),
-                success: (num(get(3)).unwrap_or(f64::NAN), num(get(4))),
-                lambda: (num(get(5)).unwrap_or(f64::NAN), num(get(6))),
-                jfi: (num(get(7)).unwrap_or(f64::NAN), num(get(8))),
-                constraint_sat: num(get(9)),
-                kkt_sat: num(get(10)),
-            }
-        })
-        .collect()
-}
-
-pub fn paper_row(name: &str) -> anyhow::Result<PaperRow> {
-    let rows = paper_rows();
-    match rows.iter().find(|r| r.row == name) {
-        Some(r) => Ok(r.clone()),
-        None => bail!(
-            "no row `{name}` in the paper's Table 1; rows: {}",
-            rows.iter()
-                .map(|r| r.row.as_str())
-                .collect::<Vec<_>>()
-                .join(", ")
-        ),
-    }
-}
-
-/// Whether a row's λ moves (Fair-GNE) or is a fixed penalty (QMIX is Gini λ = 0).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Kind {
-    FairGne,
-    Fixed,
-}
-
-/// One run's evaluations.
-#[derive(Debug, Clone)]
-pub struct RunData {
-    pub seed: u64,
-    pub done: bool,
-    pub evals: Vec<EvalMetrics>,
-}
-
-/// One row with its runs.
-#[derive(Debug, Clone)]
-pub struct RowData {
-    pub name: String,
-    pub label: String,
-    pub kind: Kind,
-    pub paper: Option<PaperRow>,
-    pub t_max: u64,
-    pub runs: Vec<RunData>,
-    /// Unfinished runs left out because the row has finished ones.
-    pub left_out: usize,
-    /// The row this one is compared with in the ablation table (`baseline` in the grid).
-    pub baseline: Option<String>,
-}
-
-/// The statistics of one run: the final evaluation and the mean of the last ones.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct Summary {
-    pub success: f64,
-    pub jfi: f64,
-    pub lambda: f64,
-    pub constraint_sat: f64,
-    pub kkt_sat: f64,
-    pub idle: f64,
-}
-
-impl Summary {
-    fn of(m: &EvalMetrics) -> Self {
-        Self {
-            success: m.success,
-            jfi: m.jfi,
-            lambda: m.lambda,
-            constraint_sat: constraint_sat(m),
-            kkt_sat: m.kkt_sat,
-            idle: idle_share(m),
-        }
-    }
-
-    fn mean_of(ms: &[EvalMetrics]) -> Self {
-        let avg = |f: fn(&EvalMetrics) -> f64| mean(&ms.iter().map(f).collect::<Vec<_>>());
-        Self {
-            success: avg(|m| m.success),
-            jfi: avg(|m| m.jfi),
-            lambda: avg(|m| m.lambda),
-            constraint_sat: avg(constraint_sat),
-            kkt_sat: avg(|m| m.kkt_sat),
-            idle: avg(idle_share),
-        }
-    }
-}
-
-/// Constraint satisfaction of one evaluation, recomputed from its episodes: the share with
-/// F(w_T) ≥ τ *and* some work done (`constraint::meets`: an idle team is not fair, though
-/// F(0) = 1). Runs that kept no episodes fall back to their own figure.
-pub fn constraint_sat(m: &EvalMetrics) -> f64 {
-    let e = &m.eval;
-    if e.final_jfi.is_empty() || e.workloads.len() != e.final_jfi.len() {
-        return m.constraint_sat;
-    }
-    let ok = e
-        .final_jfi
-        .iter()
-        .zip(&e.workloads)
-        .filter(|&(&f, w)| meets(f, w.iter().any(|&x| x > 0), m.tau))
-        .count();
-    ok as f64 / e.final_jfi.len() as f64
-}
-
-/// Share of an evaluation's episodes that ended with no work at all (Σw_T = 0); NaN when
-/// the run kept no episodes.
-pub fn idle_share(m: &EvalMetrics) -> f64 {
-    let w = &m.eval.workloads;
-    if w.is_empty() {
-        return f64::NAN;
-    }
-    w.iter().filter(|w| w.iter().all(|&x| x == 0)).count() as f64 / w.len() as f64
-}
-
-/// A seed whose team stopped acting: at least half of its final evaluation's episodes idle.
-pub fn is_idle_run(r: &RunData) -> bool {
-    idle_share(r.last()) >= 0.5
-}
-
-/// KKT satisfaction of one evaluation recomputed at tolerance `eps`: the share of its
-/// episodes with λ·|τ − F(w_T)| ≤ ε (λ = `lambda_now`, fixed during an evaluation).
-pub fn kkt_at(m: &EvalMetrics, eps: f64) -> f64 {
-    let f = &m.eval.final_jfi;
-    if f.is_empty() {
-        return f64::NAN;
-    }
-    let ok = f
-        .iter()
-        .filter(|&&fj| m.lambda_now * (m.tau - fj).abs() <= eps)
-        .count();
-    ok as f64 / f.len() as f64
-}
-
-impl RunData {
-    pub fn last(&self) -> &EvalMetrics {
-        self.evals
-            .last()
-            .expect("runs without evaluations are skipped")
-    }
-
-    fn last_n(&self, n: u64) -> &[EvalMetrics] {
-        let k = self.evals.len().saturating_sub(n as usize);
-        &self.evals[k..]
-    }
-}
-
-fn read_run(dir: &Path, seed: u64) -> anyhow::Result<Option<RunData>> {
-    let path = dir.join(METRICS);
-    let Ok(text) = std::fs::read_to_string(&path) else {
-        return Ok(None);
-    };
-    let mut evals = Vec::new();
-    for (i, line) in text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-    {
-        let m: EvalMetrics = serde_json::from_str(line)
-            .with_context(|| format!("{} line {}", path.display(), i + 1))?;
-        evals.push(m);
-    }
-    if evals.is_empty() {
-        return Ok(None);
-    }
-    Ok(Some(RunData {
-        seed,
-        done: dir.join(DONE).exists(),
-        evals,
-    }))
-}
-
-/// Reads the grid folder: every row with the runs that have written an evaluation.
-pub fn load(dir: &Path) -> anyhow::Result<(String, Vec<RowData>)> {
-    let grid_path = dir.join("grid.toml");
-    let text = std::fs::read_to_string(&grid_path).with_context(|| {
-        format!(
-            "reading {} (is this a `fairgne experiment` folder?)",
-            grid_path.display()
-        )
-    })?;
-    let grid: Grid =
-        toml::from_str(&text).with_context(|| format!("grid {}", grid_path.display()))?;
-    let name = grid.name.clone().unwrap_or_else(|| {
-        dir.file_name()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default()
-    });
-    let mut rows = Vec::new();
-    for row in &grid.row {
-        let cfg_path = dir.join("configs").join(format!("{}.toml", row.name));
-        let cfg_text = std::fs::read_to_string(&cfg_path)
-            .with_context(|| format!("reading {}", cfg_path.display()))?;
-        let cfg = TrainConfig::from_toml(&cfg_text)
-            .with_context(|| format!("config {}", cfg_path.display()))?;
-        let kind = match cfg.shaping {
-            Shaping::FairGne | Shaping::FairGnePenalty => Kind::FairGne,
-            Shaping::None | Shaping::Gini { .. } => Kind::Fixed,
-        };
-        let seeds = row.seeds.clone().unwrap_or_else(|| grid.seeds.clone());
-        let mut runs = Vec::new();
-        for seed in seeds {
-            let run_dir = dir.join(&row.name).join(format!("s{seed}"));
-            if let Some(r) = read_run(&run_dir, seed)? {
-                runs.push(r);
-            }
-        }
-        // A row with finished runs is summarised by those alone: an unfinished run's
-        // "final" evaluation is from earlier in training (it is listed as left out).
-        let unfinished = runs.iter().filter(|r| !r.done).count();
-        let left_out = if unfinished < runs.len() {
-            runs.retain(|r| r.done);
-            unfinished
-        } else {
-            0
-        };
-        rows.push(RowData {
-            left_out,
-            baseline: row.baseline.clone(),
-            name: row.name.clone(),
-            label: row.label().to_string(),
-            kind,
-            paper: row.paper.as_deref().map(paper_row).transpose()?,
-            t_max: cfg.run.t_max,
-            runs,
-        });
-    }
-    Ok((name, rows))
-}
-
-/// A metric's name and how to read it from an evaluation.
-pub type Metric = (&'static str, fn(&EvalMetrics) -> f64);
 
 /// One line of `comparisons.csv`.
 #[derive(Debug, Clone)]
@@ -768,6 +508,7 @@ pub fn run(args: ReportArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::paper::{paper_row, paper_rows};
 
     /// One evaluation with no episodes kept, λ = 2, τ = 0.8 and the given constraint_sat.
     fn eval_fixture(constraint_sat: f64) -> EvalMetrics {

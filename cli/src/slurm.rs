@@ -13,7 +13,7 @@ use std::process::Command;
 
 use anyhow::{Context as _, bail};
 
-use crate::experiment::{GridRun, Job, Mode, RunState, run_state};
+use crate::grid::{GridRun, Job, Mode, RunState, run_state};
 
 /// Seconds before the time limit at which Slurm sends SIGTERM (`--signal`), so a run
 /// checkpoints before it is killed.
@@ -255,7 +255,7 @@ pub fn submit_grid(g: &GridRun, s: &GridSubmit, args: &GridSlurmArgs) -> anyhow:
     if let Some(q) = &queue {
         refuse_if_queued(&g.out, q)?;
     }
-    let jobs = crate::experiment::prepare(&g.grid, s.grid_path, &g.out)?;
+    let jobs = crate::grid::prepare(&g.grid, s.grid_path, &g.out)?;
     let todo: Vec<&Job> = jobs
         .iter()
         .filter(|j| run_state(&j.dir) != RunState::Done)
