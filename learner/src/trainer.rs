@@ -9,12 +9,11 @@
 //! (initialisation, acting, replay sampling, evaluation), and the update is
 //! deterministic, so a seeded run is reproducible bit for bit.
 
-use fairgne_core::action::act_team;
 use fairgne_core::dual::{ConstraintAccumulator, DualController, DualState};
-use fairgne_core::qnet::{AgentLayout, StepScratch, write_input};
+use fairgne_core::qnet::AgentLayout;
 use fairgne_core::rng::Rng;
 use fairgne_core::shutdown::Shutdown;
-use fairgne_hospital::{Hospital, N_ACTIONS, N_AGENTS};
+use fairgne_hospital::{Hospital, N_AGENTS};
 use serde::{Deserialize, Serialize};
 
 use crate::learner::Learner;
@@ -26,104 +25,13 @@ use crate::replay::{
 };
 use fairgne_config::{AlgorithmKind, ConstraintShaping, EvalPolicy, Shaping, TrainConfig};
 
-/// The outcome of one played episode.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Played {
-    pub ret: f64,
-    pub len: u32,
-    pub success: bool,
-    pub final_jfi: f64,
-    /// The per-agent workloads w_T at the end of the episode.
-    pub workloads: [u32; N_AGENTS],
-}
-
 pub use fairgne_core::action::ActionRule;
 
-/// Acting buffers: one agent network unroll for the three agents.
-#[derive(Debug, Clone, Default)]
-pub struct Actor {
-    obs: Vec<f32>,
-    x: Vec<f32>,
-    h: Vec<f32>,
-    q: Vec<f32>,
-    scratch: StepScratch<f32>,
-}
+mod acting;
+mod eval;
 
-impl Actor {
-    /// Plays one episode from reset, choosing actions by `rule` among the available ones;
-    /// `on_round` sees each round's outcome, `rec` records the episode.
-    #[allow(clippy::too_many_arguments)]
-    pub fn play(
-        &mut self,
-        env: &mut Hospital,
-        layout: &AgentLayout,
-        params: &[f32],
-        rule: ActionRule,
-        rng: &mut Rng,
-        mut rec: Option<&mut EpisodeRecorder>,
-        mut on_round: impl FnMut(&fairgne_hospital::StepOutcome),
-    ) -> Played {
-        let d = layout.dims;
-        let (od, inp, hd) = (d.obs_dim, d.input_dim(), d.hidden);
-        self.obs.resize(od, 0.0);
-        self.x.resize(N_AGENTS * inp, 0.0);
-        self.h.clear();
-        self.h.resize(N_AGENTS * hd, 0.0);
-        self.q.resize(N_AGENTS * N_ACTIONS, 0.0);
-        env.reset();
-        if let Some(r) = rec.as_deref_mut() {
-            r.observe(env);
-        }
-        let mut last: Option<[usize; N_AGENTS]> = None;
-        let (mut ret, mut len) = (0.0, 0u32);
-        loop {
-            for a in 0..N_AGENTS {
-                env.write_obs(a, &mut self.obs);
-                write_input(
-                    &d,
-                    &self.obs,
-                    a,
-                    last.map(|l| l[a]),
-                    &mut self.x[a * inp..(a + 1) * inp],
-                );
-            }
-            let (acts, logp) = act_team(
-                layout,
-                params,
-                &self.x,
-                &mut self.h,
-                &mut self.q,
-                &mut self.scratch,
-                |a| env.avail_actions(a),
-                rule,
-                rng,
-            );
-            let out = env
-                .step(acts)
-                .expect("actions are in range and the episode is running");
-            ret += out.reward;
-            len += 1;
-            on_round(&out);
-            if let Some(r) = rec.as_deref_mut() {
-                if rule == ActionRule::Sample {
-                    r.behaviour_logp(logp);
-                }
-                r.step(acts, &out);
-                r.observe(env);
-            }
-            last = Some(acts);
-            if out.done() {
-                return Played {
-                    ret,
-                    len,
-                    success: out.success,
-                    final_jfi: out.jfi,
-                    workloads: out.workloads,
-                };
-            }
-        }
-    }
-}
+pub use acting::*;
+pub use eval::*;
 
 /// Counters and random streams: what a checkpoint must carry besides weights.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -160,115 +68,6 @@ pub(crate) struct Window {
     /// Sums over the PPO updates of the window (zero under QMIX).
     #[serde(default)]
     ppo: PpoMetrics,
-}
-
-/// What a MAPPO/IPPO update reports besides its policy loss and gradient norm (means over
-/// the updates since the previous evaluation).
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-pub struct PpoMetrics {
-    pub critic_loss: f64,
-    pub entropy: f64,
-    /// Share of (step, agent) entries whose ratio was clipped.
-    pub clip_fraction: f64,
-    /// Mean log π_b − log π over the epochs (≈ KL(π_b ‖ π)).
-    pub approx_kl: f64,
-    /// The cost critic's loss (`ppo.constraint_shaping = "advantage"`; absent otherwise).
-    #[serde(default, skip_serializing_if = "is_zero")]
-    pub cost_critic_loss: f64,
-}
-
-fn is_zero(x: &f64) -> bool {
-    *x == 0.0
-}
-
-fn is_zero_u64(x: &u64) -> bool {
-    *x == 0
-}
-
-/// One line of `metrics.jsonl`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EvalMetrics {
-    pub env_steps: u64,
-    pub episodes: u64,
-    pub updates: u64,
-    /// Evaluation (ε = run.eval_epsilon): success rate, mean final F(w_T).
-    pub success: f64,
-    pub jfi: f64,
-    /// λ averaged over the training episodes since the previous evaluation
-    /// (the fixed λ for `gini`, 0 for `none`).
-    pub lambda: f64,
-    pub lambda_now: f64,
-    pub lambda_version: u64,
-    pub tau: f64,
-    /// Share of evaluation episodes with F(w_T) ≥ τ, F(0) = 1 included: the field as the
-    /// committed runs wrote it, kept so they reproduce bit for bit. `fairgne report`
-    /// recomputes it from `eval` with an idle end as a violation (`constraint::meets`).
-    pub constraint_sat: f64,
-    /// Share of evaluation episodes with λ·|τ − F(w_T)| ≤ run.kkt_epsilon.
-    pub kkt_sat: f64,
-    /// Raw (unshaped) evaluation return and episode length.
-    #[serde(rename = "return")]
-    pub ret: f64,
-    pub length: f64,
-    pub epsilon: f64,
-    pub train_episodes: u64,
-    pub train_success: f64,
-    pub train_jfi: f64,
-    pub train_return: f64,
-    pub train_length: f64,
-    pub loss: f64,
-    pub grad_norm: f64,
-    pub updates_per_s: f64,
-    pub env_steps_per_s: f64,
-    pub wall_s: f64,
-    /// Updates (QMIX) or PPO steps skipped so far for a non-finite loss or gradient (absent
-    /// when none was).
-    #[serde(default, skip_serializing_if = "is_zero_u64")]
-    pub updates_skipped: u64,
-    /// Mean final workload w_T of each agent over the evaluation episodes
-    /// (who does the work).
-    #[serde(default)]
-    pub workloads: [f64; N_AGENTS],
-    /// Every evaluation episode, so any metric (KKT at another ε, say) can be
-    /// recomputed later; λ was `lambda_now` for all of them.
-    #[serde(default)]
-    pub eval: EvalEpisodes,
-    /// MAPPO/IPPO only (`loss` and `grad_norm` are then the policy's).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub ppo: Option<PpoMetrics>,
-}
-
-/// The evaluation episodes of one evaluation, column by column.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-pub struct EvalEpisodes {
-    pub final_jfi: Vec<f64>,
-    pub success: Vec<bool>,
-    pub length: Vec<u32>,
-    #[serde(rename = "return")]
-    pub ret: Vec<f64>,
-    pub workloads: Vec<[u32; N_AGENTS]>,
-}
-
-impl EvalEpisodes {
-    fn push(&mut self, p: &Played) {
-        self.final_jfi.push(p.final_jfi);
-        self.success.push(p.success);
-        self.length.push(p.len);
-        self.ret.push(p.ret);
-        self.workloads.push(p.workloads);
-    }
-}
-
-impl EvalMetrics {
-    /// The metrics with the wall-clock fields zeroed (for determinism checks).
-    pub fn without_timing(&self) -> Self {
-        Self {
-            updates_per_s: 0.0,
-            env_steps_per_s: 0.0,
-            wall_s: 0.0,
-            ..self.clone()
-        }
-    }
 }
 
 /// The learning algorithm and the data it keeps between updates.
