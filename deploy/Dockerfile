@@ -20,7 +20,7 @@ WORKDIR /src
 # the context.
 COPY . .
 RUN cargo build --release --locked --bins \
-        -p fairgne-dual-coordinator -p fairgne-learner -p fairgne-actor -p fairgne \
+        -p fairgne-dual-coordinator -p fairgne-learner-service -p fairgne-actor -p fairgne \
     && mkdir -p /out/bin \
     && cp target/release/fairgne-dual-coordinator target/release/fairgne-learner \
           target/release/fairgne-actor target/release/fairgne /out/bin/

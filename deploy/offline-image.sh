@@ -78,7 +78,10 @@ if [[ ${FAIRGNE_SKIP_CARGO:-0} == 1 ]]; then
   log "FAIRGNE_SKIP_CARGO=1: using target/release as it is"
 else
   pkgs=()
-  for b in "${bins[@]}"; do pkgs+=(-p "$b"); done
+  # Each binary's package is its own name, but for the learner's (fairgne-learner-service).
+  for b in "${bins[@]}"; do
+    [[ $b == fairgne-learner ]] && pkgs+=(-p fairgne-learner-service) || pkgs+=(-p "$b")
+  done
   log "cargo build --release --locked --bins ${pkgs[*]}"
   cargo build --release --locked --bins "${pkgs[@]}"
 fi
