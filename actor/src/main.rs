@@ -19,7 +19,7 @@ use std::sync::atomic::Ordering;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context as _, bail};
-use clap::Parser;
+use clap::{CommandFactory as _, FromArgMatches as _, Parser};
 use fairgne_core::shutdown::{SecondSignal, Shutdown};
 use fairgne_service::log::LogFormat;
 use fairgne_transport::shm::{self, ShmConfig};
@@ -50,16 +50,8 @@ struct Args {
     /// Environments stepped by this process, round-robin.
     #[arg(long, default_value_t = 1, env = "FAIRGNE_ACTOR_ENVS")]
     envs: u32,
-    /// The coordinator's gRPC address (`http://host:port` or `host:port`).
-    #[arg(
-        long,
-        env = "FAIRGNE_ACTOR_COORDINATOR",
-        conflicts_with = "coordinator_addr_file"
-    )]
-    coordinator: Option<String>,
-    /// A file holding the coordinator's address, read again at every reconnection.
-    #[arg(long, env = "FAIRGNE_ACTOR_COORDINATOR_ADDR_FILE")]
-    coordinator_addr_file: Option<PathBuf>,
+    #[command(flatten)]
+    coordinator: fairgne_proto::client::CoordinatorArgs,
     /// A file holding the coordinator's bearer token (for `ReportEpisodes`).
     #[arg(long, env = "FAIRGNE_ACTOR_AUTH_TOKEN_FILE")]
     auth_token_file: Option<PathBuf>,
@@ -180,11 +172,7 @@ fn check_args(a: &Args) -> anyhow::Result<()> {
 
 /// Where to report and with what: the coordinator (if any) and its bearer token.
 fn coordinator_of(args: &Args) -> anyhow::Result<(Option<Endpoint>, Option<String>)> {
-    let endpoint = match (&args.coordinator, &args.coordinator_addr_file) {
-        (Some(u), _) => Some(Endpoint::Url(u.clone())),
-        (None, Some(p)) => Some(Endpoint::AddrFile(p.clone())),
-        (None, None) => None,
-    };
+    let endpoint = args.coordinator.endpoint();
     let token = args
         .auth_token_file
         .as_deref()
@@ -433,7 +421,15 @@ fn main() -> ExitCode {
         return ExitCode::FAILURE;
     }
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
-    let args = Args::parse();
+    let cmd = fairgne_proto::client::CoordinatorArgs::with_env(
+        Args::command(),
+        "FAIRGNE_ACTOR_COORDINATOR",
+        "FAIRGNE_ACTOR_COORDINATOR_ADDR_FILE",
+    );
+    let args = match Args::from_arg_matches(&cmd.get_matches()) {
+        Ok(a) => a,
+        Err(e) => e.exit(),
+    };
     fairgne_service::log::init(args.log_format);
     match run(args, stop) {
         Ok(()) => ExitCode::SUCCESS,

@@ -16,16 +16,14 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::{Context as _, bail};
-use clap::Parser;
 use clap::builder::TypedValueParser as _;
+use clap::{CommandFactory as _, FromArgMatches as _, Parser};
 use fairgne_config::{TrainConfig, builtin};
 use fairgne_core::shutdown::{SecondSignal, Shutdown};
 use fairgne_proto::listener::ConnLimits;
 use fairgne_service::log::LogFormat;
 use fairgne_transport::grpc::{self, ServerSecurity, ServerTls};
 use fairgne_transport::shm::{self, ShmConfig};
-
-use service::coord::Endpoint;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -52,16 +50,8 @@ struct Cli {
     /// Override run.seed (fresh runs only).
     #[arg(long)]
     seed: Option<u64>,
-    /// The dual coordinator's gRPC address (`http://HOST:PORT`).
-    #[arg(
-        long,
-        env = "FAIRGNE_LEARNER_COORDINATOR",
-        conflicts_with = "coordinator_addr_file"
-    )]
-    coordinator: Option<String>,
-    /// A file holding the coordinator's `HOST:PORT`, re-read at every reconnect.
-    #[arg(long, env = "FAIRGNE_LEARNER_COORDINATOR_ADDR_FILE")]
-    coordinator_addr_file: Option<PathBuf>,
+    #[command(flatten)]
+    coordinator: fairgne_proto::client::CoordinatorArgs,
     /// iceoryx2 service-name prefix; every process of one system uses the same.
     #[arg(long, env = "FAIRGNE_SHM_PREFIX", default_value = "fairgne")]
     shm_prefix: String,
@@ -271,11 +261,7 @@ fn options(cli: Cli) -> anyhow::Result<service::Options> {
         ..ShmConfig::default()
     };
     shm.validate().context("transport settings")?;
-    let coordinator = match (cli.coordinator, cli.coordinator_addr_file) {
-        (Some(url), _) => Some(Endpoint::Url(url)),
-        (None, Some(f)) => Some(Endpoint::AddrFile(f)),
-        (None, None) => None,
-    };
+    let coordinator = cli.coordinator.endpoint();
     if let Some(addr) = cli.grpc_addr {
         let tls = cli.grpc_tls_cert.is_some();
         fairgne_proto::auth::check_plaintext(
@@ -357,7 +343,15 @@ fn main() -> ExitCode {
         eprintln!("fairgne-learner: error: {e}");
         return ExitCode::FAILURE;
     }
-    let cli = Cli::parse();
+    let cmd = fairgne_proto::client::CoordinatorArgs::with_env(
+        Cli::command(),
+        "FAIRGNE_LEARNER_COORDINATOR",
+        "FAIRGNE_LEARNER_COORDINATOR_ADDR_FILE",
+    );
+    let cli = match Cli::from_arg_matches(&cmd.get_matches()) {
+        Ok(c) => c,
+        Err(e) => e.exit(),
+    };
     fairgne_service::log::init(cli.log_format);
     let result = options(cli).and_then(|opts| service::run(opts, stop));
     match result {

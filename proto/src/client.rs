@@ -35,6 +35,39 @@ pub enum Endpoint {
     AddrFile(PathBuf),
 }
 
+/// The coordinator's address as every process that dials it takes it: `--coordinator` or
+/// `--coordinator-addr-file`. Each binary names the flags' environment variables
+/// ([`CoordinatorArgs::with_env`]), so they stay its own (`FAIRGNE_ACTOR_…`,
+/// `FAIRGNE_LEARNER_…`).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct CoordinatorArgs {
+    /// The dual coordinator's gRPC address (`http://host:port` or `host:port`).
+    #[arg(long, conflicts_with = "coordinator_addr_file")]
+    pub coordinator: Option<String>,
+    /// A file holding the coordinator's `host:port`, read again at every reconnection (a
+    /// coordinator restarted on another port is found again).
+    #[arg(long)]
+    pub coordinator_addr_file: Option<PathBuf>,
+}
+
+impl CoordinatorArgs {
+    /// `cmd` (a binary's command with these flags flattened in) with the flags reading the
+    /// environment variables `url` and `file`.
+    pub fn with_env(cmd: clap::Command, url: &'static str, file: &'static str) -> clap::Command {
+        cmd.mut_arg("coordinator", |a| a.env(url))
+            .mut_arg("coordinator_addr_file", |a| a.env(file))
+    }
+
+    /// The endpoint the flags name, if any.
+    pub fn endpoint(&self) -> Option<Endpoint> {
+        match (&self.coordinator, &self.coordinator_addr_file) {
+            (Some(url), _) => Some(Endpoint::Url(url.clone())),
+            (None, Some(file)) => Some(Endpoint::AddrFile(file.clone())),
+            (None, None) => None,
+        }
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum EndpointError {
     // `error`, not `source`: the message holds it (a source too would print it twice).
