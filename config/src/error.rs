@@ -16,7 +16,7 @@ pub enum ConfigError {
     #[error("`{key}` must be in {range}, got {value}")]
     OutOfRange {
         key: String,
-        range: &'static str,
+        range: String,
         value: String,
     },
     #[error("[scenario]: {0}")]

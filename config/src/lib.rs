@@ -4,6 +4,7 @@
 //! key and its allowed range.
 
 use fairgne_core::dual::DualConfig;
+use fairgne_core::range::{Bounded, Range};
 use fairgne_hospital::Scenario;
 use serde::{Deserialize, Serialize};
 
@@ -143,28 +144,12 @@ impl Default for RunConfig {
 impl RunConfig {
     /// Every `[run]` key in its range.
     fn validate(&self) -> Result<(), ConfigError> {
-        let prob = |x: f64| x.is_finite() && (0.0..=1.0).contains(&x);
         let r = self;
-        check(r.t_max >= 1, "run.t_max", ">= 1", r.t_max)?;
-        check(r.eval_every >= 1, "run.eval_every", ">= 1", r.eval_every)?;
-        check(
-            r.eval_episodes >= 1,
-            "run.eval_episodes",
-            ">= 1",
-            r.eval_episodes,
-        )?;
-        check(
-            prob(r.eval_epsilon),
-            "run.eval_epsilon",
-            "[0, 1]",
-            r.eval_epsilon,
-        )?;
-        check(
-            r.kkt_epsilon.is_finite() && r.kkt_epsilon >= 0.0,
-            "run.kkt_epsilon",
-            "[0, inf)",
-            r.kkt_epsilon,
-        )?;
+        within("run.t_max", r.t_max, Range::AtLeast(1))?;
+        within("run.eval_every", r.eval_every, Range::AtLeast(1))?;
+        within("run.eval_episodes", r.eval_episodes, Range::AtLeast(1))?;
+        within("run.eval_epsilon", r.eval_epsilon, Range::Closed(0.0, 1.0))?;
+        within("run.kkt_epsilon", r.kkt_epsilon, Range::From(0.0))?;
         Ok(())
     }
 }
@@ -246,14 +231,15 @@ pub fn builtin(name: &str) -> Result<&'static str, ConfigError> {
         })
 }
 
-fn range_err(key: &str, range: &'static str, value: impl ToString) -> ConfigError {
+fn range_err(key: &str, range: &str, value: impl ToString) -> ConfigError {
     ConfigError::OutOfRange {
         key: key.to_string(),
-        range,
+        range: range.to_string(),
         value: value.to_string(),
     }
 }
 
+/// A key's condition that is not a plain range (it names another key), with its range text.
 fn check(
     ok: bool,
     key: &str,
@@ -265,6 +251,17 @@ fn check(
     } else {
         Err(range_err(key, range, value))
     }
+}
+
+/// `value` of `key` inside `range` (`fairgne_core::range`), or the error naming both.
+fn within<T: Bounded>(key: &str, value: T, range: Range<T>) -> Result<(), ConfigError> {
+    range
+        .check(value)
+        .map_err(|(range, value)| ConfigError::OutOfRange {
+            key: key.to_string(),
+            range,
+            value,
+        })
 }
 
 /// The Adam, clipping and discount settings both algorithm tables have.
@@ -280,39 +277,20 @@ struct Optimiser {
 /// Checks [`Optimiser`]'s ranges; errors name `table.key`.
 fn check_optimiser(table: &str, o: Optimiser) -> Result<(), ConfigError> {
     let key = |k: &str| format!("{table}.{k}");
-    let beta = |x: f64| x.is_finite() && (0.0..1.0).contains(&x);
-    let positive = |x: f64| x.is_finite() && x > 0.0;
-    check(positive(o.lr) && o.lr <= 1.0, &key("lr"), "(0, 1]", o.lr)?;
-    check(
-        beta(o.adam_beta1),
+    within(&key("lr"), o.lr, Range::OpenClosed(0.0, 1.0))?;
+    within(
         &key("adam_beta1"),
-        "[0, 1)",
         o.adam_beta1,
+        Range::ClosedOpen(0.0, 1.0),
     )?;
-    check(
-        beta(o.adam_beta2),
+    within(
         &key("adam_beta2"),
-        "[0, 1)",
         o.adam_beta2,
+        Range::ClosedOpen(0.0, 1.0),
     )?;
-    check(
-        positive(o.adam_eps),
-        &key("adam_eps"),
-        "(0, inf)",
-        o.adam_eps,
-    )?;
-    check(
-        positive(o.grad_norm_clip),
-        &key("grad_norm_clip"),
-        "(0, inf)",
-        o.grad_norm_clip,
-    )?;
-    check(
-        o.gamma.is_finite() && (0.0..=1.0).contains(&o.gamma),
-        &key("gamma"),
-        "[0, 1]",
-        o.gamma,
-    )
+    within(&key("adam_eps"), o.adam_eps, Range::Above(0.0))?;
+    within(&key("grad_norm_clip"), o.grad_norm_clip, Range::Above(0.0))?;
+    within(&key("gamma"), o.gamma, Range::Closed(0.0, 1.0))
 }
 
 impl TrainConfig {
@@ -421,12 +399,7 @@ impl TrainConfig {
         }
         self.check_constraint_keys()?;
         if let Shaping::Gini { lambda } = self.shaping {
-            check(
-                lambda.is_finite() && lambda >= 0.0,
-                "shaping.lambda",
-                "[0, inf)",
-                lambda,
-            )?;
+            within("shaping.lambda", lambda, Range::From(0.0))?;
         }
         self.run.validate()?;
         Ok(())

@@ -156,19 +156,11 @@ impl Default for PpoConfig {
 impl PpoConfig {
     pub(crate) fn validate(&self) -> Result<(), ConfigError> {
         let p = self;
-        let unit_open = |x: f64| x.is_finite() && x > 0.0 && x < 1.0;
-        let width = 1..=1024;
-        check(
-            width.contains(&p.hidden_dim),
-            "ppo.hidden_dim",
-            "1..=1024",
-            p.hidden_dim,
-        )?;
-        check(
-            width.contains(&p.critic_hidden_dim),
+        within("ppo.hidden_dim", p.hidden_dim, Range::Ints(1, 1024))?;
+        within(
             "ppo.critic_hidden_dim",
-            "1..=1024",
             p.critic_hidden_dim,
+            Range::Ints(1, 1024),
         )?;
         check_optimiser(
             "ppo",
@@ -181,43 +173,13 @@ impl PpoConfig {
                 gamma: p.gamma,
             },
         )?;
-        check(
-            (1..=10_000).contains(&p.batch_size),
-            "ppo.batch_size",
-            "1..=10000",
-            p.batch_size,
-        )?;
-        check(
-            (1..=1000).contains(&p.epochs),
-            "ppo.epochs",
-            "1..=1000",
-            p.epochs,
-        )?;
-        check(unit_open(p.eps_clip), "ppo.eps_clip", "(0, 1)", p.eps_clip)?;
-        check(
-            p.entropy_coef.is_finite() && p.entropy_coef >= 0.0,
-            "ppo.entropy_coef",
-            "[0, inf)",
-            p.entropy_coef,
-        )?;
-        check(
-            (1..=1000).contains(&p.q_nstep),
-            "ppo.q_nstep",
-            "1..=1000",
-            p.q_nstep,
-        )?;
-        check(
-            p.target_tau.is_finite() && p.target_tau > 0.0 && p.target_tau <= 1.0,
-            "ppo.target_tau",
-            "(0, 1]",
-            p.target_tau,
-        )?;
-        check(
-            p.max_policy_lag <= 1000,
-            "ppo.max_policy_lag",
-            "0..=1000",
-            p.max_policy_lag,
-        )?;
+        within("ppo.batch_size", p.batch_size, Range::Ints(1, 10000))?;
+        within("ppo.epochs", p.epochs, Range::Ints(1, 1000))?;
+        within("ppo.eps_clip", p.eps_clip, Range::Open(0.0, 1.0))?;
+        within("ppo.entropy_coef", p.entropy_coef, Range::From(0.0))?;
+        within("ppo.q_nstep", p.q_nstep, Range::Ints(1, 1000))?;
+        within("ppo.target_tau", p.target_tau, Range::OpenClosed(0.0, 1.0))?;
+        within("ppo.max_policy_lag", p.max_policy_lag, Range::Ints(0, 1000))?;
         Ok(())
     }
 }

@@ -83,23 +83,16 @@ impl QmixConfig {
     /// Every `[qmix]` key in its range (the error names the key and the range).
     pub(crate) fn validate(&self) -> Result<(), ConfigError> {
         let q = self;
-        check(
-            (1..=1024).contains(&q.hidden_dim),
-            "qmix.hidden_dim",
-            "1..=1024",
-            q.hidden_dim,
-        )?;
-        check(
-            (1..=1024).contains(&q.mixing_embed_dim),
+        within("qmix.hidden_dim", q.hidden_dim, Range::Ints(1, 1024))?;
+        within(
             "qmix.mixing_embed_dim",
-            "1..=1024",
             q.mixing_embed_dim,
+            Range::Ints(1, 1024),
         )?;
-        check(
-            (1..=1024).contains(&q.hypernet_embed),
+        within(
             "qmix.hypernet_embed",
-            "1..=1024",
             q.hypernet_embed,
+            Range::Ints(1, 1024),
         )?;
         check_optimiser(
             "qmix",
@@ -112,38 +105,29 @@ impl QmixConfig {
                 gamma: q.gamma,
             },
         )?;
-        check(
-            q.target_update_interval >= 1,
+        within(
             "qmix.target_update_interval",
-            ">= 1",
             q.target_update_interval,
+            Range::AtLeast(1),
         )?;
-        check(q.batch_size >= 1, "qmix.batch_size", ">= 1", q.batch_size)?;
+        within("qmix.batch_size", q.batch_size, Range::AtLeast(1))?;
         check(
             q.buffer_size >= q.batch_size,
             "qmix.buffer_size",
             ">= qmix.batch_size",
             q.buffer_size,
         )?;
-        let prob = |x: f64| x.is_finite() && (0.0..=1.0).contains(&x);
-        check(
-            prob(q.epsilon_start),
+        within(
             "qmix.epsilon_start",
-            "[0, 1]",
             q.epsilon_start,
+            Range::Closed(0.0, 1.0),
         )?;
-        check(
-            prob(q.epsilon_finish),
+        within(
             "qmix.epsilon_finish",
-            "[0, 1]",
             q.epsilon_finish,
+            Range::Closed(0.0, 1.0),
         )?;
-        check(
-            (1..=2).contains(&q.threads),
-            "qmix.threads",
-            "1..=2",
-            q.threads,
-        )?;
+        within("qmix.threads", q.threads, Range::Ints(1, 2))?;
         Ok(())
     }
 }

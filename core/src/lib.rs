@@ -11,6 +11,7 @@ pub mod durable;
 pub mod hash;
 pub mod matrix;
 pub mod qnet;
+pub mod range;
 pub mod real;
 pub mod rng;
 pub mod sgemm;

@@ -13,6 +13,7 @@ use std::path::PathBuf;
 use anyhow::{Context as _, bail};
 use clap::{Args, Parser, ValueEnum};
 use fairgne_core::dual::{DualConfig, DualRule};
+use fairgne_core::range::{Bounded, Range};
 use fairgne_proto::listener::ConnLimits;
 use fairgne_service::log::LogFormat;
 use serde::{Deserialize, Serialize};
@@ -221,13 +222,11 @@ impl RuleFlags {
     }
 }
 
-/// Refuses `v` outside [lo, hi], naming the key and the range.
-fn within<T: PartialOrd + std::fmt::Display>(key: &str, v: T, lo: T, hi: T) -> anyhow::Result<()> {
-    if lo <= v && v <= hi {
-        Ok(())
-    } else {
-        Err(range_err(key, &format!("[{lo}, {hi}]"), v))
-    }
+/// Refuses `v` outside [lo, hi], naming the key and the range (`fairgne_core::range`).
+fn within<T: Bounded>(key: &str, v: T, lo: T, hi: T) -> anyhow::Result<()> {
+    Range::Closed(lo, hi)
+        .check(v)
+        .map_err(|(range, value)| range_err(key, &range, value))
 }
 
 fn range_err(key: &str, range: &str, v: impl std::fmt::Display) -> anyhow::Error {
@@ -309,10 +308,9 @@ impl Settings {
         within("max_subscribers", self.max_subscribers, 1, 1_000_000)?;
         within("max_request_bytes", self.max_request_bytes, 1024, 64 << 20)?;
         within("stats_window", self.stats_window, 0, 1_000_000)?;
-        if !(self.kkt_epsilon.is_finite() && self.kkt_epsilon >= 0.0) {
-            return Err(range_err("kkt_epsilon", "[0, inf)", self.kkt_epsilon));
-        }
-        Ok(())
+        Range::From(0.0)
+            .check(self.kkt_epsilon)
+            .map_err(|(range, value)| range_err("kkt_epsilon", &range, value))
     }
 
     /// What the coordinator's state enforces on each report.

@@ -3,6 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::range::{Bounded, Range};
+
 use crate::constraint::{Cost, CostKind, IdleRule};
 
 /// Why a config, an episode summary or a saved state was refused.
@@ -12,7 +14,7 @@ pub enum DualError {
     #[error("{key} must be in {range}, got {value}")]
     Config {
         key: &'static str,
-        range: &'static str,
+        range: String,
         value: String,
     },
     /// A key was given where it does not apply.
@@ -33,7 +35,7 @@ pub(crate) fn config_err(
 ) -> DualError {
     DualError::Config {
         key,
-        range,
+        range: range.to_string(),
         value: value.to_string(),
     }
 }
@@ -198,27 +200,24 @@ impl Default for DualConfig {
     }
 }
 
+/// `value` of `key` inside `range`, or the error naming both.
+fn within<T: Bounded>(key: &'static str, value: T, range: Range<T>) -> Result<(), DualError> {
+    range
+        .check(value)
+        .map_err(|(range, value)| DualError::Config { key, range, value })
+}
+
 pub(crate) fn check_tau(tau: f64) -> Result<(), DualError> {
-    if tau.is_finite() && tau > 0.0 && tau <= 1.0 {
-        Ok(())
-    } else {
-        Err(config_err("tau", "(0, 1]", tau))
-    }
+    within("tau", tau, Range::OpenClosed(0.0, 1.0))
 }
 
 impl DualConfig {
     /// Checks every key against its allowed range.
     pub fn validate(&self) -> Result<(), DualError> {
         check_tau(self.tau)?;
-        if !(self.gamma.is_finite() && self.gamma > 0.0 && self.gamma <= 1.0) {
-            return Err(config_err("gamma", "(0, 1]", self.gamma));
-        }
-        if !(self.eta.is_finite() && self.eta >= 0.0) {
-            return Err(config_err("eta", "[0, inf)", self.eta));
-        }
-        if !(self.lambda_max.is_finite() && self.lambda_max > 0.0) {
-            return Err(config_err("lambda_max", "(0, inf)", self.lambda_max));
-        }
+        within("gamma", self.gamma, Range::OpenClosed(0.0, 1.0))?;
+        within("eta", self.eta, Range::From(0.0))?;
+        within("lambda_max", self.lambda_max, Range::Above(0.0))?;
         if !(self.lambda_0.is_finite() && self.lambda_0 >= 0.0 && self.lambda_0 <= self.lambda_max)
         {
             return Err(config_err("lambda_0", "[0, lambda_max]", self.lambda_0));
@@ -229,13 +228,9 @@ impl DualConfig {
         self.validate_cost()?;
         if let DualRule::Pid { kp, ki, kd, ema } = self.rule {
             for (key, v) in [("rule.kp", kp), ("rule.ki", ki), ("rule.kd", kd)] {
-                if !(v.is_finite() && v >= 0.0) {
-                    return Err(config_err(key, "[0, inf)", v));
-                }
+                within(key, v, Range::From(0.0))?;
             }
-            if !(ema.is_finite() && (0.0..1.0).contains(&ema)) {
-                return Err(config_err("rule.ema", "[0, 1)", ema));
-            }
+            within("rule.ema", ema, Range::ClosedOpen(0.0, 1.0))?;
         }
         Ok(())
     }
@@ -243,9 +238,7 @@ impl DualConfig {
     /// The keys of the cost: δ only for the chance cost, `normalize` only for the stepwise.
     fn validate_cost(&self) -> Result<(), DualError> {
         match (self.cost, self.delta) {
-            (CostKind::Chance, Some(d)) if !(d.is_finite() && (0.0..1.0).contains(&d)) => {
-                return Err(config_err("delta", "[0, 1)", d));
-            }
+            (CostKind::Chance, Some(d)) => within("delta", d, Range::ClosedOpen(0.0, 1.0))?,
             (CostKind::Chance, _) | (_, None) => {}
             (kind, Some(_)) => {
                 return Err(DualError::NotApplicable {
