@@ -253,6 +253,9 @@ fn check(
     }
 }
 
+/// A layer's width, in both algorithm tables.
+const LAYER_WIDTH: Range<usize> = Range::Ints(1, 1024);
+
 /// `value` of `key` inside `range` (`fairgne_core::range`), or the error naming both.
 fn within<T: Bounded>(key: &str, value: T, range: Range<T>) -> Result<(), ConfigError> {
     range

@@ -156,12 +156,8 @@ impl Default for PpoConfig {
 impl PpoConfig {
     pub(crate) fn validate(&self) -> Result<(), ConfigError> {
         let p = self;
-        within("ppo.hidden_dim", p.hidden_dim, Range::Ints(1, 1024))?;
-        within(
-            "ppo.critic_hidden_dim",
-            p.critic_hidden_dim,
-            Range::Ints(1, 1024),
-        )?;
+        within("ppo.hidden_dim", p.hidden_dim, LAYER_WIDTH)?;
+        within("ppo.critic_hidden_dim", p.critic_hidden_dim, LAYER_WIDTH)?;
         check_optimiser(
             "ppo",
             Optimiser {

@@ -83,17 +83,9 @@ impl QmixConfig {
     /// Every `[qmix]` key in its range (the error names the key and the range).
     pub(crate) fn validate(&self) -> Result<(), ConfigError> {
         let q = self;
-        within("qmix.hidden_dim", q.hidden_dim, Range::Ints(1, 1024))?;
-        within(
-            "qmix.mixing_embed_dim",
-            q.mixing_embed_dim,
-            Range::Ints(1, 1024),
-        )?;
-        within(
-            "qmix.hypernet_embed",
-            q.hypernet_embed,
-            Range::Ints(1, 1024),
-        )?;
+        within("qmix.hidden_dim", q.hidden_dim, LAYER_WIDTH)?;
+        within("qmix.mixing_embed_dim", q.mixing_embed_dim, LAYER_WIDTH)?;
+        within("qmix.hypernet_embed", q.hypernet_embed, LAYER_WIDTH)?;
         check_optimiser(
             "qmix",
             Optimiser {
