@@ -692,4 +692,37 @@ mod tests {
         assert!((q.epsilon(700_000) - 0.05).abs() < 1e-12);
         assert!((q.epsilon(10_000) - 0.81).abs() < 1e-12);
     }
+
+    #[test]
+    fn lr_is_constant_unless_a_finish_is_set_then_falls_linearly() {
+        let q = QmixConfig::default();
+        assert_eq!((q.lr_at(0), q.lr_at(700_000)), (1e-3, 1e-3));
+        assert!(!TrainConfig::default().to_toml().contains("lr_finish"));
+        let c =
+            TrainConfig::from_toml("[qmix]\nlr_finish = 1e-4\nlr_anneal_time = 700000\n").unwrap();
+        let q = &c.qmix;
+        assert_eq!(q.lr_at(0), 1e-3);
+        assert!((q.lr_at(350_000) - 5.5e-4).abs() < 1e-15);
+        assert_eq!((q.lr_at(700_000), q.lr_at(2_000_000)), (1e-4, 1e-4));
+        assert_eq!(TrainConfig::from_toml(&c.to_toml()).unwrap(), c);
+    }
+
+    #[test]
+    fn lr_schedule_keys_are_refused_out_of_range_or_alone() {
+        let err = |t: &str| TrainConfig::from_toml(t).unwrap_err().to_string();
+        assert_eq!(
+            err("[qmix]\nlr_anneal_time = 1000\n"),
+            "`qmix.lr_anneal_time` does not apply: without qmix.lr_finish the step size is constant"
+        );
+        assert_eq!(
+            err("[qmix]\nlr_finish = 1e-4\n"),
+            "`qmix.lr_anneal_time` must be in >= 1, got 0"
+        );
+        assert_eq!(
+            err("[qmix]\nlr_finish = 0.01\nlr_anneal_time = 10\n"),
+            "`qmix.lr_finish` must be in (0, 0.001], got 0.01"
+        );
+        let e = err("[algorithm]\nkind = \"mappo\"\n[qmix]\nlr_finish = 1e-4\n");
+        assert!(e.starts_with("[qmix] does not apply"), "{e}");
+    }
 }

@@ -16,7 +16,15 @@ pub struct QmixConfig {
     pub hypernet_embed: usize,
     /// Append the previous action's one-hot to the agent input (`obs_last_action`).
     pub obs_last_action: bool,
+    /// Adam's step size (Table 2: 0.001), constant unless `lr_finish` is set.
     pub lr: f64,
+    /// Not in Table 2 (absent: a constant `lr`, the paper's). Where set, the step size falls
+    /// linearly from `lr` to this over `lr_anneal_time` env steps and stays there: the
+    /// decaying primal step of the paper's own convergence argument (appendix C,
+    /// Σ η² < ∞), against QMIX's late collapses at a constant 0.001 (issue #24).
+    pub lr_finish: Option<f64>,
+    /// Env steps over which the step size falls to `lr_finish` (only with it; ≥ 1).
+    pub lr_anneal_time: u64,
     pub adam_beta1: f64,
     pub adam_beta2: f64,
     pub adam_eps: f64,
@@ -52,6 +60,8 @@ impl Default for QmixConfig {
             hypernet_embed: 64,
             obs_last_action: false,
             lr: 1e-3,
+            lr_finish: None,
+            lr_anneal_time: 0,
             adam_beta1: 0.9,
             adam_beta2: 0.999,
             adam_eps: 1e-8,
@@ -80,6 +90,19 @@ impl QmixConfig {
         self.epsilon_start + (self.epsilon_finish - self.epsilon_start) * frac
     }
 
+    /// Adam's step size at global env step `t_env`: `lr`, or on its linear way to
+    /// `lr_finish` (the same shape as [`Self::epsilon`]).
+    pub fn lr_at(&self, t_env: u64) -> f64 {
+        match self.lr_finish {
+            None => self.lr,
+            Some(finish) if t_env >= self.lr_anneal_time => finish,
+            Some(finish) => {
+                let frac = t_env as f64 / self.lr_anneal_time as f64;
+                self.lr + (finish - self.lr) * frac
+            }
+        }
+    }
+
     /// Every `[qmix]` key in its range (the error names the key and the range).
     pub(crate) fn validate(&self) -> Result<(), ConfigError> {
         let q = self;
@@ -97,6 +120,7 @@ impl QmixConfig {
                 gamma: q.gamma,
             },
         )?;
+        self.check_lr_schedule()?;
         within(
             "qmix.target_update_interval",
             q.target_update_interval,
@@ -121,5 +145,24 @@ impl QmixConfig {
         )?;
         within("qmix.threads", q.threads, Range::Ints(1, 2))?;
         Ok(())
+    }
+
+    /// `lr_finish` in (0, lr] with `lr_anneal_time` ≥ 1; `lr_anneal_time` only with it.
+    fn check_lr_schedule(&self) -> Result<(), ConfigError> {
+        match self.lr_finish {
+            None if self.lr_anneal_time != 0 => Err(ConfigError::NotApplicable {
+                key: "qmix.lr_anneal_time",
+                why: "without qmix.lr_finish the step size is constant".into(),
+            }),
+            None => Ok(()),
+            Some(finish) => {
+                within("qmix.lr_finish", finish, Range::OpenClosed(0.0, self.lr))?;
+                within(
+                    "qmix.lr_anneal_time",
+                    self.lr_anneal_time,
+                    Range::AtLeast(1),
+                )
+            }
+        }
     }
 }

@@ -75,6 +75,25 @@ fn a_seeded_run_repeated_gives_identical_metrics() {
 }
 
 #[test]
+fn a_qmix_lr_schedule_reaches_adam_and_changes_the_run() {
+    let constant = run_all(&mut Trainer::new(tiny(1200)).unwrap());
+    let mut cfg = tiny(1200);
+    cfg.qmix.lr_finish = Some(1e-4);
+    cfg.qmix.lr_anneal_time = 1000;
+    let mut t = Trainer::new(cfg).unwrap();
+    let annealed = run_all(&mut t);
+    let Backbone::Qmix { learner, .. } = &t.backbone else {
+        panic!("a QMIX run")
+    };
+    // The last update ran at the end of the run, past the anneal time: the finish rate.
+    assert!(t.progress.t_env >= 1000 && learner.updates > 0);
+    assert_eq!(learner.adam.lr, 1e-4);
+    assert_ne!(annealed, constant, "a smaller step size is another run");
+    // The first evaluation comes before any update: the same in both.
+    assert_eq!(annealed[0], constant[0]);
+}
+
+#[test]
 fn checkpoint_round_trip_is_bit_identical_and_resumes_the_same_run() {
     let mut t = Trainer::new(tiny(1600)).unwrap();
     t.next_eval();

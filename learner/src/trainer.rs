@@ -381,6 +381,7 @@ impl Trainer {
             self.cfg.qmix.truncation_as_terminal,
             &mut self.batch,
         );
+        learner.adam.lr = self.cfg.qmix.lr_at(self.progress.t_env);
         let stats = learner.update(&self.batch);
         if stats.skipped {
             self.progress.updates_skipped += 1;
