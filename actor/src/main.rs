@@ -12,6 +12,7 @@ mod coordinator;
 mod link;
 mod rollout;
 
+use fairgne_core::range::Range;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -144,28 +145,19 @@ fn check_args(a: &Args) -> anyhow::Result<()> {
     if a.tls_ca.is_none() && (a.tls_cert.is_some() || a.tls_domain.is_some()) {
         bail!("--tls-cert / --tls-domain need --tls-ca (the CA of the learner's certificate)");
     }
-    if !(1..=64).contains(&a.envs) {
-        bail!("--envs must be in 1..=64, got {}", a.envs);
-    }
+    Range::Ints(1, 64).require("--envs", a.envs)?;
     if a.lockstep && a.envs != 1 {
         bail!("--lockstep needs --envs 1, got {}", a.envs);
     }
-    if !(1..=1024).contains(&a.report_batch) {
-        bail!("--report-batch must be in 1..=1024, got {}", a.report_batch);
+    Range::Ints(1, 1024).require("--report-batch", a.report_batch)?;
+    Range::AtLeast(1).require("--report-buffer", a.report_buffer)?;
+    if let Some(n) = a.max_episodes {
+        Range::AtLeast(1).require("--max-episodes", n)?;
     }
-    if a.report_buffer == 0 {
-        bail!("--report-buffer must be at least 1");
-    }
-    if a.max_episodes == Some(0) {
-        bail!("--max-episodes must be at least 1");
-    }
-    // Room for 2^62 episodes below the coordinator's largest id.
-    let max_base = fairgne_core::dual::MAX_EPISODE_ID / 2;
-    if a.episode_id_base.is_some_and(|b| b > max_base) {
-        bail!(
-            "--episode-id-base must be in 0..={max_base}, got {}",
-            a.episode_id_base.unwrap_or_default()
-        );
+    if let Some(base) = a.episode_id_base {
+        // Room for 2^62 episodes below the coordinator's largest id.
+        let max_base = fairgne_core::dual::MAX_EPISODE_ID / 2;
+        Range::Ints(0, max_base).require("--episode-id-base", base)?;
     }
     Ok(())
 }

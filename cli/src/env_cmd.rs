@@ -4,6 +4,7 @@
 //! (JSON lines in, JSON lines out); its format is documented in the README and must stay
 //! stable.
 
+use fairgne_core::range::Range;
 use std::fs;
 use std::io::{self, BufRead, BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -274,9 +275,7 @@ struct RandomSummary {
 }
 
 fn random_policy(sc: Scenario, episodes: u64, seed: u64) -> Result<RandomSummary> {
-    if episodes == 0 {
-        bail!("--episodes must be at least 1, got 0");
-    }
+    Range::AtLeast(1).require("--episodes", episodes)?;
     let mut env = Hospital::new(sc)?;
     let mut rng = Rng::seed_from_u64(seed);
     let (mut successes, mut ret, mut jfi, mut len) = (0u64, 0.0, 0.0, 0u64);

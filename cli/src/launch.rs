@@ -8,6 +8,7 @@
 //! coordinator from its state, an actor as a new incarnation) up to `--max-restarts`
 //! times; after that the launcher stops the rest and exits non-zero naming it.
 
+use fairgne_core::range::Range;
 use std::fs::File;
 use std::io::{IsTerminal as _, Read as _, Write as _};
 use std::net::SocketAddr;
@@ -193,15 +194,8 @@ impl Binaries {
 }
 
 fn check_args(args: &LaunchArgs) -> anyhow::Result<()> {
-    if args.actors == 0 || args.actors > 1024 {
-        bail!("--actors must be in 1..=1024, got {}", args.actors);
-    }
-    if args.remote_actors > 1024 {
-        bail!(
-            "--remote-actors must be in 0..=1024, got {}",
-            args.remote_actors
-        );
-    }
+    Range::Ints(1, 1024).require("--actors", args.actors)?;
+    Range::Ints(0, 1024).require("--remote-actors", args.remote_actors)?;
     if args.lockstep && args.serve_remote.is_some() {
         bail!("--lockstep runs exactly one actor: no --serve-remote");
     }
@@ -214,12 +208,7 @@ fn check_args(args: &LaunchArgs) -> anyhow::Result<()> {
             args.actors
         );
     }
-    if !(1..=64).contains(&args.envs_per_actor) {
-        bail!(
-            "--envs-per-actor must be in 1..=64, got {}",
-            args.envs_per_actor
-        );
-    }
+    Range::Ints(1, 64).require("--envs-per-actor", args.envs_per_actor)?;
     if args.lockstep && args.envs_per_actor != 1 {
         bail!(
             "--lockstep needs --envs-per-actor 1, got {}",

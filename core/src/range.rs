@@ -1,6 +1,8 @@
 //! The one way a setting's allowed range is written: once, as a [`Range`] that both tests a
 //! value and names itself in the error every config reader gives (`KEY must be in RANGE,
-//! got VALUE`; the config crate, the dual controller and the coordinator).
+//! got VALUE`; the config crate, the dual controller and the coordinator), and every
+//! command line's flag check ([`Range::require`]: the actor, the launcher, the learner
+//! service, the transport's settings).
 
 use std::fmt;
 
@@ -68,6 +70,35 @@ impl<T: Bounded> Range<T> {
     }
 }
 
+impl<T: Bounded> Range<T> {
+    /// `Ok` if `v` is inside, else the error naming `name` (a flag or a key), the range and
+    /// `v`: `--envs must be in 1..=64, got 0`, `--episodes must be at least 1, got 0`.
+    pub fn require(self, name: &str, v: T) -> Result<(), OutOfRange> {
+        if self.contains(v) {
+            return Ok(());
+        }
+        let range = match self {
+            Range::AtLeast(lo) => format!("at least {lo}"),
+            other => format!("in {other}"),
+        };
+        Err(OutOfRange {
+            name: name.to_string(),
+            range,
+            value: v.to_string(),
+        })
+    }
+}
+
+/// A value outside its [`Range`], from [`Range::require`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{name} must be {range}, got {value}")]
+pub struct OutOfRange {
+    pub name: String,
+    /// `in 1..=64`, `at least 1`.
+    pub range: String,
+    pub value: String,
+}
+
 impl<T: fmt::Display> fmt::Display for Range<T> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         use Range::*;
@@ -106,5 +137,16 @@ mod tests {
             Closed(1usize, 1_000_000).check(0),
             Err(("[1, 1000000]".into(), "0".into()))
         );
+    }
+
+    #[test]
+    fn require_names_the_flag_the_range_and_the_value() {
+        assert_eq!(Ints(1usize, 64).require("--envs", 64), Ok(()));
+        let e = Ints(1usize, 64).require("--envs", 0).unwrap_err();
+        assert_eq!(e.to_string(), "--envs must be in 1..=64, got 0");
+        let e = AtLeast(1u64).require("--episodes", 0).unwrap_err();
+        assert_eq!(e.to_string(), "--episodes must be at least 1, got 0");
+        let e = Above(0.0).require("--x", f64::NAN).unwrap_err();
+        assert_eq!(e.to_string(), "--x must be in (0, inf), got NaN");
     }
 }

@@ -10,6 +10,7 @@
 
 mod service;
 
+use fairgne_core::range::Range;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -227,27 +228,10 @@ fn resolve_config(cli: &Cli) -> anyhow::Result<Option<TrainConfig>> {
 
 /// The intake's bounds, each in its range.
 fn check_intake_limits(cli: &Cli) -> anyhow::Result<()> {
-    if cli.episode_timeout_ms == 0 || cli.episode_timeout_ms > 3_600_000 {
-        bail!(
-            "--episode-timeout-ms must be in 1..=3600000, got {}",
-            cli.episode_timeout_ms
-        );
-    }
-    if !(1..=100_000).contains(&cli.max_queue) {
-        bail!("--max-queue must be in 1..=100000, got {}", cli.max_queue);
-    }
-    if !(1..=65_536).contains(&cli.max_open_per_actor) {
-        bail!(
-            "--max-open-per-actor must be in 1..=65536, got {}",
-            cli.max_open_per_actor
-        );
-    }
-    if !(1..=1_000_000).contains(&cli.max_open_episodes) {
-        bail!(
-            "--max-open-episodes must be in 1..=1000000, got {}",
-            cli.max_open_episodes
-        );
-    }
+    Range::Ints(1, 3_600_000).require("--episode-timeout-ms", cli.episode_timeout_ms)?;
+    Range::Ints(1, 100_000).require("--max-queue", cli.max_queue)?;
+    Range::Ints(1, 65_536).require("--max-open-per-actor", cli.max_open_per_actor)?;
+    Range::Ints(1, 1_000_000).require("--max-open-episodes", cli.max_open_episodes)?;
     Ok(())
 }
 

@@ -70,6 +70,7 @@ use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::wire::WireError;
+use fairgne_core::range::{Bounded, Range};
 use fairgne_core::shutdown::{SecondSignal, Shutdown};
 
 /// The iceoryx2 service flavour: inter-process, ports not `Send` (each lives on the thread
@@ -130,6 +131,14 @@ const MAX_PREFIX_LEN: usize = 100;
 /// up to this.
 pub const MAX_BATCH: usize = 32;
 
+/// `value` of `key` inside `range`, or the config error naming both.
+fn in_range<T: Bounded>(key: &'static str, value: T, range: Range<T>) -> Result<(), ShmError> {
+    range.require(key, value).map_err(|e| ShmError::Config {
+        key,
+        reason: format!("must be {}, got {}", e.range, e.value),
+    })
+}
+
 impl ShmConfig {
     pub fn validate(&self) -> Result<(), ShmError> {
         let bad = |key, reason: String| Err(ShmError::Config { key, reason });
@@ -157,23 +166,14 @@ impl ShmConfig {
             ("max_subscribers", self.max_subscribers, 64),
             ("buffer_size", self.buffer_size, 1 << 16),
         ] {
-            if value == 0 || value > max {
-                return bad(key, format!("must be in 1..={max}, got {value}"));
-            }
+            in_range(key, value, Range::Ints(1, max))?;
         }
-        if self.spare_ports > 1024 {
-            return bad(
-                "spare_ports",
-                format!("must be in 0..=1024, got {}", self.spare_ports),
-            );
-        }
+        in_range("spare_ports", self.spare_ports, Range::Ints(0, 1024))?;
         for (key, value) in [
             ("cleanup_interval_ms", self.cleanup_interval_ms),
             ("hello_retry_ms", self.hello_retry_ms),
         ] {
-            if !(1..=60_000).contains(&value) {
-                return bad(key, format!("must be in 1..=60000, got {value}"));
-            }
+            in_range(key, value, Range::Ints(1, 60_000))?;
         }
         Ok(())
     }
