@@ -16,3 +16,4 @@ pub mod real;
 pub mod rng;
 pub mod sgemm;
 pub mod shutdown;
+pub mod strided;

@@ -4,6 +4,7 @@
 
 use crate::multiversion;
 use crate::real::Real;
+use crate::strided::{Shape, Strided, StridedMut};
 
 /// A read-only strided matrix view.
 #[derive(Debug, Clone, Copy)]
@@ -114,20 +115,16 @@ pub fn gemm<T: Real>(alpha: T, a: View<'_, T>, b: View<'_, T>, beta: T, c: ViewM
     // SAFETY: the spans were checked against the slices above.
     unsafe {
         T::gemm_raw(
-            a.rows,
-            a.cols,
-            b.cols,
+            Shape {
+                m: a.rows,
+                k: a.cols,
+                n: b.cols,
+            },
             alpha,
-            a.data.as_ptr(),
-            a.rs as isize,
-            a.cs as isize,
-            b.data.as_ptr(),
-            b.rs as isize,
-            b.cs as isize,
+            Strided::new(a.data.as_ptr(), a.rs as isize, a.cs as isize),
+            Strided::new(b.data.as_ptr(), b.rs as isize, b.cs as isize),
             beta,
-            c.data.as_mut_ptr(),
-            c.rs as isize,
-            c.cs as isize,
+            StridedMut::new(c.data.as_mut_ptr(), c.rs as isize, c.cs as isize),
         );
     }
 }

@@ -3,6 +3,8 @@
 //! element-wise loop for each x86-64 feature level and picks one at run time.
 
 use std::fmt::Debug;
+
+use crate::strided::{Shape, Strided, StridedMut};
 use std::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
 
 /// The floating-point types the networks run in: `f32` for training and
@@ -37,20 +39,12 @@ pub trait Real:
     /// Same contract as `matrixmultiply::sgemm`: every index implied by the
     /// dimensions and strides must be inside the allocations.
     unsafe fn gemm_raw(
-        m: usize,
-        k: usize,
-        n: usize,
+        d: Shape,
         alpha: Self,
-        a: *const Self,
-        rsa: isize,
-        csa: isize,
-        b: *const Self,
-        rsb: isize,
-        csb: isize,
+        a: Strided<Self>,
+        b: Strided<Self>,
         beta: Self,
-        c: *mut Self,
-        rsc: isize,
-        csc: isize,
+        c: StridedMut<Self>,
     );
 
     #[inline(always)]
@@ -114,44 +108,34 @@ impl Real for f32 {
         f32::abs(self)
     }
     unsafe fn gemm_raw(
-        m: usize,
-        k: usize,
-        n: usize,
+        d: Shape,
         alpha: Self,
-        a: *const Self,
-        rsa: isize,
-        csa: isize,
-        b: *const Self,
-        rsb: isize,
-        csb: isize,
+        a: Strided<Self>,
+        b: Strided<Self>,
         beta: Self,
-        c: *mut Self,
-        rsc: isize,
-        csc: isize,
+        c: StridedMut<Self>,
     ) {
         // SAFETY: forwarded contract; the direct kernel wrote the leading `done` columns,
         // `matrixmultiply` takes the rest (offsets stay inside B's and C's columns).
         unsafe {
-            let done = crate::sgemm::sgemm_direct(
-                m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc,
-            );
-            if done < n {
-                let (b, c) = (b.offset(done as isize * csb), c.offset(done as isize * csc));
+            let done = crate::sgemm::sgemm_direct(d, alpha, a, b, beta, c);
+            if done < d.n {
+                let (b, c) = (b.at(0, done), c.at(0, done));
                 matrixmultiply::sgemm(
-                    m,
-                    k,
-                    n - done,
+                    d.m,
+                    d.k,
+                    d.n - done,
                     alpha,
-                    a,
-                    rsa,
-                    csa,
-                    b,
-                    rsb,
-                    csb,
+                    a.ptr,
+                    a.rs,
+                    a.cs,
+                    b.ptr,
+                    b.rs,
+                    b.cs,
                     beta,
-                    c,
-                    rsc,
-                    csc,
+                    c.ptr,
+                    c.rs,
+                    c.cs,
                 )
             }
         }
@@ -186,24 +170,19 @@ impl Real for f64 {
         f64::tanh(self)
     }
     unsafe fn gemm_raw(
-        m: usize,
-        k: usize,
-        n: usize,
+        d: Shape,
         alpha: Self,
-        a: *const Self,
-        rsa: isize,
-        csa: isize,
-        b: *const Self,
-        rsb: isize,
-        csb: isize,
+        a: Strided<Self>,
+        b: Strided<Self>,
         beta: Self,
-        c: *mut Self,
-        rsc: isize,
-        csc: isize,
+        c: StridedMut<Self>,
     ) {
         // SAFETY: forwarded contract.
         unsafe {
-            matrixmultiply::dgemm(m, k, n, alpha, a, rsa, csa, b, rsb, csb, beta, c, rsc, csc)
+            let Shape { m, k, n } = d;
+            matrixmultiply::dgemm(
+                m, k, n, alpha, a.ptr, a.rs, a.cs, b.ptr, b.rs, b.cs, beta, c.ptr, c.rs, c.cs,
+            )
         }
     }
 }

@@ -14,6 +14,8 @@
 //! so it is the same whichever tile width runs, for every thread count.
 
 use std::sync::OnceLock;
+
+use crate::strided::{Shape, Strided, StridedMut};
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The inner dimension is cut into blocks of at most this many, so a tile's panel of B
@@ -41,35 +43,31 @@ pub fn enabled() -> bool {
     ENABLED.load(Ordering::Relaxed)
 }
 
-/// One `R × NR` tile: `C[..R, ..NR] ← α·A[..R, :k]·B[:k, ..NR] + β·C`.
+/// One `R × NR` tile: `C[..R, ..NR] ← α·A[..R, :k]·B[:k, ..NR] + β·C`, B and C with
+/// unit column stride.
 ///
 /// # Safety
 /// Every index implied by the dimensions and strides is inside its allocation.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 unsafe fn tile<const R: usize, const NR: usize>(
     k: usize,
     alpha: f32,
-    a: *const f32,
-    rsa: isize,
-    csa: isize,
-    b: *const f32,
-    rsb: isize,
+    a: Strided<f32>,
+    b: Strided<f32>,
     beta: f32,
-    c: *mut f32,
-    rsc: isize,
+    c: StridedMut<f32>,
 ) {
     let mut acc = [[0.0f32; NR]; R];
     for p in 0..k {
         // SAFETY: p < k and j < NR stay inside B's rows and this tile's columns.
-        let bp = unsafe { b.offset(p as isize * rsb) };
+        let bp = unsafe { b.at(p, 0).ptr };
         let mut brow = [0.0f32; NR];
         for (j, v) in brow.iter_mut().enumerate() {
             *v = unsafe { *bp.add(j) };
         }
         for (i, row) in acc.iter_mut().enumerate() {
             // SAFETY: i < R rows and p < k columns of A.
-            let av = unsafe { *a.offset(i as isize * rsa + p as isize * csa) };
+            let av = unsafe { a.get(i, p) };
             for (acc, &bv) in row.iter_mut().zip(&brow) {
                 *acc = av.mul_add(bv, *acc);
             }
@@ -77,7 +75,7 @@ unsafe fn tile<const R: usize, const NR: usize>(
     }
     for (i, row) in acc.iter().enumerate() {
         // SAFETY: i < R rows and j < NR columns of C.
-        let cp = unsafe { c.offset(i as isize * rsc) };
+        let cp = unsafe { c.at(i, 0).ptr };
         for (j, &v) in row.iter().enumerate() {
             let out = unsafe { &mut *cp.add(j) };
             *out = if beta == 0.0 {
@@ -89,42 +87,36 @@ unsafe fn tile<const R: usize, const NR: usize>(
     }
 }
 
-/// All full `NR`-wide column panels of C, row tiles of [`MR`] (the last one shorter).
-/// Returns the number of columns done.
+/// All full `NR`-wide column panels of C, row tiles of [`MR`] (the last one shorter), B and
+/// C with unit column stride. Returns the number of columns done.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 unsafe fn panels<const NR: usize>(
-    m: usize,
-    k: usize,
-    n: usize,
+    d: Shape,
     alpha: f32,
-    a: *const f32,
-    rsa: isize,
-    csa: isize,
-    b: *const f32,
-    rsb: isize,
+    a: Strided<f32>,
+    b: Strided<f32>,
     beta: f32,
-    c: *mut f32,
-    rsc: isize,
+    c: StridedMut<f32>,
 ) -> usize {
-    let cols = n / NR * NR;
+    let cols = d.n / NR * NR;
     let mut i = 0;
-    while i < m {
-        let rows = (m - i).min(MR);
+    while i < d.m {
+        let rows = (d.m - i).min(MR);
         // SAFETY: rows i..i + rows of A and C exist (i + rows ≤ m).
-        let (ai, ci) = unsafe { (a.offset(i as isize * rsa), c.offset(i as isize * rsc)) };
+        let (ai, ci) = unsafe { (a.at(i, 0), c.at(i, 0)) };
         let mut j = 0;
         while j < cols {
             // SAFETY: columns j..j + NR of B and C exist (j + NR ≤ cols ≤ n).
             unsafe {
-                let (bj, cij) = (b.add(j), ci.add(j));
+                let (bj, cij) = (b.at(0, j), ci.at(0, j));
+                let k = d.k;
                 match rows {
-                    6 => tile::<6, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
-                    5 => tile::<5, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
-                    4 => tile::<4, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
-                    3 => tile::<3, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
-                    2 => tile::<2, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
-                    _ => tile::<1, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
+                    6 => tile::<6, NR>(k, alpha, ai, bj, beta, cij),
+                    5 => tile::<5, NR>(k, alpha, ai, bj, beta, cij),
+                    4 => tile::<4, NR>(k, alpha, ai, bj, beta, cij),
+                    3 => tile::<3, NR>(k, alpha, ai, bj, beta, cij),
+                    2 => tile::<2, NR>(k, alpha, ai, bj, beta, cij),
+                    _ => tile::<1, NR>(k, alpha, ai, bj, beta, cij),
                 }
             }
             j += NR;
@@ -139,23 +131,16 @@ macro_rules! panels_for {
     ($name:ident, $features:literal, $nr:literal) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
-        #[allow(clippy::too_many_arguments)]
         unsafe fn $name(
-            m: usize,
-            k: usize,
-            n: usize,
+            d: Shape,
             alpha: f32,
-            a: *const f32,
-            rsa: isize,
-            csa: isize,
-            b: *const f32,
-            rsb: isize,
+            a: Strided<f32>,
+            b: Strided<f32>,
             beta: f32,
-            c: *mut f32,
-            rsc: isize,
+            c: StridedMut<f32>,
         ) -> usize {
             // SAFETY: forwarded contract.
-            unsafe { panels::<$nr>(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) }
+            unsafe { panels::<$nr>(d, alpha, a, b, beta, c) }
         }
     };
 }
@@ -164,20 +149,7 @@ panels_for!(panels_avx512, "avx512f,avx512vl,avx2,fma", 32);
 panels_for!(panels_avx2, "avx2,fma", 16);
 
 /// [`panels`] for one instruction set.
-type Panels = unsafe fn(
-    usize,
-    usize,
-    usize,
-    f32,
-    *const f32,
-    isize,
-    isize,
-    *const f32,
-    isize,
-    f32,
-    *mut f32,
-    isize,
-) -> usize;
+type Panels = unsafe fn(Shape, f32, Strided<f32>, Strided<f32>, f32, StridedMut<f32>) -> usize;
 
 /// The widest tile kernel this CPU runs (FMA with AVX-512 or AVX2), detected once.
 fn kernel() -> Option<Panels> {
@@ -205,34 +177,26 @@ fn kernel() -> Option<Panels> {
 /// # Safety
 /// Same contract as `matrixmultiply::sgemm`: every index implied by the dimensions and
 /// strides is inside its allocation, and C does not overlap A or B.
-#[allow(clippy::too_many_arguments)]
 pub unsafe fn sgemm_direct(
-    m: usize,
-    k: usize,
-    n: usize,
+    d: Shape,
     alpha: f32,
-    a: *const f32,
-    rsa: isize,
-    csa: isize,
-    b: *const f32,
-    rsb: isize,
-    csb: isize,
+    a: Strided<f32>,
+    b: Strided<f32>,
     beta: f32,
-    c: *mut f32,
-    rsc: isize,
-    csc: isize,
+    c: StridedMut<f32>,
 ) -> usize {
-    if k == 0 || m == 0 || csc != 1 || !enabled() {
+    if d.k == 0 || d.m == 0 || c.cs != 1 || !enabled() {
         return 0;
     }
     let Some(panels) = kernel() else {
         return 0;
     };
-    if csb == 1 {
+    if b.cs == 1 {
         // SAFETY: the caller's contract.
-        return unsafe { blocked(panels, m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) };
+        return unsafe { blocked(panels, d, alpha, a, b, beta, c) };
     }
-    if rsb != 1 || k * n > MAX_TRANSPOSE {
+    let (k, n) = (d.k, d.n);
+    if b.rs != 1 || k * n > MAX_TRANSPOSE {
         return 0;
     }
     // B is the transpose of a row-major matrix (a weight used as Wᵀ): copy it row-major
@@ -241,27 +205,10 @@ pub unsafe fn sgemm_direct(
         let mut bt = cell.borrow_mut();
         bt.clear();
         // SAFETY: (p, j) is inside B by the caller's contract.
-        bt.extend(
-            (0..k * n).map(|i| unsafe { *b.offset((i / n) as isize + (i % n) as isize * csb) }),
-        );
+        bt.extend((0..k * n).map(|i| unsafe { b.get(i / n, i % n) }));
+        let b = Strided::new(bt.as_ptr(), n as isize, 1);
         // SAFETY: `bt` is k × n row-major; A and C as the caller promised.
-        unsafe {
-            blocked(
-                panels,
-                m,
-                k,
-                n,
-                alpha,
-                a,
-                rsa,
-                csa,
-                bt.as_ptr(),
-                n as isize,
-                beta,
-                c,
-                rsc,
-            )
-        }
+        unsafe { blocked(panels, d, alpha, a, b, beta, c) }
     })
 }
 
@@ -270,45 +217,24 @@ pub unsafe fn sgemm_direct(
 ///
 /// # Safety
 /// As [`sgemm_direct`], with B row-major.
-#[allow(clippy::too_many_arguments)]
 unsafe fn blocked(
     panels: Panels,
-    m: usize,
-    k: usize,
-    n: usize,
+    d: Shape,
     alpha: f32,
-    a: *const f32,
-    rsa: isize,
-    csa: isize,
-    b: *const f32,
-    rsb: isize,
+    a: Strided<f32>,
+    b: Strided<f32>,
     beta: f32,
-    c: *mut f32,
-    rsc: isize,
+    c: StridedMut<f32>,
 ) -> usize {
     let mut done = 0;
     let mut p0 = 0;
-    while p0 < k {
-        let kc = (k - p0).min(MAX_K);
+    while p0 < d.k {
+        let kc = (d.k - p0).min(MAX_K);
         let beta = if p0 == 0 { beta } else { 1.0 };
+        let block = Shape { k: kc, ..d };
         // SAFETY: columns p0..p0 + kc of A and rows p0..p0 + kc of B exist; the CPU has the
         // kernel's features (`kernel`).
-        done = unsafe {
-            panels(
-                m,
-                kc,
-                n,
-                alpha,
-                a.offset(p0 as isize * csa),
-                rsa,
-                csa,
-                b.offset(p0 as isize * rsb),
-                rsb,
-                beta,
-                c,
-                rsc,
-            )
-        };
+        done = unsafe { panels(block, alpha, a.at(0, p0), b.at(p0, 0), beta, c) };
         p0 += kc;
     }
     done
@@ -359,20 +285,12 @@ mod tests {
                 // SAFETY: the slices have exactly these row-major shapes.
                 let cols = unsafe {
                     sgemm_direct(
-                        m,
-                        k,
-                        n,
+                        Shape { m, k, n },
                         1.0,
-                        a.as_ptr(),
-                        k as isize,
-                        1,
-                        bp,
-                        rsb,
-                        csb,
+                        Strided::new(a.as_ptr(), k as isize, 1),
+                        Strided::new(bp, rsb, csb),
                         beta,
-                        got.as_mut_ptr(),
-                        n as isize,
-                        1,
+                        StridedMut::new(got.as_mut_ptr(), n as isize, 1),
                     )
                 };
                 for i in 0..m {
