@@ -513,7 +513,7 @@ mod tests {
     use super::*;
     use fairgne_config::QmixConfig;
     use fairgne_hospital::Hospital;
-    use fairgne_learner::learner::Learner;
+    use fairgne_learner::qmix_learner::QmixLearner;
     use fairgne_learner::replay::EpisodeRecorder;
     use fairgne_learner::trainer::Actor as InProcessActor;
     use fairgne_transport::wire::{self, agent_layout_hash};
@@ -523,7 +523,7 @@ mod tests {
     }
 
     fn policy_acting(scenario: &Scenario, t_env: u64, action_rule: u32) -> Policy {
-        let learner = Learner::new(&QmixConfig::default(), scenario, &mut Rng::derive(5, 0));
+        let learner = QmixLearner::new(&QmixConfig::default(), scenario, &mut Rng::derive(5, 0));
         let layout = learner.layout.agent.clone();
         let params = learner.agent_params().to_vec();
         let header = PolicyHeader::for_agent(&layout, 1, t_env, (1.0, 0.05, 50_000), action_rule);

@@ -12,7 +12,7 @@ use fairgne_core::dual::ConstraintAccumulator;
 use fairgne_core::rng::Rng;
 use fairgne_core::shutdown::Shutdown;
 use fairgne_hospital::Scenario;
-use fairgne_learner::learner::Learner;
+use fairgne_learner::qmix_learner::QmixLearner;
 use fairgne_proto::v1 as pb;
 use fairgne_transport::shm::{self, PolicyPublisher, ShmConfig, TransitionSubscriber};
 use fairgne_transport::wire::{self, Dims, PolicyHeader, Transition};
@@ -110,7 +110,7 @@ impl FakeLearner {
             let (stop, got) = (stop.clone(), got.clone());
             std::thread::spawn(move || {
                 let learner =
-                    Learner::new(&QmixConfig::default(), &scenario(), &mut Rng::derive(1, 0));
+                    QmixLearner::new(&QmixConfig::default(), &scenario(), &mut Rng::derive(1, 0));
                 let layout = learner.layout.agent.clone();
                 let node = shm::create_node("fairgne-test-fake-learner").unwrap();
                 let mut sub = TransitionSubscriber::open(&node, &cfg, dims()).unwrap();

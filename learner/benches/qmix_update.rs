@@ -17,8 +17,8 @@ use fairgne_core::action::epsilon_greedy;
 use fairgne_core::qnet::{StepScratch, agent_step};
 use fairgne_core::rng::Rng;
 use fairgne_hospital::{Hospital, N_ACTIONS, N_AGENTS, Scenario};
-use fairgne_learner::learner::Learner;
 use fairgne_learner::qmix::QmixLayout;
+use fairgne_learner::qmix_learner::QmixLearner;
 use fairgne_learner::recurrent::Batch;
 use fairgne_learner::replay::{Episode, EpisodeRecorder, Shaper, assemble};
 
@@ -70,7 +70,7 @@ fn random_batch(
 
 /// 32 episodes of the real simulator under a uniformly random policy (the
 /// first batches of training look like this: all truncated at 50 rounds).
-fn rollout_batch(scenario: &Scenario, learner: &Learner, rng: &mut Rng) -> Batch<f32> {
+fn rollout_batch(scenario: &Scenario, learner: &QmixLearner, rng: &mut Rng) -> Batch<f32> {
     let mut env = Hospital::new(*scenario).unwrap();
     let mut eps = Vec::new();
     for _ in 0..32 {
@@ -145,7 +145,7 @@ fn main() {
             threads,
             ..QmixConfig::default()
         };
-        let mut learner = Learner::new(&q, &scenario, &mut Rng::seed_from_u64(7));
+        let mut learner = QmixLearner::new(&q, &scenario, &mut Rng::seed_from_u64(7));
         let input = learner.layout.agent.dims.input_dim();
         // Same batch for every variant.
         let mut brng = batch_rng.clone();
@@ -203,7 +203,7 @@ fn main() {
             threads,
             ..QmixConfig::default()
         };
-        let mut learner = Learner::new(&q, &scenario, &mut Rng::seed_from_u64(7));
+        let mut learner = QmixLearner::new(&q, &scenario, &mut Rng::seed_from_u64(7));
         let mut brng = batch_rng.clone();
         let mut batch = rollout_batch(&scenario, &learner, &mut brng);
         for e in 1..batch.episodes {
@@ -249,7 +249,7 @@ fn main() {
     );
 
     // Acting: one env step's forward for 3 agents + ε-greedy.
-    let learner = Learner::new(
+    let learner = QmixLearner::new(
         &QmixConfig::default(),
         &scenario,
         &mut Rng::seed_from_u64(7),
@@ -467,7 +467,7 @@ fn truncate_episode(batch: &mut Batch<f32>, e: usize, len: usize) {
 /// is a median over the rounds of that round's own ratio.
 fn roofline(scenario: &Scenario, batch_rng: &Rng, iters: usize) {
     const ROUNDS: usize = 7;
-    let mut learner = Learner::new(
+    let mut learner = QmixLearner::new(
         &QmixConfig {
             threads: 1,
             ..QmixConfig::default()

@@ -21,10 +21,10 @@ use fairgne_hospital::N_AGENTS;
 use serde::{Deserialize, Serialize};
 
 use crate::TrainError;
-use crate::learner::Learner;
 use crate::ppo_learner::{PpoLearner, RunningStats};
+use crate::qmix_learner::QmixLearner;
 use crate::replay::{Episode, ReplayBuffer};
-use crate::trainer::{Backbone, Progress, Trainer, Window};
+use crate::trainer::{Algorithm, Progress, Trainer, Window};
 use fairgne_config::TrainConfig;
 
 const MAGIC: &[u8; 8] = b"FGNECKPT";
@@ -74,15 +74,15 @@ fn put_f32s(out: &mut Vec<u8>, xs: &[f32]) {
 
 /// Serialises a trainer.
 pub fn encode(t: &Trainer) -> Vec<u8> {
-    let (learner_len, updates, adam_step, replay, ppo) = match &t.backbone {
-        Backbone::Qmix { learner, buffer } => (
+    let (learner_len, updates, adam_step, replay, ppo) = match &t.algorithm {
+        Algorithm::Qmix { learner, buffer } => (
             learner.params.len(),
             learner.updates,
             learner.adam.step,
             (buffer.capacity(), buffer.next_slot(), buffer.len()),
             None,
         ),
-        Backbone::Ppo { learner, pending } => (
+        Algorithm::Ppo { learner, pending } => (
             learner.policy.len(),
             learner.updates,
             learner.adam_policy.step,
@@ -116,8 +116,8 @@ pub fn encode(t: &Trainer) -> Vec<u8> {
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&(json.len() as u64).to_le_bytes());
     out.extend_from_slice(&json);
-    match &t.backbone {
-        Backbone::Qmix { learner: l, buffer } => {
+    match &t.algorithm {
+        Algorithm::Qmix { learner: l, buffer } => {
             for xs in [&l.params, &l.target, &l.adam.m, &l.adam.v] {
                 put_f32s(&mut out, xs);
             }
@@ -125,7 +125,7 @@ pub fn encode(t: &Trainer) -> Vec<u8> {
                 put_episode(&mut out, buffer.get(i), false);
             }
         }
-        Backbone::Ppo {
+        Algorithm::Ppo {
             learner: l,
             pending,
         } => put_ppo(&mut out, l, pending),
@@ -291,8 +291,8 @@ fn read_qmix(
     header: &Header,
     r: &mut Reader<'_>,
     cfg: &TrainConfig,
-) -> Result<Backbone, TrainError> {
-    let mut learner = Learner::new(
+) -> Result<Algorithm, TrainError> {
+    let mut learner = QmixLearner::new(
         &cfg.qmix,
         &cfg.scenario,
         &mut fairgne_core::rng::Rng::seed_from_u64(0),
@@ -321,7 +321,7 @@ fn read_qmix(
         .map(|_| read_episode(r, cfg, false))
         .collect::<Result<Vec<_>, _>>()?;
     let buffer = ReplayBuffer::restore(header.replay_capacity, header.replay_next, slots);
-    Ok(Backbone::Qmix { learner, buffer })
+    Ok(Algorithm::Qmix { learner, buffer })
 }
 
 fn read_ppo(
@@ -329,7 +329,7 @@ fn read_ppo(
     ph: &PpoHeader,
     r: &mut Reader<'_>,
     cfg: &TrainConfig,
-) -> Result<Backbone, TrainError> {
+) -> Result<Algorithm, TrainError> {
     let mut l = PpoLearner::new(
         cfg.algorithm.kind,
         &cfg.ppo,
@@ -375,7 +375,7 @@ fn read_ppo(
     let pending = (0..ph.pending)
         .map(|_| read_episode(r, cfg, true))
         .collect::<Result<Vec<_>, _>>()?;
-    Ok(Backbone::Ppo {
+    Ok(Algorithm::Ppo {
         learner: l,
         pending,
     })

@@ -1,26 +1,18 @@
-//! fairgne learner: EPyMARL's QMIX and MAPPO/IPPO (hand-written forward/backward on one
-//! packed recurrent agent network), the episode replay buffer with reward shaping at sample
-//! time, and the in-process Fair-GNE training loop (evaluation, metrics, checkpoints).
+//! fairgne learner: the in-process Fair-GNE training loop over the algorithms of
+//! `fairgne-algorithms` (one [`algorithm::Algorithm`] per run: QMIX or MAPPO/IPPO), its
+//! evaluation and metrics, checkpoints, TensorBoard, and the run folder both modes write.
 
-pub mod adam;
+pub mod algorithm;
 pub mod checkpoint;
-pub mod learner;
-pub mod mixer;
-pub mod ppo;
-pub mod ppo_learner;
-pub mod qmix;
-pub mod recurrent;
-pub mod replay;
 pub mod run;
 pub mod tensorboard;
 pub mod trainer;
 
-#[cfg(test)]
-mod ppo_tests;
-#[cfg(test)]
-mod qmix_tests;
-#[cfg(test)]
-mod reference;
+// The algorithms under the paths they had when they lived here.
+pub use fairgne_algorithms::{
+    adam, mixer, ppo, ppo_learner, qmix, qmix_learner, recurrent, replay,
+};
+
 #[cfg(test)]
 mod run_tests;
 

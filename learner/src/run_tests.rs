@@ -6,11 +6,11 @@ use fairgne_hospital::Scenario;
 
 use crate::TrainError;
 use crate::checkpoint::{decode, encode};
-use crate::learner::Learner;
+use crate::qmix_learner::QmixLearner;
 use crate::recurrent::Batch;
 use crate::replay::{Episode, EpisodeRecorder, Shaper, assemble};
 use crate::run::{RunOptions, run_in_process};
-use crate::trainer::{ActionRule, Actor, Backbone, EvalMetrics, Trainer};
+use crate::trainer::{ActionRule, Actor, Algorithm, EvalMetrics, Trainer};
 use fairgne_config::{AlgorithmKind, ConstraintShaping, QmixConfig, Shaping, TrainConfig};
 
 fn tiny(t_max: u64) -> TrainConfig {
@@ -82,7 +82,7 @@ fn a_qmix_lr_schedule_reaches_adam_and_changes_the_run() {
     cfg.qmix.lr_anneal_time = 1000;
     let mut t = Trainer::new(cfg).unwrap();
     let annealed = run_all(&mut t);
-    let Backbone::Qmix { learner, .. } = &t.backbone else {
+    let Algorithm::Qmix { learner, .. } = &t.algorithm else {
         panic!("a QMIX run")
     };
     // The last update ran at the end of the run, past the anneal time: the finish rate.
@@ -251,7 +251,7 @@ fn target_network_is_copied_every_interval_updates_only() {
         threads: 1,
         ..QmixConfig::default()
     };
-    let mut learner = Learner::new(&q, &scenario, &mut Rng::seed_from_u64(2));
+    let mut learner = QmixLearner::new(&q, &scenario, &mut Rng::seed_from_u64(2));
     let initial = learner.target.clone();
     assert_eq!(learner.params, initial, "target starts as a copy");
     let mut env = fairgne_hospital::Hospital::new(scenario).unwrap();
@@ -364,8 +364,8 @@ fn a_ppo_checkpoint_between_updates_resumes_the_same_run() {
     t.next_eval();
     t.next_eval();
     t.next_eval();
-    let Backbone::Ppo { pending, .. } = &t.backbone else {
-        panic!("a MAPPO run has a PPO backbone")
+    let Algorithm::Ppo { pending, .. } = &t.algorithm else {
+        panic!("a MAPPO run has a PPO algorithm")
     };
     assert!(
         !pending.is_empty(),
@@ -374,15 +374,15 @@ fn a_ppo_checkpoint_between_updates_resumes_the_same_run() {
     let bytes = encode(&t);
     let mut r = decode(&bytes, t.cfg.clone()).unwrap();
     let (
-        Backbone::Ppo {
+        Algorithm::Ppo {
             learner: rl,
             pending: rp,
         },
-        Backbone::Ppo {
+        Algorithm::Ppo {
             learner: tl,
             pending: tp,
         },
-    ) = (&r.backbone, &t.backbone)
+    ) = (&r.algorithm, &t.algorithm)
     else {
         panic!("PPO backbones")
     };
@@ -428,8 +428,8 @@ fn a_ppo_cost_critic_trains_and_resumes_from_its_checkpoint() {
     }
     let bytes = encode(&t);
     let mut r = decode(&bytes, t.cfg.clone()).unwrap();
-    let (Backbone::Ppo { learner: rl, .. }, Backbone::Ppo { learner: tl, .. }) =
-        (&r.backbone, &t.backbone)
+    let (Algorithm::Ppo { learner: rl, .. }, Algorithm::Ppo { learner: tl, .. }) =
+        (&r.algorithm, &t.algorithm)
     else {
         panic!("PPO backbones")
     };
@@ -452,34 +452,6 @@ fn a_ppo_cost_critic_trains_and_resumes_from_its_checkpoint() {
     assert_eq!(other.last().unwrap().ppo.unwrap().cost_critic_loss, 0.0);
     let e = decode(&bytes, reward).unwrap_err();
     assert!(e.to_string().contains("the config differs"), "{e}");
-}
-
-/// A finite poison (reward 1e300: a finite f64 on the wire, infinite once the batch holds it
-/// as f32) makes the update's loss non-finite: the update is skipped, the weights and the
-/// update count stay as they were, and the next clean batch trains as usual.
-#[test]
-fn a_non_finite_loss_skips_the_update_and_leaves_the_weights_alone() {
-    use crate::learner::Learner;
-    use crate::qmix_tests::{batch_f32, random_batch_for};
-    let cfg = tiny(1000);
-    let mut rng = fairgne_core::rng::Rng::seed_from_u64(4);
-    let mut l = Learner::new(&cfg.qmix, &cfg.scenario, &mut rng);
-    let clean = batch_f32(&random_batch_for(
-        l.layout.agent.dims,
-        cfg.scenario.state_dim(),
-        &mut rng,
-    ));
-    let mut poisoned = clean.clone();
-    poisoned.rewards[0] = 1e300f64 as f32;
-    let (params, updates) = (l.params.clone(), l.updates);
-    let s = l.update(&poisoned);
-    assert!(s.skipped && !s.loss.loss.is_finite(), "{s:?}");
-    assert_eq!((&l.params, l.updates), (&params, updates));
-    assert_eq!(l.adam.step, 0, "Adam saw nothing");
-    let s = l.update(&clean);
-    assert!(!s.skipped && s.loss.loss.is_finite());
-    assert_ne!(l.params, params);
-    assert!(l.params.iter().all(|x| x.is_finite()));
 }
 
 #[test]

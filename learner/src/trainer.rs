@@ -1,6 +1,6 @@
 //! The in-process Fair-GNE loop (Algorithm 1): play a training episode with the current
 //! agent network, feed its constraint summary to the dual controller, and learn from it
-//! with the backbone: QMIX stores it and does one update on a replay batch shaped with the
+//! with the algorithm: QMIX stores it and does one update on a replay batch shaped with the
 //! newest λ; MAPPO/IPPO collect `ppo.batch_size` episodes of the current policy, then do one
 //! PPO update on them (shaped stepwise or episodically with the newest λ). Evaluate every
 //! `eval_every` env steps.
@@ -16,15 +16,12 @@ use fairgne_core::shutdown::Shutdown;
 use fairgne_hospital::{Hospital, N_AGENTS};
 use serde::{Deserialize, Serialize};
 
-use crate::learner::Learner;
-use crate::ppo_learner::{CostBatch, PpoLearner};
-use crate::recurrent::Batch;
-use crate::replay::{
-    Episode, EpisodeRecorder, ReplayBuffer, Shaper, assemble, behaviour_logp, charge_episodic,
-    costs,
-};
-use fairgne_config::{AlgorithmKind, ConstraintShaping, EvalPolicy, Shaping, TrainConfig};
+use crate::algorithm::{Inputs, Learned, Scratch};
+use crate::qmix_learner::QmixLearner;
+use crate::replay::{Episode, EpisodeRecorder, ReplayBuffer, Shaper};
+use fairgne_config::{Shaping, TrainConfig};
 
+pub use crate::algorithm::Algorithm;
 pub use fairgne_core::action::ActionRule;
 
 mod acting;
@@ -70,51 +67,18 @@ pub(crate) struct Window {
     ppo: PpoMetrics,
 }
 
-/// The learning algorithm and the data it keeps between updates.
-// One per trainer, never moved in a hot path: boxing a variant would buy nothing.
-#[allow(clippy::large_enum_variant)]
-#[derive(Debug, Clone)]
-pub enum Backbone {
-    /// Off-policy: an episode replay buffer, one update per collected episode.
-    Qmix {
-        learner: Learner,
-        buffer: ReplayBuffer,
-    },
-    /// On-policy: the episodes played with the current policy since the last update.
-    Ppo {
-        learner: PpoLearner,
-        pending: Vec<Episode>,
-    },
-}
-
-impl Backbone {
-    /// A fresh learner for the config's algorithm (weights from `init_rng`).
-    pub fn new(cfg: &TrainConfig, init_rng: &mut Rng) -> Self {
-        match cfg.algorithm.kind {
-            AlgorithmKind::Qmix => Backbone::Qmix {
-                learner: Learner::new(&cfg.qmix, &cfg.scenario, init_rng),
-                buffer: ReplayBuffer::new(cfg.qmix.buffer_size),
-            },
-            kind => Backbone::Ppo {
-                learner: PpoLearner::new(kind, &cfg.ppo, &cfg.scenario, init_rng),
-                pending: Vec::new(),
-            },
-        }
-    }
-
-    /// The agent network actors act with: its layout and parameters.
-    pub fn agent(&self) -> (&AgentLayout, &[f32]) {
-        match self {
-            Backbone::Qmix { learner, .. } => (&learner.layout.agent, learner.agent_params()),
-            Backbone::Ppo { learner, .. } => (&learner.layout.agent, learner.agent_params()),
-        }
-    }
-
-    pub fn updates(&self) -> u64 {
-        match self {
-            Backbone::Qmix { learner, .. } => learner.updates,
-            Backbone::Ppo { learner, .. } => learner.updates,
-        }
+impl Window {
+    /// Counts one update's statistics.
+    fn add_update(&mut self, l: &Learned) {
+        self.updates += 1;
+        self.loss += l.loss;
+        self.grad_norm += l.grad_norm;
+        let p = &mut self.ppo;
+        p.critic_loss += l.ppo.critic_loss;
+        p.entropy += l.ppo.entropy;
+        p.clip_fraction += l.ppo.clip_fraction;
+        p.approx_kl += l.ppo.approx_kl;
+        p.cost_critic_loss += l.ppo.cost_critic_loss;
     }
 }
 
@@ -122,16 +86,13 @@ impl Backbone {
 #[derive(Debug)]
 pub struct Trainer {
     pub cfg: TrainConfig,
-    pub backbone: Backbone,
+    pub algorithm: Algorithm,
     pub dual: DualController,
     pub progress: Progress,
     env: Hospital,
     eval_env: Hospital,
     actor: Actor,
-    batch: Batch<f32>,
-    /// The PPO batch's behaviour log-probabilities, and its costs (cost critic only).
-    logp: Vec<f32>,
-    costs: Vec<f32>,
+    scratch: Scratch,
     window: Window,
     clock: std::time::Instant,
     /// Wall time of earlier sessions of this run (resumed runs).
@@ -147,7 +108,7 @@ impl Trainer {
         cfg.validate()?;
         let seed = cfg.run.seed;
         let mut init_rng = Rng::derive(seed, 0);
-        let backbone = Backbone::new(&cfg, &mut init_rng);
+        let algorithm = Algorithm::new(&cfg, &mut init_rng);
         let dual = DualController::new(cfg.dual.clone())?;
         let progress = Progress {
             t_env: 0,
@@ -160,12 +121,12 @@ impl Trainer {
             sample_rng: Rng::derive(seed, 2),
             eval_rng: Rng::derive(seed, 3),
         };
-        Self::assemble_parts(cfg, backbone, dual, progress)
+        Self::assemble_parts(cfg, algorithm, dual, progress)
     }
 
     pub(crate) fn assemble_parts(
         cfg: TrainConfig,
-        backbone: Backbone,
+        algorithm: Algorithm,
         dual: DualController,
         progress: Progress,
     ) -> Result<Self, crate::TrainError> {
@@ -177,15 +138,13 @@ impl Trainer {
                 ..Window::default()
             },
             cfg,
-            backbone,
+            algorithm,
             dual,
             progress,
             env,
             eval_env,
             actor: Actor::default(),
-            batch: Batch::default(),
-            logp: Vec::new(),
-            costs: Vec::new(),
+            scratch: Scratch::default(),
             clock: std::time::Instant::now(),
             wall_offset: 0.0,
             dual_updates: Vec::new(),
@@ -215,32 +174,26 @@ impl Trainer {
     }
 
     /// The QMIX learner and its replay buffer (`None` under MAPPO/IPPO).
-    pub fn qmix(&self) -> Option<(&Learner, &ReplayBuffer)> {
-        match &self.backbone {
-            Backbone::Qmix { learner, buffer } => Some((learner, buffer)),
-            Backbone::Ppo { .. } => None,
-        }
+    pub fn qmix(&self) -> Option<(&QmixLearner, &ReplayBuffer)> {
+        self.algorithm.qmix()
     }
 
-    pub fn qmix_mut(&mut self) -> Option<&mut Learner> {
-        match &mut self.backbone {
-            Backbone::Qmix { learner, .. } => Some(learner),
-            Backbone::Ppo { .. } => None,
-        }
+    pub fn qmix_mut(&mut self) -> Option<&mut QmixLearner> {
+        self.algorithm.qmix_mut()
     }
 
     /// The agent network's layout and parameters (what actors act with).
     pub fn agent_layout(&self) -> &AgentLayout {
-        self.backbone.agent().0
+        self.algorithm.agent().0
     }
 
     pub fn agent_params(&self) -> &[f32] {
-        self.backbone.agent().1
+        self.algorithm.agent().1
     }
 
     /// Learner updates done so far.
     pub fn updates(&self) -> u64 {
-        self.backbone.updates()
+        self.algorithm.updates()
     }
 
     pub fn wall_s(&self) -> f64 {
@@ -350,136 +303,34 @@ impl Trainer {
         w.lambda += lambda;
     }
 
-    /// Hands the episode to the backbone, which updates when it has a batch. Returns whether
-    /// it updated. The seam where an algorithm's learning plugs in (ARCHITECTURE.md, "Seams").
+    /// Hands the episode to the algorithm, which updates when it has a batch
+    /// (`Algorithm::learn`), and counts the update in the statistics window. Returns
+    /// whether it updated.
     fn store_and_update(&mut self, ep: Episode) -> bool {
-        match self.backbone {
-            Backbone::Qmix { .. } => self.qmix_store_and_update(ep),
-            Backbone::Ppo { .. } => self.ppo_store_and_update(ep),
+        let inputs = Inputs {
+            shaper: self.shaper(),
+            lambda: self.lambda(),
+            dual_gamma: self.dual.config().gamma,
+            t_env: self.progress.t_env,
+            cfg: &self.cfg,
+            sample_rng: &mut self.progress.sample_rng,
+        };
+        let learned = self.algorithm.learn(ep, inputs, &mut self.scratch);
+        self.progress.updates_skipped += learned.skipped;
+        if learned.updated {
+            self.window.add_update(&learned);
         }
+        learned.updated
     }
 
-    /// QMIX: stores the episode, then does the one update per collected episode once a
-    /// batch can be drawn (shaping with the current λ at sample time).
-    fn qmix_store_and_update(&mut self, ep: Episode) -> bool {
-        let shaper = self.shaper();
-        let Backbone::Qmix { learner, buffer } = &mut self.backbone else {
-            unreachable!("called for QMIX only")
-        };
-        buffer.push(ep);
-        let bs = self.cfg.qmix.batch_size;
-        if buffer.len() < bs {
-            return false;
-        }
-        let idx = buffer.sample(&mut self.progress.sample_rng, bs);
-        let eps: Vec<_> = idx.iter().map(|&i| buffer.get(i)).collect();
-        assemble(
-            &learner.layout.agent.dims,
-            self.cfg.scenario.state_dim(),
-            &eps,
-            shaper,
-            self.cfg.qmix.truncation_as_terminal,
-            &mut self.batch,
-        );
-        learner.adam.lr = self.cfg.qmix.lr_at(self.progress.t_env);
-        let stats = learner.update(&self.batch);
-        if stats.skipped {
-            self.progress.updates_skipped += 1;
-            tracing::warn!(
-                loss = stats.loss.loss,
-                grad_norm = stats.grad_norm,
-                "non-finite loss or gradient: update skipped"
-            );
-            return false;
-        }
-        let w = &mut self.window;
-        w.updates += 1;
-        w.loss += stats.loss.loss;
-        w.grad_norm += stats.grad_norm;
-        true
-    }
-
-    /// MAPPO/IPPO: keeps the episode until `ppo.batch_size` episodes of the current policy
-    /// are in, then does one PPO update on exactly those (EPyMARL's buffer of one batch) and
-    /// drops them. Stepwise shaping charges λ·c_t every step; episodic charges the
-    /// episode's discounted Σγ^t λ·c_t once, at its last transition.
-    fn ppo_store_and_update(&mut self, ep: Episode) -> bool {
-        let shaper = self.shaper();
-        let lambda = self.lambda();
-        let dual_gamma = self.dual.config().gamma;
-        let p = &self.cfg.ppo;
-        let Backbone::Ppo { learner, pending } = &mut self.backbone else {
-            unreachable!("called for MAPPO/IPPO only")
-        };
-        pending.push(ep);
-        if pending.len() < p.batch_size {
-            return false;
-        }
-        let eps: Vec<&Episode> = pending.iter().collect();
-        let step_shaper = match p.constraint_shaping {
-            ConstraintShaping::Stepwise => shaper,
-            ConstraintShaping::Episodic | ConstraintShaping::Advantage => Shaper::None,
-        };
-        let dims = learner.layout.agent.dims;
-        let state_dim = self.cfg.scenario.state_dim();
-        assemble(
-            &dims,
-            state_dim,
-            &eps,
-            step_shaper,
-            p.truncation_as_terminal,
-            &mut self.batch,
-        );
-        if p.constraint_shaping == ConstraintShaping::Episodic {
-            charge_episodic(&eps, shaper, dual_gamma, &mut self.batch);
-        }
-        behaviour_logp(&eps, &mut self.logp);
-        let cost = (p.constraint_shaping == ConstraintShaping::Advantage).then(|| {
-            costs(&eps, shaper, &mut self.costs);
-            CostBatch {
-                costs: &self.costs,
-                lambda,
-            }
-        });
-        let stats = learner.update(&mut self.batch, &self.logp, cost);
-        pending.clear();
-        if stats.skipped_steps > 0 {
-            self.progress.updates_skipped += stats.skipped_steps;
-            tracing::warn!(
-                steps = stats.skipped_steps,
-                "non-finite loss or gradient: PPO steps skipped"
-            );
-        }
-        let w = &mut self.window;
-        w.updates += 1;
-        w.loss += stats.policy.loss;
-        w.grad_norm += stats.policy_grad_norm;
-        w.ppo.critic_loss += stats.critic_loss;
-        w.ppo.entropy += stats.policy.entropy;
-        w.ppo.clip_fraction += stats.policy.clip_fraction;
-        w.ppo.approx_kl += stats.policy.approx_kl;
-        w.ppo.cost_critic_loss += stats.cost_critic_loss.unwrap_or(0.0);
-        true
-    }
-
-    /// How training episodes act: ε-greedy at this step's ε (QMIX), or sampled.
+    /// How training episodes act (`Algorithm::train_rule`).
     fn train_rule(&self) -> ActionRule {
-        match self.backbone {
-            // EPyMARL fixes ε for a whole episode at the env step count it started at.
-            Backbone::Qmix { .. } => {
-                ActionRule::EpsilonGreedy(self.cfg.qmix.epsilon(self.progress.t_env))
-            }
-            Backbone::Ppo { .. } => ActionRule::Sample,
-        }
+        self.algorithm.train_rule(&self.cfg, self.progress.t_env)
     }
 
-    /// How evaluation episodes act: ε = `run.eval_epsilon` (QMIX), or `ppo.eval_policy`.
+    /// How evaluation episodes act (`Algorithm::eval_rule`).
     fn eval_rule(&self) -> ActionRule {
-        match (&self.backbone, self.cfg.ppo.eval_policy) {
-            (Backbone::Qmix { .. }, _) => ActionRule::EpsilonGreedy(self.cfg.run.eval_epsilon),
-            (Backbone::Ppo { .. }, EvalPolicy::Sample) => ActionRule::Sample,
-            (Backbone::Ppo { .. }, EvalPolicy::Greedy) => ActionRule::Greedy,
-        }
+        self.algorithm.eval_rule(&self.cfg)
     }
 
     /// Evaluates now and advances the evaluation schedule (the learner service
@@ -493,7 +344,7 @@ impl Trainer {
         let lambda = self.lambda();
         let mut rec = EpisodeRecorder::new(&self.cfg.scenario);
         let mut acc = ConstraintAccumulator::new(self.dual.config().gamma);
-        let (layout, params) = self.backbone.agent();
+        let (layout, params) = self.algorithm.agent();
         let played = self.actor.play(
             &mut self.env,
             layout,
@@ -549,7 +400,7 @@ impl Trainer {
     /// evaluation stream by the evaluation rule.
     fn play_evaluation(&mut self) -> EvalEpisodes {
         let rule = self.eval_rule();
-        let (layout, params) = self.backbone.agent();
+        let (layout, params) = self.algorithm.agent();
         let mut episodes = EvalEpisodes::default();
         for _ in 0..self.cfg.run.eval_episodes {
             let p = self.actor.play(
@@ -594,7 +445,7 @@ impl Trainer {
         let m = EvalMetrics {
             env_steps: self.progress.t_env,
             episodes: self.progress.episodes,
-            updates: self.backbone.updates(),
+            updates: self.algorithm.updates(),
             success: succ / nf,
             jfi: jfi / nf,
             lambda: if w.episodes > 0 {
@@ -609,10 +460,7 @@ impl Trainer {
             kkt_sat: kkt / nf,
             ret: ret / nf,
             length: len / nf,
-            epsilon: match self.backbone {
-                Backbone::Qmix { .. } => self.cfg.qmix.epsilon(self.progress.t_env),
-                Backbone::Ppo { .. } => 0.0,
-            },
+            epsilon: self.algorithm.epsilon(&self.cfg, self.progress.t_env),
             train_episodes: w.episodes,
             train_success: w.success / we,
             train_jfi: w.jfi / we,
@@ -626,7 +474,7 @@ impl Trainer {
             updates_skipped: self.progress.updates_skipped,
             workloads: workloads.map(|w| w / nf),
             eval: episodes,
-            ppo: matches!(self.backbone, Backbone::Ppo { .. }).then(|| {
+            ppo: self.algorithm.is_policy_gradient().then(|| {
                 let u = w.updates.max(1) as f64;
                 PpoMetrics {
                     critic_loss: w.ppo.critic_loss / u,

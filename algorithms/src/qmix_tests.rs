@@ -371,3 +371,39 @@ fn td_targets_on_a_hand_made_two_step_batch() {
     assert!((stats.loss - loss).abs() < 1e-9, "{} vs {loss}", stats.loss);
     assert_eq!(stats.mask_sum, 5.0);
 }
+
+/// A finite poison (reward 1e300: a finite f64 on the wire, infinite once the batch holds it
+/// as f32) makes the update's loss non-finite: the update is skipped, the weights and the
+/// update count stay as they were, and the next clean batch trains as usual.
+#[test]
+fn a_non_finite_loss_skips_the_update_and_leaves_the_weights_alone() {
+    use crate::qmix_learner::QmixLearner;
+    let q = fairgne_config::QmixConfig {
+        hidden_dim: 8,
+        mixing_embed_dim: 4,
+        hypernet_embed: 8,
+        batch_size: 4,
+        buffer_size: 12,
+        threads: 1,
+        ..Default::default()
+    };
+    let scenario = fairgne_hospital::Scenario::default();
+    let mut rng = fairgne_core::rng::Rng::seed_from_u64(4);
+    let mut l = QmixLearner::new(&q, &scenario, &mut rng);
+    let clean = batch_f32(&random_batch_for(
+        l.layout.agent.dims,
+        scenario.state_dim(),
+        &mut rng,
+    ));
+    let mut poisoned = clean.clone();
+    poisoned.rewards[0] = 1e300f64 as f32;
+    let (params, updates) = (l.params.clone(), l.updates);
+    let s = l.update(&poisoned);
+    assert!(s.skipped && !s.loss.loss.is_finite(), "{s:?}");
+    assert_eq!((&l.params, l.updates), (&params, updates));
+    assert_eq!(l.adam.step, 0, "Adam saw nothing");
+    let s = l.update(&clean);
+    assert!(!s.skipped && s.loss.loss.is_finite());
+    assert_ne!(l.params, params);
+    assert!(l.params.iter().all(|x| x.is_finite()));
+}

@@ -22,7 +22,7 @@ pub struct UpdateStats {
 }
 
 #[derive(Debug, Clone)]
-pub struct Learner {
+pub struct QmixLearner {
     pub layout: QmixLayout,
     pub params: Vec<f32>,
     pub target: Vec<f32>,
@@ -47,7 +47,7 @@ pub fn agent_dims(q: &QmixConfig, scenario: &Scenario) -> AgentDims {
     }
 }
 
-impl Learner {
+impl QmixLearner {
     /// Fresh PyTorch-default weights; the target starts as a copy (EPyMARL deep-copies the MAC).
     pub fn new(q: &QmixConfig, scenario: &Scenario, init_rng: &mut Rng) -> Self {
         let layout = QmixLayout::new(

@@ -206,7 +206,7 @@ pub fn costs(episodes: &[&Episode], shaper: Shaper, out: &mut Vec<f32>) {
 /// The episodes' behaviour log-probabilities in a batch's padded layout `(t·B + b)·n + a`
 /// (0 on padding). Every episode must carry them (played with [`ActionRule::Sample`]).
 ///
-/// [`ActionRule::Sample`]: crate::trainer::ActionRule::Sample
+/// [`ActionRule::Sample`]: fairgne_core::action::ActionRule::Sample
 pub fn behaviour_logp(episodes: &[&Episode], out: &mut Vec<f32>) {
     let b = episodes.len();
     let tt = episodes.iter().map(|e| e.len).max().unwrap_or(0);
