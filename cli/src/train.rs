@@ -18,7 +18,8 @@ pub struct TrainArgs {
     /// A TOML config file, or the name of a built-in one (qmix, gini-10, gini-50,
     /// fair-gne-tau-0.85, fair-gne-tau-0.75, fair-gne-tau-0.65, fair-gne-tau-0.55, mappo,
     /// mappo-fair-gne-tau-0.85, mappo-fair-gne-tau-0.85-episodic, ippo, ippo-fair-gne-tau-0.85,
-    /// and the chance constraint kept: fair-gne-chance-tau-0.85, mappo-fair-gne-chance-tau-0.85,
+    /// and the chance constraint kept: fair-gne-chance-tau-0.85, fair-gne-chance-lr-decay-tau-0.85
+    /// (QMIX with a decaying step size), mappo-fair-gne-chance-tau-0.85,
     /// ippo-fair-gne-chance-tau-0.85).
     #[arg(long, default_value = "fair-gne-tau-0.85")]
     config: String,

@@ -207,6 +207,10 @@ pub const BUILTIN_CONFIGS: &[(&str, &str)] = &[
         include_str!("../../deploy/configs/fair-gne-chance-tau-0.85.toml"),
     ),
     (
+        "fair-gne-chance-lr-decay-tau-0.85",
+        include_str!("../../deploy/configs/fair-gne-chance-lr-decay-tau-0.85.toml"),
+    ),
+    (
         "mappo-fair-gne-chance-tau-0.85",
         include_str!("../../deploy/configs/mappo-fair-gne-chance-tau-0.85.toml"),
     ),
@@ -433,6 +437,10 @@ mod tests {
             // "…-chance-…": the chance constraint with idle = violation (and a cost critic).
             let chance = shaping.contains("-chance-");
             let shaping = &shaping.replace("-chance-", "-");
+            // "…-lr-decay-…": QMIX's step size falls to qmix.lr_finish over the run.
+            let lr_decay = shaping.contains("-lr-decay-");
+            let shaping = &shaping.replace("-lr-decay-", "-");
+            assert_eq!(cfg.qmix.lr_finish.is_some(), lr_decay, "{name}");
             let want_cost = if chance {
                 fairgne_core::constraint::CostKind::Chance
             } else {
