@@ -43,31 +43,39 @@ pub fn enabled() -> bool {
     ENABLED.load(Ordering::Relaxed)
 }
 
-/// One `R × NR` tile: `C[..R, ..NR] ← α·A[..R, :k]·B[:k, ..NR] + β·C`, B and C with
-/// unit column stride.
+/// One `R × NR` tile: `C[..R, ..NR] ← α·A[..R, :k]·B[:k, ..NR] + β·C`. The kernel below
+/// [`blocked`] (the tile, [`panels`] and the [`Panels`] it is called through) takes its
+/// operands as scalars, not as [`Strided`]: with the structs in the `#[target_feature]`
+/// function's signature LLVM kept the accumulators in memory (a store per FMA, updates
+/// 1.6–1.9× slower, `ROOFLINE=only cargo bench -p fairgne-learner --bench qmix_update`).
 ///
 /// # Safety
 /// Every index implied by the dimensions and strides is inside its allocation.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 unsafe fn tile<const R: usize, const NR: usize>(
     k: usize,
     alpha: f32,
-    a: Strided<f32>,
-    b: Strided<f32>,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
     beta: f32,
-    c: StridedMut<f32>,
+    c: *mut f32,
+    rsc: isize,
 ) {
     let mut acc = [[0.0f32; NR]; R];
     for p in 0..k {
         // SAFETY: p < k and j < NR stay inside B's rows and this tile's columns.
-        let bp = unsafe { b.at(p, 0).ptr };
+        let bp = unsafe { b.offset(p as isize * rsb) };
         let mut brow = [0.0f32; NR];
         for (j, v) in brow.iter_mut().enumerate() {
             *v = unsafe { *bp.add(j) };
         }
         for (i, row) in acc.iter_mut().enumerate() {
             // SAFETY: i < R rows and p < k columns of A.
-            let av = unsafe { a.get(i, p) };
+            let av = unsafe { *a.offset(i as isize * rsa + p as isize * csa) };
             for (acc, &bv) in row.iter_mut().zip(&brow) {
                 *acc = av.mul_add(bv, *acc);
             }
@@ -75,7 +83,7 @@ unsafe fn tile<const R: usize, const NR: usize>(
     }
     for (i, row) in acc.iter().enumerate() {
         // SAFETY: i < R rows and j < NR columns of C.
-        let cp = unsafe { c.at(i, 0).ptr };
+        let cp = unsafe { c.offset(i as isize * rsc) };
         for (j, &v) in row.iter().enumerate() {
             let out = unsafe { &mut *cp.add(j) };
             *out = if beta == 0.0 {
@@ -87,36 +95,42 @@ unsafe fn tile<const R: usize, const NR: usize>(
     }
 }
 
-/// All full `NR`-wide column panels of C, row tiles of [`MR`] (the last one shorter), B and
-/// C with unit column stride. Returns the number of columns done.
+/// All full `NR`-wide column panels of C, row tiles of [`MR`] (the last one shorter).
+/// Returns the number of columns done.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 unsafe fn panels<const NR: usize>(
-    d: Shape,
+    m: usize,
+    k: usize,
+    n: usize,
     alpha: f32,
-    a: Strided<f32>,
-    b: Strided<f32>,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
     beta: f32,
-    c: StridedMut<f32>,
+    c: *mut f32,
+    rsc: isize,
 ) -> usize {
-    let cols = d.n / NR * NR;
+    let cols = n / NR * NR;
     let mut i = 0;
-    while i < d.m {
-        let rows = (d.m - i).min(MR);
+    while i < m {
+        let rows = (m - i).min(MR);
         // SAFETY: rows i..i + rows of A and C exist (i + rows ≤ m).
-        let (ai, ci) = unsafe { (a.at(i, 0), c.at(i, 0)) };
+        let (ai, ci) = unsafe { (a.offset(i as isize * rsa), c.offset(i as isize * rsc)) };
         let mut j = 0;
         while j < cols {
             // SAFETY: columns j..j + NR of B and C exist (j + NR ≤ cols ≤ n).
             unsafe {
-                let (bj, cij) = (b.at(0, j), ci.at(0, j));
-                let k = d.k;
+                let (bj, cij) = (b.add(j), ci.add(j));
                 match rows {
-                    6 => tile::<6, NR>(k, alpha, ai, bj, beta, cij),
-                    5 => tile::<5, NR>(k, alpha, ai, bj, beta, cij),
-                    4 => tile::<4, NR>(k, alpha, ai, bj, beta, cij),
-                    3 => tile::<3, NR>(k, alpha, ai, bj, beta, cij),
-                    2 => tile::<2, NR>(k, alpha, ai, bj, beta, cij),
-                    _ => tile::<1, NR>(k, alpha, ai, bj, beta, cij),
+                    6 => tile::<6, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
+                    5 => tile::<5, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
+                    4 => tile::<4, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
+                    3 => tile::<3, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
+                    2 => tile::<2, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
+                    _ => tile::<1, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
                 }
             }
             j += NR;
@@ -131,16 +145,23 @@ macro_rules! panels_for {
     ($name:ident, $features:literal, $nr:literal) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
+        #[allow(clippy::too_many_arguments)]
         unsafe fn $name(
-            d: Shape,
+            m: usize,
+            k: usize,
+            n: usize,
             alpha: f32,
-            a: Strided<f32>,
-            b: Strided<f32>,
+            a: *const f32,
+            rsa: isize,
+            csa: isize,
+            b: *const f32,
+            rsb: isize,
             beta: f32,
-            c: StridedMut<f32>,
+            c: *mut f32,
+            rsc: isize,
         ) -> usize {
             // SAFETY: forwarded contract.
-            unsafe { panels::<$nr>(d, alpha, a, b, beta, c) }
+            unsafe { panels::<$nr>(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) }
         }
     };
 }
@@ -149,7 +170,20 @@ panels_for!(panels_avx512, "avx512f,avx512vl,avx2,fma", 32);
 panels_for!(panels_avx2, "avx2,fma", 16);
 
 /// [`panels`] for one instruction set.
-type Panels = unsafe fn(Shape, f32, Strided<f32>, Strided<f32>, f32, StridedMut<f32>) -> usize;
+type Panels = unsafe fn(
+    usize,
+    usize,
+    usize,
+    f32,
+    *const f32,
+    isize,
+    isize,
+    *const f32,
+    isize,
+    f32,
+    *mut f32,
+    isize,
+) -> usize;
 
 /// The widest tile kernel this CPU runs (FMA with AVX-512 or AVX2), detected once.
 fn kernel() -> Option<Panels> {
@@ -231,10 +265,14 @@ unsafe fn blocked(
     while p0 < d.k {
         let kc = (d.k - p0).min(MAX_K);
         let beta = if p0 == 0 { beta } else { 1.0 };
-        let block = Shape { k: kc, ..d };
         // SAFETY: columns p0..p0 + kc of A and rows p0..p0 + kc of B exist; the CPU has the
         // kernel's features (`kernel`).
-        done = unsafe { panels(block, alpha, a.at(0, p0), b.at(p0, 0), beta, c) };
+        done = unsafe {
+            let (a, b) = (a.at(0, p0), b.at(p0, 0));
+            panels(
+                d.m, kc, d.n, alpha, a.ptr, a.rs, a.cs, b.ptr, b.rs, beta, c.ptr, c.rs,
+            )
+        };
         p0 += kc;
     }
     done
