@@ -14,9 +14,9 @@
 //! so it is the same whichever tile width runs, for every thread count.
 
 use std::sync::OnceLock;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use crate::strided::{Shape, Strided, StridedMut};
-use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The inner dimension is cut into blocks of at most this many, so a tile's panel of B
 /// stays in cache; each block after the first accumulates into C.
