@@ -218,6 +218,14 @@ pub const BUILTIN_CONFIGS: &[(&str, &str)] = &[
         "ippo-fair-gne-chance-tau-0.85",
         include_str!("../../deploy/configs/ippo-fair-gne-chance-tau-0.85.toml"),
     ),
+    (
+        "mappo-fair-gne-chance-margin-tau-0.85",
+        include_str!("../../deploy/configs/mappo-fair-gne-chance-margin-tau-0.85.toml"),
+    ),
+    (
+        "ippo-fair-gne-chance-margin-tau-0.85",
+        include_str!("../../deploy/configs/ippo-fair-gne-chance-margin-tau-0.85.toml"),
+    ),
 ];
 
 pub fn builtin(name: &str) -> Result<&'static str, ConfigError> {
@@ -301,7 +309,7 @@ fn check_optimiser(table: &str, o: Optimiser) -> Result<(), ConfigError> {
 }
 
 impl TrainConfig {
-    /// The constraint's keys where they apply: `dual.cost`, `delta`, `idle` and
+    /// The constraint's keys where they apply: `dual.cost`, `delta`, `idle`, `margin` and
     /// `warmup_steps` only with a Fair-GNE shaping (nothing else reads λ's cost);
     /// `ppo.constraint_shaping` other than "stepwise" only with one either, "episodic" only
     /// for the stepwise cost (a terminal cost is already charged once).
@@ -315,6 +323,8 @@ impl TrainConfig {
                 "dual.delta"
             } else if d.idle != fairgne_core::constraint::IdleRule::Free {
                 "dual.idle"
+            } else if d.margin != 0.0 {
+                "dual.margin"
             } else {
                 "dual.warmup_steps"
             };
@@ -441,6 +451,10 @@ mod tests {
             let lr_decay = shaping.contains("-lr-decay-");
             let shaping = &shaping.replace("-lr-decay-", "-");
             assert_eq!(cfg.qmix.lr_finish.is_some(), lr_decay, "{name}");
+            // "…-margin-…": the cost is charged at τ + dual.margin.
+            let margin = shaping.contains("-margin-");
+            let shaping = &shaping.replace("-margin-", "-");
+            assert_eq!(cfg.dual.margin > 0.0, margin, "{name}");
             let want_cost = if chance {
                 fairgne_core::constraint::CostKind::Chance
             } else {
@@ -618,6 +632,7 @@ mod tests {
             ("dual.cost", "cost = \"terminal\""),
             ("dual.idle", "idle = \"violation\""),
             ("dual.warmup_steps", "warmup_steps = 1000"),
+            ("dual.margin", "margin = 0.05"),
         ] {
             for mode in ["mode = \"none\"", "mode = \"gini\"\nlambda = 10"] {
                 let e = err(&format!("[shaping]\n{mode}\n[dual]\n{line}\n"));
@@ -642,6 +657,10 @@ mod tests {
         assert_eq!(e, "dual.delta must be in [0, 1), got 1");
         let e = err("[dual]\ncost = \"terminal\"\nnormalize = true\n");
         assert!(e.contains("dual.normalize does not apply"), "{e}");
+        let e = err("[dual]\ncost = \"chance\"\nmargin = 1.0\n");
+        assert_eq!(e, "dual.margin must be in [0, 1), got 1");
+        let e = err("[dual]\nmargin = -0.01\n");
+        assert_eq!(e, "dual.margin must be in [0, 1), got -0.01");
         let e = err("[dual]\ncost = \"final\"\n");
         assert!(
             e.contains("unknown variant `final`") && e.contains("chance"),
@@ -679,6 +698,11 @@ mod tests {
             ok("[dual]\ncost = \"chance\"\n").dual.cost_at(0.7).delta,
             0.05
         );
+        // The margin tightens every charge (capped at 1); τ itself is unchanged.
+        let m = ok("[dual]\ncost = \"chance\"\nmargin = 0.05\ntau = 0.85\n").dual;
+        assert_eq!((m.tau, m.cost_at(0.85).tau), (0.85, 0.85 + 0.05));
+        assert_eq!(m.cost_at(0.98).tau, 1.0);
+        assert_eq!(c.dual.cost_at(0.7).tau, 0.7);
         ok(
             "[algorithm]\nkind = \"mappo\"\n[ppo]\nconstraint_shaping = \"advantage\"\n[dual]\ncost = \"terminal\"\n",
         );
@@ -689,6 +713,7 @@ mod tests {
         let text = c.to_toml();
         assert_eq!(TrainConfig::from_toml(&text).unwrap(), c);
         assert!(!TrainConfig::default().to_toml().contains("delta"));
+        assert!(!TrainConfig::default().to_toml().contains("margin"));
     }
 
     #[test]

@@ -414,6 +414,48 @@ mod tests {
     }
 
     #[test]
+    fn a_margin_charges_at_tau_plus_margin() {
+        let end = |id, f: f64| EpisodeSummary {
+            final_jfi: f,
+            ..ep("a", id, f, 1.0)
+        };
+        // Split (3, 1, 2): F = 36/42 ≈ 0.857 meets τ = 0.85, so the chance cost (δ = 0.02)
+        // charges −δ; with margin 0.05 it is charged at 0.90 and misses: 1 − δ.
+        let f = 36.0 / 42.0;
+        for (margin, want) in [(0.0, -0.02), (0.05, 0.98)] {
+            let mut c = DualController::new(DualConfig {
+                cost: CostKind::Chance,
+                delta: Some(0.02),
+                margin,
+                ..cfg(1)
+            })
+            .unwrap();
+            let u = c.observe(&end(1, f)).unwrap();
+            close(u.g_bar, want);
+            // τ, the one "met" is measured against, is the configured one.
+            assert_eq!(u.tau, 0.85);
+        }
+        // Terminal and stepwise alike: τ + margin − F; capped at 1 after a SetTau.
+        let mut c = DualController::new(DualConfig {
+            cost: CostKind::Terminal,
+            margin: 0.05,
+            ..cfg(1)
+        })
+        .unwrap();
+        close(c.observe(&end(1, 0.5)).unwrap().g_bar, 0.4);
+        c.set_tau(0.99).unwrap();
+        close(c.observe(&end(2, 0.5)).unwrap().g_bar, 0.5);
+        assert!(
+            DualConfig {
+                margin: 1.0,
+                ..cfg(1)
+            }
+            .validate()
+            .is_err()
+        );
+    }
+
+    #[test]
     fn lambda_waits_for_the_warm_up() {
         let mut c = DualController::new(DualConfig {
             warmup_steps: 25,

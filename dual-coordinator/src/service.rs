@@ -339,6 +339,7 @@ impl DualCoordinator for Service {
             delta: cfg.cost_at(c.tau()).delta * (cfg.cost == CostKind::Chance) as u8 as f64,
             warmup_steps: cfg.warmup_steps,
             warmup_seen: c.state().warmup_seen,
+            margin: cfg.margin,
         }))
     }
 

@@ -176,6 +176,16 @@ pub struct DualConfig {
     /// lets the task be learned first, as the authors' `adaptive_lambda_scheduler` does);
     /// 0 (default) moves λ from the first update.
     pub warmup_steps: u64,
+    /// Constraint tightening: every charge (the dual's ḡ and the reward's c) is computed at
+    /// min(τ + margin, 1), while "met" (metrics, the report) stays F(w_T) ≥ τ. In [0, 1);
+    /// 0 (default, the paper) charges at τ. A chance constraint at τ is met by any split
+    /// with F just above τ; a margin asks for a split that keeps τ with room to spare.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub margin: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// δ of the chance cost when `dual.delta` is not given.
@@ -196,6 +206,7 @@ impl Default for DualConfig {
             delta: None,
             idle: IdleRule::Free,
             warmup_steps: 0,
+            margin: 0.0,
         }
     }
 }
@@ -225,6 +236,7 @@ impl DualConfig {
         if self.update_every == 0 {
             return Err(config_err("update_every", "[1, 2^32)", self.update_every));
         }
+        within("margin", self.margin, Range::ClosedOpen(0.0, 1.0))?;
         self.validate_cost()?;
         if let DualRule::Pid { kp, ki, kd, ema } = self.rule {
             for (key, v) in [("rule.kp", kp), ("rule.ki", ki), ("rule.kd", kd)] {
@@ -259,12 +271,12 @@ impl DualConfig {
         Ok(())
     }
 
-    /// The constraint's cost at `tau` (the effective τ).
+    /// The constraint's cost at `tau` (the effective τ), charged at min(τ + margin, 1).
     pub fn cost_at(&self, tau: f64) -> Cost {
         Cost {
             kind: self.cost,
             idle: self.idle,
-            tau,
+            tau: (tau + self.margin).min(1.0),
             delta: self.delta.unwrap_or(DEFAULT_CHANCE_DELTA),
         }
     }
@@ -276,6 +288,7 @@ impl DualConfig {
             && self.delta.is_none()
             && self.idle == IdleRule::Free
             && self.warmup_steps == 0
+            && self.margin == 0.0
     }
 
     /// The rule's name as the protocol and the metrics spell it.
