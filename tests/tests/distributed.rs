@@ -373,13 +373,27 @@ fn transitions_flow_weights_reach_actors_and_lambda_rises_under_an_unreachable_t
 /// charges the last transition, and λ rises under an unreachable τ from ḡ = mean(τ − F(w_T)).
 #[test]
 fn terminal_cost_services_raise_lambda_under_an_unreachable_tau() {
+    terminal_cost_services_raise_lambda("terminal", 0.99, "", 0.99);
+}
+
+/// `dual.margin` as services: τ = 0.01 is slack (F ≥ 1/3 once any work is done; without
+/// the margin λ stays 0 here), but charged at τ + 0.98 = 0.99 by the coordinator and the
+/// learner alike it is not, so λ rises; every "met τ" count still reads τ = 0.01.
+#[test]
+fn a_margin_makes_a_slack_tau_bind_in_the_services() {
+    terminal_cost_services_raise_lambda("margin", 0.01, "margin = 0.98\n", 0.99);
+}
+
+/// Trains with the terminal cost at `tau` (plus the `extra` [dual] lines in both the run's
+/// and the coordinator's config) and checks that λ rose by at most η·`charged` an update.
+fn terminal_cost_services_raise_lambda(name: &str, tau: f64, extra: &str, charged: f64) {
     let t_max = 4000;
-    let dual = "cost = \"terminal\"\nidle = \"violation\"\n";
-    let config = format!("{}{dual}", tiny_config(0.99, t_max, 3));
-    let mut sys = System::start_coordinated("terminal", &config, 2, &[], |dir| {
+    let dual = format!("cost = \"terminal\"\nidle = \"violation\"\n{extra}");
+    let config = format!("{}{dual}", tiny_config(tau, t_max, 3));
+    let mut sys = System::start_coordinated(name, &config, 2, &[], |dir| {
         let file = dir.join("coordinator.toml");
         std::fs::write(&file, format!("[dual]\n{dual}")).unwrap();
-        let mut a = coordinator_args(dir, 0.99, 0.05);
+        let mut a = coordinator_args(dir, tau, 0.05);
         a.extend(["--config".to_string(), file.display().to_string()]);
         a
     });
@@ -393,15 +407,15 @@ fn terminal_cost_services_raise_lambda_under_an_unreachable_tau() {
         get(&c, "fairgne_dual_updates_total"),
     );
     assert!(lambda > 0.0, "{c:?}\n{}", sys.diag());
-    // One terminal charge is at most τ − 0 per episode, so each update moves λ by at most
-    // η·τ; the stepwise cost sums up to 50 rounds and would move it far more.
+    // One terminal charge is at most the charged τ − 0 per episode, so each update moves λ
+    // by at most η·τ; the stepwise cost sums up to 50 rounds and would move it far more.
     assert!(
-        lambda <= 0.05 * 0.99 * updates + 1e-9,
+        lambda <= 0.05 * charged * updates + 1e-9,
         "λ {lambda} after {updates} updates"
     );
     let last = metrics.last().unwrap();
     assert!(last["lambda_now"].as_f64().unwrap() > 0.0, "{last}");
-    assert_eq!(last["tau"].as_f64().unwrap(), 0.99);
+    assert_eq!(last["tau"].as_f64().unwrap(), tau);
     assert!(
         sys.episodes().iter().all(|e| e["outcome"] == "trained"),
         "an episode was discarded"
