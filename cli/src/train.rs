@@ -21,7 +21,8 @@ pub struct TrainArgs {
     /// and the chance constraint kept: fair-gne-chance-tau-0.85, fair-gne-chance-lr-decay-tau-0.85
     /// (QMIX with a decaying step size), mappo-fair-gne-chance-tau-0.85,
     /// ippo-fair-gne-chance-tau-0.85, and with the constraint tightened by dual.margin:
-    /// mappo-fair-gne-chance-margin-tau-0.85, ippo-fair-gne-chance-margin-tau-0.85).
+    /// mappo-fair-gne-chance-margin-tau-0.85, ippo-fair-gne-chance-margin-tau-0.85,
+    /// fair-gne-chance-lr-decay-margin-tau-0.85).
     #[arg(long, default_value = "fair-gne-tau-0.85")]
     config: String,
     /// Override run.t_max (env steps); with --resume this may extend a run.

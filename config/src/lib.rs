@@ -219,6 +219,10 @@ pub const BUILTIN_CONFIGS: &[(&str, &str)] = &[
         include_str!("../../deploy/configs/ippo-fair-gne-chance-tau-0.85.toml"),
     ),
     (
+        "fair-gne-chance-lr-decay-margin-tau-0.85",
+        include_str!("../../deploy/configs/fair-gne-chance-lr-decay-margin-tau-0.85.toml"),
+    ),
+    (
         "mappo-fair-gne-chance-margin-tau-0.85",
         include_str!("../../deploy/configs/mappo-fair-gne-chance-margin-tau-0.85.toml"),
     ),
