@@ -435,7 +435,7 @@ mod tests {
             // τ, the one "met" is measured against, is the configured one.
             assert_eq!(u.tau, 0.85);
         }
-        // Terminal and stepwise alike: τ + margin − F; capped at 1 after a SetTau.
+        // The terminal cost: τ + margin − F(w_T); capped at 1 after a SetTau.
         let mut c = DualController::new(DualConfig {
             cost: CostKind::Terminal,
             margin: 0.05,
