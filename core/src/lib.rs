@@ -16,4 +16,5 @@ pub mod real;
 pub mod rng;
 pub mod sgemm;
 pub mod shutdown;
+pub mod skip;
 pub mod strided;

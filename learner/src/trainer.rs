@@ -36,7 +36,7 @@ pub struct Progress {
     pub t_env: u64,
     pub episodes: u64,
     /// Updates (QMIX) or PPO steps left out because their loss or gradient was not finite.
-    #[serde(default, skip_serializing_if = "is_zero_u64")]
+    #[serde(default, skip_serializing_if = "fairgne_core::skip::is_zero")]
     pub updates_skipped: u64,
     pub evals: u64,
     pub next_eval: u64,

@@ -180,12 +180,8 @@ pub struct DualConfig {
     /// min(τ + margin, 1), while "met" (metrics, the report) stays F(w_T) ≥ τ. In [0, 1);
     /// 0 (default, the paper) charges at τ. A chance constraint at τ is met by any split
     /// with F just above τ; a margin asks for a split that keeps τ with room to spare.
-    #[serde(skip_serializing_if = "is_zero")]
+    #[serde(skip_serializing_if = "crate::skip::is_zero")]
     pub margin: f64,
-}
-
-fn is_zero(v: &f64) -> bool {
-    *v == 0.0
 }
 
 /// δ of the chance cost when `dual.delta` is not given.

@@ -17,16 +17,8 @@ pub struct PpoMetrics {
     /// Mean log π_b − log π over the epochs (≈ KL(π_b ‖ π)).
     pub approx_kl: f64,
     /// The cost critic's loss (`ppo.constraint_shaping = "advantage"`; absent otherwise).
-    #[serde(default, skip_serializing_if = "is_zero")]
+    #[serde(default, skip_serializing_if = "fairgne_core::skip::is_zero")]
     pub cost_critic_loss: f64,
-}
-
-pub(crate) fn is_zero(x: &f64) -> bool {
-    *x == 0.0
-}
-
-pub(crate) fn is_zero_u64(x: &u64) -> bool {
-    *x == 0
 }
 
 /// One line of `metrics.jsonl`.
@@ -67,7 +59,7 @@ pub struct EvalMetrics {
     pub wall_s: f64,
     /// Updates (QMIX) or PPO steps skipped so far for a non-finite loss or gradient (absent
     /// when none was).
-    #[serde(default, skip_serializing_if = "is_zero_u64")]
+    #[serde(default, skip_serializing_if = "fairgne_core::skip::is_zero")]
     pub updates_skipped: u64,
     /// Mean final workload w_T of each agent over the evaluation episodes
     /// (who does the work).
