@@ -125,6 +125,29 @@ pub struct RunConfig {
     pub checkpoint_every: u64,
     /// KKT satisfaction: an episode counts if λ·|τ − F(w_T)| ≤ this.
     pub kkt_epsilon: f64,
+    /// Where an evaluation's episodes draw their actions from (absent: `shared`, the
+    /// committed runs' evaluations). Not written out when `shared`.
+    #[serde(skip_serializing_if = "fairgne_core::skip::is_zero")]
+    pub eval_streams: EvalStreams,
+}
+
+/// How an evaluation's episodes draw their random actions (ε-greedy's, or the policy's
+/// samples): the environment itself is deterministic, so this is all that tells two
+/// evaluation episodes apart.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EvalStreams {
+    /// One stream for the whole run, the episodes played one after another (each starts
+    /// where the previous one left the stream): the default, which every committed run's
+    /// evaluations used and reproduce with.
+    #[default]
+    Shared,
+    /// Episode `i` of an evaluation draws from its own stream (derived from one draw of
+    /// the run's evaluation stream and `i`), so the episodes are independent and are played
+    /// together, with one forward pass of the agent network per round for all of them. Gives
+    /// exactly what playing each episode alone from its stream gives; other numbers than
+    /// `shared` (other draws), with the same distribution.
+    PerEpisode,
 }
 
 impl Default for RunConfig {
@@ -137,6 +160,7 @@ impl Default for RunConfig {
             eval_epsilon: 0.1,
             checkpoint_every: 50_000,
             kkt_epsilon: 0.1,
+            eval_streams: EvalStreams::Shared,
         }
     }
 }
@@ -718,6 +742,25 @@ mod tests {
         assert_eq!(TrainConfig::from_toml(&text).unwrap(), c);
         assert!(!TrainConfig::default().to_toml().contains("delta"));
         assert!(!TrainConfig::default().to_toml().contains("margin"));
+    }
+
+    /// Issue #27: `run.eval_streams` reads both values, refuses another by name, round-trips,
+    /// and is not written out at its default (the committed run configs stay as they are).
+    #[test]
+    fn eval_streams_reads_refuses_and_stays_out_at_its_default() {
+        let c = TrainConfig::from_toml("[run]\neval_streams = \"per_episode\"\n").unwrap();
+        assert_eq!(c.run.eval_streams, EvalStreams::PerEpisode);
+        assert_eq!(TrainConfig::from_toml(&c.to_toml()).unwrap(), c);
+        let shared = TrainConfig::from_toml("[run]\neval_streams = \"shared\"\n").unwrap();
+        assert_eq!(shared, TrainConfig::default());
+        assert!(!shared.to_toml().contains("eval_streams"));
+        let e = TrainConfig::from_toml("[run]\neval_streams = \"batched\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("eval_streams") && e.contains("shared") && e.contains("per_episode"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -131,6 +131,18 @@ pub fn act_team(
 ) -> ([usize; N_AGENTS], [f32; N_AGENTS]) {
     debug_assert_eq!(layout.dims.n_actions, N_ACTIONS);
     agent_step(layout, params, x, h, q, scratch);
+    choose_team(q, avail, rule, rng)
+}
+
+/// The team's actions from its outputs `q` (`N_AGENTS × N_ACTIONS`): each agent's by
+/// `rule` among `avail(agent)`, agents in order, from the one stream `rng` (what
+/// [`act_team`] draws after its forward step; batched evaluation calls it per episode).
+pub fn choose_team(
+    q: &[f32],
+    avail: impl Fn(usize) -> [bool; N_ACTIONS],
+    rule: ActionRule,
+    rng: &mut Rng,
+) -> ([usize; N_AGENTS], [f32; N_AGENTS]) {
     let mut actions = [0usize; N_AGENTS];
     let mut logp = [0.0f32; N_AGENTS];
     for a in 0..N_AGENTS {

@@ -497,3 +497,100 @@ fn one_rule_opens_a_run_folder_for_both_modes() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `Actor::play_batch` against `Actor::play`: episodes of different lengths (so the batch
+/// shrinks round by round), each from its own stream, give exactly what each gives alone,
+/// for the ε-greedy and the sampling rule.
+#[test]
+fn batched_episodes_equal_each_episode_played_alone() {
+    // A short task, so that episodes of an untrained team end at many different rounds.
+    let scenario = Scenario {
+        task: fairgne_hospital::Task::Cpr,
+        n_compressions: 1,
+        ..Scenario::default()
+    };
+    let q = QmixConfig {
+        hidden_dim: 16,
+        threads: 1,
+        ..QmixConfig::default()
+    };
+    let learner = QmixLearner::new(&q, &scenario, &mut Rng::seed_from_u64(7));
+    let layout = &learner.layout.agent;
+    // Random weights of a scale at which each team's outputs (and the actions drawn from
+    // them) follow its own inputs and GRU state, and some episodes end early.
+    let mut w = Rng::seed_from_u64(4);
+    let params: Vec<f32> = (0..layout.len()).map(|_| w.normal() as f32 * 0.3).collect();
+    let params = &params[..];
+    let env = fairgne_hospital::Hospital::new(scenario).unwrap();
+    let n = 64;
+    for rule in [ActionRule::EpsilonGreedy(0.5), ActionRule::Sample] {
+        let mut actor = Actor::default();
+        let mut alone_rngs: Vec<Rng> = (0..n).map(|i| Rng::derive(11, i)).collect();
+        let alone: Vec<_> = alone_rngs
+            .iter_mut()
+            .map(|r| actor.play(&mut env.clone(), layout, params, rule, r, None, |_| {}))
+            .collect();
+        let mut envs = vec![env.clone(); n as usize];
+        let mut rngs: Vec<Rng> = (0..n).map(|i| Rng::derive(11, i)).collect();
+        let batched = actor.play_batch(&mut envs, layout, params, rule, &mut rngs);
+        assert_eq!(batched, alone, "{rule:?}");
+        assert_eq!(
+            rngs, alone_rngs,
+            "each stream is left where playing alone leaves it"
+        );
+        let lengths: std::collections::BTreeSet<u32> = alone.iter().map(|p| p.len).collect();
+        assert!(
+            lengths.len() >= 3,
+            "{rule:?}: the batch must shrink: {lengths:?}"
+        );
+        // The actor's buffers, sized for the batch, serve a single episode after it.
+        let again = actor.play(
+            &mut env.clone(),
+            layout,
+            params,
+            rule,
+            &mut Rng::derive(11, 0),
+            None,
+            |_| {},
+        );
+        assert_eq!(again, alone[0]);
+    }
+}
+
+/// `run.eval_streams = "per_episode"`: an evaluation of more episodes than one batch holds
+/// is episode `i` played alone from `Rng::derive(base, i)`, `base` the evaluation stream's
+/// next draw, in episode order; and a run in that mode is reproducible.
+#[test]
+fn a_per_episode_evaluation_is_each_episode_from_its_own_stream() {
+    let mut cfg = tiny(400);
+    cfg.run.eval_streams = fairgne_config::EvalStreams::PerEpisode;
+    cfg.run.eval_episodes = crate::trainer::EVAL_BATCH as u32 + 6;
+    cfg.run.eval_epsilon = 0.5;
+    let mut t = Trainer::new(cfg.clone()).unwrap();
+    let m = t.evaluate_now();
+    let base = Rng::derive(cfg.run.seed, 3).next_u64();
+    let mut env = fairgne_hospital::Hospital::new(cfg.scenario).unwrap();
+    let mut actor = Actor::default();
+    let rule = ActionRule::EpsilonGreedy(0.5);
+    for i in 0..cfg.run.eval_episodes as usize {
+        let mut rng = Rng::derive(base, i as u64);
+        let p = actor.play(
+            &mut env,
+            t.agent_layout(),
+            t.agent_params(),
+            rule,
+            &mut rng,
+            None,
+            |_| {},
+        );
+        assert_eq!(m.eval.length[i], p.len, "episode {i}");
+        assert_eq!(m.eval.final_jfi[i], p.final_jfi, "episode {i}");
+        assert_eq!(m.eval.ret[i], p.ret, "episode {i}");
+        assert_eq!(m.eval.success[i], p.success, "episode {i}");
+        assert_eq!(m.eval.workloads[i], p.workloads, "episode {i}");
+    }
+    let runs: Vec<_> = (0..2)
+        .map(|_| run_all(&mut Trainer::new(cfg.clone()).unwrap()))
+        .collect();
+    assert_eq!(runs[0], runs[1]);
+}

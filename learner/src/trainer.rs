@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::algorithm::{Inputs, Learned, Scratch};
 use crate::qmix_learner::QmixLearner;
 use crate::replay::{Episode, EpisodeRecorder, ReplayBuffer, Shaper};
-use fairgne_config::{Shaping, TrainConfig};
+use fairgne_config::{EvalStreams, Shaping, TrainConfig};
 
 pub use crate::algorithm::Algorithm;
 pub use fairgne_core::action::ActionRule;
@@ -29,6 +29,11 @@ mod eval;
 
 pub use acting::*;
 pub use eval::*;
+
+/// Evaluation episodes played together at most (`run.eval_streams = "per_episode"`): the
+/// envs and acting buffers of one batch stay a few hundred kilobytes however many
+/// episodes `run.eval_episodes` asks for.
+pub const EVAL_BATCH: usize = 64;
 
 /// Counters and random streams: what a checkpoint must carry besides weights.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -91,6 +96,8 @@ pub struct Trainer {
     pub progress: Progress,
     env: Hospital,
     eval_env: Hospital,
+    /// `run.eval_streams = "per_episode"`: the batch's envs (up to [`EVAL_BATCH`]).
+    eval_envs: Vec<Hospital>,
     actor: Actor,
     scratch: Scratch,
     window: Window,
@@ -143,6 +150,7 @@ impl Trainer {
             progress,
             env,
             eval_env,
+            eval_envs: Vec::new(),
             actor: Actor::default(),
             scratch: Scratch::default(),
             clock: std::time::Instant::now(),
@@ -396,9 +404,18 @@ impl Trainer {
         m
     }
 
-    /// The evaluation's `run.eval_episodes` episodes, played one after another from the
-    /// evaluation stream by the evaluation rule.
+    /// The evaluation's `run.eval_episodes` episodes by the evaluation rule: one after
+    /// another from the run's evaluation stream, or each from its own stream and played
+    /// together (`run.eval_streams`).
     fn play_evaluation(&mut self) -> EvalEpisodes {
+        match self.cfg.run.eval_streams {
+            EvalStreams::Shared => self.play_evaluation_shared(),
+            EvalStreams::PerEpisode => self.play_evaluation_batched(),
+        }
+    }
+
+    /// `shared`: the episodes one after another, each continuing the evaluation stream.
+    fn play_evaluation_shared(&mut self) -> EvalEpisodes {
         let rule = self.eval_rule();
         let (layout, params) = self.algorithm.agent();
         let mut episodes = EvalEpisodes::default();
@@ -413,6 +430,27 @@ impl Trainer {
                 |_| {},
             );
             episodes.push(&p);
+        }
+        episodes
+    }
+
+    /// `per_episode`: episode `i` draws from `Rng::derive(base, i)`, `base` one draw of the
+    /// evaluation stream (so a checkpoint's stream state covers it); the episodes are played
+    /// [`EVAL_BATCH`] at a time by `Actor::play_batch`, in episode order.
+    fn play_evaluation_batched(&mut self) -> EvalEpisodes {
+        let rule = self.eval_rule();
+        let n = self.cfg.run.eval_episodes as usize;
+        let base = self.progress.eval_rng.next_u64();
+        let mut rngs: Vec<Rng> = (0..n as u64).map(|i| Rng::derive(base, i)).collect();
+        let width = n.min(EVAL_BATCH);
+        self.eval_envs.resize(width, self.eval_env.clone());
+        let (layout, params) = self.algorithm.agent();
+        let mut episodes = EvalEpisodes::default();
+        for streams in rngs.chunks_mut(width) {
+            let envs = &mut self.eval_envs[..streams.len()];
+            for p in self.actor.play_batch(envs, layout, params, rule, streams) {
+                episodes.push(&p);
+            }
         }
         episodes
     }
