@@ -2,7 +2,7 @@
 //! layout, the hypernetworks on the state, `Q_tot = ELU(q·|W1| + b1)·|W2| + V(s)`, and
 //! their backward.
 
-use fairgne_core::matrix::{View, ViewMut, add_col_sums, gemm, linear};
+use fairgne_core::matrix::{View, ViewMut, add_col_sums, gemm, linear, relu_backward};
 use fairgne_core::qnet::{LayoutBuilder, Tensor};
 use fairgne_core::real::Real;
 
@@ -286,11 +286,8 @@ pub(crate) fn hyper_backward<T: Real>(
         );
     }
     for (d, h) in dhin.chunks_exact_mut(win).zip(c.hin.chunks_exact(win)) {
-        for j in (bw1..bb1).chain(bw2..win) {
-            if h[j] <= T::ZERO {
-                d[j] = T::ZERO;
-            }
-        }
+        relu_backward(&mut d[bw1..bb1], &h[bw1..bb1]);
+        relu_backward(&mut d[bw2..win], &h[bw2..win]);
     }
 }
 

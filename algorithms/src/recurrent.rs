@@ -7,7 +7,7 @@
 //! `agent_backward_input`). Checked against the plain-loops f64 reference and finite
 //! differences in `qmix_tests.rs` and `ppo_tests.rs`.
 
-use fairgne_core::matrix::{View, ViewMut, add_col_sums, gemm, linear};
+use fairgne_core::matrix::{View, ViewMut, add_col_sums, gemm, linear, relu_backward};
 use fairgne_core::qnet::{AgentLayout, Tensor, gru_combine};
 use fairgne_core::real::Real;
 
@@ -462,11 +462,7 @@ pub(crate) fn agent_backward_input<T: Real>(
         T::ZERO,
         ViewMut::new(da1, rows, h),
     );
-    for (d, &a1) in da1.iter_mut().zip(&c.a1[..rows * h]) {
-        if a1 <= T::ZERO {
-            *d = T::ZERO;
-        }
-    }
+    relu_backward(da1, &c.a1[..rows * h]);
     xs.accumulate_xt_dy(0, rows, da1, &mut g[l.fc1_w.range()]);
     add_col_sums(View::new(da1, rows, h), &mut g[l.fc1_b.range()]);
 }

@@ -156,14 +156,41 @@ pub fn add_bias<T: Real>(out: &mut [T], rows: usize, rs: usize, b: &[T]) {
 }
 }
 
-/// `db[j] += Σ_r g[r, j]`.
+/// `db[j] += Σ_r g[r, j]`, summed over r in order (a contiguous row is added as a whole,
+/// which vectorises; the sums are the same).
 pub fn add_col_sums<T: Real>(g: View<'_, T>, db: &mut [T]) {
+    if g.cs == 1 {
+        add_rows(g.data, g.rows, g.rs, &mut db[..g.cols]);
+        return;
+    }
     for r in 0..g.rows {
         let row = &g.data[r * g.rs..];
         for j in 0..g.cols {
             db[j] += row[j * g.cs];
         }
     }
+}
+
+multiversion! {
+/// `acc += data[r * rs..][..acc.len()]` for r in 0..rows, in order.
+fn add_rows<T: Real>(data: &[T], rows: usize, rs: usize, acc: &mut [T]) {
+    let n = acc.len();
+    for r in 0..rows {
+        for (a, &v) in acc.iter_mut().zip(&data[r * rs..r * rs + n]) {
+            *a += v;
+        }
+    }
+}
+}
+
+multiversion! {
+/// A ReLU's backward: `d[i] ← 0` where its input `pre[i] ≤ 0`, `d[i]` kept elsewhere
+/// (NaN kept, as `≤` is false for it). A select, not a branch, so it vectorises.
+pub fn relu_backward<T: Real>(d: &mut [T], pre: &[T]) {
+    for (d, &a) in d.iter_mut().zip(pre) {
+        *d = if a <= T::ZERO { T::ZERO } else { *d };
+    }
+}
 }
 
 multiversion! {

@@ -27,8 +27,15 @@ const MR: usize = 6;
 /// The largest transposed B (k·n elements) copied to row-major for the direct kernel.
 const MAX_TRANSPOSE: usize = 1 << 16;
 
+/// The narrow tile's width: the columns past the last full `NR` panel are done by
+/// 16-wide panels, and the last fewer than 16 through a zero-padded copy of their B and C.
+const NARROW: usize = 16;
+
 thread_local! {
     static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// B's and C's last `< NARROW` columns, padded to `NARROW`.
+    static PAD: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
 static ENABLED: AtomicBool = AtomicBool::new(true);
@@ -167,6 +174,7 @@ macro_rules! panels_for {
 }
 
 panels_for!(panels_avx512, "avx512f,avx512vl,avx2,fma", 32);
+panels_for!(panels_avx512_narrow, "avx512f,avx512vl,avx2,fma", 16);
 panels_for!(panels_avx2, "avx2,fma", 16);
 
 /// [`panels`] for one instruction set.
@@ -185,28 +193,45 @@ type Panels = unsafe fn(
     isize,
 ) -> usize;
 
-/// The widest tile kernel this CPU runs (FMA with AVX-512 or AVX2), detected once.
-fn kernel() -> Option<Panels> {
-    static KERNEL: OnceLock<Option<Panels>> = OnceLock::new();
+/// The tile kernels this CPU runs (FMA with AVX-512 or AVX2), detected once: the widest,
+/// and the [`NARROW`]-wide one for the columns past its last full panel.
+#[derive(Clone, Copy)]
+struct Kernels {
+    wide: Panels,
+    narrow: Panels,
+}
+
+fn kernel() -> Option<Kernels> {
+    static KERNEL: OnceLock<Option<Kernels>> = OnceLock::new();
     *KERNEL.get_or_init(|| {
         #[cfg(target_arch = "x86_64")]
         {
             use std::arch::is_x86_feature_detected as has;
             if has!("avx512f") && has!("avx512vl") && has!("fma") {
-                return Some(panels_avx512 as Panels);
+                return Some(Kernels {
+                    wide: panels_avx512,
+                    narrow: panels_avx512_narrow,
+                });
             }
             if has!("avx2") && has!("fma") {
-                return Some(panels_avx2 as Panels);
+                return Some(Kernels {
+                    wide: panels_avx2,
+                    narrow: panels_avx2,
+                });
             }
         }
         None
     })
 }
 
-/// `C ← α·A·B + β·C` over the leading column panels of C that this kernel covers, on a
-/// CPU with FMA, for C with unit column stride and B either row-major (unit column
-/// stride) or the transpose of a small row-major matrix. Returns how many leading columns
-/// it wrote (0 when it does not apply); the caller does the rest.
+/// `C ← α·A·B + β·C` on a CPU with FMA, for C with unit column stride and B either
+/// row-major (unit column stride) or the transpose of a small row-major matrix. Returns
+/// how many leading columns it wrote: all of them, or 0 when it does not apply (the caller
+/// does the rest).
+///
+/// Every element is one FMA chain over p in order, in blocks of [`MAX_K`], then
+/// `α·acc + β·C` (two roundings): the same bits as `matrixmultiply` for α = 1 (every
+/// product here) in the full tiles and the narrow ones alike.
 ///
 /// # Safety
 /// Same contract as `matrixmultiply::sgemm`: every index implied by the dimensions and
@@ -222,12 +247,12 @@ pub unsafe fn sgemm_direct(
     if d.k == 0 || d.m == 0 || c.cs != 1 || !enabled() {
         return 0;
     }
-    let Some(panels) = kernel() else {
+    let Some(kernels) = kernel() else {
         return 0;
     };
     if b.cs == 1 {
         // SAFETY: the caller's contract.
-        return unsafe { blocked(panels, d, alpha, a, b, beta, c) };
+        return unsafe { all_columns(kernels, d, alpha, a, b, beta, c) };
     }
     let (k, n) = (d.k, d.n);
     if b.rs != 1 || k * n > MAX_TRANSPOSE {
@@ -242,8 +267,97 @@ pub unsafe fn sgemm_direct(
         bt.extend((0..k * n).map(|i| unsafe { b.get(i / n, i % n) }));
         let b = Strided::new(bt.as_ptr(), n as isize, 1);
         // SAFETY: `bt` is k × n row-major; A and C as the caller promised.
-        unsafe { blocked(panels, d, alpha, a, b, beta, c) }
+        unsafe { all_columns(kernels, d, alpha, a, b, beta, c) }
     })
+}
+
+/// Every column of C: the wide kernel's full panels, then [`NARROW`]-wide panels, then the
+/// last columns (fewer than [`NARROW`]) through a zero-padded copy of B's and C's, whose
+/// padding is computed and dropped. Each column's arithmetic is its own, so cutting C by
+/// columns changes nothing. Returns `d.n`.
+///
+/// # Safety
+/// As [`sgemm_direct`], with B row-major.
+unsafe fn all_columns(
+    kernels: Kernels,
+    d: Shape,
+    alpha: f32,
+    a: Strided<f32>,
+    b: Strided<f32>,
+    beta: f32,
+    c: StridedMut<f32>,
+) -> usize {
+    // SAFETY (all three): columns `done..` of B and C exist; the caller's contract.
+    let mut done = unsafe { blocked(kernels.wide, d, alpha, a, b, beta, c) };
+    if d.n - done >= NARROW {
+        let rest = Shape { n: d.n - done, ..d };
+        done += unsafe {
+            blocked(
+                kernels.narrow,
+                rest,
+                alpha,
+                a,
+                b.at(0, done),
+                beta,
+                c.at(0, done),
+            )
+        };
+    }
+    if done < d.n {
+        unsafe { padded(kernels.narrow, d, done, alpha, a, b, beta, c) };
+    }
+    d.n
+}
+
+/// Columns `from..d.n` of C (fewer than [`NARROW`]): B's and C's columns copied into
+/// `NARROW`-wide scratch (B's padding 0), one narrow panel, C's columns copied back.
+///
+/// # Safety
+/// As [`sgemm_direct`], with B row-major and `d.n - from < NARROW`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn padded(
+    narrow: Panels,
+    d: Shape,
+    from: usize,
+    alpha: f32,
+    a: Strided<f32>,
+    b: Strided<f32>,
+    beta: f32,
+    c: StridedMut<f32>,
+) {
+    let (m, k, w) = (d.m, d.k, d.n - from);
+    PAD.with(|cell| {
+        let (bp, cp) = &mut *cell.borrow_mut();
+        bp.clear();
+        bp.resize(k * NARROW, 0.0);
+        cp.clear();
+        cp.resize(m * NARROW, 0.0);
+        for p in 0..k {
+            for j in 0..w {
+                // SAFETY: (p, from + j) is inside B.
+                bp[p * NARROW + j] = unsafe { b.get(p, from + j) };
+            }
+        }
+        if beta != 0.0 {
+            for i in 0..m {
+                for j in 0..w {
+                    // SAFETY: (i, from + j) is inside C.
+                    cp[i * NARROW + j] = unsafe { *c.at(i, from + j).ptr };
+                }
+            }
+        }
+        let shape = Shape { m, k, n: NARROW };
+        let bs = Strided::new(bp.as_ptr(), NARROW as isize, 1);
+        let cs = StridedMut::new(cp.as_mut_ptr(), NARROW as isize, 1);
+        // SAFETY: the scratch is k × NARROW and m × NARROW row-major; A as the caller promised.
+        unsafe { blocked(narrow, shape, alpha, a, bs, beta, cs) };
+        for i in 0..m {
+            for j in 0..w {
+                // SAFETY: (i, from + j) is inside C.
+                unsafe { *c.at(i, from + j).ptr = cp[i * NARROW + j] };
+            }
+        }
+    });
 }
 
 /// `panels` over blocks of at most [`MAX_K`] along k, accumulated into C (β for the first
@@ -290,6 +404,77 @@ mod tests {
                     s += a[i * k + p] as f64 * b[p * n + j] as f64;
                 }
                 c[i * n + j] = (s + beta as f64 * c[i * n + j] as f64) as f32;
+            }
+        }
+    }
+
+    /// The direct kernel, narrow and padded tails included, gives `matrixmultiply`'s bits
+    /// for α = 1 (what every product in the learner uses), so moving a shape from one to
+    /// the other leaves seeded runs unchanged.
+    #[test]
+    fn direct_is_matrixmultiply_bit_for_bit_at_alpha_one() {
+        let mut rng = crate::rng::Rng::seed_from_u64(11);
+        for &(m, k, n, transposed) in &[
+            (37, 64, 10, false),
+            (64, 600, 10, false),
+            (33, 32, 1, false),
+            (50, 300, 48, false),
+            (7, 5, 17, false),
+            (13, 64, 31, false),
+            (96, 64, 192, false),
+            (20, 64, 10, true),
+            (9, 300, 40, true),
+        ] {
+            let a: Vec<f32> = (0..m * k).map(|_| rng.next_f32() - 0.5).collect();
+            let b: Vec<f32> = (0..k * n).map(|_| rng.next_f32() - 0.5).collect();
+            let (rsb, csb) = if transposed {
+                (1, k as isize)
+            } else {
+                (n as isize, 1)
+            };
+            for beta in [0.0f32, 1.0] {
+                let c0: Vec<f32> = (0..m * n).map(|_| rng.next_f32()).collect();
+                let mut want = c0.clone();
+                let mut got = c0.clone();
+                // SAFETY: the slices hold m × k, k × n (either layout) and m × n.
+                let cols = unsafe {
+                    matrixmultiply::sgemm(
+                        m,
+                        k,
+                        n,
+                        1.0,
+                        a.as_ptr(),
+                        k as isize,
+                        1,
+                        b.as_ptr(),
+                        rsb,
+                        csb,
+                        beta,
+                        want.as_mut_ptr(),
+                        n as isize,
+                        1,
+                    );
+                    sgemm_direct(
+                        Shape { m, k, n },
+                        1.0,
+                        Strided::new(a.as_ptr(), k as isize, 1),
+                        Strided::new(b.as_ptr(), rsb, csb),
+                        beta,
+                        StridedMut::new(got.as_mut_ptr(), n as isize, 1),
+                    )
+                };
+                if kernel().is_some() {
+                    assert_eq!(cols, n, "({m},{k},{n}): every column done");
+                }
+                for (idx, (g, w)) in got.iter().zip(&want).enumerate() {
+                    if idx % n < cols {
+                        assert_eq!(
+                            g.to_bits(),
+                            w.to_bits(),
+                            "({m},{k},{n}, transposed {transposed}) beta {beta} at {idx}"
+                        );
+                    }
+                }
             }
         }
     }

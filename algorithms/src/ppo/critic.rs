@@ -1,7 +1,7 @@
 //! The critic (EPyMARL's MAPPO/IPPO `ac_critic`): its layouts (`CriticKind`, `CriticLayout`),
 //! forward and backward, the n-step returns it regresses on, and its loss and gradient.
 
-use fairgne_core::matrix::{View, ViewMut, add_col_sums, gemm, linear};
+use fairgne_core::matrix::{View, ViewMut, add_col_sums, gemm, linear, relu_backward};
 use fairgne_core::qnet::{LayoutBuilder, Tensor, init_uniform};
 use fairgne_core::real::Real;
 use fairgne_core::rng::Rng;
@@ -205,11 +205,7 @@ pub(crate) fn critic_backward<T: Real>(
         T::ZERO,
         ViewMut::new(dh2, rows, h),
     );
-    for (d, &a) in dh2.iter_mut().zip(&c.h2) {
-        if a <= T::ZERO {
-            *d = T::ZERO;
-        }
-    }
+    relu_backward(dh2, &c.h2);
     gemm(
         T::ONE,
         View::new(&c.h1, rows, h).t(),
@@ -226,11 +222,7 @@ pub(crate) fn critic_backward<T: Real>(
         T::ZERO,
         ViewMut::new(dh1, rows, h),
     );
-    for (d, &a) in dh1.iter_mut().zip(&c.h1) {
-        if a <= T::ZERO {
-            *d = T::ZERO;
-        }
-    }
+    relu_backward(dh1, &c.h1);
     add_col_sums(View::new(dh1, rows, h), &mut g[cl.fc1_b.range()]);
     critic_fc1_grad(cl, x, rows, n, dh1, dsp, &mut g[cl.fc1_w.range()]);
 }
