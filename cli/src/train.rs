@@ -22,7 +22,8 @@ pub struct TrainArgs {
     /// (QMIX with a decaying step size), mappo-fair-gne-chance-tau-0.85,
     /// ippo-fair-gne-chance-tau-0.85, and with the constraint tightened by dual.margin:
     /// mappo-fair-gne-chance-margin-tau-0.85, ippo-fair-gne-chance-margin-tau-0.85,
-    /// fair-gne-chance-lr-decay-margin-tau-0.85).
+    /// fair-gne-chance-lr-decay-margin-tau-0.85, and with QMIX's target network copied every
+    /// 100 updates: fair-gne-chance-lr-decay-margin-target-100-tau-0.85).
     #[arg(long, default_value = "fair-gne-tau-0.85")]
     config: String,
     /// Override run.t_max (env steps); with --resume this may extend a run.

@@ -247,6 +247,12 @@ pub const BUILTIN_CONFIGS: &[(&str, &str)] = &[
         include_str!("../../deploy/configs/fair-gne-chance-lr-decay-margin-tau-0.85.toml"),
     ),
     (
+        "fair-gne-chance-lr-decay-margin-target-100-tau-0.85",
+        include_str!(
+            "../../deploy/configs/fair-gne-chance-lr-decay-margin-target-100-tau-0.85.toml"
+        ),
+    ),
+    (
         "mappo-fair-gne-chance-margin-tau-0.85",
         include_str!("../../deploy/configs/mappo-fair-gne-chance-margin-tau-0.85.toml"),
     ),
@@ -483,6 +489,11 @@ mod tests {
             let margin = shaping.contains("-margin-");
             let shaping = &shaping.replace("-margin-", "-");
             assert_eq!(cfg.dual.margin > 0.0, margin, "{name}");
+            // "…-target-100-…": QMIX's target network is copied every 100 updates (Table 2: 25).
+            let target_100 = shaping.contains("-target-100-");
+            let shaping = &shaping.replace("-target-100-", "-");
+            let interval = if target_100 { 100 } else { 25 };
+            assert_eq!(cfg.qmix.target_update_interval, interval, "{name}");
             let want_cost = if chance {
                 fairgne_core::constraint::CostKind::Chance
             } else {
