@@ -408,79 +408,12 @@ mod tests {
         }
     }
 
-    /// The direct kernel, narrow and padded tails included, gives `matrixmultiply`'s bits
-    /// for α = 1 (what every product in the learner uses), so moving a shape from one to
-    /// the other leaves seeded runs unchanged.
+    /// Every remainder of m, k (blocks of [`MAX_K`]) and n (wide, narrow and padded
+    /// columns), both layouts of B, β 0 and 1: close to the f64 product, and bit for bit
+    /// `matrixmultiply`'s result at α = 1 (what every product in the learner uses), so moving
+    /// a shape from one to the other leaves seeded runs unchanged.
     #[test]
-    fn direct_is_matrixmultiply_bit_for_bit_at_alpha_one() {
-        let mut rng = crate::rng::Rng::seed_from_u64(11);
-        for &(m, k, n, transposed) in &[
-            (37, 64, 10, false),
-            (64, 600, 10, false),
-            (33, 32, 1, false),
-            (50, 300, 48, false),
-            (7, 5, 17, false),
-            (13, 64, 31, false),
-            (96, 64, 192, false),
-            (20, 64, 10, true),
-            (9, 300, 40, true),
-        ] {
-            let a: Vec<f32> = (0..m * k).map(|_| rng.next_f32() - 0.5).collect();
-            let b: Vec<f32> = (0..k * n).map(|_| rng.next_f32() - 0.5).collect();
-            let (rsb, csb) = if transposed {
-                (1, k as isize)
-            } else {
-                (n as isize, 1)
-            };
-            for beta in [0.0f32, 1.0] {
-                let c0: Vec<f32> = (0..m * n).map(|_| rng.next_f32()).collect();
-                let mut want = c0.clone();
-                let mut got = c0.clone();
-                // SAFETY: the slices hold m × k, k × n (either layout) and m × n.
-                let cols = unsafe {
-                    matrixmultiply::sgemm(
-                        m,
-                        k,
-                        n,
-                        1.0,
-                        a.as_ptr(),
-                        k as isize,
-                        1,
-                        b.as_ptr(),
-                        rsb,
-                        csb,
-                        beta,
-                        want.as_mut_ptr(),
-                        n as isize,
-                        1,
-                    );
-                    sgemm_direct(
-                        Shape { m, k, n },
-                        1.0,
-                        Strided::new(a.as_ptr(), k as isize, 1),
-                        Strided::new(b.as_ptr(), rsb, csb),
-                        beta,
-                        StridedMut::new(got.as_mut_ptr(), n as isize, 1),
-                    )
-                };
-                if kernel().is_some() {
-                    assert_eq!(cols, n, "({m},{k},{n}): every column done");
-                }
-                for (idx, (g, w)) in got.iter().zip(&want).enumerate() {
-                    if idx % n < cols {
-                        assert_eq!(
-                            g.to_bits(),
-                            w.to_bits(),
-                            "({m},{k},{n}, transposed {transposed}) beta {beta} at {idx}"
-                        );
-                    }
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn direct_matches_naive_on_every_remainder() {
+    fn direct_matches_naive_and_is_matrixmultiply_bit_for_bit() {
         let mut rng = crate::rng::Rng::seed_from_u64(3);
         for &(m, k, n, transposed) in &[
             (1, 1, 32, false),
@@ -490,6 +423,12 @@ mod tests {
             (5, 256, 33, false),
             (11, 600, 48, false),
             (9, 300, 40, true),
+            (37, 64, 10, false),
+            (64, 600, 10, false),
+            (33, 32, 1, false),
+            (7, 5, 17, false),
+            (13, 64, 31, false),
+            (20, 64, 10, true),
         ] {
             let a: Vec<f32> = (0..m * k).map(|_| rng.next_f32() - 0.5).collect();
             let b: Vec<f32> = (0..k * n).map(|_| rng.next_f32() - 0.5).collect();
@@ -504,9 +443,26 @@ mod tests {
                 let c0: Vec<f32> = (0..m * n).map(|_| rng.next_f32()).collect();
                 let mut want = c0.clone();
                 naive(m, k, n, &a, &b, beta, &mut want);
+                let mut bits = c0.clone();
                 let mut got = c0.clone();
-                // SAFETY: the slices have exactly these row-major shapes.
+                // SAFETY: A and C are row-major m × k and m × n; B is k × n at (rsb, csb).
                 let cols = unsafe {
+                    matrixmultiply::sgemm(
+                        m,
+                        k,
+                        n,
+                        1.0,
+                        a.as_ptr(),
+                        k as isize,
+                        1,
+                        bp,
+                        rsb,
+                        csb,
+                        beta,
+                        bits.as_mut_ptr(),
+                        n as isize,
+                        1,
+                    );
                     sgemm_direct(
                         Shape { m, k, n },
                         1.0,
@@ -516,15 +472,26 @@ mod tests {
                         StridedMut::new(got.as_mut_ptr(), n as isize, 1),
                     )
                 };
+                if kernel().is_some() {
+                    assert_eq!(cols, n, "({m},{k},{n}): every column done");
+                }
                 for i in 0..m {
                     for j in 0..n {
                         let idx = i * n + j;
+                        let at = format!(
+                            "({m},{k},{n}, transposed {transposed}) beta {beta} at ({i},{j})"
+                        );
                         if j < cols {
                             assert!(
                                 (got[idx] - want[idx]).abs() <= 1e-5 * (1.0 + want[idx].abs()),
-                                "({m},{k},{n}, transposed {transposed}) beta {beta} at ({i},{j}): {} vs {}",
+                                "{at}: {} vs {}",
                                 got[idx],
                                 want[idx]
+                            );
+                            assert_eq!(
+                                got[idx].to_bits(),
+                                bits[idx].to_bits(),
+                                "{at}: matrixmultiply"
                             );
                         } else {
                             assert_eq!(
