@@ -23,7 +23,9 @@ use crate::grid::{DONE, GridRun, Job, Mode, RunState, last_eval, load, plan, pre
 pub struct ExperimentArgs {
     /// The grid file (see experiments/*.toml).
     grid: PathBuf,
-    /// Runs at a time; with 2 or more, each run uses one thread (`--threads 1`).
+    /// Runs at a time; with 2 or more, each run uses one thread (`--threads 1`), and when
+    /// fewer runs are left than cores, a running one is restarted from its checkpoint on two
+    /// (the same results: a run's bits do not depend on its thread count).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
     jobs: u32,
     /// in-process (one process per run) or distributed (coordinator, learner, actors).
@@ -114,7 +116,26 @@ struct Running {
     started: Instant,
     steps_at_start: u64,
     signalled: bool,
+    /// The `--threads` it was started with.
+    threads: Option<usize>,
+    /// Stopped (SIGTERM: it checkpoints) to be resumed on more threads.
+    widening: bool,
 }
+
+/// A run to start: from the grid's list, or one stopped to be resumed on more threads
+/// (`started` kept, so its finished line gives its whole wall time).
+struct Start {
+    job: Job,
+    threads: Option<usize>,
+    started: Option<Instant>,
+}
+
+/// The threads a widened run resumes on (`qmix.threads` takes 1 or 2).
+const WIDE: usize = 2;
+
+/// A run is widened only with at least this share of its steps left: the stop, the
+/// checkpoint and the resume cost seconds.
+const WIDEN_MIN_LEFT: f64 = 0.05;
 
 /// The grid's progress, printed on one line.
 struct Progress {
@@ -299,24 +320,31 @@ fn run_local(g: GridRun, args: &ExperimentArgs) -> anyhow::Result<()> {
         out.display()
     ));
     let mut running: Vec<Running> = Vec::new();
+    let mut widened: Vec<Start> = Vec::new();
     loop {
         let stopping = stop.is_requested();
         while !stopping && running.len() < args.jobs as usize {
-            let Some(job) = todo.pop() else { break };
-            let steps_at_start = last_eval(&job.dir).map_or(0, |m| m.env_steps);
-            let child = spawn(&job, mode, threads, true)?;
-            running.push(Running {
-                job,
-                child,
-                started: Instant::now(),
-                steps_at_start,
-                signalled: false,
+            let next = widened.pop().or_else(|| {
+                let job = todo.pop()?;
+                // The last one, with a core to spare: on two threads from the start.
+                let spare = todo.is_empty() && running.len() + 1 < args.jobs as usize;
+                let threads = if spare { Some(WIDE) } else { threads };
+                Some(Start {
+                    job,
+                    threads,
+                    started: None,
+                })
             });
+            let Some(next) = next else { break };
+            running.push(start(next, mode)?);
         }
         if running.is_empty() {
             break;
         }
-        reap(&mut running, &mut progress, stopping)?;
+        if !stopping && todo.is_empty() && widened.is_empty() {
+            widen_tail(&mut running, args.jobs as usize);
+        }
+        widened.extend(reap(&mut running, &mut progress, stopping)?);
         progress.print(&running, false);
         stop.sleep(Duration::from_millis(200));
     }
@@ -325,6 +353,52 @@ fn run_local(g: GridRun, args: &ExperimentArgs) -> anyhow::Result<()> {
         eprintln!();
     }
     grid_outcome(&grid.name, &out, &progress, &stop)
+}
+
+/// Spawns one run of the grid, in a process group of its own.
+fn start(s: Start, mode: Mode) -> anyhow::Result<Running> {
+    let steps_at_start = last_eval(&s.job.dir).map_or(0, |m| m.env_steps);
+    let child = spawn(&s.job, mode, s.threads, true)?;
+    Ok(Running {
+        job: s.job,
+        child,
+        started: s.started.unwrap_or_else(Instant::now),
+        steps_at_start,
+        signalled: false,
+        threads: s.threads,
+        widening: false,
+    })
+}
+
+/// The grid's tail: nothing left to start and a core idle. A one-thread run that has
+/// evaluated since it started and has enough steps left gets SIGTERM (it checkpoints and exits); [`reap`] hands it back to be
+/// resumed on [`WIDE`] threads. The one with the most steps left goes first.
+fn widen_tail(running: &mut [Running], jobs: usize) {
+    let busy = |r: &Running| r.threads.map_or(WIDE, |t| t) + usize::from(r.widening);
+    let mut idle = jobs.saturating_sub(running.iter().map(busy).sum());
+    let steps = |r: &Running| last_eval(&r.job.dir).map_or(0, |m| m.env_steps);
+    let left = |r: &Running| r.job.t_max.saturating_sub(steps(r));
+    let mut order: Vec<usize> = (0..running.len())
+        .filter(|&i| {
+            let r = &running[i];
+            // It has evaluated since it started, so its signal handlers are in place.
+            r.threads == Some(1)
+                && !r.widening
+                && !r.signalled
+                && steps(r) > r.steps_at_start
+                && left(r) as f64 >= WIDEN_MIN_LEFT * r.job.t_max as f64
+        })
+        .collect();
+    order.sort_by_key(|&i| std::cmp::Reverse(left(&running[i])));
+    for i in order {
+        if idle == 0 {
+            break;
+        }
+        let r = &mut running[i];
+        crate::launch::send_signal(&r.child, libc::SIGTERM);
+        r.widening = true;
+        idle -= 1;
+    }
 }
 
 /// The grid's last word: stopped by a signal, runs failed, or all done.
@@ -433,14 +507,23 @@ fn mark_done(job: &Job, status: std::process::ExitStatus) -> anyhow::Result<bool
     Ok(true)
 }
 
-/// Collects the runs that ended; forwards a stop request to the rest.
-fn reap(running: &mut Vec<Running>, progress: &mut Progress, stopping: bool) -> anyhow::Result<()> {
+/// Collects the runs that ended; forwards a stop request to the rest. Returns the runs
+/// stopped by [`widen_tail`] that checkpointed, to be resumed on [`WIDE`] threads.
+fn reap(
+    running: &mut Vec<Running>,
+    progress: &mut Progress,
+    stopping: bool,
+) -> anyhow::Result<Vec<Start>> {
+    let mut widened = Vec::new();
     let mut i = 0;
     while i < running.len() {
         let r = &mut running[i];
         if stopping && !r.signalled {
-            // Once: a launcher takes a second signal as "exit now, skip the flush".
-            crate::launch::send_signal(&r.child, libc::SIGTERM);
+            // Once: a launcher takes a second signal as "exit now, skip the flush". A run
+            // that is widening has had its SIGTERM already.
+            if !r.widening {
+                crate::launch::send_signal(&r.child, libc::SIGTERM);
+            }
             r.signalled = true;
         }
         let Some(status) = r.child.try_wait().context("waiting for a run")? else {
@@ -455,6 +538,21 @@ fn reap(running: &mut Vec<Running>, progress: &mut Progress, stopping: bool) -> 
         if mark_done(&r.job, status)? {
             progress.done += 1;
             progress.say(&finished_line(&r.job, r.started));
+        } else if r.widening
+            && status.code() == Some(128 + libc::SIGTERM)
+            && run_state(&r.job.dir) == RunState::Resumable
+        {
+            if !stopping {
+                progress.say(&format!(
+                    "resuming {} s{} on {WIDE} threads (a core is idle) from {steps} env steps",
+                    r.job.row, r.job.seed
+                ));
+                widened.push(Start {
+                    job: r.job,
+                    threads: Some(WIDE),
+                    started: Some(r.started),
+                });
+            }
         } else if !stopping {
             let what = format!("{} s{} ({status})", r.job.row, r.job.seed);
             progress.say(&format!(
@@ -464,7 +562,7 @@ fn reap(running: &mut Vec<Running>, progress: &mut Progress, stopping: bool) -> 
             progress.failed.push(what);
         }
     }
-    Ok(())
+    Ok(widened)
 }
 
 #[cfg(test)]

@@ -200,3 +200,87 @@ fn bad_grids_and_folders_are_refused_by_name() {
     assert!(!o.status.success() && err.contains("grid.toml"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `metrics.jsonl` without the wall-clock keys, one value per evaluation.
+fn metrics_without_clock(dir: &Path) -> Vec<serde_json::Value> {
+    read(&dir.join("metrics.jsonl"))
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            for k in ["wall_s", "updates_per_s", "env_steps_per_s"] {
+                v.as_object_mut().unwrap().remove(k);
+            }
+            v
+        })
+        .collect()
+}
+
+/// The grid's tail: with two jobs and the last run going alone, that run is stopped (it
+/// checkpoints), resumed on two threads, and ends with the metrics of the same run done on
+/// one thread throughout.
+#[test]
+fn the_last_run_of_a_grid_widens_to_the_idle_core_with_the_same_results() {
+    let dir = scratch("wide");
+    std::fs::create_dir_all(&dir).unwrap();
+    let set = "set = { qmix = { batch_size = 8, buffer_size = 100 }, \
+               run = { eval_every = 500, eval_episodes = 4, checkpoint_every = 500 } }";
+    let grid = dir.join("wide.toml");
+    std::fs::write(
+        &grid,
+        format!(
+            "name = \"wide\"\nseeds = [1]\nt_max = 1500\n\
+             [[row]]\nname = \"a\"\nconfig = \"gini-10\"\nt_max = 500\n{set}\n\
+             [[row]]\nname = \"b\"\nconfig = \"gini-10\"\n{set}\n\
+             [[row]]\nname = \"c\"\nconfig = \"fair-gne-tau-0.85\"\nt_max = 5000\n{set}\n"
+        ),
+    )
+    .unwrap();
+    let out = dir.join("out");
+    let o = Command::new(bin())
+        .arg("experiment")
+        .arg(&grid)
+        .arg("--out")
+        .arg(&out)
+        .arg("--jobs")
+        .arg("2")
+        .arg("--quiet")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains("resuming c s1 on 2 threads (a core is idle)"),
+        "the last run was not widened: {err}"
+    );
+    let log = read(&out.join("c/s1/experiment.log"));
+    assert!(log.contains("resumed"), "{log}");
+    assert!(read(&out.join("c/s1/config.toml")).contains("threads = 2"));
+
+    let alone = dir.join("alone");
+    let o = Command::new(bin())
+        .args([
+            "train",
+            "--in-process",
+            "--quiet",
+            "--threads",
+            "1",
+            "--seed",
+            "1",
+        ])
+        .arg("--config")
+        .arg(out.join("configs/c.toml"))
+        .arg("--t-max")
+        .arg("5000")
+        .arg("--run-dir")
+        .arg(&alone)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (widened, one) = (
+        metrics_without_clock(&out.join("c/s1")),
+        metrics_without_clock(&alone),
+    );
+    assert_eq!(widened.len(), 11, "an evaluation at 0 and every 500 steps");
+    assert_eq!(widened, one, "widening changed the run's results");
+    let _ = std::fs::remove_dir_all(&dir);
+}
