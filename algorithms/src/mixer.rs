@@ -334,6 +334,7 @@ pub fn mixer_dq<T: Real>(
     let ss = Inputs {
         data: states,
         cols: md.state_dim,
+        order: None,
     };
     hyper_forward(ml, params, &ss, 0, m, &mut c);
     let mut qtot = vec![T::ZERO; m];

@@ -299,6 +299,7 @@ pub fn policy_loss_and_grad<T: Real>(
     let xs = Inputs {
         data: &ws.pk.inputs,
         cols: inp,
+        order: Some(&ws.pk.row_order),
     };
     agent_forward(al, params, &xs, &ws.pk, &mut ws.policy);
     let tt = ws.pk.steps;
@@ -391,6 +392,7 @@ fn policy_backward<T: Real>(
     let xs = Inputs {
         data: &pk.inputs,
         cols: inp,
+        order: Some(&pk.row_order),
     };
     agent_backward_input(al, params, &xs, pk, policy, dgi, da1, g_input);
 }

@@ -7,7 +7,9 @@
 //! `agent_backward_input`). Checked against the plain-loops f64 reference and finite
 //! differences in `qmix_tests.rs` and `ppo_tests.rs`.
 
-use fairgne_core::matrix::{View, ViewMut, add_col_sums, gemm, linear, relu_backward};
+use fairgne_core::matrix::{
+    View, ViewMut, add_col_sums, gemm, linear, linear_sparse_x, relu_backward,
+};
 use fairgne_core::qnet::{AgentLayout, Tensor, gru_combine};
 use fairgne_core::real::Real;
 
@@ -34,25 +36,33 @@ pub struct Batch<T> {
     pub mask: Vec<T>,
 }
 
-/// A batch's agent inputs or states: row-major, `cols` wide.
+/// A batch's agent inputs or states: row-major, `cols` wide; `order`, a permutation of
+/// the rows that puts rows alike together (one episode's consecutive steps), for the
+/// products that skip zeros.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Inputs<'a, T> {
     pub(crate) data: &'a [T],
     pub(crate) cols: usize,
+    pub(crate) order: Option<&'a [u32]>,
 }
 
 impl<T: Real> Inputs<'_, T> {
-    /// `out[r, :] = b + x[r0 + r, :]·W` for `rows` rows.
+    /// `out[r, :] = b + x[r0 + r, :]·W` for `rows` rows. Observations and states are mostly
+    /// 0 (one-hot groups): the product skips the zero terms, the same bits
+    /// (`fairgne_core::sgemm::sgemm_sparse_a`).
     pub(crate) fn linear_rows(&self, r0: usize, rows: usize, w: &[T], b: &[T], out: &mut [T]) {
         let (cols, n) = (self.cols, b.len());
-        linear(
+        let order = self.order.filter(|o| r0 == 0 && o.len() == rows);
+        linear_sparse_x(
             View::new(&self.data[r0 * cols..], rows, cols),
             w,
             b,
             ViewMut::new(out, rows, n),
+            order,
         );
     }
-    /// `dW += x[r0.., :]ᵀ·dy` over `rows` rows.
+    /// `dW += x[r0.., :]ᵀ·dy` over `rows` rows (dense: a tile of 6 features has a non-zero
+    /// in most rows, and skipping measured slower).
     pub(crate) fn accumulate_xt_dy(&self, r0: usize, rows: usize, dy: &[T], dw: &mut [T]) {
         let (cols, n) = (self.cols, dy.len() / rows.max(1));
         gemm(
@@ -93,6 +103,10 @@ pub(crate) struct Packed<T> {
     pub(crate) rewards: Vec<T>,
     pub(crate) terminated: Vec<T>,
     pub(crate) padded_index: Vec<usize>,
+    /// The agent rows and the transitions episode by episode, step by step: the order the
+    /// products that skip zeros take them in (rows alike together).
+    pub(crate) row_order: Vec<u32>,
+    pub(crate) transition_order: Vec<u32>,
 }
 
 impl<T: Real> Packed<T> {
@@ -103,11 +117,23 @@ impl<T: Real> Packed<T> {
         input_dim: usize,
         state_dim: usize,
     ) -> (Inputs<'_, T>, Inputs<'_, T>, Inputs<'_, T>) {
-        let rows = |data, cols| Inputs { data, cols };
+        let (rows, moves) = (Some(&self.row_order[..]), Some(&self.transition_order[..]));
         (
-            rows(&self.inputs[..], input_dim),
-            rows(&self.states_cur[..], state_dim),
-            rows(&self.states_next[..], state_dim),
+            Inputs {
+                data: &self.inputs[..],
+                cols: input_dim,
+                order: rows,
+            },
+            Inputs {
+                data: &self.states_cur[..],
+                cols: state_dim,
+                order: moves,
+            },
+            Inputs {
+                data: &self.states_next[..],
+                cols: state_dim,
+                order: moves,
+            },
         )
     }
 
@@ -133,6 +159,25 @@ impl<T: Real> Packed<T> {
         for t in 0..tt {
             let last = *self.moff.last().expect("non-empty");
             self.moff.push(last + self.k[t + 1]);
+        }
+        self.set_orders(n);
+    }
+
+    /// [`Packed::row_order`] and [`Packed::transition_order`] from the offsets: packed
+    /// episode j is live at observation step t while `j < k[t]`, and has a transition at t
+    /// while `j < k[t + 1]`.
+    fn set_orders(&mut self, n: usize) {
+        let (k, tt) = (&self.k, self.steps);
+        self.row_order.clear();
+        self.transition_order.clear();
+        for j in 0..k[0] {
+            for t in (0..=tt).take_while(|&t| j < k[t]) {
+                let first = self.off[t] + j * n;
+                self.row_order.extend((first..first + n).map(|r| r as u32));
+                if t < tt && j < k[t + 1] {
+                    self.transition_order.push((self.moff[t] + j) as u32);
+                }
+            }
         }
     }
 
@@ -557,6 +602,7 @@ pub fn agent_q_all<T: Real>(layout: &AgentLayout, params: &[T], batch: &Batch<T>
     let xs = Inputs {
         data: &pk.inputs,
         cols: d.input_dim(),
+        order: Some(&pk.row_order),
     };
     agent_forward(layout, params, &xs, &pk, &mut c);
     c.q

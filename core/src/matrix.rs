@@ -91,6 +91,50 @@ fn span(rows: usize, cols: usize, rs: usize, cs: usize) -> usize {
 /// `C ← α·A·B + β·C` (β = 0 means C is not read). Panics on mismatched
 /// shapes or views that do not fit their slices: those are programming errors.
 pub fn gemm<T: Real>(alpha: T, a: View<'_, T>, b: View<'_, T>, beta: T, c: ViewMut<'_, T>) {
+    // SAFETY: `gemm_checked` passes views it checked.
+    gemm_checked(alpha, a, b, beta, c, |d, al, a, b, be, c| unsafe {
+        T::gemm_raw(d, al, a, b, be, c)
+    });
+}
+
+/// [`gemm`] for an A that is mostly zeros (the observations' and states' binary groups):
+/// the same bits, without the terms whose A entries are 0 where a kernel can skip them.
+/// `order`, a permutation of A's rows, groups them into the kernel's tiles (rows alike
+/// together leave fewer terms); panics if it is not one.
+pub fn gemm_sparse_a<T: Real>(
+    alpha: T,
+    a: View<'_, T>,
+    b: View<'_, T>,
+    beta: T,
+    c: ViewMut<'_, T>,
+    order: Option<&[u32]>,
+) {
+    if let Some(order) = order {
+        let mut seen = vec![false; a.rows];
+        assert_eq!(order.len(), a.rows, "gemm: the row order is not A's rows");
+        for &r in order {
+            let slot = seen
+                .get_mut(r as usize)
+                .expect("gemm: a row in the order past A");
+            assert!(!*slot, "gemm: a row twice in the order");
+            *slot = true;
+        }
+    }
+    // SAFETY: `gemm_checked` passes views it checked; `order` is a permutation of 0..m.
+    gemm_checked(alpha, a, b, beta, c, |d, al, a, b, be, c| unsafe {
+        T::gemm_sparse_a_raw(d, al, a, b, be, c, order)
+    });
+}
+
+/// The views' shapes and bounds checked, then `raw` on them (not called when C is empty).
+fn gemm_checked<T: Real>(
+    alpha: T,
+    a: View<'_, T>,
+    b: View<'_, T>,
+    beta: T,
+    c: ViewMut<'_, T>,
+    raw: impl FnOnce(Shape, T, Strided<T>, Strided<T>, T, StridedMut<T>),
+) {
     assert_eq!(a.cols, b.rows, "gemm: inner dimensions differ");
     assert_eq!(
         (a.rows, b.cols),
@@ -112,21 +156,18 @@ pub fn gemm<T: Real>(alpha: T, a: View<'_, T>, b: View<'_, T>, beta: T, c: ViewM
     if c.rows == 0 || c.cols == 0 {
         return;
     }
-    // SAFETY: the spans were checked against the slices above.
-    unsafe {
-        T::gemm_raw(
-            Shape {
-                m: a.rows,
-                k: a.cols,
-                n: b.cols,
-            },
-            alpha,
-            Strided::new(a.data.as_ptr(), a.rs as isize, a.cs as isize),
-            Strided::new(b.data.as_ptr(), b.rs as isize, b.cs as isize),
-            beta,
-            StridedMut::new(c.data.as_mut_ptr(), c.rs as isize, c.cs as isize),
-        );
-    }
+    raw(
+        Shape {
+            m: a.rows,
+            k: a.cols,
+            n: b.cols,
+        },
+        alpha,
+        Strided::new(a.data.as_ptr(), a.rs as isize, a.cs as isize),
+        Strided::new(b.data.as_ptr(), b.rs as isize, b.cs as isize),
+        beta,
+        StridedMut::new(c.data.as_mut_ptr(), c.rs as isize, c.cs as isize),
+    );
 }
 
 /// `out[r, :] = x[r, :]·W + b` for row-major `x` (`rows × k`), `W` (`k × n`).
@@ -140,6 +181,29 @@ pub fn linear<T: Real>(x: View<'_, T>, w: &[T], b: &[T], out: ViewMut<'_, T>) {
         View::new(w, x.cols, n),
         T::ZERO,
         ViewMut::strided(data, rows, n, rs),
+    );
+    add_bias(&mut data[..], rows, rs, b);
+}
+
+/// [`linear`] for an `x` that is mostly zeros ([`gemm_sparse_a`], its rows grouped in
+/// `order`): the same bits.
+pub fn linear_sparse_x<T: Real>(
+    x: View<'_, T>,
+    w: &[T],
+    b: &[T],
+    out: ViewMut<'_, T>,
+    order: Option<&[u32]>,
+) {
+    let n = b.len();
+    let (rows, rs) = (out.rows, out.rs);
+    let data = out.data;
+    gemm_sparse_a(
+        T::ONE,
+        x,
+        View::new(w, x.cols, n),
+        T::ZERO,
+        ViewMut::strided(data, rows, n, rs),
+        order,
     );
     add_bias(&mut data[..], rows, rs, b);
 }

@@ -47,6 +47,26 @@ pub trait Real:
         c: StridedMut<Self>,
     );
 
+    /// [`Real::gemm_raw`] for an A that is mostly zeros: the same result, the terms whose
+    /// A entries are 0 skipped where a kernel can (`sgemm::sgemm_sparse_a` for `f32`, its
+    /// tiles taking the rows in `order`, a permutation of `0..m`).
+    ///
+    /// # Safety
+    /// As [`Real::gemm_raw`], and `order` (if any) holds `m` distinct rows below m.
+    unsafe fn gemm_sparse_a_raw(
+        d: Shape,
+        alpha: Self,
+        a: Strided<Self>,
+        b: Strided<Self>,
+        beta: Self,
+        c: StridedMut<Self>,
+        order: Option<&[u32]>,
+    ) {
+        let _ = order;
+        // SAFETY: forwarded contract.
+        unsafe { Self::gemm_raw(d, alpha, a, b, beta, c) }
+    }
+
     #[inline(always)]
     fn max(self, other: Self) -> Self {
         if self > other { self } else { other }
@@ -137,6 +157,25 @@ impl Real for f32 {
                     c.rs,
                     c.cs,
                 )
+            }
+        }
+    }
+    unsafe fn gemm_sparse_a_raw(
+        d: Shape,
+        alpha: Self,
+        a: Strided<Self>,
+        b: Strided<Self>,
+        beta: Self,
+        c: StridedMut<Self>,
+        order: Option<&[u32]>,
+    ) {
+        // SAFETY: forwarded contract; the sparse kernel wrote the leading `done` columns,
+        // the dense path the rest (offsets stay inside B's and C's columns).
+        unsafe {
+            let done = crate::sgemm::sgemm_sparse_a(d, alpha, a, b, beta, c, order);
+            if done < d.n {
+                let rest = Shape { n: d.n - done, ..d };
+                Self::gemm_raw(rest, alpha, a, b.at(0, done), beta, c.at(0, done));
             }
         }
     }

@@ -14,7 +14,7 @@
 //! so it is the same whichever tile width runs, for every thread count.
 
 use std::sync::OnceLock;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use crate::strided::{Shape, Strided, StridedMut};
 
@@ -39,6 +39,15 @@ thread_local! {
 }
 
 static ENABLED: AtomicBool = AtomicBool::new(true);
+
+/// The multiply-adds [`sgemm_sparse_a`] has skipped, process-wide (one relaxed add per
+/// call), so a benchmark can count the FLOPs an update does.
+static SKIPPED: AtomicU64 = AtomicU64::new(0);
+
+/// The multiply-adds the products that skip zeros have left out so far, in this process.
+pub fn skipped_fmas() -> u64 {
+    SKIPPED.load(Ordering::Relaxed)
+}
 
 /// Turns the direct kernel on (the default) or off process-wide, so a benchmark can run
 /// the `matrixmultiply`-only baseline in the same process.
@@ -102,6 +111,168 @@ unsafe fn tile<const R: usize, const NR: usize>(
     }
 }
 
+/// [`tile`] over the `len` inner indices at `idx` (ascending) instead of `0..k`, the
+/// tile's rows of A and C at the element offsets `ar` and `cr`: the chains skip the p
+/// where every row of this tile's A is 0.
+///
+/// # Safety
+/// As [`tile`] for the rows at those offsets, and `idx` holds `len` indices below the k
+/// that the strides allow.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile_at<const R: usize, const NR: usize>(
+    idx: *const u32,
+    len: usize,
+    alpha: f32,
+    a: *const f32,
+    ar: &[isize; MR],
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
+    beta: f32,
+    c: *mut f32,
+    cr: &[isize; MR],
+) {
+    let mut acc = [[0.0f32; NR]; R];
+    for q in 0..len {
+        // SAFETY: q < len entries of `idx`, each a valid p.
+        let p = unsafe { *idx.add(q) } as isize;
+        let bp = unsafe { b.offset(p * rsb) };
+        let mut brow = [0.0f32; NR];
+        for (j, v) in brow.iter_mut().enumerate() {
+            *v = unsafe { *bp.add(j) };
+        }
+        for (i, row) in acc.iter_mut().enumerate() {
+            // SAFETY: row i of the tile and column p of A.
+            let av = unsafe { *a.offset(ar[i] + p * csa) };
+            for (acc, &bv) in row.iter_mut().zip(&brow) {
+                *acc = av.mul_add(bv, *acc);
+            }
+        }
+    }
+    for (i, row) in acc.iter().enumerate() {
+        // SAFETY: row i of the tile and j < NR columns of C.
+        let cp = unsafe { c.offset(cr[i]) };
+        for (j, &v) in row.iter().enumerate() {
+            let out = unsafe { &mut *cp.add(j) };
+            *out = if beta == 0.0 {
+                alpha * v
+            } else {
+                alpha * v + beta * *out
+            };
+        }
+    }
+}
+
+/// The inner indices p < k where one of the `rows` rows of A at the offsets `ar` is not 0,
+/// ascending, into `idx`; returns how many. With unit column stride, 16 columns at a time:
+/// a mask of the non-zero ones, then its set bits.
+///
+/// # Safety
+/// The `rows × k` elements of those rows are inside A; `k ≤ MAX_K`.
+#[inline(always)]
+unsafe fn live_columns(
+    rows: usize,
+    k: usize,
+    a: *const f32,
+    ar: &[isize; MR],
+    csa: isize,
+    idx: &mut [u32; MAX_K],
+) -> usize {
+    const W: usize = 16;
+    let mut len = 0;
+    let mut p0 = 0;
+    while p0 < k {
+        let w = (k - p0).min(W);
+        let mut mask = 0u32;
+        for &off in &ar[..rows] {
+            // SAFETY: a row of the tile, p0 + q < k.
+            let row = unsafe { a.offset(off + p0 as isize * csa) };
+            if csa == 1 && w == W {
+                let mut m = 0u32;
+                for q in 0..W {
+                    m |= u32::from(unsafe { *row.add(q) } != 0.0) << q;
+                }
+                mask |= m;
+            } else {
+                for q in 0..w {
+                    mask |= u32::from(unsafe { *row.offset(q as isize * csa) } != 0.0) << q;
+                }
+            }
+        }
+        while mask != 0 {
+            idx[len] = (p0 + mask.trailing_zeros() as usize) as u32;
+            len += 1;
+            mask &= mask - 1;
+        }
+        p0 += w;
+    }
+    len
+}
+
+/// [`panels`] for an A that is mostly zeros: each row tile first lists the p where one of
+/// its rows is not 0 ([`live_columns`]), then every panel runs [`tile_at`] over them. The
+/// tiles take the rows in the order `order` (`m` row numbers, a permutation of `0..m`), or
+/// in their own order where it is null. `k ≤ MAX_K`. Returns the number of columns done.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn panels_sparse<const NR: usize>(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
+    beta: f32,
+    c: *mut f32,
+    rsc: isize,
+    order: *const u32,
+) -> usize {
+    let cols = n / NR * NR;
+    let mut idx = [0u32; MAX_K];
+    let (mut ar, mut cr) = ([0isize; MR], [0isize; MR]);
+    let mut skipped = 0;
+    let mut i = 0;
+    while i < m && cols > 0 {
+        let rows = (m - i).min(MR);
+        for r in 0..rows {
+            // SAFETY: i + r < m entries of `order`.
+            let row = if order.is_null() {
+                i + r
+            } else {
+                unsafe { *order.add(i + r) as usize }
+            };
+            (ar[r], cr[r]) = (row as isize * rsa, row as isize * rsc);
+        }
+        let len = unsafe { live_columns(rows, k, a, &ar, csa, &mut idx) };
+        skipped += (k - len) * rows;
+        let ix = idx.as_ptr();
+        let mut j = 0;
+        while j < cols {
+            // SAFETY: the tile's rows of A and C and columns j..j + NR of B and C exist;
+            // `idx` holds `len` valid p.
+            unsafe {
+                let (bj, cj) = (b.add(j), c.add(j));
+                match rows {
+                    6 => tile_at::<6, NR>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
+                    5 => tile_at::<5, NR>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
+                    4 => tile_at::<4, NR>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
+                    3 => tile_at::<3, NR>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
+                    2 => tile_at::<2, NR>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
+                    _ => tile_at::<1, NR>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
+                }
+            }
+            j += NR;
+        }
+        i += rows;
+    }
+    SKIPPED.fetch_add((skipped * cols) as u64, Ordering::Relaxed);
+    cols
+}
+
 /// All full `NR`-wide column panels of C, row tiles of [`MR`] (the last one shorter).
 /// Returns the number of columns done.
 #[inline(always)]
@@ -150,6 +321,9 @@ unsafe fn panels<const NR: usize>(
 /// [`panels`] compiled for one instruction set, with its tile width.
 macro_rules! panels_for {
     ($name:ident, $features:literal, $nr:literal) => {
+        panels_for!($name, panels, $features, $nr);
+    };
+    ($name:ident, $generic:ident, $features:literal, $nr:literal) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
         #[allow(clippy::too_many_arguments)]
@@ -168,7 +342,7 @@ macro_rules! panels_for {
             rsc: isize,
         ) -> usize {
             // SAFETY: forwarded contract.
-            unsafe { panels::<$nr>(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) }
+            unsafe { $generic::<$nr>(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) }
         }
     };
 }
@@ -176,6 +350,54 @@ macro_rules! panels_for {
 panels_for!(panels_avx512, "avx512f,avx512vl,avx2,fma", 32);
 panels_for!(panels_avx512_narrow, "avx512f,avx512vl,avx2,fma", 16);
 panels_for!(panels_avx2, "avx2,fma", 16);
+/// [`panels_sparse`] compiled for one instruction set, with its tile width.
+macro_rules! sparse_for {
+    ($name:ident, $features:literal, $nr:literal) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn $name(
+            m: usize,
+            k: usize,
+            n: usize,
+            alpha: f32,
+            a: *const f32,
+            rsa: isize,
+            csa: isize,
+            b: *const f32,
+            rsb: isize,
+            beta: f32,
+            c: *mut f32,
+            rsc: isize,
+            order: *const u32,
+        ) -> usize {
+            // SAFETY: forwarded contract.
+            unsafe {
+                panels_sparse::<$nr>(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc, order)
+            }
+        }
+    };
+}
+
+sparse_for!(sparse_avx512, "avx512f,avx512vl,avx2,fma", 32);
+sparse_for!(sparse_avx2, "avx2,fma", 16);
+
+/// [`panels_sparse`] for one instruction set.
+type SparsePanels = unsafe fn(
+    usize,
+    usize,
+    usize,
+    f32,
+    *const f32,
+    isize,
+    isize,
+    *const f32,
+    isize,
+    f32,
+    *mut f32,
+    isize,
+    *const u32,
+) -> usize;
 
 /// [`panels`] for one instruction set.
 type Panels = unsafe fn(
@@ -199,6 +421,8 @@ type Panels = unsafe fn(
 struct Kernels {
     wide: Panels,
     narrow: Panels,
+    /// The wide panels through [`panels_sparse`].
+    sparse: SparsePanels,
 }
 
 fn kernel() -> Option<Kernels> {
@@ -211,12 +435,14 @@ fn kernel() -> Option<Kernels> {
                 return Some(Kernels {
                     wide: panels_avx512,
                     narrow: panels_avx512_narrow,
+                    sparse: sparse_avx512,
                 });
             }
             if has!("avx2") && has!("fma") {
                 return Some(Kernels {
                     wide: panels_avx2,
                     narrow: panels_avx2,
+                    sparse: sparse_avx2,
                 });
             }
         }
@@ -269,6 +495,41 @@ pub unsafe fn sgemm_direct(
         // SAFETY: `bt` is k × n row-major; A and C as the caller promised.
         unsafe { all_columns(kernels, d, alpha, a, b, beta, c) }
     })
+}
+
+/// [`sgemm_direct`] for an A that is mostly zeros (the binary observation and state
+/// groups): each tile of [`MR`] rows of C runs its chains only over the p where one of its
+/// rows of A is not 0. A skipped term adds `0·b` to a chain, which leaves it as it was for
+/// finite b, so the result is [`sgemm_direct`]'s bit for bit. `order`, a permutation of
+/// `0..m`, groups the rows into tiles (rows alike together have fewer live p); each row's
+/// arithmetic is its own, so it changes nothing else. Does the full wide column panels and
+/// returns how many columns that is (0 when it does not apply: k over [`MAX_K`], B not
+/// row-major, no FMA); the caller does the rest.
+///
+/// # Safety
+/// As [`sgemm_direct`], and `order` (if any) holds `m` distinct rows below m.
+pub unsafe fn sgemm_sparse_a(
+    d: Shape,
+    alpha: f32,
+    a: Strided<f32>,
+    b: Strided<f32>,
+    beta: f32,
+    c: StridedMut<f32>,
+    order: Option<&[u32]>,
+) -> usize {
+    if d.k == 0 || d.m == 0 || d.k > MAX_K || c.cs != 1 || b.cs != 1 || !enabled() {
+        return 0;
+    }
+    let Some(kernels) = kernel() else {
+        return 0;
+    };
+    let order = order.map_or(std::ptr::null(), <[u32]>::as_ptr);
+    // SAFETY: the caller's contract; k ≤ MAX_K; the CPU has the kernel's features.
+    unsafe {
+        (kernels.sparse)(
+            d.m, d.k, d.n, alpha, a.ptr, a.rs, a.cs, b.ptr, b.rs, beta, c.ptr, c.rs, order,
+        )
+    }
 }
 
 /// Every column of C: the wide kernel's full panels, then [`NARROW`]-wide panels, then the
@@ -395,6 +656,99 @@ unsafe fn blocked(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The sparse kernel on A with zeros in every pattern (whole tiles, single rows, whole
+    /// columns, −0, none): bit for bit the dense kernel's result, for every remainder of m
+    /// and n, β 0 and 1.
+    #[test]
+    fn sparse_a_is_the_dense_kernel_bit_for_bit() {
+        if kernel().is_none() {
+            return;
+        }
+        let mut rng = crate::rng::Rng::seed_from_u64(5);
+        for &(m, k, n, density) in &[
+            (1, 1, 32, 0.5),
+            (7, 76, 64, 0.3),
+            (96, 219, 192, 0.25),
+            (13, 64, 200, 0.0),
+            (37, 256, 40, 1.0),
+            (6, 5, 16, 0.5),
+            (50, 100, 10, 0.3),
+        ] {
+            let a: Vec<f32> = (0..m * k)
+                .map(|i| {
+                    let u = rng.next_f64();
+                    if i % 11 == 3 {
+                        -0.0
+                    } else if u < density {
+                        rng.next_f32() - 0.5
+                    } else if u < density + 0.1 {
+                        1.0
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            let b: Vec<f32> = (0..k * n).map(|_| rng.next_f32() - 0.5).collect();
+            // Rows in their order, and grouped into tiles in a shuffled one.
+            let mut shuffled: Vec<u32> = (0..m as u32).collect();
+            for i in (1..m).rev() {
+                shuffled.swap(i, rng.next_u64() as usize % (i + 1));
+            }
+            for (beta, order) in [
+                (0.0f32, None),
+                (1.0, None),
+                (0.0, Some(shuffled.clone())),
+                (1.0, Some(shuffled)),
+            ] {
+                let c0: Vec<f32> = (0..m * n).map(|_| rng.next_f32()).collect();
+                let (mut dense, mut sparse) = (c0.clone(), c0.clone());
+                let d = Shape { m, k, n };
+                let (av, bv) = (
+                    Strided::new(a.as_ptr(), k as isize, 1),
+                    Strided::new(b.as_ptr(), n as isize, 1),
+                );
+                // SAFETY: A, B and C are row-major m × k, k × n and m × n.
+                let (full, cols) = unsafe {
+                    (
+                        sgemm_direct(
+                            d,
+                            1.0,
+                            av,
+                            bv,
+                            beta,
+                            StridedMut::new(dense.as_mut_ptr(), n as isize, 1),
+                        ),
+                        sgemm_sparse_a(
+                            d,
+                            1.0,
+                            av,
+                            bv,
+                            beta,
+                            StridedMut::new(sparse.as_mut_ptr(), n as isize, 1),
+                            order.as_deref(),
+                        ),
+                    )
+                };
+                assert_eq!(full, n);
+                assert!(
+                    cols % 16 == 0 && n - cols < 32,
+                    "({m},{k},{n}): the full wide panels"
+                );
+                for i in 0..m {
+                    for j in 0..n {
+                        let (x, y) = (dense[i * n + j], sparse[i * n + j]);
+                        let want = if j < cols { x } else { c0[i * n + j] };
+                        assert_eq!(
+                            y.to_bits(),
+                            want.to_bits(),
+                            "({m},{k},{n}) β {beta} at ({i},{j})"
+                        );
+                    }
+                }
+            }
+        }
+    }
 
     fn naive(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) {
         for i in 0..m {

@@ -6,9 +6,10 @@
 //! `cargo bench -p fairgne-learner --bench qmix_update [-- ITERS]`; `DIRECT_GEMM=0` runs it
 //! with `matrixmultiply` for every product (without `fairgne_core::sgemm`), for comparison;
 //! `bench/qmix_vs_torch.sh` interleaves it with PyTorch. The roofline at the end (one
-//! thread) counts each update's FLOPs from the shapes, measures the core's FMA peak with a
-//! small kernel, and compares a full batch with one of mean length 17 (`ROOFLINE=only`
-//! runs just that part).
+//! thread) counts each update's FLOPs from the shapes and those it does (the products of
+//! observations and states skip their zero terms, counted as they run), measures the core's
+//! FMA peak with a small kernel, and compares a full batch with one of mean length 17
+//! (`ROOFLINE=only` runs just that part).
 
 use std::time::Instant;
 
@@ -459,8 +460,8 @@ fn truncate_episode(batch: &mut Batch<f32>, e: usize, len: usize) {
     batch.terminated[(len - 1) * b + e] = 1.0;
 }
 
-/// The roofline, on one thread: FLOPs per update from the shapes, GFLOP/s achieved and the
-/// share of the core's measured FMA peak, for a full batch (32 × 50) and for a batch of mean
+/// The roofline, on one thread: FLOPs per update from the shapes and done, GFLOP/s done
+/// and their share of the core's measured FMA peak, for a full batch (32 × 50) and for a batch of mean
 /// length 17 (one episode of 50, 31 short ones). The core's speed drifts on a shared host
 /// (the peak read 47–113 GFLOP/s within one minute here), so each of `ROUNDS` rounds times
 /// the peak kernel, both batches and the peak again back to back, and every figure printed
@@ -487,6 +488,14 @@ fn roofline(scenario: &Scenario, batch_rng: &Rng, iters: usize) {
             learner.update(batch);
         }
     }
+    // The FLOPs an update does: the products of observations and states skip the terms
+    // whose input is 0 (`fairgne_core::sgemm::sgemm_sparse_a`), counted as they run.
+    let done = batches.map(|(_, batch)| {
+        let before = fairgne_core::sgemm::skipped_fmas();
+        learner.update(batch);
+        (fairgne_core::sgemm::skipped_fmas() - before) as f64 * 2.0
+    });
+    let done = [flops[0] - done[0], flops[1] - done[1]];
     let per_round = iters.div_ceil(ROUNDS).max(4);
     let (mut peaks, mut ms, mut shares) = (vec![], [vec![], vec![]], [vec![], vec![]]);
     let mut width = "";
@@ -504,7 +513,7 @@ fn roofline(scenario: &Scenario, batch_rng: &Rng, iters: usize) {
         let peak = 0.5 * (before + fma_peak_gflops().0);
         for i in 0..2 {
             ms[i].push(t[i]);
-            shares[i].push(flops[i] / (t[i] * 1e-3) / 1e9 / peak);
+            shares[i].push(done[i] / (t[i] * 1e-3) / 1e9 / peak);
         }
         peaks.push(peak);
         width = w;
@@ -519,9 +528,10 @@ fn roofline(scenario: &Scenario, batch_rng: &Rng, iters: usize) {
     for (i, (name, _)) in batches.iter().enumerate() {
         let m = median(&ms[i]);
         println!(
-            "  {name}: {:.3} GFLOP per update (from the shapes), {m:.2} ms on CPU per update, {:.1} GFLOP/s; {:.0} % of the same round's peak (range {:.0}-{:.0} %)",
+            "  {name}: {:.3} GFLOP per update (from the shapes), {:.3} done (zero inputs skipped), {m:.2} ms on CPU per update, {:.1} GFLOP/s done; {:.0} % of the same round's peak (range {:.0}-{:.0} %)",
             flops[i] / 1e9,
-            flops[i] / (m * 1e-3) / 1e9,
+            done[i] / 1e9,
+            done[i] / (m * 1e-3) / 1e9,
             100.0 * median(&shares[i]),
             100.0 * shares[i].iter().cloned().fold(f64::INFINITY, f64::min),
             100.0 * shares[i].iter().cloned().fold(0.0, f64::max),
@@ -529,9 +539,10 @@ fn roofline(scenario: &Scenario, batch_rng: &Rng, iters: usize) {
     }
     let steps = |b: &Batch<f32>| lens_of(b).iter().sum::<usize>() as f64;
     println!(
-        "  mean-17 / full: time {:.2} (goal <= 0.45), FLOPs {:.2}, valid transitions {:.2}",
+        "  mean-17 / full: time {:.2} (goal <= 0.45), FLOPs {:.2} (done {:.2}), valid transitions {:.2}",
         median(&ratio),
         flops[1] / flops[0],
+        done[1] / done[0],
         steps(&short) / steps(&full)
     );
 }
