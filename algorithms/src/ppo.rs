@@ -28,7 +28,7 @@ use fairgne_core::qnet::AgentLayout;
 use fairgne_core::real::Real;
 
 use crate::recurrent::{
-    AgentBack, AgentCache, Batch, Inputs, Packed, agent_backward, agent_backward_input,
+    AgentBack, AgentCache, Batch, Inputs, Keep, Packed, agent_backward, agent_backward_input,
     agent_backward_rec, agent_forward,
 };
 
@@ -301,7 +301,7 @@ pub fn policy_loss_and_grad<T: Real>(
         cols: inp,
         order: Some(&ws.pk.row_order),
     };
-    agent_forward(al, params, &xs, &ws.pk, &mut ws.policy);
+    agent_forward(al, params, &xs, &ws.pk, &mut ws.policy, Keep::All);
     let tt = ws.pk.steps;
     let trows = ws.pk.off[tt];
     let count: f64 = ws.tmask.iter().map(|m| m.to_f64()).sum();

@@ -26,8 +26,8 @@ use crate::mixer::{
     mix_backward, shift_mixer,
 };
 use crate::recurrent::{
-    AgentBack, AgentCache, Batch, Packed, agent_backward, agent_backward_input, agent_backward_rec,
-    agent_forward, join, resize,
+    AgentBack, AgentCache, Batch, Keep, Packed, agent_backward, agent_backward_input,
+    agent_backward_rec, agent_forward, join, resize,
 };
 
 /// The whole QMIX parameter vector: agent network first (so actors can take
@@ -184,11 +184,11 @@ fn forward<T: Real>(
     join(
         cfg.threads,
         || {
-            agent_forward(al, params, xs, pk, online);
+            agent_forward(al, params, xs, pk, online, Keep::All);
             hyper_forward(ml, params, ss, 0, mrows, hyper_on);
         },
         || {
-            agent_forward(al, target, xs, pk, tgc);
+            agent_forward(al, target, xs, pk, tgc, Keep::Q);
             hyper_forward(ml, target, ss_next, 0, mrows, hyper_tg);
         },
     );

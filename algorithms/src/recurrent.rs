@@ -297,6 +297,15 @@ pub(crate) fn resize<T: Real>(v: &mut Vec<T>, n: usize) {
     v.resize(n, T::ZERO);
 }
 
+/// What [`agent_forward`] keeps: every activation (for the backward), or only the hidden
+/// states and Q (the target network: its gates and `h_{t−1}` rows go through per-step
+/// scratch, not the full-batch arrays).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Keep {
+    All,
+    Q,
+}
+
 /// Agent network over all observation steps of a packed batch, from h₋₁ = 0.
 pub(crate) fn agent_forward<T: Real>(
     l: &AgentLayout,
@@ -304,18 +313,22 @@ pub(crate) fn agent_forward<T: Real>(
     xs: &Inputs<'_, T>,
     pk: &Packed<T>,
     c: &mut AgentCache<T>,
+    keep: Keep,
 ) {
     let d = l.dims;
     let (h, a) = (d.hidden, d.n_actions);
     let t1 = pk.steps + 1;
     let rows = pk.off[t1];
-    for v in [
-        &mut c.a1, &mut c.hp, &mut c.hs, &mut c.r, &mut c.z, &mut c.n,
-    ] {
+    // The largest step (step 0: every episode is live) sizes the per-step scratch.
+    let kept = if keep == Keep::All { rows } else { pk.off[1] };
+    for v in [&mut c.a1, &mut c.hs] {
         resize(v, rows * h);
     }
+    for v in [&mut c.hp, &mut c.r, &mut c.z, &mut c.n] {
+        resize(v, kept * h);
+    }
     resize(&mut c.gi, rows * 3 * h);
-    resize(&mut c.gh, rows * 3 * h);
+    resize(&mut c.gh, kept * 3 * h);
     resize(&mut c.q, rows * a);
     // Feed-forward parts over every timestep at once.
     xs.linear_rows(0, rows, l.fc1_w.of(p), l.fc1_b.of(p), &mut c.a1);
@@ -330,46 +343,113 @@ pub(crate) fn agent_forward<T: Real>(
         T::ZERO,
         ViewMut::new(&mut c.gi, rows, 3 * h),
     );
-    // The recurrence: one gemm per step over the live episodes × agents.
-    let (b_ih, b_hh) = (l.b_ih.of(p), l.b_hh.of(p));
     for t in 0..t1 {
-        let (r0, r1) = (pk.off[t], pk.off[t + 1]);
-        let nr = r1 - r0;
-        if t == 0 {
-            c.hp[..r1 * h].fill(T::ZERO);
-        } else {
-            let prev = pk.off[t - 1];
-            let (src, dst) = (prev * h..(prev + nr) * h, r0 * h);
-            let (hs, hp) = (&c.hs, &mut c.hp);
-            hp[dst..dst + nr * h].copy_from_slice(&hs[src]);
+        match keep {
+            Keep::All => recurrence_step(l, p, pk, c, t),
+            Keep::Q => recurrence_step_lean(l, p, pk, c, t),
         }
-        let gh = &mut c.gh[r0 * 3 * h..r1 * 3 * h];
-        gemm(
-            T::ONE,
-            View::new(&c.hp[r0 * h..r1 * h], nr, h),
-            View::new(l.w_hh.of(p), h, 3 * h),
-            T::ZERO,
-            ViewMut::new(gh, nr, 3 * h),
-        );
-        let o = r0 * h..r1 * h;
-        gru_combine(
-            h,
-            &c.gi[r0 * 3 * h..r1 * 3 * h],
-            b_ih,
-            gh,
-            b_hh,
-            &c.hp[o.clone()],
-            &mut c.hs[o.clone()],
-            &mut c.r[o.clone()],
-            &mut c.z[o.clone()],
-            &mut c.n[o],
-        );
     }
     linear(
         View::new(&c.hs, rows, h),
         l.fc2_w.of(p),
         l.fc2_b.of(p),
         ViewMut::new(&mut c.q, rows, a),
+    );
+}
+
+/// Step t of the recurrence, one gemm over the live episodes × agents, keeping
+/// `h_{t−1}`, the gates and `W_hh·h` for the backward.
+fn recurrence_step<T: Real>(
+    l: &AgentLayout,
+    p: &[T],
+    pk: &Packed<T>,
+    c: &mut AgentCache<T>,
+    t: usize,
+) {
+    let h = l.dims.hidden;
+    let (r0, r1) = (pk.off[t], pk.off[t + 1]);
+    let nr = r1 - r0;
+    if t == 0 {
+        c.hp[..r1 * h].fill(T::ZERO);
+    } else {
+        let prev = pk.off[t - 1];
+        let (src, dst) = (prev * h..(prev + nr) * h, r0 * h);
+        let (hs, hp) = (&c.hs, &mut c.hp);
+        hp[dst..dst + nr * h].copy_from_slice(&hs[src]);
+    }
+    let gh = &mut c.gh[r0 * 3 * h..r1 * 3 * h];
+    gemm(
+        T::ONE,
+        View::new(&c.hp[r0 * h..r1 * h], nr, h),
+        View::new(l.w_hh.of(p), h, 3 * h),
+        T::ZERO,
+        ViewMut::new(gh, nr, 3 * h),
+    );
+    let o = r0 * h..r1 * h;
+    gru_combine(
+        h,
+        &c.gi[r0 * 3 * h..r1 * 3 * h],
+        l.b_ih.of(p),
+        gh,
+        l.b_hh.of(p),
+        &c.hp[o.clone()],
+        &mut c.hs[o.clone()],
+        &mut c.r[o.clone()],
+        &mut c.z[o.clone()],
+        &mut c.n[o],
+    );
+}
+
+/// [`recurrence_step`] keeping only `h_t`: `h_{t−1}` is read where step t−1 wrote it (its
+/// live rows are the prefix of that step's), zeros at t = 0, and the gates go through the
+/// first rows of the scratch. The same arithmetic on the same values.
+fn recurrence_step_lean<T: Real>(
+    l: &AgentLayout,
+    p: &[T],
+    pk: &Packed<T>,
+    c: &mut AgentCache<T>,
+    t: usize,
+) {
+    let h = l.dims.hidden;
+    let (r0, r1) = (pk.off[t], pk.off[t + 1]);
+    let nr = r1 - r0;
+    let AgentCache {
+        gi,
+        gh,
+        hp,
+        hs,
+        r,
+        z,
+        n,
+        ..
+    } = c;
+    let (done, now) = hs.split_at_mut(r0 * h);
+    let h_prev: &[T] = if t == 0 {
+        hp[..nr * h].fill(T::ZERO);
+        &hp[..nr * h]
+    } else {
+        let prev = pk.off[t - 1];
+        &done[prev * h..(prev + nr) * h]
+    };
+    let gh = &mut gh[..nr * 3 * h];
+    gemm(
+        T::ONE,
+        View::new(h_prev, nr, h),
+        View::new(l.w_hh.of(p), h, 3 * h),
+        T::ZERO,
+        ViewMut::new(gh, nr, 3 * h),
+    );
+    gru_combine(
+        h,
+        &gi[r0 * 3 * h..r1 * 3 * h],
+        l.b_ih.of(p),
+        gh,
+        l.b_hh.of(p),
+        h_prev,
+        &mut now[..nr * h],
+        &mut r[..nr * h],
+        &mut z[..nr * h],
+        &mut n[..nr * h],
     );
 }
 
@@ -604,6 +684,6 @@ pub fn agent_q_all<T: Real>(layout: &AgentLayout, params: &[T], batch: &Batch<T>
         cols: d.input_dim(),
         order: Some(&pk.row_order),
     };
-    agent_forward(layout, params, &xs, &pk, &mut c);
+    agent_forward(layout, params, &xs, &pk, &mut c, Keep::All);
     c.q
 }
