@@ -318,6 +318,103 @@ unsafe fn panels<const NR: usize>(
     cols
 }
 
+/// One tile of `R` rows × the first `w < 16` columns with AVX-512 masked loads and stores:
+/// [`tile`]'s arithmetic (one FMA chain per element over p in order, then `α·acc + β·C`)
+/// without padding B and C into scratch. Lanes past `w` are never read or written.
+///
+/// # Safety
+/// As [`tile`], on a CPU with AVX-512F, and `w < 16`.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile_masked<const R: usize>(
+    k: usize,
+    w: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
+    beta: f32,
+    c: *mut f32,
+    rsc: isize,
+) {
+    use std::arch::x86_64::{
+        _mm512_add_ps, _mm512_fmadd_ps, _mm512_mask_storeu_ps, _mm512_maskz_loadu_ps,
+        _mm512_mul_ps, _mm512_set1_ps, _mm512_setzero_ps,
+    };
+    let mask = ((1u32 << w) - 1) as u16;
+    // SAFETY (all below): the masked lanes stay inside B's and C's first w columns; rows
+    // i < R and p < k are inside A, B and C by the caller's contract.
+    unsafe {
+        let mut acc = [_mm512_setzero_ps(); R];
+        for p in 0..k {
+            let bv = _mm512_maskz_loadu_ps(mask, b.offset(p as isize * rsb));
+            for (i, acc) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_ps(*a.offset(i as isize * rsa + p as isize * csa));
+                *acc = _mm512_fmadd_ps(av, bv, *acc);
+            }
+        }
+        let al = _mm512_set1_ps(alpha);
+        for (i, &v) in acc.iter().enumerate() {
+            let cp = c.offset(i as isize * rsc);
+            let out = if beta == 0.0 {
+                _mm512_mul_ps(al, v)
+            } else {
+                let old = _mm512_maskz_loadu_ps(mask, cp);
+                _mm512_add_ps(
+                    _mm512_mul_ps(al, v),
+                    _mm512_mul_ps(_mm512_set1_ps(beta), old),
+                )
+            };
+            _mm512_mask_storeu_ps(cp, mask, out);
+        }
+    }
+}
+
+/// All of C's `n < 16` columns in row tiles of [`MR`], through [`tile_masked`]: the
+/// [`Panels`] for the last columns on AVX-512. Returns `n`.
+///
+/// # Safety
+/// As [`panels`], with `n < 16`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn panels_avx512_masked(
+    m: usize,
+    k: usize,
+    n: usize,
+    alpha: f32,
+    a: *const f32,
+    rsa: isize,
+    csa: isize,
+    b: *const f32,
+    rsb: isize,
+    beta: f32,
+    c: *mut f32,
+    rsc: isize,
+) -> usize {
+    let mut i = 0;
+    while i < m {
+        let rows = (m - i).min(MR);
+        // SAFETY: rows i..i + rows of A and C exist; n < 16 columns of B and C.
+        unsafe {
+            let (ai, ci) = (a.offset(i as isize * rsa), c.offset(i as isize * rsc));
+            match rows {
+                6 => tile_masked::<6>(k, n, alpha, ai, rsa, csa, b, rsb, beta, ci, rsc),
+                5 => tile_masked::<5>(k, n, alpha, ai, rsa, csa, b, rsb, beta, ci, rsc),
+                4 => tile_masked::<4>(k, n, alpha, ai, rsa, csa, b, rsb, beta, ci, rsc),
+                3 => tile_masked::<3>(k, n, alpha, ai, rsa, csa, b, rsb, beta, ci, rsc),
+                2 => tile_masked::<2>(k, n, alpha, ai, rsa, csa, b, rsb, beta, ci, rsc),
+                _ => tile_masked::<1>(k, n, alpha, ai, rsa, csa, b, rsb, beta, ci, rsc),
+            }
+        }
+        i += rows;
+    }
+    n
+}
+
 /// [`panels`] compiled for one instruction set, with its tile width.
 macro_rules! panels_for {
     ($name:ident, $features:literal, $nr:literal) => {
@@ -421,6 +518,9 @@ type Panels = unsafe fn(
 struct Kernels {
     wide: Panels,
     narrow: Panels,
+    /// The last fewer than [`NARROW`] columns in place (AVX-512's masked loads and
+    /// stores); without it they go through [`padded`].
+    last: Option<Panels>,
     /// The wide panels through [`panels_sparse`].
     sparse: SparsePanels,
 }
@@ -435,6 +535,7 @@ fn kernel() -> Option<Kernels> {
                 return Some(Kernels {
                     wide: panels_avx512,
                     narrow: panels_avx512_narrow,
+                    last: Some(panels_avx512_masked),
                     sparse: sparse_avx512,
                 });
             }
@@ -442,6 +543,7 @@ fn kernel() -> Option<Kernels> {
                 return Some(Kernels {
                     wide: panels_avx2,
                     narrow: panels_avx2,
+                    last: None,
                     sparse: sparse_avx2,
                 });
             }
@@ -565,7 +667,13 @@ unsafe fn all_columns(
         };
     }
     if done < d.n {
-        unsafe { padded(kernels.narrow, d, done, alpha, a, b, beta, c) };
+        match kernels.last {
+            Some(last) => unsafe {
+                let rest = Shape { n: d.n - done, ..d };
+                blocked(last, rest, alpha, a, b.at(0, done), beta, c.at(0, done));
+            },
+            None => unsafe { padded(kernels.narrow, d, done, alpha, a, b, beta, c) },
+        }
     }
     d.n
 }
