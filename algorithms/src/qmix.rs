@@ -91,7 +91,7 @@ pub struct LossConfig {
 #[derive(Debug, Clone, Default)]
 pub struct Workspace<T> {
     /// The batch without its padding (shared by the online and target passes and by backward).
-    pk: Packed<T>,
+    pub(crate) pk: Packed<T>,
     online: AgentCache<T>,
     target: AgentCache<T>,
     hyper_on: HyperCache<T>,
@@ -150,9 +150,21 @@ pub fn loss_and_grad<T: Real>(
     let (n, na, s) = (ad.n_agents, ad.n_actions, layout.mixer.dims.state_dim);
     ws.pk
         .fill(batch, n, na, ad.input_dim(), s, false, cfg.threads);
+    loss_and_grad_packed(layout, params, target, cfg, ws, grad)
+}
+
+/// [`loss_and_grad`] on the batch already packed into `ws` (`replay::pack_episodes`).
+pub(crate) fn loss_and_grad_packed<T: Real>(
+    layout: &QmixLayout,
+    params: &[T],
+    target: &[T],
+    cfg: &LossConfig,
+    ws: &mut Workspace<T>,
+    grad: Option<&mut [T]>,
+) -> LossStats {
     forward(layout, params, target, cfg, ws);
-    gather_q(&ad, cfg.double_q, ws);
-    let stats = td_loss(layout, cfg, batch, ws);
+    gather_q(&layout.agent.dims, cfg.double_q, ws);
+    let stats = td_loss(layout, cfg, ws);
     if let Some(grad) = grad {
         backward(layout, params, cfg, ws, grad);
     }
@@ -221,12 +233,7 @@ fn gather_q<T: Real>(ad: &AgentDims, double_q: bool, ws: &mut Workspace<T>) {
 
 /// Phase 3: the mixer on both sides, the TD targets `y` and the loss over the real
 /// transitions; leaves dL/dQ_tot for [`backward`] and the targets in the padded layout.
-fn td_loss<T: Real>(
-    layout: &QmixLayout,
-    cfg: &LossConfig,
-    batch: &Batch<T>,
-    ws: &mut Workspace<T>,
-) -> LossStats {
+fn td_loss<T: Real>(layout: &QmixLayout, cfg: &LossConfig, ws: &mut Workspace<T>) -> LossStats {
     let ml = &layout.mixer;
     let pk = &ws.pk;
     let mrows = pk.moff[pk.steps];
@@ -271,7 +278,7 @@ fn td_loss<T: Real>(
         ysum += y.to_f64();
     }
     ws.targets.clear();
-    ws.targets.resize(batch.steps * batch.episodes, T::ZERO);
+    ws.targets.resize(pk.steps * pk.order.len(), T::ZERO);
     for (m, &i) in pk.padded_index.iter().enumerate() {
         ws.targets[i] = ws.y[m];
     }

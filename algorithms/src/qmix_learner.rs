@@ -5,8 +5,11 @@ use fairgne_core::rng::Rng;
 use fairgne_hospital::{N_ACTIONS, N_AGENTS, Scenario};
 
 use crate::adam::{Adam, clip_grad_norm};
-use crate::qmix::{LossConfig, LossStats, QmixLayout, Workspace, loss_and_grad};
+use crate::qmix::{
+    LossConfig, LossStats, QmixLayout, Workspace, loss_and_grad, loss_and_grad_packed,
+};
 use crate::recurrent::Batch;
+use crate::replay::{Episode, Shaper, pack_episodes};
 use fairgne_config::QmixConfig;
 
 /// What one update did.
@@ -94,6 +97,41 @@ impl QmixLearner {
             &mut self.ws,
             Some(&mut self.grad),
         );
+        self.step(loss)
+    }
+
+    /// [`QmixLearner::update`] on sampled episodes, shaped with `shaper`: packed straight
+    /// from the replay (`replay::pack_episodes`), the same update as on their assembled
+    /// batch without building it.
+    pub fn update_episodes(
+        &mut self,
+        episodes: &[&Episode],
+        shaper: Shaper,
+        truncation_as_terminal: bool,
+    ) -> UpdateStats {
+        pack_episodes(
+            &mut self.ws.pk,
+            &self.layout.agent.dims,
+            self.layout.mixer.dims.state_dim,
+            episodes,
+            shaper,
+            truncation_as_terminal,
+            self.loss_cfg.threads,
+        );
+        let loss = loss_and_grad_packed(
+            &self.layout,
+            &self.params,
+            &self.target,
+            &self.loss_cfg,
+            &mut self.ws,
+            Some(&mut self.grad),
+        );
+        self.step(loss)
+    }
+
+    /// After the loss and gradient: clip, Adam, and the hard target copy after every
+    /// `target_update_interval`-th update.
+    fn step(&mut self, loss: LossStats) -> UpdateStats {
         let grad_norm = clip_grad_norm(&mut self.grad, self.grad_norm_clip);
         // A non-finite loss or gradient (a poisoned batch) would spread to every weight
         // through Adam: skip the step, and the weights stay what they were.

@@ -139,7 +139,7 @@ impl<T: Real> Packed<T> {
 
     /// The packed order (longest first) and offsets of episodes with `lens` transitions
     /// and `n` agents.
-    fn set_shape(&mut self, lens: &[usize], n: usize) {
+    pub(crate) fn set_shape(&mut self, lens: &[usize], n: usize) {
         self.order.clear();
         self.order.extend(0..lens.len());
         self.order.sort_by_key(|&e| std::cmp::Reverse(lens[e]));

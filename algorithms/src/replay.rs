@@ -12,7 +12,7 @@ use fairgne_core::qnet::{AgentDims, write_input};
 use fairgne_core::rng::Rng;
 use fairgne_hospital::{Hospital, HospitalError, N_ACTIONS, N_AGENTS, Scenario, StepOutcome};
 
-use crate::recurrent::Batch;
+use crate::recurrent::{Batch, Packed, join};
 
 /// One complete episode.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -347,15 +347,120 @@ pub fn assemble(
                 for a in 0..n {
                     out.actions[row0 + a] = ep.actions[t * n + a] as u32;
                 }
-                let last = t + 1 == ep.len;
-                out.rewards[m] =
-                    shaper.shape(ep.reward[t], ep.jfi[t], ep.gini[t], ep.active[t], last) as f32;
-                out.terminated[m] = if last && (ep.terminated || truncation_as_terminal) {
-                    1.0
-                } else {
-                    0.0
-                };
+                (out.rewards[m], out.terminated[m]) =
+                    reward_and_end(ep, t, shaper, truncation_as_terminal);
                 out.mask[m] = 1.0;
+            }
+        }
+    }
+}
+
+/// Transition t's shaped reward r̃_t and its `terminated` flag (1 at the last transition
+/// when the episode reached the goal, or at a time limit taken as terminal).
+fn reward_and_end(
+    ep: &Episode,
+    t: usize,
+    shaper: Shaper,
+    truncation_as_terminal: bool,
+) -> (f32, f32) {
+    let last = t + 1 == ep.len;
+    let r = shaper.shape(ep.reward[t], ep.jfi[t], ep.gini[t], ep.active[t], last) as f32;
+    let end = last && (ep.terminated || truncation_as_terminal);
+    (r, if end { 1.0 } else { 0.0 })
+}
+
+/// [`assemble`] and `Packed::fill` in one pass: the sampled episodes straight into `pk`,
+/// without the padded batch between them (its zeroed padding and a second copy of every
+/// input). The same arrays as packing the assembled batch (`packing_episodes_directly_…`).
+pub(crate) fn pack_episodes(
+    pk: &mut Packed<f32>,
+    dims: &AgentDims,
+    state_dim: usize,
+    episodes: &[&Episode],
+    shaper: Shaper,
+    truncation_as_terminal: bool,
+    threads: usize,
+) {
+    let n = dims.n_agents;
+    let lens: Vec<usize> = episodes.iter().map(|e| e.len).collect();
+    pk.set_shape(&lens, n);
+    let tt = pk.steps;
+    let Packed {
+        order,
+        k,
+        inputs,
+        avail,
+        states_cur,
+        states_next,
+        actions,
+        rewards,
+        terminated,
+        padded_index,
+        ..
+    } = pk;
+    let (order, k) = (&order[..], &k[..]);
+    // Agent rows on one thread, mixer rows on the other (disjoint buffers).
+    join(
+        threads,
+        || pack_agent_rows(dims, episodes, order, k, tt, inputs, avail),
+        || {
+            for v in [
+                &mut *states_cur,
+                &mut *states_next,
+                &mut *rewards,
+                &mut *terminated,
+            ] {
+                v.clear();
+            }
+            actions.clear();
+            padded_index.clear();
+            let b = episodes.len();
+            for t in 0..tt {
+                for &e in &order[..k[t + 1]] {
+                    let ep = episodes[e];
+                    let s = |t: usize| &ep.state[t * state_dim..(t + 1) * state_dim];
+                    states_cur.extend_from_slice(s(t));
+                    states_next.extend_from_slice(s(t + 1));
+                    actions.extend(ep.actions[t * n..(t + 1) * n].iter().map(|&u| u32::from(u)));
+                    let (r, end) = reward_and_end(ep, t, shaper, truncation_as_terminal);
+                    rewards.push(r);
+                    terminated.push(end);
+                    padded_index.push(t * b + e);
+                }
+            }
+        },
+    );
+}
+
+/// [`pack_episodes`]' agent rows: each live (step, episode) pair's n inputs (obs ‖ id
+/// [‖ last action]) and available actions, step by step.
+fn pack_agent_rows(
+    dims: &AgentDims,
+    episodes: &[&Episode],
+    order: &[usize],
+    k: &[usize],
+    tt: usize,
+    inputs: &mut Vec<f32>,
+    avail: &mut Vec<bool>,
+) {
+    let (n, na, od, inp) = (
+        dims.n_agents,
+        dims.n_actions,
+        dims.obs_dim,
+        dims.input_dim(),
+    );
+    inputs.clear();
+    avail.clear();
+    for t in 0..=tt {
+        for &e in &order[..k[t]] {
+            let ep = episodes[e];
+            for a in 0..n {
+                let obs = &ep.obs[(t * n + a) * od..(t * n + a + 1) * od];
+                let last = (t > 0).then(|| usize::from(ep.actions[(t - 1) * n + a]));
+                let start = inputs.len();
+                inputs.resize(start + inp, 0.0);
+                write_input(dims, obs, a, last, &mut inputs[start..]);
+                avail.extend_from_slice(&ep.avail[(t * n + a) * na..(t * n + a + 1) * na]);
             }
         }
     }
@@ -430,6 +535,77 @@ mod tests {
         let tags: Vec<f32> = (0..3).map(|i| buf.get(i).obs[0]).collect();
         assert_eq!(tags, [3.0, 4.0, 2.0]);
         assert_eq!(buf.next_slot(), 2);
+    }
+
+    /// Episodes of mixed lengths (ties included) with distinct values everywhere.
+    fn varied_episodes(rng: &mut Rng) -> Vec<Episode> {
+        [7usize, 3, 7, 1, 5, 3]
+            .iter()
+            .enumerate()
+            .map(|(e, &len)| {
+                let mut ep = tiny_episode(len, e as f32);
+                for v in ep.obs.iter_mut().chain(&mut ep.state) {
+                    *v = rng.next_f32();
+                }
+                for v in &mut ep.avail {
+                    *v = rng.next_f64() < 0.6;
+                }
+                for r in &mut ep.reward {
+                    *r = rng.next_f64();
+                }
+                ep.terminated = e % 2 == 0;
+                ep
+            })
+            .collect()
+    }
+
+    /// Packing sampled episodes directly gives the arrays of packing their assembled batch,
+    /// with and without the last action in the inputs, terminal or not at the time limit.
+    #[test]
+    fn packing_episodes_directly_equals_packing_their_assembled_batch() {
+        let mut rng = Rng::seed_from_u64(4);
+        let eps = varied_episodes(&mut rng);
+        let refs: Vec<&Episode> = eps.iter().collect();
+        let shaper = Shaper::Gini { lambda: 2.0 };
+        for (last_action, truncation_as_terminal) in [(false, true), (true, false)] {
+            let dims = AgentDims {
+                last_action,
+                ..tiny_dims()
+            };
+            let mut batch = Batch::default();
+            assemble(&dims, 6, &refs, shaper, truncation_as_terminal, &mut batch);
+            let mut want = Packed::default();
+            want.fill(&batch, N_AGENTS, N_ACTIONS, dims.input_dim(), 6, false, 1);
+            for threads in [1, 2] {
+                let mut got = Packed::default();
+                pack_episodes(
+                    &mut got,
+                    &dims,
+                    6,
+                    &refs,
+                    shaper,
+                    truncation_as_terminal,
+                    threads,
+                );
+                assert_eq!(
+                    (&got.order, got.steps, &got.k, &got.off, &got.moff),
+                    (&want.order, want.steps, &want.k, &want.off, &want.moff)
+                );
+                assert_eq!((&got.inputs, &got.avail), (&want.inputs, &want.avail));
+                assert_eq!(
+                    (&got.states_cur, &got.states_next, &got.actions),
+                    (&want.states_cur, &want.states_next, &want.actions)
+                );
+                assert_eq!(
+                    (&got.rewards, &got.terminated, &got.padded_index),
+                    (&want.rewards, &want.terminated, &want.padded_index)
+                );
+                assert_eq!(
+                    (&got.row_order, &got.transition_order),
+                    (&want.row_order, &want.transition_order)
+                );
+            }
+        }
     }
 
     #[test]

@@ -37,6 +37,7 @@ pub enum Algorithm {
 /// Buffers the updates reuse from one call to the next (not checkpointed).
 #[derive(Debug, Default)]
 pub(crate) struct Scratch {
+    /// The PPO batch (QMIX packs its samples straight from the replay).
     batch: Batch<f32>,
     /// The PPO batch's behaviour log-probabilities, and its costs (cost critic only).
     logp: Vec<f32>,
@@ -152,7 +153,7 @@ impl Algorithm {
     /// seam where an algorithm's learning plugs in (ARCHITECTURE.md, "Seams").
     pub(crate) fn learn(&mut self, ep: Episode, inp: Inputs<'_>, s: &mut Scratch) -> Learned {
         match self {
-            Algorithm::Qmix { learner, buffer } => qmix_learn(learner, buffer, ep, inp, s),
+            Algorithm::Qmix { learner, buffer } => qmix_learn(learner, buffer, ep, inp),
             Algorithm::Ppo { learner, pending } => ppo_learn(learner, pending, ep, inp, s),
         }
     }
@@ -165,7 +166,6 @@ fn qmix_learn(
     buffer: &mut ReplayBuffer,
     ep: Episode,
     inp: Inputs<'_>,
-    s: &mut Scratch,
 ) -> Learned {
     let q = &inp.cfg.qmix;
     buffer.push(ep);
@@ -174,16 +174,8 @@ fn qmix_learn(
     }
     let idx = buffer.sample(inp.sample_rng, q.batch_size);
     let eps: Vec<_> = idx.iter().map(|&i| buffer.get(i)).collect();
-    assemble(
-        &learner.layout.agent.dims,
-        inp.cfg.scenario.state_dim(),
-        &eps,
-        inp.shaper,
-        q.truncation_as_terminal,
-        &mut s.batch,
-    );
     learner.adam.lr = q.lr_at(inp.t_env);
-    let stats = learner.update(&s.batch);
+    let stats = learner.update_episodes(&eps, inp.shaper, q.truncation_as_terminal);
     if stats.skipped {
         tracing::warn!(
             loss = stats.loss.loss,
