@@ -327,7 +327,7 @@ fn run_local(g: GridRun, args: &ExperimentArgs) -> anyhow::Result<()> {
             let next = widened.pop().or_else(|| {
                 let job = todo.pop()?;
                 // The last one, with a core to spare: on two threads from the start.
-                let spare = todo.is_empty() && running.len() + 1 < args.jobs as usize;
+                let spare = todo.is_empty() && cores_busy(&running) + WIDE <= args.jobs as usize;
                 let threads = if spare { Some(WIDE) } else { threads };
                 Some(Start {
                     job,
@@ -370,12 +370,27 @@ fn start(s: Start, mode: Mode) -> anyhow::Result<Running> {
     })
 }
 
+/// The cores the running runs take: their threads, and [`WIDE`] for one stopped to be
+/// widened (a run without `--threads` counts [`WIDE`], the most a run takes).
+fn cores_busy(running: &[Running]) -> usize {
+    running
+        .iter()
+        .map(|r| {
+            if r.widening {
+                WIDE
+            } else {
+                r.threads.unwrap_or(WIDE)
+            }
+        })
+        .sum()
+}
+
 /// The grid's tail: nothing left to start and a core idle. A one-thread run that has
-/// evaluated since it started and has enough steps left gets SIGTERM (it checkpoints and exits); [`reap`] hands it back to be
-/// resumed on [`WIDE`] threads. The one with the most steps left goes first.
+/// evaluated since it started and has enough steps left gets SIGTERM (it checkpoints and
+/// exits); [`reap`] hands it back to be resumed on [`WIDE`] threads. The one with the most
+/// steps left goes first.
 fn widen_tail(running: &mut [Running], jobs: usize) {
-    let busy = |r: &Running| r.threads.map_or(WIDE, |t| t) + usize::from(r.widening);
-    let mut idle = jobs.saturating_sub(running.iter().map(busy).sum());
+    let mut idle = jobs.saturating_sub(cores_busy(running));
     let steps = |r: &Running| last_eval(&r.job.dir).map_or(0, |m| m.env_steps);
     let left = |r: &Running| r.job.t_max.saturating_sub(steps(r));
     let mut order: Vec<usize> = (0..running.len())
