@@ -377,26 +377,64 @@ fn recurrence_step<T: Real>(
         let (hs, hp) = (&c.hs, &mut c.hp);
         hp[dst..dst + nr * h].copy_from_slice(&hs[src]);
     }
-    let gh = &mut c.gh[r0 * 3 * h..r1 * 3 * h];
+    let (o, go) = (r0 * h..r1 * h, r0 * 3 * h..r1 * 3 * h);
+    let AgentCache {
+        gi,
+        gh,
+        hp,
+        hs,
+        r,
+        z,
+        n,
+        ..
+    } = c;
+    let gates = Gates {
+        gh: &mut gh[go.clone()],
+        r: &mut r[o.clone()],
+        z: &mut z[o.clone()],
+        n: &mut n[o.clone()],
+    };
+    gru_step(l, p, &hp[o.clone()], &gi[go], gates, &mut hs[o]);
+}
+
+/// One step's gate buffers: `W_hh·h_{t−1}` and r, z, n, for that step's rows.
+struct Gates<'a, T> {
+    gh: &'a mut [T],
+    r: &'a mut [T],
+    z: &'a mut [T],
+    n: &'a mut [T],
+}
+
+/// `h_t` of one step's rows from `h_{t−1}` and their input projection `gi`: one gemm
+/// through `W_hh`, then the GRU's gates.
+fn gru_step<T: Real>(
+    l: &AgentLayout,
+    p: &[T],
+    h_prev: &[T],
+    gi: &[T],
+    g: Gates<'_, T>,
+    h_out: &mut [T],
+) {
+    let h = l.dims.hidden;
+    let nr = h_prev.len() / h;
     gemm(
         T::ONE,
-        View::new(&c.hp[r0 * h..r1 * h], nr, h),
+        View::new(h_prev, nr, h),
         View::new(l.w_hh.of(p), h, 3 * h),
         T::ZERO,
-        ViewMut::new(gh, nr, 3 * h),
+        ViewMut::new(g.gh, nr, 3 * h),
     );
-    let o = r0 * h..r1 * h;
     gru_combine(
         h,
-        &c.gi[r0 * 3 * h..r1 * 3 * h],
+        gi,
         l.b_ih.of(p),
-        gh,
+        g.gh,
         l.b_hh.of(p),
-        &c.hp[o.clone()],
-        &mut c.hs[o.clone()],
-        &mut c.r[o.clone()],
-        &mut c.z[o.clone()],
-        &mut c.n[o],
+        h_prev,
+        h_out,
+        g.r,
+        g.z,
+        g.n,
     );
 }
 
@@ -431,25 +469,19 @@ fn recurrence_step_lean<T: Real>(
         let prev = pk.off[t - 1];
         &done[prev * h..(prev + nr) * h]
     };
-    let gh = &mut gh[..nr * 3 * h];
-    gemm(
-        T::ONE,
-        View::new(h_prev, nr, h),
-        View::new(l.w_hh.of(p), h, 3 * h),
-        T::ZERO,
-        ViewMut::new(gh, nr, 3 * h),
-    );
-    gru_combine(
-        h,
-        &gi[r0 * 3 * h..r1 * 3 * h],
-        l.b_ih.of(p),
-        gh,
-        l.b_hh.of(p),
+    let gates = Gates {
+        gh: &mut gh[..nr * 3 * h],
+        r: &mut r[..nr * h],
+        z: &mut z[..nr * h],
+        n: &mut n[..nr * h],
+    };
+    gru_step(
+        l,
+        p,
         h_prev,
+        &gi[r0 * 3 * h..r1 * 3 * h],
+        gates,
         &mut now[..nr * h],
-        &mut r[..nr * h],
-        &mut z[..nr * h],
-        &mut n[..nr * h],
     );
 }
 

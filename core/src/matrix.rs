@@ -172,17 +172,8 @@ fn gemm_checked<T: Real>(
 
 /// `out[r, :] = x[r, :]·W + b` for row-major `x` (`rows × k`), `W` (`k × n`).
 pub fn linear<T: Real>(x: View<'_, T>, w: &[T], b: &[T], out: ViewMut<'_, T>) {
-    let n = b.len();
-    let (rows, rs) = (out.rows, out.rs);
-    let data = out.data;
-    gemm(
-        T::ONE,
-        x,
-        View::new(w, x.cols, n),
-        T::ZERO,
-        ViewMut::strided(data, rows, n, rs),
-    );
-    add_bias(&mut data[..], rows, rs, b);
+    let wv = View::new(w, x.cols, b.len());
+    with_bias(out, b, |c| gemm(T::ONE, x, wv, T::ZERO, c));
 }
 
 /// [`linear`] for an `x` that is mostly zeros ([`gemm_sparse_a`], its rows grouped in
@@ -194,17 +185,16 @@ pub fn linear_sparse_x<T: Real>(
     out: ViewMut<'_, T>,
     order: Option<&[u32]>,
 ) {
+    let wv = View::new(w, x.cols, b.len());
+    with_bias(out, b, |c| gemm_sparse_a(T::ONE, x, wv, T::ZERO, c, order));
+}
+
+/// `product` into `out`'s first `b.len()` columns, then `b` added to each row.
+fn with_bias<T: Real>(out: ViewMut<'_, T>, b: &[T], product: impl FnOnce(ViewMut<'_, T>)) {
     let n = b.len();
     let (rows, rs) = (out.rows, out.rs);
     let data = out.data;
-    gemm_sparse_a(
-        T::ONE,
-        x,
-        View::new(w, x.cols, n),
-        T::ZERO,
-        ViewMut::strided(data, rows, n, rs),
-        order,
-    );
+    product(ViewMut::strided(data, rows, n, rs));
     add_bias(&mut data[..], rows, rs, b);
 }
 

@@ -59,68 +59,21 @@ pub fn enabled() -> bool {
     ENABLED.load(Ordering::Relaxed)
 }
 
-/// One `R × NR` tile: `C[..R, ..NR] ← α·A[..R, :k]·B[:k, ..NR] + β·C`. The kernel below
-/// [`blocked`] (the tile, [`panels`] and the [`Panels`] it is called through) takes its
-/// operands as scalars, not as [`Strided`]: with the structs in the `#[target_feature]`
-/// function's signature LLVM kept the accumulators in memory (a store per FMA, updates
-/// 1.6–1.9× slower, `ROOFLINE=only cargo bench -p fairgne-learner --bench qmix_update`).
+/// One `R × NR` tile: `C[..R, ..NR] ← α·A[..R, :k]·B[:k, ..NR] + β·C`, its rows of A and C
+/// at the element offsets `ar` and `cr`. The inner indices are `0..len` (`len` = k), or
+/// where `INDEXED` the `len` ascending ones at `idx` (the chains skip the p where every
+/// row of the tile's A is 0: [`panels_sparse`]). The kernel below [`blocked`] (the tile, the
+/// panels and the [`Panels`] they are called through) takes its operands as scalars, not as
+/// [`Strided`]: with the structs in the `#[target_feature]` function's signature LLVM kept
+/// the accumulators in memory (a store per FMA, updates 1.6–1.9× slower, `ROOFLINE=only
+/// cargo bench -p fairgne-learner --bench qmix_update`).
 ///
 /// # Safety
-/// Every index implied by the dimensions and strides is inside its allocation.
+/// Every index implied by the offsets, `len` (or `idx`) and the strides is inside its
+/// allocation.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn tile<const R: usize, const NR: usize>(
-    k: usize,
-    alpha: f32,
-    a: *const f32,
-    rsa: isize,
-    csa: isize,
-    b: *const f32,
-    rsb: isize,
-    beta: f32,
-    c: *mut f32,
-    rsc: isize,
-) {
-    let mut acc = [[0.0f32; NR]; R];
-    for p in 0..k {
-        // SAFETY: p < k and j < NR stay inside B's rows and this tile's columns.
-        let bp = unsafe { b.offset(p as isize * rsb) };
-        let mut brow = [0.0f32; NR];
-        for (j, v) in brow.iter_mut().enumerate() {
-            *v = unsafe { *bp.add(j) };
-        }
-        for (i, row) in acc.iter_mut().enumerate() {
-            // SAFETY: i < R rows and p < k columns of A.
-            let av = unsafe { *a.offset(i as isize * rsa + p as isize * csa) };
-            for (acc, &bv) in row.iter_mut().zip(&brow) {
-                *acc = av.mul_add(bv, *acc);
-            }
-        }
-    }
-    for (i, row) in acc.iter().enumerate() {
-        // SAFETY: i < R rows and j < NR columns of C.
-        let cp = unsafe { c.offset(i as isize * rsc) };
-        for (j, &v) in row.iter().enumerate() {
-            let out = unsafe { &mut *cp.add(j) };
-            *out = if beta == 0.0 {
-                alpha * v
-            } else {
-                alpha * v + beta * *out
-            };
-        }
-    }
-}
-
-/// [`tile`] over the `len` inner indices at `idx` (ascending) instead of `0..k`, the
-/// tile's rows of A and C at the element offsets `ar` and `cr`: the chains skip the p
-/// where every row of this tile's A is 0.
-///
-/// # Safety
-/// As [`tile`] for the rows at those offsets, and `idx` holds `len` indices below the k
-/// that the strides allow.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-unsafe fn tile_at<const R: usize, const NR: usize>(
+unsafe fn tile<const R: usize, const NR: usize, const INDEXED: bool>(
     idx: *const u32,
     len: usize,
     alpha: f32,
@@ -136,7 +89,11 @@ unsafe fn tile_at<const R: usize, const NR: usize>(
     let mut acc = [[0.0f32; NR]; R];
     for q in 0..len {
         // SAFETY: q < len entries of `idx`, each a valid p.
-        let p = unsafe { *idx.add(q) } as isize;
+        let p = if INDEXED {
+            unsafe { *idx.add(q) as isize }
+        } else {
+            q as isize
+        };
         let bp = unsafe { b.offset(p * rsb) };
         let mut brow = [0.0f32; NR];
         for (j, v) in brow.iter_mut().enumerate() {
@@ -211,7 +168,7 @@ unsafe fn live_columns(
 }
 
 /// [`panels`] for an A that is mostly zeros: each row tile first lists the p where one of
-/// its rows is not 0 ([`live_columns`]), then every panel runs [`tile_at`] over them. The
+/// its rows is not 0 ([`live_columns`]), then every panel runs [`tile`] over them. The
 /// tiles take the rows in the order `order` (`m` row numbers, a permutation of `0..m`), or
 /// in their own order where it is null. `k ≤ MAX_K`. Returns the number of columns done.
 #[inline(always)]
@@ -257,12 +214,12 @@ unsafe fn panels_sparse<const NR: usize>(
             unsafe {
                 let (bj, cj) = (b.add(j), c.add(j));
                 match rows {
-                    6 => tile_at::<6, NR>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
-                    5 => tile_at::<5, NR>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
-                    4 => tile_at::<4, NR>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
-                    3 => tile_at::<3, NR>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
-                    2 => tile_at::<2, NR>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
-                    _ => tile_at::<1, NR>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
+                    6 => tile::<6, NR, true>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
+                    5 => tile::<5, NR, true>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
+                    4 => tile::<4, NR, true>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
+                    3 => tile::<3, NR, true>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
+                    2 => tile::<2, NR, true>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
+                    _ => tile::<1, NR, true>(ix, len, alpha, a, &ar, csa, bj, rsb, beta, cj, &cr),
                 }
             }
             j += NR;
@@ -292,6 +249,11 @@ unsafe fn panels<const NR: usize>(
     rsc: isize,
 ) -> usize {
     let cols = n / NR * NR;
+    let (ar, cr): ([isize; MR], [isize; MR]) = (
+        std::array::from_fn(|r| r as isize * rsa),
+        std::array::from_fn(|r| r as isize * rsc),
+    );
+    let none = std::ptr::null();
     let mut i = 0;
     while i < m {
         let rows = (m - i).min(MR);
@@ -303,12 +265,24 @@ unsafe fn panels<const NR: usize>(
             unsafe {
                 let (bj, cij) = (b.add(j), ci.add(j));
                 match rows {
-                    6 => tile::<6, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
-                    5 => tile::<5, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
-                    4 => tile::<4, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
-                    3 => tile::<3, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
-                    2 => tile::<2, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
-                    _ => tile::<1, NR>(k, alpha, ai, rsa, csa, bj, rsb, beta, cij, rsc),
+                    6 => {
+                        tile::<6, NR, false>(none, k, alpha, ai, &ar, csa, bj, rsb, beta, cij, &cr)
+                    }
+                    5 => {
+                        tile::<5, NR, false>(none, k, alpha, ai, &ar, csa, bj, rsb, beta, cij, &cr)
+                    }
+                    4 => {
+                        tile::<4, NR, false>(none, k, alpha, ai, &ar, csa, bj, rsb, beta, cij, &cr)
+                    }
+                    3 => {
+                        tile::<3, NR, false>(none, k, alpha, ai, &ar, csa, bj, rsb, beta, cij, &cr)
+                    }
+                    2 => {
+                        tile::<2, NR, false>(none, k, alpha, ai, &ar, csa, bj, rsb, beta, cij, &cr)
+                    }
+                    _ => {
+                        tile::<1, NR, false>(none, k, alpha, ai, &ar, csa, bj, rsb, beta, cij, &cr)
+                    }
                 }
             }
             j += NR;
