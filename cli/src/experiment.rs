@@ -391,21 +391,25 @@ fn cores_busy(running: &[Running]) -> usize {
 /// steps left goes first.
 fn widen_tail(running: &mut [Running], jobs: usize) {
     let mut idle = jobs.saturating_sub(cores_busy(running));
-    let steps = |r: &Running| last_eval(&r.job.dir).map_or(0, |m| m.env_steps);
-    let left = |r: &Running| r.job.t_max.saturating_sub(steps(r));
-    let mut order: Vec<usize> = (0..running.len())
-        .filter(|&i| {
+    if idle == 0 {
+        return; // most of the tail: no run's metrics are read
+    }
+    // (steps left, run) for the runs that can widen: one read of each one's metrics.
+    let mut order: Vec<(u64, usize)> = (0..running.len())
+        .filter_map(|i| {
             let r = &running[i];
+            if r.threads != Some(1) || r.widening || r.signalled {
+                return None;
+            }
+            let steps = last_eval(&r.job.dir).map_or(0, |m| m.env_steps);
+            let left = r.job.t_max.saturating_sub(steps);
             // It has evaluated since it started, so its signal handlers are in place.
-            r.threads == Some(1)
-                && !r.widening
-                && !r.signalled
-                && steps(r) > r.steps_at_start
-                && left(r) as f64 >= WIDEN_MIN_LEFT * r.job.t_max as f64
+            let ready = steps > r.steps_at_start;
+            (ready && left as f64 >= WIDEN_MIN_LEFT * r.job.t_max as f64).then_some((left, i))
         })
         .collect();
-    order.sort_by_key(|&i| std::cmp::Reverse(left(&running[i])));
-    for i in order {
+    order.sort_by_key(|&(left, _)| std::cmp::Reverse(left));
+    for (_, i) in order {
         if idle == 0 {
             break;
         }

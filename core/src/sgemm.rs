@@ -392,9 +392,6 @@ unsafe fn panels_avx512_masked(
 /// [`panels`] compiled for one instruction set, with its tile width.
 macro_rules! panels_for {
     ($name:ident, $features:literal, $nr:literal) => {
-        panels_for!($name, panels, $features, $nr);
-    };
-    ($name:ident, $generic:ident, $features:literal, $nr:literal) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = $features)]
         #[allow(clippy::too_many_arguments)]
@@ -413,7 +410,7 @@ macro_rules! panels_for {
             rsc: isize,
         ) -> usize {
             // SAFETY: forwarded contract.
-            unsafe { $generic::<$nr>(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) }
+            unsafe { panels::<$nr>(m, k, n, alpha, a, rsa, csa, b, rsb, beta, c, rsc) }
         }
     };
 }
