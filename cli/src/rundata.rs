@@ -5,7 +5,6 @@ use std::path::Path;
 
 use anyhow::Context as _;
 use fairgne_config::{Shaping, TrainConfig};
-use fairgne_core::constraint::meets;
 use fairgne_learner::run::METRICS;
 use fairgne_learner::trainer::EvalMetrics;
 
@@ -79,21 +78,15 @@ impl Summary {
     }
 }
 
-/// Constraint satisfaction of one evaluation, recomputed from its episodes: the share with
-/// F(w_T) ≥ τ *and* some work done (`constraint::meets`: an idle team is not fair, though
-/// F(0) = 1). Runs that kept no episodes fall back to their own figure.
+/// Constraint satisfaction of one evaluation, recomputed from its episodes by the one rule
+/// (`constraint::meets`: F(w_T) ≥ τ with some work done). Runs that kept no episodes fall
+/// back to their own figure.
 pub fn constraint_sat(m: &EvalMetrics) -> f64 {
     let e = &m.eval;
     if e.final_jfi.is_empty() || e.workloads.len() != e.final_jfi.len() {
         return m.constraint_sat;
     }
-    let ok = e
-        .final_jfi
-        .iter()
-        .zip(&e.workloads)
-        .filter(|&(&f, w)| meets(f, w.iter().any(|&x| x > 0), m.tau))
-        .count();
-    ok as f64 / e.final_jfi.len() as f64
+    e.tally(m.lambda_now, m.tau, 0.0).constraint_sat()
 }
 
 /// Share of an evaluation's episodes that ended with no work at all (Σw_T = 0); NaN when
@@ -111,18 +104,14 @@ pub fn is_idle_run(r: &RunData) -> bool {
     idle_share(r.last()) >= 0.5
 }
 
-/// KKT satisfaction of one evaluation recomputed at tolerance `eps`: the share of its
-/// episodes with λ·|τ − F(w_T)| ≤ ε (λ = `lambda_now`, fixed during an evaluation).
+/// KKT satisfaction of one evaluation recomputed at tolerance `eps` by the one rule
+/// (`constraint::kkt_holds`, λ = `lambda_now`, fixed during an evaluation); NaN when the run
+/// kept no episodes.
 pub fn kkt_at(m: &EvalMetrics, eps: f64) -> f64 {
-    let f = &m.eval.final_jfi;
-    if f.is_empty() {
+    if m.eval.final_jfi.is_empty() || m.eval.workloads.len() != m.eval.final_jfi.len() {
         return f64::NAN;
     }
-    let ok = f
-        .iter()
-        .filter(|&&fj| m.lambda_now * (m.tau - fj).abs() <= eps)
-        .count();
-    ok as f64 / f.len() as f64
+    m.eval.tally(m.lambda_now, m.tau, eps).kkt_sat()
 }
 
 impl RunData {

@@ -77,6 +77,54 @@ pub fn meets(final_jfi: f64, worked: bool, tau: f64) -> bool {
     worked && final_jfi >= tau
 }
 
+/// Whether an episode's end satisfies complementary slackness within `eps`:
+/// λ·|τ − F(w_T)| ≤ ε, F read as "met" reads it (an idle end is F = 0, the whole slack τ).
+/// The one KKT rule: metrics, the report and the coordinator's window all call this.
+pub fn kkt_holds(lambda: f64, final_jfi: f64, worked: bool, tau: f64, eps: f64) -> bool {
+    let f = if worked { final_jfi } else { 0.0 };
+    lambda * (tau - f).abs() <= eps
+}
+
+/// How many of an evaluation's episodes met τ and held KKT: the numbers every "constraint
+/// sat" and "KKT sat" is the share of. `ends`: each episode's F(w_T) and whether any work
+/// was done (Σw_T > 0).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Tally {
+    pub met: u32,
+    pub kkt: u32,
+    pub episodes: u32,
+}
+
+impl Tally {
+    pub fn of(ends: impl IntoIterator<Item = (f64, bool)>, lambda: f64, tau: f64, eps: f64) -> Self {
+        let mut t = Tally::default();
+        for (f, worked) in ends {
+            t.episodes += 1;
+            t.met += meets(f, worked, tau) as u32;
+            t.kkt += kkt_holds(lambda, f, worked, tau, eps) as u32;
+        }
+        t
+    }
+
+    /// Share of the episodes that met τ (NaN for none).
+    pub fn constraint_sat(&self) -> f64 {
+        share(self.met, self.episodes)
+    }
+
+    /// Share of the episodes that held KKT (NaN for none).
+    pub fn kkt_sat(&self) -> f64 {
+        share(self.kkt, self.episodes)
+    }
+}
+
+fn share(k: u32, n: u32) -> f64 {
+    if n == 0 {
+        f64::NAN
+    } else {
+        k as f64 / n as f64
+    }
+}
+
 /// One constraint, resolved for one τ: what every charge is computed from.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Cost {
@@ -272,6 +320,20 @@ mod tests {
         assert!(meets(1.0, true, 0.5));
         assert!(meets(0.5, true, 0.5));
         assert!(!meets(0.49, true, 0.5));
+    }
+
+    #[test]
+    fn kkt_reads_an_idle_end_as_the_whole_slack() {
+        // λ = 0: slack is free, whatever the end.
+        assert!(kkt_holds(0.0, 1.0, false, 0.8, 0.1));
+        // An idle end has F(0) = 1 from the simulator but slack τ − 0 = τ here.
+        assert!(!kkt_holds(1.0, 1.0, false, 0.8, 0.1));
+        assert!(kkt_holds(1.0, 0.85, true, 0.8, 0.1));
+        assert!(!kkt_holds(10.0, 0.85, true, 0.8, 0.1));
+        let t = Tally::of([(1.0, false), (0.9, true), (0.5, true), (0.8, true)], 0.5, 0.8, 0.06);
+        assert_eq!((t.met, t.kkt, t.episodes), (2, 2, 4));
+        assert_eq!(t.constraint_sat(), 0.5);
+        assert!(Tally::default().constraint_sat().is_nan());
     }
 
     #[test]

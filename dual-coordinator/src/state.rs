@@ -456,7 +456,7 @@ impl Coordinator {
             final_jfi: ep.final_jfi,
             success: ep.success,
             constraint_ok: ep.meets(tau),
-            kkt_ok: lambda * (tau - ep.final_jfi).abs() <= self.limits.kkt_epsilon,
+            kkt_ok: ep.kkt_holds(lambda, tau, self.limits.kkt_epsilon),
             ret: ep.ret,
             length: ep.length,
             lambda_lag: self.controller.version().saturating_sub(ep.lambda_version),

@@ -460,21 +460,18 @@ impl Trainer {
     fn eval_metrics(&mut self, episodes: EvalEpisodes, lambda_now: f64) -> EvalMetrics {
         let (n, kkt_eps) = (self.cfg.run.eval_episodes, self.cfg.run.kkt_epsilon);
         let tau = self.dual.tau();
-        let (mut succ, mut jfi, mut ret, mut len, mut csat, mut kkt) =
-            (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        let (mut succ, mut jfi, mut ret, mut len) = (0.0, 0.0, 0.0, 0.0);
         let mut workloads = [0.0; N_AGENTS];
         for i in 0..episodes.final_jfi.len() {
-            let f = episodes.final_jfi[i];
             succ += episodes.success[i] as u8 as f64;
-            jfi += f;
+            jfi += episodes.final_jfi[i];
             ret += episodes.ret[i];
             len += episodes.length[i] as f64;
-            csat += (f >= tau) as u8 as f64;
-            kkt += (lambda_now * (tau - f).abs() <= kkt_eps) as u8 as f64;
             for (sum, &w) in workloads.iter_mut().zip(&episodes.workloads[i]) {
                 *sum += w as f64;
             }
         }
+        let tally = episodes.tally(lambda_now, tau, kkt_eps);
         let nf = n as f64;
         let wall = self.wall_s();
         let w = std::mem::take(&mut self.window);
@@ -494,8 +491,8 @@ impl Trainer {
             lambda_now,
             lambda_version: self.dual.version(),
             tau,
-            constraint_sat: csat / nf,
-            kkt_sat: kkt / nf,
+            constraint_sat: tally.constraint_sat(),
+            kkt_sat: tally.kkt_sat(),
             ret: ret / nf,
             length: len / nf,
             epsilon: self.algorithm.epsilon(&self.cfg, self.progress.t_env),

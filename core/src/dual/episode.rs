@@ -56,7 +56,17 @@ impl EpisodeSummary {
 
     /// Whether the episode met τ (never when it ended with no work: `constraint::meets`).
     pub fn meets(&self, tau: f64) -> bool {
-        crate::constraint::meets(self.final_jfi, self.disc_active > 0.0, tau)
+        crate::constraint::meets(self.final_jfi, self.worked(), tau)
+    }
+
+    /// Whether any work was done (Σw_T > 0: workloads only grow, so some round was active).
+    pub fn worked(&self) -> bool {
+        self.disc_active > 0.0
+    }
+
+    /// Whether the episode held KKT within `eps` at `lambda` (`constraint::kkt_holds`).
+    pub fn kkt_holds(&self, lambda: f64, tau: f64, eps: f64) -> bool {
+        crate::constraint::kkt_holds(lambda, self.final_jfi, self.worked(), tau, eps)
     }
 
     /// ḡ of this episode under the paper's cost: `τ·Σγ^t·active_t − Σγ^t F(w_t)·active_t`,

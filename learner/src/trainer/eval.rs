@@ -36,11 +36,11 @@ pub struct EvalMetrics {
     pub lambda_now: f64,
     pub lambda_version: u64,
     pub tau: f64,
-    /// Share of evaluation episodes with F(w_T) ≥ τ, F(0) = 1 included: the field as the
-    /// committed runs wrote it, kept so they reproduce bit for bit. `fairgne report`
-    /// recomputes it from `eval` with an idle end as a violation (`constraint::meets`).
+    /// Share of evaluation episodes that met τ: F(w_T) ≥ τ with some work done
+    /// (`constraint::meets`; an idle end never meets it).
     pub constraint_sat: f64,
-    /// Share of evaluation episodes with λ·|τ − F(w_T)| ≤ run.kkt_epsilon.
+    /// Share of evaluation episodes with λ·|τ − F(w_T)| ≤ run.kkt_epsilon
+    /// (`constraint::kkt_holds`: an idle end's F read as 0).
     pub kkt_sat: f64,
     /// Raw (unshaped) evaluation return and episode length.
     #[serde(rename = "return")]
@@ -86,6 +86,19 @@ pub struct EvalEpisodes {
 }
 
 impl EvalEpisodes {
+    /// Each episode's F(w_T) and whether any work was done: what "met" reads.
+    pub fn ends(&self) -> impl Iterator<Item = (f64, bool)> + '_ {
+        self.final_jfi
+            .iter()
+            .zip(&self.workloads)
+            .map(|(&f, w)| (f, w.iter().any(|&x| x > 0)))
+    }
+
+    /// How many episodes met τ and held KKT at λ (`constraint::Tally`, the one rule).
+    pub fn tally(&self, lambda: f64, tau: f64, kkt_eps: f64) -> fairgne_core::constraint::Tally {
+        fairgne_core::constraint::Tally::of(self.ends(), lambda, tau, kkt_eps)
+    }
+
     pub(super) fn push(&mut self, p: &Played) {
         self.final_jfi.push(p.final_jfi);
         self.success.push(p.success);
