@@ -17,7 +17,9 @@ use anyhow::{Context as _, bail};
 use fairgne_config::TrainConfig;
 use fairgne_core::shutdown::{SecondSignal, Shutdown, signal_name};
 
-use crate::grid::{DONE, GridRun, Job, Mode, RunState, last_eval, load, plan, prepare, run_state};
+use crate::grid::{
+    DONE, GridRun, Job, Mode, RunState, last_eval, load, plan, prepare, run_state, settle,
+};
 
 #[derive(Debug, clap::Args)]
 pub struct ExperimentArgs {
@@ -35,8 +37,12 @@ pub struct ExperimentArgs {
     #[arg(long)]
     out: Option<PathBuf>,
     /// Override every row's t_max (env steps).
-    #[arg(long)]
+    #[arg(long, value_parser = crate::flags::at_least_one, allow_hyphen_values = true)]
     t_max: Option<u64>,
+    /// Override a key in every row (`--set dual.eta=0.02`; dotted key, TOML value;
+    /// repeatable), after the row's own `set`.
+    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = crate::flags::parse_override)]
+    set: Vec<fairgne_config::recipe::Override>,
     /// Only the progress summary at the end, no progress line.
     #[arg(long)]
     quiet: bool,
@@ -244,14 +250,15 @@ fn format_secs(s: f64) -> String {
 fn finished_line(job: &Job, started: Instant) -> String {
     match last_eval(&job.dir) {
         Some(m) => format!(
-            "finished {} s{}: success {:.2} jfi {:.2} λ {:.2} csat {:.2} kkt {:.2} at {} env steps ({:.0} s)",
+            "finished {} s{}: success {:.2} JFI {:.2} constraint met {:.2} (τ {}) KKT {:.2} λ {:.2} at {} env steps ({:.0} s)",
             job.row,
             job.seed,
             m.success,
             m.jfi,
-            m.lambda,
             m.constraint_sat,
+            m.tau,
             m.kkt_sat,
+            m.lambda,
             m.env_steps,
             started.elapsed().as_secs_f64()
         ),
@@ -260,7 +267,7 @@ fn finished_line(job: &Job, started: Instant) -> String {
 }
 
 fn grid_run(args: &ExperimentArgs) -> anyhow::Result<GridRun> {
-    let mut grid = load(&args.grid)?;
+    let mut grid = load(&args.grid, &args.set)?;
     let mode = args.mode.unwrap_or(grid.mode);
     if let Some(t) = args.t_max {
         for (_, cfg) in &mut grid.rows {
@@ -304,9 +311,8 @@ fn run_local(g: GridRun, args: &ExperimentArgs) -> anyhow::Result<()> {
     let stop = Shutdown::new();
     stop.install_signal_handlers(SecondSignal::Count)
         .context("installing the signal handlers")?;
-    let (mut todo, done): (Vec<Job>, Vec<Job>) = jobs
-        .into_iter()
-        .partition(|j| run_state(&j.dir) != RunState::Done);
+    let (mut todo, done): (Vec<Job>, Vec<Job>) =
+        jobs.into_iter().partition(|j| settle(j) != RunState::Done);
     todo.reverse(); // pop() takes them in grid order
     let mut progress = Progress::new(&todo, done.len(), args.quiet);
     progress.say(&format!(
@@ -482,7 +488,7 @@ fn run_cell(g: &GridRun, cell: &str) -> anyhow::Result<()> {
             row.name
         );
     }
-    if run_state(&job.dir) == RunState::Done {
+    if settle(job) == RunState::Done {
         eprintln!(
             "fairgne: cell {cell} is done already ({})",
             job.dir.display()
@@ -591,7 +597,7 @@ mod tests {
 
     fn grid(text: &str) -> anyhow::Result<Resolved> {
         let g: Grid = toml::from_str(text)?;
-        resolve(g, Path::new("experiments/x.toml"))
+        resolve(g, Path::new("experiments/x.toml"), &[])
     }
 
     #[test]
@@ -632,7 +638,8 @@ mod tests {
         assert!(e.contains("row[0].baseline"), "{e}");
         let e = err("seeds = [1]\n[[row]]\nname = \"a\"\nconfig = \"nope\"\n");
         assert!(
-            e.contains("row[0].config") && e.contains("unknown built-in config `nope`"),
+            e.contains("row[0]")
+                && e.contains("no recipe, built-in config or file is called `nope`"),
             "{e}"
         );
         let e = err("seeds = []\n[[row]]\nname = \"a\"\nconfig = \"qmix\"\n");
@@ -670,12 +677,12 @@ mod tests {
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
             if path.extension().is_some_and(|e| e == "toml") {
-                load(&path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+                load(&path, &[]).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
                 n += 1;
             }
         }
         assert!(n >= 4, "{n} grids in {}", dir.display());
-        let t = load(&dir.join("paper-table1.toml")).unwrap();
+        let t = load(&dir.join("paper-table1.toml"), &[]).unwrap();
         assert_eq!(t.rows.len(), 7);
         assert!(
             t.rows

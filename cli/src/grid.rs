@@ -7,7 +7,8 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, bail};
-use fairgne_config::{TrainConfig, builtin};
+use fairgne_config::TrainConfig;
+use fairgne_config::recipe::{Override, Request};
 use fairgne_learner::run::{CHECKPOINT, METRICS};
 use fairgne_learner::trainer::EvalMetrics;
 use serde::{Deserialize, Serialize};
@@ -46,8 +47,15 @@ pub struct Row {
     pub name: String,
     /// What the report calls it (default: `name`).
     pub label: Option<String>,
-    /// A built-in config name, or a TOML file (relative to the grid file).
-    pub config: String,
+    /// A recipe, a built-in config, or a TOML file (relative to the grid file); or none,
+    /// and the recipe of `algo` and `formulation` (as `fairgne train --algo … --formulation …`).
+    pub config: Option<String>,
+    /// The backbone of the row's recipe: qmix, mappo or ippo.
+    pub algo: Option<String>,
+    /// constraint, paper or none.
+    pub formulation: Option<String>,
+    /// τ (as `fairgne train --tau`).
+    pub tau: Option<f64>,
     /// Overrides, merged key by key into the config (`set.dual.tau = 0.5`).
     #[serde(default)]
     pub set: toml::Table,
@@ -88,35 +96,40 @@ pub(crate) fn check_name(key: &str, name: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-pub(crate) fn merge(base: &mut toml::Table, over: &toml::Table) {
-    for (k, v) in over {
-        match (base.get_mut(k), v) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
-            _ => {
-                base.insert(k.clone(), v.clone());
-            }
-        }
-    }
-}
-
-pub(crate) fn config_text(spec: &str, grid_dir: &Path) -> anyhow::Result<String> {
-    if spec.ends_with(".toml") || spec.contains('/') {
-        let path = grid_dir.join(spec);
-        return std::fs::read_to_string(&path)
-            .with_context(|| format!("reading config {}", path.display()));
-    }
-    Ok(builtin(spec)?.to_string())
+/// A row's request: its recipe keys and `set`, then the command line's `--set` (every row).
+fn row_request(row: &Row, key: &str, extra: &[Override]) -> anyhow::Result<Request> {
+    let named = |what: &'static str| move |e: String| anyhow::anyhow!("`{key}.{what}`: {e}");
+    let mut set = Override::from_table(&row.set, &format!("{key}.set"));
+    set.extend_from_slice(extra);
+    Ok(Request {
+        config: row.config.clone(),
+        algo: (row.algo.as_deref())
+            .map(crate::flags::parse_algo)
+            .transpose()
+            .map_err(named("algo"))?,
+        formulation: (row.formulation.as_deref())
+            .map(crate::flags::parse_formulation)
+            .transpose()
+            .map_err(named("formulation"))?,
+        tau: (row.tau.map(|t| t.to_string()).as_deref())
+            .map(crate::flags::parse_tau)
+            .transpose()
+            .map_err(named("tau"))?,
+        set,
+        origin: key.to_string(),
+    })
 }
 
 /// Reads and checks a grid file: every row's config resolved and validated.
-pub fn load(path: &Path) -> anyhow::Result<Resolved> {
+/// `set`: the command line's `--set`, applied to every row after its own.
+pub fn load(path: &Path, set: &[Override]) -> anyhow::Result<Resolved> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let grid: Grid = toml::from_str(&text).with_context(|| format!("grid {}", path.display()))?;
-    resolve(grid, path).with_context(|| format!("grid {}", path.display()))
+    resolve(grid, path, set).with_context(|| format!("grid {}", path.display()))
 }
 
-pub(crate) fn resolve(grid: Grid, path: &Path) -> anyhow::Result<Resolved> {
+pub(crate) fn resolve(grid: Grid, path: &Path, set: &[Override]) -> anyhow::Result<Resolved> {
     let name = match &grid.name {
         Some(n) => n.clone(),
         None => path
@@ -146,14 +159,10 @@ pub(crate) fn resolve(grid: Grid, path: &Path) -> anyhow::Result<Resolved> {
             bail!("`{key}.seeds`: a seed appears twice in {seeds:?}");
         }
         row.seeds = Some(seeds);
-        let text = config_text(&row.config, grid_dir)
-            .with_context(|| format!("`{key}.config` ({})", row.name))?;
-        let mut table: toml::Table = toml::from_str(&text)
-            .with_context(|| format!("`{key}.config` {}: invalid TOML", row.config))?;
-        merge(&mut table, &row.set);
-        let merged = toml::to_string(&table).expect("a TOML table serialises");
-        let mut cfg = TrainConfig::from_toml(&merged)
-            .with_context(|| format!("`{key}` ({}): config {} with `set`", row.name, row.config))?;
+        let mut cfg = row_request(&row, &key, set)?
+            .resolve(grid_dir)
+            .with_context(|| format!("`{key}` ({})", row.name))?
+            .config;
         if let Some(t) = row.t_max.or(grid.t_max) {
             cfg.run.t_max = t;
         }
@@ -208,6 +217,20 @@ pub(crate) fn run_state(dir: &Path) -> RunState {
     } else {
         RunState::Fresh
     }
+}
+
+/// A cell's state, a run that reached its t_max without its `DONE` (stopped between its
+/// last evaluation and the marker) marked done now: resuming it would have nothing to do.
+pub(crate) fn settle(job: &Job) -> RunState {
+    let state = run_state(&job.dir);
+    let steps = last_eval(&job.dir).map_or(0, |m| m.env_steps);
+    if state == RunState::Resumable
+        && steps >= job.t_max
+        && std::fs::write(job.dir.join(DONE), format!("{steps}\n")).is_ok()
+    {
+        return RunState::Done;
+    }
+    state
 }
 
 /// The last evaluation written into a run folder, if any.

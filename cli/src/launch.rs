@@ -35,9 +35,9 @@ pub const ACTOR_BIN: &str = "fairgne-actor";
 /// The launcher's own flags (the rest of `fairgne train` resolves the config and folder).
 #[derive(Debug, Clone, clap::Args)]
 pub struct LaunchArgs {
-    /// Actor processes (distributed mode).
-    #[arg(long, default_value_t = 2)]
-    pub actors: usize,
+    /// Actor processes (distributed mode) [default: 2; 1 with --lockstep].
+    #[arg(long)]
+    pub actors: Option<usize>,
     /// Also this many actors over the learner's gRPC stream (loopback, plaintext), as
     /// actors on other hosts would connect: both transports in one run.
     #[arg(long, default_value_t = 0)]
@@ -66,6 +66,26 @@ pub struct LaunchArgs {
     /// launcher forwards no SIGINT/SIGTERM (it would be each service's second) and waits.
     #[arg(long, hide = true)]
     pub slurm_step: bool,
+}
+
+impl LaunchArgs {
+    /// Actor processes: `--actors`, or 2 (1 with `--lockstep`).
+    pub fn actors(&self) -> usize {
+        self.actors.unwrap_or(if self.lockstep { 1 } else { 2 })
+    }
+
+    /// The first flag given that only the services read (refused with `--in-process`).
+    pub fn services_flag(&self) -> Option<&'static str> {
+        let given = [
+            (self.actors.is_some(), "--actors"),
+            (self.remote_actors != 0, "--remote-actors"),
+            (self.envs_per_actor != 1, "--envs-per-actor"),
+            (self.lockstep, "--lockstep"),
+            (self.max_restarts != 3, "--max-restarts"),
+            (self.serve_remote.is_some(), "--serve-remote"),
+        ];
+        given.into_iter().find(|(g, _)| *g).map(|(_, f)| f)
+    }
 }
 
 /// The launcher's view of one run.
@@ -194,7 +214,7 @@ impl Binaries {
 }
 
 fn check_args(args: &LaunchArgs) -> anyhow::Result<()> {
-    Range::Ints(1, 1024).require("--actors", args.actors)?;
+    Range::Ints(1, 1024).require("--actors", args.actors())?;
     Range::Ints(0, 1024).require("--remote-actors", args.remote_actors)?;
     if args.lockstep && args.serve_remote.is_some() {
         bail!("--lockstep runs exactly one actor: no --serve-remote");
@@ -202,10 +222,10 @@ fn check_args(args: &LaunchArgs) -> anyhow::Result<()> {
     if args.lockstep && args.remote_actors > 0 {
         bail!("--lockstep runs exactly one actor: no --remote-actors");
     }
-    if args.lockstep && args.actors != 1 {
+    if args.lockstep && args.actors() != 1 {
         bail!(
             "--lockstep runs exactly one actor (got --actors {})",
-            args.actors
+            args.actors()
         );
     }
     Range::Ints(1, 64).require("--envs-per-actor", args.envs_per_actor)?;
@@ -387,11 +407,6 @@ fn finish(mut sys: System, ending: Ending, stop: &Shutdown) -> anyhow::Result<()
             for what in &unclean {
                 tracing::warn!(service = %what, "service did not stop cleanly");
             }
-            let text = std::fs::read_to_string(sys.dir.join(METRICS)).unwrap_or_default();
-            if let Some(last) = text.lines().last() {
-                println!("{last}");
-            }
-            eprintln!("fairgne: finished; run folder {}", sys.dir.display());
             Ok(())
         }
     }
@@ -441,7 +456,7 @@ pub fn run(l: Launch) -> anyhow::Result<()> {
         dir: dir.clone(),
         prefix: fresh_prefix(),
         lockstep: l.args.lockstep,
-        n_actors: l.args.actors,
+        n_actors: l.args.actors(),
         remote_actors: l.args.remote_actors,
         grpc_port: if l.args.remote_actors > 0 || serve.is_some() {
             let ip = serve.as_ref().map_or([127, 0, 0, 1].into(), |s| s.ip);
@@ -454,16 +469,9 @@ pub fn run(l: Launch) -> anyhow::Result<()> {
         serve,
         slurm_step: l.args.slurm_step,
     };
-    tracing::info!(dir = %dir.display(), actors = l.args.actors, prefix = %sys.prefix, lockstep = l.args.lockstep, "starting the services");
+    tracing::info!(dir = %dir.display(), actors = l.args.actors(), prefix = %sys.prefix, lockstep = l.args.lockstep, "starting the services");
     let maddr = start_services(&mut sys, &bins, l.resume)?;
     write_remote_file(&sys)?;
-    eprintln!(
-        "fairgne: training {} with {} actor(s){}; run folder {} (logs in logs/)",
-        l.cfg.shaping.name(),
-        l.args.actors,
-        if l.args.lockstep { " in lockstep" } else { "" },
-        dir.display()
-    );
     let ending = supervise(&mut sys, &l, &stop, maddr)?;
     finish(sys, ending, &stop)
 }

@@ -5,8 +5,11 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod certs;
+mod config_cmd;
 mod env_cmd;
 mod experiment;
+mod finish;
+mod flags;
 mod grid;
 mod grid_status;
 mod launch;
@@ -23,7 +26,9 @@ mod train;
 #[command(
     name = "fairgne",
     version,
-    about = "Fair-GNE: fairness-constrained multi-agent RL on MARLHospital"
+    about = "Fair-GNE: fairness-constrained multi-agent RL on MARLHospital",
+    after_help = "Start here: `fairgne train` (a MAPPO team at τ = 0.85 that keeps its constraint), \
+                  `fairgne train --algo qmix --tau 0.7`, `fairgne config list`, `fairgne report RUN`."
 )]
 struct Cli {
     #[command(subcommand)]
@@ -34,8 +39,10 @@ struct Cli {
 enum Command {
     /// Inspect the hospital simulator: replay, random policy, show.
     Env(env_cmd::EnvArgs),
-    /// Train a team (Fair-GNE by default).
+    /// Train a team (default: MAPPO keeping F(w_T) ≥ 0.85; --algo, --tau, --formulation, --set).
     Train(train::TrainArgs),
+    /// The recipes and built-in configs: list, show (resolved TOML), check FILE.
+    Config(config_cmd::ConfigArgs),
     /// Run a grid of configs × seeds (resumable): experiments/paper-table1.toml, …
     Experiment(experiment::ExperimentArgs),
     /// Tables, statistics and figures of an experiment folder.
@@ -47,6 +54,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Env(args) => env_cmd::run(args),
         Command::Train(args) => train::run(args),
+        Command::Config(args) => config_cmd::run(args),
         Command::Experiment(args) => experiment::run(args),
         Command::Report(args) => report::run(args),
     };

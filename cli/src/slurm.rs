@@ -13,7 +13,7 @@ use std::process::Command;
 
 use anyhow::{Context as _, bail};
 
-use crate::grid::{GridRun, Job, Mode, RunState, run_state};
+use crate::grid::{GridRun, Job, Mode, RunState, settle};
 
 /// Seconds before the time limit at which Slurm sends SIGTERM (`--signal`), so a run
 /// checkpoints before it is killed.
@@ -258,7 +258,7 @@ pub fn submit_grid(g: &GridRun, s: &GridSubmit, args: &GridSlurmArgs) -> anyhow:
     let jobs = crate::grid::prepare(&g.grid, s.grid_path, &g.out)?;
     let todo: Vec<&Job> = jobs
         .iter()
-        .filter(|j| run_state(&j.dir) != RunState::Done)
+        .filter(|j| settle(j) != RunState::Done)
         .collect();
     if todo.is_empty() {
         eprintln!(

@@ -135,7 +135,10 @@ fn step_commands(s: &TrainSubmit, dir: &Path) -> anyhow::Result<(String, String)
     }
     head += &format!(
         " --t-max {} --actors {} --envs-per-actor {} --max-restarts {}",
-        s.cfg.run.t_max, s.launch.actors, s.launch.envs_per_actor, s.launch.max_restarts
+        s.cfg.run.t_max,
+        s.launch.actors(),
+        s.launch.envs_per_actor,
+        s.launch.max_restarts
     );
     if let Some(b) = &s.launch.bin_dir {
         head += &format!(" --bin-dir {}", shell_word(&b.display().to_string()));
@@ -160,7 +163,7 @@ fn script_text(s: &TrainSubmit, dir: &Path, site: &[String]) -> anyhow::Result<S
          # nodes with mutual TLS (RUN/tls/, made at start). Step 1 (one task per other node):\n\
          # {} remote actors each over gRPC. Edit the #SBATCH lines for your site, then\n\
          # `sbatch {}`.\n",
-        s.launch.actors,
+        s.launch.actors(),
         s.args.actors_per_node,
         dir.join("slurm/train.sbatch").display()
     );

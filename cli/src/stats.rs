@@ -80,6 +80,30 @@ pub fn cohens_d(a: &[f64], b: &[f64]) -> f64 {
     (mean(a) - mean(b)) / pooled
 }
 
+/// One-sided Clopper–Pearson lower bound on a success probability from `k` successes in
+/// `n` trials, at `confidence` (0.95: the true share is at least this with 95 % confidence).
+/// k = 0 gives 0; k = n gives (1 − confidence)^{1/n}; else the Beta(k, n − k + 1) quantile at
+/// 1 − confidence. NaN for n = 0.
+pub fn clopper_pearson_lower(k: u64, n: u64, confidence: f64) -> f64 {
+    let alpha = 1.0 - confidence;
+    match (k, n) {
+        (_, 0) => f64::NAN,
+        (0, _) => 0.0,
+        (k, n) if k >= n => alpha.powf(1.0 / n as f64),
+        (k, n) => statrs::distribution::Beta::new(k as f64, (n - k + 1) as f64)
+            .map_or(f64::NAN, |b| b.inverse_cdf(alpha)),
+    }
+}
+
+/// "constraint met in k of n evaluation episodes (τ = …), at least p with 95 % confidence":
+/// the one sentence the end of a run and a run's report both say.
+pub fn constraint_sentence(k: u64, n: u64, tau: f64) -> String {
+    format!(
+        "constraint met in {k} of {n} evaluation episodes (τ = {tau}), at least {:.2} with 95 % confidence",
+        clopper_pearson_lower(k, n, 0.95)
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -149,5 +173,27 @@ mod tests {
             (32.0f64 / 7.0).sqrt()
         );
         assert_eq!(std(&[3.0]), 0.0);
+    }
+
+    /// Against the binomial tail solved by bisection in Python (P(X ≥ k | n, p) = 0.05, exact
+    /// sums: the definition of the bound), and the closed forms at k = 0 and k = n.
+    #[test]
+    fn clopper_pearson_lower_bounds() {
+        assert_eq!(clopper_pearson_lower(0, 50, 0.95), 0.0);
+        let all = clopper_pearson_lower(50, 50, 0.95);
+        assert!((all - 0.05f64.powf(1.0 / 50.0)).abs() < 1e-15 && (all - 0.9418).abs() < 1e-4);
+        for (k, n, want) in [
+            (48, 50, 0.879_385_845),
+            (25, 50, 0.376_245_891),
+            (1, 10, 0.005_116_197),
+        ] {
+            let got = clopper_pearson_lower(k, n, 0.95);
+            assert!((got - want).abs() < 1e-6, "k {k} n {n}: {got} vs {want}");
+        }
+        assert!(clopper_pearson_lower(0, 0, 0.95).is_nan());
+        assert_eq!(
+            constraint_sentence(50, 50, 0.85),
+            "constraint met in 50 of 50 evaluation episodes (τ = 0.85), at least 0.94 with 95 % confidence"
+        );
     }
 }

@@ -1,49 +1,47 @@
-//! `fairgne train`: with `--in-process`, acting, the QMIX learner and the dual
-//! update in one process, writing a run folder; without it, the distributed
-//! launcher in `launch.rs`.
+//! `fairgne train`: with `--in-process`, acting, the learner and the dual update in one
+//! process, writing a run folder; without it, the distributed launcher in `launch.rs`.
+//! Either way the run ends with its summary (`finish.rs`).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, bail};
-use fairgne_config::{TrainConfig, builtin};
+use fairgne_config::TrainConfig;
 use fairgne_core::shutdown::{SecondSignal, Shutdown, signal_name};
 use fairgne_learner::run::{RunOptions, read_run_config, run_in_process};
 
+use crate::flags::{RecipeArgs, at_least_one, non_negative};
+
 #[derive(Debug, clap::Args)]
 pub struct TrainArgs {
-    /// Run acting, the learner (QMIX, MAPPO or IPPO) and the dual update in this one process
-    /// (without it, the coordinator, the learner and the actors run as separate services).
+    /// Run acting, the learner and the dual update in this one process (without it, the
+    /// coordinator, the learner and the actors run as separate services).
     #[arg(long)]
     in_process: bool,
-    /// A TOML config file, or the name of a built-in one (qmix, gini-10, gini-50,
-    /// fair-gne-tau-0.85, fair-gne-tau-0.75, fair-gne-tau-0.65, fair-gne-tau-0.55, mappo,
-    /// mappo-fair-gne-tau-0.85, mappo-fair-gne-tau-0.85-episodic, ippo, ippo-fair-gne-tau-0.85,
-    /// and the chance constraint kept: fair-gne-chance-tau-0.85, fair-gne-chance-lr-decay-tau-0.85
-    /// (QMIX with a decaying step size), mappo-fair-gne-chance-tau-0.85,
-    /// ippo-fair-gne-chance-tau-0.85, and with the constraint tightened by dual.margin:
-    /// mappo-fair-gne-chance-margin-tau-0.85, ippo-fair-gne-chance-margin-tau-0.85,
-    /// fair-gne-chance-lr-decay-margin-tau-0.85, and with QMIX's target network copied every
-    /// 100 updates: fair-gne-chance-lr-decay-margin-target-100-tau-0.85).
-    #[arg(long, default_value = "fair-gne-tau-0.85")]
-    config: String,
-    /// Override run.t_max (env steps); with --resume this may extend a run.
-    #[arg(long)]
+    /// What to train: --algo, --formulation, --tau, --config, --set.
+    #[command(flatten)]
+    recipe: RecipeArgs,
+    /// Env steps to train for (run.t_max); with --resume, more than the run has done.
+    #[arg(long, value_parser = at_least_one, allow_hyphen_values = true)]
     t_max: Option<u64>,
-    /// Override run.seed.
-    #[arg(long)]
+    /// The run's seed (run.seed).
+    #[arg(long, value_parser = non_negative, allow_hyphen_values = true)]
     seed: Option<u64>,
-    /// The run folder (default runs/<config>-s<seed>-<unix time>).
+    /// The run folder (default runs/<recipe>-s<seed>-<unix time>).
     #[arg(long)]
     run_dir: Option<PathBuf>,
-    /// Continue the run in --run-dir from its checkpoint (its config.toml is used).
+    /// Continue the run in --run-dir from its checkpoint, with its own config.toml.
     #[arg(long)]
     resume: bool,
-    /// Override qmix.threads (1 or 2) — use 1 when two runs share two cores.
-    #[arg(long)]
-    threads: Option<usize>,
-    /// No progress line on stderr.
+    /// Threads of the learner's update, 1 or 2 (qmix.threads) — 1 when two runs share two
+    /// cores.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=2))]
+    threads: Option<u64>,
+    /// Print nothing but errors (no progress line, no summary).
     #[arg(long)]
     quiet: bool,
+    /// Print the run's summary as JSON on stdout (it is always written to RUN/summary.json).
+    #[arg(long)]
+    json: bool,
     /// Distributed-mode flags (--actors, --lockstep, …).
     #[command(flatten)]
     launch: crate::launch::LaunchArgs,
@@ -52,26 +50,9 @@ pub struct TrainArgs {
     slurm: crate::slurm_train::TrainSlurmArgs,
 }
 
-fn load_config(spec: &str) -> anyhow::Result<(TrainConfig, String)> {
-    let path = Path::new(spec);
-    if path.exists() || spec.ends_with(".toml") {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading config {}", path.display()))?;
-        let cfg =
-            TrainConfig::from_toml(&text).with_context(|| format!("config {}", path.display()))?;
-        let name = path
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "run".into());
-        return Ok((cfg, name));
-    }
-    let text = builtin(spec)?;
-    let cfg = TrainConfig::from_toml(text).with_context(|| format!("built-in config {spec}"))?;
-    Ok((cfg, spec.to_string()))
-}
-
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
-    fairgne_service::log::init(fairgne_service::log::LogFormat::Text);
+    fairgne_service::log::init_at(fairgne_service::log::LogFormat::Text, "warn");
+    check_flags(&args)?;
     let (mut cfg, label, dir) = if args.resume {
         resumed_run(&args)?
     } else {
@@ -81,7 +62,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         cfg.run.t_max = t;
     }
     if let Some(th) = args.threads {
-        cfg.qmix.threads = th;
+        cfg.qmix.threads = th as usize;
     }
     cfg.validate().context("config")?;
     if args.slurm.slurm_actors {
@@ -91,9 +72,6 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         return crate::slurm_train::remote_actors(&dir, args.slurm.actors_per_node, &args.launch);
     }
     if args.slurm.slurm {
-        if args.in_process {
-            bail!("--slurm runs the services across nodes: not with --in-process");
-        }
         return crate::slurm_train::submit(&crate::slurm_train::TrainSubmit {
             cfg: &cfg,
             dir: &dir,
@@ -103,20 +81,54 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             args: &args.slurm,
         });
     }
-    if !args.in_process {
+    let started = std::time::Instant::now();
+    if args.in_process {
+        train_in_process(cfg.clone(), dir.clone(), label, &args)?;
+    } else {
         let (resume, quiet) = (args.resume, args.quiet);
-        return crate::launch::run(crate::launch::Launch {
-            cfg,
-            dir,
+        crate::launch::run(crate::launch::Launch {
+            cfg: cfg.clone(),
+            dir: dir.clone(),
             resume,
             quiet,
-            args: args.launch,
-        });
+            args: args.launch.clone(),
+        })?;
     }
-    train_in_process(cfg, dir, label, &args)
+    let out = crate::finish::Output {
+        quiet: args.quiet,
+        json: args.json,
+    };
+    crate::finish::summarise(&dir, &cfg, started.elapsed(), out)
 }
 
-/// `--resume`: the run in `--run-dir`, with its own config (a different `--seed` refused).
+/// Flag combinations that would be ignored: refused, naming the fix.
+fn check_flags(args: &TrainArgs) -> anyhow::Result<()> {
+    if args.resume
+        && let Some(flag) = args.recipe.any()
+    {
+        bail!(
+            "{flag} does not apply to --resume: a resumed run keeps the config.toml of its folder \
+             (only --t-max may lengthen it, --threads change); start a new run without --resume to use {flag}"
+        );
+    }
+    if args.in_process {
+        if let Some(flag) = args.launch.services_flag() {
+            bail!(
+                "{flag} is a flag of the services; --in-process plays every episode in this one process: drop {flag} or --in-process"
+            );
+        }
+        if args.slurm.slurm || args.slurm.slurm_actors {
+            bail!("--slurm runs the services across nodes: not with --in-process");
+        }
+    }
+    if args.json && args.quiet {
+        bail!("--json prints the summary and --quiet prints nothing but errors: give one of them");
+    }
+    Ok(())
+}
+
+/// `--resume`: the run in `--run-dir`, with its own config (a different `--seed` refused,
+/// a `--t-max` at or below what it has done refused).
 fn resumed_run(args: &TrainArgs) -> anyhow::Result<(TrainConfig, String, PathBuf)> {
     let Some(dir) = args.run_dir.clone() else {
         bail!("--resume needs --run-dir (the folder of the run to continue)");
@@ -124,8 +136,25 @@ fn resumed_run(args: &TrainArgs) -> anyhow::Result<(TrainConfig, String, PathBuf
     let cfg = read_run_config(&dir).with_context(|| format!("resuming {}", dir.display()))?;
     if args.seed.is_some_and(|s| s != cfg.run.seed) {
         bail!(
-            "--seed differs from the seed of the run in {}",
+            "--seed differs from the seed of the run in {} ({}): a resumed run keeps its seed",
+            dir.display(),
+            cfg.run.seed
+        );
+    }
+    let done = crate::grid::last_eval(&dir).map_or(0, |m| m.env_steps);
+    if let Some(t) = args.t_max
+        && t <= done
+    {
+        bail!(
+            "--t-max {t} is not beyond the run's progress ({done} env steps in {}): give more than {done} to continue it",
             dir.display()
+        );
+    }
+    if args.t_max.is_none() && done >= cfg.run.t_max {
+        bail!(
+            "the run in {} is finished ({done} of its {} env steps): give --t-max above {done} to train it longer",
+            dir.display(),
+            cfg.run.t_max
         );
     }
     let label = dir
@@ -135,9 +164,10 @@ fn resumed_run(args: &TrainArgs) -> anyhow::Result<(TrainConfig, String, PathBuf
     Ok((cfg, label, dir))
 }
 
-/// A new run of `--config` with `--seed`, in `--run-dir` or `runs/LABEL-sSEED-SECS`.
+/// A new run of what the flags ask for, in `--run-dir` or `runs/LABEL-sSEED-SECS`.
 fn new_run(args: &TrainArgs) -> anyhow::Result<(TrainConfig, String, PathBuf)> {
-    let (mut cfg, label) = load_config(&args.config)?;
+    let resolved = args.recipe.request().resolve(std::path::Path::new("."))?;
+    let (mut cfg, label) = (resolved.config, resolved.label);
     if let Some(seed) = args.seed {
         cfg.run.seed = seed;
     }
@@ -152,7 +182,7 @@ fn new_run(args: &TrainArgs) -> anyhow::Result<(TrainConfig, String, PathBuf)> {
 }
 
 /// `--in-process`: the trainer in this process; a signal stops it with a checkpoint and
-/// exits 128 + signal, a normal end prints the last evaluation as JSON.
+/// exits 128 + signal.
 fn train_in_process(
     cfg: TrainConfig,
     dir: PathBuf,
@@ -173,8 +203,7 @@ fn train_in_process(
         stop: stop.clone(),
     };
     tracing::info!(dir = %dir.display(), shaping = cfg.shaping.name(), seed = cfg.run.seed, t_max = cfg.run.t_max, "training in process");
-    let evals =
-        run_in_process(cfg, &opts).with_context(|| format!("training run in {}", dir.display()))?;
+    run_in_process(cfg, &opts).with_context(|| format!("training run in {}", dir.display()))?;
     if let Some(sig) = stop.signal() {
         eprintln!(
             "fairgne: {}: stopped with a checkpoint; continue with `fairgne train --in-process --resume --run-dir {}`",
@@ -182,9 +211,6 @@ fn train_in_process(
             dir.display()
         );
         std::process::exit(128 + sig);
-    }
-    if let Some(last) = evals.last() {
-        println!("{}", serde_json::to_string(last)?);
     }
     Ok(())
 }

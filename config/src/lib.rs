@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 mod error;
 mod ppo;
 mod qmix;
+pub mod recipe;
 
 pub use error::*;
 pub use ppo::*;

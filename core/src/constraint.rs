@@ -96,7 +96,12 @@ pub struct Tally {
 }
 
 impl Tally {
-    pub fn of(ends: impl IntoIterator<Item = (f64, bool)>, lambda: f64, tau: f64, eps: f64) -> Self {
+    pub fn of(
+        ends: impl IntoIterator<Item = (f64, bool)>,
+        lambda: f64,
+        tau: f64,
+        eps: f64,
+    ) -> Self {
         let mut t = Tally::default();
         for (f, worked) in ends {
             t.episodes += 1;
@@ -330,7 +335,12 @@ mod tests {
         assert!(!kkt_holds(1.0, 1.0, false, 0.8, 0.1));
         assert!(kkt_holds(1.0, 0.85, true, 0.8, 0.1));
         assert!(!kkt_holds(10.0, 0.85, true, 0.8, 0.1));
-        let t = Tally::of([(1.0, false), (0.9, true), (0.5, true), (0.8, true)], 0.5, 0.8, 0.06);
+        let t = Tally::of(
+            [(1.0, false), (0.9, true), (0.5, true), (0.8, true)],
+            0.5,
+            0.8,
+            0.06,
+        );
         assert_eq!((t.met, t.kkt, t.episodes), (2, 2, 4));
         assert_eq!(t.constraint_sat(), 0.5);
         assert!(Tally::default().constraint_sat().is_nan());

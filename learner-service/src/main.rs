@@ -19,7 +19,7 @@ use std::time::Duration;
 use anyhow::{Context as _, bail};
 use clap::builder::TypedValueParser as _;
 use clap::{CommandFactory as _, FromArgMatches as _, Parser};
-use fairgne_config::{TrainConfig, builtin};
+use fairgne_config::TrainConfig;
 use fairgne_core::shutdown::{SecondSignal, Shutdown};
 use fairgne_proto::listener::ConnLimits;
 use fairgne_service::log::LogFormat;
@@ -190,14 +190,13 @@ impl GrpcLimitArgs {
     }
 }
 
+/// `--config NAME|FILE`, resolved as `fairgne train --config` resolves it.
 fn load_config(spec: &str) -> anyhow::Result<TrainConfig> {
-    let path = std::path::Path::new(spec);
-    if path.exists() || spec.ends_with(".toml") {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading config {}", path.display()))?;
-        return TrainConfig::from_toml(&text).with_context(|| format!("config {}", path.display()));
-    }
-    TrainConfig::from_toml(builtin(spec)?).with_context(|| format!("built-in config {spec}"))
+    let request = fairgne_config::recipe::Request {
+        config: Some(spec.to_string()),
+        ..Default::default()
+    };
+    Ok(request.resolve(std::path::Path::new("."))?.config)
 }
 
 /// The config a fresh run starts with (`--config`, with `--t-max`/`--seed`), or on

@@ -27,8 +27,14 @@ pub enum LogFormat {
 /// Installs the process's subscriber; a second call (tests, a library user that installed
 /// one) leaves the first in place.
 pub fn init(format: LogFormat) {
+    init_at(format, "info")
+}
+
+/// [`init`] with another level than `info` where `RUST_LOG` is unset (the `fairgne`
+/// command's own output is its progress line and summary: it logs warnings only).
+pub fn init_at(format: LogFormat, default: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
