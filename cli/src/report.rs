@@ -1,31 +1,44 @@
-//! `fairgne report DIR`: the tables, statistics and figures of an experiment grid.
+//! `fairgne report DIR`: the tables, statistics and figures of an experiment grid, or the
+//! summary and curves of one run.
 //!
-//! Reads `DIR/grid.toml`, `DIR/configs/<row>.toml` and every run folder `DIR/<row>/s<seed>/`
-//! (`metrics.jsonl`), and writes `table.md`, `runs.csv`, `comparisons.csv`, `curves.png`
-//! and `tradeoff.png` (into DIR, or `--out`). Every number comes from the evaluations the
-//! runs wrote, per evaluation episode where it matters (KKT satisfaction at other ε).
+//! A grid folder (`fairgne experiment`): reads `DIR/grid.toml`, each row's config
+//! (`DIR/configs/<row>.toml`, or a run's own `config.toml`) and every run folder
+//! (`DIR/<row>/s<seed>/` or `DIR/runs/<row>/s<seed>/`), and writes `table.md`, `runs.csv`,
+//! `comparisons.csv`, `curves.png` and `tradeoff.png`. A run folder (`fairgne train`):
+//! `summary.md` and `curves.png` (`run_folder.rs`). Into DIR, or `--out`. Every number
+//! comes from the evaluations the runs wrote, per evaluation episode where it matters
+//! (constraint and KKT satisfaction, by the one rule of `core::constraint`).
 
 use std::fmt::Write as _;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, bail};
 use fairgne_hospital::N_AGENTS;
 use fairgne_learner::trainer::EvalMetrics;
 
 use crate::rundata::{
-    Kind, Metric, RowData, RunData, Summary, constraint_sat, idle_share, is_idle_run, kkt_at, load,
+    GridData, Input, Kind, Metric, RowData, RunData, Summary, constraint_sat, detect, idle_share,
+    is_idle_run, kkt_at, load_grid,
 };
 use crate::stats::{cohens_d, mean, std, welch};
 
+mod run_folder;
+
 #[derive(Debug, clap::Args)]
 pub struct ReportArgs {
-    /// The grid's output folder (`fairgne experiment --out`).
+    /// A run folder (`fairgne train --run-dir`) or a grid's output folder
+    /// (`fairgne experiment --out`).
     dir: PathBuf,
     /// Where to write the report (default: DIR).
     #[arg(long)]
     out: Option<PathBuf>,
     /// KKT tolerances ε (on λ·|τ − F(w_T)|) to show beside the runs' own.
-    #[arg(long, value_delimiter = ',', default_value = "0.1,0.5,2.0")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "0.1,0.5,2.0",
+        allow_negative_numbers = true
+    )]
     kkt_eps: Vec<f64>,
     /// Evaluations averaged in the "last evaluations" columns.
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u64).range(1..))]
@@ -186,14 +199,14 @@ fn col(r: &RowData, f: impl Fn(&RunData) -> f64) -> Vec<f64> {
 /// `table.md`: the paper's table with ours beside it, the last evaluations, who does the
 /// work, KKT at several ε, and the significance tests.
 pub fn table_md(
-    name: &str,
-    rows: &[RowData],
+    grid: &GridData,
     cmp: &[Comparison],
     abl: &[Comparison],
     kkt_eps: &[f64],
     last: u64,
 ) -> String {
     let mut s = String::new();
+    let (name, rows) = (&grid.name, &grid.rows[..]);
     let runs: usize = rows.iter().map(|r| r.runs.len()).sum();
     let done: usize = rows
         .iter()
@@ -205,6 +218,9 @@ pub fn table_md(
         "{runs} runs with evaluations, {done} finished. Mean ± sample std (n − 1) over seeds. \
          \"paper\" columns: the paper's Table 1 (`experiments/paper-table1.csv`).\n"
     );
+    if !grid.waiting.is_empty() {
+        let _ = writeln!(s, "No evaluation yet: {}.\n", grid.waiting.join(", "));
+    }
     write_final(&mut s, rows);
     let _ = writeln!(s, "## Mean of the last {last} evaluations\n");
     let _ = writeln!(
@@ -474,35 +490,48 @@ pub fn run(args: ReportArgs) -> anyhow::Result<()> {
             bail!("--kkt-eps: each ε must be a number >= 0, got {e}");
         }
     }
-    let (name, rows) = load(&args.dir)?;
-    if rows.iter().all(|r| r.runs.is_empty()) {
+    let input = detect(&args.dir)?;
+    let out = args.out.clone().unwrap_or_else(|| args.dir.clone());
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let written = match input {
+        Input::Run => run_folder::report(&args.dir, &out, &args.kkt_eps)?,
+        Input::Grid => grid_report(&args, &out)?,
+    };
+    println!("wrote {} to {}", written.join(", "), out.display());
+    Ok(())
+}
+
+/// Writes `text` to `out/file`.
+pub(crate) fn write_file(out: &Path, file: &str, text: &str) -> anyhow::Result<()> {
+    let p = out.join(file);
+    std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))
+}
+
+/// A grid's report: the tables, the CSVs and the figures; the names of the files written.
+fn grid_report(args: &ReportArgs, out: &Path) -> anyhow::Result<Vec<&'static str>> {
+    let grid = load_grid(&args.dir)?;
+    if grid.rows.is_empty() {
         bail!(
             "no run in {} has written an evaluation yet",
             args.dir.display()
         );
     }
-    let out = args.out.clone().unwrap_or_else(|| args.dir.clone());
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let cmp = comparisons(&rows);
-    let abl = ablation(&rows);
-    let write = |file: &str, text: String| -> anyhow::Result<()> {
-        let p = out.join(file);
-        std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))
-    };
-    write(
-        "table.md",
-        table_md(&name, &rows, &cmp, &abl, &args.kkt_eps, args.last),
-    )?;
-    write("runs.csv", runs_csv(&rows))?;
+    let cmp = comparisons(&grid.rows);
+    let abl = ablation(&grid.rows);
+    let table = table_md(&grid, &cmp, &abl, &args.kkt_eps, args.last);
+    write_file(out, "table.md", &table)?;
+    write_file(out, "runs.csv", &runs_csv(&grid.rows))?;
     let all: Vec<Comparison> = cmp.iter().chain(&abl).cloned().collect();
-    write("comparisons.csv", comparisons_csv(&all))?;
-    crate::plots::curves(&rows, &out.join("curves.png"))?;
-    crate::plots::tradeoff(&rows, &out.join("tradeoff.png"))?;
-    println!(
-        "wrote table.md, runs.csv, comparisons.csv, curves.png, tradeoff.png to {}",
-        out.display()
-    );
-    Ok(())
+    write_file(out, "comparisons.csv", &comparisons_csv(&all))?;
+    crate::plots::curves(&grid.rows, &out.join("curves.png"))?;
+    crate::plots::tradeoff(&grid.rows, &out.join("tradeoff.png"))?;
+    Ok(vec![
+        "table.md",
+        "runs.csv",
+        "comparisons.csv",
+        "curves.png",
+        "tradeoff.png",
+    ])
 }
 
 #[cfg(test)]
@@ -541,6 +570,7 @@ mod tests {
         assert!(kkt_at(&m, 0.1).is_nan(), "no episodes kept: unknown, not 0");
         // λ·|τ − F| = 2·{0.0, 0.1, 0.3, 0.8} = {0, 0.2, 0.6, 1.6}.
         m.eval.final_jfi = vec![0.8, 0.7, 0.5, 0.0];
+        m.eval.workloads = vec![[1, 1, 1], [2, 1, 1], [3, 1, 0], [4, 0, 0]];
         assert_eq!(kkt_at(&m, 0.1), 0.25);
         assert_eq!(kkt_at(&m, 0.5), 0.5);
         assert_eq!(kkt_at(&m, 2.0), 1.0);

@@ -1,16 +1,24 @@
-//! A grid's runs read back: each run folder's evaluations (`metrics.jsonl`), the rows they
-//! belong to, and the per-run statistics the report's tables and the plots are made of.
+//! Runs read back: a run folder (`config.toml` + `metrics.jsonl`, what `fairgne train`
+//! writes) or a grid's (`grid.toml` and its rows' run folders), the rows they belong to,
+//! and the per-run statistics the report's tables and the plots are made of.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-use anyhow::Context as _;
-use fairgne_config::{Shaping, TrainConfig};
-use fairgne_learner::run::METRICS;
+use anyhow::{Context as _, bail};
+use fairgne_config::{AlgorithmKind, Shaping, TrainConfig};
+use fairgne_core::constraint::Tally;
+use fairgne_learner::run::{CONFIG, METRICS};
 use fairgne_learner::trainer::EvalMetrics;
 
 use crate::grid::{DONE, Grid};
 use crate::paper::{PaperRow, paper_row};
-use crate::stats::mean;
+use crate::stats::{clopper_pearson_lower, mean};
+
+/// The grid file of a `fairgne experiment` folder.
+pub const GRID: &str = "grid.toml";
+
+/// The confidence of the bound in the constraint sentence.
+pub const CONFIDENCE: f64 = 0.95;
 
 /// Whether a row's λ moves (Fair-GNE) or is a fixed penalty (QMIX is Gini λ = 0).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -33,6 +41,8 @@ pub struct RowData {
     pub name: String,
     pub label: String,
     pub kind: Kind,
+    /// The learner (`algorithm.kind`): the figures' facets.
+    pub backbone: AlgorithmKind,
     pub paper: Option<PaperRow>,
     pub t_max: u64,
     pub runs: Vec<RunData>,
@@ -78,15 +88,48 @@ impl Summary {
     }
 }
 
+/// How many of an evaluation's episodes met τ and held KKT at tolerance `eps`, by the one
+/// rule (`EvalEpisodes::tally`: `constraint::meets` and `kkt_holds`, λ = `lambda_now`, fixed
+/// during an evaluation); None when the run kept no episodes.
+pub fn tally(m: &EvalMetrics, eps: f64) -> Option<Tally> {
+    let e = &m.eval;
+    if e.final_jfi.is_empty() || e.workloads.len() != e.final_jfi.len() {
+        return None;
+    }
+    Some(e.tally(m.lambda_now, m.tau, eps))
+}
+
 /// Constraint satisfaction of one evaluation, recomputed from its episodes by the one rule
 /// (`constraint::meets`: F(w_T) ≥ τ with some work done). Runs that kept no episodes fall
 /// back to their own figure.
 pub fn constraint_sat(m: &EvalMetrics) -> f64 {
-    let e = &m.eval;
-    if e.final_jfi.is_empty() || e.workloads.len() != e.final_jfi.len() {
-        return m.constraint_sat;
+    tally(m, 0.0).map_or(m.constraint_sat, |t| t.constraint_sat())
+}
+
+/// "constraint met in k of n evaluation episodes (τ = …), at least p with 95 % confidence":
+/// p is the one-sided Clopper–Pearson lower bound. What `fairgne report` writes for a run
+/// and `fairgne train` prints at its end.
+pub fn constraint_sentence(k: u64, n: u64, tau: f64) -> String {
+    let p = clopper_pearson_lower(k, n, CONFIDENCE);
+    format!(
+        "constraint met in {k} of {n} evaluation episodes (τ = {tau}), at least {p:.2} with \
+         {:.0} % confidence",
+        100.0 * CONFIDENCE
+    )
+}
+
+/// The constraint sentence of one evaluation, counted by the one rule; a run that kept no
+/// episodes has only its own share to show.
+pub fn eval_constraint_sentence(m: &EvalMetrics) -> String {
+    match tally(m, 0.0) {
+        Some(t) => constraint_sentence(t.met.into(), t.episodes.into(), m.tau),
+        None => format!(
+            "constraint met in {:.0} % of the evaluation episodes (τ = {}; the run kept no \
+             episodes to count or bound)",
+            100.0 * m.constraint_sat,
+            m.tau
+        ),
     }
-    e.tally(m.lambda_now, m.tau, 0.0).constraint_sat()
 }
 
 /// Share of an evaluation's episodes that ended with no work at all (Σw_T = 0); NaN when
@@ -108,10 +151,7 @@ pub fn is_idle_run(r: &RunData) -> bool {
 /// (`constraint::kkt_holds`, λ = `lambda_now`, fixed during an evaluation); NaN when the run
 /// kept no episodes.
 pub fn kkt_at(m: &EvalMetrics, eps: f64) -> f64 {
-    if m.eval.final_jfi.is_empty() || m.eval.workloads.len() != m.eval.final_jfi.len() {
-        return f64::NAN;
-    }
-    m.eval.tally(m.lambda_now, m.tau, eps).kkt_sat()
+    tally(m, eps).map_or(f64::NAN, |t| t.kkt_sat())
 }
 
 impl RunData {
@@ -127,6 +167,47 @@ impl RunData {
     }
 }
 
+impl RowData {
+    /// The τ its evaluations were judged against (a fixed-penalty row's is its config's).
+    pub fn tau(&self) -> Option<f64> {
+        self.runs.first().map(|r| r.last().tau)
+    }
+}
+
+/// What `fairgne report` was given.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Input {
+    /// One run's folder (`fairgne train`): `config.toml` + `metrics.jsonl`.
+    Run,
+    /// A grid's folder (`fairgne experiment`): `grid.toml`.
+    Grid,
+}
+
+/// Which kind of folder `dir` is, or an error naming what to give instead.
+pub fn detect(dir: &Path) -> anyhow::Result<Input> {
+    let give = "give the folder `fairgne train` or `fairgne experiment` wrote";
+    if !dir.is_dir() {
+        let what = if dir.exists() {
+            "is not a folder"
+        } else {
+            "does not exist"
+        };
+        bail!("{} {what}: {give}", dir.display());
+    }
+    if dir.join(GRID).is_file() {
+        return Ok(Input::Grid);
+    }
+    if dir.join(CONFIG).is_file() && dir.join(METRICS).is_file() {
+        return Ok(Input::Run);
+    }
+    bail!(
+        "{} is neither a run folder ({CONFIG} + {METRICS}) nor a grid folder ({GRID}): {give}",
+        dir.display()
+    )
+}
+
+/// A run folder's evaluations, one per line of `metrics.jsonl`; None when it has written
+/// none yet (or no file).
 pub(crate) fn read_run(dir: &Path, seed: u64) -> anyhow::Result<Option<RunData>> {
     let path = dir.join(METRICS);
     let Ok(text) = std::fs::read_to_string(&path) else {
@@ -139,7 +220,7 @@ pub(crate) fn read_run(dir: &Path, seed: u64) -> anyhow::Result<Option<RunData>>
         .filter(|(_, l)| !l.trim().is_empty())
     {
         let m: EvalMetrics = serde_json::from_str(line)
-            .with_context(|| format!("{} line {}", path.display(), i + 1))?;
+            .with_context(|| format!("{} line {}: not an evaluation", path.display(), i + 1))?;
         evals.push(m);
     }
     if evals.is_empty() {
@@ -152,62 +233,168 @@ pub(crate) fn read_run(dir: &Path, seed: u64) -> anyhow::Result<Option<RunData>>
     }))
 }
 
+fn read_config(path: &Path) -> anyhow::Result<TrainConfig> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    TrainConfig::from_toml(&text).with_context(|| format!("config {}", path.display()))
+}
+
+fn kind_of(cfg: &TrainConfig) -> Kind {
+    match cfg.shaping {
+        Shaping::FairGne | Shaping::FairGnePenalty => Kind::FairGne,
+        Shaping::None | Shaping::Gini { .. } => Kind::Fixed,
+    }
+}
+
+/// What a lone run is called: its learner and its shaping.
+fn run_label(cfg: &TrainConfig) -> String {
+    let alg = cfg.algorithm.kind.name().to_uppercase();
+    let tau = cfg.dual.tau;
+    match cfg.shaping {
+        Shaping::None => format!("{alg}, no shaping"),
+        Shaping::Gini { lambda } => format!("{alg}, Gini λ = {lambda}"),
+        Shaping::FairGne => format!("{alg}, Fair-GNE τ = {tau}"),
+        Shaping::FairGnePenalty => format!("{alg}, Fair-GNE (violation only) τ = {tau}"),
+    }
+}
+
+/// One run folder (`fairgne train`'s) as a row of one run, with its config.
+pub fn load_run(dir: &Path) -> anyhow::Result<(RowData, TrainConfig)> {
+    let cfg = read_config(&dir.join(CONFIG))?;
+    let Some(run) = read_run(dir, cfg.run.seed)? else {
+        bail!(
+            "{}: no evaluation yet (a run writes one every run.eval_every = {} env steps); \
+             report it once it has",
+            dir.join(METRICS).display(),
+            cfg.run.eval_every
+        );
+    };
+    let name = dir
+        .canonicalize()
+        .ok()
+        .and_then(|d| d.file_name().map(|s| s.to_string_lossy().into_owned()))
+        .unwrap_or_else(|| "run".into());
+    let row = RowData {
+        name,
+        label: run_label(&cfg),
+        kind: kind_of(&cfg),
+        backbone: cfg.algorithm.kind,
+        paper: None,
+        t_max: cfg.run.t_max,
+        runs: vec![run],
+        left_out: 0,
+        baseline: None,
+    };
+    Ok((row, cfg))
+}
+
+/// A grid read back: its name, the rows with at least one evaluation, and the labels of
+/// the rows without one yet.
+#[derive(Debug, Clone)]
+pub struct GridData {
+    pub name: String,
+    pub rows: Vec<RowData>,
+    pub waiting: Vec<String>,
+}
+
+/// A grid's run folder: `DIR/<row>/s<seed>` as `fairgne experiment` writes it, or
+/// `DIR/runs/<row>/s<seed>` as `results/collect-grid.sh` copies it.
+fn run_dir(dir: &Path, row: &str, seed: u64) -> PathBuf {
+    let cell = Path::new(row).join(format!("s{seed}"));
+    let direct = dir.join(&cell);
+    if direct.is_dir() {
+        direct
+    } else {
+        dir.join("runs").join(cell)
+    }
+}
+
+/// A row's resolved config: `DIR/configs/<row>.toml` (`fairgne experiment` writes it) or,
+/// where absent, a run's own `config.toml` (every run folder has one).
+fn row_config(dir: &Path, row: &str, run_dirs: &[PathBuf]) -> anyhow::Result<TrainConfig> {
+    let grid_copy = dir.join("configs").join(format!("{row}.toml"));
+    if grid_copy.is_file() {
+        return read_config(&grid_copy);
+    }
+    match run_dirs
+        .iter()
+        .map(|d| d.join(CONFIG))
+        .find(|p| p.is_file())
+    {
+        Some(p) => read_config(&p),
+        None => bail!(
+            "row `{row}`: no config: neither {} nor a {CONFIG} in its run folders",
+            grid_copy.display()
+        ),
+    }
+}
+
+fn read_grid(dir: &Path) -> anyhow::Result<Grid> {
+    let path = dir.join(GRID);
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("grid {}", path.display()))
+}
+
 /// Reads the grid folder: every row with the runs that have written an evaluation.
-pub fn load(dir: &Path) -> anyhow::Result<(String, Vec<RowData>)> {
-    let grid_path = dir.join("grid.toml");
-    let text = std::fs::read_to_string(&grid_path).with_context(|| {
-        format!(
-            "reading {} (is this a `fairgne experiment` folder?)",
-            grid_path.display()
-        )
-    })?;
-    let grid: Grid =
-        toml::from_str(&text).with_context(|| format!("grid {}", grid_path.display()))?;
+pub fn load_grid(dir: &Path) -> anyhow::Result<GridData> {
+    let grid = read_grid(dir)?;
     let name = grid.name.clone().unwrap_or_else(|| {
         dir.file_name()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default()
     });
-    let mut rows = Vec::new();
+    let (mut rows, mut waiting) = (Vec::new(), Vec::new());
     for row in &grid.row {
-        let cfg_path = dir.join("configs").join(format!("{}.toml", row.name));
-        let cfg_text = std::fs::read_to_string(&cfg_path)
-            .with_context(|| format!("reading {}", cfg_path.display()))?;
-        let cfg = TrainConfig::from_toml(&cfg_text)
-            .with_context(|| format!("config {}", cfg_path.display()))?;
-        let kind = match cfg.shaping {
-            Shaping::FairGne | Shaping::FairGnePenalty => Kind::FairGne,
-            Shaping::None | Shaping::Gini { .. } => Kind::Fixed,
-        };
         let seeds = row.seeds.clone().unwrap_or_else(|| grid.seeds.clone());
         let mut runs = Vec::new();
+        let mut dirs = Vec::new();
         for seed in seeds {
-            let run_dir = dir.join(&row.name).join(format!("s{seed}"));
+            let run_dir = run_dir(dir, &row.name, seed);
             if let Some(r) = read_run(&run_dir, seed)? {
                 runs.push(r);
+                dirs.push(run_dir);
             }
         }
-        // A row with finished runs is summarised by those alone: an unfinished run's
-        // "final" evaluation is from earlier in training (it is listed as left out).
-        let unfinished = runs.iter().filter(|r| !r.done).count();
-        let left_out = if unfinished < runs.len() {
-            runs.retain(|r| r.done);
-            unfinished
-        } else {
-            0
-        };
-        rows.push(RowData {
-            left_out,
-            baseline: row.baseline.clone(),
-            name: row.name.clone(),
-            label: row.label().to_string(),
-            kind,
-            paper: row.paper.as_deref().map(paper_row).transpose()?,
-            t_max: cfg.run.t_max,
-            runs,
-        });
+        if runs.is_empty() {
+            waiting.push(row.label().to_string());
+            continue;
+        }
+        let cfg = row_config(dir, &row.name, &dirs)?;
+        rows.push(grid_row(row, &cfg, runs)?);
     }
-    Ok((name, rows))
+    Ok(GridData {
+        name,
+        rows,
+        waiting,
+    })
+}
+
+fn grid_row(
+    row: &crate::grid::Row,
+    cfg: &TrainConfig,
+    mut runs: Vec<RunData>,
+) -> anyhow::Result<RowData> {
+    // A row with finished runs is summarised by those alone: an unfinished run's
+    // "final" evaluation is from earlier in training (it is listed as left out).
+    let unfinished = runs.iter().filter(|r| !r.done).count();
+    let left_out = if unfinished < runs.len() {
+        runs.retain(|r| r.done);
+        unfinished
+    } else {
+        0
+    };
+    Ok(RowData {
+        left_out,
+        baseline: row.baseline.clone(),
+        name: row.name.clone(),
+        label: row.label().to_string(),
+        kind: kind_of(cfg),
+        backbone: cfg.algorithm.kind,
+        paper: row.paper.as_deref().map(paper_row).transpose()?,
+        t_max: cfg.run.t_max,
+        runs,
+    })
 }
 
 /// A metric's name and how to read it from an evaluation.

@@ -1,7 +1,8 @@
 //! The statistics of `fairgne report`: mean and sample standard deviation, Welch's
-//! unequal-variance t-test (the t distribution from statrs) and Cohen's d.
+//! unequal-variance t-test (the t distribution from statrs), Cohen's d and the
+//! Clopper–Pearson bound on a share of episodes.
 
-use statrs::distribution::{ContinuousCDF as _, StudentsT};
+use statrs::distribution::{Beta, ContinuousCDF as _, StudentsT};
 
 pub fn mean(x: &[f64]) -> f64 {
     if x.is_empty() {
@@ -80,6 +81,28 @@ pub fn cohens_d(a: &[f64], b: &[f64]) -> f64 {
     (mean(a) - mean(b)) / pooled
 }
 
+/// The one-sided Clopper–Pearson lower bound on a proportion from `k` successes in `n`
+/// trials: the p with P(X ≥ k | n, p) = 1 − `confidence`, i.e. the Beta(k, n − k + 1)
+/// quantile at 1 − `confidence` (exact: (1 − confidence)^{1/n} at k = n; 0 at k = 0 and
+/// for n = 0, where nothing was observed).
+pub fn clopper_pearson_lower(k: u64, n: u64, confidence: f64) -> f64 {
+    assert!(k <= n, "clopper_pearson_lower: {k} successes in {n} trials");
+    assert!(
+        confidence > 0.0 && confidence < 1.0,
+        "clopper_pearson_lower: confidence must be in (0, 1), got {confidence}"
+    );
+    let alpha = 1.0 - confidence;
+    if k == 0 {
+        return 0.0;
+    }
+    if k == n {
+        return alpha.powf(1.0 / n as f64);
+    }
+    Beta::new(k as f64, (n - k + 1) as f64)
+        .expect("both shapes are positive")
+        .inverse_cdf(alpha)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -135,6 +158,33 @@ mod tests {
         assert_eq!((w.t, w.p), (0.0, 1.0));
         let w = welch(&[1.0, 1.0, 1.0], &[0.0, 0.0, 0.0]).unwrap();
         assert_eq!((w.t, w.p), (f64::INFINITY, 0.0));
+    }
+
+    /// Reference values computed outside this code base (no scipy at hand): the p at which
+    /// the exact binomial tail Σ_{i ≥ k} C(n, i) p^i (1 − p)^{n − i} equals 1 − confidence,
+    /// by 200 bisection steps in Python's `math.comb` arithmetic. (k, n, confidence, bound).
+    const CLOPPER_PEARSON: &[(u64, u64, f64, f64)] = &[
+        (50, 50, 0.95, 0.941_844_920_883_027_7),
+        (48, 50, 0.95, 0.879_385_844_577_955_9),
+        (46, 50, 0.95, 0.826_208_841_835_806_5),
+        (25, 50, 0.95, 0.376_245_891_209_320_45),
+        (1, 10, 0.95, 0.005_116_196_891_823_706),
+        (7, 10, 0.99, 0.297_116_472_320_537_34),
+        (0, 50, 0.95, 0.0),
+    ];
+
+    #[test]
+    fn clopper_pearson_matches_the_binomial_tail() {
+        for &(k, n, c, want) in CLOPPER_PEARSON {
+            let got = clopper_pearson_lower(k, n, c);
+            assert!(
+                (got - want).abs() < 1e-9,
+                "({k}, {n}, {c}): {got} vs {want}"
+            );
+        }
+        // Nothing observed bounds nothing; one success of one at 95 %: 0.05.
+        assert_eq!(clopper_pearson_lower(0, 0, 0.95), 0.0);
+        assert!((clopper_pearson_lower(1, 1, 0.95) - 0.05).abs() < 1e-15);
     }
 
     /// Hand-computed: a = [1, 2, 3] (mean 2, s² = 1), b = [2, 4, 6] (mean 4, s² = 4);
