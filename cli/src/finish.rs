@@ -91,7 +91,7 @@ impl Summary {
             self.jfi,
             self.lambda,
             w.join(" / "),
-            crate::stats::constraint_sentence(
+            crate::rundata::constraint_sentence(
                 self.constraint_met as u64,
                 self.episodes as u64,
                 self.tau
