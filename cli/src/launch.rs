@@ -347,7 +347,7 @@ fn supervise(
                 return Ok(Ending::Failed(why));
             }
         }
-        progress.show(maddr);
+        progress.show(maddr, &l.cfg);
         stop.sleep(Duration::from_millis(100));
     }
 }
@@ -540,13 +540,17 @@ mod tests {
             ("t_max".to_string(), 10_000.0),
             ("lambda".to_string(), 0.5),
         ]);
-        let line = p.line(&m);
-        assert!(line.starts_with("env steps 1000/10000"), "{line}");
+        let cfg = TrainConfig::default();
+        let line = p.line(&m, &cfg);
+        assert!(
+            line.starts_with("[qmix τ 0.85 s1] 1000/10000 env steps"),
+            "{line}"
+        );
         assert!(!line.contains("grpc"), "{line}");
         m.insert("actors{transport=\"shm\"}".into(), 2.0);
         m.insert("actors{transport=\"grpc\"}".into(), 3.0);
         m.insert("env_steps_received_total{transport=\"grpc\"}".into(), 600.0);
-        let line = p.line(&m);
+        let line = p.line(&m, &cfg);
         assert!(line.contains("| actors shm 2 ("), "{line}");
         assert!(line.contains(" grpc 3 ("), "{line}");
     }

@@ -16,6 +16,7 @@ mod launch;
 mod paper;
 mod plots;
 mod report;
+mod results_cmd;
 mod rundata;
 mod slurm;
 mod slurm_train;
@@ -45,8 +46,10 @@ enum Command {
     Config(config_cmd::ConfigArgs),
     /// Run a grid of configs × seeds (resumable): experiments/paper-table1.toml, …
     Experiment(experiment::ExperimentArgs),
-    /// Tables, statistics and figures of an experiment folder.
+    /// Tables, statistics and figures of a run folder, a grid folder or a results/ folder.
     Report(report::ReportArgs),
+    /// Keeping committed results checkable: rederive their derived fields, compare two runs.
+    Results(results_cmd::ResultsArgs),
 }
 
 fn main() -> ExitCode {
@@ -57,6 +60,7 @@ fn main() -> ExitCode {
         Command::Config(args) => config_cmd::run(args),
         Command::Experiment(args) => experiment::run(args),
         Command::Report(args) => report::run(args),
+        Command::Results(args) => results_cmd::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

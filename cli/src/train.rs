@@ -83,7 +83,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     }
     let started = std::time::Instant::now();
     if args.in_process {
-        train_in_process(cfg.clone(), dir.clone(), label, &args)?;
+        train_in_process(cfg.clone(), dir.clone(), &args)?;
     } else {
         let (resume, quiet) = (args.resume, args.quiet);
         crate::launch::run(crate::launch::Launch {
@@ -183,12 +183,7 @@ fn new_run(args: &TrainArgs) -> anyhow::Result<(TrainConfig, String, PathBuf)> {
 
 /// `--in-process`: the trainer in this process; a signal stops it with a checkpoint and
 /// exits 128 + signal.
-fn train_in_process(
-    cfg: TrainConfig,
-    dir: PathBuf,
-    label: String,
-    args: &TrainArgs,
-) -> anyhow::Result<()> {
+fn train_in_process(cfg: TrainConfig, dir: PathBuf, args: &TrainArgs) -> anyhow::Result<()> {
     // Ctrl-C (or SIGTERM): stop between two episodes, write a checkpoint, exit 128 + signal;
     // a second one exits at once.
     let stop = Shutdown::new();
@@ -197,7 +192,6 @@ fn train_in_process(
     let opts = RunOptions {
         dir: dir.clone(),
         resume: args.resume,
-        label,
         progress: !args.quiet,
         stop_after_evals: None,
         stop: stop.clone(),

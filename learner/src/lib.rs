@@ -4,6 +4,7 @@
 
 pub mod algorithm;
 pub mod checkpoint;
+pub mod progress;
 pub mod run;
 pub mod tensorboard;
 pub mod trainer;

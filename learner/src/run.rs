@@ -21,8 +21,6 @@ pub struct RunOptions {
     pub dir: PathBuf,
     /// Continue from `dir/checkpoint.bin`.
     pub resume: bool,
-    /// A label for the progress line (the config's name).
-    pub label: String,
     /// Print the progress line on stderr.
     pub progress: bool,
     /// End this session after this many evaluations, as an interruption would
@@ -208,7 +206,8 @@ pub fn run_in_process(cfg: TrainConfig, opts: &RunOptions) -> Result<Vec<EvalMet
         }
         folder.write_eval(&m)?;
         if opts.progress {
-            eprintln!("{}", progress_line(&opts.label, &trainer, &m));
+            let p = crate::progress::Progress::from((&m, trainer.cfg.run.t_max));
+            eprintln!("{}", p.line(&trainer.cfg));
         }
         if trainer.checkpoint_due() {
             folder.checkpoint(&trainer)?;
@@ -226,29 +225,4 @@ pub fn run_in_process(cfg: TrainConfig, opts: &RunOptions) -> Result<Vec<EvalMet
         );
     }
     Ok(out)
-}
-
-fn progress_line(label: &str, t: &Trainer, m: &EvalMetrics) -> String {
-    format!(
-        "[{label} s{}] t_env {}/{} ep {} upd {} | eval success {:.2} jfi {:.2} csat {:.2} kkt {:.2} ret {:.1} len {:.1} | λ {:.2} (v{}) ε {:.2} train success {:.2} jfi {:.2} | {:.0} upd/s {:.0} steps/s {:.0}s",
-        t.cfg.run.seed,
-        m.env_steps,
-        t.cfg.run.t_max,
-        m.episodes,
-        m.updates,
-        m.success,
-        m.jfi,
-        m.constraint_sat,
-        m.kkt_sat,
-        m.ret,
-        m.length,
-        m.lambda,
-        m.lambda_version,
-        m.epsilon,
-        m.train_success,
-        m.train_jfi,
-        m.updates_per_s,
-        m.env_steps_per_s,
-        m.wall_s
-    )
 }

@@ -162,7 +162,6 @@ fn an_interrupted_run_resumed_from_its_folder_matches_an_uninterrupted_one() {
     let opts = |dir: &std::path::Path, resume, stop| RunOptions {
         dir: dir.to_path_buf(),
         resume,
-        label: "test".into(),
         progress: false,
         stop_after_evals: stop,
         stop: Shutdown::new(),
@@ -199,7 +198,6 @@ fn a_run_stopped_between_evaluations_checkpoints_and_resumes_exactly() {
     let opts = |dir: &std::path::Path, resume, stop: &Shutdown| RunOptions {
         dir: dir.to_path_buf(),
         resume,
-        label: "test".into(),
         progress: false,
         stop_after_evals: None,
         stop: stop.clone(),
@@ -479,7 +477,6 @@ fn one_rule_opens_a_run_folder_for_both_modes() {
     let opts = RunOptions {
         dir: dir.clone(),
         resume: false,
-        label: "t".into(),
         progress: false,
         // The first evaluation is at t_env 0, the second at 400 with the first checkpoint.
         stop_after_evals: Some(2),

@@ -8,15 +8,14 @@ pub(super) fn scrape(addr: SocketAddr) -> Option<std::collections::HashMap<Strin
     Some(scrape::parse(&page, "fairgne_learner_"))
 }
 
-/// The progress line: env steps, episodes/s, success, JFI, λ, ETA — scraped from the
-/// learner's metrics endpoint once a second; redrawn in place on a terminal, a line every
-/// 10 s otherwise, nothing with `--quiet`.
+/// The progress line (`fairgne_learner::progress`, the in-process run's format) scraped
+/// from the learner's metrics endpoint once a second; redrawn in place on a terminal, a line
+/// every 10 s otherwise, nothing with `--quiet`.
 pub(super) struct ProgressLine {
     pub(super) quiet: bool,
     pub(super) tty: bool,
-    pub(super) last: Option<(Instant, f64, f64)>,
+    pub(super) last: Option<(Instant, f64)>,
     pub(super) steps_rate: f64,
-    pub(super) eps_rate: f64,
     /// Env steps received per transport (shm, grpc): last count and smoothed rate.
     pub(super) by_transport: [(f64, f64); 2],
     pub(super) last_print: Option<Instant>,
@@ -30,14 +29,13 @@ impl ProgressLine {
             tty: std::io::stderr().is_terminal(),
             last: None,
             steps_rate: 0.0,
-            eps_rate: 0.0,
             by_transport: [(0.0, 0.0); 2],
             last_print: None,
             last_scrape: None,
         }
     }
 
-    pub(super) fn show(&mut self, maddr: SocketAddr) {
+    pub(super) fn show(&mut self, maddr: SocketAddr, cfg: &TrainConfig) {
         let since = |t: Option<Instant>| t.map_or(Duration::MAX, |t| t.elapsed());
         if self.quiet || since(self.last_scrape) < Duration::from_secs(1) {
             return;
@@ -46,7 +44,7 @@ impl ProgressLine {
         let Some(m) = scrape(maddr) else {
             return;
         };
-        let line = self.line(&m);
+        let line = self.line(&m, cfg);
         if self.tty {
             eprint!("\r\x1b[2K{line}");
             let _ = std::io::stderr().flush();
@@ -63,18 +61,21 @@ impl ProgressLine {
         }
     }
 
-    pub(super) fn line(&mut self, m: &std::collections::HashMap<String, f64>) -> String {
+    pub(super) fn line(
+        &mut self,
+        m: &std::collections::HashMap<String, f64>,
+        cfg: &TrainConfig,
+    ) -> String {
         let g = |k: &str| m.get(k).copied().unwrap_or(0.0);
-        let (t_env, t_max, eps) = (g("t_env"), g("t_max"), g("episodes_total"));
+        let (t_env, t_max) = (g("t_env"), g("t_max"));
         let now = Instant::now();
         let received =
             ["shm", "grpc"].map(|t| g(&format!("env_steps_received_total{{transport=\"{t}\"}}")));
-        if let Some((t0, s0, e0)) = self.last {
+        if let Some((t0, s0)) = self.last {
             let dt = now.duration_since(t0).as_secs_f64().max(1e-3);
             // Smoothed over ~5 scrapes so the line does not jitter.
             let a = 0.3;
             self.steps_rate = a * ((t_env - s0) / dt) + (1.0 - a) * self.steps_rate;
-            self.eps_rate = a * ((eps - e0) / dt) + (1.0 - a) * self.eps_rate;
             for (slot, &n) in self.by_transport.iter_mut().zip(&received) {
                 slot.1 = a * ((n - slot.0) / dt) + (1.0 - a) * slot.1;
             }
@@ -82,36 +83,30 @@ impl ProgressLine {
         for (slot, &n) in self.by_transport.iter_mut().zip(&received) {
             slot.0 = n;
         }
-        self.last = Some((now, t_env, eps));
+        self.last = Some((now, t_env));
+        let line = fairgne_learner::progress::Progress {
+            t_env: t_env as u64,
+            t_max: t_max as u64,
+            steps_per_s: self.steps_rate,
+            success: g("eval{stat=\"success\"}"),
+            jfi: g("eval{stat=\"jfi\"}"),
+            constraint_sat: g("eval{stat=\"constraint_sat\"}"),
+            lambda: g("lambda"),
+        }
+        .line(cfg);
         // Remote actors (the learner's --grpc-addr): the actors and steps of each transport.
         let remote = g("actors{transport=\"grpc\"}");
-        let transports = if remote > 0.0 {
+        if remote > 0.0 {
             format!(
-                " | actors shm {} ({:.0}/s) grpc {} ({:.0}/s)",
+                "{line} | actors shm {} ({:.0}/s) grpc {} ({:.0}/s)",
                 g("actors{transport=\"shm\"}") as u64,
                 self.by_transport[0].1,
                 remote as u64,
                 self.by_transport[1].1
             )
         } else {
-            String::new()
-        };
-        let eta = if self.steps_rate > 1e-9 {
-            let s = ((t_max - t_env).max(0.0) / self.steps_rate) as u64;
-            format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
-        } else {
-            "--:--:--".to_string()
-        };
-        format!(
-            "env steps {}/{} ({:.0}/s) | {:.1} episodes/s | success {:.2} | JFI {:.3} | λ {:.3} | ETA {eta}{transports}",
-            t_env as u64,
-            t_max as u64,
-            self.steps_rate,
-            self.eps_rate,
-            g("eval{stat=\"success\"}"),
-            g("eval{stat=\"jfi\"}"),
-            g("lambda"),
-        )
+            line
+        }
     }
 }
 
