@@ -79,10 +79,12 @@ fn spawn(job: &Job, mode: Mode, threads: Option<usize>, own_group: bool) -> anyh
         .open(&log_path)
         .with_context(|| format!("opening {}", log_path.display()))?;
     let mut cmd = Command::new(exe);
-    cmd.arg("train")
-        .arg("--config")
-        .arg(&job.config)
-        .arg("--seed")
+    cmd.arg("train");
+    // A resumed run keeps its folder's config.toml (`prepare` checked it is the row's).
+    if state != RunState::Resumable {
+        cmd.arg("--config").arg(&job.config);
+    }
+    cmd.arg("--seed")
         .arg(job.seed.to_string())
         .arg("--t-max")
         .arg(job.t_max.to_string())

@@ -69,16 +69,10 @@ fn errors_are_printed_once_and_piped_logs_are_plain() {
     assert!(err.contains("config.toml"), "{err}");
 
     let dir = empty.join("run");
+    // The logs at info (the command logs warnings only unless RUST_LOG says otherwise).
     let out = Command::new(env!("CARGO_BIN_EXE_fairgne"))
-        .args([
-            "train",
-            "--in-process",
-            "--quiet",
-            "--config",
-            "qmix",
-            "--t-max",
-            "60",
-        ])
+        .env("RUST_LOG", "info")
+        .args(["train", "--in-process", "--config", "qmix", "--t-max", "60"])
         .args(["--run-dir"])
         .arg(&dir)
         .output()
@@ -133,7 +127,8 @@ fn ctrl_c_in_process_writes_a_checkpoint_exits_130_and_resumes() {
     assert!(run.join("checkpoint.bin").is_file(), "{err}");
     let evals = std::fs::read_to_string(&metrics).unwrap().lines().count();
     let resumed = Command::new(env!("CARGO_BIN_EXE_fairgne"))
-        .args(["train", "--in-process", "--quiet", "--resume", "--t-max"])
+        .env("RUST_LOG", "info")
+        .args(["train", "--in-process", "--resume", "--t-max"])
         .arg((2000 * (evals + 1)).to_string())
         .arg("--run-dir")
         .arg(&run)

@@ -300,6 +300,36 @@ fn check(
     }
 }
 
+/// The first `[dual]` key whose value is not the default: what a config without a multiplier
+/// set for nothing. Every key, in the table's order (the rule's kind and gains included).
+fn first_non_default_dual_key(d: &DualConfig) -> Option<&'static str> {
+    let get = |c: &DualConfig| toml::Table::try_from(c).expect("a DualConfig serialises");
+    let (given, default) = (get(d), get(&DualConfig::default()));
+    DUAL_KEYS
+        .iter()
+        .find(|k| {
+            given.get(k.trim_start_matches("dual.")) != default.get(k.trim_start_matches("dual."))
+        })
+        .copied()
+}
+
+/// `[dual]`'s keys as messages name them.
+const DUAL_KEYS: &[&str] = &[
+    "dual.tau",
+    "dual.gamma",
+    "dual.eta",
+    "dual.lambda_max",
+    "dual.lambda_0",
+    "dual.update_every",
+    "dual.normalize",
+    "dual.rule",
+    "dual.cost",
+    "dual.delta",
+    "dual.idle",
+    "dual.warmup_steps",
+    "dual.margin",
+];
+
 /// A layer's width, in both algorithm tables.
 const LAYER_WIDTH: Range<usize> = Range::Ints(1, 1024);
 
@@ -351,22 +381,11 @@ impl TrainConfig {
     fn check_constraint_keys(&self) -> Result<(), ConfigError> {
         let d = &self.dual;
         let dual = self.shaping.uses_dual();
-        if !dual && !d.cost_is_papers() {
-            let key = if d.cost != fairgne_core::constraint::CostKind::Stepwise {
-                "dual.cost"
-            } else if d.delta.is_some() {
-                "dual.delta"
-            } else if d.idle != fairgne_core::constraint::IdleRule::Free {
-                "dual.idle"
-            } else if d.margin != 0.0 {
-                "dual.margin"
-            } else {
-                "dual.warmup_steps"
-            };
+        if !dual && let Some(key) = first_non_default_dual_key(d) {
             return Err(ConfigError::NotApplicable {
                 key,
                 why: format!(
-                    "shaping.mode = \"{}\" has no dual multiplier (only \"fair_gne\" and \"fair_gne_penalty\" do)",
+                    "shaping.mode = \"{}\" has no dual multiplier, so nothing reads [dual] (only \"fair_gne\" and \"fair_gne_penalty\" keep a constraint: set shaping.mode = \"fair_gne\", or train a recipe with `fairgne train --algo A --tau T`)",
                     self.shaping.name()
                 ),
             });
@@ -754,6 +773,37 @@ mod tests {
         assert_eq!(TrainConfig::from_toml(&text).unwrap(), c);
         assert!(!TrainConfig::default().to_toml().contains("delta"));
         assert!(!TrainConfig::default().to_toml().contains("margin"));
+    }
+
+    /// Without a multiplier, any `[dual]` key set away from its default is refused by name
+    /// (τ included: nothing would keep it), and the list of keys covers every field.
+    #[test]
+    fn dual_keys_without_a_multiplier_are_refused_by_name() {
+        let err = |t: &str| TrainConfig::from_toml(t).unwrap_err().to_string();
+        for (line, key) in [
+            ("tau = 0.7", "dual.tau"),
+            ("eta = 0.02", "dual.eta"),
+            ("lambda_max = 5.0", "dual.lambda_max"),
+            ("update_every = 4", "dual.update_every"),
+        ] {
+            let e = err(&format!("[shaping]\nmode = \"none\"\n[dual]\n{line}\n"));
+            assert!(
+                e.starts_with(&format!("`{key}` does not apply")) && e.contains("--tau"),
+                "{e}"
+            );
+        }
+        // The default [dual] table, as every resolved config writes it, is fine.
+        let qmix = TrainConfig::from_toml(builtin("qmix").unwrap()).unwrap();
+        assert_eq!(TrainConfig::from_toml(&qmix.to_toml()).unwrap(), qmix);
+        let full = DualConfig {
+            delta: Some(0.1),
+            margin: 0.1,
+            ..DualConfig::default()
+        };
+        let keys = toml::Table::try_from(&full).unwrap();
+        for k in keys.keys() {
+            assert!(DUAL_KEYS.contains(&format!("dual.{k}").as_str()), "{k}");
+        }
     }
 
     /// Issue #27: `run.eval_streams` reads both values, refuses another by name, round-trips,
