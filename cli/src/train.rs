@@ -81,6 +81,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             args: &args.slurm,
         });
     }
+    if !args.quiet && !args.json {
+        eprintln!("{}", heading(&cfg, &label, &dir, &args));
+    }
     let started = std::time::Instant::now();
     if args.in_process {
         train_in_process(cfg.clone(), dir.clone(), &args)?;
@@ -99,6 +102,35 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         json: args.json,
     };
     crate::finish::summarise(&dir, &cfg, started.elapsed(), out)
+}
+
+/// What is about to run, in a line: the recipe, its constraint, its length, where.
+fn heading(cfg: &TrainConfig, label: &str, dir: &std::path::Path, args: &TrainArgs) -> String {
+    let constraint = if cfg.shaping.uses_dual() {
+        format!(
+            "keeping F(w_T) ≥ {} ({} cost)",
+            cfg.dual.tau,
+            cfg.dual.cost.name()
+        )
+    } else {
+        format!("no constraint (shaping {})", cfg.shaping.name())
+    };
+    let how = if args.in_process {
+        "in this process".to_string()
+    } else {
+        format!(
+            "as services: coordinator, learner, {} actor(s)",
+            args.launch.actors()
+        )
+    };
+    format!(
+        "fairgne: {} {label}: {} {constraint}, seed {}, {} env steps, {how}; run folder {}",
+        if args.resume { "resuming" } else { "training" },
+        cfg.algorithm.kind.name(),
+        cfg.run.seed,
+        cfg.run.t_max,
+        dir.display()
+    )
 }
 
 /// Flag combinations that would be ignored: refused, naming the fix.

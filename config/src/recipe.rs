@@ -295,13 +295,19 @@ pub struct Resolved {
 #[derive(Debug, thiserror::Error)]
 pub enum RequestError {
     #[error("{flag}: {error}")]
-    Flag { flag: String, error: ConfigError },
+    Flag {
+        flag: String,
+        error: Box<ConfigError>,
+    },
     #[error("{0}")]
-    Config(ConfigError),
+    Config(Box<ConfigError>),
     #[error("{0}")]
     Usage(String),
     #[error("config {path}: {error}")]
-    File { path: String, error: ConfigError },
+    File {
+        path: String,
+        error: Box<ConfigError>,
+    },
     #[error("reading config {path}: {error}{hint}")]
     Read {
         path: String,
@@ -366,11 +372,11 @@ impl Request {
             let (text, label) = config_text(spec, dir)?;
             let cfg = TrainConfig::from_toml(&text).map_err(|error| RequestError::File {
                 path: spec.clone(),
-                error,
+                error: Box::new(error),
             })?;
             let table = toml::from_str(&text).map_err(|e| RequestError::File {
                 path: spec.clone(),
-                error: ConfigError::from(e),
+                error: Box::new(ConfigError::from(e)),
             })?;
             return Ok((table, label, cfg.shaping.uses_dual()));
         }
@@ -390,6 +396,7 @@ impl Request {
     /// valid, so the first `--set` whose key the error names (or `--tau`), else all of them.
     fn blame(&self, base_text: &str, error: ConfigError) -> RequestError {
         let msg = error.to_string();
+        let error = Box::new(error);
         if TrainConfig::from_toml(base_text).is_err() {
             return match self.tau {
                 Some(t) if msg.contains("tau") => RequestError::Flag {
