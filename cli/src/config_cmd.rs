@@ -28,6 +28,9 @@ enum ConfigCommand {
     },
     /// Whether FILE is a valid training config; says what it trains.
     Check { file: PathBuf },
+    /// Every key, its default, its allowed values and who reads it, as Markdown (what
+    /// docs/configuration.md is).
+    Reference,
 }
 
 pub fn run(args: ConfigArgs) -> anyhow::Result<()> {
@@ -38,6 +41,10 @@ pub fn run(args: ConfigArgs) -> anyhow::Result<()> {
         }
         ConfigCommand::Show { spec, recipe } => show(spec, recipe),
         ConfigCommand::Check { file } => check(&file),
+        ConfigCommand::Reference => {
+            print!("{}", fairgne_config::reference::markdown());
+            Ok(())
+        }
     }
 }
 

@@ -12,6 +12,7 @@ mod error;
 mod ppo;
 mod qmix;
 pub mod recipe;
+pub mod reference;
 
 pub use error::*;
 pub use ppo::*;
