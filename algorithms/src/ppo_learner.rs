@@ -132,7 +132,8 @@ impl PpoLearner {
     ) -> Self {
         let critic_kind = match kind {
             AlgorithmKind::Ippo => CriticKind::Local,
-            _ => CriticKind::Central,
+            AlgorithmKind::Mappo => CriticKind::Central,
+            AlgorithmKind::Qmix => unreachable!("QMIX trains with QmixLearner, never a PpoLearner"),
         };
         let dims = policy_dims(p, scenario);
         let layout = PpoLayout {

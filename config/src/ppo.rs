@@ -34,7 +34,10 @@ impl AlgorithmKind {
         }
     }
     pub fn is_policy_gradient(&self) -> bool {
-        !matches!(self, AlgorithmKind::Qmix)
+        match self {
+            AlgorithmKind::Qmix => false,
+            AlgorithmKind::Mappo | AlgorithmKind::Ippo => true,
+        }
     }
 }
 

@@ -211,11 +211,10 @@ impl Service {
         self.folder.write_eval(m)?;
         let l = &mut self.local;
         l.evals += 1;
-        l.eval_success = m.success;
-        l.eval_jfi = m.jfi;
-        l.eval_constraint_sat = m.constraint_sat;
-        l.eval_kkt_sat = m.kkt_sat;
-        l.eval_return = m.ret;
+        l.last_eval = fairgne_learner::tensorboard::eval_fields(m)
+            .into_iter()
+            .map(|(field, _, x)| (field, x))
+            .collect();
         tracing::info!(
             env_steps = m.env_steps,
             episodes = m.episodes,
@@ -238,7 +237,8 @@ impl Service {
                 continue;
             }
             self.tb_lambda_version = Some(v.version);
-            self.folder.lambda_update(v.version, v.lambda)?;
+            let t_env = self.trainer.progress.t_env;
+            self.folder.lambda_update(t_env, v.version, v.lambda)?;
             wrote = true;
         }
         if wrote {

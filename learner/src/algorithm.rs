@@ -81,7 +81,7 @@ impl Algorithm {
                 learner: QmixLearner::new(&cfg.qmix, &cfg.scenario, init_rng),
                 buffer: ReplayBuffer::new(cfg.qmix.buffer_size),
             },
-            kind => Algorithm::Ppo {
+            kind @ (AlgorithmKind::Mappo | AlgorithmKind::Ippo) => Algorithm::Ppo {
                 learner: PpoLearner::new(kind, &cfg.ppo, &cfg.scenario, init_rng),
                 pending: Vec::new(),
             },

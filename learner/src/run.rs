@@ -147,10 +147,15 @@ impl RunFolder {
         self.tb.eval(m).map_err(io(&self.dir.join(TB_DIR)))
     }
 
-    /// λ after the dual update of `version`, on TensorBoard's λ axis.
-    pub fn lambda_update(&mut self, version: u64, lambda: f64) -> Result<(), TrainError> {
+    /// λ after the dual update of `version`, seen at env step `t_env`.
+    pub fn lambda_update(
+        &mut self,
+        t_env: u64,
+        version: u64,
+        lambda: f64,
+    ) -> Result<(), TrainError> {
         self.tb
-            .lambda_update(version, lambda)
+            .lambda_update(t_env, version, lambda)
             .map_err(io(&self.dir.join(TB_DIR)))
     }
 
@@ -201,8 +206,8 @@ pub fn run_in_process(cfg: TrainConfig, opts: &RunOptions) -> Result<Vec<EvalMet
     let mut folder = RunFolder::open(dir, &trainer, resumed)?;
     let mut out = Vec::new();
     while let Some(m) = trainer.next_eval_unless(&opts.stop) {
-        for (version, lambda) in trainer.take_dual_updates() {
-            folder.lambda_update(version, lambda)?;
+        for (t_env, version, lambda) in trainer.take_dual_updates() {
+            folder.lambda_update(t_env, version, lambda)?;
         }
         folder.write_eval(&m)?;
         if opts.progress {

@@ -186,12 +186,12 @@ impl EventWriter {
     }
 
     /// One event holding every `(tag, value)` at `step` (TensorBoard scalars are f32).
-    pub fn scalars(&mut self, step: u64, values: &[(&str, f64)]) -> io::Result<()> {
+    pub fn scalars<T: AsRef<str>>(&mut self, step: u64, values: &[(T, f64)]) -> io::Result<()> {
         let value = values
             .iter()
-            .map(|&(tag, v)| SummaryValue {
-                tag: tag.to_owned(),
-                simple_value: Some(v as f32),
+            .map(|(tag, v)| SummaryValue {
+                tag: tag.as_ref().to_owned(),
+                simple_value: Some(*v as f32),
             })
             .collect();
         self.event(step, What::Summary(Summary { value }))
@@ -204,10 +204,17 @@ impl EventWriter {
         self.flush()
     }
 
-    /// λ after one dual update; `step` is the update's version (the coordinator's, or the
-    /// in-process controller's, which plays its part).
-    pub fn lambda_update(&mut self, version: u64, lambda: f64) -> io::Result<()> {
-        self.scalars(version, &[("coordinator/lambda", lambda)])
+    /// λ after one dual update, on the env-step axis every other tag has (`t_env`: the
+    /// run's env steps when the learner saw it), with the update's version (the
+    /// coordinator's, or the in-process controller's, which plays its part) as a tag of its own.
+    pub fn lambda_update(&mut self, t_env: u64, version: u64, lambda: f64) -> io::Result<()> {
+        self.scalars(
+            t_env,
+            &[
+                ("coordinator/lambda", lambda),
+                ("coordinator/lambda_version", version as f64),
+            ],
+        )
     }
 
     pub fn flush(&mut self) -> io::Result<()> {
@@ -215,46 +222,73 @@ impl EventWriter {
     }
 }
 
-/// The TensorBoard tags of an evaluation (the `metrics.jsonl` fields; the per-episode
-/// columns of `eval` stay in the JSON).
-pub fn eval_scalars(m: &EvalMetrics) -> Vec<(&'static str, f64)> {
-    let mut v = vec![
-        ("eval/success", m.success),
-        ("eval/jfi", m.jfi),
-        ("eval/constraint_sat", m.constraint_sat),
-        ("eval/kkt_sat", m.kkt_sat),
-        ("eval/return", m.ret),
-        ("eval/length", m.length),
-        ("eval/workload_0", m.workloads[0]),
-        ("eval/workload_1", m.workloads[1]),
-        ("eval/workload_2", m.workloads[2]),
-        ("dual/lambda", m.lambda),
-        ("dual/lambda_now", m.lambda_now),
-        ("dual/lambda_version", m.lambda_version as f64),
-        ("dual/tau", m.tau),
-        ("train/success", m.train_success),
-        ("train/jfi", m.train_jfi),
-        ("train/return", m.train_return),
-        ("train/length", m.train_length),
-        ("train/episodes", m.train_episodes as f64),
-        ("train/loss", m.loss),
-        ("train/grad_norm", m.grad_norm),
-        ("train/epsilon", m.epsilon),
-        ("progress/episodes", m.episodes as f64),
-        ("progress/updates", m.updates as f64),
-        ("perf/env_steps_per_s", m.env_steps_per_s),
-        ("perf/updates_per_s", m.updates_per_s),
-        ("perf/wall_s", m.wall_s),
-    ];
-    if let Some(p) = &m.ppo {
-        v.extend([
-            ("ppo/critic_loss", p.critic_loss),
-            ("ppo/entropy", p.entropy),
-            ("ppo/clip_fraction", p.clip_fraction),
-            ("ppo/approx_kl", p.approx_kl),
-        ]);
+/// Where each `metrics.jsonl` field goes on TensorBoard: the one table a metric needs an
+/// entry in (a field of [`EvalMetrics`] is written to `metrics.jsonl` by serde, so this is
+/// all TensorBoard needs to know). `env_steps` is the step itself; `eval` (the per-episode
+/// columns) stays in the JSON; `workloads` becomes `eval/workload_<agent>`; `ppo.<field>` is
+/// `ppo/<field>`. A field missing here fails `every_metric_has_a_tag`.
+pub const TAGS: &[(&str, &str)] = &[
+    ("success", "eval/success"),
+    ("jfi", "eval/jfi"),
+    ("constraint_sat", "eval/constraint_sat"),
+    ("kkt_sat", "eval/kkt_sat"),
+    ("return", "eval/return"),
+    ("length", "eval/length"),
+    ("lambda", "dual/lambda"),
+    ("lambda_now", "dual/lambda_now"),
+    ("lambda_version", "dual/lambda_version"),
+    ("tau", "dual/tau"),
+    ("train_success", "train/success"),
+    ("train_jfi", "train/jfi"),
+    ("train_return", "train/return"),
+    ("train_length", "train/length"),
+    ("train_episodes", "train/episodes"),
+    ("loss", "train/loss"),
+    ("grad_norm", "train/grad_norm"),
+    ("epsilon", "train/epsilon"),
+    ("updates_skipped", "train/updates_skipped"),
+    ("episodes", "progress/episodes"),
+    ("updates", "progress/updates"),
+    ("env_steps_per_s", "perf/env_steps_per_s"),
+    ("updates_per_s", "perf/updates_per_s"),
+    ("wall_s", "perf/wall_s"),
+];
+
+/// The `metrics.jsonl` fields that are no scalar of their own on TensorBoard.
+#[cfg(test)]
+const NOT_SCALARS: &[&str] = &["env_steps", "eval", "workloads", "ppo"];
+
+/// Every numeric field of an evaluation's `metrics.jsonl` line as `(field, tag, value)`:
+/// the field's name in the JSON (`workload_<agent>`, `ppo_<field>` for the nested ones), its
+/// TensorBoard tag by [`TAGS`]. What TensorBoard and the learner's Prometheus gauge both show.
+pub fn eval_fields(m: &EvalMetrics) -> Vec<(String, String, f64)> {
+    let json = serde_json::to_value(m).expect("an evaluation serialises");
+    let mut v = Vec::new();
+    for (field, tag) in TAGS {
+        if let Some(x) = json.get(*field).and_then(|x| x.as_f64()) {
+            v.push((field.to_string(), tag.to_string(), x));
+        }
+    }
+    for (i, w) in m.workloads.iter().enumerate() {
+        v.push((format!("workload_{i}"), format!("eval/workload_{i}"), *w));
+    }
+    if let Some(serde_json::Value::Object(p)) = json.get("ppo") {
+        for (k, x) in p {
+            if let Some(x) = x.as_f64() {
+                v.push((format!("ppo_{k}"), format!("ppo/{k}"), x));
+            }
+        }
     }
     v
+}
+
+/// The TensorBoard scalars of an evaluation ([`eval_fields`]' tags; the per-episode
+/// columns of `eval` stay in the JSON).
+pub fn eval_scalars(m: &EvalMetrics) -> Vec<(String, f64)> {
+    eval_fields(m)
+        .into_iter()
+        .map(|(_, tag, x)| (tag, x))
+        .collect()
 }
 
 #[cfg(test)]
@@ -309,7 +343,7 @@ mod tests {
         let mut w = EventWriter::create(&dir, Some(300)).unwrap();
         w.scalars(500, &[("eval/jfi", 0.75), ("dual/lambda", 2.5)])
             .unwrap();
-        w.lambda_update(7, 1.25).unwrap();
+        w.lambda_update(1000, 7, 1.25).unwrap();
         w.flush().unwrap();
         let path = w.path().to_path_buf();
         assert!(path.starts_with(dir.join(TB_DIR)));
@@ -328,7 +362,22 @@ mod tests {
         assert_eq!(s.value[0].tag, "eval/jfi");
         assert_eq!(s.value[0].simple_value, Some(0.75));
         assert_eq!(s.value[1].simple_value, Some(2.5));
-        assert_eq!(ev[3].step, 7);
+        assert_eq!(ev[3].step, 1000);
+        let Some(What::Summary(s)) = &ev[3].what else {
+            panic!("not a summary: {:?}", ev[3]);
+        };
+        let tags: Vec<_> = s
+            .value
+            .iter()
+            .map(|v| (v.tag.as_str(), v.simple_value))
+            .collect();
+        assert_eq!(
+            tags,
+            [
+                ("coordinator/lambda", Some(1.25)),
+                ("coordinator/lambda_version", Some(7.0))
+            ]
+        );
         assert!(ev.iter().all(|e| e.wall_time > 1.0e9));
         // A second writer in the same folder gets its own file.
         let w2 = EventWriter::create(&dir, None).unwrap();
@@ -363,13 +412,27 @@ mod tests {
             updates_per_s: 10.0,
             env_steps_per_s: 1000.0,
             wall_s: 12.0,
-            updates_skipped: 0,
+            updates_skipped: 6,
             workloads: [1.0, 2.0, 3.0],
             eval: Default::default(),
-            ppo: None,
+            ppo: Some(crate::trainer::PpoMetrics {
+                critic_loss: 0.1,
+                entropy: 0.2,
+                clip_fraction: 0.3,
+                approx_kl: 0.4,
+                cost_critic_loss: 0.5,
+            }),
         };
+        // Every field of the metrics.jsonl line has a tag, or is no scalar of its own.
+        let json = serde_json::to_value(&m).unwrap();
+        for key in json.as_object().unwrap().keys() {
+            assert!(
+                TAGS.iter().any(|(f, _)| f == key) || NOT_SCALARS.contains(&key.as_str()),
+                "metrics.jsonl field `{key}` has no TensorBoard tag in TAGS"
+            );
+        }
         let s = eval_scalars(&m);
-        let mut tags: Vec<&str> = s.iter().map(|t| t.0).collect();
+        let mut tags: Vec<&str> = s.iter().map(|t| t.0.as_str()).collect();
         tags.sort_unstable();
         tags.dedup();
         assert_eq!(tags.len(), s.len());
@@ -377,5 +440,8 @@ mod tests {
         assert_eq!(get("eval/workload_2"), 3.0);
         assert_eq!(get("eval/kkt_sat"), 0.7);
         assert_eq!(get("perf/env_steps_per_s"), 1000.0);
+        assert_eq!(get("train/updates_skipped"), 6.0);
+        assert_eq!(get("ppo/cost_critic_loss"), 0.5);
+        assert_eq!(s.len(), TAGS.len() + 3 + 5);
     }
 }

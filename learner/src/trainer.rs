@@ -104,9 +104,9 @@ pub struct Trainer {
     clock: std::time::Instant,
     /// Wall time of earlier sessions of this run (resumed runs).
     pub wall_offset: f64,
-    /// (version, λ) of every in-process dual update that changed λ since the caller last
+    /// (env steps, version, λ) of every in-process dual update that changed λ since the caller last
     /// took them (`take_dual_updates`): TensorBoard's per-update λ curve. Not checkpointed.
-    dual_updates: Vec<(u64, f64)>,
+    dual_updates: Vec<(u64, u64, f64)>,
 }
 
 impl Trainer {
@@ -233,7 +233,7 @@ impl Trainer {
     }
 
     /// The dual updates that changed λ since the last call, oldest first.
-    pub fn take_dual_updates(&mut self) -> Vec<(u64, f64)> {
+    pub fn take_dual_updates(&mut self) -> Vec<(u64, u64, f64)> {
         std::mem::take(&mut self.dual_updates)
     }
 
@@ -377,7 +377,8 @@ impl Trainer {
             if summary.validate().is_ok() {
                 if let Some(u) = self.dual.observe(&summary) {
                     if u.changed {
-                        self.dual_updates.push((u.version, u.lambda));
+                        let t = self.progress.t_env;
+                        self.dual_updates.push((t, u.version, u.lambda));
                     }
                     tracing::debug!(
                         lambda = u.lambda,

@@ -89,11 +89,16 @@ def test_in_process_run_writes_every_metric_against_env_steps(fairgne_bin, tmp_p
     for i in range(3):
         got = [e.value for e in acc.Scalars(f"eval/workload_{i}")]
         np.testing.assert_array_equal(np.float32(got), np.float32([x["workloads"][i] for x in m]))
-    # λ per dual update: one point per version, in order, ending at the final λ.
+    # λ per dual update, on the env-step axis like every other tag, its version a tag of
+    # its own: one point per version, in order, ending at the final λ.
     lam = acc.Scalars("coordinator/lambda")
-    assert len(lam) >= 2
-    assert [e.step for e in lam] == sorted({e.step for e in lam})
-    assert lam[-1].step == m[-1]["lambda_version"]
+    versions = acc.Scalars("coordinator/lambda_version")
+    assert len(lam) >= 2 and len(versions) == len(lam)
+    assert [e.step for e in lam] == sorted(e.step for e in lam)
+    assert [e.step for e in versions] == [e.step for e in lam]
+    assert [e.value for e in versions] == sorted({e.value for e in versions})
+    assert lam[-1].step <= m[-1]["env_steps"]
+    assert versions[-1].value == m[-1]["lambda_version"]
     assert np.float32(lam[-1].value) == np.float32(m[-1]["lambda_now"])
 
 
@@ -138,9 +143,12 @@ def test_learner_service_writes_the_same_tags_and_the_coordinators_lambda(fairgn
         np.testing.assert_array_equal(np.float32([e.value for e in ev]), np.float32([x[key] for x in m]))
     # Every version the learner followed from WatchLambda, once each, in order; the λ an
     # evaluation reports is among them (τ = 0.99 is out of reach, so λ rises).
-    lam = {e.step: e.value for e in acc.Scalars("coordinator/lambda")}
+    # λ is on the env-step axis; its version is the tag coordinator/lambda_version.
     steps = [e.step for e in acc.Scalars("coordinator/lambda")]
-    assert steps == sorted(set(steps)) and len(steps) >= 2
+    versions = [int(e.value) for e in acc.Scalars("coordinator/lambda_version")]
+    assert steps == sorted(steps) and len(steps) >= 2
+    assert versions == sorted(set(versions))
+    lam = dict(zip(versions, (e.value for e in acc.Scalars("coordinator/lambda"))))
     for x in m:
         assert np.float32(lam[x["lambda_version"]]) == np.float32(x["lambda_now"])
     assert max(lam.values()) > 0

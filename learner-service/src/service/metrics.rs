@@ -84,11 +84,9 @@ pub struct Stats {
     pub policy_use_p50: f64,
     pub policy_use_p99: f64,
     pub lambda_lag_sum: u64,
-    pub eval_success: f64,
-    pub eval_jfi: f64,
-    pub eval_constraint_sat: f64,
-    pub eval_kkt_sat: f64,
-    pub eval_return: f64,
+    /// The last evaluation: every numeric field of its `metrics.jsonl` line, by name
+    /// (`fairgne_learner::tensorboard::eval_fields`, the table TensorBoard reads too).
+    pub last_eval: Vec<(String, f64)>,
     pub wall_s: f64,
     pub done: bool,
 }
@@ -394,13 +392,10 @@ fn run_state(page: &mut Page, s: &Stats) {
         "eval",
         "gauge",
         "last evaluation",
-        &[
-            ("{stat=\"success\"}".into(), s.eval_success),
-            ("{stat=\"jfi\"}".into(), s.eval_jfi),
-            ("{stat=\"constraint_sat\"}".into(), s.eval_constraint_sat),
-            ("{stat=\"kkt_sat\"}".into(), s.eval_kkt_sat),
-            ("{stat=\"return\"}".into(), s.eval_return),
-        ],
+        &s.last_eval
+            .iter()
+            .map(|(field, x)| (format!("{{stat=\"{field}\"}}"), *x))
+            .collect::<Vec<_>>(),
     );
     metric(
         "wall_seconds",
