@@ -297,12 +297,15 @@ fn target_network_is_copied_every_interval_updates_only() {
 #[test]
 fn shaping_modes_change_only_the_reward_the_learner_sees() {
     // The gini and qmix configs train without touching λ.
+    // Without a multiplier no [dual] key may be set (nothing would read it).
     let mut cfg = tiny(500);
     cfg.shaping = Shaping::Gini { lambda: 10.0 };
+    cfg.dual = Default::default();
     let m = run_all(&mut Trainer::new(cfg).unwrap());
     assert!(m.iter().all(|e| e.lambda == 10.0 && e.lambda_version == 0));
     let mut cfg = tiny(500);
     cfg.shaping = Shaping::None;
+    cfg.dual = Default::default();
     let m = run_all(&mut Trainer::new(cfg).unwrap());
     assert!(m.iter().all(|e| e.lambda == 0.0 && e.kkt_sat == 1.0));
 }
