@@ -9,14 +9,18 @@ import json
 import pathlib
 import sys
 import tomllib
+import os
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from metrics_io import metrics_path, read_metrics  # noqa: E402,F401
 
 root = pathlib.Path(sys.argv[1])
 print("config,seed,env_steps,success,jfi,lambda,constraint_sat,kkt_sat,wall_s")
-for d in sorted(p for p in root.iterdir() if (p / "metrics.jsonl").exists()):
-    lines = [l for l in (d / "metrics.jsonl").read_text().splitlines() if l.strip()]
+for d in sorted(p for p in root.iterdir() if metrics_path(p)):
+    lines = read_metrics(d)
     if not lines:
         continue
-    m = json.loads(lines[-1])
+    m = lines[-1]
     cfg = tomllib.loads((d / "config.toml").read_text())
     name, _, seed = d.name.rpartition("-s")
     if m["env_steps"] < cfg["run"]["t_max"]:

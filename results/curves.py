@@ -6,13 +6,17 @@ usage: results/curves.py OUT_DIR RUN_DIR...   (one OUT_DIR/<run folder name>.csv
 import json
 import pathlib
 import sys
+import os
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from metrics_io import metrics_path, read_metrics  # noqa: E402,F401
 
 COLS = ["env_steps", "success", "jfi", "lambda", "constraint_sat", "kkt_sat", "return", "length",
         "train_success", "train_jfi", "train_length", "loss", "wall_s"]
 out = pathlib.Path(sys.argv[1])
 out.mkdir(parents=True, exist_ok=True)
 for d in map(pathlib.Path, sys.argv[2:]):
-    rows = [json.loads(l) for l in (d / "metrics.jsonl").read_text().splitlines() if l.strip()]
+    rows = read_metrics(d)
     with open(out / f"{d.name}.csv", "w") as f:
         f.write(",".join(COLS) + "\n")
         for m in rows:

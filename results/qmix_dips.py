@@ -7,13 +7,18 @@ miss whatever the dual does."""
 import collections
 import glob
 import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from metrics_io import read_metrics  # noqa: E402
 
 buckets = collections.defaultdict(list)
 runs = 0
-for f in sorted(glob.glob("results/*/runs/*/s*/metrics.jsonl")):
+for f in sorted(glob.glob("results/*/runs/*/s*/metrics.jsonl*")):
     if "gini" in f:
         continue
-    rows = [json.loads(l) for l in open(f)]
+    rows = read_metrics(f)
     rows = [r for r in rows if "success" in r]
     if not rows or not 690_000 <= rows[-1]["env_steps"] <= 710_000:
         continue

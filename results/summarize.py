@@ -9,6 +9,10 @@ import pathlib
 import statistics
 import sys
 import tomllib
+import os
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from metrics_io import metrics_path, read_metrics  # noqa: E402,F401
 
 KEYS = ["success", "jfi", "lambda", "constraint_sat", "kkt_sat", "wall_s"]
 
@@ -22,8 +26,8 @@ def fmt(xs):
 groups = collections.defaultdict(list)
 unfinished = []
 for root in map(pathlib.Path, sys.argv[1:]):
-    for d in sorted(p for p in root.iterdir() if (p / "metrics.jsonl").exists()):
-        rows = [json.loads(l) for l in (d / "metrics.jsonl").read_text().splitlines() if l.strip()]
+    for d in sorted(p for p in root.iterdir() if metrics_path(p)):
+        rows = read_metrics(d)
         t_max = tomllib.loads((d / "config.toml").read_text())["run"]["t_max"]
         name, _, seed = d.name.rpartition("-s")
         if not rows or rows[-1]["env_steps"] < t_max:

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context as _, bail};
 use fairgne_config::TrainConfig;
 use fairgne_config::recipe::{Override, Request};
-use fairgne_learner::run::{CHECKPOINT, METRICS};
+use fairgne_learner::run::CHECKPOINT;
 use fairgne_learner::trainer::EvalMetrics;
 use serde::{Deserialize, Serialize};
 
@@ -235,7 +235,7 @@ pub(crate) fn settle(job: &Job) -> RunState {
 
 /// The last evaluation written into a run folder, if any.
 pub fn last_eval(dir: &Path) -> Option<EvalMetrics> {
-    let text = std::fs::read_to_string(dir.join(METRICS)).ok()?;
+    let text = fairgne_learner::run::read_metrics_file(&fairgne_learner::run::metrics_file(dir)?).ok()?;
     let line = text.lines().rev().find(|l| !l.trim().is_empty())?;
     serde_json::from_str(line).ok()
 }

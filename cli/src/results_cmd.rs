@@ -10,7 +10,9 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, bail};
-use fairgne_learner::run::{CONFIG, METRICS};
+use fairgne_learner::run::{
+    CONFIG, METRICS, METRICS_GZ, metrics_file, read_metrics_file, write_metrics_file,
+};
 use fairgne_learner::trainer::EvalMetrics;
 
 #[derive(Debug, clap::Args)]
@@ -52,7 +54,7 @@ fn metrics_files(path: &Path, out: &mut Vec<PathBuf>) -> anyhow::Result<()> {
     for p in entries {
         if p.is_dir() {
             metrics_files(&p, out)?;
-        } else if p.file_name().is_some_and(|n| n == METRICS) {
+        } else if p.file_name().is_some_and(|n| n == METRICS || n == METRICS_GZ) {
             out.push(p);
         }
     }
@@ -80,8 +82,7 @@ fn rederive_all(paths: &[PathBuf]) -> anyhow::Result<()> {
 
 /// Rewrites one file; returns the lines it changed and those it could not rederive.
 fn rederive(file: &Path) -> anyhow::Result<(usize, usize)> {
-    let text =
-        std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+    let text = read_metrics_file(file).with_context(|| format!("reading {}", file.display()))?;
     let eps = kkt_epsilon(file)?;
     let (mut out, mut changed, mut without) = (String::with_capacity(text.len()), 0, 0);
     for (i, line) in text.lines().enumerate() {
@@ -102,7 +103,7 @@ fn rederive(file: &Path) -> anyhow::Result<(usize, usize)> {
         out.push('\n');
     }
     if changed > 0 {
-        std::fs::write(file, out).with_context(|| format!("writing {}", file.display()))?;
+        write_metrics_file(file, &out).with_context(|| format!("writing {}", file.display()))?;
     }
     Ok((changed, without))
 }
@@ -145,12 +146,11 @@ fn defining(m: &EvalMetrics) -> impl PartialEq + std::fmt::Debug + '_ {
 
 fn read_evals(path: &Path) -> anyhow::Result<Vec<EvalMetrics>> {
     let file = if path.is_dir() {
-        path.join(METRICS)
+        metrics_file(path).with_context(|| format!("{} holds no {METRICS}", path.display()))?
     } else {
         path.to_path_buf()
     };
-    let text =
-        std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+    let text = read_metrics_file(&file).with_context(|| format!("reading {}", file.display()))?;
     text.lines()
         .enumerate()
         .map(|(i, l)| {

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context as _, bail};
 use fairgne_config::{AlgorithmKind, Shaping, TrainConfig};
 use fairgne_core::constraint::Tally;
-use fairgne_learner::run::{CONFIG, METRICS};
+use fairgne_learner::run::{CONFIG, METRICS, metrics_file, read_metrics_file};
 use fairgne_learner::trainer::EvalMetrics;
 
 use crate::grid::{DONE, Grid};
@@ -197,7 +197,7 @@ pub fn detect(dir: &Path) -> anyhow::Result<Input> {
     if dir.join(GRID).is_file() {
         return Ok(Input::Grid);
     }
-    if dir.join(CONFIG).is_file() && dir.join(METRICS).is_file() {
+    if dir.join(CONFIG).is_file() && metrics_file(dir).is_some() {
         return Ok(Input::Run);
     }
     bail!(
@@ -209,10 +209,11 @@ pub fn detect(dir: &Path) -> anyhow::Result<Input> {
 /// A run folder's evaluations, one per line of `metrics.jsonl`; None when it has written
 /// none yet (or no file).
 pub(crate) fn read_run(dir: &Path, seed: u64) -> anyhow::Result<Option<RunData>> {
-    let path = dir.join(METRICS);
-    let Ok(text) = std::fs::read_to_string(&path) else {
+    let Some(path) = metrics_file(dir) else {
         return Ok(None);
     };
+    let text =
+        read_metrics_file(&path).with_context(|| format!("reading {}", path.display()))?;
     let mut evals = Vec::new();
     for (i, line) in text
         .lines()

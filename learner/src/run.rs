@@ -34,6 +34,43 @@ pub struct RunOptions {
 pub const CHECKPOINT: &str = "checkpoint.bin";
 pub const METRICS: &str = "metrics.jsonl";
 pub const CONFIG: &str = "config.toml";
+/// `metrics.jsonl` gzipped: how committed results keep a run's metrics (a run writes the
+/// plain file; `results/collect-grid.sh` compresses it).
+pub const METRICS_GZ: &str = "metrics.jsonl.gz";
+
+/// Which file of `dir` holds its metrics: `metrics.jsonl`, else `metrics.jsonl.gz`; None
+/// for neither.
+pub fn metrics_file(dir: &Path) -> Option<PathBuf> {
+    [METRICS, METRICS_GZ]
+        .into_iter()
+        .map(|f| dir.join(f))
+        .find(|p| p.is_file())
+}
+
+/// The text of a metrics file, gunzipped when it is `*.gz`: the one reader of run metrics
+/// for the report, the grid runner and `fairgne results`.
+pub fn read_metrics_file(path: &Path) -> std::io::Result<String> {
+    let bytes = std::fs::read(path)?;
+    if path.extension().is_some_and(|e| e == "gz") {
+        let mut text = String::new();
+        std::io::Read::read_to_string(&mut flate2::read::GzDecoder::new(&bytes[..]), &mut text)?;
+        Ok(text)
+    } else {
+        String::from_utf8(bytes).map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, e))
+    }
+}
+
+/// `path`'s text written back gzipped (deterministically: no name, no time) when `path` is
+/// `*.gz`, else plain.
+pub fn write_metrics_file(path: &Path, text: &str) -> std::io::Result<()> {
+    if path.extension().is_some_and(|e| e == "gz") {
+        let mut gz = flate2::GzBuilder::new().write(Vec::new(), flate2::Compression::best());
+        gz.write_all(text.as_bytes())?;
+        std::fs::write(path, gz.finish()?)
+    } else {
+        std::fs::write(path, text)
+    }
+}
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
     move |e| TrainError::Io {

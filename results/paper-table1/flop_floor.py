@@ -16,7 +16,11 @@ the sixth session; it read 128 in the seventh.
 import collections
 import glob
 import json
+import os
 import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from metrics_io import read_metrics  # noqa: E402
 
 FLOP_PER_TRANSITION = 1.63e9 / 1600
 BUFFER, BATCH = 5000, 32
@@ -46,7 +50,7 @@ def main():
     peak = float(sys.argv[2]) * 1e9 if len(sys.argv) > 2 else 90e9
     total = 0.0
     for d in sorted(glob.glob(root + "/*/s*")):
-        metrics = [json.loads(line) for line in open(d + "/metrics.jsonl")]
+        metrics = read_metrics(d)
         sampled, updates = run_flops(metrics)
         flops = sampled * FLOP_PER_TRANSITION
         total += flops
