@@ -235,7 +235,8 @@ pub(crate) fn settle(job: &Job) -> RunState {
 
 /// The last evaluation written into a run folder, if any.
 pub fn last_eval(dir: &Path) -> Option<EvalMetrics> {
-    let text = fairgne_learner::run::read_metrics_file(&fairgne_learner::run::metrics_file(dir)?).ok()?;
+    let text =
+        fairgne_learner::run::read_metrics_file(&fairgne_learner::run::metrics_file(dir)?).ok()?;
     let line = text.lines().rev().find(|l| !l.trim().is_empty())?;
     serde_json::from_str(line).ok()
 }

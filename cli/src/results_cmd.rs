@@ -54,7 +54,10 @@ fn metrics_files(path: &Path, out: &mut Vec<PathBuf>) -> anyhow::Result<()> {
     for p in entries {
         if p.is_dir() {
             metrics_files(&p, out)?;
-        } else if p.file_name().is_some_and(|n| n == METRICS || n == METRICS_GZ) {
+        } else if p
+            .file_name()
+            .is_some_and(|n| n == METRICS || n == METRICS_GZ)
+        {
             out.push(p);
         }
     }

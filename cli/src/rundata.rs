@@ -212,8 +212,7 @@ pub(crate) fn read_run(dir: &Path, seed: u64) -> anyhow::Result<Option<RunData>>
     let Some(path) = metrics_file(dir) else {
         return Ok(None);
     };
-    let text =
-        read_metrics_file(&path).with_context(|| format!("reading {}", path.display()))?;
+    let text = read_metrics_file(&path).with_context(|| format!("reading {}", path.display()))?;
     let mut evals = Vec::new();
     for (i, line) in text
         .lines()

@@ -30,7 +30,10 @@ fn metrics_files(dir: &Path, out: &mut Vec<PathBuf>) {
         let p = entry.unwrap().path();
         if p.is_dir() {
             metrics_files(&p, out);
-        } else if p.file_name().is_some_and(|n| n == "metrics.jsonl") {
+        } else if p
+            .file_name()
+            .is_some_and(|n| n == "metrics.jsonl.gz" || n == "metrics.jsonl")
+        {
             out.push(p);
         }
     }
@@ -52,7 +55,8 @@ fn every_committed_evaluation_counts_met_and_kkt_by_the_one_rule() {
     let (mut lines, mut with_idle) = (0, 0);
     for f in &files {
         let eps = kkt_eps(f);
-        for (i, line) in std::fs::read_to_string(f).unwrap().lines().enumerate() {
+        let text = fairgne_learner::run::read_metrics_file(f).unwrap();
+        for (i, line) in text.lines().enumerate() {
             let m: EvalMetrics = serde_json::from_str(line).unwrap();
             let (csat, kkt) = by_the_rule(&m, eps);
             assert_eq!(

@@ -32,6 +32,13 @@ fn report(args: &[&str]) -> (bool, String) {
     )
 }
 
+/// A committed run's metrics text (kept as metrics.jsonl.gz).
+fn committed_metrics(run: &Path) -> String {
+    let file = fairgne_learner::run::metrics_file(run)
+        .unwrap_or_else(|| panic!("{}: no metrics", run.display()));
+    fairgne_learner::run::read_metrics_file(&file).unwrap()
+}
+
 fn path(p: &Path) -> &str {
     p.to_str().expect("a UTF-8 temp path")
 }
@@ -50,7 +57,8 @@ fn rows_with_runs(dir: &Path) -> Vec<String> {
                 .flatten()
                 .flatten()
                 .any(|s| {
-                    std::fs::metadata(s.path().join("metrics.jsonl")).is_ok_and(|m| m.len() > 0)
+                    fairgne_learner::run::metrics_file(&s.path())
+                        .is_some_and(|f| std::fs::metadata(f).is_ok_and(|m| m.len() > 0))
                 })
         })
         .map(|row| {
@@ -104,7 +112,7 @@ fn run_fixture(name: &str) -> PathBuf {
     let dir = scratch(name);
     let src = results().join(RUN);
     std::fs::copy(src.join("config.toml"), dir.join("config.toml")).unwrap();
-    let text = read(&src.join("metrics.jsonl"));
+    let text = committed_metrics(&src);
     let mut lines: Vec<serde_json::Value> = text
         .lines()
         .take(3)
@@ -200,7 +208,7 @@ fn what_cannot_be_reported_is_refused_naming_the_fix() {
     assert!(!ok);
     assert!(err.contains("metrics.jsonl: no evaluation yet"), "{err}");
 
-    let good = read(&results().join(RUN).join("metrics.jsonl"));
+    let good = committed_metrics(&results().join(RUN));
     let first = good.lines().next().unwrap();
     std::fs::write(
         run.join("metrics.jsonl"),
