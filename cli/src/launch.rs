@@ -247,7 +247,7 @@ fn prepare_run_dir(l: &Launch, serve: Option<&Serve>) -> anyhow::Result<PathBuf>
     std::fs::create_dir_all(dir.join("logs"))
         .with_context(|| format!("creating {}", dir.display()))?;
     let dir = std::fs::canonicalize(dir).with_context(|| format!("resolving {}", dir.display()))?;
-    std::fs::write(dir.join("config.toml"), l.cfg.to_toml()).context("writing config.toml")?;
+    fairgne_learner::run::write_run_config(&dir, &l.cfg).context("writing config.toml")?;
     let tls = crate::certs::RunTls::of(&dir);
     let listen = serve.map_or("127.0.0.1:0".to_string(), |s| {
         SocketAddr::new(s.ip, 0).to_string()

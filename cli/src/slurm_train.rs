@@ -74,9 +74,8 @@ pub fn submit(s: &TrainSubmit) -> anyhow::Result<()> {
     let dir =
         std::fs::canonicalize(s.dir).with_context(|| format!("resolving {}", s.dir.display()))?;
     if !s.resume {
-        let config = dir.join("config.toml");
-        std::fs::write(&config, s.cfg.to_toml())
-            .with_context(|| format!("writing {}", config.display()))?;
+        fairgne_learner::run::write_run_config(&dir, s.cfg)
+            .with_context(|| format!("writing {}/config.toml", dir.display()))?;
     }
     let script = dir.join("slurm").join("train.sbatch");
     let text = script_text(s, &dir, &site)?;

@@ -87,6 +87,12 @@ pub fn read_run_config(dir: &Path) -> Result<TrainConfig, TrainError> {
     Ok(TrainConfig::from_toml(&text)?)
 }
 
+/// Writes `cfg` as `dir`'s resolved `config.toml` (atomically): the one writer of that file,
+/// for the in-process run, the launcher (before the services start) and `--slurm`.
+pub fn write_run_config(dir: &Path, cfg: &TrainConfig) -> Result<(), TrainError> {
+    write_atomic(&dir.join(CONFIG), cfg.to_toml().as_bytes())
+}
+
 /// The one rule for a run folder: `--resume` needs its checkpoint; a fresh run refuses a
 /// folder that already holds one (metrics or a checkpoint).
 pub fn check_run_dir(dir: &Path, resume: bool) -> Result<(), TrainError> {
@@ -147,8 +153,9 @@ pub fn open_trainer(
     }
 }
 
-/// The files of a run folder, open for writing: the one writer of `config.toml`,
-/// `metrics.jsonl`, the TensorBoard events and `checkpoint.bin`, for both modes.
+/// The files of a run folder, open for writing: the one writer of `metrics.jsonl`, the
+/// TensorBoard events and `checkpoint.bin`, for both modes (`config.toml` through
+/// [`write_run_config`]).
 #[derive(Debug)]
 pub struct RunFolder {
     dir: PathBuf,
@@ -160,7 +167,7 @@ impl RunFolder {
     /// Writes `trainer`'s resolved config and opens `metrics.jsonl` (appending) and the
     /// TensorBoard events, which continue at the trainer's `t_env` when it was `resumed`.
     pub fn open(dir: &Path, trainer: &Trainer, resumed: bool) -> Result<Self, TrainError> {
-        write_atomic(&dir.join(CONFIG), trainer.cfg.to_toml().as_bytes())?;
+        write_run_config(dir, &trainer.cfg)?;
         let metrics_path = dir.join(METRICS);
         let metrics = std::fs::OpenOptions::new()
             .create(true)
