@@ -107,15 +107,7 @@ fn check(file: &std::path::Path) -> anyhow::Result<()> {
         std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
     let cfg =
         TrainConfig::from_toml(&text).with_context(|| format!("config {}", file.display()))?;
-    let constraint = if cfg.shaping.uses_dual() {
-        format!(
-            "Fair-GNE at τ = {} ({} cost)",
-            cfg.dual.tau,
-            cfg.dual.cost.name()
-        )
-    } else {
-        format!("shaping {}, no multiplier", cfg.shaping.name())
-    };
+    let constraint = cfg.constraint_phrase();
     println!(
         "{}: ok — {}, {constraint}, {} env steps, seed {}",
         file.display(),

@@ -106,15 +106,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
 
 /// What is about to run, in a line: the recipe, its constraint, its length, where.
 fn heading(cfg: &TrainConfig, label: &str, dir: &std::path::Path, args: &TrainArgs) -> String {
-    let constraint = if cfg.shaping.uses_dual() {
-        format!(
-            "keeping F(w_T) ≥ {} ({} cost)",
-            cfg.dual.tau,
-            cfg.dual.cost.name()
-        )
-    } else {
-        format!("no constraint (shaping {})", cfg.shaping.name())
-    };
+    let constraint = cfg.constraint_phrase();
     let how = if args.in_process {
         "in this process".to_string()
     } else {

@@ -310,7 +310,7 @@ fn config_show_list_and_check_say_what_a_run_would_be() {
     let out = fairgne(&["config", "check", "shown.toml"], &cwd);
     let said = String::from_utf8_lossy(&out.stdout);
     assert!(
-        out.status.success() && said.contains("ok — ippo, Fair-GNE at τ = 0.7"),
+        out.status.success() && said.contains("ok — ippo, keeping F(w_T) ≥ 0.7 (chance cost)"),
         "{said}"
     );
     let out = fairgne(&["config", "list"], &cwd);

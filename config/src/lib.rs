@@ -462,6 +462,20 @@ impl TrainConfig {
         toml::to_string(&doc).expect("a TOML table always serialises")
     }
 
+    /// The constraint in a phrase, for what a command says it runs or checked:
+    /// `keeping F(w_T) ≥ 0.85 (chance cost)`, or `no constraint (shaping gini)`.
+    pub fn constraint_phrase(&self) -> String {
+        if self.shaping.uses_dual() {
+            format!(
+                "keeping F(w_T) ≥ {} ({} cost)",
+                self.dual.tau,
+                self.dual.cost.name()
+            )
+        } else {
+            format!("no constraint (shaping {})", self.shaping.name())
+        }
+    }
+
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.scenario.validate()?;
         self.dual.validate()?;
