@@ -1,8 +1,10 @@
-//! `fairgne env ...`: inspect the hospital simulator from the command line.
+//! `fairgne env ...`: inspect the simulators from the command line.
 //!
-//! `replay` is the interface other implementations of hospital.md are checked against
-//! (JSON lines in, JSON lines out); its format is documented in the README and must stay
-//! stable.
+//! `replay` is the interface other implementations are checked against: for the hospital
+//! (the default) JSON episode lines in, JSON lines out, documented in the README; for
+//! `--env jobs` the line protocol of jobs.md §15 (`env_cmd/jobs.rs`). Both must stay stable.
+
+mod jobs;
 
 use fairgne_core::range::Range;
 use std::fs;
@@ -24,14 +26,22 @@ pub struct EnvArgs {
 #[derive(Debug, Subcommand)]
 enum EnvCommand {
     /// Replay episodes read from stdin, one JSON line each: {"actions": [[a0, a1, a2], ...]}.
-    /// Writes one JSON line after each reset and one per round on stdout.
+    /// Writes one JSON line after each reset and one per round on stdout. With --env jobs:
+    /// the job-scheduling task's line protocol (`reset SEED`, `step A0 A1 A2 A3`, `quit`;
+    /// docs/jobs.md).
     Replay {
+        /// Which environment: hospital or jobs
+        #[arg(long, value_enum, default_value_t = EnvKind::Hospital)]
+        env: EnvKind,
         #[command(flatten)]
         scenario: ScenarioArgs,
         /// Also draw the grid and stacks after each reset and round (on stderr, so stdout
-        /// stays JSON lines).
+        /// stays JSON lines). Hospital only.
         #[arg(long)]
         render: bool,
+        /// Jobs only: the episode limit T, 1..=1000000 [default: 1000]
+        #[arg(long, value_name = "N")]
+        episode_limit: Option<u64>,
     },
     /// Run a uniformly random masked policy; print success rate, mean return, mean final
     /// JFI and mean length.
@@ -48,6 +58,14 @@ enum EnvCommand {
         #[command(flatten)]
         scenario: ScenarioArgs,
     },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum EnvKind {
+    /// MARLHospital (hospital.md)
+    Hospital,
+    /// FEN's job scheduling (jobs.md)
+    Jobs,
 }
 
 #[derive(Debug, Args)]
@@ -115,16 +133,32 @@ fn load_scenario(path: &Path) -> Result<Scenario> {
 
 pub fn run(args: EnvArgs) -> Result<()> {
     match args.command {
-        EnvCommand::Replay { scenario, render } => {
+        EnvCommand::Replay {
+            env: EnvKind::Hospital,
+            scenario,
+            render,
+            episode_limit,
+        } => {
+            if episode_limit.is_some() {
+                bail!("--episode-limit is for --env jobs; the hospital's is set in --config");
+            }
             let sc = scenario.resolve()?;
             let stdin = io::stdin();
             let stdout = io::stdout();
             let result = replay(sc, stdin.lock(), &mut BufWriter::new(stdout.lock()), render);
-            match result {
-                // A reader that stops early (`| head`) is not an error of ours.
-                Err(e) if is_broken_pipe(&e) => Ok(()),
-                other => other,
-            }
+            quiet_broken_pipe(result)
+        }
+        EnvCommand::Replay {
+            env: EnvKind::Jobs,
+            scenario,
+            render,
+            episode_limit,
+        } => {
+            let sc = jobs_scenario(&scenario, render, episode_limit)?;
+            let stdin = io::stdin();
+            let stdout = io::stdout();
+            let result = jobs::replay(sc, stdin.lock(), &mut BufWriter::new(stdout.lock()));
+            quiet_broken_pipe(result)
         }
         EnvCommand::Random {
             episodes,
@@ -138,6 +172,43 @@ pub fn run(args: EnvArgs) -> Result<()> {
             println!("obs_dim {} state_dim {}", sc.obs_dim(), sc.state_dim());
             Ok(())
         }
+    }
+}
+
+/// The jobs task's scenario from the flags it has (`--episode-limit`, `--no-extras`);
+/// the hospital's own flags are refused by name rather than ignored.
+fn jobs_scenario(
+    args: &ScenarioArgs,
+    render: bool,
+    episode_limit: Option<u64>,
+) -> Result<fairgne_jobs::Scenario> {
+    let hospital_only = [
+        ("--team", args.team.is_some()),
+        ("--task", args.task.is_some()),
+        ("--workload", args.workload.is_some()),
+        ("--config", args.config.is_some()),
+        ("--render", render),
+    ];
+    if let Some((flag, _)) = hospital_only.iter().find(|(_, set)| *set) {
+        bail!("{flag} is a hospital flag; --env jobs takes --episode-limit and --no-extras");
+    }
+    let mut sc = fairgne_jobs::Scenario {
+        extras: !args.no_extras,
+        ..fairgne_jobs::Scenario::default()
+    };
+    if let Some(limit) = episode_limit {
+        let max = fairgne_jobs::Scenario::EPISODE_LIMIT_MAX;
+        Range::Ints(1, u64::from(max)).require("--episode-limit", limit)?;
+        sc.episode_limit = limit as u32;
+    }
+    Ok(sc)
+}
+
+/// A reader that stops early (`| head`) is not an error of ours.
+fn quiet_broken_pipe(result: Result<()>) -> Result<()> {
+    match result {
+        Err(e) if is_broken_pipe(&e) => Ok(()),
+        other => other,
     }
 }
 
