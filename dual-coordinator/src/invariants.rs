@@ -4,7 +4,7 @@
 //! state the log replays to. A violation is an error saying what and where.
 
 use crate::dedup::ActorSeen;
-use crate::state::{Delta, LambdaPoint, Persisted};
+use crate::state::{Delta, LambdaPoint, Persisted, RecentEpisode};
 
 /// Incarnation 0 is the one state from before incarnations was migrated into
 /// (`PersistedV1`): its `low` is whatever the old record held, not a count of this state's.
@@ -26,6 +26,10 @@ pub fn check_state(p: &Persisted) -> Result<(), String> {
     if !(lambda.is_finite() && (0.0..=lambda_max).contains(&lambda)) {
         return Err(format!("λ = {lambda} is outside [0, λ_max = {lambda_max}]"));
     }
+    for (i, e) in p.window.iter().enumerate() {
+        check_window_entry(e)
+            .map_err(|why| format!("the recent-episode window's entry {i}: {why}"))?;
+    }
     let recent = &p.history.recent;
     for (a, b) in recent.iter().zip(recent.iter().skip(1)) {
         check_points(a, b)?;
@@ -38,6 +42,21 @@ pub fn check_state(p: &Persisted) -> Result<(), String> {
             "version {} is λ = {} in the history but the state is version {} with λ = {lambda}",
             last.version, last.lambda, p.dual.version
         ));
+    }
+    Ok(())
+}
+
+/// One entry of the recent-episode window: what an accepted episode can have (its summary
+/// was validated on the way in, `EpisodeSummary::validate`).
+fn check_window_entry(e: &RecentEpisode) -> Result<(), String> {
+    if !(e.final_jfi.is_finite() && (0.0..=1.0).contains(&e.final_jfi)) {
+        return Err(format!("final_jfi = {} is outside [0, 1]", e.final_jfi));
+    }
+    if !e.ret.is_finite() {
+        return Err(format!("return = {} is not finite", e.ret));
+    }
+    if e.length == 0 {
+        return Err("length 0: an episode has at least one round".into());
     }
     Ok(())
 }
@@ -216,6 +235,61 @@ mod tests {
 
     #[test]
     fn each_broken_invariant_of_a_state_is_named() {
+        let entry = RecentEpisode {
+            final_jfi: 0.5,
+            success: true,
+            constraint_ok: false,
+            kkt_ok: true,
+            ret: 1.0,
+            length: 10,
+            lambda_lag: 0,
+        };
+        // A good entry, then the one under test.
+        let window = |p: &mut Persisted, e: RecentEpisode| {
+            p.window.push_back(RecentEpisode {
+                final_jfi: 0.9,
+                ..entry.clone()
+            });
+            p.window.push_back(e);
+        };
+        let mut ok = state();
+        window(&mut ok, entry.clone());
+        check_state(&ok).unwrap();
+        for (want, e) in [
+            (
+                "window's entry 1: final_jfi = 5 is outside [0, 1]",
+                RecentEpisode {
+                    final_jfi: 5.0,
+                    ..entry.clone()
+                },
+            ),
+            (
+                "window's entry 1: final_jfi = NaN",
+                RecentEpisode {
+                    final_jfi: f64::NAN,
+                    ..entry.clone()
+                },
+            ),
+            (
+                "window's entry 1: return = inf is not finite",
+                RecentEpisode {
+                    ret: f64::INFINITY,
+                    ..entry.clone()
+                },
+            ),
+            (
+                "window's entry 1: length 0",
+                RecentEpisode {
+                    length: 0,
+                    ..entry.clone()
+                },
+            ),
+        ] {
+            let mut p = state();
+            window(&mut p, e);
+            let err = check_state(&p).unwrap_err();
+            assert!(err.contains(want), "{err} (wanted {want:?})");
+        }
         let cases: [Case<Persisted>; 6] = [
             ("more than the 3 accepted", |p| {
                 p.dedup
