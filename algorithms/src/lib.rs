@@ -12,6 +12,7 @@ pub mod qmix;
 pub mod qmix_learner;
 pub mod recurrent;
 pub mod replay;
+mod target_memo;
 
 #[cfg(test)]
 mod ppo_tests;

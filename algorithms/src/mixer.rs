@@ -98,6 +98,42 @@ pub(crate) struct HyperCache<T> {
     v: Vec<T>,
 }
 
+impl<T: Real> HyperCache<T> {
+    /// Floats of one row's mix inputs, the only part of the cache [`mix`] reads: the b1
+    /// block of the fused first layer, raw W1, raw W2 and V.
+    pub(crate) fn mix_row_len(md: &MixerDims) -> usize {
+        md.embed + md.n_agents * md.embed + md.embed + 1
+    }
+    /// Room for `m` rows (their values unspecified until written).
+    pub(crate) fn resize_rows(&mut self, md: &MixerDims, m: usize) {
+        let (e, n) = (md.embed, md.n_agents);
+        resize(&mut self.hin, m * md.hyper_in_width());
+        resize(&mut self.w1, m * n * e);
+        resize(&mut self.w2, m * e);
+        resize(&mut self.v, m);
+    }
+    /// Appends row `m`'s mix inputs ([`HyperCache::mix_row_len`] floats) to `out`.
+    pub(crate) fn read_mix_row(&self, md: &MixerDims, m: usize, out: &mut Vec<T>) {
+        let (e, n, win, bb1) = (md.embed, md.n_agents, md.hyper_in_width(), md.hypernet);
+        out.extend_from_slice(&self.hin[m * win + bb1..m * win + bb1 + e]);
+        out.extend_from_slice(&self.w1[m * n * e..(m + 1) * n * e]);
+        out.extend_from_slice(&self.w2[m * e..(m + 1) * e]);
+        out.push(self.v[m]);
+    }
+    /// Writes row `m`'s mix inputs from `src` (as [`HyperCache::read_mix_row`] gave them);
+    /// the rest of the row's first layer is left as it was (no [`mix`] reads it).
+    pub(crate) fn write_mix_row(&mut self, md: &MixerDims, m: usize, src: &[T]) {
+        let (e, n, win, bb1) = (md.embed, md.n_agents, md.hyper_in_width(), md.hypernet);
+        let (b1, rest) = src.split_at(e);
+        let (w1, rest) = rest.split_at(n * e);
+        let (w2, v) = rest.split_at(e);
+        self.hin[m * win + bb1..m * win + bb1 + e].copy_from_slice(b1);
+        self.w1[m * n * e..(m + 1) * n * e].copy_from_slice(w1);
+        self.w2[m * e..(m + 1) * e].copy_from_slice(w2);
+        self.v[m] = v[0];
+    }
+}
+
 /// Hypernetworks for the `m` states starting at row `r0` of `states`.
 pub(crate) fn hyper_forward<T: Real>(
     ml: &MixerLayout,

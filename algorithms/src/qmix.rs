@@ -29,6 +29,7 @@ use crate::recurrent::{
     AgentBack, AgentCache, Batch, Keep, Packed, agent_backward, agent_backward_input,
     agent_backward_rec, agent_forward, join, resize,
 };
+use crate::target_memo::TargetMemo;
 
 /// The whole QMIX parameter vector: agent network first (so actors can take
 /// the prefix `[0, agent.len())`), then the mixer.
@@ -96,6 +97,8 @@ pub struct Workspace<T> {
     target: AgentCache<T>,
     hyper_on: HyperCache<T>,
     hyper_tg: HyperCache<T>,
+    /// The target pass's outputs per replayed episode, until the target weights change.
+    pub(crate) memo: TargetMemo<T>,
     q_taken: Vec<T>,
     q_next: Vec<T>,
     /// Mixer hidden pre-activations, online and target: `M × E`.
@@ -150,10 +153,12 @@ pub fn loss_and_grad<T: Real>(
     let (n, na, s) = (ad.n_agents, ad.n_actions, layout.mixer.dims.state_dim);
     ws.pk
         .fill(batch, n, na, ad.input_dim(), s, false, cfg.threads);
-    loss_and_grad_packed(layout, params, target, cfg, ws, grad)
+    loss_and_grad_packed(layout, params, target, cfg, ws, grad, None)
 }
 
-/// [`loss_and_grad`] on the batch already packed into `ws` (`replay::pack_episodes`).
+/// [`loss_and_grad`] on the batch already packed into `ws` (`replay::pack_episodes`). With
+/// `keys` (episode `e`'s is `keys[e]`, unique to its contents: `ReplayBuffer::key`) the
+/// target pass comes from `ws.memo` where it holds the episode, the same bits.
 pub(crate) fn loss_and_grad_packed<T: Real>(
     layout: &QmixLayout,
     params: &[T],
@@ -161,8 +166,9 @@ pub(crate) fn loss_and_grad_packed<T: Real>(
     cfg: &LossConfig,
     ws: &mut Workspace<T>,
     grad: Option<&mut [T]>,
+    keys: Option<&[u64]>,
 ) -> LossStats {
-    forward(layout, params, target, cfg, ws);
+    forward(layout, params, target, cfg, ws, keys);
     gather_q(&layout.agent.dims, cfg.double_q, ws);
     let stats = td_loss(layout, cfg, ws);
     if let Some(grad) = grad {
@@ -172,13 +178,15 @@ pub(crate) fn loss_and_grad_packed<T: Real>(
 }
 
 /// Phase 1: the agent networks over every packed step from h = 0, and the hypernetworks
-/// (which depend only on the state): online on s_t, target on s_{t+1}.
+/// (which depend only on the state): online on s_t, target on s_{t+1} (from the memo
+/// where `keys` are given and it holds the episode).
 fn forward<T: Real>(
     layout: &QmixLayout,
     params: &[T],
     target: &[T],
     cfg: &LossConfig,
     ws: &mut Workspace<T>,
+    keys: Option<&[u64]>,
 ) {
     let (al, ml) = (&layout.agent, &layout.mixer);
     let Workspace {
@@ -187,6 +195,7 @@ fn forward<T: Real>(
         target: tgc,
         hyper_on,
         hyper_tg,
+        memo,
         ..
     } = ws;
     let pk = &*pk;
@@ -199,9 +208,12 @@ fn forward<T: Real>(
             agent_forward(al, params, xs, pk, online, Keep::All);
             hyper_forward(ml, params, ss, 0, mrows, hyper_on);
         },
-        || {
-            agent_forward(al, target, xs, pk, tgc, Keep::Q);
-            hyper_forward(ml, target, ss_next, 0, mrows, hyper_tg);
+        || match keys {
+            Some(keys) => memo.forward(layout, target, pk, keys, &mut tgc.q, hyper_tg),
+            None => {
+                agent_forward(al, target, xs, pk, tgc, Keep::Q);
+                hyper_forward(ml, target, ss_next, 0, mrows, hyper_tg);
+            }
         },
     );
 }

@@ -9,7 +9,7 @@ use crate::qmix::{
     LossConfig, LossStats, QmixLayout, Workspace, loss_and_grad, loss_and_grad_packed,
 };
 use crate::recurrent::Batch;
-use crate::replay::{Episode, Shaper, pack_episodes};
+use crate::replay::{Episode, ReplayBuffer, Shaper, pack_episodes};
 use fairgne_config::QmixConfig;
 
 /// What one update did.
@@ -109,6 +109,36 @@ impl QmixLearner {
         shaper: Shaper,
         truncation_as_terminal: bool,
     ) -> UpdateStats {
+        self.update_packed(episodes, None, shaper, truncation_as_terminal)
+    }
+
+    /// [`QmixLearner::update_episodes`] on the episodes in `buffer`'s `slots`: the target
+    /// network's pass over each episode is computed once per target copy and reused
+    /// (`target_memo`), the same update bit for bit.
+    pub fn update_replayed(
+        &mut self,
+        buffer: &ReplayBuffer,
+        slots: &[usize],
+        shaper: Shaper,
+        truncation_as_terminal: bool,
+    ) -> UpdateStats {
+        let episodes: Vec<&Episode> = slots.iter().map(|&i| buffer.get(i)).collect();
+        let keys: Vec<u64> = slots.iter().map(|&i| buffer.key(i)).collect();
+        self.update_packed(&episodes, Some(&keys), shaper, truncation_as_terminal)
+    }
+
+    /// Episodes `hits` whose target pass came from the memo, and `misses` computed, so far.
+    pub fn target_memo_counts(&self) -> (u64, u64) {
+        (self.ws.memo.hits, self.ws.memo.misses)
+    }
+
+    fn update_packed(
+        &mut self,
+        episodes: &[&Episode],
+        keys: Option<&[u64]>,
+        shaper: Shaper,
+        truncation_as_terminal: bool,
+    ) -> UpdateStats {
         pack_episodes(
             &mut self.ws.pk,
             &self.layout.agent.dims,
@@ -125,6 +155,7 @@ impl QmixLearner {
             &self.loss_cfg,
             &mut self.ws,
             Some(&mut self.grad),
+            keys,
         );
         self.step(loss)
     }
@@ -168,5 +199,113 @@ impl QmixLearner {
             &mut self.ws,
             None,
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::replay::Episode;
+    use fairgne_core::constraint::Cost;
+
+    /// Episodes of lengths 1..=9 at the scenario's shapes: binary observations and states
+    /// (the products skip their zeros), random availability (noop always) and actions.
+    fn random_episode(scenario: &Scenario, rng: &mut Rng) -> Episode {
+        let (n, na, od, sd) = (
+            N_AGENTS,
+            N_ACTIONS,
+            scenario.obs_dim(),
+            scenario.state_dim(),
+        );
+        let len = 1 + (rng.next_u64() % 9) as usize;
+        let bit = |rng: &mut Rng| if rng.next_f64() < 0.2 { 1.0 } else { 0.0 };
+        let avail: Vec<bool> = (0..(len + 1) * n * na)
+            .map(|i| i % na == 0 || rng.next_f64() < 0.5)
+            .collect();
+        let actions = (0..len * n)
+            .map(|r| rng.choose_set(&avail[r * na..(r + 1) * na]).unwrap() as u8)
+            .collect();
+        Episode {
+            len,
+            obs: (0..(len + 1) * n * od).map(|_| bit(rng)).collect(),
+            state: (0..(len + 1) * sd).map(|_| bit(rng)).collect(),
+            avail,
+            actions,
+            reward: (0..len).map(|_| rng.next_f64() * 4.0).collect(),
+            jfi: (0..len).map(|_| rng.next_f64()).collect(),
+            gini: (0..len).map(|_| rng.next_f64()).collect(),
+            active: (0..len).map(|_| rng.next_f64() < 0.8).collect(),
+            terminated: rng.next_f64() < 0.5,
+            logp: Vec::new(),
+        }
+    }
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    /// The target memo changes nothing: over updates that span several target copies, with
+    /// new episodes overwriting old ones, and after the target is written from outside, the
+    /// loss, the gradient and the weights with it are those without it, bit for bit; and it
+    /// is used (most episodes come from it).
+    #[test]
+    fn the_target_memo_gives_the_same_loss_and_gradient_bit_for_bit() {
+        let scenario = Scenario::default();
+        for (threads, double_q) in [(1, true), (2, false)] {
+            let q = QmixConfig {
+                hidden_dim: 16,
+                mixing_embed_dim: 8,
+                hypernet_embed: 16,
+                batch_size: 6,
+                buffer_size: 10,
+                target_update_interval: 4,
+                double_q,
+                threads,
+                ..Default::default()
+            };
+            let mut plain = QmixLearner::new(&q, &scenario, &mut Rng::seed_from_u64(3));
+            let mut memo = plain.clone();
+            let mut buffer = ReplayBuffer::new(q.buffer_size);
+            let (mut ep_rng, mut sample_rng) = (Rng::seed_from_u64(5), Rng::seed_from_u64(6));
+            for _ in 0..q.buffer_size {
+                buffer.push(random_episode(&scenario, &mut ep_rng));
+            }
+            let shaper = Shaper::FairGne {
+                lambda: 2.0,
+                cost: Cost::stepwise(0.85),
+            };
+            let mut copies = 0;
+            for u in 0..14 {
+                if u % 3 == 2 {
+                    buffer.push(random_episode(&scenario, &mut ep_rng));
+                }
+                if u == 9 {
+                    // A write to the target from outside (a checkpoint load does one).
+                    for l in [&mut plain, &mut memo] {
+                        l.target[0] += 0.5;
+                    }
+                }
+                let slots = buffer.sample(&mut sample_rng, q.batch_size);
+                let eps: Vec<&Episode> = slots.iter().map(|&i| buffer.get(i)).collect();
+                let a = plain.update_episodes(&eps, shaper, false);
+                let b = memo.update_replayed(&buffer, &slots, shaper, false);
+                assert_eq!(a.loss.loss.to_bits(), b.loss.loss.to_bits(), "update {u}");
+                assert_eq!(a, b, "update {u}");
+                assert_eq!(bits(&plain.grad), bits(&memo.grad), "gradient, update {u}");
+                assert_eq!(bits(&plain.params), bits(&memo.params), "update {u}");
+                assert_eq!(bits(&plain.target), bits(&memo.target), "update {u}");
+                copies += usize::from(b.target_updated);
+            }
+            assert_eq!(copies, 3);
+            let (hits, misses) = memo.target_memo_counts();
+            assert_eq!(hits + misses, 14 * q.batch_size as u64);
+            // Five target versions (copies after updates 4, 8 and 12, the write before
+            // update 10), each computing at most the buffer's 10 episodes and the new ones.
+            assert!(
+                hits > 0 && misses <= 5 * 10 + 4,
+                "hits {hits}, misses {misses}"
+            );
+            assert_eq!(plain.target_memo_counts(), (0, 0));
+        }
     }
 }

@@ -7,6 +7,8 @@
 //! F(w_t), G(w_t) and active_t = Σw_t > 0, so the learner shapes with the
 //! newest λ whenever it samples.
 
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use fairgne_core::constraint::Cost;
 use fairgne_core::qnet::{AgentDims, write_input};
 use fairgne_core::rng::Rng;
@@ -230,8 +232,17 @@ pub fn behaviour_logp(episodes: &[&Episode], out: &mut Vec<f32>) {
 pub struct ReplayBuffer {
     capacity: usize,
     episodes: Vec<Episode>,
+    /// Each slot's [`ReplayBuffer::key`].
+    keys: Vec<u64>,
     /// Slot the next episode overwrites once the buffer is full.
     next: usize,
+}
+
+/// The next episode key, process-wide (so two buffers never share one).
+static NEXT_KEY: AtomicU64 = AtomicU64::new(0);
+
+fn fresh_key() -> u64 {
+    NEXT_KEY.fetch_add(1, Ordering::Relaxed)
 }
 
 impl ReplayBuffer {
@@ -240,6 +251,7 @@ impl ReplayBuffer {
         Self {
             capacity,
             episodes: Vec::with_capacity(capacity.min(1 << 16)),
+            keys: Vec::with_capacity(capacity.min(1 << 16)),
             next: 0,
         }
     }
@@ -258,12 +270,20 @@ impl ReplayBuffer {
     pub fn get(&self, i: usize) -> &Episode {
         &self.episodes[i]
     }
+    /// Slot `i`'s episode's key: given at its push, never given again in this process, so
+    /// the same key is the same episode (what the QMIX learner's target memo goes by). Not
+    /// checkpointed: a restored buffer's episodes get fresh keys.
+    pub fn key(&self, i: usize) -> u64 {
+        self.keys[i]
+    }
     /// Inserts, overwriting the oldest episode once full.
     pub fn push(&mut self, ep: Episode) {
         if self.episodes.len() < self.capacity {
             self.episodes.push(ep);
+            self.keys.push(fresh_key());
         } else {
             self.episodes[self.next] = ep;
+            self.keys[self.next] = fresh_key();
         }
         self.next = (self.next + 1) % self.capacity;
     }
@@ -275,6 +295,7 @@ impl ReplayBuffer {
     pub fn restore(capacity: usize, next: usize, slots: Vec<Episode>) -> Self {
         Self {
             capacity,
+            keys: slots.iter().map(|_| fresh_key()).collect(),
             episodes: slots,
             next,
         }

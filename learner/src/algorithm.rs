@@ -173,9 +173,8 @@ fn qmix_learn(
         return Learned::default();
     }
     let idx = buffer.sample(inp.sample_rng, q.batch_size);
-    let eps: Vec<_> = idx.iter().map(|&i| buffer.get(i)).collect();
     learner.adam.lr = q.lr_at(inp.t_env);
-    let stats = learner.update_episodes(&eps, inp.shaper, q.truncation_as_terminal);
+    let stats = learner.update_replayed(buffer, &idx, inp.shaper, q.truncation_as_terminal);
     if stats.skipped {
         tracing::warn!(
             loss = stats.loss.loss,
