@@ -21,7 +21,7 @@ use fairgne_hospital::{Hospital, N_ACTIONS, N_AGENTS, Scenario};
 use fairgne_learner::qmix::QmixLayout;
 use fairgne_learner::qmix_learner::QmixLearner;
 use fairgne_learner::recurrent::Batch;
-use fairgne_learner::replay::{Episode, EpisodeRecorder, Shaper, assemble};
+use fairgne_learner::replay::{Episode, EpisodeRecorder, ReplayBuffer, Shaper, assemble};
 
 fn random_batch(
     obs: usize,
@@ -134,6 +134,10 @@ fn main() {
         roofline(&scenario, &rng, iters);
         return;
     }
+    if std::env::var("REPLAYED").is_ok_and(|v| v == "only") {
+        replayed(&scenario, &rng);
+        return;
+    }
     println!(
         "qmix update: batch 32 episodes x 50 transitions x {N_AGENTS} agents, obs {}+{N_AGENTS}, state {}, hidden 64, mixer 32/64",
         scenario.obs_dim(),
@@ -231,6 +235,7 @@ fn main() {
         );
     }
     roofline(&scenario, &batch_rng, iters);
+    replayed(&scenario, &batch_rng);
     batch_rng = Rng::seed_from_u64(0);
     let _ = batch_rng.next_u64();
     // PyTorch 2.x CPU on this machine (stack.md, bench/qmix_torch.py): 43 ms (1 thread), 47 ms (2).
@@ -312,6 +317,154 @@ fn update_flops(l: &QmixLayout, lens: &[usize]) -> f64 {
     let hyper_bwd = m * (2 * (hy * n * e + hy * e + e) + s * win) as f64;
     let mix_bwd = m * (2 * n * e + e) as f64;
     2.0 * (forward + agent_bwd + hyper_bwd + mix_bwd)
+}
+
+/// Multiply-adds of the target network's forward over episodes of `lens` transitions (its
+/// agent network over T + 1 observations, its hypernetworks on the T next states), 2 FLOP
+/// each, as [`update_flops`] counts them.
+fn target_forward_flops(l: &QmixLayout, lens: &[usize]) -> f64 {
+    let d = l.agent.dims;
+    let md = l.mixer.dims;
+    let (n, h, a, inp) = (d.n_agents, d.hidden, d.n_actions, d.input_dim());
+    let (s, e, hy, win) = (md.state_dim, md.embed, md.hypernet, md.hyper_in_width());
+    let transitions: usize = lens.iter().sum();
+    let obs_rows = (n * (transitions + lens.len())) as f64;
+    let m = transitions as f64;
+    2.0 * (obs_rows * (inp * h + 2 * h * 3 * h + h * a) as f64
+        + m * (s * win + hy * n * e + hy * e) as f64)
+}
+
+/// Updates as training does them (`fairgne_learner::algorithm`): a replay that grows by one
+/// rollout episode per update from one batch's worth, 32 episodes sampled per update, the
+/// target copied every 25, over the first `UPDATES` updates (977 is a 50k-step run of
+/// full-length episodes). Times the run on one thread with the target memo
+/// (`QmixLearner::update_replayed`) and without (`update_episodes`), alternated `ROUNDS`
+/// times, and counts the share of sampled episodes whose target pass came from the memo and
+/// the FLOPs from the shapes each update then does (the target's skipped, not its sparse
+/// products' zero terms: those are in the roofline).
+fn replayed(scenario: &Scenario, batch_rng: &Rng) {
+    let updates: usize = std::env::var("UPDATES")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(977);
+    const ROUNDS: usize = 3;
+    let q = QmixConfig {
+        threads: 1,
+        ..QmixConfig::default()
+    };
+    let fresh = || QmixLearner::new(&q, scenario, &mut Rng::seed_from_u64(7));
+    // Rollouts in batches of 32 (the bench's policy: uniform over the available actions).
+    let mut rng = batch_rng.clone();
+    let mut episodes = Vec::new();
+    while episodes.len() < updates + q.batch_size {
+        let batch = rollout_episodes(scenario, &mut rng);
+        episodes.extend(batch);
+    }
+    let shaper = Shaper::FairGne {
+        lambda: 5.0,
+        cost: fairgne_core::constraint::Cost::stepwise(0.85),
+    };
+    let run = |memo: bool| {
+        let mut l = fresh();
+        let mut buffer = ReplayBuffer::new(q.buffer_size);
+        let mut sample_rng = Rng::seed_from_u64(11);
+        let (mut flops, mut flops_plain) = (0.0, 0.0);
+        let mut seen = std::collections::HashSet::new();
+        let mut next = episodes.iter();
+        for _ in 0..q.batch_size - 1 {
+            buffer.push(next.next().unwrap().clone());
+        }
+        let ms = on_cpu_ms(|| {
+            for _ in 0..updates {
+                buffer.push(next.next().unwrap().clone());
+                let slots = buffer.sample(&mut sample_rng, q.batch_size);
+                let eps: Vec<&Episode> = slots.iter().map(|&i| buffer.get(i)).collect();
+                let lens: Vec<usize> = eps.iter().map(|e| e.len).collect();
+                let full = update_flops(&l.layout, &lens);
+                let hit: Vec<usize> = slots
+                    .iter()
+                    .filter(|&&i| !seen.insert(buffer.key(i)))
+                    .map(|&i| buffer.get(i).len)
+                    .collect();
+                flops_plain += full;
+                flops += full - target_forward_flops(&l.layout, &hit);
+                let st = if memo {
+                    l.update_replayed(&buffer, &slots, shaper, false)
+                } else {
+                    l.update_episodes(&eps, shaper, false)
+                };
+                if st.target_updated {
+                    seen.clear();
+                }
+            }
+        });
+        (ms, l.target_memo_counts(), flops, flops_plain, l.params)
+    };
+    let (mut with, mut without) = (vec![], vec![]);
+    let (mut last, mut weights) = (None, vec![]);
+    for r in 0..ROUNDS {
+        let order = if r % 2 == 0 {
+            [true, false]
+        } else {
+            [false, true]
+        };
+        for memo in order {
+            let out = run(memo);
+            weights.push(out.4.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+            if memo {
+                with.push(out.0);
+                last = Some(out);
+            } else {
+                without.push(out.0);
+            }
+        }
+    }
+    assert!(
+        weights.windows(2).all(|w| w[0] == w[1]),
+        "the memo changed the weights"
+    );
+    let (_, (hits, misses), flops, flops_plain, _) = last.expect("a round ran");
+    let (mw, mo) = (median(&with), median(&without));
+    println!(
+        "replayed as in training ({updates} updates, replay growing from 32, target copied every {}), 1 thread, on-CPU, medians of {ROUNDS} alternated rounds:",
+        q.target_update_interval
+    );
+    println!(
+        "  without the target memo {:.2} ms/update, with it {:.2} ms/update: {:.3}x; {:.1} % of sampled episodes from the memo ({hits} of {})",
+        mo / updates as f64,
+        mw / updates as f64,
+        mo / mw,
+        100.0 * hits as f64 / (hits + misses) as f64,
+        hits + misses,
+    );
+    println!(
+        "  FLOPs per update from the shapes: {:.3} GFLOP without the memo, {:.3} with it ({:.2}x)",
+        flops_plain / updates as f64 / 1e9,
+        flops / updates as f64 / 1e9,
+        flops_plain / flops
+    );
+}
+
+/// 32 rollout episodes, as [`rollout_batch`] plays them.
+fn rollout_episodes(scenario: &Scenario, rng: &mut Rng) -> Vec<Episode> {
+    let mut env = Hospital::new(*scenario).unwrap();
+    let mut eps = Vec::new();
+    for _ in 0..32 {
+        env.reset();
+        let mut rec = EpisodeRecorder::new(scenario);
+        rec.observe(&env);
+        while !env.is_done() {
+            let mut acts = [0usize; N_AGENTS];
+            for (a, act) in acts.iter_mut().enumerate() {
+                *act = rng.choose_set(&env.avail_actions(a)).unwrap();
+            }
+            let out = env.step(acts).unwrap();
+            rec.step(acts, &out);
+            rec.observe(&env);
+        }
+        eps.push(rec.finish());
+    }
+    eps
 }
 
 /// Single-core f32 FMA peak in GFLOP/s: independent chains of FMAs (enough of them to cover
