@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
-# EPyMARL's QMIX against `fairgne train --in-process` on the hospital: the same N env
-# steps, the same hyperparameters (fairgne's built-in `qmix` config, read back from its
-# run's config.toml and mapped to EPyMARL's qmix.yaml keys), evaluation included, one
+# EPyMARL's QMIX, MAPPO or IPPO (ALGO) against `fairgne train --in-process` on the hospital:
+# the same N env steps, the same hyperparameters (fairgne's built-in `$ALGO` config, read
+# back from its run's config.toml and mapped to EPyMARL's $ALGO.yaml keys; what does not map
+# is refused by name), each with the runner its users run it with (QMIX: the episode
+# runner; MAPPO/IPPO: mappo.yaml's `runner: parallel` of `batch_size_run` = the PPO batch
+# environments, in worker processes whose CPU time counts), evaluation included, one
 # thread each, alternated ROUNDS times (the order flips every round). Prints each run's
 # wall and CPU time (user + sys), env steps/s (training steps / wall), updates and
 # evaluations, then the medians and the ratios EPyMARL / fairgne.
@@ -18,10 +21,13 @@
 #                 fairgne from target/wheels/ or, without one there, `pip install ./python`)
 #   FAIRGNE=PATH  the fairgne binary (default target/release/fairgne; not built here)
 #   ROUNDS=K      (default 3)
+#   ALGO=qmix|mappo|ippo  (default qmix)
 # Not part of CI. On a shared machine compare rounds, not single runs.
 set -euo pipefail
 n=${1:-50000}
 rounds=${ROUNDS:-3}
+algo=${ALGO:-qmix}
+case $algo in qmix | mappo | ippo) ;; *) echo "ALGO must be qmix, mappo or ippo, got $algo" >&2; exit 1 ;; esac
 cd "$(dirname "$0")/.."
 repo=$PWD
 epymarl=${EPYMARL:-$repo/../shared/third_party/epymarl-cbc38c0}
@@ -61,22 +67,58 @@ if ! "$py" -c 'import smaclite' 2>/dev/null; then
 fi
 
 # fairgne's resolved qmix config (every default written out), mapped to EPyMARL's keys.
-"$fairgne" train --in-process --config qmix --threads 1 --t-max 1 --quiet --run-dir "$work/config" >/dev/null 2>&1
-"$py" - "$work/config/config.toml" >"$work/epymarl-args" <<'EOF'
+"$fairgne" train --in-process --config "$algo" --threads 1 --t-max 1 --quiet --run-dir "$work/config" >/dev/null 2>&1
+"$py" - "$work/config/config.toml" "$algo" >"$work/epymarl-args" <<'EOF'
 import sys, tomllib
 
 c = tomllib.load(open(sys.argv[1], "rb"))
-q, run, sc = c["qmix"], c["run"], c["scenario"]
+algo = sys.argv[2]
+run, sc = c["run"], c["scenario"]
 def fail(why):
-    sys.exit(f"bench: fairgne's qmix config does not map to EPyMARL: {why}")
-if c["algorithm"]["kind"] != "qmix" or c["shaping"]["mode"] != "none":
-    fail("EPyMARL has plain QMIX only")
+    sys.exit(f"bench: fairgne's {algo} config does not map to EPyMARL: {why}")
+if c["algorithm"]["kind"] != algo or c["shaping"]["mode"] != "none":
+    fail(f"EPyMARL has plain {algo} only")
+q = c["qmix"] if algo == "qmix" else c["ppo"]
 if (q["adam_beta1"], q["adam_beta2"], q["adam_eps"]) != (0.9, 0.999, 1e-8):
     fail("EPyMARL's Adam has torch's default betas and eps")
 defaults = dict(energy_cost=3, energy_max=3, energy_recharge=1, n_breaths=2, n_compressions=3)
 if any(sc[k] != v for k, v in defaults.items()):
     fail("HospitalEnv takes team, task, workload, extras and episode_limit only")
 b = lambda v: "True" if v else "False"
+common = [
+    f"test_interval={run['eval_every']}", f"test_nepisode={run['eval_episodes']}",
+    f"seed={run['seed']}",
+    f"log_interval={run['eval_every']}", f"runner_log_interval={run['eval_every']}",
+    f"learner_log_interval={run['eval_every']}",
+    f"env_args.team={sc['team']}", f"env_args.task={sc['task']}", f"env_args.workload={sc['workload']}",
+    f"env_args.extras={b(sc['extras'])}", f"env_args.episode_limit={sc['episode_limit']}",
+    f"env_args.truncation_as_terminal={b(q['truncation_as_terminal'])}",
+    "use_cuda=False", "use_tensorboard=False", "save_model=False",
+]
+if algo != "qmix":
+    # EPyMARL's ppo_learner: one Adam per network at `lr`, soft target critic at
+    # target_update_interval_or_tau (<= 1), n-step returns, whole-batch epochs.
+    if q["hidden_dim"] != q["critic_hidden_dim"]:
+        fail("EPyMARL's critic takes the agent's hidden_dim")
+    if q["eval_policy"] != "sample":
+        fail("EPyMARL's soft_policies selector samples in test mode too")
+    if not 0 < q["target_tau"] < 1:
+        fail("target_update_interval_or_tau <= 1 is a soft update")
+    ppo = [
+        f"lr={q['lr']}", f"hidden_dim={q['hidden_dim']}", f"gamma={q['gamma']}",
+        f"grad_norm_clip={q['grad_norm_clip']}", f"epochs={q['epochs']}",
+        f"eps_clip={q['eps_clip']}", f"entropy_coef={q['entropy_coef']}",
+        f"q_nstep={q['q_nstep']}", f"target_update_interval_or_tau={q['target_tau']}",
+        f"standardise_rewards={b(q['standardise_rewards'])}", "standardise_returns=False",
+        f"batch_size={q['batch_size']}", f"buffer_size={q['batch_size']}",
+        "agent=rnn", "use_rnn=True", "obs_agent_id=True", "obs_last_action=False",
+        "obs_individual_obs=False", "action_selector=soft_policies", "mask_before_softmax=True",
+        f"critic_type={'cv_critic' if algo == 'mappo' else 'ac_critic'}",
+        # As mappo.yaml/ippo.yaml run it: one env per episode of the batch, in parallel.
+        "runner=parallel", f"batch_size_run={q['batch_size']}",
+    ]
+    print("\n".join(ppo + common))
+    sys.exit(0)
 args = [
     f"lr={q['lr']}", f"batch_size={q['batch_size']}", f"buffer_size={q['buffer_size']}",
     f"target_update_interval_or_tau={q['target_update_interval']}",  # hard copy every N updates
@@ -90,19 +132,13 @@ args = [
     f"hypernet_embed={q['hypernet_embed']}",
     # fairgne's QMIX standardises nothing (EPyMARL's qmix.yaml standardises rewards).
     "standardise_rewards=False", "standardise_returns=False",
-    f"test_interval={run['eval_every']}", f"test_nepisode={run['eval_episodes']}",
-    f"evaluation_epsilon={run['eval_epsilon']}", f"seed={run['seed']}",
-    f"log_interval={run['eval_every']}", f"runner_log_interval={run['eval_every']}",
-    f"learner_log_interval={run['eval_every']}",
-    f"env_args.team={sc['team']}", f"env_args.task={sc['task']}", f"env_args.workload={sc['workload']}",
-    f"env_args.extras={b(sc['extras'])}", f"env_args.episode_limit={sc['episode_limit']}",
-    f"env_args.truncation_as_terminal={b(q['truncation_as_terminal'])}",
-    "runner=episode", "batch_size_run=1", "use_cuda=False", "use_tensorboard=False", "save_model=False",
+    f"evaluation_epsilon={run['eval_epsilon']}",
+    "runner=episode", "batch_size_run=1",
 ]
-print("\n".join(args))
+print("\n".join(args + common))
 EOF
 mapfile -t epy_args <"$work/epymarl-args"
-echo "N=$n env steps, $rounds rounds; EPyMARL at $epymarl; fairgne $fairgne ($("$fairgne" --version))"
+echo "ALGO=$algo, N=$n env steps, $rounds rounds; EPyMARL at $epymarl; fairgne $fairgne ($("$fairgne" --version))"
 echo "EPyMARL args: ${epy_args[*]}"
 
 TIMEFORMAT='%R %U %S'
@@ -110,7 +146,7 @@ run_epymarl() { # round -> "wall cpu t_env updates evals threads"
     local r=$1 t
     t=$( { time (cd "$work/epymarl" && OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 PYTHONPATH=$pypath \
         "$py" "$repo/python/tests/epymarl_probe.py" "$work/probe-$r.json" src/main.py \
-        --config=qmix --env-config=hospital with "${epy_args[@]}" "t_max=$n" \
+        --config="$algo" --env-config=hospital with "${epy_args[@]}" "t_max=$n" \
         >"$work/epymarl-$r.log" 2>&1) ; } 2>&1 ) || { tail -30 "$work/epymarl-$r.log" >&2; exit 1; }
     "$py" - "$work/probe-$r.json" "$t" <<'EOF'
 import json, sys
@@ -122,7 +158,7 @@ EOF
 }
 run_fairgne() {
     local r=$1 t
-    t=$( { time (OMP_NUM_THREADS=1 "$fairgne" train --in-process --config qmix --threads 1 --t-max "$n" \
+    t=$( { time (OMP_NUM_THREADS=1 "$fairgne" train --in-process --config "$algo" --threads 1 --t-max "$n" \
         --quiet --run-dir "$work/fairgne-$r" >"$work/fairgne-$r.log" 2>&1) ; } 2>&1 ) ||
         { tail -30 "$work/fairgne-$r.log" >&2; exit 1; }
     "$py" - "$work/fairgne-$r" "$t" <<'EOF'

@@ -87,4 +87,30 @@ EpisodeRunner.__init__ = runner_init
 EpisodeRunner.run = runner_run
 QLearner.train = train
 
+# MAPPO/IPPO (bench/epymarl_vs_fairgne.sh with ALGO=mappo|ippo): the parallel runner's
+# episodes (test flag only: its envs step in worker processes) and PPOLearner's updates.
+from learners.ppo_learner import PPOLearner  # noqa: E402
+from runners.parallel_runner import ParallelRunner  # noqa: E402
+
+_parallel_run = ParallelRunner.run
+_ppo_train = PPOLearner.train
+
+
+def parallel_run(self, test_mode=False):
+    batch = _parallel_run(self, test_mode=test_mode)
+    record["episodes"].extend(dict(test=bool(test_mode)) for _ in range(self.batch_size))
+    record["t_env"] = self.t_env
+    return batch
+
+
+def ppo_train(self, *args, **kwargs):
+    record["updates"] += 1
+    record["torch_threads"] = torch.get_num_threads()
+    record["torch_interop_threads"] = torch.get_num_interop_threads()
+    return _ppo_train(self, *args, **kwargs)
+
+
+ParallelRunner.run = parallel_run
+PPOLearner.train = ppo_train
+
 runpy.run_path(main, run_name="__main__")
