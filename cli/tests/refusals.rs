@@ -81,13 +81,13 @@ fn bad_train_flags_are_refused_naming_the_flag() {
         ),
         (
             &["--set", "dual.bogus=1"],
-            "--set dual.bogus=1: invalid TOML at dual.bogus",
+            "--set dual.bogus=1: unknown field `bogus`, expected one of `tau`",
         ),
         (
             &["--set", "qmix.lr=0.1"],
             "--set qmix.lr=0.1: [qmix] does not apply to algorithm.kind = \"mappo\"",
         ),
-        (&["--set", "run.t_max=-5"], "--set run.t_max=-5:"),
+        (&["--set", "run.t_max=-5"], "--set run.t_max=-5: invalid value: integer `-5`, expected u64 at run.t_max (in [run])"),
         (
             &["--formulation", "none", "--tau", "0.7"],
             "--tau 0.7: `mappo` has no constraint to set τ of",
@@ -232,7 +232,7 @@ fn bad_grids_and_config_commands_are_refused_naming_the_key() {
         ),
         (
             vec!["experiment", &ok, "--set", "bogus.key=1"],
-            "--set bogus.key=1: invalid TOML",
+            "--set bogus.key=1: unknown field `bogus`",
         ),
         (
             vec!["experiment", &a2c],

@@ -38,6 +38,20 @@ pub enum ConfigError {
     UnknownBuiltin { name: String, known: String },
 }
 
+impl ConfigError {
+    /// The error without the TOML parser's quoted source lines: for a value that came from a
+    /// flag (`--set run.t_max=-5`), whose line numbers name the merged config, not anything
+    /// the user wrote.
+    pub fn brief(&self) -> String {
+        match self {
+            ConfigError::Parse { at, error } => {
+                format!("{}{}", error.message().trim_end(), at_location(at))
+            }
+            other => other.to_string(),
+        }
+    }
+}
+
 pub(crate) fn at_location(at: &Option<String>) -> String {
     at.as_deref().map_or(String::new(), |a| format!(" at {a}"))
 }

@@ -294,7 +294,7 @@ pub struct Resolved {
 /// Why a request could not be resolved: the flag it came from, and what to do.
 #[derive(Debug, thiserror::Error)]
 pub enum RequestError {
-    #[error("{flag}: {error}")]
+    #[error("{flag}: {}", .error.brief())]
     Flag {
         flag: String,
         error: Box<ConfigError>,
