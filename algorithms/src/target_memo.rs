@@ -3,8 +3,10 @@
 //! The target network's per-step Q-values over an episode (every action: the bootstrap
 //! action is the online argmax, which changes every update) and its hypernetworks on the
 //! episode's next states depend only on the target weights and the episode. Between two hard
-//! copies (`qmix.target_update_interval` updates) the same episode is sampled several times
-//! (about 6× at 50k steps), so each is computed on its first use and copied after.
+//! copies (`qmix.target_update_interval` updates) the same episode is often sampled again
+//! (at 50k steps about half of the sampled episodes were sampled since the last copy of
+//! every 25 updates, four in five with a copy every 100), so each is computed on its first
+//! use and copied after.
 //!
 //! The copies are the forward's own bits: every row of every product is one FMA chain per
 //! element whatever the other rows are (`fairgne_core::sgemm`), and the GRU, the ReLUs and
