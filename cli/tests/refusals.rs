@@ -87,7 +87,10 @@ fn bad_train_flags_are_refused_naming_the_flag() {
             &["--set", "qmix.lr=0.1"],
             "--set qmix.lr=0.1: [qmix] does not apply to algorithm.kind = \"mappo\"",
         ),
-        (&["--set", "run.t_max=-5"], "--set run.t_max=-5: invalid value: integer `-5`, expected u64 at run.t_max (in [run])"),
+        (
+            &["--set", "run.t_max=-5"],
+            "--set run.t_max=-5: invalid value: integer `-5`, expected u64 at run.t_max (in [run])",
+        ),
         (
             &["--formulation", "none", "--tau", "0.7"],
             "--tau 0.7: `mappo` has no constraint to set τ of",
