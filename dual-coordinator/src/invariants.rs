@@ -248,41 +248,38 @@ mod tests {
         let window = |p: &mut Persisted, e: RecentEpisode| {
             p.window.push_back(RecentEpisode {
                 final_jfi: 0.9,
-                ..entry.clone()
+                ..entry
             });
             p.window.push_back(e);
         };
         let mut ok = state();
-        window(&mut ok, entry.clone());
+        window(&mut ok, entry);
         check_state(&ok).unwrap();
         for (want, e) in [
             (
                 "window's entry 1: final_jfi = 5 is outside [0, 1]",
                 RecentEpisode {
                     final_jfi: 5.0,
-                    ..entry.clone()
+                    ..entry
                 },
             ),
             (
                 "window's entry 1: final_jfi = NaN",
                 RecentEpisode {
                     final_jfi: f64::NAN,
-                    ..entry.clone()
+                    ..entry
                 },
             ),
             (
                 "window's entry 1: return = inf is not finite",
                 RecentEpisode {
                     ret: f64::INFINITY,
-                    ..entry.clone()
+                    ..entry
                 },
             ),
             (
                 "window's entry 1: length 0",
-                RecentEpisode {
-                    length: 0,
-                    ..entry.clone()
-                },
+                RecentEpisode { length: 0, ..entry },
             ),
         ] {
             let mut p = state();
