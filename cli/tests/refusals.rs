@@ -89,7 +89,7 @@ fn bad_train_flags_are_refused_naming_the_flag() {
         ),
         (
             &["--set", "run.t_max=-5"],
-            "--set run.t_max=-5: invalid value: integer `-5`, expected u64 at run.t_max (in [run])",
+            "--set run.t_max=-5: invalid value: integer `-5`, expected u64",
         ),
         (
             &["--formulation", "none", "--tau", "0.7"],

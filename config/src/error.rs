@@ -39,14 +39,12 @@ pub enum ConfigError {
 }
 
 impl ConfigError {
-    /// The error without the TOML parser's quoted source lines: for a value that came from a
-    /// flag (`--set run.t_max=-5`), whose line numbers name the merged config, not anything
-    /// the user wrote.
+    /// The error without the TOML parser's quoted source lines and location: for a value
+    /// that came from a flag (`--set run.t_max=-5`), which names the key itself; the lines
+    /// and locations would be the merged config's, not anything the user wrote.
     pub fn brief(&self) -> String {
         match self {
-            ConfigError::Parse { at, error } => {
-                format!("{}{}", error.message().trim_end(), at_location(at))
-            }
+            ConfigError::Parse { error, .. } => error.message().trim_end().to_string(),
             other => other.to_string(),
         }
     }
