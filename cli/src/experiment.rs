@@ -104,6 +104,11 @@ fn spawn(job: &Job, mode: Mode, threads: Option<usize>, own_group: bool) -> anyh
         // A cell of an array job: Slurm signals the launcher's services too.
         cmd.arg("--slurm-step");
     }
+    // The cell's experiment.log keeps its run's story (started, resumed, checkpoints):
+    // `fairgne train` alone logs warnings only.
+    if std::env::var_os("RUST_LOG").is_none() {
+        cmd.env("RUST_LOG", "info");
+    }
     cmd.stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::from(log));
