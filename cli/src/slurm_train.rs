@@ -126,7 +126,7 @@ fn step_commands(s: &TrainSubmit, dir: &Path) -> anyhow::Result<(String, String)
     let exe = std::env::current_exe().context("locating the fairgne executable")?;
     let exe = shell_word(&exe.display().to_string());
     let run = shell_word(&dir.display().to_string());
-    let mut head = format!("{exe} train --run-dir {run} --slurm-step --serve-remote --quiet");
+    let mut head = format!("{exe} train --run-dir {run} --slurm-step --serve-remote");
     if s.resume {
         head += " --resume";
     } else {
