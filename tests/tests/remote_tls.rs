@@ -105,7 +105,7 @@ fn mutual_tls_and_the_token_admit_the_right_actor_and_refuse_the_rest() {
     let token_file = write(d, "token", "s3cret-token\n");
 
     let config = d.join("train.toml");
-    let text = tiny_config(0.85, 1_000_000, 3).replace("mode = \"fair_gne\"", "mode = \"none\"");
+    let text = unshaped(&tiny_config(0.85, 1_000_000, 3));
     std::fs::write(&config, text).unwrap();
     let prefix = unique_prefix("tls");
     let run = d.join("run");
@@ -291,7 +291,7 @@ fn the_coordinator_serves_mutual_tls_and_refuses_plaintext_beyond_loopback() {
     // A real actor reports to it over mutual TLS (no learner: it waits for weights, so run
     // a learner without shaping too).
     let config = d.join("train.toml");
-    let text = tiny_config(0.85, 1_000_000, 3).replace("mode = \"fair_gne\"", "mode = \"none\"");
+    let text = unshaped(&tiny_config(0.85, 1_000_000, 3));
     std::fs::write(&config, text).unwrap();
     let prefix = unique_prefix("coord-tls");
     let run = d.join("run");
@@ -330,4 +330,11 @@ fn the_coordinator_serves_mutual_tls_and_refuses_plaintext_beyond_loopback() {
             .unwrap()
             .success()
     );
+}
+
+/// `tiny_config` without shaping: no multiplier, so no `[dual]` key but τ (which a config
+/// without one refuses).
+fn unshaped(tiny: &str) -> String {
+    tiny.replace("mode = \"fair_gne\"", "mode = \"none\"")
+        .replace("eta = 0.05\nupdate_every = 2\n", "")
 }
