@@ -51,7 +51,11 @@ pub struct TrainArgs {
 }
 
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
-    fairgne_service::log::init_at(fairgne_service::log::LogFormat::Text, "warn");
+    // A person's terminal gets the progress line and the summary, warnings only besides;
+    // a Slurm job's log (its steps) keeps the info lines too.
+    let slurm_step = args.slurm.slurm_actors || args.launch.slurm_step;
+    let level = if slurm_step { "info" } else { "warn" };
+    fairgne_service::log::init_at(fairgne_service::log::LogFormat::Text, level);
     check_flags(&args)?;
     let (mut cfg, label, dir) = if args.resume {
         resumed_run(&args)?
