@@ -61,6 +61,16 @@ def train(fairgne_bin, tmp_path, run_dir, t_max, *extra):
     )
 
 
+def resume(fairgne_bin, run_dir, t_max):
+    """Continue the run in its folder (its own config.toml) up to t_max env steps."""
+    subprocess.run(
+        [fairgne_bin, "train", "--in-process", "--quiet", "--resume", "--t-max", str(t_max), "--run-dir", str(run_dir)],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
+
+
 def load(run_dir):
     acc = EventAccumulator(str(run_dir / "tb"), size_guidance={"scalars": 0})
     acc.Reload()
@@ -105,7 +115,7 @@ def test_in_process_run_writes_every_metric_against_env_steps(fairgne_bin, tmp_p
 def test_resume_starts_a_new_file_and_tensorboard_shows_each_step_once(fairgne_bin, tmp_path):
     run = tmp_path / "run"
     train(fairgne_bin, tmp_path, run, 400)
-    train(fairgne_bin, tmp_path, run, 800, "--resume")
+    resume(fairgne_bin, run, 800)
     assert len(list((run / "tb").glob("events.out.tfevents.*"))) == 2
     acc = load(run)
     m = metrics(run)
