@@ -3,6 +3,7 @@
 
 use fairgne_config::AlgorithmKind;
 use fairgne_config::recipe::{Formulation, Override, Request};
+use fairgne_core::dual::TAU_RANGE;
 
 /// `--algo`, `--formulation`, `--tau`, `--config`, `--set`: what a run is (`fairgne train`,
 /// `fairgne config show`).
@@ -70,13 +71,17 @@ pub fn parse_formulation(s: &str) -> Result<Formulation, String> {
 }
 
 pub fn parse_tau(s: &str) -> Result<f64, String> {
-    match s.parse::<f64>() {
-        Ok(t) if t > 0.0 && t <= 1.0 => Ok(t),
-        Ok(t) => Err(format!(
-            "τ is a threshold on Jain's index: it must be in (0, 1], got {t}"
-        )),
-        Err(_) => Err(format!("`{s}` is not a number (τ in (0, 1], e.g. 0.7)")),
-    }
+    let t = s
+        .parse::<f64>()
+        .map_err(|_| format!("`{s}` is not a number (τ in {TAU_RANGE}, e.g. 0.7)"))?;
+    check_tau(t)
+}
+
+/// τ in [`TAU_RANGE`] (the dual's own range), or the message saying what τ is.
+pub fn check_tau(t: f64) -> Result<f64, String> {
+    TAU_RANGE.check(t).map(|()| t).map_err(|(range, value)| {
+        format!("τ is a threshold on Jain's index: it must be in {range}, got {value}")
+    })
 }
 
 pub fn parse_override(s: &str) -> Result<Override, String> {

@@ -111,8 +111,9 @@ fn row_request(row: &Row, key: &str, extra: &[Override]) -> anyhow::Result<Reque
             .map(crate::flags::parse_formulation)
             .transpose()
             .map_err(named("formulation"))?,
-        tau: (row.tau.map(|t| t.to_string()).as_deref())
-            .map(crate::flags::parse_tau)
+        tau: row
+            .tau
+            .map(crate::flags::check_tau)
             .transpose()
             .map_err(named("tau"))?,
         set,

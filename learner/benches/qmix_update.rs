@@ -72,23 +72,7 @@ fn random_batch(
 /// 32 episodes of the real simulator under a uniformly random policy (the
 /// first batches of training look like this: all truncated at 50 rounds).
 fn rollout_batch(scenario: &Scenario, learner: &QmixLearner, rng: &mut Rng) -> Batch<f32> {
-    let mut env = Hospital::new(*scenario).unwrap();
-    let mut eps = Vec::new();
-    for _ in 0..32 {
-        env.reset();
-        let mut rec = EpisodeRecorder::new(scenario);
-        rec.observe(&env);
-        while !env.is_done() {
-            let mut acts = [0usize; N_AGENTS];
-            for (a, act) in acts.iter_mut().enumerate() {
-                *act = rng.choose_set(&env.avail_actions(a)).unwrap();
-            }
-            let out = env.step(acts).unwrap();
-            rec.step(acts, &out);
-            rec.observe(&env);
-        }
-        eps.push(rec.finish());
-    }
+    let eps = rollout_episodes(scenario, rng);
     let refs: Vec<&Episode> = eps.iter().collect();
     let mut batch = Batch::default();
     let shaper = Shaper::FairGne {
@@ -445,7 +429,8 @@ fn replayed(scenario: &Scenario, batch_rng: &Rng) {
     );
 }
 
-/// 32 rollout episodes, as [`rollout_batch`] plays them.
+/// 32 episodes of the real simulator under a uniformly random policy (what [`rollout_batch`]
+/// packs).
 fn rollout_episodes(scenario: &Scenario, rng: &mut Rng) -> Vec<Episode> {
     let mut env = Hospital::new(*scenario).unwrap();
     let mut eps = Vec::new();

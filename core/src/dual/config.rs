@@ -214,8 +214,11 @@ fn within<T: Bounded>(key: &'static str, value: T, range: Range<T>) -> Result<()
         .map_err(|(range, value)| DualError::Config { key, range, value })
 }
 
+/// τ's allowed range, everywhere it is read (the config, the coordinator, `--tau`).
+pub const TAU_RANGE: Range<f64> = Range::OpenClosed(0.0, 1.0);
+
 pub(crate) fn check_tau(tau: f64) -> Result<(), DualError> {
-    within("tau", tau, Range::OpenClosed(0.0, 1.0))
+    within("tau", tau, TAU_RANGE)
 }
 
 impl DualConfig {
